@@ -1,0 +1,1 @@
+"""Flight data: bags and CSV files in, uniform-rate flight arrays and lazy training windows out."""

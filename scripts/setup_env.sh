@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Create (or reuse) .venv with the pinned dependencies and lhdyn_ros installed in editable mode.
+# Everything comes from the package registries; torch==2.13.0 is the CPU build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.lhdyn-requirements
+want=$(sha256sum requirements.txt setup.py | sha256sum | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -r requirements.txt
+  .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
+  echo "$want" > "$stamp"
+fi
+echo "lhdyn_ros environment ready: $(pwd)/.venv"
