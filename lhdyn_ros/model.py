@@ -1,0 +1,385 @@
+"""The paper's dynamics models (§IV-A, §IV-C, §V-B): an encoder over the history window, an MLP decoder,
+and one of three predictor types that turn the decoder outputs into the next state.
+
+Read top to bottom: config -> input features -> encoders (MLP, LSTM, GRU, TCN) -> decoder -> ``Network``
+(encoder + decoder) -> ``DynamicsModel`` (the predictor types) -> presets and ``build_model``.
+
+Conventions (see :mod:`lhdyn_ros.state`): a window is ``(B, H, 17)`` rows for steps ``[k-H, k)``, each the
+state and the control applied at that step; the model returns the state at step ``k`` without position,
+``[v, q, w]`` (B, 10). Positions are integrated by :mod:`lhdyn_ros.rollout`.
+
+Predictor types (the output of step ``k`` is computed from the last row ``x_{k-1}`` of the window):
+
+- ``decoupled`` (the paper's): two independent networks. The velocity network gives ``(Δv, Δω)`` added to
+  ``v_{k-1}, ω_{k-1}``; the attitude network gives ``δq`` and ``q_k = normalize(δq ⊗ q_{k-1})``. The raw
+  attitude output is offset by the identity quaternion (1, 0, 0, 0), so an untrained network predicts
+  "no rotation" rather than a random one.
+- ``multi_head``: one shared encoder, a velocity decoder head and an attitude decoder head, same outputs.
+- ``full_state``: one encoder and one decoder giving ``(Δv, Δq, Δω)``; ``q_k = normalize(q_{k-1} + Δq)``.
+
+TCN receptive field: one causal convolution per level, kernel ``k`` and dilations ``1, 2, 4, ...``, so the
+output at the last step sees ``RF = 1 + (k-1) * (1 + 2 + 4 + ...)`` rows (15 for kernel 3 and 3 levels).
+``history >= RF`` is required, and then the left zero padding never reaches the last column: only the
+last ``RF`` rows of the window matter, and a streaming implementation that computes the newest column of
+every level from cached older columns (``lhdyn_ros.engine``) is exactly equal to recomputing the window.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+import torch
+from torch import nn
+
+from . import quaternion as quat
+from . import state
+
+#: Order of the input components inside the feature vector (any subset keeps this order).
+INPUT_ORDER = ("v", "q", "w", "u")
+ENCODERS = ("tcn", "gru", "lstm", "mlp")
+PREDICTORS = ("decoupled", "multi_head", "full_state")
+
+
+# ----------------------------------------------------------------------------------------------- config
+@dataclass
+class ModelConfig:
+    """Everything needed to rebuild a model (stored whole in every checkpoint).
+
+    ``encoder_sizes``: TCN channels per level / LSTM-GRU hidden size per layer / MLP layer widths.
+    ``decoder_sizes``: hidden widths of the MLP decoder (a final linear layer maps to the outputs).
+    """
+
+    encoder: str = "tcn"
+    predictor: str = "decoupled"
+    history: int = 20
+    inputs: tuple = INPUT_ORDER
+    encoder_sizes: tuple = (512, 256, 256)
+    decoder_sizes: tuple = (512, 256, 256)
+    kernel_size: int = 3
+    dropout: float = 0.0
+    leaky_slope: float = 0.01
+
+    def __post_init__(self):
+        self.inputs = tuple(c for c in INPUT_ORDER if c in tuple(self.inputs))
+        self.encoder_sizes = tuple(int(s) for s in self.encoder_sizes)
+        self.decoder_sizes = tuple(int(s) for s in self.decoder_sizes)
+        self.validate()
+
+    def validate(self) -> None:
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {ENCODERS}, not {self.encoder!r}")
+        if self.predictor not in PREDICTORS:
+            raise ValueError(f"predictor must be one of {PREDICTORS}, not {self.predictor!r}")
+        if not self.inputs:
+            raise ValueError(f"inputs must be a non-empty subset of {INPUT_ORDER}")
+        if self.history < 1:
+            raise ValueError(f"history must be >= 1, not {self.history}")
+        if self.encoder == "tcn" and self.history < self.receptive_field:
+            raise ValueError(f"TCN receptive field is {self.receptive_field} steps, history {self.history} is "
+                             f"shorter; use --history >= {self.receptive_field} or fewer levels")
+
+    @property
+    def n_features(self) -> int:
+        return sum(_COMPONENT_DIM[c] for c in self.inputs)
+
+    @property
+    def dilations(self) -> tuple:
+        return tuple(2 ** i for i in range(len(self.encoder_sizes)))
+
+    @property
+    def receptive_field(self) -> int:
+        """Rows of the window the TCN's last output column depends on."""
+        return 1 + (self.kernel_size - 1) * sum(self.dilations)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["inputs"] = list(self.inputs)
+        d["encoder_sizes"] = list(self.encoder_sizes)
+        d["decoder_sizes"] = list(self.decoder_sizes)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown model config keys {sorted(unknown)}")
+        return cls(**d)
+
+
+# --------------------------------------------------------------------------------------------- features
+_COMPONENT_DIM = {"v": 3, "q": 4, "w": 3, "u": 4}
+
+
+def features(rows, inputs=INPUT_ORDER):
+    """Network input from rows laid out as :mod:`lhdyn_ros.state`: ``(..., 17) -> (..., F)``.
+
+    The selected components of ``[v, q, w, u * U_SCALE]`` concatenated in that order (position is never an
+    input: the dynamics are position independent). Works on torch tensors (and NumPy arrays).
+    """
+    parts = []
+    for c in INPUT_ORDER:
+        if c not in inputs:
+            continue
+        x = rows[..., state.COMPONENTS[c]]
+        parts.append(x * state.U_SCALE if c == "u" else x)
+    if isinstance(rows, torch.Tensor):
+        return torch.cat(parts, dim=-1)
+    import numpy as np
+    return np.concatenate(parts, axis=-1)
+
+
+# --------------------------------------------------------------------------------------------- encoders
+class MLPEncoder(nn.Module):
+    """The flattened window ``(B, H * F)`` through fully connected layers with LeakyReLU."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        layers, width = [], cfg.history * cfg.n_features
+        for size in cfg.encoder_sizes:
+            layers += [nn.Linear(width, size), nn.LeakyReLU(cfg.leaky_slope), nn.Dropout(cfg.dropout)]
+            width = size
+        self.net = nn.Sequential(*layers)
+        self.out_dim = width
+
+    def forward(self, x):  # x: (B, H, F)
+        return self.net(x.flatten(1))
+
+
+class RNNEncoder(nn.Module):
+    """A stacked LSTM or GRU over the window; the embedding is the top layer's output at the last step."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        kind = nn.LSTM if cfg.encoder == "lstm" else nn.GRU
+        sizes = set(cfg.encoder_sizes)
+        if len(sizes) != 1:
+            raise ValueError(f"{cfg.encoder} layers must share one hidden size, got {cfg.encoder_sizes}")
+        self.rnn = kind(cfg.n_features, cfg.encoder_sizes[0], num_layers=len(cfg.encoder_sizes),
+                        batch_first=True, dropout=cfg.dropout if len(cfg.encoder_sizes) > 1 else 0.0)
+        self.out_dim = cfg.encoder_sizes[0]
+
+    def forward(self, x):  # x: (B, H, F)
+        out, _ = self.rnn(x)
+        return out[:, -1]
+
+
+class TCNLevel(nn.Module):
+    """One TCN level: causal dilated conv -> batch norm -> LeakyReLU -> dropout, plus a residual.
+
+    ``conv`` has no padding of its own; :meth:`forward` pads ``(kernel-1) * dilation`` zeros on the left,
+    so output column ``t`` depends on input columns ``t - (kernel-1)*dilation ... t`` only. ``residual`` is a
+    1x1 convolution when the channel count changes, else the identity.
+    """
+
+    def __init__(self, c_in: int, c_out: int, kernel: int, dilation: int, slope: float, dropout: float):
+        super().__init__()
+        self.kernel, self.dilation = kernel, dilation
+        self.pad = (kernel - 1) * dilation
+        self.conv = nn.Conv1d(c_in, c_out, kernel, dilation=dilation)
+        self.bn = nn.BatchNorm1d(c_out)
+        self.act = nn.LeakyReLU(slope)
+        self.drop = nn.Dropout(dropout)
+        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x):  # x: (B, C_in, L) -> (B, C_out, L)
+        y = self.conv(nn.functional.pad(x, (self.pad, 0)))
+        return self.drop(self.act(self.bn(y))) + self.residual(x)
+
+
+class TCNEncoder(nn.Module):
+    """Causal temporal convolutions (kernel 3, dilations 1, 2, 4); the embedding is the last column.
+
+    Only the last ``receptive_field`` rows of the window can influence that column, so the window is cut to
+    them first (exactly the same result, less work).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.receptive_field = cfg.receptive_field
+        levels, c_in = [], cfg.n_features
+        for size, dilation in zip(cfg.encoder_sizes, cfg.dilations):
+            levels.append(TCNLevel(c_in, size, cfg.kernel_size, dilation, cfg.leaky_slope, cfg.dropout))
+            c_in = size
+        self.levels = nn.ModuleList(levels)
+        self.out_dim = c_in
+
+    def forward(self, x):  # x: (B, H, F)
+        h = x[:, -self.receptive_field:].transpose(1, 2)  # (B, F, RF)
+        for level in self.levels:
+            h = level(h)
+        return h[:, :, -1]
+
+
+def make_encoder(cfg: ModelConfig) -> nn.Module:
+    if cfg.encoder == "tcn":
+        return TCNEncoder(cfg)
+    if cfg.encoder in ("lstm", "gru"):
+        return RNNEncoder(cfg)
+    return MLPEncoder(cfg)
+
+
+# ---------------------------------------------------------------------------------------------- decoder
+class Decoder(nn.Module):
+    """MLP from the embedding to ``out_dim`` raw outputs (hidden layers with LeakyReLU, linear output)."""
+
+    def __init__(self, in_dim: int, sizes, out_dim: int, slope: float, dropout: float):
+        super().__init__()
+        layers, width = [], in_dim
+        for size in sizes:
+            layers += [nn.Linear(width, size), nn.LeakyReLU(slope), nn.Dropout(dropout)]
+            width = size
+        self.hidden = nn.Sequential(*layers)
+        self.out = nn.Linear(width, out_dim)
+        # start close to "state unchanged": small output weights, zero bias
+        nn.init.uniform_(self.out.weight, -1e-3, 1e-3)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, e):
+        return self.out(self.hidden(e))
+
+
+class Network(nn.Module):
+    """Encoder + decoder: features ``(B, H, F)`` -> raw outputs ``(B, out_dim)``."""
+
+    def __init__(self, cfg: ModelConfig, out_dim: int):
+        super().__init__()
+        self.encoder = make_encoder(cfg)
+        self.decoder = Decoder(self.encoder.out_dim, cfg.decoder_sizes, out_dim, cfg.leaky_slope, cfg.dropout)
+
+    def forward(self, x):
+        return self.decoder(self.encoder(x))
+
+
+# ------------------------------------------------------------------------------------------- predictors
+_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
+class DynamicsModel(nn.Module):
+    """A window of rows -> the next ``[v, q, w]`` (B, 10), for one of the three predictor types.
+
+    Sub-networks by type (each part is a plain module so the engine can batch or stream them):
+    ``decoupled``: ``velocity_net``, ``attitude_net`` (each a :class:`Network`); ``multi_head``:
+    ``encoder``, ``velocity_head``, ``attitude_head``; ``full_state``: ``net``.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        if cfg.predictor == "decoupled":
+            self.velocity_net = Network(cfg, 6)
+            self.attitude_net = Network(cfg, 4)
+        elif cfg.predictor == "multi_head":
+            self.encoder = make_encoder(cfg)
+            d = self.encoder.out_dim
+            self.velocity_head = Decoder(d, cfg.decoder_sizes, 6, cfg.leaky_slope, cfg.dropout)
+            self.attitude_head = Decoder(d, cfg.decoder_sizes, 4, cfg.leaky_slope, cfg.dropout)
+        else:
+            self.net = Network(cfg, 10)
+        self.register_buffer("identity_q", torch.tensor(_IDENTITY), persistent=False)
+
+    @property
+    def history(self) -> int:
+        return self.cfg.history
+
+    def features(self, rows):
+        return features(rows, self.cfg.inputs)
+
+    def raw_outputs(self, feat_vel, feat_att=None):
+        """Raw network outputs ``(vel (B, 6) = [Δv, Δω], att (B, 4))`` from input features.
+
+        ``feat_att`` feeds the attitude network of a decoupled model (default: ``feat_vel``); other types
+        use ``feat_vel`` only. For ``full_state`` ``att`` is the additive ``Δq``.
+        """
+        p = self.cfg.predictor
+        if p == "decoupled":
+            return self.velocity_net(feat_vel), self.attitude_net(feat_vel if feat_att is None else feat_att)
+        if p == "multi_head":
+            e = self.encoder(feat_vel)
+            return self.velocity_head(e), self.attitude_head(e)
+        out = self.net(feat_vel)
+        return torch.cat([out[:, 0:3], out[:, 7:10]], dim=1), out[:, 3:7]
+
+    def compose(self, last_vel_rows, vel, att, last_att_rows=None):
+        """Next ``[v, q, w]`` from the window's last rows ``(B, 17)`` and the raw outputs.
+
+        ``last_att_rows`` gives the attitude the attitude output is applied to (default ``last_vel_rows``).
+        """
+        last_att_rows = last_vel_rows if last_att_rows is None else last_att_rows
+        v = last_vel_rows[:, state.V] + vel[:, 0:3]
+        w = last_vel_rows[:, state.W] + vel[:, 3:6]
+        q_prev = last_att_rows[:, state.Q]
+        if self.cfg.predictor == "full_state":
+            q = quat.normalize(q_prev + att)
+        else:
+            q = quat.normalize(quat.multiply(att + self.identity_q, q_prev))
+        return torch.cat([v, q, w], dim=1)
+
+    def forward(self, rows, att_rows=None):
+        """``rows`` (B, H, 17) -> next ``[v, q, w]`` (B, 10). ``att_rows``: the attitude network's own window
+        (decoupled models, the paper's evaluation protocol); default ``rows``."""
+        fa = None if att_rows is None else self.features(att_rows)
+        vel, att = self.raw_outputs(self.features(rows), fa)
+        return self.compose(rows[:, -1], vel, att, None if att_rows is None else att_rows[:, -1])
+
+
+# ---------------------------------------------------------------------------------------------- presets
+_PAPER_ENCODERS = {"tcn": (512, 256, 256), "lstm": (512, 512, 512), "gru": (512, 512, 512),
+                   "mlp": (1024, 512, 512)}
+_COMPACT_ENCODERS = {"tcn": (64, 64, 64), "lstm": (64, 64), "gru": (64, 64), "mlp": (256, 128, 128)}
+PRESETS = ("paper", "compact")
+#: The paper's real-time bound on the parameter count (§V-B), for one network.
+PAPER_PARAM_BOUND = 5.2e6
+
+
+def preset(name: str, **overrides) -> ModelConfig:
+    """``paper``: §V-B sizes. ``compact``: small enough to train a useful model in ~15 min on 2 CPU cores.
+
+    ``overrides`` replace any :class:`ModelConfig` field (e.g. ``encoder="gru", history=1``); the encoder
+    sizes follow the chosen encoder unless ``encoder_sizes`` is given.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, not {name!r}")
+    encoder = overrides.get("encoder", "tcn")
+    sizes = (_PAPER_ENCODERS if name == "paper" else _COMPACT_ENCODERS)[encoder]
+    decoder = (512, 256, 256) if name == "paper" else (128, 64)
+    base = dict(encoder=encoder, encoder_sizes=sizes, decoder_sizes=decoder)
+    base.update(overrides)
+    return ModelConfig(**base)
+
+
+def build_model(cfg: ModelConfig) -> DynamicsModel:
+    """A freshly initialised :class:`DynamicsModel` for ``cfg``."""
+    return DynamicsModel(cfg)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def describe(model: DynamicsModel) -> str:
+    """One line: type, sizes and parameter counts (per network, vs the paper's 5.2 M bound)."""
+    cfg = model.cfg
+    total = count_parameters(model)
+    if cfg.predictor == "decoupled":
+        per = max(count_parameters(model.velocity_net), count_parameters(model.attitude_net))
+        parts = f"{total / 1e6:.3f} M parameters ({per / 1e6:.3f} M per network"
+    else:
+        per = total
+        parts = f"{total / 1e6:.3f} M parameters (one network"
+    bound = "within" if per <= PAPER_PARAM_BOUND else "ABOVE"
+    text = (f"{cfg.predictor} {cfg.encoder.upper()} encoder {list(cfg.encoder_sizes)} decoder "
+            f"{list(cfg.decoder_sizes)}, H {cfg.history}, inputs {''.join(cfg.inputs)}: {parts}, "
+            f"{bound} the paper's {PAPER_PARAM_BOUND / 1e6:.1f} M bound)")
+    if cfg.encoder == "tcn":
+        text += f", receptive field {cfg.receptive_field}"
+    return text
+
+
+def with_overrides(cfg: ModelConfig, **changes) -> ModelConfig:
+    """A copy of ``cfg`` with fields replaced (validated)."""
+    return replace(cfg, **changes)
+
+
+__all__ = ["ModelConfig", "features", "preset", "build_model", "DynamicsModel", "Network", "TCNEncoder",
+           "TCNLevel", "RNNEncoder", "MLPEncoder", "Decoder", "count_parameters", "describe", "INPUT_ORDER",
+           "ENCODERS", "PREDICTORS", "PRESETS", "PAPER_PARAM_BOUND"]

@@ -1,0 +1,91 @@
+"""The one multi-step unroll: training (with gradients), evaluation, and the engine's eager reference.
+
+Convention: the window holds rows for steps ``[k-H, k)`` (state and the control applied at that step) and
+predicts the state at step ``k``. Each step recomputes the model on the whole window (the paper code's way),
+then slides the window: the new row is ``[predicted state at k, recorded control u_k]``.
+
+Positions are not predicted by the network; they are integrated from the predicted world-frame velocity
+with the trapezoid rule ``p_k = p_{k-1} + dt * (v_{k-1} + v_k) / 2``.
+
+Protocols:
+
+- ``coupled``: every part of the model reads its own predictions (what a deployed forecaster must do).
+- ``paper``: as the paper's evaluation code does for decoupled models, the velocity network's window holds
+  the predicted ``v, ω`` with the *recorded* attitude, and the attitude network's window holds the
+  predicted ``q`` with the *recorded* ``v, ω``. Needs ``truth``. Other predictor types have one network,
+  so ``paper`` equals ``coupled`` for them.
+"""
+from __future__ import annotations
+
+import torch
+
+from . import state
+
+PROTOCOLS = ("coupled", "paper")
+#: Default sample period, s (the datasets' 100 Hz grid).
+DEFAULT_DT = 0.01
+
+
+def integrate_position(p_prev, v_prev, v_next, dt: float):
+    """Trapezoid rule: ``p_prev + dt * (v_prev + v_next) / 2`` (world frame, m)."""
+    return p_prev + 0.5 * dt * (v_prev + v_next)
+
+
+def next_state(last_row, vqw, dt: float):
+    """Full state ``[p, v, q, w]`` (B, 13) from the previous row and the model's ``[v, q, w]`` (B, 10)."""
+    p = integrate_position(last_row[:, state.P], last_row[:, state.V], vqw[:, 0:3], dt)
+    return torch.cat([p, vqw], dim=1)
+
+
+def step(model, window_rows, dt: float = DEFAULT_DT, att_rows=None):
+    """One prediction: window ``(B, H, 17)`` for steps ``[k-H, k)`` -> state at ``k`` (B, 13)."""
+    return next_state(window_rows[:, -1], model(window_rows, att_rows), dt)
+
+
+def _slide(window, new_state, u):
+    row = torch.cat([new_state, u], dim=1).unsqueeze(1)
+    return torch.cat([window[:, 1:], row], dim=1)
+
+
+def unroll(model, history_rows, future_u, truth=None, protocol: str = "coupled", dt: float = DEFAULT_DT):
+    """Forecast ``T`` states from a history window and the recorded future controls.
+
+    ``history_rows``: (B, H, 17) rows for steps ``[k-H, k)``; ``future_u``: (B, T, 4) controls for steps
+    ``k .. k+T-1`` (the last one is not needed: it acts after the horizon); ``truth``: (B, T, >= 13)
+    recorded states for steps ``k .. k+T-1`` (only protocol ``paper``). Returns (B, T, 13) ``[p, v, q, w]``
+    for steps ``k .. k+T-1``. Differentiable; call under ``torch.no_grad()`` for evaluation.
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, not {protocol!r}")
+    steps = future_u.shape[1]
+    paper = protocol == "paper" and model.cfg.predictor == "decoupled"
+    if paper and truth is None:
+        raise ValueError("protocol 'paper' needs the recorded states (truth)")
+    window = history_rows
+    att_window = history_rows if paper else None
+    out = []
+    for i in range(steps):
+        vqw = model(window, att_window)
+        if paper:
+            # the combined forecast: v, w from the velocity network, q from the attitude network
+            x = next_state(window[:, -1], vqw, dt)
+            true_i = truth[:, i, :state.STATE_DIM]
+            x_vel = torch.cat([x[:, state.P], x[:, state.V], true_i[:, state.Q], x[:, state.W]], dim=1)
+            x_att = torch.cat([true_i[:, state.P], true_i[:, state.V], x[:, state.Q], true_i[:, state.W]], dim=1)
+            out.append(x)
+            if i + 1 < steps:
+                window = _slide(window, x_vel, future_u[:, i])
+                att_window = _slide(att_window, x_att, future_u[:, i])
+        else:
+            x = next_state(window[:, -1], vqw, dt)
+            out.append(x)
+            if i + 1 < steps:
+                window = _slide(window, x, future_u[:, i])
+    return torch.stack(out, dim=1)
+
+
+def split_window(batch, history: int):
+    """A WindowSet batch (B, H + T, 17) -> (history rows, future controls (B, T, 4), truth (B, T, 13))."""
+    hist = batch[:, :history]
+    fut = batch[:, history:]
+    return hist, fut[..., state.U], fut[..., :state.STATE_DIM]
