@@ -1,0 +1,350 @@
+"""Bags in and out, through rosbags: ROS 2 (sqlite3 or mcap directories) and ROS 1 (``.bag`` files).
+
+Reading gives the raw, timestamped streams a flight is made of (:class:`Streams`): odometry (pose in the
+world frame, twist turned into world-frame linear and body-frame angular velocity) and motor speeds in
+rad/s. Nothing is resampled here (see :mod:`.resample`); a message that cannot be used is either a
+:class:`~lhdyn_ros.errors.DataError` naming file, topic and reason, or dropped and counted in
+``Streams.repairs``.
+
+Writing is for the simulator and the tests: :class:`BagWriter` takes typed messages made by
+:func:`odometry`, :func:`motor_array` and :func:`joint_state` and stores them in any of the three formats.
+
+Conventions (REP 105): ``nav_msgs/msg/Odometry`` with ``header.frame_id`` the world frame and
+``child_frame_id`` the body frame, pose in the world frame, twist in the body (child) frame. Motor speeds
+as ``std_msgs/msg/Float32MultiArray`` (no header: stamped by the bag's receive time) or
+``sensor_msgs/msg/JointState`` (``velocity``, header stamp).
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import quaternion as quat
+from ..errors import DataError
+
+ODOM_TYPE = "nav_msgs/msg/Odometry"
+MOTOR_TYPES = ("std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/JointState")
+JOINT_STATE = "sensor_msgs/msg/JointState"
+DEFAULT_ODOM_TOPIC = "/odom"
+DEFAULT_MOTOR_TOPIC = "/motor_speeds"
+STORAGES = ("mcap", "sqlite3", "ros1")
+RPM_TO_RAD_S = 2.0 * np.pi / 60.0
+N_MOTORS = 4
+
+
+# --------------------------------------------------------------------------------------------- reading
+@dataclass
+class OdomStream:
+    """Odometry samples in stamp order as recorded. ``t`` s (header stamp), ``p`` m world, ``q`` (w,x,y,z)
+    body -> world as recorded (not yet renormalised), ``v_world`` m/s, ``w_body`` rad/s."""
+
+    t: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    v_world: np.ndarray
+    w_body: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass
+class MotorStream:
+    """Motor speed samples: ``t`` s (receive time or header stamp), ``u`` (N, 4) rad/s."""
+
+    t: np.ndarray
+    u: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass
+class Streams:
+    """Everything :func:`read_streams` found in one bag."""
+
+    path: Path
+    odom_topic: str
+    motor_topic: str
+    odom_type: str
+    motor_type: str
+    odom: OdomStream
+    motors: MotorStream
+    frame_id: str = ""
+    child_frame_id: str = ""
+    twist_frame: str = "body"
+    motor_units: str = "rad_s"
+    storage: str = ""
+    repairs: Counter = field(default_factory=Counter)
+
+
+def bag_kind(path) -> str:
+    """``ros1`` for a ``.bag`` file, ``ros2`` for a directory with metadata.yaml; DataError otherwise."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError("no such file or directory", path, hint="check the path")
+    if path.is_dir():
+        if (path / "metadata.yaml").is_file():
+            return "ros2"
+        raise DataError("directory has no metadata.yaml, not a ROS 2 bag", path,
+                        hint="pass the bag directory that `ros2 bag record` made")
+    if path.suffix == ".bag":
+        return "ros1"
+    if path.suffix in (".mcap", ".db3"):
+        raise DataError("a bare ROS 2 storage file without its bag directory", path,
+                        hint="pass the directory holding this file and its metadata.yaml")
+    raise DataError("not a bag (expected a ROS 2 bag directory or a ROS 1 .bag file)", path)
+
+
+def _open_reader(path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    bag_kind(path)
+    reader = AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+    try:
+        reader.open()
+    except Exception as exc:  # rosbags raises many kinds on corrupt input
+        raise DataError(f"cannot open bag: {_reason(exc)}", path,
+                        hint="the file is truncated or corrupt; re-record or re-copy it") from None
+    return reader
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _pick_topic(path, connections, wanted, types, default, what, flag):
+    """The topic to read for ``what``: ``wanted`` if given (checked), else found by message type."""
+    by_topic = {}
+    for c in connections:
+        by_topic.setdefault(c.topic, c.msgtype)
+    if wanted is not None:
+        if wanted not in by_topic:
+            listing = ", ".join(f"{t} ({m})" for t, m in sorted(by_topic.items())) or "none"
+            raise DataError(f"no such topic in the bag; topics: {listing}", path, wanted,
+                            hint=f"pick one with {flag}")
+        if by_topic[wanted] not in types:
+            raise DataError(f"wrong message type {by_topic[wanted]} for {what}, expected {' or '.join(types)}",
+                            path, wanted, hint=f"pick the right topic with {flag}")
+        return wanted, by_topic[wanted]
+    found = sorted(t for t, m in by_topic.items() if m in types)
+    if not found:
+        listing = ", ".join(f"{t} ({m})" for t, m in sorted(by_topic.items())) or "none"
+        raise DataError(f"no {what} topic ({' or '.join(types)}); topics: {listing}", path,
+                        hint=f"record {what} or name the topic with {flag}")
+    if len(found) > 1:
+        if default in found:
+            return default, by_topic[default]
+        raise DataError(f"several {what} topics: {', '.join(found)}", path, hint=f"pick one with {flag}")
+    return found[0], by_topic[found[0]]
+
+
+def read_streams(path, odom_topic=None, motor_topic=None, twist_frame="body", motor_units="rad_s",
+                 progress=None) -> Streams:
+    """Read odometry and motor speeds of one bag into raw arrays.
+
+    ``twist_frame`` says how the recorder expressed the odometry twist: ``body`` (REP 105, child frame) or
+    ``world``; either way the result has ``v_world`` and ``w_body``. ``motor_units``: ``rad_s`` or ``rpm``.
+    ``progress`` is called with the number of messages read since the last call (for a progress bar).
+    Motor messages with other than 4 values are dropped and counted in ``repairs``.
+    """
+    if twist_frame not in ("body", "world"):
+        raise DataError(f"unknown twist frame {twist_frame!r}", hint="use --twist-frame body or world")
+    if motor_units not in ("rad_s", "rpm"):
+        raise DataError(f"unknown motor units {motor_units!r}", hint="use --motor-units rad_s or rpm")
+    path = Path(path)
+    reader = _open_reader(path)
+    try:
+        conns = list(reader.connections)
+        total = sum(c.msgcount for c in conns)
+        if total == 0:
+            raise DataError("bag holds no messages", path, hint="record odometry and motor speeds into it")
+        otopic, otype = _pick_topic(path, conns, odom_topic, (ODOM_TYPE,), DEFAULT_ODOM_TOPIC,
+                                    "odometry", "--odom-topic")
+        mtopic, mtype = _pick_topic(path, conns, motor_topic, MOTOR_TYPES, DEFAULT_MOTOR_TOPIC,
+                                    "motor speed", "--motor-topic")
+        wanted = [c for c in conns if c.topic in (otopic, mtopic)]
+        storage = _storage_of(path)
+        odom_rows, motor_t, motor_u = [], [], []
+        frames = ["", ""]
+        repairs = Counter()
+        deser = reader.deserialize
+        pending = 0
+        current = otopic
+        try:
+            for conn, log_ns, raw in reader.messages(connections=wanted):
+                current = conn.topic
+                msg = deser(raw, conn.msgtype)
+                if conn.topic == otopic:
+                    st = msg.header.stamp
+                    po = msg.pose.pose
+                    tw = msg.twist.twist
+                    pp, oo, ll, aa = po.position, po.orientation, tw.linear, tw.angular
+                    odom_rows.append((st.sec + st.nanosec * 1e-9, pp.x, pp.y, pp.z, oo.w, oo.x, oo.y, oo.z,
+                                      ll.x, ll.y, ll.z, aa.x, aa.y, aa.z))
+                    if not frames[0]:
+                        frames[0], frames[1] = msg.header.frame_id, msg.child_frame_id
+                else:
+                    if mtype == JOINT_STATE:
+                        st = msg.header.stamp
+                        t = st.sec + st.nanosec * 1e-9
+                        vals = msg.velocity
+                    else:
+                        t = log_ns * 1e-9
+                        vals = msg.data
+                    if len(vals) != N_MOTORS:
+                        repairs["motor messages of wrong length dropped"] += 1
+                    else:
+                        motor_t.append(t)
+                        motor_u.append(vals)
+                if progress is not None:
+                    pending += 1
+                    if pending >= 2000:
+                        progress(pending)
+                        pending = 0
+        except DataError:
+            raise
+        except Exception as exc:
+            raise DataError(f"cannot read message: {_reason(exc)}", path, current,
+                            hint="the bag is truncated or corrupt; re-record or re-copy it") from None
+        if progress is not None and pending:
+            progress(pending)
+    finally:
+        reader.close()
+
+    if not odom_rows:
+        raise DataError("topic holds no messages", path, otopic, hint="record odometry into the bag")
+    if not motor_t:
+        why = "all motor messages have the wrong length" if repairs else "topic holds no messages"
+        raise DataError(f"{why} (need {N_MOTORS} motor speeds)", path, mtopic,
+                        hint="record the four motor speeds into the bag")
+    a = np.asarray(odom_rows, dtype=np.float64)
+    t, p, q = a[:, 0], a[:, 1:4], a[:, 4:8]
+    lin, ang = a[:, 8:11], a[:, 11:14]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        qn = q / np.linalg.norm(q, axis=1, keepdims=True)
+    if twist_frame == "body":
+        v_world, w_body = quat.rotate(qn, lin), ang
+    else:
+        v_world, w_body = lin, quat.rotate_inverse(qn, ang)
+    u = np.asarray(motor_u, dtype=np.float64).reshape(-1, N_MOTORS)
+    if motor_units == "rpm":
+        u = u * RPM_TO_RAD_S
+    return Streams(path=path, odom_topic=otopic, motor_topic=mtopic, odom_type=otype, motor_type=mtype,
+                   odom=OdomStream(t=t, p=p, q=q, v_world=v_world, w_body=w_body),
+                   motors=MotorStream(t=np.asarray(motor_t, dtype=np.float64), u=u),
+                   frame_id=frames[0], child_frame_id=frames[1], twist_frame=twist_frame,
+                   motor_units=motor_units, storage=storage, repairs=repairs)
+
+
+def _storage_of(path: Path) -> str:
+    if path.is_file():
+        return "ros1"
+    files = [f.suffix for f in path.iterdir()]
+    return "mcap" if ".mcap" in files else "sqlite3" if ".db3" in files else "ros2"
+
+
+def read_raw(path, topics=None):
+    """Yield ``(topic, msgtype, log_time_ns, message)`` of every message (for replay tools and tests)."""
+    reader = _open_reader(path)
+    try:
+        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        for conn, log_ns, raw in reader.messages(connections=conns):
+            yield conn.topic, conn.msgtype, log_ns, reader.deserialize(raw, conn.msgtype)
+    finally:
+        reader.close()
+
+
+# --------------------------------------------------------------------------------------------- writing
+def typestore_for(storage: str):
+    """The rosbags type store a bag of this storage is written with."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS1_NOETIC if storage == "ros1" else Stores.ROS2_JAZZY)
+
+
+def _header(ts, stamp_ns: int, frame_id: str):
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    Header = ts.types["std_msgs/msg/Header"]
+    stamp = Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
+    if any(name == "seq" for name, _ in ts.fielddefs["std_msgs/msg/Header"][1]):  # ROS 1
+        return Header(seq=0, stamp=stamp, frame_id=frame_id)
+    return Header(stamp=stamp, frame_id=frame_id)
+
+
+_ZERO36 = np.zeros(36, dtype=np.float64)
+
+
+def odometry(ts, stamp_ns: int, p, q_wxyz, v_body, w_body, frame_id="world", child_frame_id="base_link"):
+    """A ``nav_msgs/msg/Odometry``: pose (p m, q (w,x,y,z)) in ``frame_id``, twist in the child frame."""
+    T = ts.types
+    pose = T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=float(q_wxyz[1]), y=float(q_wxyz[2]),
+                                                      z=float(q_wxyz[3]), w=float(q_wxyz[0])))
+    V3 = T["geometry_msgs/msg/Vector3"]
+    twist = T["geometry_msgs/msg/Twist"](linear=V3(x=float(v_body[0]), y=float(v_body[1]), z=float(v_body[2])),
+                                         angular=V3(x=float(w_body[0]), y=float(w_body[1]), z=float(w_body[2])))
+    return T[ODOM_TYPE](
+        header=_header(ts, stamp_ns, frame_id), child_frame_id=child_frame_id,
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=_ZERO36),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=_ZERO36))
+
+
+def motor_array(ts, u):
+    """A ``std_msgs/msg/Float32MultiArray`` of motor speeds (rad/s)."""
+    T = ts.types
+    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
+    return T["std_msgs/msg/Float32MultiArray"](layout=layout, data=np.asarray(u, dtype=np.float32))
+
+
+def joint_state(ts, stamp_ns: int, u, names=("m0", "m1", "m2", "m3")):
+    """A ``sensor_msgs/msg/JointState`` with the motor speeds in ``velocity``."""
+    u = np.asarray(u, dtype=np.float64)
+    return ts.types[JOINT_STATE](header=_header(ts, stamp_ns, ""), name=list(names)[:len(u)],
+                                 position=np.zeros(0), velocity=u, effort=np.zeros(0))
+
+
+class BagWriter:
+    """Write typed messages to a new bag: ``storage`` ``mcap`` / ``sqlite3`` (ROS 2 directory) or ``ros1``.
+
+    ``with BagWriter(path, "mcap") as w: w.add_topic("/odom", ODOM_TYPE); w.write("/odom", t_ns, msg)``.
+    """
+
+    def __init__(self, path, storage: str = "mcap"):
+        if storage not in STORAGES:
+            raise ValueError(f"storage must be one of {STORAGES}, not {storage!r}")
+        self.path = Path(path)
+        self.storage = storage
+        self.ts = typestore_for(storage)
+        if storage == "ros1":
+            from rosbags.rosbag1 import Writer
+
+            self._w = Writer(self.path)
+            self._ser = self.ts.serialize_ros1
+        else:
+            from rosbags.rosbag2 import StoragePlugin, Writer
+
+            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+            self._w = Writer(self.path, version=9, storage_plugin=plugin)
+            self._ser = self.ts.serialize_cdr
+        self._conns = {}
+
+    def __enter__(self):
+        self._w.open()
+        return self
+
+    def __exit__(self, *exc):
+        self._w.close()
+
+    def add_topic(self, topic: str, msgtype: str):
+        self._conns[topic] = (self._w.add_connection(topic, msgtype, typestore=self.ts), msgtype)
+
+    def write(self, topic: str, log_time_ns: int, msg):
+        conn, msgtype = self._conns[topic]
+        self._w.write(conn, int(log_time_ns), self._ser(msg, msgtype))

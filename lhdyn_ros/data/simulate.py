@@ -1,0 +1,382 @@
+"""``lhdyn simulate``: RotorPy flights written as real bags, plus their noise-free ground truth.
+
+Each flight: RotorPy's Hummingbird multirotor (aerodynamic frame drag and rotor drag on, first-order motor
+lag), its SE(3) controller tracking one trajectory of the paper's families, Dryden wind gusts, integrated
+with fixed-step RK4 at 400 Hz. Recorded at 200 Hz with motion-capture-like noise:
+
+- ``/odom`` ``nav_msgs/msg/Odometry``: header stamp = sample time, frame ``world`` -> ``base_link``, pose in
+  the world frame, twist in the body frame (REP 105); bag receive time = stamp + 1-2 ms latency.
+- ``/motor_speeds`` ``std_msgs/msg/Float32MultiArray``: the 4 rotor speeds, rad/s, stamped only by the bag
+  receive time (sample time + 0.5-1.5 ms).
+
+Output directory: one bag per flight (``NAME/`` for ROS 2, ``NAME.bag`` for ROS 1), ``NAME.gt.npz`` with
+the noise-free state at 200 Hz (t, p, v world, q (w,x,y,z), w body, u, wind) and ``manifest.json``
+assigning whole flights to train / valid / test. The same seed gives the same messages.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import quaternion as quat
+from ..errors import LhdynError
+
+FORMAT = "lhdyn-sim/1"
+FAMILIES = ("circle", "lemniscate", "parabola", "minsnap", "racetrack", "oscillation")
+PHYSICS_HZ = 400
+RECORD_HZ = 200
+T0_NS = 1_700_000_000 * 1_000_000_000  # bag clock of flight 0; flight i starts 1000 s later per index
+MAX_ACCEL = 15.0  # m/s^2, the harmonic trajectories are scaled to stay below this
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Motion-capture-like measurement noise (standard deviations, white)."""
+
+    p: float = 0.002      # m
+    theta: float = 0.003  # rad, per axis, small rotation applied to the attitude
+    v: float = 0.02       # m/s, body twist
+    w: float = 0.02       # rad/s, body rates
+    u: float = 2.0        # rad/s, motor speeds
+
+
+NOISE = Noise()
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What one flight will be."""
+
+    index: int
+    name: str
+    family: str
+    speed: float     # target mean speed, m/s
+    seconds: float
+    seed: int
+    split: str
+    storage: str
+
+
+# ------------------------------------------------------------------------------------------ trajectories
+class Harmonic:
+    """Flat outputs ``p(t) = c + sum_k a_k sin(n_k w t + phi_k)`` with a sinusoidal yaw; RotorPy's interface."""
+
+    def __init__(self, center, terms, omega, yaw0=0.0, yaw_amp=0.0, yaw_omega=0.0):
+        self.c = np.asarray(center, dtype=np.float64)
+        self.terms = [(np.asarray(a, dtype=np.float64), float(n), float(phi)) for a, n, phi in terms]
+        self.omega = float(omega)
+        self.yaw0, self.yaw_amp, self.yaw_omega = yaw0, yaw_amp, yaw_omega
+
+    def derivative(self, t, order):
+        out = self.c.copy() if order == 0 else np.zeros(3)
+        for a, n, phi in self.terms:
+            w = n * self.omega
+            out = out + a * (w ** order) * np.sin(w * t + phi + order * np.pi / 2)
+        return out
+
+    def update(self, t):
+        d = [self.derivative(t, k) for k in range(5)]
+        wy = self.yaw_omega
+        return {"x": d[0], "x_dot": d[1], "x_ddot": d[2], "x_dddot": d[3], "x_ddddot": d[4],
+                "yaw": self.yaw0 + self.yaw_amp * np.sin(wy * t), "yaw_dot": self.yaw_amp * wy * np.cos(wy * t)}
+
+
+def _harmonic(family, speed, rng, seconds):
+    """A Harmonic of ``family`` scaled to mean speed ``speed`` m/s and max acceleration <= MAX_ACCEL."""
+    if family == "circle":  # circles and ellipses, slightly tilted
+        b = rng.uniform(0.5, 1.0)
+        terms = [((1, 0, 0), 1, np.pi / 2), ((0, b, 0), 1, 0.0), ((0, 0, rng.uniform(0, 0.2)), 2, 0.0)]
+    elif family == "lemniscate":
+        terms = [((1, 0, 0), 1, 0.0), ((0, rng.uniform(0.3, 0.6), 0), 2, 0.0),
+                 ((0, 0, rng.uniform(0, 0.15)), 1, np.pi / 2)]
+    elif family == "parabola":  # x = A sin, z = k x^2 (parabolic arcs), a little sideways motion
+        k = rng.uniform(0.3, 0.6)
+        terms = [((1, 0, 0), 1, 0.0), ((0, 0, k / 2), 2, -np.pi / 2), ((0, rng.uniform(0, 0.2), 0), 1, np.pi / 2)]
+    elif family == "oscillation":  # back and forth along a mostly horizontal line
+        d = np.array([np.cos(a := rng.uniform(0, np.pi)), np.sin(a), rng.uniform(-0.2, 0.2)])
+        terms = [(d / np.linalg.norm(d), 1, 0.0)]
+    else:
+        raise ValueError(family)
+    probe = Harmonic((0, 0, 0), terms, 1.0)
+    ts = np.linspace(0, 2 * np.pi, 721)[:-1]
+    m1 = np.mean([np.linalg.norm(probe.derivative(t, 1)) for t in ts])
+    a1 = max(np.linalg.norm(probe.derivative(t, 2)) for t in ts)
+    amp = rng.uniform(1.5, 3.0)
+    amp = min(max(amp, speed ** 2 * a1 / (MAX_ACCEL * m1 ** 2)), 10.0)
+    omega = speed / (amp * m1)
+    terms = [(amp * np.asarray(a), n, phi) for a, n, phi in terms]
+    yaw_amp = rng.uniform(0.0, 0.8)
+    return Harmonic((0, 0, 1.5), terms, omega, yaw0=rng.uniform(-np.pi, np.pi), yaw_amp=yaw_amp,
+                    yaw_omega=rng.uniform(0.1, 0.6))
+
+
+def _minsnap(points, speed, rng):
+    from rotorpy.trajectories.minsnap import MinSnap
+
+    yaw = rng.uniform(-0.5, 0.5) + np.cumsum(rng.uniform(-0.3, 0.3, len(points)))
+    return MinSnap(points, yaw_angles=yaw, v_avg=speed, v_max=2 * speed + 1, verbose=False)
+
+
+def make_trajectory(family, speed, rng, seconds):
+    """A RotorPy-style trajectory object (``update(t) -> flat outputs``) for ``seconds`` of flight."""
+    if family in ("circle", "lemniscate", "parabola", "oscillation"):
+        return _harmonic(family, speed, rng, seconds)
+    length = speed * seconds * 1.15 + 5.0  # path length to cover (min-snap stretches segments a little)
+    if family == "minsnap":  # random waypoints in a box
+        half = np.clip(1.0 + speed, 2.0, 6.0)
+        pts = [np.array([0.0, 0.0, 1.5])]
+        while len(pts) < 2 or np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)) < length:
+            nxt = np.array([rng.uniform(-half, half), rng.uniform(-half, half), rng.uniform(0.5, 3.0)])
+            if np.linalg.norm(nxt - pts[-1]) > 1.0:
+                pts.append(nxt)
+        return _minsnap(np.array(pts), speed, rng)
+    if family == "racetrack":  # laps of a stadium-shaped loop with gates at varying heights
+        r = np.clip(0.5 * speed, 1.0, 4.0)
+        straight = rng.uniform(2.0, 4.0) * r / 2
+        ang = np.linspace(-np.pi / 2, np.pi / 2, 4)
+        right = [(straight + r * np.cos(a), r * np.sin(a)) for a in ang]
+        left = [(-straight - r * np.cos(a), -r * np.sin(a)) for a in ang]
+        loop = np.array(right + left)
+        lap = np.sum(np.linalg.norm(np.diff(np.vstack([loop, loop[:1]]), axis=0), axis=1))
+        laps = int(np.ceil(length / lap))
+        xy = np.vstack([loop] * laps + [loop[:1]])
+        z = 1.5 + rng.uniform(-0.5, 0.5, len(loop))
+        zz = np.concatenate([z] * laps + [z[:1]])
+        return _minsnap(np.column_stack([xy, zz]), speed, rng)
+    raise ValueError(f"unknown trajectory family {family!r}")
+
+
+# ------------------------------------------------------------------------------------------- simulation
+def _initial_state(vehicle, flat):
+    """Start on the trajectory: its position and velocity, attitude from its acceleration (flatness)."""
+    from scipy.spatial.transform import Rotation
+
+    a = flat["x_ddot"] + np.array([0, 0, 9.81])
+    b3 = a / np.linalg.norm(a)
+    xc = np.array([np.cos(flat["yaw"]), np.sin(flat["yaw"]), 0.0])
+    b2 = np.cross(b3, xc)
+    b2 /= np.linalg.norm(b2)
+    R = np.column_stack([np.cross(b2, b3), b2, b3])
+    hover = math.sqrt(vehicle.mass * np.linalg.norm(a) / (4 * vehicle.k_eta))
+    return {"x": flat["x"].copy(), "v": flat["x_dot"].copy(), "q": Rotation.from_matrix(R).as_quat(),
+            "w": np.zeros(3), "wind": np.zeros(3), "rotor_speeds": np.full(4, hover)}
+
+
+def simulate_flight(plan: Plan) -> dict:
+    """Fly ``plan``; returns the noise-free record at RECORD_HZ (sim time t from 0) and stats."""
+    from rotorpy.controllers.quadrotor_control import SE3Control
+    from rotorpy.vehicles.hummingbird_params import quad_params
+    from rotorpy.vehicles.multirotor import Multirotor
+    from rotorpy.wind.dryden_winds import DrydenGust
+
+    speed = plan.speed
+    for attempt in range(4):  # an unflyable plan is retried slower, deterministically
+        rng = np.random.default_rng([plan.seed, attempt])
+        np.random.seed(int(rng.integers(2 ** 31)))  # Dryden gusts draw from numpy's global generator
+        traj = make_trajectory(plan.family, speed, rng, plan.seconds)
+        vehicle = Multirotor(quad_params, aero=True)
+        controller = SE3Control(quad_params)
+        dt = 1.0 / PHYSICS_HZ
+        heading = rng.uniform(0, 2 * np.pi)
+        mean_wind = rng.uniform(0.0, 2.0) * np.array([np.cos(heading), np.sin(heading), 0.0])
+        wind = DrydenGust(dt=dt, avg_wind=mean_wind, sig_wind=rng.uniform(0.1, 0.8, 3))
+        s = vehicle._pack_state(_initial_state(vehicle, traj.update(0.0)))
+        n_rec = int(round(plan.seconds * RECORD_HZ)) + 1
+        every = PHYSICS_HZ // RECORD_HZ
+        rec = np.zeros((n_rec, 3 + 3 + 4 + 3 + 4 + 3))
+        ok = True
+        for k in range((n_rec - 1) * every + 1):
+            t = k * dt
+            st = vehicle._unpack_state(s)
+            if k % every == 0:
+                rec[k // every] = np.concatenate([st["x"], st["v"], quat.from_xyzw(st["q"]), st["w"],
+                                                  st["rotor_speeds"], s[13:16]])
+            if k == (n_rec - 1) * every:
+                break
+            s[13:16] = wind.update(t, st["x"])
+            st["wind"] = s[13:16]
+            cmd = controller.update(t, st, traj.update(t))["cmd_motor_speeds"]
+            cmd = np.clip(cmd, vehicle.rotor_speed_min, vehicle.rotor_speed_max)
+            f = lambda y: vehicle._s_dot_fn(t, y, cmd)  # noqa: E731 - RK4 on RotorPy's own dynamics
+            k1 = f(s)
+            k2 = f(s + 0.5 * dt * k1)
+            k3 = f(s + 0.5 * dt * k2)
+            k4 = f(s + dt * k3)
+            s = s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            s[6:10] /= np.linalg.norm(s[6:10])
+            if not np.all(np.isfinite(s)) or np.linalg.norm(s[3:6]) > 40 or np.linalg.norm(s[10:13]) > 40:
+                ok = False
+                break
+        if ok:
+            break
+        speed *= 0.75
+    else:
+        raise LhdynError(f"flight {plan.name} ({plan.family}) diverged at every speed tried", "simulate",
+                         hint="try another --seed")
+    t = np.arange(n_rec) / RECORD_HZ
+    q = quat.make_continuous(rec[:, 6:10])
+    return {"t": t, "p": rec[:, 0:3], "v": rec[:, 3:6], "q": q, "w": rec[:, 10:13], "u": rec[:, 13:17],
+            "wind": rec[:, 17:20], "speed_flown": speed}
+
+
+def write_flight_bag(path, storage, gt, t0_ns, rng, noise: Noise = NOISE, odom_topic="/odom",
+                     motor_topic="/motor_speeds"):
+    """Write the noisy measurements of ground truth ``gt`` as a bag (messages as documented above)."""
+    from . import bagio
+
+    n = len(gt["t"])
+    stamps = t0_ns + np.round(gt["t"] * 1e9).astype(np.int64)
+    p = gt["p"] + rng.normal(0, noise.p, (n, 3))
+    q = quat.normalize(quat.multiply(gt["q"], quat.exp(rng.normal(0, noise.theta, (n, 3)))))
+    q = quat.make_continuous(q)
+    v_body = quat.rotate_inverse(gt["q"], gt["v"]) + rng.normal(0, noise.v, (n, 3))
+    w_body = gt["w"] + rng.normal(0, noise.w, (n, 3))
+    u = gt["u"] + rng.normal(0, noise.u, (n, 4))
+    odom_lat = rng.integers(1_000_000, 2_000_000, n)
+    motor_lat = rng.integers(500_000, 1_500_000, n)
+    with bagio.BagWriter(path, storage) as w:
+        ts = w.ts
+        w.add_topic(odom_topic, bagio.ODOM_TYPE)
+        w.add_topic(motor_topic, "std_msgs/msg/Float32MultiArray")
+        for i in range(n):
+            w.write(motor_topic, stamps[i] + motor_lat[i], bagio.motor_array(ts, u[i]))
+            w.write(odom_topic, stamps[i] + odom_lat[i], bagio.odometry(ts, int(stamps[i]), p[i], q[i],
+                                                                      v_body[i], w_body[i]))
+
+
+def _splits(n, rng):
+    """Whole flights to train/valid/test, about 70/15/15; valid and test get one each as soon as possible."""
+    n_test = 0 if n < 2 else max(1, round(0.15 * n))
+    n_valid = 0 if n < 3 else max(1, round(0.15 * n))
+    order = rng.permutation(n)
+    split = ["train"] * n
+    for i in order[:n_test]:
+        split[i] = "test"
+    for i in order[n_test:n_test + n_valid]:
+        split[i] = "valid"
+    return split
+
+
+def plan_flights(minutes, seed, flight_seconds=60.0, storages=("mcap",)):
+    """Plans for ``minutes`` of flight: families in turn, mean speeds spread over 1..7 m/s."""
+    total = minutes * 60.0
+    n = max(1, int(math.ceil(total / flight_seconds - 1e-9)))
+    seconds = total / n
+    rng = np.random.default_rng(seed)
+    speeds = 1.0 + 6.0 * (rng.permutation(n) + rng.uniform(0, 1, n)) / n
+    splits = _splits(n, rng)
+    seeds = rng.integers(0, 2 ** 31, n)
+    plans = []
+    for i in range(n):
+        fam = FAMILIES[(i + seed) % len(FAMILIES)]
+        plans.append(Plan(index=i, name=f"flight_{i:03d}_{fam}", family=fam, speed=round(float(speeds[i]), 3),
+                          seconds=float(seconds), seed=int(seeds[i]), split=splits[i],
+                          storage=storages[i % len(storages)]))
+    return plans
+
+
+def run_plan(plan: Plan, out_dir: str, noise: Noise = NOISE) -> dict:
+    """Simulate one plan and write its bag and ground truth; returns its manifest entry."""
+    out = Path(out_dir)
+    start = time.perf_counter()
+    gt = simulate_flight(plan)
+    sim_wall = time.perf_counter() - start
+    bag = f"{plan.name}.bag" if plan.storage == "ros1" else plan.name
+    t0_ns = T0_NS + plan.index * 1000 * 1_000_000_000
+    _remove(out / bag)
+    write_flight_bag(out / bag, plan.storage, gt, t0_ns, np.random.default_rng([plan.seed, 99]), noise)
+    gt_file = f"{plan.name}.gt.npz"
+    np.savez(out / gt_file, t=gt["t"], t0_ns=np.int64(t0_ns), p=gt["p"], v=gt["v"], q=gt["q"], w=gt["w"],
+             u=gt["u"], wind=gt["wind"])
+    speed = np.linalg.norm(gt["v"], axis=1)
+    entry = asdict(plan)
+    entry.update({"bag": bag, "ground_truth": gt_file, "t0_ns": int(t0_ns), "speed_flown": gt["speed_flown"],
+                  "mean_speed": float(speed.mean()), "max_speed": float(speed.max()),
+                  "duration_s": float(gt["t"][-1]), "sim_wall_s": sim_wall})
+    return entry
+
+
+def _remove(path: Path):
+    import shutil
+
+    if path.is_dir():
+        shutil.rmtree(path)
+    elif path.exists():
+        path.unlink()
+
+
+def _run_plan_star(args):
+    return run_plan(*args)
+
+
+def simulate(out_dir, minutes, seed, storages=("mcap",), flight_seconds=60.0, jobs=1, progress=True) -> dict:
+    """Simulate and write all flights and the manifest; returns the manifest."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    plans = plan_flights(minutes, seed, flight_seconds, storages)
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(plans), unit="flight", desc="simulate", disable=not progress)
+    entries = []
+    if jobs > 1 and len(plans) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(min(jobs, len(plans))) as pool:
+            for e in pool.imap(_run_plan_star, [(p, str(out)) for p in plans]):
+                entries.append(e)
+                bar.update(1)
+    else:
+        for p in plans:
+            entries.append(run_plan(p, str(out)))
+            bar.update(1)
+    bar.close()
+    sim_s = sum(e["duration_s"] for e in entries)
+    wall_s = sum(e.pop("sim_wall_s") for e in entries)
+    manifest = {
+        "format": FORMAT, "seed": seed, "minutes": minutes, "storages": list(storages),
+        "flight_seconds": flight_seconds, "vehicle": "rotorpy hummingbird (aero drag, rotor drag, motor lag)",
+        "physics_hz": PHYSICS_HZ, "record_hz": RECORD_HZ, "noise": asdict(NOISE),
+        "topics": {"odom": "/odom", "motors": "/motor_speeds"}, "frames": {"odom": "world", "child": "base_link",
+                                                                            "twist": "body"},
+        "flights": entries,
+        "splits": {s: [e["name"] for e in entries if e["split"] == s] for s in ("train", "valid", "test")},
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    if progress:
+        rate = sim_s / wall_s if wall_s else float("nan")
+        print(f"simulated {len(entries)} flights, {sim_s / 60:.1f} min of flight, {rate:.1f} sim-s per "
+              f"core-second -> {out}")
+    return manifest
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def add_arguments(parser):
+    parser.add_argument("-o", "--out", required=True, help="output directory (bags, ground truth, manifest)")
+    parser.add_argument("--minutes", type=float, default=2.0, help="total minutes of flight (default 2)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same bags")
+    parser.add_argument("--storage", default="mcap",
+                        help="mcap, sqlite3 or ros1, or a comma list used in turn per flight (default mcap)")
+    parser.add_argument("--flight-seconds", type=float, default=60.0, help="length of each flight (default 60)")
+    parser.add_argument("--jobs", type=int, default=1, help="flights simulated in parallel processes")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    storages = tuple(s.strip() for s in args.storage.split(",") if s.strip())
+    bad = [s for s in storages if s not in ("mcap", "sqlite3", "ros1")]
+    if bad or not storages:
+        raise LhdynError(f"unknown storage {','.join(bad) or args.storage!r}", "--storage",
+                         hint="use mcap, sqlite3 or ros1")
+    if not (args.minutes > 0 and args.flight_seconds >= 2.0):
+        raise LhdynError("need --minutes > 0 and --flight-seconds >= 2", "--minutes")
+    if args.jobs < 1:
+        raise LhdynError("need --jobs >= 1", "--jobs")
+    jobs = min(args.jobs, os.cpu_count() or 1)
+    simulate(args.out, args.minutes, args.seed, storages, args.flight_seconds, jobs, progress=not args.quiet)
+    return 0
