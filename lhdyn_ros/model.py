@@ -189,8 +189,12 @@ class TCNLevel(nn.Module):
 class TCNEncoder(nn.Module):
     """Causal temporal convolutions (kernel 3, dilations 1, 2, 4); the embedding is the last column.
 
-    Only the last ``receptive_field`` rows of the window can influence that column, so the window is cut to
-    them first (exactly the same result, less work).
+    Only the last ``receptive_field`` rows of the window can influence that column. :meth:`forward` runs
+    the levels on the columns that column actually depends on (7 of level 1, 3 of level 2, 1 of level 3
+    for kernel 3): in eval mode this equals :meth:`forward_full` exactly; in training mode batch norm takes
+    its batch statistics over those columns. It computes each conv as one matmul over the gathered
+    columns (channels last), several times faster on a CPU than conv1d for these sizes.
+    :meth:`forward_full` is the plain layer-by-layer version (same weights, equal up to float round-off).
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -202,12 +206,55 @@ class TCNEncoder(nn.Module):
             c_in = size
         self.levels = nn.ModuleList(levels)
         self.out_dim = c_in
+        for i, (gather, res) in enumerate(_tcn_plan(cfg.kernel_size, cfg.dilations)):
+            self.register_buffer(f"_gather{i}", torch.tensor(gather), persistent=False)
+            self.register_buffer(f"_res{i}", torch.tensor(res), persistent=False)
 
-    def forward(self, x):  # x: (B, H, F)
-        h = x[:, -self.receptive_field:].transpose(1, 2)  # (B, F, RF)
+    def forward(self, x):  # x: (B, H, F) -> (B, C)
+        h = x[:, -self.receptive_field:]  # (B, RF, F), channels last; all RF columns feed level 1
+        batch = h.shape[0]
+        for i, level in enumerate(self.levels):
+            gather, res = getattr(self, f"_gather{i}"), getattr(self, f"_res{i}")
+            n_out = len(res)
+            # (B, n_out, kernel * C_in) @ (kernel * C_in, C_out): the dilated conv at the needed columns only
+            xg = h[:, gather].reshape(batch * n_out, -1)
+            w = level.conv.weight.permute(0, 2, 1).reshape(level.conv.out_channels, -1)
+            y = nn.functional.linear(xg, w, level.conv.bias)
+            y = level.drop(level.act(level.bn(y)))
+            r = h[:, res].reshape(batch * n_out, -1)
+            if isinstance(level.residual, nn.Conv1d):
+                r = nn.functional.linear(r, level.residual.weight[:, :, 0], level.residual.bias)
+            h = (y + r).reshape(batch, n_out, -1)
+        return h[:, -1]
+
+    def forward_full(self, x):  # every column of every level, then the last one
+        h = x[:, -self.receptive_field:].transpose(1, 2)
         for level in self.levels:
             h = level(h)
         return h[:, :, -1]
+
+
+def _tcn_plan(kernel: int, dilations) -> list:
+    """Per level: (gather index, residual index) into that level's input columns, for the pruned forward.
+
+    Columns are numbered 0 .. RF-1 in the cropped window. Going down from the last column, a level of
+    dilation ``d`` that must output columns ``outs`` reads ``c - d*(kernel-1-j)``, j = 0..kernel-1, for each;
+    the gather index lists those output by output, so an undilated conv of stride ``kernel`` over the
+    gathered columns computes the dilated causal conv at exactly ``outs``.
+    """
+    rf = 1 + (kernel - 1) * sum(dilations)
+    outs = [rf - 1]
+    levels = []
+    for d in reversed(dilations):
+        ins = sorted({c - d * j for c in outs for j in range(kernel)})
+        levels.append((d, outs, ins))
+        outs = ins
+    plan = []
+    for d, outs, ins in reversed(levels):
+        pos = {c: i for i, c in enumerate(ins)}
+        gather = [pos[c - d * (kernel - 1 - j)] for c in outs for j in range(kernel)]
+        plan.append((gather, [pos[c] for c in outs]))
+    return plan
 
 
 def make_encoder(cfg: ModelConfig) -> nn.Module:
