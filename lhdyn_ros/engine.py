@@ -1,0 +1,323 @@
+"""The forecast engine: 60-step coupled rollouts of a trained model, fast, for the node and ``lhdyn evaluate``.
+
+``ForecastEngine(model, info, mode)`` has one call, :meth:`ForecastEngine.forecast`: history rows
+``(K, H, 17)`` (layout of :mod:`lhdyn_ros.state`, u in rad/s) and future controls ``(K, T, 4)`` (rad/s, the
+controls of steps ``k .. k+T-1`` as in :func:`lhdyn_ros.rollout.unroll`) -> ``(K, T, 13)`` states
+``[p, v, q, w]`` for steps ``k .. k+T-1``, coupled protocol (each network reads the other's predictions).
+
+Modes:
+
+- ``exact``: the model's own modules on a sliding view of one preallocated row buffer; the same arithmetic
+  as the eager reference :func:`lhdyn_ros.rollout.unroll`, so it equals it to float rounding (tested to
+  1e-5). Works for every encoder and predictor type.
+- ``fast`` (decoupled TCN only; other models fall back to ``exact``): the TCN is *streamed*. A TCN's last
+  output column depends only on the last ``RF <= H`` rows (see :mod:`lhdyn_ros.model`), so after one
+  full pass over the history, each step computes just the newest column of every level from cached older
+  columns. Batch norm is folded into the convolutions, both networks run in one batched matmul per layer
+  (the first level shares its input, so its convolution, both networks' and the residuals, is one matmul),
+  the quaternion product is one small matmul, positions are integrated once after the loop, and all
+  buffers are allocated once per batch size. The per-step loop is TorchScript, which removes the Python
+  interpreter from it. Agreement with ``exact`` is float32 rounding (tested).
+
+Inputs may be NumPy arrays or torch tensors; the result has the same kind (NumPy float64 / torch float32).
+"""
+from __future__ import annotations
+
+from typing import List
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import rollout, state
+from .errors import ModelError
+
+MODES = ("fast", "exact")
+
+# Internal column order of the fast engine's state buffer: [v, w, q, u * U_SCALE]. v and w sit together so
+# that the velocity network's (Δv, Δω) is added in one operation; the first level's weights are permuted to
+# read this order instead of model.features' [v, q, w, u].
+_S_V, _S_W, _S_Q, _S_U = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 14)
+_S_DIM = 14
+_FEATURE_COLUMN = {"v": (0, 3), "q": (6, 10), "w": (3, 6), "u": (10, 14)}  # -> columns of the S buffer
+
+
+def _quat_product_matrix() -> torch.Tensor:
+    """(16, 4) matrix E with ``(a ⊗ b) = (a[:, :, None] * b[:, None, :]).reshape(-1, 16) @ E`` (Hamilton)."""
+    e = torch.zeros(4, 4, 4)
+    # rows of the product in terms of a_j b_k, same formula as quaternion.multiply
+    terms = {
+        0: [(0, 0, 1), (1, 1, -1), (2, 2, -1), (3, 3, -1)],
+        1: [(0, 1, 1), (1, 0, 1), (2, 3, 1), (3, 2, -1)],
+        2: [(0, 2, 1), (1, 3, -1), (2, 0, 1), (3, 1, 1)],
+        3: [(0, 3, 1), (1, 2, 1), (2, 1, -1), (3, 0, 1)],
+    }
+    for i, ts in terms.items():
+        for j, k, s in ts:
+            e[j, k, i] = s
+    return e.reshape(16, 4)
+
+
+def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d):
+    """Conv weight (C_out, C_in, k) and bias with the eval-mode batch norm folded in."""
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    w = conv.weight * scale[:, None, None]
+    b = (conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)) - bn.running_mean
+    return w, b * scale + bn.bias
+
+
+def _tap_matrix(w: torch.Tensor) -> torch.Tensor:
+    """Conv weight (C_out, C_in, k) -> (k * C_in, C_out) for taps laid out ``[x[t-(k-1)d], ..., x[t]]``."""
+    return w.permute(2, 1, 0).reshape(-1, w.shape[0])
+
+
+def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: torch.Tensor,
+            Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
+            Wd: List[torch.Tensor], bd: List[torch.Tensor], E: torch.Tensor, ident: torch.Tensor,
+            slope: float, first: int, steps: int, kernel: int) -> None:
+    """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps-1``).
+
+    S: (B, L, 14) state buffer; bufs[l]: (B, L, 2, C_l) outputs of TCN level l (both networks);
+    W0: (k*14, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs: levels >= 1,
+    (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder layers
+    (2, in, out), the last one with 6 outputs (attitude padded from 4).
+    """
+    B = S.shape[0]
+    n_levels = len(Ws) + 1
+    C0 = W0.shape[1] // 4
+    for i in range(steps):
+        c = first + i
+        if i > 0:  # column c's state was written at the end of step i-1; compute all levels at column c
+            taps = S[:, c - (kernel - 1):c + 1].reshape(B, -1)
+            o = torch.addmm(b0, taps, W0)
+            h = torch.nn.functional.leaky_relu(o[:, :2 * C0], slope) + o[:, 2 * C0:]
+            bufs[0][:, c] = h.view(B, 2, C0)
+            for l in range(1, n_levels):
+                d = dil[l]
+                prev = bufs[l - 1]
+                tp = prev[:, c - (kernel - 1) * d:c + 1:d].permute(2, 0, 1, 3).reshape(2, B, -1)
+                o = torch.baddbmm(bs[l - 1], tp, Ws[l - 1])
+                C = prev.shape[3] if not res_conv[l - 1] else o.shape[2] // 2
+                if res_conv[l - 1]:
+                    h = torch.nn.functional.leaky_relu(o[:, :, :C], slope) + o[:, :, C:]
+                else:
+                    h = torch.nn.functional.leaky_relu(o, slope) + prev[:, c].transpose(0, 1)
+                bufs[l][:, c] = h.transpose(0, 1)
+        e = bufs[n_levels - 1][:, c].transpose(0, 1)  # (2, B, C_last)
+        for j in range(len(Wd)):
+            e = torch.baddbmm(bd[j], e, Wd[j])
+            if j < len(Wd) - 1:
+                e = torch.nn.functional.leaky_relu(e, slope)
+        S[:, c + 1, 0:6] = S[:, c, 0:6] + e[0]
+        dq = e[1, :, 0:4] + ident
+        q = (dq.unsqueeze(2) * S[:, c, 6:10].unsqueeze(1)).reshape(B, 16).mm(E)
+        S[:, c + 1, 6:10] = q / torch.linalg.vector_norm(q, dim=1, keepdim=True).clamp_min(1e-12)
+
+
+try:  # TorchScript removes the interpreter from the per-step loop; plain Python is the fallback
+    _stream_compiled = torch.jit.script(_stream)
+except Exception:  # pragma: no cover - depends on the torch build
+    _stream_compiled = _stream
+
+
+class _StreamedDecoupledTCN:
+    """The weights of a decoupled TCN model rearranged for :func:`_stream` (see the module docstring)."""
+
+    def __init__(self, model):
+        cfg = model.cfg
+        self.cfg = cfg
+        self.kernel = cfg.kernel_size
+        self.dilations = list(cfg.dilations)
+        self.slope = float(cfg.leaky_slope)
+        nets = (model.velocity_net, model.attitude_net)
+        self.nets = nets
+        levels = [net.encoder.levels for net in nets]
+        k = self.kernel
+        with torch.no_grad():
+            # first level: shared input, both convolutions and both residuals in one (k*14, 4*C0) matrix
+            blocks_w, blocks_b, res_w, res_b = [], [], [], []
+            for lv in (levels[0][0], levels[1][0]):
+                w, b = _fold_bn(lv.conv, lv.bn)
+                blocks_w.append(self._permute_features(w))
+                blocks_b.append(b)
+                if isinstance(lv.residual, nn.Conv1d):
+                    r, rb = lv.residual.weight, lv.residual.bias
+                else:  # identity: a square selection matrix
+                    r, rb = torch.eye(w.shape[0], w.shape[1])[:, :, None], torch.zeros(w.shape[0])
+                r_full = torch.zeros(w.shape[0], r.shape[1], k)
+                r_full[:, :, k - 1] = r[:, :, 0]  # the residual reads the newest tap only
+                res_w.append(self._permute_features(r_full))
+                res_b.append(rb)
+            self.W0 = torch.cat(blocks_w + res_w, dim=1).contiguous()
+            self.b0 = torch.cat(blocks_b + res_b).contiguous()
+            self.Ws, self.bs, self.res_conv = [], [], []
+            for li in range(1, len(self.dilations)):
+                ws, bs = [], []
+                conv_res = isinstance(levels[0][li].residual, nn.Conv1d)
+                for lv in (levels[0][li], levels[1][li]):
+                    w, b = _fold_bn(lv.conv, lv.bn)
+                    wm = _tap_matrix(w)
+                    if conv_res:
+                        r = torch.zeros(w.shape[0], w.shape[1], k)
+                        r[:, :, k - 1] = lv.residual.weight[:, :, 0]
+                        wm = torch.cat([wm, _tap_matrix(r)], dim=1)
+                        b = torch.cat([b, lv.residual.bias])
+                    ws.append(wm)
+                    bs.append(b)
+                self.Ws.append(torch.stack(ws).contiguous())
+                self.bs.append(torch.stack(bs)[:, None, :].contiguous())
+                self.res_conv.append(conv_res)
+            # decoder: stacked (2, in, out) matrices; the attitude output (4) padded to the velocity's 6
+            dec = [list(net.decoder.hidden) + [net.decoder.out] for net in nets]
+            lin = [[m for m in layers if isinstance(m, nn.Linear)] for layers in dec]
+            self.Wd, self.bd = [], []
+            for a, b in zip(*lin):
+                wa, wb = a.weight.t(), b.weight.t()
+                ba, bb = a.bias, b.bias
+                if wa.shape != wb.shape:  # the output layer
+                    pad = wa.shape[1] - wb.shape[1]
+                    wb = torch.cat([wb, torch.zeros(wb.shape[0], pad)], dim=1)
+                    bb = torch.cat([bb, torch.zeros(pad)])
+                self.Wd.append(torch.stack([wa, wb]).contiguous())
+                self.bd.append(torch.stack([ba, bb])[:, None, :].contiguous())
+        self.E = _quat_product_matrix()
+        self.ident = torch.tensor([1.0, 0.0, 0.0, 0.0])
+        self.channels = list(cfg.encoder_sizes)
+
+    def _permute_features(self, w: torch.Tensor) -> torch.Tensor:
+        """Weight (C_out, F, k) over model.features' columns -> (k * 14, C_out) over the S buffer's columns."""
+        c_out, _, k = w.shape
+        full = torch.zeros(c_out, _S_DIM, k)
+        offset = 0
+        for comp in self.cfg.inputs:
+            lo, hi = _FEATURE_COLUMN[comp]
+            n = hi - lo
+            full[:, lo:hi, :] = w[:, offset:offset + n, :]
+            offset += n
+        return _tap_matrix(full)
+
+    def init_levels(self, feats: torch.Tensor, bufs: list, history: int) -> None:
+        """Full pass over the history window (B, H, F) with the model's own level modules."""
+        for n, net in enumerate(self.nets):
+            h = feats.transpose(1, 2)
+            for li, level in enumerate(net.encoder.levels):
+                h = level(h)
+                bufs[li][:, :history, n] = h.transpose(1, 2)
+
+
+class ForecastEngine:
+    """Coupled multi-step forecasts of one model; see the module docstring.
+
+    ``info`` is the ``info`` of :func:`lhdyn_ros.checkpoint.load_model` (for ``dt``); without it 100 Hz.
+    """
+
+    def __init__(self, model, info: dict | None = None, mode: str = "fast", dt: float | None = None):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, not {mode!r}")
+        self.model = model.eval()
+        self.cfg = model.cfg
+        pre = (info or {}).get("preprocessing", {})
+        self.dt = float(dt if dt is not None else pre.get("dt", rollout.DEFAULT_DT))
+        self.history = int(self.cfg.history)
+        self.requested_mode = mode
+        streamable = self.cfg.encoder == "tcn" and self.cfg.predictor == "decoupled"
+        self.mode = "fast" if (mode == "fast" and streamable) else "exact"
+        self._fast = _StreamedDecoupledTCN(model) if self.mode == "fast" else None
+        self._buffers: dict = {}
+
+    def __repr__(self) -> str:
+        return (f"ForecastEngine(mode={self.mode!r}, {self.cfg.predictor} {self.cfg.encoder}, "
+                f"H={self.history}, dt={self.dt})")
+
+    # ------------------------------------------------------------------------------------------ buffers
+    def _get_buffers(self, batch: int, steps: int):
+        key = (batch, steps)
+        buf = self._buffers.get(key)
+        if buf is None:
+            length = self.history + steps
+            if len(self._buffers) > 8:  # bounded: a node sees few distinct batch sizes
+                self._buffers.clear()
+            if self.mode == "fast":
+                S = torch.zeros(batch, length, _S_DIM)
+                bufs = [torch.zeros(batch, length, 2, c) for c in self._fast.channels]
+                buf = (S, bufs)
+            else:
+                buf = (torch.zeros(batch, length, state.ROW_DIM),)
+            self._buffers[key] = buf
+        return buf
+
+    # --------------------------------------------------------------------------------------------- call
+    def forecast(self, history_rows, future_u):
+        """(K, H', 17) or (H', 17) rows (the last H are used) and (K, T, 4) or (T, 4) controls, rad/s
+        -> (K, T, 13) (or (T, 13)) ``[p, v, q, w]``; NumPy in -> NumPy float64 out, torch in -> torch out."""
+        as_numpy = isinstance(history_rows, np.ndarray)
+        hist = torch.as_tensor(np.asarray(history_rows) if as_numpy else history_rows, dtype=torch.float32)
+        fut = torch.as_tensor(np.asarray(future_u) if isinstance(future_u, np.ndarray) else future_u,
+                              dtype=torch.float32)
+        single = hist.dim() == 2
+        if single:
+            hist, fut = hist.unsqueeze(0), fut.unsqueeze(0) if fut.dim() == 2 else fut
+        if hist.dim() != 3 or hist.shape[-1] != state.ROW_DIM or hist.shape[1] < self.history:
+            raise ValueError(f"history_rows must be (K, >= {self.history}, {state.ROW_DIM}), got "
+                             f"{tuple(hist.shape)}")
+        if fut.dim() != 3 or fut.shape[-1] != 4 or fut.shape[0] not in (1, hist.shape[0]) or fut.shape[1] < 1:
+            raise ValueError(f"future_u must be (K, T, 4) with K = {hist.shape[0]}, got {tuple(fut.shape)}")
+        if fut.shape[0] != hist.shape[0]:
+            fut = fut.expand(hist.shape[0], -1, -1)
+        if hist.shape[0] == 1 and fut.shape[0] > 1:
+            hist = hist.expand(fut.shape[0], -1, -1)
+        hist = hist[:, -self.history:]
+        with torch.inference_mode():
+            out = self._fast_forecast(hist, fut) if self.mode == "fast" else self._exact_forecast(hist, fut)
+        if single:
+            out = out[0]
+        return out.double().numpy() if as_numpy else out
+
+    def forecast_candidates(self, history_rows, candidates):
+        """One history (H', 17) against K control sequences (K, T, 4) -> (K, T, 13)."""
+        hist = np.asarray(history_rows) if isinstance(history_rows, np.ndarray) else history_rows
+        if isinstance(hist, np.ndarray):
+            hist = np.broadcast_to(hist[None], (len(candidates),) + hist.shape)
+        else:
+            hist = hist.unsqueeze(0).expand(candidates.shape[0], -1, -1)
+        return self.forecast(hist, candidates)
+
+    def _exact_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
+        (R,) = self._get_buffers(hist.shape[0], fut.shape[1])
+        H, T = self.history, fut.shape[1]
+        R[:, :H] = hist
+        R[:, H:, state.U] = fut
+        for i in range(T):
+            window = R[:, i:i + H]
+            R[:, H + i, :state.STATE_DIM] = rollout.step(self.model, window, self.dt)
+        return R[:, H:, :state.STATE_DIM].clone()
+
+    def _fast_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
+        S, bufs = self._get_buffers(hist.shape[0], fut.shape[1])
+        H, T, f = self.history, fut.shape[1], self._fast
+        S[:, :H, _S_V] = hist[:, :, state.V]
+        S[:, :H, _S_W] = hist[:, :, state.W]
+        S[:, :H, _S_Q] = hist[:, :, state.Q]
+        S[:, :H, _S_U] = hist[:, :, state.U] * state.U_SCALE
+        S[:, H:, _S_U] = fut * state.U_SCALE
+        f.init_levels(self.model.features(hist), bufs, H)
+        _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.E, f.ident,
+                         f.slope, H - 1, T, f.kernel)
+        out = torch.empty(hist.shape[0], T, state.STATE_DIM)
+        vs = S[:, H - 1:H + T, _S_V]
+        steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])
+        out[:, :, state.P] = hist[:, -1:, state.P] + torch.cumsum(steps, dim=1)
+        out[:, :, state.V] = S[:, H:, _S_V]
+        out[:, :, state.Q] = S[:, H:, _S_Q]
+        out[:, :, state.W] = S[:, H:, _S_W]
+        return out
+
+
+def load_engine(path, mode: str = "fast"):
+    """``(ForecastEngine, info)`` for a checkpoint file; :class:`ModelError` if it cannot serve forecasts."""
+    from .checkpoint import load_model
+    model, info = load_model(path)
+    pre = info.get("preprocessing", {})
+    if int(pre.get("history", model.cfg.history)) != model.cfg.history:
+        raise ModelError("checkpoint history does not match its model config", str(path), hint="re-train")
+    return ForecastEngine(model, info, mode=mode), info

@@ -1,0 +1,156 @@
+"""ROS 2 messages <-> the arrays of :mod:`lhdyn_ros.state`, with the input checks of the node.
+
+Every ``*_in`` function either returns plain arrays in the project's frames and units or raises
+:class:`BadInput` whose text names the field and the reason; the node turns that into a throttled warning
+and a diagnostics count, and drops the message. Repairs that keep a message (a slightly non-unit
+quaternion is normalised) are reported through ``notes``.
+
+Multi-array layouts (all ``std_msgs/msg/Float32MultiArray``, row-major, ``data_offset`` 0):
+
+- forecast state, out: dims ``[("step", T), ("state", 13)]``; state = ``p(3) world m, v(3) world m/s,
+  q(4) (w,x,y,z) body->world, w(3) body rad/s``; step k (0-based) is time ``t + (k+1)·dt``.
+- planned controls, in: dims ``[("step", T), ("motor", 4)]``, motor speeds in the node's ``motor_units``;
+  step k is held over ``[t + k·dt, t + (k+1)·dt)``. Shorter than the horizon: the last step is held.
+- candidates, in: dims ``[(label, K), ("step", T), ("motor", 4)]``; candidate forecasts, out:
+  ``[(label, K), ("step", T), ("state", 13)]`` with the request's first-dimension label echoed back so a
+  planner can match answers to requests (e.g. ``"candidate#42"``).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+from .. import quaternion as quat
+from .. import state
+
+RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+
+
+class BadInput(ValueError):
+    """A message that cannot be used; the text names the field and the reason."""
+
+
+def stamp_to_s(stamp) -> float:
+    return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
+
+
+def s_to_stamp(t: float) -> Time:
+    sec = math.floor(t)
+    nsec = int(round((t - sec) * 1e9))
+    if nsec >= 1_000_000_000:
+        sec, nsec = sec + 1, nsec - 1_000_000_000
+    return Time(sec=int(sec), nanosec=nsec)
+
+
+def odometry_in(msg, twist_frame: str = "body", notes: list | None = None):
+    """``nav_msgs/msg/Odometry`` -> ``(t, row13)`` with v in the world frame and ω in the body frame.
+
+    ``twist_frame`` says how the twist is expressed: ``body`` (REP 105: the child frame) or ``world``.
+    """
+    t = stamp_to_s(msg.header.stamp)
+    pp, oo = msg.pose.pose.position, msg.pose.pose.orientation
+    lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
+    vals = np.array([pp.x, pp.y, pp.z, lin.x, lin.y, lin.z, oo.w, oo.x, oo.y, oo.z, ang.x, ang.y, ang.z],
+                    dtype=np.float64)
+    if not np.all(np.isfinite(vals)) or not math.isfinite(t):
+        names = ["position.x", "position.y", "position.z", "twist.linear.x", "twist.linear.y",
+                 "twist.linear.z", "orientation.w", "orientation.x", "orientation.y", "orientation.z",
+                 "twist.angular.x", "twist.angular.y", "twist.angular.z"]
+        bad = [n for n, v in zip(names, vals) if not math.isfinite(v)] or ["header.stamp"]
+        raise BadInput(f"non-finite odometry field {', '.join(bad[:3])}")
+    q = vals[6:10]
+    norm = float(np.linalg.norm(q))
+    if norm < 0.5 or norm > 1.5:
+        raise BadInput(f"orientation quaternion norm {norm:.3g} is far from 1")
+    if abs(norm - 1.0) > 1e-3 and notes is not None:
+        notes.append(f"orientation quaternion norm {norm:.4f}, normalised")
+    q = q / norm
+    v, w = vals[3:6], vals[10:13]
+    if twist_frame == "body":
+        v = quat.rotate(q, v)
+    elif twist_frame == "world":
+        w = quat.rotate_inverse(q, w)
+    else:  # checked at start-up; kept as a guard
+        raise BadInput(f"unknown twist_frame {twist_frame!r}")
+    row = np.empty(state.STATE_DIM, dtype=np.float64)
+    row[state.P], row[state.V], row[state.Q], row[state.W] = vals[0:3], v, q, w
+    return t, row
+
+
+def _motor_values(values, units: str, n: int, what: str) -> np.ndarray:
+    u = np.asarray(values, dtype=np.float64)
+    if u.shape != (n,):
+        raise BadInput(f"{what} has {u.size} values, expected {n}")
+    if not np.all(np.isfinite(u)):
+        raise BadInput(f"non-finite value in {what}")
+    return u * RPM_TO_RAD_S if units == "rpm" else u
+
+
+def motors_in(msg, units: str = "rad_s", n: int = 4) -> np.ndarray:
+    """Motor speeds (rad/s, shape (4,)) from ``Float32MultiArray`` (data) or ``JointState`` (velocity)."""
+    if hasattr(msg, "velocity"):
+        return _motor_values(msg.velocity, units, n, "JointState.velocity")
+    return _motor_values(msg.data, units, n, "Float32MultiArray.data")
+
+
+def multiarray_in(msg, trailing: tuple, units: str, what: str, max_lead: int = 4096) -> np.ndarray:
+    """A ``Float32MultiArray`` as an array of shape ``(lead..., *trailing)``, motor units -> rad/s.
+
+    The dims must multiply to ``len(data)`` when given; without dims the data length decides the leading
+    size. Raises :class:`BadInput` on wrong lengths or non-finite values.
+    """
+    data = np.asarray(msg.data, dtype=np.float64)
+    dims = [int(d.size) for d in msg.layout.dim]
+    per = int(np.prod(trailing))
+    if dims:
+        shape_ok = len(dims) >= len(trailing) and tuple(dims[len(dims) - len(trailing):]) == tuple(trailing)
+        if int(np.prod(dims)) != data.size or not shape_ok:
+            raise BadInput(f"{what}: layout {dims} with {data.size} values, expected (..., "
+                           f"{', '.join(map(str, trailing))})")
+    if data.size == 0 or data.size % per:
+        raise BadInput(f"{what}: {data.size} values is not a multiple of {per} "
+                       f"({' x '.join(map(str, trailing))})")
+    lead = data.size // per
+    if lead > max_lead:
+        raise BadInput(f"{what}: {lead} entries exceed the limit of {max_lead}")
+    if not np.all(np.isfinite(data)):
+        raise BadInput(f"{what}: non-finite value")
+    if units == "rpm":
+        data = data * RPM_TO_RAD_S
+    return data.reshape((lead,) + tuple(trailing))
+
+
+def multiarray_out(arr: np.ndarray, labels: list[str]) -> Float32MultiArray:
+    """Row-major ``Float32MultiArray`` of ``arr`` with one labelled dim per axis."""
+    arr = np.ascontiguousarray(arr, dtype=np.float32)
+    msg = Float32MultiArray()
+    stride = arr.size
+    for label, size in zip(labels, arr.shape):
+        msg.layout.dim.append(MultiArrayDimension(label=label, size=int(size), stride=int(stride)))
+        stride //= max(int(size), 1)
+    msg.data = arr.ravel().tolist() if arr.size < 64 else arr.ravel()
+    return msg
+
+
+def forecast_path(t0: float, dt: float, states: np.ndarray, frame_id: str) -> Path:
+    """``nav_msgs/msg/Path`` of a (T, 13) forecast: pose k at ``t0 + (k+1)·dt``, header stamp ``t0``."""
+    path = Path()
+    path.header.frame_id = frame_id
+    path.header.stamp = s_to_stamp(t0)
+    q_xyzw = quat.to_xyzw(states[:, state.Q])
+    poses = []
+    for k in range(states.shape[0]):
+        ps = PoseStamped()
+        ps.header.frame_id = frame_id
+        ps.header.stamp = s_to_stamp(t0 + (k + 1) * dt)
+        pos, ori = ps.pose.position, ps.pose.orientation
+        pos.x, pos.y, pos.z = (float(x) for x in states[k, 0:3])
+        ori.x, ori.y, ori.z, ori.w = (float(x) for x in q_xyzw[k])
+        poses.append(ps)
+    path.poses = poses
+    return path
