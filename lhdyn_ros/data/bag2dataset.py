@@ -1,0 +1,144 @@
+"""``lhdyn bag2dataset``: bags (ROS 2 sqlite3/mcap, ROS 1) and the paper's CSV logs -> one dataset.
+
+Every input is read (:mod:`.bagio` / :mod:`.importers`), resampled onto one grid and split at gaps
+(:mod:`.resample`), and written with :func:`~lhdyn_ros.data.flight.write_dataset`. Splits: ``--split auto``
+takes each flight's split from an ``lhdyn simulate`` manifest.json beside the bag (whole recordings stay in
+one split), else ``train``. Any unusable input stops the run with one line naming file, topic and reason
+(exit code 2) before anything is written; repairs are counted and printed in the summary.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+from ..errors import DataError
+from . import bagio, importers, resample
+from .flight import SPLITS, write_dataset
+
+
+def add_arguments(parser):
+    parser.add_argument("inputs", nargs="+", metavar="BAG",
+                        help="ROS 2 bag directories, ROS 1 .bag files, NeuroBEM/PI-TCN .csv files, or an "
+                             "`lhdyn simulate` output directory (all its bags, with their splits)")
+    parser.add_argument("-o", "--out", required=True, help="dataset directory to write")
+    parser.add_argument("--odom-topic", default=None, help="nav_msgs/msg/Odometry topic (default: found by type)")
+    parser.add_argument("--motor-topic", default=None,
+                        help="Float32MultiArray or JointState motor topic (default: found by type)")
+    parser.add_argument("--twist-frame", choices=("body", "world"), default="body",
+                        help="frame of the odometry twist (default body = child frame, REP 105)")
+    parser.add_argument("--motor-units", choices=("rad_s", "rpm"), default="rad_s", help="motor speed units")
+    parser.add_argument("--rate", type=float, default=100.0, help="output grid rate in Hz (default 100)")
+    parser.add_argument("--split", choices=("auto",) + SPLITS, default="auto",
+                        help="split of every flight (default auto: from a simulate manifest, else train)")
+    parser.add_argument("--max-gap", type=float, default=None,
+                        help="split recordings at gaps longer than this many s (default max(0.05, 5 x median spacing))")
+    parser.add_argument("--min-seconds", type=float, default=1.0, help="drop pieces shorter than this (default 1)")
+    parser.add_argument("--csv-format", choices=("auto", "neurobem", "pitcn"), default="auto")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+
+
+def _sim_manifest(directory: Path) -> dict | None:
+    path = directory / "manifest.json"
+    if not path.is_file():
+        return None
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return m if str(m.get("format", "")).startswith("lhdyn-sim/") else None
+
+
+def expand_inputs(inputs):
+    """``[(path, split_from_manifest_or_None, entry_or_None)]`` with simulate output directories expanded."""
+    out = []
+    for raw in inputs:
+        path = Path(raw)
+        if path.is_dir() and not (path / "metadata.yaml").exists():
+            m = _sim_manifest(path)
+            if m is None:
+                raise DataError("directory is neither a ROS 2 bag (no metadata.yaml) nor an lhdyn simulate "
+                                "output (no manifest.json)", path, hint="pass bag directories or .bag/.csv files")
+            out.extend((path / e["bag"], e.get("split"), e) for e in m["flights"])
+            continue
+        m = _sim_manifest(path.parent)
+        entry = None
+        if m is not None:
+            entry = next((e for e in m["flights"] if e.get("bag") == path.name), None)
+        out.append((path, entry.get("split") if entry else None, entry))
+    return out
+
+
+def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame="body", motor_units="rad_s",
+            rate_hz=100.0, split="auto", max_gap=None, min_seconds=1.0, csv_format="auto", progress=True):
+    """Convert ``inputs`` into a dataset at ``out``; returns ``(flights, repairs_by_source)``."""
+    from tqdm import tqdm
+
+    if not rate_hz > 0:
+        raise DataError(f"rate must be > 0 Hz, not {rate_hz}", topic="--rate")
+    items = expand_inputs(inputs)
+    bar = tqdm(total=len(items), unit="bag", desc="bag2dataset", disable=not progress, file=sys.stderr,
+               postfix={"msgs": "0"})
+    msgs = [0]
+
+    def tick(n):
+        msgs[0] += n
+        bar.set_postfix(msgs=str(msgs[0]), refresh=False)
+        bar.refresh()
+
+    flights, repairs_by_source, sources = [], {}, []
+    for path, sim_split, entry in items:
+        bar.set_description(f"bag2dataset {path.name}")
+        if path.suffix.lower() == ".csv":
+            streams = importers.read_csv(path, csv_format, motor_units=motor_units)  # CSV velocities: world
+        else:
+            streams = bagio.read_streams(path, odom_topic, motor_topic, twist_frame, motor_units, progress=tick)
+        this_split = split if split != "auto" else (sim_split or "train")
+        meta = {"storage": streams.storage, "odom_type": streams.odom_type, "motor_type": streams.motor_type}
+        if entry:
+            meta.update({k: entry[k] for k in ("family", "speed", "seed") if k in entry})
+        name = path.name[:-len(path.suffix)] if path.suffix else path.name
+        fl, rep = resample.to_flights(streams, rate_hz=rate_hz, name=name, split=this_split, max_gap=max_gap,
+                                      min_seconds=min_seconds, meta=meta)
+        flights.extend(fl)
+        repairs_by_source[str(path)] = dict(rep)
+        sources.append({"path": str(path), "storage": streams.storage, "odom_topic": streams.odom_topic,
+                        "motor_topic": streams.motor_topic, "frame_id": streams.frame_id,
+                        "child_frame_id": streams.child_frame_id, "split": this_split, "flights": len(fl)})
+        bar.update(1)
+    bar.close()
+    extra = {"sources": sources, "repairs": repairs_by_source,
+             "topics": sorted({s["odom_topic"] for s in sources} | {s["motor_topic"] for s in sources}),
+             "conversion": {"twist_frame": twist_frame, "motor_units": motor_units,
+                            "interpolation": "linear (p, v, w, u), slerp (q)", "max_gap_s": max_gap,
+                            "min_seconds": min_seconds}}
+    write_dataset(out, flights, rate_hz, extra)
+    return flights, repairs_by_source
+
+
+def summary_lines(flights, repairs_by_source):
+    lines = [f"{'flight':<36} {'split':<6} {'duration':>9} {'samples':>8} {'mean v':>7} {'max v':>7}"]
+    for f in flights:
+        s = f.summary()
+        lines.append(f"{f.name:<36} {f.split:<6} {s['duration_s']:>8.1f}s {s['samples']:>8d} "
+                     f"{s['mean_speed']:>6.2f}  {s['max_speed']:>6.2f}")
+    total = Counter()
+    for rep in repairs_by_source.values():
+        total.update(rep)
+    if total:
+        lines.append("repairs: " + "; ".join(f"{k}: {v}" for k, v in sorted(total.items())))
+    else:
+        lines.append("repairs: none")
+    return lines
+
+
+def run(args) -> int:
+    flights, reps = convert(args.inputs, args.out, args.odom_topic, args.motor_topic, args.twist_frame,
+                            args.motor_units, args.rate, args.split, args.max_gap, args.min_seconds,
+                            args.csv_format, progress=not args.quiet)
+    if not args.quiet:
+        for line in summary_lines(flights, reps):
+            print(line)
+        print(f"wrote {len(flights)} flights -> {Path(args.out) / 'dataset.json'}")
+    return 0

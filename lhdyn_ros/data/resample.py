@@ -1,0 +1,164 @@
+"""Raw streams -> contiguous flights on one uniform time grid.
+
+:func:`to_flights` cleans the odometry and motor streams of one recording, puts both on the grid
+``t_k = t_start + k / rate_hz`` and cuts it where either stream has a gap. Vectors are interpolated
+linearly, the attitude by slerp after :func:`~lhdyn_ros.quaternion.make_continuous` (so q and -q never
+average to garbage). The grid is phase-locked to the first odometry stamp, so when the odometry rate is a
+multiple of ``rate_hz`` the grid falls on recorded samples.
+
+Repairs (each counted in the returned ``Counter``, documented in docs/data.md):
+
+- samples with non-finite values: dropped;
+- quaternions with ``|1 - |q|| > 1e-6``: renormalised; with ``|1 - |q|| > 0.1``: dropped;
+- quaternion sign flips (q -> -q between samples): made continuous;
+- stamps equal to or before the previous kept stamp: dropped (``duplicate`` / ``backwards``);
+- gaps longer than ``max_gap`` s in either stream: the recording is split there;
+- pieces shorter than ``min_seconds``: dropped.
+
+A recording with nothing usable left raises :class:`~lhdyn_ros.errors.DataError` naming file and topic.
+"""
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from .. import quaternion as quat
+from ..errors import DataError
+from .flight import Flight
+
+QUAT_RENORM_TOL = 1e-6
+QUAT_DROP_TOL = 0.1
+
+
+def _monotone(t, repairs, label):
+    """Index of samples kept so that stamps strictly increase (first of equal/backward stamps wins)."""
+    if len(t) == 0:
+        return np.zeros(0, dtype=np.int64)
+    run_max = np.maximum.accumulate(t)
+    prev_max = np.concatenate([[-np.inf], run_max[:-1]])
+    dup = t == prev_max
+    back = t < prev_max
+    if dup.any():
+        repairs[f"{label}: duplicate stamps dropped"] += int(dup.sum())
+    if back.any():
+        repairs[f"{label}: backwards stamps dropped"] += int(back.sum())
+    return np.flatnonzero(~(dup | back))
+
+
+def _clean_odom(odom, repairs, path, topic):
+    t, p, q, v, w = odom.t, odom.p, odom.q, odom.v_world, odom.w_body
+    finite = np.isfinite(t) & np.isfinite(p).all(1) & np.isfinite(q).all(1) & np.isfinite(v).all(1) \
+        & np.isfinite(w).all(1)
+    if (~finite).any():
+        repairs["odometry: non-finite samples dropped"] += int((~finite).sum())
+    norm = np.linalg.norm(np.where(np.isfinite(q), q, 0.0), axis=1)
+    off = np.abs(norm - 1.0)
+    bad_q = finite & (off > QUAT_DROP_TOL)
+    if bad_q.any():
+        repairs["odometry: non-unit quaternions dropped"] += int(bad_q.sum())
+    keep = finite & ~bad_q
+    renorm = keep & (off > QUAT_RENORM_TOL)
+    if renorm.any():
+        repairs["odometry: quaternions renormalised"] += int(renorm.sum())
+    idx = np.flatnonzero(keep)
+    idx = idx[_monotone(t[idx], repairs, "odometry")]
+    if len(idx) < 2:
+        raise DataError(f"fewer than 2 usable odometry samples ({len(odom)} recorded)", path, topic,
+                        hint="the odometry is empty, non-finite or has no increasing stamps")
+    qk = quat.normalize(q[idx])
+    dots = np.einsum("ij,ij->i", qk[1:], qk[:-1])
+    if (dots < 0).any():
+        repairs["odometry: quaternion sign flips made continuous"] += int((dots < 0).sum())
+    qk = quat.make_continuous(qk)
+    if qk[0, 0] < 0:
+        qk = -qk
+    return t[idx], p[idx], qk, v[idx], w[idx]
+
+
+def _clean_motors(motors, repairs, path, topic):
+    t, u = motors.t, motors.u
+    finite = np.isfinite(t) & np.isfinite(u).all(1)
+    if (~finite).any():
+        repairs["motors: non-finite samples dropped"] += int((~finite).sum())
+    idx = np.flatnonzero(finite)
+    idx = idx[_monotone(t[idx], repairs, "motors")]
+    if len(idx) < 2:
+        raise DataError(f"fewer than 2 usable motor samples ({len(motors)} recorded)", path, topic,
+                        hint="the motor speeds are empty, non-finite or have no increasing stamps")
+    return t[idx], u[idx]
+
+
+def _bracket(ts, grid, max_gap):
+    """Left sample index, weight in [0, 1] and validity (inside, spacing <= max_gap) of each grid time."""
+    i = np.searchsorted(ts, grid, side="right") - 1
+    inside = (i >= 0) & (i < len(ts) - 1) | ((i == len(ts) - 1) & (grid == ts[-1]))
+    i = np.clip(i, 0, len(ts) - 2)
+    span = ts[i + 1] - ts[i]
+    s = np.clip((grid - ts[i]) / span, 0.0, 1.0)
+    valid = inside & (span <= max_gap)
+    return i, s, valid
+
+
+def _lerp(x, i, s):
+    return x[i] + (x[i + 1] - x[i]) * s[:, None]
+
+
+def _runs(mask):
+    """(start, stop) of each run of True in ``mask``."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: str = "train",
+               max_gap: float | None = None, min_seconds: float = 1.0, meta: dict | None = None):
+    """Resample one recording's :class:`~lhdyn_ros.data.bagio.Streams` into contiguous :class:`Flight` s.
+
+    Returns ``(flights, repairs)``; flights are named ``name`` (``name_partK`` when split at gaps).
+    ``max_gap`` (s) defaults to ``max(0.05, 5 x the median sample spacing)`` of each stream.
+    """
+    path = getattr(streams, "path", None)
+    repairs = Counter(getattr(streams, "repairs", {}) or {})
+    name = name or (path.stem if path is not None else "flight")
+    ot, op, oq, ov, ow = _clean_odom(streams.odom, repairs, path, streams.odom_topic)
+    mt, mu = _clean_motors(streams.motors, repairs, path, streams.motor_topic)
+    dt = 1.0 / rate_hz
+
+    def gap_of(ts):
+        return max_gap if max_gap is not None else max(0.05, 5.0 * float(np.median(np.diff(ts))))
+
+    start, stop = max(ot[0], mt[0]), min(ot[-1], mt[-1])
+    if stop - start < dt:
+        raise DataError(f"odometry ({ot[0]:.3f}..{ot[-1]:.3f} s) and motor speeds ({mt[0]:.3f}..{mt[-1]:.3f} s) "
+                        "do not overlap in time", path, f"{streams.odom_topic}, {streams.motor_topic}",
+                        hint="record both topics in the same session")
+    k0 = np.ceil((start - ot[0]) * rate_hz - 1e-6)
+    n = int(np.floor((stop - ot[0]) * rate_hz + 1e-6) - k0) + 1
+    grid = ot[0] + (k0 + np.arange(n)) * dt
+    oi, os_, ovalid = _bracket(ot, grid, gap_of(ot))
+    mi, ms, mvalid = _bracket(mt, grid, gap_of(mt))
+    valid = ovalid & mvalid
+    runs = _runs(valid)
+    if len(runs) > 1:
+        repairs["recordings split at gaps"] += len(runs) - 1
+    min_len = max(2, int(round(min_seconds * rate_hz)))
+    flights = []
+    t_origin = float(ot[0])
+    for a, b in runs:
+        if b - a < min_len:
+            repairs["pieces shorter than min_seconds dropped"] += 1
+            continue
+        sl = slice(a, b)
+        i, s = oi[sl], os_[sl]
+        q = quat.make_continuous(quat.slerp(oq[i], oq[i + 1], s))
+        part = f"{name}_part{len(flights) + 1}" if len(runs) > 1 else name
+        m = dict(meta or {})
+        m.update({"t_origin": t_origin, "source": str(path) if path is not None else None,
+                  "odom_topic": streams.odom_topic, "motor_topic": streams.motor_topic})
+        flights.append(Flight.from_arrays(part, grid[sl] - t_origin, _lerp(op, i, s), _lerp(ov, i, s), q,
+                                          _lerp(ow, i, s), _lerp(mu, mi[sl], ms[sl]), split=split, meta=m))
+    if not flights:
+        raise DataError(f"no piece of at least {min_seconds:g} s without gaps", path,
+                        f"{streams.odom_topic}, {streams.motor_topic}",
+                        hint="the recording is too short or too gappy; lower --min-seconds or --max-gap")
+    return flights, repairs
