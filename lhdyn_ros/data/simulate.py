@@ -292,7 +292,7 @@ def run_plan(plan: Plan, out_dir: str, noise: Noise = NOISE) -> dict:
     _remove(out / bag)
     write_flight_bag(out / bag, plan.storage, gt, t0_ns, np.random.default_rng([plan.seed, 99]), noise)
     gt_file = f"{plan.name}.gt.npz"
-    np.savez(out / gt_file, t=gt["t"], t0_ns=np.int64(t0_ns), p=gt["p"], v=gt["v"], q=gt["q"], w=gt["w"],
+    np.savez_compressed(out / gt_file, t=gt["t"], t0_ns=np.int64(t0_ns), p=gt["p"], v=gt["v"], q=gt["q"], w=gt["w"],
              u=gt["u"], wind=gt["wind"])
     speed = np.linalg.norm(gt["v"], axis=1)
     entry = asdict(plan)
