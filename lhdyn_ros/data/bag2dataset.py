@@ -33,7 +33,7 @@ def add_arguments(parser):
     parser.add_argument("--split", choices=("auto",) + SPLITS, default="auto",
                         help="split of every flight (default auto: from a simulate manifest, else train)")
     parser.add_argument("--max-gap", type=float, default=None,
-                        help="split recordings at gaps longer than this many s (default max(0.05, 5 x median spacing))")
+                        help="split recordings at gaps longer than this many s (default 5 x median spacing, within 0.05..0.2 s)")
     parser.add_argument("--min-seconds", type=float, default=1.0, help="drop pieces shorter than this (default 1)")
     parser.add_argument("--csv-format", choices=("auto", "neurobem", "pitcn"), default="auto")
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")

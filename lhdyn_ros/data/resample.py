@@ -12,7 +12,8 @@ Repairs (each counted in the returned ``Counter``, documented in docs/data.md):
 - quaternions with ``|1 - |q|| > 1e-6``: renormalised; with ``|1 - |q|| > 0.1``: dropped;
 - quaternion sign flips (q -> -q between samples): made continuous;
 - stamps equal to or before the previous kept stamp: dropped (``duplicate`` / ``backwards``);
-- gaps longer than ``max_gap`` s in either stream: the recording is split there;
+- gaps longer than ``max_gap`` s in either stream (default: 5 x the stream's median spacing, within
+  0.05..0.2 s): the recording is split there;
 - pieces shorter than ``min_seconds``: dropped.
 
 A recording with nothing usable left raises :class:`~lhdyn_ros.errors.DataError` naming file and topic.
@@ -29,6 +30,7 @@ from .flight import Flight
 
 QUAT_RENORM_TOL = 1e-6
 QUAT_DROP_TOL = 0.1
+MAX_AUTO_GAP = 0.2  # s; the automatic gap threshold never exceeds this
 
 
 def _monotone(t, repairs, label):
@@ -48,13 +50,15 @@ def _monotone(t, repairs, label):
 
 def _clean_odom(odom, repairs, path, topic):
     t, p, q, v, w = odom.t, odom.p, odom.q, odom.v_world, odom.w_body
-    finite = np.isfinite(t) & np.isfinite(p).all(1) & np.isfinite(q).all(1) & np.isfinite(v).all(1) \
-        & np.isfinite(w).all(1)
-    if (~finite).any():
-        repairs["odometry: non-finite samples dropped"] += int((~finite).sum())
-    norm = np.linalg.norm(np.where(np.isfinite(q), q, 0.0), axis=1)
+    finite_q = np.isfinite(q).all(1)
+    norm = np.linalg.norm(np.where(finite_q[:, None], q, 0.0), axis=1)
     off = np.abs(norm - 1.0)
-    bad_q = finite & (off > QUAT_DROP_TOL)
+    bad_q = finite_q & (off > QUAT_DROP_TOL)  # (v_world of such a sample is garbage too)
+    finite = np.isfinite(t) & np.isfinite(p).all(1) & finite_q & np.isfinite(v).all(1) & np.isfinite(w).all(1)
+    nonfinite = ~finite & ~bad_q
+    if nonfinite.any():
+        repairs["odometry: non-finite samples dropped"] += int(nonfinite.sum())
+    finite &= ~bad_q
     if bad_q.any():
         repairs["odometry: non-unit quaternions dropped"] += int(bad_q.sum())
     keep = finite & ~bad_q
@@ -115,7 +119,7 @@ def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: 
     """Resample one recording's :class:`~lhdyn_ros.data.bagio.Streams` into contiguous :class:`Flight` s.
 
     Returns ``(flights, repairs)``; flights are named ``name`` (``name_partK`` when split at gaps).
-    ``max_gap`` (s) defaults to ``max(0.05, 5 x the median sample spacing)`` of each stream.
+    ``max_gap`` (s) defaults to ``max(0.05, 5 x the median sample spacing)`` of each stream, at most 0.2 s.
     """
     path = getattr(streams, "path", None)
     repairs = Counter(getattr(streams, "repairs", {}) or {})
@@ -125,7 +129,9 @@ def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: 
     dt = 1.0 / rate_hz
 
     def gap_of(ts):
-        return max_gap if max_gap is not None else max(0.05, 5.0 * float(np.median(np.diff(ts))))
+        if max_gap is not None:
+            return max_gap
+        return min(max(0.05, 5.0 * float(np.median(np.diff(ts)))), MAX_AUTO_GAP)
 
     start, stop = max(ot[0], mt[0]), min(ot[-1], mt[-1])
     if stop - start < dt:
@@ -144,14 +150,14 @@ def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: 
     min_len = max(2, int(round(min_seconds * rate_hz)))
     flights = []
     t_origin = float(ot[0])
-    for a, b in runs:
+    for k, (a, b) in enumerate(runs):
         if b - a < min_len:
             repairs["pieces shorter than min_seconds dropped"] += 1
             continue
         sl = slice(a, b)
         i, s = oi[sl], os_[sl]
         q = quat.make_continuous(quat.slerp(oq[i], oq[i + 1], s))
-        part = f"{name}_part{len(flights) + 1}" if len(runs) > 1 else name
+        part = f"{name}_part{k + 1}" if len(runs) > 1 else name
         m = dict(meta or {})
         m.update({"t_origin": t_origin, "source": str(path) if path is not None else None,
                   "odom_topic": streams.odom_topic, "motor_topic": streams.motor_topic})
