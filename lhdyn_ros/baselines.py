@@ -1,0 +1,125 @@
+"""Baselines evaluated as rows of the same table, through the same :func:`lhdyn_ros.rollout.unroll`.
+
+Both are ``nn.Module`` s with the learned models' call signature (window rows -> next ``[v, q, w]``) and a
+``cfg`` that says ``history = 1`` (they read the last row only).
+
+- :class:`ConstantVelocity`: ``v`` and ``ω`` held, the attitude integrated with the held body rates.
+- :class:`NominalPhysics`: a rigid-body quadrotor with linear drag, its lumped coefficients fitted by
+  least squares on the training flights (:func:`fit_physics`)::
+
+      a   = g + R(q) e3 * c_T * Σ u_i²  -  R(q) diag(d) R(q)ᵀ v          (world frame, m/s²)
+      ω̇  = A u² + [k_x ω_y ω_z, k_y ω_z ω_x, k_z ω_x ω_y] + b               (body frame, rad/s²)
+
+  ``g`` (gravity, fitted as a free world vector), ``c_T`` = thrust coefficient / mass, ``d`` = linear body
+  drag / mass; ``A`` (3x4) = the torque mixer (arm length x thrust coefficient, yaw torque coefficient)
+  divided by the inertia, ``k`` = the gyroscopic terms ``(J_y - J_z) / J_x`` etc. of a diagonal inertia,
+  ``b`` a constant torque bias. Mass, thrust coefficient and inertia are not separately identifiable from
+  motion alone; these combinations are. Integration per step (semi-implicit Euler):
+  ``v' = v + a dt``, ``ω' = ω + ω̇ dt``, ``q' = q ⊗ exp((ω + ω')/2 dt)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import quaternion as quat
+from . import state
+
+
+@dataclass
+class BaselineConfig:
+    """Enough of a model config for the rollout and the evaluation (one row of history)."""
+
+    name: str
+    predictor: str = "baseline"
+    history: int = 1
+
+
+class ConstantVelocity(nn.Module):
+    """Hold ``v`` (world) and ``ω`` (body); rotate the attitude at the held rates."""
+
+    def __init__(self, dt: float):
+        super().__init__()
+        self.cfg = BaselineConfig("constant velocity")
+        self.dt = float(dt)
+
+    def forward(self, rows, att_rows=None):
+        last = rows[:, -1]
+        w = last[:, state.W]
+        q = quat.integrate_body_rates(last[:, state.Q], w, self.dt)
+        return torch.cat([last[:, state.V], q, w], dim=1)
+
+
+def _gyro(w):
+    if isinstance(w, torch.Tensor):
+        return torch.stack([w[..., 1] * w[..., 2], w[..., 2] * w[..., 0], w[..., 0] * w[..., 1]], dim=-1)
+    return np.stack([w[..., 1] * w[..., 2], w[..., 2] * w[..., 0], w[..., 0] * w[..., 1]], axis=-1)
+
+
+class NominalPhysics(nn.Module):
+    """Rigid-body quadrotor with linear drag (coefficients from :func:`fit_physics`)."""
+
+    def __init__(self, dt: float, params: dict):
+        super().__init__()
+        self.cfg = BaselineConfig("nominal physics")
+        self.dt = float(dt)
+        self.params = {k: np.asarray(v, dtype=np.float64).tolist() for k, v in params.items()}
+        for k in ("g", "c_thrust", "drag", "mixer", "gyro", "bias"):
+            self.register_buffer(k, torch.tensor(params[k], dtype=torch.float32))
+
+    def forward(self, rows, att_rows=None):
+        last = rows[:, -1]
+        v, q, w = last[:, state.V], last[:, state.Q], last[:, state.W]
+        u2 = (last[:, state.U] * state.U_SCALE) ** 2  # (krad/s)^2, the scale the coefficients use
+        thrust = torch.zeros_like(v)
+        thrust[:, 2] = self.c_thrust * u2.sum(1)
+        a = self.g + quat.rotate(q, thrust - self.drag * quat.rotate_inverse(q, v))
+        w_dot = u2 @ self.mixer.T + self.gyro * _gyro(w) + self.bias
+        v_next = v + a * self.dt
+        w_next = w + w_dot * self.dt
+        q_next = quat.integrate_body_rates(q, 0.5 * (w + w_next), self.dt)
+        return torch.cat([v_next, q_next, w_next], dim=1)
+
+
+def fit_physics(flights, dt: float, max_samples: int = 200_000, seed: int = 0) -> dict:
+    """Least-squares fit of :class:`NominalPhysics`' coefficients on ``flights`` (finite differences)."""
+    xs, ys = [], []
+    for f in flights:
+        r = np.asarray(f.rows, dtype=np.float64)
+        if len(r) < 2:
+            continue
+        xs.append(r[:-1])
+        ys.append(r[1:])
+    if not xs:
+        raise ValueError("no flight with two or more samples to fit the physics baseline on")
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    if len(x) > max_samples:
+        pick = np.random.default_rng(seed).choice(len(x), max_samples, replace=False)
+        x, y = x[pick], y[pick]
+    v, q, w = x[:, state.V], x[:, state.Q], x[:, state.W]
+    u2 = (x[:, state.U] * state.U_SCALE) ** 2
+    a = (y[:, state.V] - v) / dt
+    w_dot = (y[:, state.W] - w) / dt
+    # linear part: a = g + c * R e3 s - sum_j d_j R e_j (R^T v)_j
+    n = len(x)
+    eye = np.eye(3)
+    cols_r = [quat.rotate(q, np.broadcast_to(eye[j], (n, 3))) for j in range(3)]  # R e_j, (n, 3)
+    v_body = quat.rotate_inverse(q, v)
+    design = np.zeros((n, 3, 7))
+    design[:, :, 0:3] = eye
+    design[:, :, 3] = cols_r[2] * u2.sum(1, keepdims=True)
+    for j in range(3):
+        design[:, :, 4 + j] = -cols_r[j] * v_body[:, j:j + 1]
+    sol, *_ = np.linalg.lstsq(design.reshape(-1, 7), a.reshape(-1), rcond=None)
+    # angular part, one regression per axis: w_dot_i = A_i . u2 + k_i gyro_i + b_i
+    g = _gyro(w)
+    mixer, gyro, bias = np.zeros((3, 4)), np.zeros(3), np.zeros(3)
+    for i in range(3):
+        d = np.column_stack([u2, g[:, i], np.ones(n)])
+        s, *_ = np.linalg.lstsq(d, w_dot[:, i], rcond=None)
+        mixer[i], gyro[i], bias[i] = s[:4], s[4], s[5]
+    return {"g": sol[0:3], "c_thrust": float(sol[3]), "drag": sol[4:7], "mixer": mixer, "gyro": gyro,
+            "bias": bias}

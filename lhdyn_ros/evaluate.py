@@ -1,0 +1,270 @@
+"""``lhdyn evaluate``: open-loop multi-step forecasts over unseen flights, scored as in the paper (§V-C).
+
+Every window of every flight of the split (stride ``--stride``, default 1) is forecast ``--horizon`` steps
+from its history with the recorded controls, by the model under test and by the baselines
+(:mod:`lhdyn_ros.baselines`), all predicting the same steps. Metrics (:mod:`lhdyn_ros.metrics`): δv, δω
+(mean over the horizon of the squared error norm), δq (mean over the horizon of the half-angle
+θ = atan(‖vec(q_gt ⊗ q̂⁻¹)‖ / |w|), rad), δp (mean position error of the integrated velocity, m), per
+flight (with its mean and max speed) and over all windows. Learned models run the coupled protocol
+through :class:`lhdyn_ros.engine.ForecastEngine`; the ``paper`` protocol and the baselines through
+:func:`lhdyn_ros.rollout.unroll`.
+
+Output: a Table II-shaped markdown table on stdout (and ``--markdown``), everything in ``--json``, and
+PNG plots in ``--plots`` (error against step; one forecast against the recorded flight).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import checkpoint, metrics, rollout, state
+from .baselines import ConstantVelocity, NominalPhysics, fit_physics
+from .data.flight import Dataset
+from .data.windows import WindowSet
+from .errors import DataError, ModelError
+
+BASELINES = ("constant", "physics")
+
+
+class Candidate:
+    """One row group of the table: a forecaster with a label, evaluated under one protocol."""
+
+    def __init__(self, label, model, protocol="coupled", engine=None, info=None):
+        self.label, self.model, self.protocol, self.engine, self.info = label, model, protocol, engine, info
+
+    @property
+    def history(self) -> int:
+        return int(self.model.cfg.history)
+
+    @torch.no_grad()
+    def forecast(self, hist, fut_u, truth, dt):
+        if self.engine is not None and self.protocol == "coupled":
+            return self.engine.forecast(hist, fut_u)
+        return rollout.unroll(self.model, hist, fut_u, truth, protocol=self.protocol, dt=dt)
+
+
+def _engine(model, info):
+    try:
+        from .engine import ForecastEngine
+    except ImportError:  # the engine is optional: the eager rollout gives the same numbers
+        return None
+    return ForecastEngine(model, info, mode="fast")
+
+
+def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_engine=True) -> list:
+    """Learned models (each under each protocol) followed by the baselines."""
+    out = []
+    for i, path in enumerate(model_paths):
+        model, info = checkpoint.load_model(path)
+        rate = info["preprocessing"].get("rate_hz")
+        if rate and abs(float(rate) - ds.rate_hz) > 1e-6:
+            raise ModelError(f"model was trained at {rate} Hz, the dataset is {ds.rate_hz} Hz", str(path),
+                             hint="convert the dataset with `lhdyn bag2dataset --rate` to the model's rate")
+        label = labels[i] if labels and i < len(labels) else _default_label(model, path)
+        engine = _engine(model, info) if use_engine else None
+        for p in protocols:
+            if p == "paper" and model.cfg.predictor != "decoupled" and "coupled" in protocols:
+                continue  # one network: the paper protocol is the coupled one
+            out.append(Candidate(label if len(protocols) == 1 else f"{label} [{p}]", model, p, engine, info))
+    if "constant" in baselines:
+        out.append(Candidate("constant velocity", ConstantVelocity(ds.dt)))
+    if "physics" in baselines:
+        train = ds.flights("train")
+        if not train:
+            raise DataError("the physics baseline is fitted on the 'train' split, which is empty", ds.root,
+                            hint="use --baselines constant, or a dataset with training flights")
+        out.append(Candidate("nominal physics", NominalPhysics(ds.dt, fit_physics(train, ds.dt))))
+    return out
+
+
+def _default_label(model, path) -> str:
+    c = model.cfg
+    return f"{c.encoder.upper()} {c.predictor} H{c.history}"
+
+
+def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=1024, progress=True) -> dict:
+    """Score every candidate on every window of ``split``. Returns the JSON-able result dict."""
+    flights = ds.flights(split)
+    if not flights:
+        raise DataError(f"the {split!r} split has no flights", ds.root,
+                        hint=f"choose another --split or assign flights to {split!r} in dataset.json")
+    h_max = max(c.history for c in candidates)
+    need = h_max + horizon
+    usable = [f for f in flights if len(f) >= need]
+    skipped = [f.name for f in flights if len(f) < need]
+    if not usable:
+        longest = max(len(f) for f in flights)
+        raise DataError(f"every {split!r} flight is shorter than history {h_max} + horizon {horizon} = {need} "
+                        f"samples (longest {longest})", ds.root, hint="use a shorter --horizon or longer flights")
+    dt = ds.dt
+    totals = [metrics.Accumulator() for _ in candidates]
+    rows, example = [], None
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        n_total = sum((len(f) - need) // stride + 1 for f in usable)
+        bar = tqdm(total=n_total * len(candidates), desc="evaluate", unit="win", file=sys.stderr,
+                   dynamic_ncols=True)
+    for f in usable:
+        ws = WindowSet.from_flights([f], h_max, horizon, stride=stride, where=f"{ds.root} [{f.name}]")
+        accs = [metrics.Accumulator() for _ in candidates]
+        for b in ws.iter_batches(batch):
+            bt = torch.from_numpy(np.ascontiguousarray(b))
+            hist_all, fut_u, truth = rollout.split_window(bt, h_max)
+            for c, acc in zip(candidates, accs):
+                pred = c.forecast(hist_all[:, h_max - c.history:], fut_u, truth, dt)
+                acc.add(pred.cpu().numpy() if isinstance(pred, torch.Tensor) else pred, truth.numpy())
+                if bar:
+                    bar.update(len(b))
+        if example is None:
+            example = _example(f, candidates, h_max, horizon, dt)
+        summary = f.summary()
+        rows.append({"flight": f.name, "mean_speed": summary["mean_speed"], "max_speed": summary["max_speed"],
+                     "windows": accs[0].n, "results": [a.result() for a in accs]})
+        for t, a in zip(totals, accs):
+            t.merge(a)
+    if bar:
+        bar.close()
+    return {
+        "dataset": str(ds.root), "fingerprint": ds.fingerprint(), "split": split, "horizon": horizon,
+        "stride": stride, "dt": dt, "skipped_flights": skipped,
+        "candidates": [{"label": c.label, "protocol": c.protocol, "history": c.history,
+                        "model": (c.info or {}).get("path"), "engine": c.engine is not None} for c in candidates],
+        "flights": rows, "overall": [t.result() for t in totals], "example": example,
+    }
+
+
+def _example(f, candidates, h_max, horizon, dt) -> dict:
+    """One forecast from the middle of flight ``f`` for the forecast-vs-flight plot."""
+    ws = WindowSet.from_flights([f], h_max, horizon)
+    b = torch.from_numpy(np.ascontiguousarray(ws.batch([len(ws) // 2])))
+    hist_all, fut_u, truth = rollout.split_window(b, h_max)
+    preds = {c.label: np.asarray(c.forecast(hist_all[:, h_max - c.history:], fut_u, truth, dt))[0].tolist()
+             for c in candidates}
+    return {"flight": f.name, "history": hist_all[0, :, :state.STATE_DIM].numpy().tolist(),
+            "truth": truth[0].numpy().tolist(), "predictions": preds}
+
+
+def markdown(result: dict) -> str:
+    """The paper's Table II layout (flight, v_mean, v_max, δv and δq per candidate) + an overall table."""
+    labels = [c["label"] for c in result["candidates"]]
+    head = "| Flight | v_mean [m/s] | v_max [m/s] | " + " | ".join(f"{l} δv | {l} δq" for l in labels) + " |"
+    sep = "|" + "---|" * (3 + 2 * len(labels))
+    lines = [f"{result['horizon']}-step open-loop forecasts on the {result['split']!r} flights "
+             f"(stride {result['stride']}). δv [m²/s²]: mean over the horizon of ‖v - v̂‖²; δq [rad]: mean "
+             "half-angle atan(‖vec(q ⊗ q̂⁻¹)‖/|w|).", "", head, sep]
+    for r in result["flights"]:
+        cells = " | ".join(f"{x['dv']:.4f} | {x['dq']:.4f}" for x in r["results"])
+        lines.append(f"| {r['flight']} | {r['mean_speed']:.2f} | {r['max_speed']:.2f} | {cells} |")
+    cells = " | ".join(f"**{x['dv']:.4f}** | **{x['dq']:.4f}**" for x in result["overall"])
+    lines.append(f"| **all ({result['overall'][0]['windows']} windows)** | | | {cells} |")
+    lines += ["", "| Model | protocol | δv [m²/s²] | δω [rad²/s²] | δq [rad] | δp mean [m] | δp at step "
+              f"{result['horizon']} [m] |", "|---|---|---|---|---|---|---|"]
+    for c, x in zip(result["candidates"], result["overall"]):
+        lines.append(f"| {c['label']} | {c['protocol']} | {x['dv']:.4f} | {x['dw']:.4f} | {x['dq']:.4f} | "
+                     f"{x['dp']:.4f} | {x['dp_final']:.4f} |")
+    if result["skipped_flights"]:
+        lines += ["", f"Skipped (shorter than history + horizon): {', '.join(result['skipped_flights'])}"]
+    return "\n".join(lines) + "\n"
+
+
+def plots(result: dict, out_dir) -> list:
+    """Error against step (δv, δq) for every candidate, and the example forecast against the flight."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    steps = np.arange(1, result["horizon"] + 1)
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    for c, x in zip(result["candidates"], result["overall"]):
+        ps = x["per_step"]
+        ax[0].semilogy(steps, ps["ev"], label=c["label"])
+        ax[1].semilogy(steps, ps["eq"], label=c["label"])
+        ax[2].semilogy(steps, ps["ep"], label=c["label"])
+    for a, t in zip(ax, ("‖v - v̂‖² [m²/s²]", "θ [rad]", "‖p - p̂‖ [m]")):
+        a.set_xlabel("step")
+        a.set_title(t)
+        a.grid(True, which="both", alpha=0.3)
+    ax[0].legend(fontsize=8)
+    fig.tight_layout()
+    paths = [out / "error_vs_step.png"]
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+    ex = result["example"]
+    if ex:
+        hist, truth = np.array(ex["history"]), np.array(ex["truth"])
+        th = (np.arange(-len(hist) + 1, 1)) * result["dt"]
+        tf = np.arange(1, len(truth) + 1) * result["dt"]
+        fig, ax = plt.subplots(2, 3, figsize=(15, 7), sharex=True)
+        names = ("vx", "vy", "vz", "qx", "qy", "qz")
+        cols = (3, 4, 5, 7, 8, 9)
+        for a, n, col in zip(ax.flat, names, cols):
+            a.plot(np.concatenate([th, tf]), np.concatenate([hist[:, col], truth[:, col]]), "k-", lw=2,
+                   label="recorded")
+            for label, pred in ex["predictions"].items():
+                a.plot(tf, np.array(pred)[:, col], "--", label=label)
+            a.axvline(0, color="gray", lw=0.8)
+            a.set_title(n)
+            a.grid(True, alpha=0.3)
+        ax[0, 0].legend(fontsize=7)
+        for a in ax[1]:
+            a.set_xlabel("time from forecast start [s]")
+        fig.suptitle(f"{result['horizon']}-step forecast, flight {ex['flight']}")
+        fig.tight_layout()
+        paths.append(out / "forecast_example.png")
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+    return paths
+
+
+def add_arguments(p):
+    p.add_argument("--model", action="append", required=True,
+                   help="model checkpoint (RUN/model.pt); repeat to compare several")
+    p.add_argument("--label", action="append", help="table label per --model, in order")
+    p.add_argument("--dataset", required=True, help="dataset directory")
+    p.add_argument("--split", default="test", help="split to evaluate (default test)")
+    p.add_argument("--horizon", type=int, default=60, help="forecast steps (default 60)")
+    p.add_argument("--protocol", choices=("paper", "coupled", "both"), default="coupled",
+                   help="coupled: modules read each other's predictions (default); paper: each decoupled "
+                        "module reads the recorded state of the other")
+    p.add_argument("--baselines", default="constant,physics", help="comma list of constant,physics or none")
+    p.add_argument("--stride", type=int, default=1, help="step between window starts (default 1)")
+    p.add_argument("--batch", type=int, default=1024, help="windows per forecast batch")
+    p.add_argument("--no-engine", action="store_true", help="use the eager rollout instead of the engine")
+    p.add_argument("--json", help="write all results here")
+    p.add_argument("--markdown", help="write the markdown table here")
+    p.add_argument("--plots", help="write PNG plots into this directory")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true")
+
+
+def run(args) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.horizon < 1 or args.stride < 1:
+        raise DataError("--horizon and --stride must be >= 1")
+    ds = Dataset.open(args.dataset)
+    protocols = ("paper", "coupled") if args.protocol == "both" else (args.protocol,)
+    baselines = tuple(b.strip() for b in args.baselines.split(",") if b.strip() and b.strip() != "none")
+    unknown = set(baselines) - set(BASELINES)
+    if unknown:
+        raise DataError(f"unknown baseline(s) {sorted(unknown)}", "--baselines", hint=f"choose from {BASELINES}")
+    cands = load_candidates(args.model, args.label, protocols, baselines, ds, use_engine=not args.no_engine)
+    result = evaluate(ds, cands, args.split, args.horizon, args.stride, args.batch, progress=not args.quiet)
+    table = markdown(result)
+    print(table)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(table)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    if args.plots:
+        for path in plots(result, args.plots):
+            print(f"lhdyn evaluate: wrote {path}", file=sys.stderr)
+    return 0

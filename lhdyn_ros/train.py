@@ -1,0 +1,271 @@
+"""``lhdyn train``: fit a dynamics model with the multi-step loss of eq. (6).
+
+Each iteration draws ``batch`` windows of ``history + unroll`` rows from the training flights
+(:class:`~lhdyn_ros.data.windows.WindowSet`), unrolls the model ``unroll`` steps on its own predictions
+with the recorded controls (:func:`lhdyn_ros.rollout.unroll`), and minimises
+
+    L = 1/(U B) Σ_b Σ_i  ‖v - v̂‖² + ‖ω - ω̂‖² + min(‖q - q̂‖², ‖q + q̂‖²)
+
+(the squared state error; the quaternion term is sign-invariant, ``= 2 - 2 |q·q̂|``). AdamW (β 0.9/0.999,
+weight decay 1e-4), a constant warm-up at lr/3 then cosine annealing to lr/100, gradient-norm clipping.
+Every ``eval_every`` iterations the model is scored on the validation flights; ``RUN/model.pt`` holds the
+best weights so far, ``RUN/last.pt`` the newest weights with the optimizer state (``--resume``). Both are
+written atomically. Batches are drawn from ``default_rng([seed, step])``, so a resumed run sees the same
+batches as an uninterrupted one.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import checkpoint, metrics, rollout
+from .data.flight import Dataset
+from .data.windows import WindowSet
+from .errors import DataError, TrainingError
+from .model import ENCODERS, PREDICTORS, PRESETS, build_model, describe, preset
+
+
+@dataclass
+class TrainConfig:
+    dataset: str
+    out: str
+    preset: str = "compact"
+    model: str = "tcn"
+    predictor: str = "decoupled"
+    history: int = 20
+    unroll: int = 10
+    inputs: str = "v,q,w,u"
+    iterations: int = 3000
+    batch: int = 512
+    lr: float = 1e-3
+    warmup: int = -1           # iterations of constant lr/3; -1: 10 % of the run
+    weight_decay: float = 1e-4
+    clip: float = 1.0
+    seed: int = 0
+    device: str = "cpu"
+    eval_every: int = 250
+    valid_windows: int = 4096  # validation windows (evenly spaced over the valid flights)
+
+    def model_config(self):
+        return preset(self.preset, encoder=self.model, predictor=self.predictor, history=self.history,
+                      inputs=tuple(c.strip() for c in self.inputs.split(",") if c.strip()))
+
+
+def learning_rate(step: int, cfg: TrainConfig) -> float:
+    """Constant warm-up at lr/3, then cosine annealing from lr to lr/100 over the remaining iterations."""
+    warm = cfg.warmup if cfg.warmup >= 0 else cfg.iterations // 10
+    if step < warm:
+        return cfg.lr / 3
+    span = max(1, cfg.iterations - warm)
+    t = min(1.0, (step - warm) / span)
+    low = cfg.lr / 100
+    return low + 0.5 * (cfg.lr - low) * (1 + math.cos(math.pi * t))
+
+
+def multistep_loss(pred, truth):
+    """Eq. (6) on ``[v, q, w]``: mean over windows and steps of the squared state error (see module doc)."""
+    dv = (pred[..., 3:6] - truth[..., 3:6]).pow(2).sum(-1)
+    dw = (pred[..., 10:13] - truth[..., 10:13]).pow(2).sum(-1)
+    dq = 2.0 - 2.0 * (pred[..., 6:10] * truth[..., 6:10]).sum(-1).abs()
+    return (dv + dw + dq).mean()
+
+
+def _windows(ds: Dataset, split: str, history: int, future: int) -> WindowSet:
+    flights = ds.flights(split)
+    if not flights:
+        raise DataError(f"the {split!r} split has no flights", ds.root,
+                        hint=f"assign some flights to {split!r} in dataset.json (lhdyn bag2dataset does this)")
+    for f in flights:
+        if not np.isfinite(np.asarray(f.rows)).all():
+            raise DataError("flight contains NaN or infinite values", ds.root / f.meta.get("file", f.name),
+                            hint="re-create the dataset; bag2dataset drops bad samples")
+    return WindowSet.from_flights(flights, history, future, where=f"{ds.root} [{split} split]")
+
+
+def _to_torch(batch: np.ndarray, device) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(batch)).to(device)
+
+
+@torch.no_grad()
+def validate(model, ws: WindowSet, index, history: int, dt: float, device, batch: int = 2048) -> dict:
+    """Multi-step loss and the §V-C metrics over the ``unroll``-step forecasts of windows ``index``."""
+    model.eval()
+    loss_sum, n = 0.0, 0
+    acc = metrics.Accumulator()
+    for k in range(0, len(index), batch):
+        b = _to_torch(ws.batch(index[k:k + batch]), device)
+        hist, fut_u, truth = rollout.split_window(b, history)
+        pred = rollout.unroll(model, hist, fut_u, dt=dt)
+        loss_sum += float(multistep_loss(pred, truth)) * len(b)
+        n += len(b)
+        acc.add(pred.cpu().numpy(), truth.cpu().numpy())
+    model.train()
+    r = acc.result()
+    return {"loss": loss_sum / max(n, 1), "dv": r["dv"], "dw": r["dw"], "dq": r["dq"], "windows": n}
+
+
+def _progress(total, initial, quiet):
+    if quiet:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, desc="train", unit="it", dynamic_ncols=True, file=sys.stderr)
+
+
+def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print) -> dict:
+    """Run (or resume) training; returns a summary dict. Raises LhdynError subclasses on bad input."""
+    out = Path(cfg.out)
+    last_path, best_path = out / "last.pt", out / "model.pt"
+    state = None
+    if resume and last_path.is_file():
+        blob = checkpoint.read_checkpoint(last_path)
+        if "train" not in blob:
+            raise TrainingError("last.pt has no training state", str(last_path), hint="start a new run")
+        state = blob["train"]
+        saved = TrainConfig(**state["config"])
+        if cfg.iterations != saved.iterations:
+            saved.iterations = cfg.iterations
+        cfg = saved
+    elif resume:
+        log(f"lhdyn train: no {last_path} to resume from, starting a new run")
+
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise TrainingError("CUDA requested but not available", "--device", hint="use --device cpu")
+    device = torch.device(cfg.device)
+    ds = Dataset.open(cfg.dataset)
+    if state is not None and state.get("fingerprint") != ds.fingerprint():
+        raise TrainingError("the dataset changed since this run started (fingerprint differs)", cfg.dataset,
+                            hint="resume with the same dataset or start a new --out")
+    try:
+        mcfg = cfg.model_config()
+    except ValueError as exc:
+        raise TrainingError(str(exc), "model options") from None
+    train_ws = _windows(ds, "train", cfg.history, cfg.unroll)
+    valid_ws = _windows(ds, "valid", cfg.history, cfg.unroll)
+    valid_index = np.unique(np.linspace(0, len(valid_ws) - 1, min(cfg.valid_windows, len(valid_ws))).astype(int))
+    dt = ds.dt
+
+    torch.manual_seed(cfg.seed)
+    model = build_model(mcfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
+    step, best, history = 0, math.inf, []
+    if state is not None:
+        model.load_state_dict(blob["state_dict"])
+        opt.load_state_dict(state["optimizer"])
+        step, best, history = int(state["step"]), float(state["best"]), list(state["history"])
+        torch.set_rng_state(state["torch_rng"])
+        log(f"lhdyn train: resuming {out} at step {step}/{cfg.iterations}")
+    log(f"lhdyn train: {describe(model)}")
+    log(f"lhdyn train: {len(train_ws)} training windows from {len(train_ws.names)} flights, "
+        f"{len(valid_index)} validation windows from {len(valid_ws.names)} flights, dt {dt:g} s")
+    data_info = {"fingerprint": ds.fingerprint(), "path": str(Path(cfg.dataset).resolve()),
+                 "train_flights": list(train_ws.names), "valid_flights": list(valid_ws.names)}
+
+    def save(val: dict):
+        nonlocal best
+        train_state = {"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "best": best,
+                       "history": history, "torch_rng": torch.get_rng_state(), "fingerprint": ds.fingerprint()}
+        if val["loss"] < best:
+            best = val["loss"]
+            train_state["best"] = best
+            checkpoint.save_checkpoint(best_path, model, ds.rate_hz, data_info, {"step": step, **val})
+        checkpoint.save_checkpoint(last_path, model, ds.rate_hz, data_info, {"step": step, **val}, train_state)
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    if state is None:
+        val = validate(model, valid_ws, valid_index, cfg.history, dt, device)
+        history.append({"step": 0, "train_loss": None, **val})
+        save(val)
+
+    bar = _progress(cfg.iterations, step, quiet)
+    model.train()
+    t0, done0, running = time.time(), step, None
+    while step < cfg.iterations:
+        lr = learning_rate(step, cfg)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        rng = np.random.default_rng([cfg.seed, step])
+        b = _to_torch(train_ws.sample(cfg.batch, rng), device)
+        hist, fut_u, truth = rollout.split_window(b, cfg.history)
+        loss = multistep_loss(rollout.unroll(model, hist, fut_u, dt=dt), truth)
+        if not torch.isfinite(loss):
+            if bar:
+                bar.close()
+            kept = history[-1]["step"] if history else 0
+            raise TrainingError(f"loss became {loss.item()} at step {step}; stopped, the last good checkpoint "
+                                f"(step {kept}) is kept in {last_path} and {best_path}", str(out),
+                                hint="lower --lr or check the dataset, then --resume")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+        opt.step()
+        step += 1
+        value = loss.item()
+        running = value if running is None else 0.95 * running + 0.05 * value
+        if step % cfg.eval_every == 0 or step == cfg.iterations:
+            val = validate(model, valid_ws, valid_index, cfg.history, dt, device)
+            history.append({"step": step, "train_loss": running, **val})
+            save(val)
+            if bar:
+                bar.set_postfix(loss=f"{running:.4g}", val=f"{val['loss']:.4g}", best=f"{best:.4g}", lr=f"{lr:.2g}")
+        elif bar and step % 10 == 0:
+            bar.set_postfix(loss=f"{running:.4g}", best=f"{best:.4g}", lr=f"{lr:.2g}")
+        if bar:
+            bar.update(1)
+    if bar:
+        bar.close()
+    seconds = time.time() - t0
+    summary = {"run": str(out), "model": str(best_path), "steps": step, "best_val_loss": best,
+               "seconds": seconds, "samples_per_s": (step - done0) * cfg.batch / max(seconds, 1e-9),
+               "history": history}
+    (out / "history.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def add_arguments(p):
+    p.add_argument("--dataset", required=True, help="dataset directory (from lhdyn bag2dataset)")
+    p.add_argument("--out", required=True, help="run directory: model.pt (best), last.pt (for --resume)")
+    p.add_argument("--preset", choices=PRESETS, default="compact", help="layer sizes (default compact)")
+    p.add_argument("--model", choices=ENCODERS, default="tcn", help="encoder (default tcn)")
+    p.add_argument("--predictor", choices=PREDICTORS, default="decoupled", help="predictor type")
+    p.add_argument("--history", type=int, default=20, help="history length H, steps (default 20)")
+    p.add_argument("--unroll", type=int, default=10, help="multi-step loss horizon U, steps (default 10)")
+    p.add_argument("--inputs", default="v,q,w,u", help="input components, a subset of v,q,w,u")
+    p.add_argument("--iterations", type=int, default=None, help="training iterations (default 3000)")
+    p.add_argument("--batch", type=int, default=512, help="windows per iteration (default 512)")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    p.add_argument("--warmup", type=int, default=-1, help="constant warm-up iterations (default 10%%)")
+    p.add_argument("--eval-every", type=int, default=250, help="validate and checkpoint every N iterations")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--resume", action="store_true", help="continue RUN/last.pt (its saved options win)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    for name in ("history", "unroll", "batch", "eval_every"):
+        if getattr(args, name) < 1:
+            raise TrainingError(f"must be >= 1, got {getattr(args, name)}", f"--{name.replace('_', '-')}")
+    cfg = TrainConfig(dataset=args.dataset, out=args.out, preset=args.preset, model=args.model,
+                      predictor=args.predictor, history=args.history, unroll=args.unroll, inputs=args.inputs,
+                      iterations=args.iterations if args.iterations is not None else 3000, batch=args.batch,
+                      lr=args.lr, warmup=args.warmup, seed=args.seed, device=args.device,
+                      eval_every=args.eval_every)
+    if args.resume and args.iterations is None and (Path(args.out) / "last.pt").is_file():
+        cfg.iterations = TrainConfig(**checkpoint.read_checkpoint(Path(args.out) / "last.pt")["train"]["config"]).iterations
+    s = train(cfg, resume=args.resume, quiet=args.quiet, log=lambda m: print(m, file=sys.stderr))
+    last = s["history"][-1]
+    print(f"lhdyn train: {s['steps']} steps, best validation loss {s['best_val_loss']:.5g} "
+          f"(last: dv {last['dv']:.4g}, dq {last['dq']:.4g} over {cfg.unroll} steps), "
+          f"{s['samples_per_s']:.0f} samples/s -> {s['model']}")
+    return 0

@@ -1,0 +1,164 @@
+"""Models, the unroll and checkpoints: shapes, the TCN's receptive field, gradients, save/load."""
+import numpy as np
+import pytest
+import torch
+
+from lhdyn_ros import checkpoint, model as M, quaternion as quat, rollout, state
+from lhdyn_ros.errors import ModelError
+
+torch.set_num_threads(1)
+TINY = dict(encoder_sizes=(8, 8, 8), decoder_sizes=(16,))
+
+
+def random_rows(b, n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(b, n, 17, generator=g)
+    x[..., state.Q] = quat.normalize(x[..., state.Q])
+    x[..., state.U] = 500 + 50 * x[..., state.U]
+    return x
+
+
+def tiny(encoder="tcn", predictor="decoupled", history=20, **kw):
+    sizes = {"tcn": (8, 8, 8), "gru": (8, 8), "lstm": (8, 8), "mlp": (16, 8)}[encoder]
+    return M.build_model(M.ModelConfig(encoder=encoder, predictor=predictor, history=history,
+                                       encoder_sizes=sizes, decoder_sizes=(16,), **kw))
+
+
+def test_features_select_and_scale():
+    rows = random_rows(2, 5)
+    f = M.features(rows, ("v", "q", "w", "u"))
+    assert f.shape == (2, 5, 14)
+    assert torch.equal(f[..., 0:3], rows[..., state.V])
+    assert torch.equal(f[..., 3:7], rows[..., state.Q])
+    assert torch.equal(f[..., 7:10], rows[..., state.W])
+    assert torch.allclose(f[..., 10:14], rows[..., state.U] * state.U_SCALE)
+    g = M.features(rows, ("u", "v"))  # order is always v, q, w, u
+    assert torch.allclose(g, torch.cat([rows[..., state.V], rows[..., state.U] * 1e-3], -1))
+    assert M.ModelConfig(inputs=("w", "u")).n_features == 7
+
+
+@pytest.mark.parametrize("encoder", M.ENCODERS)
+@pytest.mark.parametrize("predictor", M.PREDICTORS)
+def test_every_encoder_and_predictor(encoder, predictor):
+    m = tiny(encoder, predictor).eval()
+    rows = random_rows(3, 20)
+    out = m(rows)
+    assert out.shape == (3, 10)
+    assert torch.allclose(out[:, 3:7].norm(dim=1), torch.ones(3), atol=1e-5)  # unit quaternion
+    # freshly initialised: close to "state unchanged"
+    last = rows[:, -1]
+    assert (out[:, 0:3] - last[:, state.V]).abs().max() < 0.05
+    assert quat.error_angle(last[:, state.Q], out[:, 3:7]).max() < 0.05
+
+
+def test_paper_preset_sizes_and_parameter_bound(capsys):
+    for enc in M.ENCODERS:
+        m = M.build_model(M.preset("paper", encoder=enc))
+        text = M.describe(m)
+        print(text)
+        per = max(M.count_parameters(m.velocity_net), M.count_parameters(m.attitude_net))
+        assert f"{per / 1e6:.3f} M per network" in text
+    tcn = M.build_model(M.preset("paper"))
+    assert [lvl.conv.out_channels for lvl in tcn.velocity_net.encoder.levels] == [512, 256, 256]
+    assert M.count_parameters(tcn.velocity_net) <= M.PAPER_PARAM_BOUND
+    assert M.preset("paper", encoder="mlp").encoder_sizes == (1024, 512, 512)
+    assert M.preset("paper", encoder="gru").encoder_sizes == (512, 512, 512)
+    assert M.preset("paper").decoder_sizes == (512, 256, 256)
+
+
+def test_tcn_receptive_field_pruned_equals_full():
+    cfg = M.ModelConfig(encoder="tcn", **TINY)
+    assert cfg.receptive_field == 15
+    m = M.build_model(cfg)
+    # make batch norm non-trivial, then compare in eval mode
+    m.train()
+    for _ in range(3):
+        m(random_rows(16, 20, seed=5))
+    m.eval()
+    enc = m.velocity_net.encoder
+    x = M.features(random_rows(4, 20, seed=1))
+    assert torch.allclose(enc(x), enc.forward_full(x), atol=1e-5)
+    y = x.clone()
+    y[:, :20 - 15] = 123.0  # rows older than the receptive field do not matter
+    assert torch.allclose(enc(y), enc(x), atol=1e-6)
+    z = x.clone()
+    z[:, 20 - 15] += 1.0  # the oldest row inside it does
+    assert not torch.allclose(enc(z), enc(x), atol=1e-6)
+    with pytest.raises(ValueError, match="receptive field"):
+        M.ModelConfig(encoder="tcn", history=10)
+
+
+def test_gradients_flow_through_the_whole_unroll():
+    # MLP with H = 1: the last forecast depends on the history only through every earlier step
+    m = tiny("mlp", history=1)
+    hist = random_rows(4, 1).requires_grad_(True)
+    fut_u = random_rows(4, 8, seed=2)[..., state.U]
+    pred = rollout.unroll(m, hist, fut_u)
+    pred[:, -1, 3:13].sum().backward()
+    assert hist.grad is not None and hist.grad[..., 3:13].abs().sum() > 0
+    # TCN: a loss on the last step only reaches every parameter
+    m = tiny("tcn")
+    pred = rollout.unroll(m, random_rows(4, 20), fut_u)
+    pred[:, -1, 3:13].pow(2).sum().backward()
+    for name, p in m.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_unroll_positions_and_protocols():
+    m = tiny("tcn").eval()
+    rows = random_rows(2, 26)
+    hist, fut_u, truth = rollout.split_window(rows, 20)
+    with torch.no_grad():
+        c = rollout.unroll(m, hist, fut_u, protocol="coupled", dt=0.01)
+        p = rollout.unroll(m, hist, fut_u, truth, protocol="paper", dt=0.01)
+        one = rollout.step(m, hist, dt=0.01)
+    assert c.shape == (2, 6, 13)
+    assert torch.allclose(c[:, 0], one) and torch.allclose(p[:, 0], c[:, 0])  # same first window
+    assert not torch.allclose(p[:, 1:], c[:, 1:])  # the paper protocol reads recorded states afterwards
+    # trapezoid position integration from the predicted velocities
+    v_prev = torch.cat([hist[:, -1:, state.V], c[:, :-1, state.V]], 1)
+    p_prev = torch.cat([hist[:, -1:, state.P], c[:, :-1, state.P]], 1)
+    assert torch.allclose(c[:, :, state.P], p_prev + 0.005 * (v_prev + c[:, :, state.V]), atol=1e-6)
+    with pytest.raises(ValueError, match="truth"):
+        rollout.unroll(m, hist, fut_u, protocol="paper")
+
+
+def test_checkpoint_roundtrip_weights_only_and_atomic(tmp_path):
+    m = tiny("gru", "multi_head", history=5, inputs=("v", "w", "u")).eval()
+    path = checkpoint.save_checkpoint(tmp_path / "run" / "model.pt", m, 100.0, {"fingerprint": "abc"},
+                                      {"loss": 0.5})
+    assert [p.name for p in path.parent.iterdir()] == ["model.pt"]  # no temporary left behind
+    blob = torch.load(path, weights_only=True)
+    assert blob["config"]["encoder"] == "gru" and blob["preprocessing"]["history"] == 5
+    assert blob["preprocessing"]["u_scale"] == state.U_SCALE and blob["preprocessing"]["rate_hz"] == 100.0
+    assert blob["dataset"]["fingerprint"] == "abc" and blob["metrics"]["loss"] == 0.5
+    m2, info = checkpoint.load_model(path)
+    assert info["config"].inputs == ("v", "w", "u")
+    x = random_rows(3, 5)
+    assert torch.equal(m(x), m2(x))
+
+
+def test_checkpoint_errors_are_one_line(tmp_path):
+    with pytest.raises(ModelError, match="does not exist"):
+        checkpoint.load_model(tmp_path / "nope.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ModelError, match="not a readable lhdyn checkpoint") as e:
+        checkpoint.load_model(bad)
+    assert "\n" not in e.value.line()
+    m = tiny()
+    good = checkpoint.save_checkpoint(tmp_path / "m.pt", m, 100.0)
+    blob = torch.load(good, weights_only=True)
+    blob["config"]["encoder_sizes"] = [9, 9, 9]  # weights no longer fit
+    torch.save(blob, tmp_path / "mismatch.pt")
+    with pytest.raises(ModelError, match="weights do not match"):
+        checkpoint.load_model(tmp_path / "mismatch.pt")
+    blob = torch.load(good, weights_only=True)
+    blob["format"] = "something-else/3"
+    torch.save(blob, tmp_path / "other.pt")
+    with pytest.raises(ModelError, match="format"):
+        checkpoint.load_model(tmp_path / "other.pt")
+    np.save(tmp_path / "arr.npy", np.zeros(3))
+    with pytest.raises(ModelError):
+        checkpoint.load_model(tmp_path / "arr.npy")
