@@ -38,7 +38,7 @@ N_MOTORS = 4
 # --------------------------------------------------------------------------------------------- reading
 @dataclass
 class OdomStream:
-    """Odometry samples in stamp order as recorded. ``t`` s (header stamp), ``p`` m world, ``q`` (w,x,y,z)
+    """Odometry samples in stamp order as recorded. ``t`` s (header stamp, from ``Streams.t0_ns``), ``p`` m world, ``q`` (w,x,y,z)
     body -> world as recorded (not yet renormalised), ``v_world`` m/s, ``w_body`` rad/s."""
 
     t: np.ndarray
@@ -53,7 +53,7 @@ class OdomStream:
 
 @dataclass
 class MotorStream:
-    """Motor speed samples: ``t`` s (receive time or header stamp), ``u`` (N, 4) rad/s."""
+    """Motor speed samples: ``t`` s (receive time or header stamp, from ``Streams.t0_ns``), ``u`` (N, 4) rad/s."""
 
     t: np.ndarray
     u: np.ndarray
@@ -79,6 +79,7 @@ class Streams:
     motor_units: str = "rad_s"
     storage: str = ""
     repairs: Counter = field(default_factory=Counter)
+    t0_ns: int = 0  #: absolute time (bag clock, ns) of t = 0: the first odometry stamp
 
 
 def bag_kind(path) -> str:
@@ -185,17 +186,17 @@ def read_streams(path, odom_topic=None, motor_topic=None, twist_frame="body", mo
                     po = msg.pose.pose
                     tw = msg.twist.twist
                     pp, oo, ll, aa = po.position, po.orientation, tw.linear, tw.angular
-                    odom_rows.append((st.sec + st.nanosec * 1e-9, pp.x, pp.y, pp.z, oo.w, oo.x, oo.y, oo.z,
+                    odom_rows.append((st.sec * 1_000_000_000 + st.nanosec, pp.x, pp.y, pp.z, oo.w, oo.x, oo.y, oo.z,
                                       ll.x, ll.y, ll.z, aa.x, aa.y, aa.z))
                     if not frames[0]:
                         frames[0], frames[1] = msg.header.frame_id, msg.child_frame_id
                 else:
                     if mtype == JOINT_STATE:
                         st = msg.header.stamp
-                        t = st.sec + st.nanosec * 1e-9
+                        t = st.sec * 1_000_000_000 + st.nanosec
                         vals = msg.velocity
                     else:
-                        t = log_ns * 1e-9
+                        t = log_ns
                         vals = msg.data
                     if len(vals) != N_MOTORS:
                         repairs["motor messages of wrong length dropped"] += 1
@@ -223,9 +224,13 @@ def read_streams(path, odom_topic=None, motor_topic=None, twist_frame="body", mo
         why = "all motor messages have the wrong length" if repairs else "topic holds no messages"
         raise DataError(f"{why} (need {N_MOTORS} motor speeds)", path, mtopic,
                         hint="record the four motor speeds into the bag")
-    a = np.asarray(odom_rows, dtype=np.float64)
-    t, p, q = a[:, 0], a[:, 1:4], a[:, 4:8]
-    lin, ang = a[:, 8:11], a[:, 11:14]
+    # stamps in integer ns, made relative before going to float (float64 s since 1970 is only ~0.2 us exact)
+    stamps = np.array([r[0] for r in odom_rows], dtype=np.int64)
+    t0_ns = int(stamps[0])
+    t = (stamps - t0_ns) * 1e-9
+    a = np.asarray([r[1:] for r in odom_rows], dtype=np.float64)
+    p, q = a[:, 0:3], a[:, 3:7]
+    lin, ang = a[:, 7:10], a[:, 10:13]
     with np.errstate(invalid="ignore", divide="ignore"):
         qn = q / np.linalg.norm(q, axis=1, keepdims=True)
     if twist_frame == "body":
@@ -237,9 +242,9 @@ def read_streams(path, odom_topic=None, motor_topic=None, twist_frame="body", mo
         u = u * RPM_TO_RAD_S
     return Streams(path=path, odom_topic=otopic, motor_topic=mtopic, odom_type=otype, motor_type=mtype,
                    odom=OdomStream(t=t, p=p, q=q, v_world=v_world, w_body=w_body),
-                   motors=MotorStream(t=np.asarray(motor_t, dtype=np.float64), u=u),
+                   motors=MotorStream(t=(np.asarray(motor_t, dtype=np.int64) - t0_ns) * 1e-9, u=u),
                    frame_id=frames[0], child_frame_id=frames[1], twist_frame=twist_frame,
-                   motor_units=motor_units, storage=storage, repairs=repairs)
+                   motor_units=motor_units, storage=storage, repairs=repairs, t0_ns=t0_ns)
 
 
 def _storage_of(path: Path) -> str:

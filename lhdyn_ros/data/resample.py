@@ -118,6 +118,8 @@ def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: 
                max_gap: float | None = None, min_seconds: float = 1.0, meta: dict | None = None):
     """Resample one recording's :class:`~lhdyn_ros.data.bagio.Streams` into contiguous :class:`Flight` s.
 
+    Flight times ``t`` are seconds since ``streams.t0_ns`` (the first odometry stamp, saved as ``t0_ns`` in
+    each flight's metadata), so pieces of one recording share one clock.
     Returns ``(flights, repairs)``; flights are named ``name`` (``name_partK`` when split at gaps).
     ``max_gap`` (s) defaults to ``max(0.05, 5 x the median sample spacing)`` of each stream, at most 0.2 s.
     """
@@ -149,7 +151,7 @@ def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: 
         repairs["recordings split at gaps"] += len(runs) - 1
     min_len = max(2, int(round(min_seconds * rate_hz)))
     flights = []
-    t_origin = float(ot[0])
+    t0_ns = int(getattr(streams, "t0_ns", 0) or 0)
     for k, (a, b) in enumerate(runs):
         if b - a < min_len:
             repairs["pieces shorter than min_seconds dropped"] += 1
@@ -159,9 +161,9 @@ def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: 
         q = quat.make_continuous(quat.slerp(oq[i], oq[i + 1], s))
         part = f"{name}_part{k + 1}" if len(runs) > 1 else name
         m = dict(meta or {})
-        m.update({"t_origin": t_origin, "source": str(path) if path is not None else None,
+        m.update({"t0_ns": t0_ns, "source": str(path) if path is not None else None,
                   "odom_topic": streams.odom_topic, "motor_topic": streams.motor_topic})
-        flights.append(Flight.from_arrays(part, grid[sl] - t_origin, _lerp(op, i, s), _lerp(ov, i, s), q,
+        flights.append(Flight.from_arrays(part, grid[sl], _lerp(op, i, s), _lerp(ov, i, s), q,
                                           _lerp(ow, i, s), _lerp(mu, mi[sl], ms[sl]), split=split, meta=m))
     if not flights:
         raise DataError(f"no piece of at least {min_seconds:g} s without gaps", path,

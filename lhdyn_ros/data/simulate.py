@@ -237,7 +237,7 @@ def write_flight_bag(path, storage, gt, t0_ns, rng, noise: Noise = NOISE, odom_t
     q = quat.make_continuous(q)
     v_body = quat.rotate_inverse(gt["q"], gt["v"]) + rng.normal(0, noise.v, (n, 3))
     w_body = gt["w"] + rng.normal(0, noise.w, (n, 3))
-    u = gt["u"] + rng.normal(0, noise.u, (n, 4))
+    u = np.maximum(gt["u"] + rng.normal(0, noise.u, (n, 4)), 0.0)  # a speed sensor reads no negative speeds
     odom_lat = rng.integers(1_000_000, 2_000_000, n)
     motor_lat = rng.integers(500_000, 1_500_000, n)
     with bagio.BagWriter(path, storage) as w:
