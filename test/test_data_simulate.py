@@ -1,0 +1,97 @@
+"""`lhdyn simulate`: real bags following the conventions, deterministic per seed, whole flights per split."""
+import json
+
+import numpy as np
+import pytest
+
+from lhdyn_ros import cli
+from lhdyn_ros import quaternion as quat
+from lhdyn_ros.data import bagio, simulate
+
+
+def _messages(path):
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([path]) as r:
+        return [(c.topic, c.msgtype, t, bytes(d)) for c, t, d in r.messages()]
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "a"
+    args = ["simulate", "-o", str(out), "--minutes", str(3 * 6 / 60), "--flight-seconds", "6", "--seed", "3",
+            "--storage", "mcap,sqlite3,ros1", "--quiet"]
+    assert cli.main(args) == 0
+    return out
+
+
+def test_plans_cover_families_speeds_and_splits():
+    plans = simulate.plan_flights(minutes=24, seed=1, flight_seconds=60)
+    assert len(plans) == 24
+    assert {p.family for p in plans} == set(simulate.FAMILIES)
+    speeds = [p.speed for p in plans]
+    assert min(speeds) < 1.5 and max(speeds) >= 6.0
+    splits = [p.split for p in plans]
+    assert splits.count("test") >= 3 and splits.count("valid") >= 3 and splits.count("train") >= 14
+    assert plans == simulate.plan_flights(minutes=24, seed=1, flight_seconds=60)
+    assert plans != simulate.plan_flights(minutes=24, seed=2, flight_seconds=60)
+
+
+def test_manifest_and_files(sim_dir):
+    m = json.loads((sim_dir / "manifest.json").read_text())
+    assert m["format"] == simulate.FORMAT and m["seed"] == 3 and len(m["flights"]) == 3
+    assert [e["storage"] for e in m["flights"]] == ["mcap", "sqlite3", "ros1"]
+    names = [e["name"] for e in m["flights"]]
+    assert sorted(sum(m["splits"].values(), [])) == sorted(names)
+    for e in m["flights"]:
+        assert (sim_dir / e["bag"]).exists()
+        gt = np.load(sim_dir / e["ground_truth"])
+        assert gt["v"].shape == (6 * 200 + 1, 3)
+        assert np.all(np.isfinite(gt["p"]))
+
+
+def test_bag_conventions(sim_dir):
+    m = json.loads((sim_dir / "manifest.json").read_text())
+    e = m["flights"][0]
+    msgs = list(bagio.read_raw(sim_dir / e["bag"]))
+    types = {t: mt for t, mt, _, _ in msgs}
+    assert types == {"/odom": "nav_msgs/msg/Odometry", "/motor_speeds": "std_msgs/msg/Float32MultiArray"}
+    odom = [(log, msg) for t, _, log, msg in msgs if t == "/odom"]
+    assert all(msg.header.frame_id == "world" and msg.child_frame_id == "base_link" for _, msg in odom)
+    stamps = np.array([msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec for _, msg in odom])
+    assert np.all(np.diff(stamps) == 5_000_000)  # 200 Hz
+    assert all(len(msg.data) == 4 for t, _, _, msg in msgs if t == "/motor_speeds")
+    # twist is in the body frame: rotating it by the pose gives the world velocity of the ground truth
+    gt = np.load(sim_dir / e["ground_truth"])
+    o = odom[600][1]
+    q = np.array([o.pose.pose.orientation.w, o.pose.pose.orientation.x, o.pose.pose.orientation.y,
+                  o.pose.pose.orientation.z])
+    lin = np.array([o.twist.twist.linear.x, o.twist.twist.linear.y, o.twist.twist.linear.z])
+    assert np.linalg.norm(quat.rotate(q, lin) - gt["v"][600]) < 0.15
+    assert np.linalg.norm(lin - gt["v"][600]) > 0.15 or np.linalg.norm(gt["v"][600]) < 0.5
+
+
+def test_same_seed_same_bags(sim_dir, tmp_path):
+    out = tmp_path / "b"
+    assert cli.main(["simulate", "-o", str(out), "--minutes", str(3 * 6 / 60), "--flight-seconds", "6",
+                     "--seed", "3", "--storage", "mcap,sqlite3,ros1", "--quiet", "--jobs", "2"]) == 0
+    m = json.loads((sim_dir / "manifest.json").read_text())
+    assert json.loads((out / "manifest.json").read_text())["flights"] == m["flights"]
+    for e in m["flights"]:
+        assert _messages(out / e["bag"]) == _messages(sim_dir / e["bag"])
+        np.testing.assert_array_equal(np.load(out / e["ground_truth"])["v"], np.load(sim_dir / e["ground_truth"])["v"])
+
+
+def test_flight_tracks_its_trajectory_with_drag_and_wind():
+    plan = simulate.Plan(0, "x", "circle", 5.0, 4.0, 11, "train", "mcap")
+    gt = simulate.simulate_flight(plan)
+    speed = np.linalg.norm(gt["v"], axis=1)
+    assert 3.5 < speed[200:].mean() < 6.5
+    assert np.abs(gt["wind"]).max() > 0.05  # Dryden wind is on
+    assert np.all(np.abs(np.linalg.norm(gt["q"], axis=1) - 1) < 1e-9)
+    assert 200 < gt["u"].mean() < 1500
+
+
+def test_bad_arguments(capsys, tmp_path):
+    assert cli.main(["simulate", "-o", str(tmp_path), "--storage", "zip"]) == 2
+    assert "unknown storage" in capsys.readouterr().err
