@@ -88,7 +88,9 @@ def read_csv(path, fmt: str = "auto", twist_frame: str = "world", motor_units: s
             v = quat.rotate(q / np.linalg.norm(q, axis=1, keepdims=True), v)
     if motor_units == "rpm":
         u = u * RPM_TO_RAD_S
-    return Streams(path=path, odom_topic=f"{name} csv", motor_topic=f"{name} csv", odom_type=f"{name} csv",
+    t0 = float(t[np.isfinite(t)][0]) if np.isfinite(t).any() else 0.0
+    t = t - t0  # like bags: t from the first sample, the offset kept in t0_ns
+    return Streams(t0_ns=int(round(t0 * 1e9)), path=path, odom_topic=f"{name} csv", motor_topic=f"{name} csv", odom_type=f"{name} csv",
                    motor_type=f"{name} csv", odom=OdomStream(t=t, p=p, q=q, v_world=v, w_body=w),
                    motors=MotorStream(t=t.copy(), u=u), twist_frame=twist_frame, motor_units=motor_units,
                    storage=f"csv/{name}", repairs=repairs)
