@@ -257,7 +257,7 @@ def run(args) -> int:
     cands = load_candidates(args.model, args.label, protocols, baselines, ds, use_engine=not args.no_engine)
     result = evaluate(ds, cands, args.split, args.horizon, args.stride, args.batch, progress=not args.quiet)
     table = markdown(result)
-    print(table)
+    print(table, end="")
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(table)

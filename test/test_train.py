@@ -1,0 +1,132 @@
+"""lhdyn train on small synthetic flights: learning, resume after a real kill, NaN stop, bad input."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lhdyn_ros import checkpoint, cli
+from lhdyn_ros.data.flight import Dataset, write_dataset
+from lhdyn_ros.train import TrainConfig, learning_rate, train
+
+import synthetic_flights as sf
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return sf.make_dataset(tmp_path_factory.mktemp("synth") / "ds", n_train=3, n_valid=1, n_test=1, seconds=6)
+
+
+def quiet_train(**kw):
+    return train(TrainConfig(**kw), quiet=True, log=lambda m: None)
+
+
+def test_a_few_hundred_steps_lower_the_validation_loss(dataset, tmp_path):
+    s = quiet_train(dataset=str(dataset), out=str(tmp_path / "run"), iterations=300, batch=32, eval_every=100,
+                    history=20, unroll=5)
+    vals = [h["loss"] for h in s["history"]]
+    assert vals[-1] < 0.5 * vals[0], vals
+    model, info = checkpoint.load_model(tmp_path / "run" / "model.pt")
+    assert info["metrics"]["loss"] == pytest.approx(min(vals))  # model.pt is the best
+    assert info["dataset"]["fingerprint"] == Dataset.open(dataset).fingerprint()
+    assert info["preprocessing"]["rate_hz"] == 100.0 and info["preprocessing"]["history"] == 20
+
+
+def test_learning_rate_schedule():
+    cfg = TrainConfig(dataset="", out="", iterations=1000, lr=1e-3, warmup=100)
+    assert learning_rate(0, cfg) == learning_rate(99, cfg) == pytest.approx(1e-3 / 3)
+    assert learning_rate(100, cfg) == pytest.approx(1e-3)
+    assert learning_rate(1000, cfg) == pytest.approx(1e-5)
+    assert learning_rate(550, cfg) == pytest.approx(1e-5 + 0.5 * (1e-3 - 1e-5))
+
+
+def _cmd(*args):
+    return [sys.executable, "-m", "lhdyn_ros.cli", "train", *map(str, args)]
+
+
+def test_resume_after_kill_continues_from_the_saved_step(dataset, tmp_path):
+    run = tmp_path / "run"
+    args = ["--dataset", dataset, "--out", run, "--iterations", 3000, "--batch", 16, "--eval-every", 10,
+            "--history", 20, "--unroll", 3, "--threads", 1, "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(_cmd(*args), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    last = run / "last.pt"
+    deadline = time.time() + 120
+    step = 0
+    while time.time() < deadline:
+        time.sleep(0.5)
+        if last.is_file():
+            try:
+                step = checkpoint.read_checkpoint(last)["train"]["step"]
+            except Exception:  # pragma: no cover - never torn (atomic); retry anyway
+                continue
+            if step >= 30:
+                break
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    saved = checkpoint.read_checkpoint(last)["train"]["step"]  # still loadable after the kill
+    assert 30 <= saved < 3000
+    assert not [p for p in run.iterdir() if ".tmp" in p.name]
+    target = saved + 20
+    res = subprocess.run(_cmd(*args[:4], "--iterations", target, "--resume", "--threads", 1, "--quiet"),
+                         env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert f"resuming {run} at step {saved}/{target}" in res.stderr
+    blob = checkpoint.read_checkpoint(last)
+    assert blob["train"]["step"] == target
+    steps = [h["step"] for h in blob["train"]["history"]]
+    assert steps[0] == 0 and steps[-1] == target and saved in steps
+    assert blob["train"]["config"]["unroll"] == 3  # the saved options win
+
+
+def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    rc = cli.main(["train", "--dataset", str(dataset), "--out", str(run), "--iterations", "50", "--batch", "16",
+                   "--lr", "1e5", "--warmup", "0", "--unroll", "3", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert err[-1].startswith("lhdyn train: error: ") and "loss became" in err[-1]
+    assert "last good checkpoint" in err[-1]
+    model, info = checkpoint.load_model(run / "model.pt")
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    last = checkpoint.read_checkpoint(run / "last.pt")
+    assert all(torch.isfinite(v).all() for v in last["state_dict"].values() if v.is_floating_point())
+
+
+def _one_line_error(capsys, argv):
+    rc = cli.main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2, err
+    assert len(err) >= 1 and err[-1].startswith("lhdyn train: error: ")
+    assert "Traceback" not in "\n".join(err)
+    return err[-1]
+
+
+def test_bad_input_gives_one_clear_line(dataset, tmp_path, capsys):
+    out = str(tmp_path / "run")
+    line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "missing"), "--out", out, "--quiet"])
+    assert "does not exist" in line
+    # no validation flights
+    flights = Dataset.open(dataset).flights("train")
+    write_dataset(tmp_path / "novalid", flights, 100.0)
+    line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "novalid"), "--out", out, "--quiet"])
+    assert "'valid' split has no flights" in line
+    # flights shorter than history + unroll
+    short = [sf.make_flight(f"s{i}", 0.2, i, split) for i, split in enumerate(("train", "valid"))]
+    write_dataset(tmp_path / "short", short, 100.0)
+    line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "short"), "--out", out, "--quiet"])
+    assert "long enough" in line and "20 history + 10 future" in line
+    # NaN in the data
+    bad = sf.make_flight("bad", 2.0, 7, "train")
+    bad.data[50, 4] = np.nan
+    write_dataset(tmp_path / "nan", [bad, sf.make_flight("v", 2.0, 8, "valid")], 100.0)
+    line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "nan"), "--out", out, "--quiet"])
+    assert "NaN" in line and "bad" in line
