@@ -23,6 +23,7 @@ Inputs may be NumPy arrays or torch tensors; the result has the same kind (NumPy
 """
 from __future__ import annotations
 
+import warnings
 from typing import List
 
 import numpy as np
@@ -115,7 +116,9 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
 
 
 try:  # TorchScript removes the interpreter from the per-step loop; plain Python is the fallback
-    _stream_compiled = torch.jit.script(_stream)
+    with warnings.catch_warnings():  # torch 2.13 marks jit.script deprecated; it is still the fastest here
+        warnings.simplefilter("ignore", DeprecationWarning)
+        _stream_compiled = torch.jit.script(_stream)
 except Exception:  # pragma: no cover - depends on the torch build
     _stream_compiled = _stream
 
@@ -245,6 +248,16 @@ class ForecastEngine:
                 buf = (torch.zeros(batch, length, state.ROW_DIM),)
             self._buffers[key] = buf
         return buf
+
+    def warm_up(self, steps: int = 60, batch: int = 1, calls: int = 3) -> None:
+        """A few forecasts of a hovering state, so the first real one is not slowed by TorchScript's
+        first-call work and buffer allocation."""
+        hist = torch.zeros(batch, self.history, state.ROW_DIM)
+        hist[..., state.Q.start] = 1.0
+        hist[..., state.U] = 500.0
+        fut = torch.full((batch, steps, 4), 500.0)
+        for _ in range(calls):
+            self.forecast(hist, fut)
 
     # --------------------------------------------------------------------------------------------- call
     def forecast(self, history_rows, future_u):

@@ -17,6 +17,7 @@ Multi-array layouts (all ``std_msgs/msg/Float32MultiArray``, row-major, ``data_o
 """
 from __future__ import annotations
 
+import array
 import math
 
 import numpy as np
@@ -133,24 +134,73 @@ def multiarray_out(arr: np.ndarray, labels: list[str]) -> Float32MultiArray:
     for label, size in zip(labels, arr.shape):
         msg.layout.dim.append(MultiArrayDimension(label=label, size=int(size), stride=int(stride)))
         stride //= max(int(size), 1)
-    msg.data = arr.ravel().tolist() if arr.size < 64 else arr.ravel()
+    data = array.array("f")
+    data.frombytes(arr.tobytes())
+    msg.data = data
     return msg
 
 
-def forecast_path(t0: float, dt: float, states: np.ndarray, frame_id: str) -> Path:
-    """``nav_msgs/msg/Path`` of a (T, 13) forecast: pose k at ``t0 + (k+1)·dt``, header stamp ``t0``."""
+def stamp_to_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Time:
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def forecast_path(stamp_ns: int, dt: float, states: np.ndarray, frame_id: str) -> Path:
+    """``nav_msgs/msg/Path`` of a (T, 13) forecast: header stamp ``stamp_ns`` (the odometry's, exactly),
+    pose k (0-based) at ``stamp + (k+1)·dt``."""
     path = Path()
     path.header.frame_id = frame_id
-    path.header.stamp = s_to_stamp(t0)
-    q_xyzw = quat.to_xyzw(states[:, state.Q])
+    path.header.stamp = ns_to_stamp(stamp_ns)
+    q_xyzw = quat.to_xyzw(states[:, state.Q]).tolist()
+    pos = states[:, state.P].tolist()
+    dt_ns = int(round(dt * 1e9))
     poses = []
     for k in range(states.shape[0]):
         ps = PoseStamped()
         ps.header.frame_id = frame_id
-        ps.header.stamp = s_to_stamp(t0 + (k + 1) * dt)
-        pos, ori = ps.pose.position, ps.pose.orientation
-        pos.x, pos.y, pos.z = (float(x) for x in states[k, 0:3])
-        ori.x, ori.y, ori.z, ori.w = (float(x) for x in q_xyzw[k])
+        ps.header.stamp = ns_to_stamp(stamp_ns + (k + 1) * dt_ns)
+        pp, oo = ps.pose.position, ps.pose.orientation
+        pp.x, pp.y, pp.z = pos[k]
+        oo.x, oo.y, oo.z, oo.w = q_xyzw[k]
         poses.append(ps)
     path.poses = poses
     return path
+
+
+class PathBuilder:
+    """:func:`forecast_path` without building 60 new messages per forecast: one Path whose poses are
+    reused (publish copies the message, so refilling it afterwards is safe)."""
+
+    def __init__(self):
+        self.path = Path()
+        self._frame = None
+
+    def fill(self, stamp_ns: int, dt: float, states: np.ndarray, frame_id: str) -> Path:
+        path = self.path
+        n = states.shape[0]
+        if len(path.poses) != n or frame_id != self._frame:
+            path.poses = [PoseStamped() for _ in range(n)]
+            for ps in path.poses:
+                ps.header.frame_id = frame_id
+            path.header.frame_id = frame_id
+            self._frame = frame_id
+        path.header.stamp = ns_to_stamp(stamp_ns)
+        q_xyzw = quat.to_xyzw(states[:, state.Q]).tolist()
+        pos = states[:, state.P].tolist()
+        dt_ns = int(round(dt * 1e9))
+        for k, ps in enumerate(path.poses):
+            st = ps.header.stamp
+            ns = stamp_ns + (k + 1) * dt_ns
+            st.sec, st.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+            pp, oo = ps.pose.position, ps.pose.orientation
+            pp.x, pp.y, pp.z = pos[k]
+            oo.x, oo.y, oo.z, oo.w = q_xyzw[k]
+        return path
+
+
+def path_positions(path: Path) -> np.ndarray:
+    """(T, 3) positions of a Path (for clients and tests)."""
+    return np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z] for p in path.poses])

@@ -1,0 +1,57 @@
+# predictor_node parameters and their defaults (the node loads this file first; override with
+# `--ros-args -p name:=value` or your own --params-file). Descriptions: docs/node.md.
+/**:
+  ros__parameters:
+    # checkpoint file (.pt from `lhdyn train`); empty: the bundled model
+    # lhdyn_ros/pretrained/compact_tcn.pt
+    model_path: ""
+    # fast (streamed TCN) or exact (the reference computation)
+    engine_mode: "fast"
+    # nav_msgs/msg/Odometry input
+    odom_topic: "/odom"
+    # motor speeds input
+    motor_topic: "/motor_speeds"
+    # std_msgs/msg/Float32MultiArray (data, 4 values) or sensor_msgs/msg/JointState (velocity)
+    motor_type: "std_msgs/msg/Float32MultiArray"
+    # units of motor speeds (and of planned controls / candidates): rad_s or rpm
+    motor_units: "rad_s"
+    # frame of the odometry twist: body (REP 105 child frame) or world
+    twist_frame: "body"
+    # forecast steps of dt = 1/rate of the model (10 ms)
+    horizon: 60
+    # every_odometry: forecast on each odometry message (at most max_forecast_rate_hz); rate: on a timer
+    # at publish_rate_hz
+    publish_mode: "every_odometry"
+    # forecast rate in publish_mode 'rate'
+    publish_rate_hz: 50.0
+    # every_odometry: skip a message less than 0.8/this after the last forecast, in odometry time (1 kHz
+    # bursts)
+    max_forecast_rate_hz: 200.0
+    # future controls without a fresh plan: hold_last (the last motor speeds, held over the horizon)
+    control_assumption: "hold_last"
+    # a ~/planned_controls message is used for this long after arrival
+    planned_controls_timeout_s: 0.2
+    # motor speeds older than this (arrival time) at an odometry message are stale
+    motor_stale_s: 0.1
+    # publish_mode 'rate': no forecast when the newest odometry arrived longer ago
+    odom_stale_s: 0.25
+    # largest odometry gap interpolated over inside the history window
+    max_gap_s: 0.05
+    # odometry stamps this far backwards restart the history (clock reset); smaller backward steps drop
+    # the message
+    reset_backwards_s: 1.0
+    # frame of the published Path; empty: the odometry header frame_id
+    frame_id: ""
+    # odometry samples kept (bounded memory whatever the input rate)
+    ring_capacity: 1024
+    # largest K accepted on ~/candidates
+    max_candidates: 1024
+    # queue depth of every subscription and publisher
+    qos_depth: 10
+    # QoS reliability of the odometry and motor subscriptions: best_effort (accepts any publisher) or
+    # reliable
+    input_reliability: "best_effort"
+    # a warning with the same cause is logged at most this often
+    warn_throttle_s: 2.0
+    # period of the /diagnostics status
+    diagnostics_period_s: 1.0

@@ -1,0 +1,280 @@
+"""Real-time replay of recorded flights into a running predictor_node, and what came back.
+
+Used by the tests, the latency benchmark and ``lhdyn demo``. :func:`load_flights` reads bags through
+:func:`lhdyn_ros.data.bagio.read_streams`; :class:`ReplayClient` publishes their odometry (twist in the
+body frame, re-stamped onto the current ROS time so the flight looks live) and motor speeds at the
+recorded pace, subscribes to the node's ``~/forecast`` (and optionally to an echo of the odometry, see
+:class:`EchoNode`), and records receive latencies and every forecast. :func:`accuracy` compares the
+forecasts with the flight's recorded future.
+
+``python -m lhdyn_ros.node.replay echo`` runs the bare echo node (odometry in, the same message out on
+``/odom_echo``): the latency floor of rclpy + DDS on this machine, the baseline of the latency bar.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from nav_msgs.msg import Odometry, Path
+from std_msgs.msg import Float32MultiArray
+
+from .. import quaternion as quat
+from . import convert
+
+QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+@dataclass
+class Flight:
+    """One recorded flight's raw streams: odometry ``t`` (s from the flight start), ``p``, ``q`` (w,x,y,z),
+    ``v_world``, ``w_body``; motors ``tu``, ``u`` (rad/s)."""
+
+    name: str
+    t: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    v_world: np.ndarray
+    w_body: np.ndarray
+    tu: np.ndarray
+    u: np.ndarray
+    frame_id: str = "world"
+    child_frame_id: str = "base_link"
+
+    def position_at(self, t: np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(t, self.t, self.p[:, i], left=np.nan, right=np.nan) for i in range(3)], -1)
+
+
+def load_flights(paths, seconds: float | None = None) -> list:
+    """Flights of the given bags, optionally cut to their first ``seconds``."""
+    from ..data.bagio import read_streams
+
+    flights = []
+    for path in paths:
+        s = read_streams(path)
+        t0 = float(s.odom.t[0])
+        t = s.odom.t - t0
+        keep = slice(None) if seconds is None else t <= seconds
+        tu = s.motors.t - t0
+        keep_u = slice(None) if seconds is None else tu <= seconds
+        flights.append(Flight(
+            name=str(getattr(path, "name", path)), t=t[keep], p=s.odom.p[keep], q=quat.normalize(s.odom.q[keep]),
+            v_world=s.odom.v_world[keep], w_body=s.odom.w_body[keep], tu=tu[keep_u], u=s.motors.u[keep_u],
+            frame_id=s.frame_id or "world", child_frame_id=s.child_frame_id or "base_link"))
+    return flights
+
+
+def odometry_msg(flight: Flight, i: int, stamp_ns: int, frame_id: str | None = None) -> Odometry:
+    m = Odometry()
+    m.header.stamp = convert.ns_to_stamp(stamp_ns)
+    m.header.frame_id = frame_id or flight.frame_id
+    m.child_frame_id = flight.child_frame_id
+    p, q = flight.p[i], flight.q[i]
+    v_body = quat.rotate_inverse(q, flight.v_world[i])
+    w = flight.w_body[i]
+    pp, oo = m.pose.pose.position, m.pose.pose.orientation
+    pp.x, pp.y, pp.z = (float(x) for x in p)
+    oo.w, oo.x, oo.y, oo.z = (float(x) for x in q)
+    tl, ta = m.twist.twist.linear, m.twist.twist.angular
+    tl.x, tl.y, tl.z = (float(x) for x in v_body)
+    ta.x, ta.y, ta.z = (float(x) for x in w)
+    return m
+
+
+def motor_msg(u) -> Float32MultiArray:
+    m = Float32MultiArray()
+    m.data = [float(x) for x in u]
+    return m
+
+
+@dataclass
+class Received:
+    """What the client saw: per odometry stamp (ns) the send time, and the forecasts and echoes."""
+
+    sent: dict = field(default_factory=dict)          # stamp_ns -> perf_counter at publish
+    flight_time: dict = field(default_factory=dict)   # stamp_ns -> (flight index, t in flight)
+    path_latency: dict = field(default_factory=dict)  # stamp_ns -> s
+    echo_latency: dict = field(default_factory=dict)  # stamp_ns -> s
+    paths: dict = field(default_factory=dict)         # stamp_ns -> (T, 3) positions
+    path_stamps_ok: int = 0
+    path_stamps_bad: int = 0
+    frames: set = field(default_factory=set)
+    lengths: set = field(default_factory=set)
+    nonfinite: int = 0
+
+
+class ReplayClient(Node):
+    """Publishes flights in real time and records the predictor's answers (see the module docstring)."""
+
+    def __init__(self, node_name: str = "predictor_node", odom_topic: str = "/odom",
+                 motor_topic: str = "/motor_speeds", echo_topic: str | None = None, keep_paths: bool = True,
+                 dt: float = 0.01):
+        super().__init__("lhdyn_replay_client")
+        self.pub_odom = self.create_publisher(Odometry, odom_topic, QOS)
+        self.pub_motor = self.create_publisher(Float32MultiArray, motor_topic, QOS)
+        self.create_subscription(Path, f"/{node_name}/forecast", self._on_path, QOS)
+        if echo_topic:
+            self.create_subscription(Odometry, echo_topic, self._on_echo, QOS)
+        self.rx = Received()
+        self.keep_paths = keep_paths
+        self.dt_ns = int(round(dt * 1e9))
+
+    def _on_path(self, msg: Path) -> None:
+        now = time.perf_counter()
+        key = convert.stamp_to_ns(msg.header.stamp)
+        sent = self.rx.sent.get(key)
+        if sent is not None:
+            self.rx.path_latency[key] = now - sent
+        self.rx.frames.add(msg.header.frame_id)
+        self.rx.lengths.add(len(msg.poses))
+        ok = all(convert.stamp_to_ns(p.header.stamp) == key + (k + 1) * self.dt_ns for k, p in enumerate(msg.poses))
+        if ok:
+            self.rx.path_stamps_ok += 1
+        else:
+            self.rx.path_stamps_bad += 1
+        pos = convert.path_positions(msg)
+        if not np.all(np.isfinite(pos)):
+            self.rx.nonfinite += 1
+        if self.keep_paths:
+            self.rx.paths[key] = pos
+
+    def _on_echo(self, msg: Odometry) -> None:
+        now = time.perf_counter()
+        key = convert.stamp_to_ns(msg.header.stamp)
+        sent = self.rx.sent.get(key)
+        if sent is not None:
+            self.rx.echo_latency[key] = now - sent
+
+    def wait_for(self, topic_subscribers: dict, timeout: float = 20.0) -> bool:
+        """Spin until each publisher has the wanted number of subscribers (discovery done)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if all(pub.get_subscription_count() >= n for pub, n in topic_subscribers.items()):
+                return True
+            rclpy.spin_once(self, timeout_sec=0.05)
+        return False
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            rclpy.spin_once(self, timeout_sec=min(0.02, max(0.0, end - time.monotonic())))
+
+    def replay(self, flights, rate_hz: float | None = 100.0, gap_s: float = 0.5, speed: float = 1.0,
+               motor_units_scale: float = 1.0) -> None:
+        """Publish the flights one after the other (``gap_s`` of silence between them) at ``speed`` x real
+        time; odometry decimated to ``rate_hz`` (None: as recorded). Stamps: now + time in flight."""
+        base_ns = self.get_clock().now().nanoseconds
+        start = time.perf_counter()
+        offset = 0.0
+        for fi, f in enumerate(flights):
+            events, last = [], -np.inf
+            for i, t in enumerate(f.t):
+                if rate_hz is None or t - last >= 0.75 / rate_hz:
+                    events.append((t, 0, i))
+                    last = t
+            events += [(t, -1, j) for j, t in enumerate(f.tu)]  # motors first at equal times
+            events.sort()
+            for t, kind, i in events:
+                due = start + (offset + t) / speed
+                while True:
+                    left = due - time.perf_counter()
+                    if left <= 0:
+                        break
+                    if left > 0.002:
+                        rclpy.spin_once(self, timeout_sec=left - 0.0015)
+                    else:
+                        time.sleep(max(left, 0))
+                if kind < 0:
+                    self.pub_motor.publish(motor_msg(f.u[i] * motor_units_scale))
+                else:
+                    stamp = base_ns + int(round((offset + t) * 1e9))
+                    msg = odometry_msg(f, i, stamp)
+                    self.rx.sent[stamp] = time.perf_counter()
+                    self.rx.flight_time[stamp] = (fi, float(t))
+                    self.pub_odom.publish(msg)
+            offset += float(f.t[-1]) + gap_s
+
+
+def accuracy(flights, rx: Received, dt: float = 0.01) -> dict:
+    """Position error of the received forecasts against each flight's recorded future.
+
+    Returns mean and 95th percentile of the error at the horizon and averaged over it (m), the same for
+    the "stays where it is" guess (current position held), and how many forecasts were compared.
+    """
+    errs, hold = [], []
+    for key, pos in rx.paths.items():
+        if key not in rx.flight_time:
+            continue
+        fi, t = rx.flight_time[key]
+        f = flights[fi]
+        times = t + dt * np.arange(1, len(pos) + 1)
+        truth = f.position_at(times)
+        if not np.all(np.isfinite(truth)):
+            continue  # horizon beyond the end of the flight
+        errs.append(np.linalg.norm(pos - truth, axis=1))
+        hold.append(np.linalg.norm(f.position_at(np.array([t]))[0] - truth, axis=1))
+    if not errs:
+        return {"compared": 0}
+    e, h = np.array(errs), np.array(hold)
+    return {
+        "compared": int(len(e)),
+        "horizon_steps": int(e.shape[1]),
+        "final_mean_m": float(e[:, -1].mean()), "final_p95_m": float(np.percentile(e[:, -1], 95)),
+        "avg_mean_m": float(e.mean()), "avg_p95_m": float(np.percentile(e.mean(1), 95)),
+        "hold_final_mean_m": float(h[:, -1].mean()), "hold_avg_mean_m": float(h.mean()),
+        "per_step_mean_m": e.mean(0).tolist(),
+    }
+
+
+def latency_summary(rx: Received) -> dict:
+    def pct(values):
+        a = np.array(list(values)) * 1e3
+        if not len(a):
+            return {"n": 0}
+        return {"n": int(len(a)), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+                "max_ms": float(a.max())}
+    return {"odometry_sent": len(rx.sent), "forecast": pct(rx.path_latency.values()),
+            "echo": pct(rx.echo_latency.values()),
+            "odometry_without_forecast": int(len(rx.sent) - len(rx.path_latency)),
+            "nonfinite_paths": rx.nonfinite}
+
+
+class EchoNode(Node):
+    """Bare rclpy echo: each odometry message republished unchanged (same QoS as the predictor)."""
+
+    def __init__(self, topic: str = "/odom", out: str = "/odom_echo"):
+        super().__init__("lhdyn_odom_echo")
+        from .predictor_node import PARAMETERS
+        depth = PARAMETERS["qos_depth"][0]
+        qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
+        self.pub = self.create_publisher(Odometry, out, QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                                                                   reliability=ReliabilityPolicy.RELIABLE))
+        self.create_subscription(Odometry, topic, self.pub.publish, qos_in)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m lhdyn_ros.node.replay")
+    ap.add_argument("what", choices=["echo"])
+    args, rest = ap.parse_known_args(sys.argv[1:] if argv is None else argv)
+    rclpy.init(args=[sys.argv[0]] + rest)
+    node = EchoNode()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    import rclpy.executors  # noqa: F401
+    sys.exit(main())

@@ -1,0 +1,95 @@
+"""ForecastEngine against the eager reference rollout (lhdyn_ros.rollout.unroll)."""
+import numpy as np
+import pytest
+import torch
+
+from lhdyn_ros import model as M
+from lhdyn_ros import rollout, state
+from lhdyn_ros.engine import ForecastEngine
+
+torch.set_num_threads(1)
+
+
+def _perturbed(cfg, seed=0):
+    """A model whose batch norms and output layers are far from their initial values (else the test would
+    only see a near-identity update)."""
+    torch.manual_seed(seed)
+    m = M.build_model(cfg).eval()
+    with torch.no_grad():
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.BatchNorm1d):
+                mod.running_mean.uniform_(-0.3, 0.3)
+                mod.running_var.uniform_(0.5, 2.0)
+                mod.weight.uniform_(0.5, 1.5)
+                mod.bias.uniform_(-0.1, 0.1)
+        for net in [getattr(m, n) for n in ("velocity_net", "attitude_net", "net") if hasattr(m, n)]:
+            net.decoder.out.weight.uniform_(-0.03, 0.03)
+            net.decoder.out.bias.uniform_(-0.01, 0.01)
+    return m
+
+
+def _inputs(batch, history=20, steps=60, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    h = torch.randn(batch, history, state.ROW_DIM, generator=g) * 0.5
+    h[..., state.Q] = torch.nn.functional.normalize(h[..., state.Q], dim=-1)
+    h[..., state.U] = 700 + 100 * torch.rand(batch, history, 4, generator=g)
+    u = 700 + 100 * torch.rand(batch, steps, 4, generator=g)
+    return h, u
+
+
+@pytest.mark.parametrize("mode", ["exact", "fast"])
+def test_engine_matches_reference_rollout(mode):
+    m = _perturbed(M.preset("compact"))
+    h, u = _inputs(3)
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u, protocol="coupled")
+    eng = ForecastEngine(m, None, mode=mode)
+    assert eng.mode == mode
+    out = eng.forecast(h, u)
+    assert out.shape == (3, 60, 13)
+    # the reference really moves (else equality would be trivial)
+    assert (ref[:, -1, state.V] - h[:, -1, state.V]).abs().max() > 0.05
+    assert (out - ref).abs().max().item() < 1e-5
+    # again, with the buffers reused, and a different batch size
+    out1 = eng.forecast(h[1:2], u[1:2])
+    assert (out1 - ref[1:2]).abs().max().item() < 1e-5
+
+
+def test_fast_engine_input_subset_and_numpy():
+    cfg = M.preset("compact", inputs=("v", "w", "u"))
+    m = _perturbed(cfg, seed=3)
+    h, u = _inputs(2, seed=4)
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u).numpy()
+    eng = ForecastEngine(m, {"preprocessing": {"dt": 0.01}}, mode="fast")
+    out = eng.forecast(h.numpy().astype(np.float64), u.numpy())
+    assert isinstance(out, np.ndarray) and out.dtype == np.float64
+    np.testing.assert_allclose(out, ref, atol=1e-5)
+    single = eng.forecast(h[0].numpy(), u[0].numpy())
+    assert single.shape == (60, 13)
+    np.testing.assert_allclose(single, ref[0], atol=1e-5)
+
+
+def test_non_streamable_model_falls_back_to_exact():
+    m = _perturbed(M.preset("compact", encoder="gru"))
+    h, u = _inputs(2, steps=12)
+    eng = ForecastEngine(m, None, mode="fast")
+    assert eng.mode == "exact"
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u)
+    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5
+
+
+def test_candidates_share_one_history_and_longer_history_is_cut():
+    m = _perturbed(M.preset("compact"), seed=5)
+    h, u = _inputs(4, history=30)
+    eng = ForecastEngine(m)
+    cand = eng.forecast_candidates(h[0], u)
+    assert cand.shape == (4, 60, 13)
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h[:1, -20:].expand(4, -1, -1), u)
+    assert (cand - ref).abs().max().item() < 1e-5
+    with pytest.raises(ValueError):
+        eng.forecast(h[:, :10], u)
+    with pytest.raises(ValueError):
+        eng.forecast(h, u[..., :3])
