@@ -7,6 +7,8 @@
     model_path: ""
     # fast (streamed TCN) or exact (the reference computation)
     engine_mode: "fast"
+    # torch intra-op threads (1 is fastest for one forecast at a time)
+    torch_threads: 1
     # nav_msgs/msg/Odometry input
     odom_topic: "/odom"
     # motor speeds input
@@ -46,8 +48,11 @@
     ring_capacity: 1024
     # largest K accepted on ~/candidates
     max_candidates: 1024
-    # queue depth of every subscription and publisher
+    # queue depth of the publishers and of the command subscriptions
     qos_depth: 10
+    # queue depth of the odometry subscription: when forecasting falls behind, older messages are shed, so
+    # latency stays bounded
+    odom_qos_depth: 5
     # QoS reliability of the odometry and motor subscriptions: best_effort (accepts any publisher) or
     # reliable
     input_reliability: "best_effort"

@@ -74,7 +74,9 @@ PARAMETERS = {
     "frame_id": ("", "frame of the published Path; empty: the odometry header frame_id"),
     "ring_capacity": (1024, "odometry samples kept (bounded memory whatever the input rate)"),
     "max_candidates": (1024, "largest K accepted on ~/candidates"),
-    "qos_depth": (10, "queue depth of every subscription and publisher"),
+    "qos_depth": (10, "queue depth of the publishers and of the command subscriptions"),
+    "odom_qos_depth": (5, "queue depth of the odometry subscription: when forecasting falls behind, older "
+                          "messages are shed, so latency stays bounded"),
     "input_reliability": ("best_effort", "QoS reliability of the odometry and motor subscriptions: "
                                          "best_effort (accepts any publisher) or reliable"),
     "warn_throttle_s": (2.0, "a warning with the same cause is logged at most this often"),
@@ -144,7 +146,9 @@ class PredictorNode(Node):
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", qos_out)
         self.pub_cand = self.create_publisher(Float32MultiArray, "~/candidate_forecasts", qos_out)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos_out)
-        self.create_subscription(Odometry, p["odom_topic"], self.on_odometry, qos_in)
+        qos_odom = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(p["odom_qos_depth"]),
+                              reliability=reliability, durability=DurabilityPolicy.VOLATILE)
+        self.create_subscription(Odometry, p["odom_topic"], self.on_odometry, qos_odom)
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         self.create_subscription(motor_cls, p["motor_topic"], self.on_motors, qos_in)
         self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, qos_cmd)

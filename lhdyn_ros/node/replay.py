@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import rclpy
+import rclpy.executors
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from nav_msgs.msg import Odometry, Path
@@ -276,5 +277,29 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    import rclpy.executors  # noqa: F401
     sys.exit(main())
+
+
+def launch(args: list, log_path=None, env: dict | None = None):
+    """Start a ROS process (``[python -m module, ...]`` style args) on the loopback-only DDS profile,
+    output to ``log_path``. Callers must terminate it (see :func:`stop`)."""
+    import subprocess
+
+    from .. import resources
+    out = open(log_path, "wb") if log_path else subprocess.DEVNULL
+    return subprocess.Popen(args, env=resources.loopback_env(env), stdout=out, stderr=subprocess.STDOUT)
+
+
+def stop(proc, timeout: float = 10.0) -> int | None:
+    """SIGINT, then SIGKILL after ``timeout``; returns the exit code."""
+    import signal
+    import subprocess
+
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode

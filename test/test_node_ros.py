@@ -1,0 +1,120 @@
+"""predictor_node in its own process, fed by a real-time replay of a sample flight over loopback DDS.
+
+Accuracy bound (stated): on the first 6 s of the lemniscate sample flight (2.1 m/s mean) the forecast
+positions, averaged over the 60 steps, are within 0.35 m of the recorded future on average and at most
+0.6x the error of assuming the vehicle stays where it is. The untrained model of the bundled shape
+(the engine's fallback here until a bundled model exists) already meets it: it extrapolates the
+current velocity; a trained model does better.
+"""
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.srv import GetPlan
+from std_msgs.msg import Float32MultiArray
+
+from lhdyn_ros import resources
+from lhdyn_ros.node import convert
+from lhdyn_ros.node.replay import ReplayClient, accuracy, launch, latency_summary, load_flights, stop
+
+pytestmark = pytest.mark.ros
+REPO = Path(__file__).resolve().parents[1]
+BAG = REPO / "bags" / "flight_000_lemniscate"
+
+
+def model_for_tests(tmp_path_factory) -> str:
+    bundled = resources.pretrained_dir() / "compact_tcn.pt"
+    if bundled.is_file():
+        return str(bundled)
+    from lhdyn_ros import checkpoint, model
+    path = tmp_path_factory.mktemp("model") / "untrained.pt"
+    checkpoint.save_checkpoint(path, model.build_model(model.preset("compact")), 100.0)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def ros_client():
+    rclpy.init()
+    client = ReplayClient()
+    yield client
+    client.destroy_node()
+    rclpy.shutdown()
+
+
+@pytest.fixture(scope="module")
+def node(tmp_path_factory, ros_client):
+    log = tmp_path_factory.mktemp("node") / "predictor_node.log"
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
+                   "-p", f"model_path:={model_for_tests(tmp_path_factory)}"], log)
+    try:
+        assert ros_client.wait_for({ros_client.pub_odom: 1, ros_client.pub_motor: 1}, 60), log.read_text()
+        yield proc, log
+    finally:
+        stop(proc)
+
+
+def test_replayed_flight_gets_60_step_forecasts_that_follow_the_flight(node, ros_client):
+    proc, log = node
+    diags = []
+    sub = ros_client.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+    flights = load_flights([BAG], seconds=6.0)
+    ros_client.spin_for(0.5)
+    ros_client.replay(flights, rate_hz=100.0)
+    ros_client.spin_for(1.2)
+    rx = ros_client.rx
+    assert proc.poll() is None, log.read_text()
+    lat = latency_summary(rx)
+    assert rx.lengths == {60} and rx.frames == {"world"}
+    assert rx.path_stamps_bad == 0 and rx.path_stamps_ok > 0 and rx.nonfinite == 0
+    # odometry messages after the 0.19 s history fill get their own forecast; on a loaded 2-core machine
+    # the node may shed some (bounded input queue) - the latency bar is benchmarks/bench_latency.py
+    assert lat["odometry_without_forecast"] <= 19 + 0.25 * lat["odometry_sent"], lat
+    acc = accuracy(flights, rx)
+    assert acc["compared"] > 400, acc
+    assert acc["avg_mean_m"] < 0.35, acc
+    assert acc["avg_mean_m"] < 0.6 * acc["hold_avg_mean_m"], acc
+    # forecasts start at the current position: step 1 is one 10 ms step away
+    assert acc["per_step_mean_m"][0] < 0.05, acc
+    ok = [s for d in diags for s in d.status if s.name == "lhdyn_ros: predictor_node"]
+    assert any(s.level == DiagnosticStatus.OK for s in ok), [s.message for s in ok]
+    ros_client.destroy_subscription(sub)
+
+    # the service answers with the latest forecast
+    cli = ros_client.create_client(GetPlan, "/predictor_node/get_forecast")
+    assert cli.wait_for_service(timeout_sec=10.0)
+    fut = cli.call_async(GetPlan.Request())
+    rclpy.spin_until_future_complete(ros_client, fut, timeout_sec=10.0)
+    plan = fut.result().plan
+    assert len(plan.poses) == 60 and plan.header.frame_id == "world"
+    assert convert.stamp_to_ns(plan.header.stamp) == max(rx.path_latency)
+    ros_client.destroy_client(cli)
+
+
+def test_candidate_batch_in_one_message_out(node, ros_client):
+    proc, log = node
+    got = []
+    sub = ros_client.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts",
+                                         got.append, 10)
+    pub = ros_client.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
+    flights = load_flights([BAG], seconds=1.0)
+    ros_client.wait_for({pub: 1}, 20)
+    ros_client.replay(flights, rate_hz=100.0)
+    k = 8
+    cand = np.full((k, 60, 4), flights[0].u[-1], dtype=np.float32) * np.linspace(0.9, 1.1, k)[:, None, None]
+    pub.publish(convert.multiarray_out(cand, ["candidate#42", "step", "motor"]))
+    end = time.monotonic() + 10
+    while not got and time.monotonic() < end:
+        rclpy.spin_once(ros_client, timeout_sec=0.1)
+    assert got, log.read_text()[-2000:]
+    out = got[0]
+    assert [d.label for d in out.layout.dim] == ["candidate#42", "step", "state"]
+    arr = np.asarray(out.data, dtype=np.float32).reshape([d.size for d in out.layout.dim])
+    assert arr.shape == (k, 60, 13) and np.all(np.isfinite(arr))
+    # every candidate starts at the current position (within one 10 ms step at < 5 m/s)
+    assert np.max(np.linalg.norm(arr[:, 0, 0:3] - flights[0].p[-1], axis=1)) < 0.06
+    ros_client.destroy_subscription(sub)
+    ros_client.destroy_publisher(pub)
