@@ -70,3 +70,41 @@ def write_bag(path, f, storage="mcap", motor="array", motor_units="rad_s", twist
 
 def bag_path(tmp_path, name, storage):
     return tmp_path / (f"{name}.bag" if storage == "ros1" else name)
+
+
+def assert_matches_ground_truth(dataset, sim_dir, storage, min_duration):
+    """Every flight of ``dataset`` from a ``storage`` bag of the simulate output ``sim_dir`` matches the
+    simulator's noise-free ground truth within the noise the manifest says was added."""
+    import json
+    from pathlib import Path
+
+    sim_dir = Path(sim_dir)
+    m = json.loads((sim_dir / "manifest.json").read_text())
+    noise = m["noise"]
+    entries = [e for e in dataset.entries() if e["storage"] == storage]
+    assert entries, f"no {storage} flight"
+    for entry in entries:
+        f = dataset.load(entry)
+        sim = next(s for s in m["flights"] if s["name"] == entry["name"])
+        assert entry["split"] == sim["split"]
+        gt = np.load(sim_dir / sim["ground_truth"])
+        # the grid falls on the 200 Hz samples: t in the dataset is s since the first odometry stamp
+        t_bag = f.t + (entry["t0_ns"] - int(gt["t0_ns"])) * 1e-9
+        i = np.round(t_bag * 200).astype(int)
+        assert np.abs(gt["t"][i] - t_bag).max() < 1e-6
+        assert f.summary()["duration_s"] > min_duration
+        speed = np.linalg.norm(gt["v"][i], axis=1, keepdims=True)
+        # v is rotated into the world frame with the noisy attitude: noise v plus |v| x attitude noise
+        v_sigma = np.sqrt(noise["v"] ** 2 + (speed * noise["theta"]) ** 2 * 2 / 3)
+        z_v = (f.v - gt["v"][i]) / v_sigma
+        assert np.sqrt((z_v ** 2).mean()) < 1.3 and np.abs(z_v).max() < 6.0
+        z_w = (f.w - gt["w"][i]) / noise["w"]
+        assert np.sqrt((z_w ** 2).mean()) < 1.3 and np.abs(z_w).max() < 6.0
+        ang = quat.error_angle(gt["q"][i], f.q)  # half-angle of the error rotation
+        assert np.sqrt((ang ** 2).mean()) < 1.3 * np.sqrt(3) * noise["theta"] / 2
+        assert np.abs(f.p - gt["p"][i]).max() < 6 * noise["p"]
+        # motors are stamped by receive time, 0.5-1.5 ms after the sample: compare 1 ms back
+        u_gt = np.column_stack([np.interp(gt["t"][i] - 0.001, gt["t"], gt["u"][:, k]) for k in range(4)])
+        assert np.sqrt(((f.u - u_gt) ** 2).mean()) < 1.5 * noise["u"]
+        # and the noise is really there: the dataset is not the ground truth itself
+        assert np.sqrt(((f.v - gt["v"][i]) ** 2).mean()) > 0.5 * noise["v"]

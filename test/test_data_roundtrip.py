@@ -13,7 +13,7 @@ from lhdyn_ros.data import bagio, resample
 from lhdyn_ros.data.flight import Dataset
 from lhdyn_ros.data.windows import WindowSet
 
-from data_bags import make_flight, write_bag
+from data_bags import assert_matches_ground_truth, make_flight, write_bag
 
 REPO = Path(__file__).resolve().parents[1]
 BAGS = REPO / "bags"
@@ -26,14 +26,6 @@ def sample_dataset(tmp_path_factory):
     return Dataset.open(out)
 
 
-def _ground_truth_on(f, entry, gt):
-    """Ground truth at the dataset's grid times (the grid falls on the 200 Hz samples)."""
-    t_bag = f.t + (entry["t0_ns"] - int(gt["t0_ns"])) * 1e-9
-    i = np.round(t_bag * 200).astype(int)
-    assert np.abs(gt["t"][i] - t_bag).max() < 1e-6
-    return i
-
-
 def test_sample_has_all_storages_and_splits():
     m = json.loads((BAGS / "manifest.json").read_text())
     assert {e["storage"] for e in m["flights"]} == {"mcap", "sqlite3", "ros1"}
@@ -44,33 +36,7 @@ def test_sample_has_all_storages_and_splits():
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1"])
 def test_dataset_reproduces_ground_truth(sample_dataset, storage):
-    m = json.loads((BAGS / "manifest.json").read_text())
-    noise = m["noise"]
-    entries = [e for e in sample_dataset.entries() if e["storage"] == storage]
-    assert entries
-    for entry in entries:
-        f = sample_dataset.load(entry)
-        sim = next(s for s in m["flights"] if s["name"] == entry["name"])
-        assert entry["split"] == sim["split"]
-        gt = np.load(BAGS / sim["ground_truth"])
-        i = _ground_truth_on(f, entry, gt)
-        assert f.summary()["duration_s"] > 14.0
-        speed = np.linalg.norm(gt["v"][i], axis=1, keepdims=True)
-        # v is rotated into the world frame with the noisy attitude: noise v plus |v| x attitude noise
-        v_sigma = np.sqrt(noise["v"] ** 2 + (speed * noise["theta"]) ** 2 * 2 / 3)
-        z_v = (f.v - gt["v"][i]) / v_sigma
-        assert np.sqrt((z_v ** 2).mean()) < 1.3 and np.abs(z_v).max() < 6.0
-        z_w = (f.w - gt["w"][i]) / noise["w"]
-        assert np.sqrt((z_w ** 2).mean()) < 1.3 and np.abs(z_w).max() < 6.0
-        ang = quat.error_angle(gt["q"][i], f.q)  # half-angle of the error rotation
-        assert np.sqrt((ang ** 2).mean()) < 1.3 * np.sqrt(3) * noise["theta"] / 2
-        assert np.abs(f.p - gt["p"][i]).max() < 6 * noise["p"]
-        # motors are stamped by receive time, 0.5-1.5 ms after the sample: compare 1 ms back
-        t_bag = gt["t"][i]
-        u_gt = np.column_stack([np.interp(t_bag - 0.001, gt["t"], gt["u"][:, k]) for k in range(4)])
-        assert np.sqrt(((f.u - u_gt) ** 2).mean()) < 1.5 * noise["u"]
-        # and the noise is really there: the dataset is not the ground truth itself
-        assert np.sqrt(((f.v - gt["v"][i]) ** 2).mean()) > 0.5 * noise["v"]
+    assert_matches_ground_truth(sample_dataset, BAGS, storage, min_duration=14.0)
 
 
 def test_dataset_metadata(sample_dataset):

@@ -95,3 +95,13 @@ def test_flight_tracks_its_trajectory_with_drag_and_wind():
 def test_bad_arguments(capsys, tmp_path):
     assert cli.main(["simulate", "-o", str(tmp_path), "--storage", "zip"]) == 2
     assert "unknown storage" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1"])
+def test_fresh_simulation_to_dataset_matches_ground_truth(sim_dir, tmp_path, storage):
+    from lhdyn_ros.data.flight import Dataset
+
+    from data_bags import assert_matches_ground_truth
+
+    assert cli.main(["bag2dataset", str(sim_dir), "-o", str(tmp_path / "ds"), "--quiet"]) == 0
+    assert_matches_ground_truth(Dataset.open(tmp_path / "ds"), sim_dir, storage, min_duration=5.5)
