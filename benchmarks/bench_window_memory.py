@@ -44,14 +44,13 @@ if mode == "lazy":
         checksum += float(b[:, H:, 3:6].sum(dtype=np.float64))  # touch every window
         n += len(b)
 else:  # every window as its own float64 copy, like an HDF5 file of (N, H+U, 17) windows
-    wins = []
-    for f in flights:
-        r = np.asarray(f.rows, dtype=np.float64)
-        m = len(r) - (H + U) + 1
+    counts = [max(0, len(f.rows) - (H + U) + 1) for f in flights]
+    allw = np.empty((sum(counts), H + U, 17), dtype=np.float64)  # filled in place: no transient copy
+    k = 0
+    for f, m in zip(flights, counts):
         if m > 0:
-            wins.append(np.lib.stride_tricks.sliding_window_view(r, (H + U, 17))[:m, 0].copy())
-    allw = np.concatenate(wins)
-    del wins
+            allw[k:k + m] = np.lib.stride_tricks.sliding_window_view(np.asarray(f.rows), (H + U, 17))[:m, 0]
+            k += m
     for k in range(0, len(allw), batch):
         b = allw[k:k + batch]
         checksum += float(b[:, H:, 3:6].sum(dtype=np.float64))
