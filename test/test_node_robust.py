@@ -1,0 +1,175 @@
+"""Bad input into a live predictor_node: it stays up, never publishes a NaN forecast, names the cause on
+/diagnostics, and forecasts again once good data returns."""
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Path as PathMsg
+from nav_msgs.srv import GetPlan
+from std_msgs.msg import Float32MultiArray
+
+from lhdyn_ros.node import convert
+from lhdyn_ros.node.replay import QOS, ReplayClient, launch, load_flights, motor_msg, odometry_msg, stop
+
+from test_node_ros import BAG, model_for_tests
+
+pytestmark = pytest.mark.ros
+
+
+class Feeder:
+    """Streams the sample flight at 100 Hz in real time, sample by sample, with optional corruption."""
+
+    def __init__(self, client: ReplayClient):
+        self.c = client
+        self.f = load_flights([BAG], seconds=14.0)[0]
+        self.i = 0
+        self.stamp = client.get_clock().now().nanoseconds
+        self.paths, self.diag = [], {}
+        client.create_subscription(PathMsg, "/predictor_node/forecast", self.paths.append, QOS)
+        client.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+
+    def _on_diag(self, msg):
+        for s in msg.status:
+            if s.name == "lhdyn_ros: predictor_node":
+                self.diag = {"level": s.level, "message": s.message, **{kv.key: kv.value for kv in s.values}}
+
+    def count(self, key):
+        return int(self.diag.get(f"count.{key}", 0))
+
+    def run(self, seconds, rate=100.0, motors=True, motor_data=None, mutate=None, dstamp_ns=None):
+        step = int(round(1e9 / rate))
+        t_end = time.monotonic() + seconds
+        next_due = time.monotonic()
+        while time.monotonic() < t_end:
+            i = self.i % len(self.f.t)
+            if motors:
+                self.c.pub_motor.publish(motor_msg(self.f.u[min(i * 2, len(self.f.u) - 1)])
+                                         if motor_data is None else Float32MultiArray(data=motor_data))
+            self.stamp += step if dstamp_ns is None else dstamp_ns
+            msg = odometry_msg(self.f, min(i * 2, len(self.f.t) - 1), self.stamp)
+            if mutate:
+                mutate(msg)
+            self.c.pub_odom.publish(msg)
+            self.i += 1
+            next_due += 1.0 / rate
+            while True:
+                left = next_due - time.monotonic()
+                if left <= 0:
+                    break
+                rclpy.spin_once(self.c, timeout_sec=left)
+
+    def settle(self, seconds=1.2):
+        self.c.spin_for(seconds)
+
+    def forecasts_during(self, seconds, **kw):
+        n0 = len(self.paths)
+        self.run(seconds, **kw)
+        self.c.spin_for(0.2)
+        return len(self.paths) - n0
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    log = tmp_path_factory.mktemp("robust") / "node.log"
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
+                   "-p", f"model_path:={model_for_tests(tmp_path_factory)}", "-p", "warn_throttle_s:=0.5"], log)
+    try:
+        rclpy.init()
+        client = ReplayClient()
+        assert client.wait_for({client.pub_odom: 1, client.pub_motor: 1}, 60), log.read_text()
+        feeder = Feeder(client)
+        assert feeder.forecasts_during(1.0) > 40, log.read_text()[-3000:]
+        yield proc, feeder, log
+    finally:
+        stop(proc)
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+def _all_finite(paths):
+    return all(np.all(np.isfinite(convert.path_positions(p))) and
+               all(np.isfinite(ps.pose.orientation.w) for ps in p.poses) for p in paths)
+
+
+def _set_position_nan(m):
+    m.pose.pose.position.y = float("nan")
+
+
+def _set_twist_inf(m):
+    m.twist.twist.angular.z = float("inf")
+
+
+def _zero_quaternion(m):
+    o = m.pose.pose.orientation
+    o.w = o.x = o.y = o.z = 0.0
+
+
+def _scaled_quaternion(m):
+    o = m.pose.pose.orientation
+    o.w, o.x, o.y, o.z = 1.3 * o.w, 1.3 * o.x, 1.3 * o.y, 1.3 * o.z
+
+
+@pytest.mark.parametrize("fault, kwargs, cause, silent", [
+    ("nan_position", dict(mutate=_set_position_nan), "odom_bad", True),
+    ("inf_twist", dict(mutate=_set_twist_inf), "odom_bad", True),
+    ("zero_quaternion", dict(mutate=_zero_quaternion), "odom_bad", True),
+    ("stamps_backwards", dict(dstamp_ns=-3_000_000), "odom_backwards", True),
+    ("no_motor_data", dict(motors=False), "motor_stale", True),
+    ("motor_array_length_3", dict(motor_data=[500.0, 500.0, 500.0]), "motor_bad", True),
+    ("motor_nan", dict(motor_data=[500.0, float("nan"), 500.0, 500.0]), "motor_bad", True),
+    ("non_unit_quaternion", dict(mutate=_scaled_quaternion), "odom_repaired", False),
+    ("burst_1khz", dict(rate=1000.0), "odometry", False),
+])
+def test_bad_input_leaves_node_alive_and_output_correct_or_silent(live, fault, kwargs, cause, silent):
+    proc, feeder, log = live
+    before = feeder.count(cause)
+    n_paths = len(feeder.paths)
+    during = feeder.forecasts_during(0.6, **kwargs)
+    assert proc.poll() is None, log.read_text()[-3000:]
+    if silent:
+        # at most the forecasts still in flight when the fault started
+        assert during <= 6, fault
+    else:
+        assert during > 10, fault
+    feeder.settle(1.1)  # one diagnostics period
+    assert feeder.count(cause) > before, (fault, feeder.diag)
+    if silent:
+        assert feeder.diag["level"] != DiagnosticStatus.OK or feeder.count("forecasts") > 0
+    # good data again: forecasts resume within the 0.19 s history refill
+    assert feeder.forecasts_during(0.8) > 10, (fault, log.read_text()[-2000:])
+    assert _all_finite(feeder.paths[n_paths:]), fault
+    assert all(len(p.poses) == 60 for p in feeder.paths[n_paths:])
+
+
+def test_clock_reset_restarts_history_and_bad_commands_are_dropped(live):
+    proc, feeder, log = live
+    before = feeder.count("odom_clock_reset")
+    feeder.stamp -= 30_000_000_000  # 30 s back, e.g. a bag started again
+    assert feeder.forecasts_during(0.8) > 10
+    pub_c = feeder.c.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
+    pub_p = feeder.c.create_publisher(Float32MultiArray, "/predictor_node/planned_controls", 10)
+    feeder.c.wait_for({pub_c: 1, pub_p: 1}, 20)
+    pub_c.publish(Float32MultiArray(data=[1.0] * 10))                      # no layout
+    pub_p.publish(Float32MultiArray(data=[1.0] * 7))                       # not a multiple of 4
+    bad = convert.multiarray_out(np.full((2, 60, 4), np.nan, np.float32), ["candidate", "step", "motor"])
+    pub_c.publish(bad)                                                     # NaN
+    n = len(feeder.paths)
+    assert feeder.forecasts_during(0.6) > 10
+    feeder.settle(1.1)
+    assert proc.poll() is None
+    assert feeder.count("odom_clock_reset") > before
+    assert feeder.count("candidates_bad") >= 2 and feeder.count("plan_bad") >= 1, feeder.diag
+    # a valid plan is used while fresh
+    plan = convert.multiarray_out(np.full((60, 4), 600.0, np.float32), ["step", "motor"])
+    before_plan = feeder.count("forecasts_with_plan")
+    feeder.run(0.4)  # history refilled after the pause
+    pub_p.publish(plan)
+    feeder.forecasts_during(0.3)
+    feeder.settle(1.1)
+    assert feeder.count("forecasts_with_plan") > before_plan
+    assert _all_finite(feeder.paths[n:])
