@@ -1,0 +1,66 @@
+"""Forecast compute: ForecastEngine against the eager reference rollout, same model, same run.
+
+60-step coupled forecast of the decoupled TCN, batch 1, one thread, for the compact and the paper
+presets (untrained weights: the cost does not depend on their values), plus K candidate sequences per batch.
+Bar: fast >= 3x the reference for compact.
+
+    .venv/bin/python benchmarks/bench_forecast.py [--repeats 20] [--candidates 256]
+"""
+import argparse
+import time
+
+import torch
+
+from lhdyn_ros import model as M
+from lhdyn_ros import rollout, state
+from lhdyn_ros.engine import ForecastEngine
+
+
+def timeit(fn, repeats):
+    fn()
+    fn()
+    best = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best.append(time.perf_counter() - t)
+    best.sort()
+    return best[len(best) // 2]  # median
+
+
+def inputs(batch, steps=60):
+    h = torch.zeros(batch, 20, state.ROW_DIM)
+    h[..., state.Q.start] = 1.0
+    h[..., state.V] = torch.randn(batch, 1, 3)
+    h[..., state.U] = 600.0
+    return h, torch.full((batch, steps, 4), 600.0)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--candidates", type=int, default=256)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, 60 steps, coupled protocol")
+    for name in ("compact", "paper"):
+        m = M.build_model(M.preset(name)).eval()
+        h, u = inputs(1)
+        with torch.inference_mode():
+            ref = timeit(lambda: rollout.unroll(m, h, u), max(5, args.repeats // 4))
+        fast = ForecastEngine(m, mode="fast")
+        exact = ForecastEngine(m, mode="exact")
+        t_fast = timeit(lambda: fast.forecast(h, u), args.repeats)
+        t_exact = timeit(lambda: exact.forecast(h, u), max(5, args.repeats // 4))
+        print(f"{name:8s} batch 1: reference {ref * 1e3:8.2f} ms | exact {t_exact * 1e3:8.2f} ms "
+              f"({ref / t_exact:4.1f}x) | fast {t_fast * 1e3:7.2f} ms ({ref / t_fast:5.1f}x)")
+        hk, uk = inputs(args.candidates)
+        t_k = timeit(lambda: fast.forecast(hk, uk), max(3, args.repeats // 4))
+        with torch.inference_mode():
+            ref_k = timeit(lambda: rollout.unroll(m, hk, uk), 3)
+        print(f"{name:8s} K={args.candidates}: reference {ref_k * 1e3:8.2f} ms | fast {t_k * 1e3:8.2f} ms per batch "
+              f"({ref_k / t_k:4.1f}x, {t_k / args.candidates * 1e6:.0f} us per candidate)")
+
+
+if __name__ == "__main__":
+    main()

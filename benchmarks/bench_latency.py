@@ -1,0 +1,89 @@
+"""End-to-end latency: odometry in -> Path out, measured by the replay client, against a bare rclpy echo.
+
+Starts predictor_node and the echo node (lhdyn_ros.node.replay echo) as separate processes on the loopback
+DDS profile, replays the sample flights of bags/ back to back at 100 Hz odometry in real time (4 x 15 s =
+60 s), and reports for both the p50/p99 of send -> receive, the odometry messages that got no forecast,
+and non-finite forecasts. Bar: forecast p99 <= 2 x echo p99 + the node's own forecast compute p99.
+
+    .venv/bin/python benchmarks/bench_latency.py [--seconds 60] [--model PATH] [--json OUT]
+"""
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+
+from lhdyn_ros import resources
+from lhdyn_ros.node.replay import ReplayClient, accuracy, latency_summary, launch, load_flights, stop
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--model", default=None, help="checkpoint; default: bundled model, else untrained")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    model = args.model or str(resources.pretrained_dir() / "compact_tcn.pt")
+    if not Path(model).is_file():
+        from lhdyn_ros import checkpoint
+        from lhdyn_ros import model as M
+        model = "/tmp/lhdyn_bench_untrained.pt"
+        checkpoint.save_checkpoint(model, M.build_model(M.preset("compact")), 100.0)
+        print(f"no bundled model yet: untrained compact model of the same shape ({model})")
+    manifest = json.loads((REPO / "bags" / "manifest.json").read_text())
+    bags = [REPO / "bags" / f["bag"] for f in manifest["flights"]]
+    flights = load_flights(bags)
+    total, chosen = 0.0, []
+    for f in flights:
+        if total >= args.seconds:
+            break
+        chosen.append(f)
+        total += float(f.t[-1])
+    node = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p", f"model_path:={model}"],
+                  "/tmp/lhdyn_bench_node.log")
+    echo = launch([sys.executable, "-m", "lhdyn_ros.node.replay", "echo"], "/tmp/lhdyn_bench_echo.log")
+    diag = {}
+    try:
+        rclpy.init()
+        c = ReplayClient(echo_topic="/odom_echo", keep_paths=True)
+
+        def on_diag(msg):
+            for s in msg.status:
+                if s.name == "lhdyn_ros: predictor_node":
+                    diag.update({kv.key: kv.value for kv in s.values})
+        c.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+        if not c.wait_for({c.pub_odom: 2, c.pub_motor: 1}, 60):
+            sys.exit("predictor_node / echo did not come up; see /tmp/lhdyn_bench_node.log")
+        c.spin_for(1.0)
+        c.replay(chosen, rate_hz=100.0)
+        c.spin_for(1.5)
+        lat = latency_summary(c.rx)
+        acc = accuracy(chosen, c.rx)
+        acc.pop("per_step_mean_m", None)
+    finally:
+        stop(node)
+        stop(echo)
+    compute_p99 = float(diag.get("compute_ms_p99", "nan"))
+    f, e = lat["forecast"], lat["echo"]
+    bound = 2 * e["p99_ms"] + compute_p99
+    print(f"replayed {len(chosen)} flights, {total:.1f} s, {lat['odometry_sent']} odometry messages at 100 Hz")
+    print(f"echo     : p50 {e['p50_ms']:.2f} ms  p99 {e['p99_ms']:.2f} ms  (n {e['n']})")
+    print(f"forecast : p50 {f['p50_ms']:.2f} ms  p99 {f['p99_ms']:.2f} ms  max {f['max_ms']:.2f} ms (n {f['n']})")
+    print(f"node forecast compute: p50 {diag.get('compute_ms_p50')} ms  p99 {compute_p99:.2f} ms")
+    print(f"odometry without forecast: {lat['odometry_without_forecast']} "
+          f"(of which {19 * len(chosen)} are the 0.19 s history fill at each flight start)")
+    print(f"non-finite forecasts: {lat['nonfinite_paths']}")
+    print(f"bar: forecast p99 {f['p99_ms']:.2f} ms <= 2 x echo p99 + compute p99 = {bound:.2f} ms: "
+          f"{'PASS' if f['p99_ms'] <= bound else 'FAIL'}")
+    print(f"accuracy: {json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in acc.items()})}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"latency": lat, "accuracy": acc, "compute_ms_p99": compute_p99,
+                                               "bound_ms": bound}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The README's main job: set up .venv, start predictor_node on the bundled model, replay a sample bag into it
+# in real time, print forecast accuracy and write out/demo/forecast_vs_real.png. Extra arguments go to
+# `lhdyn demo` (e.g. --bag bags/flight_000_lemniscate --seconds 10).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup_env.sh
+export FASTRTPS_DEFAULT_PROFILES_FILE="$(pwd)/config/fastdds_localhost.xml"
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+exec .venv/bin/lhdyn demo "$@"
