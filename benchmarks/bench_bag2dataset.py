@@ -3,7 +3,8 @@ reading and deserialising every message of the same bag, measured in the same pr
 
     .venv/bin/python benchmarks/bench_bag2dataset.py [--minutes 10] [--storage mcap] [--repeats 3]
 
-The flight is simulated once with `lhdyn simulate` (seed 0) into runs/bench_bag2dataset/ and reused.
+The flight is simulated once with `lhdyn simulate` (seed 0, mcap) into runs/bench_bag2dataset/ and reused;
+``--storage sqlite3|ros1`` writes the same flight and noise into that storage.
 """
 from __future__ import annotations
 
@@ -49,16 +50,24 @@ def main(argv=None) -> int:
 
     from lhdyn_ros.data import simulate
 
-    cache = Path(args.cache) / f"{args.storage}_{args.minutes:g}min"
+    cache = Path(args.cache) / f"mcap_{args.minutes:g}min"
     manifest = cache / "manifest.json"
     if not manifest.is_file():
         print(f"simulating one {args.minutes:g}-minute flight into {cache} (once) ...", flush=True)
         t = time.perf_counter()
-        simulate.simulate(cache, args.minutes, seed=0, storages=(args.storage,),
+        simulate.simulate(cache, args.minutes, seed=0, storages=("mcap",),
                           flight_seconds=args.minutes * 60, jobs=1, progress=False)
         print(f"  simulated in {time.perf_counter() - t:.0f} s", flush=True)
     entry = json.loads(manifest.read_text())["flights"][0]
     bag = cache / entry["bag"]
+    if args.storage != "mcap":  # the same simulated flight and noise, written in the other storage
+        bag = cache / (f"{entry['name']}_{args.storage}" + (".bag" if args.storage == "ros1" else ""))
+        if not bag.exists():
+            import numpy as np
+
+            gt = dict(np.load(cache / entry["ground_truth"]))
+            simulate.write_flight_bag(bag, args.storage, gt, int(gt["t0_ns"]),
+                                      np.random.default_rng([entry["seed"], 99]))
     size = sum(f.stat().st_size for f in bag.rglob("*")) if bag.is_dir() else bag.stat().st_size
     print(f"bag: {bag} ({args.storage}, {entry['duration_s'] / 60:.1f} min flight, {size / 1e6:.1f} MB)")
 
