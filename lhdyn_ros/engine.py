@@ -199,13 +199,36 @@ class _StreamedDecoupledTCN:
             offset += n
         return _tap_matrix(full)
 
-    def init_levels(self, feats: torch.Tensor, bufs: list, history: int) -> None:
-        """Full pass over the history window (B, H, F) with the model's own level modules."""
-        for n, net in enumerate(self.nets):
-            h = feats.transpose(1, 2)
-            for li, level in enumerate(net.encoder.levels):
-                h = level(h)
-                bufs[li][:, :history, n] = h.transpose(1, 2)
+    def init_levels(self, S: torch.Tensor, bufs: list, history: int) -> None:
+        """All valid columns of every level over the history (S columns 0..H-1), with the folded weights.
+
+        Column j of level l is valid (free of the zero padding) from j = (k-1)(d_0 + ... + d_l); only
+        valid columns are ever read (history >= receptive field), so the others are left as they are.
+        """
+        B, k, slope = S.shape[0], self.kernel, self.slope
+        x = S[:, :history].unfold(1, k, 1)  # (B, n, 14, k)
+        n = x.shape[1]
+        o = torch.addmm(self.b0, x.permute(0, 1, 3, 2).reshape(B * n, -1), self.W0)
+        c0 = self.W0.shape[1] // 4
+        h = torch.nn.functional.leaky_relu(o[:, :2 * c0], slope) + o[:, 2 * c0:]
+        start = k - 1
+        bufs[0][:, start:history] = h.view(B, n, 2, c0)
+        for li in range(1, len(self.dilations)):
+            d = self.dilations[li]
+            span = (k - 1) * d
+            prev = bufs[li - 1][:, start:history]  # (B, m, 2, C)
+            win = prev.unfold(1, span + 1, 1)[..., ::d]  # (B, m - span, 2, C, k)
+            m = win.shape[1]
+            taps = win.permute(2, 0, 1, 4, 3).reshape(2, B * m, -1)
+            o = torch.baddbmm(self.bs[li - 1], taps, self.Ws[li - 1])
+            if self.res_conv[li - 1]:
+                c = o.shape[2] // 2
+                h = torch.nn.functional.leaky_relu(o[..., :c], slope) + o[..., c:]
+            else:
+                h = torch.nn.functional.leaky_relu(o, slope) + \
+                    prev[:, span:].permute(2, 0, 1, 3).reshape(2, B * m, -1)
+            start += span
+            bufs[li][:, start:history] = h.view(2, B, m, -1).permute(1, 2, 0, 3)
 
 
 class ForecastEngine:
@@ -313,7 +336,7 @@ class ForecastEngine:
         S[:, :H, _S_Q] = hist[:, :, state.Q]
         S[:, :H, _S_U] = hist[:, :, state.U] * state.U_SCALE
         S[:, H:, _S_U] = fut * state.U_SCALE
-        f.init_levels(self.model.features(hist), bufs, H)
+        f.init_levels(S, bufs, H)
         _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.E, f.ident,
                          f.slope, H - 1, T, f.kernel)
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
