@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import checkpoint, metrics, rollout, state
+from . import checkpoint, metrics, quaternion as quat, rollout, state
 from .baselines import ConstantVelocity, NominalPhysics, fit_physics
 from .data.flight import Dataset
 from .data.windows import WindowSet
@@ -48,11 +48,27 @@ class Candidate:
 
 
 def _engine(model, info):
+    """The fast engine for ``model``, if it exists and agrees with the eager rollout on a probe forecast."""
     try:
         from .engine import ForecastEngine
     except ImportError:  # the engine is optional: the eager rollout gives the same numbers
         return None
-    return ForecastEngine(model, info, mode="fast")
+    engine = ForecastEngine(model, info, mode="fast")
+    g = torch.Generator().manual_seed(0)
+    hist = torch.zeros(2, model.cfg.history, state.ROW_DIM)
+    hist[..., state.V] = torch.randn(2, 1, 3, generator=g)
+    hist[..., state.W] = torch.randn(2, 1, 3, generator=g)
+    hist[..., state.Q] = quat.normalize(torch.randn(2, 1, 4, generator=g))
+    hist[..., state.U] = 500.0
+    fut = torch.full((2, 5, 4), 500.0)
+    with torch.no_grad():
+        ref = rollout.unroll(model, hist, fut, dt=engine.dt)
+        got = torch.as_tensor(engine.forecast(hist, fut), dtype=ref.dtype)
+    if not torch.allclose(got, ref, rtol=1e-3, atol=1e-4):
+        print(f"lhdyn evaluate: the engine disagrees with the eager rollout for {info.get('path')} "
+              f"(max diff {float((got - ref).abs().max()):.3g}); using the eager rollout", file=sys.stderr)
+        return None
+    return engine
 
 
 def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_engine=True) -> list:

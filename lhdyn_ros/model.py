@@ -13,7 +13,10 @@ Predictor types (the output of step ``k`` is computed from the last row ``x_{k-1
 - ``decoupled`` (the paper's): two independent networks. The velocity network gives ``(Δv, Δω)`` added to
   ``v_{k-1}, ω_{k-1}``; the attitude network gives ``δq`` and ``q_k = normalize(δq ⊗ q_{k-1})``. The raw
   attitude output is offset by the identity quaternion (1, 0, 0, 0), so an untrained network predicts
-  "no rotation" rather than a random one.
+  "no rotation" rather than a random one. ``attitude_frame="body"`` composes on the other side,
+  ``q_k = normalize(q_{k-1} ⊗ δq)``: δq is then the rotation increment in the body frame, about
+  ``exp(ω dt)``, linear in the body-rate inputs and far easier to learn than the world-frame increment
+  ``exp(R(q) ω dt)`` (both are "δq ⊙ q" of the paper under one of the two quaternion conventions).
 - ``multi_head``: one shared encoder, a velocity decoder head and an attitude decoder head, same outputs.
 - ``full_state``: one encoder and one decoder giving ``(Δv, Δq, Δω)``; ``q_k = normalize(q_{k-1} + Δq)``.
 
@@ -37,6 +40,7 @@ from . import state
 INPUT_ORDER = ("v", "q", "w", "u")
 ENCODERS = ("tcn", "gru", "lstm", "mlp")
 PREDICTORS = ("decoupled", "multi_head", "full_state")
+ATTITUDE_FRAMES = ("world", "body")
 
 
 # ----------------------------------------------------------------------------------------------- config
@@ -57,6 +61,8 @@ class ModelConfig:
     kernel_size: int = 3
     dropout: float = 0.0
     leaky_slope: float = 0.01
+    #: how δq composes with q_t (decoupled, multi-head): "world" q' = δq ⊗ q, "body" q' = q ⊗ δq
+    attitude_frame: str = "world"
 
     def __post_init__(self):
         self.inputs = tuple(c for c in INPUT_ORDER if c in tuple(self.inputs))
@@ -71,6 +77,8 @@ class ModelConfig:
             raise ValueError(f"predictor must be one of {PREDICTORS}, not {self.predictor!r}")
         if not self.inputs:
             raise ValueError(f"inputs must be a non-empty subset of {INPUT_ORDER}")
+        if self.attitude_frame not in ATTITUDE_FRAMES:
+            raise ValueError(f"attitude_frame must be one of {ATTITUDE_FRAMES}, not {self.attitude_frame!r}")
         if self.history < 1:
             raise ValueError(f"history must be >= 1, not {self.history}")
         if self.encoder == "tcn" and self.history < self.receptive_field:
@@ -357,6 +365,8 @@ class DynamicsModel(nn.Module):
         q_prev = last_att_rows[:, state.Q]
         if self.cfg.predictor == "full_state":
             q = quat.normalize(q_prev + att)
+        elif self.cfg.attitude_frame == "body":
+            q = quat.normalize(quat.multiply(q_prev, att + self.identity_q))
         else:
             q = quat.normalize(quat.multiply(att + self.identity_q, q_prev))
         return torch.cat([v, q, w], dim=1)

@@ -29,7 +29,7 @@ from . import checkpoint, metrics, rollout
 from .data.flight import Dataset
 from .data.windows import WindowSet
 from .errors import DataError, TrainingError
-from .model import ENCODERS, PREDICTORS, PRESETS, build_model, describe, preset
+from .model import ATTITUDE_FRAMES, ENCODERS, PREDICTORS, PRESETS, build_model, describe, preset
 
 
 @dataclass
@@ -42,6 +42,7 @@ class TrainConfig:
     history: int = 20
     unroll: int = 10
     inputs: str = "v,q,w,u"
+    attitude_frame: str = "world"
     iterations: int = 3000
     batch: int = 512
     lr: float = 1e-3
@@ -55,7 +56,8 @@ class TrainConfig:
 
     def model_config(self):
         return preset(self.preset, encoder=self.model, predictor=self.predictor, history=self.history,
-                      inputs=tuple(c.strip() for c in self.inputs.split(",") if c.strip()))
+                      inputs=tuple(c.strip() for c in self.inputs.split(",") if c.strip()),
+                      attitude_frame=self.attitude_frame)
 
 
 def learning_rate(step: int, cfg: TrainConfig) -> float:
@@ -238,6 +240,8 @@ def add_arguments(p):
     p.add_argument("--history", type=int, default=20, help="history length H, steps (default 20)")
     p.add_argument("--unroll", type=int, default=10, help="multi-step loss horizon U, steps (default 10)")
     p.add_argument("--inputs", default="v,q,w,u", help="input components, a subset of v,q,w,u")
+    p.add_argument("--attitude-frame", choices=ATTITUDE_FRAMES, default="world",
+                   help="δq composition: world q'=δq⊗q (default) or body q'=q⊗δq (see docs/training.md)")
     p.add_argument("--iterations", type=int, default=None, help="training iterations (default 3000)")
     p.add_argument("--batch", type=int, default=512, help="windows per iteration (default 512)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
@@ -258,6 +262,7 @@ def run(args) -> int:
             raise TrainingError(f"must be >= 1, got {getattr(args, name)}", f"--{name.replace('_', '-')}")
     cfg = TrainConfig(dataset=args.dataset, out=args.out, preset=args.preset, model=args.model,
                       predictor=args.predictor, history=args.history, unroll=args.unroll, inputs=args.inputs,
+                      attitude_frame=args.attitude_frame,
                       iterations=args.iterations if args.iterations is not None else 3000, batch=args.batch,
                       lr=args.lr, warmup=args.warmup, seed=args.seed, device=args.device,
                       eval_every=args.eval_every)

@@ -127,3 +127,24 @@ def test_bad_input_gives_one_clear_line(dataset, model_path, tmp_path, capsys):
         capsys, ["evaluate", "--model", str(tmp_path / "x.pt"), "--dataset", str(dataset)])
     write_dataset(tmp_path / "r50", Dataset.open(dataset).flights(), 50.0)
     assert "trained at 100.0 Hz" in _one_line_error(capsys, base + ["--dataset", str(tmp_path / "r50")])
+
+
+def test_evaluate_checks_the_engine_against_the_eager_rollout(monkeypatch):
+    import lhdyn_ros.engine as engine_module
+    from lhdyn_ros.evaluate import _engine
+    m = M.build_model(M.ModelConfig(encoder_sizes=(8, 8, 8), decoder_sizes=(16,))).eval()
+    with torch.no_grad():
+        m.attitude_net.decoder.out.bias.copy_(torch.tensor([0.0, 0.05, 0.02, 0.01]))
+    assert _engine(m, {"path": "world"}) is not None  # the engine supports this model and agrees
+
+    class Wrong:  # an engine that disagrees: evaluation must fall back to the eager rollout
+        dt = 0.01
+
+        def __init__(self, *a, **k):
+            pass
+
+        def forecast(self, h, u):
+            return torch.zeros(h.shape[0], u.shape[1], 13)
+
+    monkeypatch.setattr(engine_module, "ForecastEngine", Wrong)
+    assert _engine(m, {"path": "wrong"}) is None

@@ -162,3 +162,18 @@ def test_checkpoint_errors_are_one_line(tmp_path):
     np.save(tmp_path / "arr.npy", np.zeros(3))
     with pytest.raises(ModelError):
         checkpoint.load_model(tmp_path / "arr.npy")
+
+
+@pytest.mark.parametrize("frame", ["world", "body"])
+def test_attitude_frame_composition(frame):
+    m = tiny("tcn", attitude_frame=frame).eval()
+    dq = quat.exp(torch.tensor([[0.02, -0.01, 0.03]]))[0]
+    with torch.no_grad():
+        m.attitude_net.decoder.out.weight.zero_()
+        m.attitude_net.decoder.out.bias.copy_(dq - torch.tensor([1.0, 0, 0, 0]))
+    rows = random_rows(3, 20)
+    q_prev = rows[:, -1, state.Q]
+    want = quat.multiply(q_prev, dq.expand(3, 4)) if frame == "body" else quat.multiply(dq.expand(3, 4), q_prev)
+    assert torch.allclose(m(rows)[:, 3:7], quat.normalize(want), atol=1e-6)
+    with pytest.raises(ValueError, match="attitude_frame"):
+        M.ModelConfig(attitude_frame="sideways")
