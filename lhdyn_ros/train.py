@@ -48,6 +48,7 @@ class TrainConfig:
     lr: float = 1e-3
     warmup: int = -1           # iterations of constant lr/3; -1: 10 % of the run
     weight_decay: float = 1e-4
+    out_lr_scale: float = 1.0  # learning-rate factor of the decoders' output layers (see param_groups)
     clip: float = 1.0
     seed: int = 0
     device: str = "cpu"
@@ -77,6 +78,20 @@ def multistep_loss(pred, truth):
     dw = (pred[..., 10:13] - truth[..., 10:13]).pow(2).sum(-1)
     dq = 2.0 - 2.0 * (pred[..., 6:10] * truth[..., 6:10]).sum(-1).abs()
     return (dv + dw + dq).mean()
+
+
+def param_groups(model, out_lr_scale: float) -> list:
+    """Two AdamW groups: the decoders' output layers (lr x ``out_lr_scale``) and everything else.
+
+    The outputs are per-step increments (Δv ~ 0.1 m/s, δq ~ 0.01), far below the O(1) changes an Adam step
+    of the full learning rate makes in an output layer; for Adam, a smaller rate on that layer is the same
+    as predicting the increment as ``out_lr_scale`` x a unit-scale output. The model itself is unchanged.
+    """
+    out_ids = {id(p) for m in model.modules() if hasattr(m, "out") and isinstance(m.out, torch.nn.Linear)
+               for p in m.out.parameters()}
+    rest = [p for p in model.parameters() if id(p) not in out_ids]
+    outs = [p for p in model.parameters() if id(p) in out_ids]
+    return [{"params": rest, "lr_scale": 1.0}, {"params": outs, "lr_scale": float(out_lr_scale)}]
 
 
 def _windows(ds: Dataset, split: str, history: int, future: int) -> WindowSet:
@@ -155,7 +170,8 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
 
     torch.manual_seed(cfg.seed)
     model = build_model(mcfg).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(param_groups(model, cfg.out_lr_scale), lr=cfg.lr, betas=(0.9, 0.999),
+                            weight_decay=cfg.weight_decay)
     step, best, history = 0, math.inf, []
     if state is not None:
         model.load_state_dict(blob["state_dict"])
@@ -192,7 +208,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     while step < cfg.iterations:
         lr = learning_rate(step, cfg)
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g["lr_scale"]
         rng = np.random.default_rng([cfg.seed, step])
         b = _to_torch(train_ws.sample(cfg.batch, rng), device)
         hist, fut_u, truth = rollout.split_window(b, cfg.history)
@@ -245,6 +261,8 @@ def add_arguments(p):
     p.add_argument("--iterations", type=int, default=None, help="training iterations (default 3000)")
     p.add_argument("--batch", type=int, default=512, help="windows per iteration (default 512)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    p.add_argument("--out-lr-scale", type=float, default=1.0,
+                   help="learning-rate factor for the decoders' output layers (default 1)")
     p.add_argument("--warmup", type=int, default=-1, help="constant warm-up iterations (default 10%%)")
     p.add_argument("--eval-every", type=int, default=250, help="validate and checkpoint every N iterations")
     p.add_argument("--seed", type=int, default=0)
@@ -264,7 +282,7 @@ def run(args) -> int:
                       predictor=args.predictor, history=args.history, unroll=args.unroll, inputs=args.inputs,
                       attitude_frame=args.attitude_frame,
                       iterations=args.iterations if args.iterations is not None else 3000, batch=args.batch,
-                      lr=args.lr, warmup=args.warmup, seed=args.seed, device=args.device,
+                      lr=args.lr, warmup=args.warmup, out_lr_scale=args.out_lr_scale, seed=args.seed, device=args.device,
                       eval_every=args.eval_every)
     if args.resume and args.iterations is None and (Path(args.out) / "last.pt").is_file():
         cfg.iterations = TrainConfig(**checkpoint.read_checkpoint(Path(args.out) / "last.pt")["train"]["config"]).iterations
