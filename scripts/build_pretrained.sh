@@ -2,7 +2,7 @@
 # Rebuild the bundled model lhdyn_ros/pretrained/compact_tcn.pt and its evaluation table from scratch:
 # simulate 30 minutes of RotorPy flights, convert them, train the compact decoupled TCN (H 20, U 10) and the
 # MLP H 1 U 1 comparison on CPU, evaluate both on the test flights (coupled protocol, 60 steps) against the
-# constant-velocity and physics baselines. About 25 min of CPU on 2 cores (simulation ~15, training ~10).
+# constant-velocity and physics baselines. About 45 min on 2 shared cores (simulation ~25, TCN training ~17, MLP ~1, evaluation ~1).
 # Usage: bash scripts/build_pretrained.sh [WORKDIR]   (default /tmp/lhdyn_pretrained; nothing is kept there)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,9 +17,11 @@ cd "$WORK"
 [ -f ds30/dataset.json ] || nice -n 10 "$LHDYN" bag2dataset sim30 -o ds30 --quiet
 
 nice -n 10 "$LHDYN" train --dataset ds30 --out run_tcn --preset compact --model tcn --predictor decoupled \
-    --history 20 --unroll 10 --iterations 3500 --batch 512 --eval-every 250 --seed 0 --threads 2 --quiet
+    --attitude-frame body --out-lr-scale 0.03 --history 20 --unroll 10 --iterations 6000 --batch 512 \
+    --eval-every 500 --seed 0 --threads 2 --quiet
 nice -n 10 "$LHDYN" train --dataset ds30 --out run_mlp_h1u1 --preset compact --model mlp --predictor decoupled \
-    --history 1 --unroll 1 --iterations 3500 --batch 512 --eval-every 250 --seed 0 --threads 2 --quiet
+    --attitude-frame body --history 1 --unroll 1 --iterations 3500 --batch 512 --eval-every 500 --seed 0 \
+    --threads 2 --quiet
 
 cp run_tcn/model.pt "$OUT/compact_tcn.pt"
 nice -n 10 "$LHDYN" evaluate --model "$OUT/compact_tcn.pt" --label "TCN H20 U10 (bundled)" \
