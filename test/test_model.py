@@ -177,3 +177,19 @@ def test_attitude_frame_composition(frame):
     assert torch.allclose(m(rows)[:, 3:7], quat.normalize(want), atol=1e-6)
     with pytest.raises(ValueError, match="attitude_frame"):
         M.ModelConfig(attitude_frame="sideways")
+
+
+def test_bundled_model_loads_and_its_table_is_there():
+    import json
+    from lhdyn_ros import resources
+    d = resources.pretrained_dir()
+    m, info = checkpoint.load_model(d / "compact_tcn.pt")
+    c = info["config"]
+    assert (c.encoder, c.predictor, c.history) == ("tcn", "decoupled", 20)
+    assert info["preprocessing"]["rate_hz"] == 100.0 and (d / "compact_tcn.pt").stat().st_size < 5e6
+    r = json.loads((d / "compact_tcn_eval.json").read_text())
+    assert r["horizon"] == 60 and r["candidates"][0]["protocol"] == "coupled"
+    rows = {cand["label"]: o for cand, o in zip(r["candidates"], r["overall"])}
+    ours, const = rows["TCN H20 U10 (bundled)"], rows["constant velocity"]
+    assert ours["dv"] < const["dv"] and ours["dq"] < const["dq"]
+    assert "| Flight | v_mean [m/s] |" in (d / "compact_tcn_eval.md").read_text()

@@ -130,3 +130,14 @@ def test_bad_input_gives_one_clear_line(dataset, tmp_path, capsys):
     write_dataset(tmp_path / "nan", [bad, sf.make_flight("v", 2.0, 8, "valid")], 100.0)
     line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "nan"), "--out", out, "--quiet"])
     assert "NaN" in line and "bad" in line
+
+
+def test_output_layer_learning_rate_groups():
+    from lhdyn_ros import model as M
+    from lhdyn_ros.train import param_groups
+    m = M.build_model(M.ModelConfig(encoder_sizes=(8, 8, 8), decoder_sizes=(16,)))
+    rest, outs = param_groups(m, 0.03)
+    assert outs["lr_scale"] == 0.03 and rest["lr_scale"] == 1.0
+    want = {id(p) for net in (m.velocity_net, m.attitude_net) for p in net.decoder.out.parameters()}
+    assert {id(p) for p in outs["params"]} == want
+    assert len(rest["params"]) + len(outs["params"]) == len(list(m.parameters()))
