@@ -75,13 +75,14 @@ def _tap_matrix(w: torch.Tensor) -> torch.Tensor:
 def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: torch.Tensor,
             Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
             Wd: List[torch.Tensor], bd: List[torch.Tensor], E: torch.Tensor, ident: torch.Tensor,
-            slope: float, first: int, steps: int, kernel: int) -> None:
+            slope: float, first: int, steps: int, kernel: int, body_frame: bool) -> None:
     """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps-1``).
 
     S: (B, L, 14) state buffer; bufs[l]: (B, L, 2, C_l) outputs of TCN level l (both networks);
     W0: (k*14, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs: levels >= 1,
     (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder layers
-    (2, in, out), the last one with 6 outputs (attitude padded from 4).
+    (2, in, out), the last one with 6 outputs (attitude padded from 4). ``body_frame``: the attitude output
+    is a body-frame increment, ``q' = q ⊗ δq`` (``ModelConfig.attitude_frame == "body"``), else ``δq ⊗ q``.
     """
     B = S.shape[0]
     n_levels = len(Ws) + 1
@@ -111,7 +112,11 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
                 e = torch.nn.functional.leaky_relu(e, slope)
         S[:, c + 1, 0:6] = S[:, c, 0:6] + e[0]
         dq = e[1, :, 0:4] + ident
-        q = (dq.unsqueeze(2) * S[:, c, 6:10].unsqueeze(1)).reshape(B, 16).mm(E)
+        q_prev = S[:, c, 6:10]
+        if body_frame:
+            q = (q_prev.unsqueeze(2) * dq.unsqueeze(1)).reshape(B, 16).mm(E)
+        else:
+            q = (dq.unsqueeze(2) * q_prev.unsqueeze(1)).reshape(B, 16).mm(E)
         S[:, c + 1, 6:10] = q / torch.linalg.vector_norm(q, dim=1, keepdim=True).clamp_min(1e-12)
 
 
@@ -338,7 +343,7 @@ class ForecastEngine:
         S[:, H:, _S_U] = fut * state.U_SCALE
         f.init_levels(S, bufs, H)
         _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.E, f.ident,
-                         f.slope, H - 1, T, f.kernel)
+                         f.slope, H - 1, T, f.kernel, self.cfg.attitude_frame == "body")
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
         vs = S[:, H - 1:H + T, _S_V]
         steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])

@@ -37,9 +37,10 @@ def _inputs(batch, history=20, steps=60, seed=1):
     return h, u
 
 
+@pytest.mark.parametrize("attitude_frame", ["world", "body"])
 @pytest.mark.parametrize("mode", ["exact", "fast"])
-def test_engine_matches_reference_rollout(mode):
-    m = _perturbed(M.preset("compact"))
+def test_engine_matches_reference_rollout(mode, attitude_frame):
+    m = _perturbed(M.preset("compact", attitude_frame=attitude_frame))
     h, u = _inputs(3)
     with torch.inference_mode():
         ref = rollout.unroll(m, h, u, protocol="coupled")
@@ -47,8 +48,9 @@ def test_engine_matches_reference_rollout(mode):
     assert eng.mode == mode
     out = eng.forecast(h, u)
     assert out.shape == (3, 60, 13)
-    # the reference really moves (else equality would be trivial)
+    # the reference really moves (else equality would be trivial), in velocity and attitude
     assert (ref[:, -1, state.V] - h[:, -1, state.V]).abs().max() > 0.05
+    assert (ref[:, -1, state.Q] - h[:, -1, state.Q]).abs().max() > 0.05
     assert (out - ref).abs().max().item() < 1e-5
     # again, with the buffers reused, and a different batch size
     out1 = eng.forecast(h[1:2], u[1:2])
