@@ -125,3 +125,21 @@ def test_path_builder_stamps_and_reuse():
     assert convert.stamp_to_ns(p1.poses[0].header.stamp) == 10_010_000_000
     assert convert.stamp_to_ns(p1.poses[59].header.stamp) == 10_600_000_000
     assert p1.poses[59].pose.position.x == 59.0 and p1.poses[0].pose.orientation.w == 1.0
+
+
+def test_path_serializer_bytes_deserialise_to_the_path_message():
+    from nav_msgs.msg import Path
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    rng = np.random.default_rng(3)
+    ser = convert.PathSerializer()
+    # frame lengths 0..9 move every alignment boundary; reusing one serializer across them re-lays it out
+    for frame in ["", "w", "wo", "wor", "worl", "world", "world_", "world_f", "world_fr", "world_fra"]:
+        for n in (1, 2, 60):
+            states = rng.normal(size=(n, 13)) * 100
+            states[:, state.Q] = quat.normalize(states[:, state.Q])
+            stamp = 1_797_270_345_999_999_999 - n  # nanoseconds carry into seconds along the horizon
+            want = convert.forecast_path(stamp, 0.01, states, frame)
+            got = ser.serialize(stamp, 0.01, states, frame)
+            assert len(got) == len(serialize_message(want))
+            assert deserialize_message(got, Path) == want, (frame, n)

@@ -201,6 +201,68 @@ class PathBuilder:
         return path
 
 
+class PathSerializer:
+    """The CDR bytes of :func:`forecast_path`'s Path, written straight from the (T, 13) array.
+
+    Publishing bytes skips building 60 ``PoseStamped`` Python objects and rclpy's per-field conversion of
+    them (about 0.5 ms per forecast). The layout (XCDR1 little-endian, what rmw_fastrtps and rclpy's
+    ``serialize_message`` produce) is computed once per frame and length: a template with the constant
+    parts (frame strings, sequence length) and the byte offsets of every stamp and pose; each call writes
+    only the stamps and the 7 doubles of each pose. The same bytes as ``serialize_message`` of the Path
+    message except the alignment padding (zero here, unset there); deserialises to an equal message (tested).
+    """
+
+    _ENCAPSULATION = b"\x00\x01\x00\x00"  # CDR, little endian
+
+    def __init__(self):
+        self._key = None
+
+    @staticmethod
+    def _pad(buf: bytearray, align: int) -> None:
+        body = len(buf) - 4  # alignment counts from after the encapsulation header
+        buf.extend(b"\x00" * (-body % align))
+
+    def _layout(self, n: int, frame_id: str) -> None:
+        frame = frame_id.encode() + b"\x00"
+        buf = bytearray(self._ENCAPSULATION)
+        stamp_at, pose_at = [], []
+
+        def header():
+            self._pad(buf, 4)
+            stamp_at.append(len(buf))
+            buf.extend(b"\x00" * 8)
+            buf.extend(len(frame).to_bytes(4, "little") + frame)
+        header()
+        self._pad(buf, 4)
+        buf.extend(n.to_bytes(4, "little"))
+        for _ in range(n):
+            header()
+            self._pad(buf, 8)
+            pose_at.append(len(buf))
+            buf.extend(b"\x00" * 56)
+        self._template = buf
+        self._stamp_idx = np.asarray(stamp_at)[:, None] + np.arange(8)
+        self._pose_idx = np.asarray(pose_at)[:, None] + np.arange(56)
+        self._stamps = np.empty((n + 1, 2), dtype="<u4")
+        self._poses = np.empty((n, 7), dtype="<f8")
+        self._key = (n, frame_id)
+
+    def serialize(self, stamp_ns: int, dt: float, states: np.ndarray, frame_id: str) -> bytes:
+        n = states.shape[0]
+        if self._key != (n, frame_id):
+            self._layout(n, frame_id)
+        ns = stamp_ns + int(round(dt * 1e9)) * np.arange(n + 1, dtype=np.int64)
+        self._stamps[:, 0] = ns // 1_000_000_000
+        self._stamps[:, 1] = ns % 1_000_000_000
+        self._poses[:, 0:3] = states[:, state.P]
+        self._poses[:, 3:6] = states[:, state.Q.start + 1:state.Q.stop]  # x, y, z
+        self._poses[:, 6] = states[:, state.Q.start]                     # w last (geometry_msgs order)
+        buf = np.frombuffer(self._template, dtype=np.uint8).copy()
+        buf[self._stamp_idx] = self._stamps.view(np.uint8).reshape(n + 1, 8)
+        buf[self._pose_idx] = self._poses.view(np.uint8).reshape(n, 56)
+        return buf.tobytes()
+
+
 def path_positions(path: Path) -> np.ndarray:
     """(T, 3) positions of a Path (for clients and tests)."""
     return np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z] for p in path.poses])
