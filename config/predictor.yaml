@@ -26,6 +26,10 @@
     publish_mode: "every_odometry"
     # forecast rate in publish_mode 'rate'
     publish_rate_hz: 50.0
+    # every_odometry: odometry messages already waiting behind the current one all enter the history, but
+    # only the newest is forecast (when forecasting falls behind, a stale message's forecast is wasted
+    # work and delays the rest)
+    forecast_newest_only: true
     # every_odometry: skip a message less than 0.8/this after the last forecast, in odometry time (1 kHz
     # bursts)
     max_forecast_rate_hz: 200.0

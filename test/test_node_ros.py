@@ -118,3 +118,54 @@ def test_candidate_batch_in_one_message_out(node, ros_client):
     assert np.max(np.linalg.norm(arr[:, 0, 0:3] - flights[0].p[-1], axis=1)) < 0.06
     ros_client.destroy_subscription(sub)
     ros_client.destroy_publisher(pub)
+
+
+@pytest.mark.parametrize("newest_only", [True, False])
+def test_queued_odometry_all_enter_history_and_only_the_newest_is_forecast(ros_client, tmp_path_factory,
+                                                                         newest_only):
+    """A node that fell behind (5 odometry messages waiting): with forecast_newest_only every message still
+    enters the history but one forecast is made, for the newest; without it, one forecast per message."""
+    from nav_msgs.msg import Odometry
+    from rclpy.parameter import Parameter
+
+    from lhdyn_ros.node.predictor_node import PredictorNode
+    from lhdyn_ros.node.replay import QOS, motor_msg, odometry_msg
+
+    topic = f"/odom_queue_test_{int(newest_only)}"
+    node = PredictorNode(namespace="queue_test", parameter_overrides=[
+        Parameter("model_path", value=model_for_tests(tmp_path_factory)), Parameter("odom_topic", value=topic),
+        Parameter("motor_topic", value="/motor_queue_test"), Parameter("motor_stale_s", value=1e3),
+        Parameter("forecast_newest_only", value=newest_only)])
+    pub = ros_client.create_publisher(Odometry, topic, QOS)
+    try:
+        flight = load_flights([BAG], seconds=1.0)[0]
+        base, dt_ns = 10**18, 10_000_000
+        node.on_motors(motor_msg(flight.u[0]))
+        for i in range(30):  # history filled by direct calls (nothing queued)
+            node.on_odometry(odometry_msg(flight, i, base + i * dt_ns))
+        before = dict(node.health.counts)
+        assert before["forecasts"] >= 10 and before.get("odometry_superseded", 0) == 0
+        assert ros_client.wait_for({pub: 1}, 20)
+        for i in range(30, 35):  # five messages queue up while the node is not spinning
+            pub.publish(odometry_msg(flight, i, base + i * dt_ns))
+        time.sleep(0.5)
+
+        def delta(key):
+            return node.health.counts.get(key, 0) - before.get(key, 0)
+        end = time.monotonic() + 10
+        while delta("odometry") == 0 and time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.2)
+        if newest_only:  # one callback: all five in the ring, one forecast, for the newest stamp
+            assert delta("odometry") == 5 and delta("forecasts") == 1 and delta("odometry_superseded") == 4
+        else:
+            assert delta("odometry") == 1 and delta("forecasts") == 1
+            while delta("odometry") < 5 and time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.2)
+            assert delta("forecasts") == 5 and delta("odometry_superseded") == 0
+        newest = base + 34 * dt_ns
+        assert node.ring.count == 35 and node.ring.newest_t == pytest.approx(newest * 1e-9)
+        assert convert.stamp_to_ns(node.latest_path().header.stamp) == newest
+        assert np.all(np.isfinite(convert.path_positions(node.latest_path())))
+    finally:
+        ros_client.destroy_publisher(pub)
+        node.destroy_node()

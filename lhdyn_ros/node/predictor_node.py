@@ -61,6 +61,9 @@ PARAMETERS = {
     "publish_mode": ("every_odometry", "every_odometry: forecast on each odometry message (at most "
                                        "max_forecast_rate_hz); rate: on a timer at publish_rate_hz"),
     "publish_rate_hz": (50.0, "forecast rate in publish_mode 'rate'"),
+    "forecast_newest_only": (True, "every_odometry: odometry messages already waiting behind the current one "
+                                   "all enter the history, but only the newest is forecast (when forecasting "
+                                   "falls behind, a stale message's forecast is wasted work and delays the rest)"),
     "max_forecast_rate_hz": (200.0, "every_odometry: skip a message less than 0.8/this after the last "
                                     "forecast, in odometry time (1 kHz bursts)"),
     "control_assumption": ("hold_last", "future controls without a fresh plan: hold_last (the last motor "
@@ -128,10 +131,12 @@ class PredictorNode(Node):
         self._plan = None            # (T, 4) rad/s
         self._plan_arrival = None
         self._last_forecast_t = None
-        self._latest_path = None
-        self._path_builder = convert.PathBuilder()
+        self._latest = None          # (stamp_ns, (T, 13) forecast, frame) of the last published forecast
+        self._path_builder = convert.PathBuilder()      # Path messages for the service
+        self._path_serializer = convert.PathSerializer()  # the published Path, as CDR bytes
         self._compute_ms = []        # recent forecast compute times, for diagnostics
         self._window = np.empty((self.history, state.ROW_DIM))
+        self._row = np.empty(state.ROW_DIM)
 
         depth = int(p["qos_depth"])
         reliability = (ReliabilityPolicy.BEST_EFFORT if p["input_reliability"] == "best_effort"
@@ -148,7 +153,8 @@ class PredictorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", qos_out)
         qos_odom = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(p["odom_qos_depth"]),
                               reliability=reliability, durability=DurabilityPolicy.VOLATILE)
-        self.create_subscription(Odometry, p["odom_topic"], self.on_odometry, qos_odom)
+        self._odom_sub = self.create_subscription(Odometry, p["odom_topic"], self.on_odometry, qos_odom)
+        self._drain_limit = 4 * max(1, int(p["odom_qos_depth"]))  # bounded work per callback
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         self.create_subscription(motor_cls, p["motor_topic"], self.on_motors, qos_in)
         self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, qos_cmd)
@@ -194,6 +200,42 @@ class PredictorNode(Node):
         self._u_arrival = time.monotonic()
 
     def on_odometry(self, msg: Odometry) -> None:
+        t = self._ingest_odometry(msg)
+        if self.p["publish_mode"] != "every_odometry":
+            return
+        if self.p["forecast_newest_only"]:
+            # Messages that arrived while this one waited (or while the last forecast ran): into the
+            # history, every one of them; the forecast is made for the newest accepted only.
+            for _ in range(self._drain_limit):
+                waiting = self._take_waiting_odometry()
+                if waiting is None:
+                    break
+                t_new = self._ingest_odometry(waiting)
+                if t_new is not None:
+                    if t is not None:
+                        self.health.count("odometry_superseded")
+                    t = t_new
+        if t is None:
+            return
+        last = self._last_forecast_t
+        if last is not None and t - last < 0.8 / float(self.p["max_forecast_rate_hz"]):
+            self.health.count("odometry_rate_limited")
+            return
+        self.forecast_and_publish(t)
+
+    def _take_waiting_odometry(self):
+        """The next odometry message already queued on the subscription, or None (the executor's own take)."""
+        sub = self._odom_sub
+        try:
+            with sub.handle:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        except Exception:  # rclpy internals changed or the subscription is being destroyed: no draining
+            self._drain_limit = 0
+            return None
+        return None if taken is None else taken[0]
+
+    def _ingest_odometry(self, msg: Odometry):
+        """Check, convert and store one odometry sample; its time (s) if accepted, else None (reported)."""
         self.health.count("odometry")
         now = time.monotonic()
         notes = []
@@ -201,31 +243,25 @@ class PredictorNode(Node):
             t, x = convert.odometry_in(msg, self.p["twist_frame"], notes)
         except convert.BadInput as exc:
             self.health.problem("odom_bad", f"{self.p['odom_topic']}: dropped odometry: {exc}")
-            return
+            return None
         for n in notes:
             self.health.note("odom_repaired", f"{self.p['odom_topic']}: {n}")
-        row = np.empty(state.ROW_DIM)
+        row = self._row
         row[:state.STATE_DIM] = x
         fresh = self._u_last is not None and now - self._u_arrival <= self.p["motor_stale_s"]
         row[state.U] = self._u_last if fresh else np.nan  # the history is kept, forecasts wait for motors
-        result = self.ring.push(t, row)
+        result = self.ring.push(t, row)  # copies the row into the ring
         if result == "reset":
             self.health.problem("odom_clock_reset", f"{self.p['odom_topic']}: stamp jumped back more than "
                                 f"{self.p['reset_backwards_s']} s: history restarted")
             self._last_forecast_t = None
         elif result is not None:
             self.health.problem("odom_backwards", f"{self.p['odom_topic']}: dropped odometry: {result}")
-            return
+            return None
         self._odom_arrival = now
         self._odom_frame = msg.header.frame_id
         self._newest_stamp_ns = convert.stamp_to_ns(msg.header.stamp)
-        if self.p["publish_mode"] != "every_odometry":
-            return
-        last = self._last_forecast_t
-        if last is not None and t - last < 0.8 / float(self.p["max_forecast_rate_hz"]):
-            self.health.count("odometry_rate_limited")
-            return
-        self.forecast_and_publish(t)
+        return t
 
     def on_timer(self) -> None:
         if self._odom_arrival is None:
@@ -324,18 +360,25 @@ class PredictorNode(Node):
                                 "not published")
             return
         frame = self.p["frame_id"] or self._odom_frame
-        path = self._path_builder.fill(self._newest_stamp_ns, self.dt, out, frame)
-        self.pub_path.publish(path)
-        self.pub_state.publish(convert.multiarray_out(out, ["step", "state"]))
-        self._latest_path = path
+        self.pub_path.publish(self._path_serializer.serialize(self._newest_stamp_ns, self.dt, out, frame))
+        if self.pub_state.get_subscription_count():  # volatile topic: nobody listening, nothing to build
+            self.pub_state.publish(convert.multiarray_out(out, ["step", "state"]))
+        self._latest = (self._newest_stamp_ns, out, frame)
         self._last_forecast_t = t_end
         self.health.count("forecasts")
         self.health.good()
 
     # ----------------------------------------------------------------------------------- on request
+    def latest_path(self) -> Path | None:
+        """The last published forecast as a ``nav_msgs/msg/Path`` (None before the first one)."""
+        if self._latest is None:
+            return None
+        return self._path_builder.fill(self._latest[0], self.dt, self._latest[1], self._latest[2])
+
     def on_get_forecast(self, request, response):
-        if self._latest_path is not None:
-            response.plan = self._latest_path
+        path = self.latest_path()
+        if path is not None:
+            response.plan = path
         else:
             response.plan = Path()
             response.plan.header.frame_id = self.p["frame_id"] or self._odom_frame
