@@ -1,22 +1,28 @@
 """End-to-end latency: odometry in -> Path out, measured by the replay client, against a bare rclpy echo.
 
-Starts predictor_node and the echo node (lhdyn_ros.node.replay echo) as separate processes on the loopback
+Runs predictor_node and the echo node (lhdyn_ros.node.replay echo) as separate processes on the loopback
 DDS profile, replays the sample flights of bags/ back to back at 100 Hz odometry in real time (4 x 15 s =
 60 s), and reports for both the p50/p99 of send -> receive, the odometry messages that got no forecast,
 and non-finite forecasts. Bar: forecast p99 <= 2 x echo p99 + the node's own forecast compute p99.
 
-    .venv/bin/python benchmarks/bench_latency.py [--seconds 60] [--model PATH] [--json OUT]
+``--phases sequential`` (default): one run, one client, the same messages replayed twice: first into the
+echo node alone, then into predictor_node alone, so neither baseline nor node competes with the other for
+the 2 CPU cores. ``--phases concurrent`` (the original form): both processes up at once and fed the same
+messages, so the echo's numbers include the node's CPU load (and vice versa).
+
+    .venv/bin/python benchmarks/bench_latency.py [--seconds 60] [--phases sequential|concurrent] [-p NAME:=VALUE] [--model PATH] [--json OUT]
 """
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 
 from lhdyn_ros import resources
-from lhdyn_ros.node.replay import ReplayClient, accuracy, latency_summary, launch, load_flights, stop
+from lhdyn_ros.node.replay import ReplayClient, Received, accuracy, latency_summary, launch, load_flights, stop
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -26,6 +32,10 @@ def main():
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--model", default=None, help="checkpoint; default: bundled model, else untrained")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--phases", choices=("sequential", "concurrent"), default="sequential",
+                    help="echo and node one after the other on the same messages (default), or at once")
+    ap.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="extra predictor_node parameter, e.g. -p forecast_newest_only:=false")
     args = ap.parse_args()
     model = args.model or str(resources.pretrained_dir() / "compact_tcn.pt")
     if not Path(model).is_file():
@@ -43,40 +53,75 @@ def main():
             break
         chosen.append(f)
         total += float(f.t[-1])
-    node = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p", f"model_path:={model}"],
-                  "/tmp/lhdyn_bench_node.log")
-    echo = launch([sys.executable, "-m", "lhdyn_ros.node.replay", "echo"], "/tmp/lhdyn_bench_echo.log")
+    node_cmd = [sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p", f"model_path:={model}"]
+    for extra in args.param:
+        node_cmd += ["-p", extra]
+    echo_cmd = [sys.executable, "-m", "lhdyn_ros.node.replay", "echo"]
+    node_log, echo_log = "/tmp/lhdyn_bench_node.log", "/tmp/lhdyn_bench_echo.log"
     diag = {}
-    try:
-        rclpy.init()
-        c = ReplayClient(echo_topic="/odom_echo", keep_paths=True)
+    procs = []
+    rclpy.init()
+    c = ReplayClient(echo_topic="/odom_echo", keep_paths=True)
 
-        def on_diag(msg):
-            for s in msg.status:
-                if s.name == "lhdyn_ros: predictor_node":
-                    diag.update({kv.key: kv.value for kv in s.values})
-        c.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
-        if not c.wait_for({c.pub_odom: 2, c.pub_motor: 1}, 60):
-            sys.exit("predictor_node / echo did not come up; see /tmp/lhdyn_bench_node.log")
+    def on_diag(msg):
+        for s in msg.status:
+            if s.name == "lhdyn_ros: predictor_node":
+                diag.update({kv.key: kv.value for kv in s.values})
+    c.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+
+    def node_up():
+        return c.count_publishers("/predictor_node/forecast") >= 1 and c.pub_motor.get_subscription_count() >= 1
+
+    def echo_up():
+        return c.count_publishers("/odom_echo") >= 1
+
+    def wait(cond, what, log, timeout=60.0):
+        end = time.monotonic() + timeout
+        while not cond():
+            if time.monotonic() > end:
+                sys.exit(f"{what} did not come up; see {log}")
+            rclpy.spin_once(c, timeout_sec=0.05)
         c.spin_for(1.0)
+
+    def phase():
+        c.rx = Received()
         c.replay(chosen, rate_hz=100.0)
         c.spin_for(1.5)
-        lat = latency_summary(c.rx)
-        acc = accuracy(chosen, c.rx)
+        return c.rx
+    try:
+        if args.phases == "concurrent":
+            procs += [launch(node_cmd, node_log), launch(echo_cmd, echo_log)]
+            wait(lambda: node_up() and echo_up(), "predictor_node / echo", node_log)
+            rx_echo = rx_node = phase()
+        else:
+            procs.append(launch(echo_cmd, echo_log))
+            wait(echo_up, "echo node", echo_log)
+            rx_echo = phase()
+            stop(procs.pop())
+            procs.append(launch(node_cmd, node_log))
+            wait(node_up, "predictor_node", node_log)
+            rx_node = phase()
+        lat = latency_summary(rx_node)
+        lat["echo"] = latency_summary(rx_echo)["echo"]
+        acc = accuracy(chosen, rx_node)
         acc.pop("per_step_mean_m", None)
     finally:
-        stop(node)
-        stop(echo)
+        for proc in procs:
+            stop(proc)
+        c.destroy_node()
+        rclpy.shutdown()
     compute_p99 = float(diag.get("compute_ms_p99", "nan"))
     f, e = lat["forecast"], lat["echo"]
     bound = 2 * e["p99_ms"] + compute_p99
-    print(f"replayed {len(chosen)} flights, {total:.1f} s, {lat['odometry_sent']} odometry messages at 100 Hz")
+    print(f"replayed {len(chosen)} flights, {total:.1f} s, {lat['odometry_sent']} odometry messages at 100 Hz, "
+          f"echo and node {args.phases}")
     print(f"echo     : p50 {e['p50_ms']:.2f} ms  p99 {e['p99_ms']:.2f} ms  (n {e['n']})")
     print(f"forecast : p50 {f['p50_ms']:.2f} ms  p99 {f['p99_ms']:.2f} ms  max {f['max_ms']:.2f} ms (n {f['n']})")
     print(f"node forecast compute: p50 {diag.get('compute_ms_p50')} ms  p99 {compute_p99:.2f} ms")
     print(f"odometry without forecast: {lat['odometry_without_forecast']} "
           f"(of which {19 * len(chosen)} are the 0.19 s history fill at each flight start)")
-    print(f"non-finite forecasts: {lat['nonfinite_paths']}")
+    superseded = diag.get("count.odometry_superseded", "0")
+    print(f"non-finite forecasts: {lat['nonfinite_paths']}; stale odometry superseded by a newer one: {superseded}")
     print(f"bar: forecast p99 {f['p99_ms']:.2f} ms <= 2 x echo p99 + compute p99 = {bound:.2f} ms: "
           f"{'PASS' if f['p99_ms'] <= bound else 'FAIL'}")
     print(f"accuracy: {json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in acc.items()})}")
