@@ -10,7 +10,11 @@ echo node alone, then into predictor_node alone, so neither baseline nor node co
 the 2 CPU cores. ``--phases concurrent`` (the original form): both processes up at once and fed the same
 messages, so the echo's numbers include the node's CPU load (and vice versa).
 
-    .venv/bin/python benchmarks/bench_latency.py [--seconds 60] [--phases sequential|concurrent] [-p NAME:=VALUE] [--model PATH] [--json OUT]
+``--receive raw`` (default): the client notes the receive time of a forecast or echo when its serialized
+bytes are handed over, then converts them (the same for both; rclpy's Python conversion of a 60-pose Path
+alone costs ~1 ms of the client's time). ``--receive message``: after that conversion.
+
+    .venv/bin/python benchmarks/bench_latency.py [--seconds 60] [--phases sequential|concurrent] [--receive raw|message] [-p NAME:=VALUE] [--model PATH] [--json OUT]
 """
 import argparse
 import json
@@ -34,6 +38,9 @@ def main():
     ap.add_argument("--json", default=None)
     ap.add_argument("--phases", choices=("sequential", "concurrent"), default="sequential",
                     help="echo and node one after the other on the same messages (default), or at once")
+    ap.add_argument("--receive", choices=("raw", "message"), default="raw",
+                    help="client receive time: when the serialized message arrives (default), or after "
+                         "rclpy has converted it to a Python message (~1 ms more for a 60-pose Path)")
     ap.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                     help="extra predictor_node parameter, e.g. -p forecast_newest_only:=false")
     args = ap.parse_args()
@@ -61,7 +68,7 @@ def main():
     diag = {}
     procs = []
     rclpy.init()
-    c = ReplayClient(echo_topic="/odom_echo", keep_paths=True)
+    c = ReplayClient(echo_topic="/odom_echo", keep_paths=True, receive_raw=args.receive == "raw")
 
     def on_diag(msg):
         for s in msg.status:
@@ -114,7 +121,7 @@ def main():
     f, e = lat["forecast"], lat["echo"]
     bound = 2 * e["p99_ms"] + compute_p99
     print(f"replayed {len(chosen)} flights, {total:.1f} s, {lat['odometry_sent']} odometry messages at 100 Hz, "
-          f"echo and node {args.phases}")
+          f"echo and node {args.phases}, receive {args.receive}")
     print(f"echo     : p50 {e['p50_ms']:.2f} ms  p99 {e['p99_ms']:.2f} ms  (n {e['n']})")
     print(f"forecast : p50 {f['p50_ms']:.2f} ms  p99 {f['p99_ms']:.2f} ms  max {f['max_ms']:.2f} ms (n {f['n']})")
     print(f"node forecast compute: p50 {diag.get('compute_ms_p50')} ms  p99 {compute_p99:.2f} ms")

@@ -23,6 +23,7 @@ import rclpy
 import rclpy.executors
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from nav_msgs.msg import Odometry, Path
 from std_msgs.msg import Float32MultiArray
 
@@ -115,19 +116,26 @@ class ReplayClient(Node):
 
     def __init__(self, node_name: str = "predictor_node", odom_topic: str = "/odom",
                  motor_topic: str = "/motor_speeds", echo_topic: str | None = None, keep_paths: bool = True,
-                 dt: float = 0.01):
+                 dt: float = 0.01, receive_raw: bool = False):
+        """``receive_raw``: take forecasts and echoes as serialized bytes and note the receive time before
+        converting them to Python messages (rclpy's conversion of a 60-pose Path costs ~1 ms, an
+        Odometry ~0.04 ms: that is this client's cost, not the link's); else the time is noted in the
+        callback, after rclpy's conversion."""
         super().__init__("lhdyn_replay_client")
         self.pub_odom = self.create_publisher(Odometry, odom_topic, QOS)
         self.pub_motor = self.create_publisher(Float32MultiArray, motor_topic, QOS)
-        self.create_subscription(Path, f"/{node_name}/forecast", self._on_path, QOS)
+        self.receive_raw = receive_raw
+        self.create_subscription(Path, f"/{node_name}/forecast", self._on_path, QOS, raw=receive_raw)
         if echo_topic:
-            self.create_subscription(Odometry, echo_topic, self._on_echo, QOS)
+            self.create_subscription(Odometry, echo_topic, self._on_echo, QOS, raw=receive_raw)
         self.rx = Received()
         self.keep_paths = keep_paths
         self.dt_ns = int(round(dt * 1e9))
 
     def _on_path(self, msg: Path) -> None:
         now = time.perf_counter()
+        if self.receive_raw:
+            msg = deserialize_message(msg, Path)
         key = convert.stamp_to_ns(msg.header.stamp)
         sent = self.rx.sent.get(key)
         if sent is not None:
@@ -147,6 +155,8 @@ class ReplayClient(Node):
 
     def _on_echo(self, msg: Odometry) -> None:
         now = time.perf_counter()
+        if self.receive_raw:
+            msg = deserialize_message(msg, Odometry)
         key = convert.stamp_to_ns(msg.header.stamp)
         sent = self.rx.sent.get(key)
         if sent is not None:
@@ -183,14 +193,14 @@ class ReplayClient(Node):
             events.sort()
             for t, kind, i in events:
                 due = start + (offset + t) / speed
-                while True:
-                    left = due - time.perf_counter()
+                while True:  # serve callbacks while waiting (receive times stay honest), sleep only the
+                    left = due - time.perf_counter()  # last 0.6 ms (rclpy's wait overshoots ~0.2-0.4 ms)
                     if left <= 0:
                         break
-                    if left > 0.002:
-                        rclpy.spin_once(self, timeout_sec=left - 0.0015)
+                    if left > 0.0006:
+                        rclpy.spin_once(self, timeout_sec=left - 0.0004)
                     else:
-                        time.sleep(max(left, 0))
+                        time.sleep(left)
                 if kind < 0:
                     self.pub_motor.publish(motor_msg(f.u[i] * motor_units_scale))
                 else:
