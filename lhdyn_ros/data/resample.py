@@ -93,8 +93,11 @@ def _clean_motors(motors, repairs, path, topic):
     return t[idx], u[idx]
 
 
-def _bracket(ts, grid, max_gap):
-    """Left sample index, weight in [0, 1] and validity (inside, spacing <= max_gap) of each grid time."""
+def bracket(ts, grid, max_gap=np.inf):
+    """Left sample index, weight in [0, 1] and validity (inside, spacing <= max_gap) of each grid time.
+
+    ``ts``: increasing sample times (>= 2), ``grid``: query times. Shared with the node's online resampling.
+    """
     i = np.searchsorted(ts, grid, side="right") - 1
     inside = (i >= 0) & (i < len(ts) - 1) | ((i == len(ts) - 1) & (grid == ts[-1]))
     i = np.clip(i, 0, len(ts) - 2)
@@ -104,7 +107,8 @@ def _bracket(ts, grid, max_gap):
     return i, s, valid
 
 
-def _lerp(x, i, s):
+def lerp(x, i, s):
+    """Linear interpolation of samples ``x`` between ``x[i]`` and ``x[i + 1]`` with weights ``s``."""
     return x[i] + (x[i + 1] - x[i]) * s[:, None]
 
 
@@ -143,8 +147,8 @@ def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: 
     k0 = np.ceil((start - ot[0]) * rate_hz - 1e-6)
     n = int(np.floor((stop - ot[0]) * rate_hz + 1e-6) - k0) + 1
     grid = ot[0] + (k0 + np.arange(n)) * dt
-    oi, os_, ovalid = _bracket(ot, grid, gap_of(ot))
-    mi, ms, mvalid = _bracket(mt, grid, gap_of(mt))
+    oi, os_, ovalid = bracket(ot, grid, gap_of(ot))
+    mi, ms, mvalid = bracket(mt, grid, gap_of(mt))
     valid = ovalid & mvalid
     runs = _runs(valid)
     if len(runs) > 1:
@@ -163,8 +167,8 @@ def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: 
         m = dict(meta or {})
         m.update({"t0_ns": t0_ns, "source": str(path) if path is not None else None,
                   "odom_topic": streams.odom_topic, "motor_topic": streams.motor_topic})
-        flights.append(Flight.from_arrays(part, grid[sl], _lerp(op, i, s), _lerp(ov, i, s), q,
-                                          _lerp(ow, i, s), _lerp(mu, mi[sl], ms[sl]), split=split, meta=m))
+        flights.append(Flight.from_arrays(part, grid[sl], lerp(op, i, s), lerp(ov, i, s), q,
+                                          lerp(ow, i, s), lerp(mu, mi[sl], ms[sl]), split=split, meta=m))
     if not flights:
         raise DataError(f"no piece of at least {min_seconds:g} s without gaps", path,
                         f"{streams.odom_topic}, {streams.motor_topic}",

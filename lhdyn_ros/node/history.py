@@ -17,6 +17,7 @@ import numpy as np
 
 from .. import quaternion as quat
 from .. import state
+from ..data import resample
 
 
 class NotReady(Exception):
@@ -97,12 +98,9 @@ class SampleRing:
         if len(gaps) and gaps.max() > max_gap_s:
             raise NotReady(f"odometry gap of {gaps.max():.3f} s (limit {max_gap_s:.3f} s) in the last "
                            f"{(history - 1) * dt:.3f} s")
-        k = np.clip(np.searchsorted(ts, grid, side="right") - 1, 0, n - 2)
-        t0, t1 = ts[k], ts[k + 1]
-        s = np.clip((grid - t0) / (t1 - t0), 0.0, 1.0)
-        r0, r1 = rows[k], rows[k + 1]
+        k, s, _ = resample.bracket(ts, grid)  # bounds and gaps were checked above
         res = out if out is not None else np.empty((history, state.ROW_DIM), dtype=np.float64)
-        res[:] = r0 + (r1 - r0) * s[:, None]  # p, v, w, u (q overwritten below)
+        res[:] = resample.lerp(rows, k, s)  # p, v, w, u (q overwritten below)
         q = quat.make_continuous(rows[:, state.Q])
         res[:, state.Q] = quat.slerp(q[k], q[k + 1], s)
         if res[-1, state.Q.start] < 0:  # one sign for the whole window, current attitude with w >= 0
