@@ -88,25 +88,30 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame="body", 
         bar.refresh()
 
     flights, repairs_by_source, sources = [], {}, []
-    for path, sim_split, entry in items:
-        bar.set_description(f"bag2dataset {path.name}")
-        if path.suffix.lower() == ".csv":
-            streams = importers.read_csv(path, csv_format, motor_units=motor_units)  # CSV velocities: world
-        else:
-            streams = bagio.read_streams(path, odom_topic, motor_topic, twist_frame, motor_units, progress=tick)
-        this_split = split if split != "auto" else (sim_split or "train")
-        meta = {"storage": streams.storage, "odom_type": streams.odom_type, "motor_type": streams.motor_type}
-        if entry:
-            meta.update({k: entry[k] for k in ("family", "speed", "seed") if k in entry})
-        name = path.name[:-len(path.suffix)] if path.suffix else path.name
-        fl, rep = resample.to_flights(streams, rate_hz=rate_hz, name=name, split=this_split, max_gap=max_gap,
-                                      min_seconds=min_seconds, meta=meta)
-        flights.extend(fl)
-        repairs_by_source[str(path)] = dict(rep)
-        sources.append({"path": str(path), "storage": streams.storage, "odom_topic": streams.odom_topic,
-                        "motor_topic": streams.motor_topic, "frame_id": streams.frame_id,
-                        "child_frame_id": streams.child_frame_id, "split": this_split, "flights": len(fl)})
-        bar.update(1)
+    try:
+        for path, sim_split, entry in items:
+            bar.set_description(f"bag2dataset {path.name}")
+            if path.suffix.lower() == ".csv":
+                streams = importers.read_csv(path, csv_format, motor_units=motor_units)  # CSV velocities: world
+            else:
+                streams = bagio.read_streams(path, odom_topic, motor_topic, twist_frame, motor_units, progress=tick)
+            this_split = split if split != "auto" else (sim_split or "train")
+            meta = {"storage": streams.storage, "odom_type": streams.odom_type, "motor_type": streams.motor_type}
+            if entry:
+                meta.update({k: entry[k] for k in ("family", "speed", "seed") if k in entry})
+            name = path.name[:-len(path.suffix)] if path.suffix else path.name
+            fl, rep = resample.to_flights(streams, rate_hz=rate_hz, name=name, split=this_split, max_gap=max_gap,
+                                          min_seconds=min_seconds, meta=meta)
+            flights.extend(fl)
+            repairs_by_source[str(path)] = dict(rep)
+            sources.append({"path": str(path), "storage": streams.storage, "odom_topic": streams.odom_topic,
+                            "motor_topic": streams.motor_topic, "frame_id": streams.frame_id,
+                            "child_frame_id": streams.child_frame_id, "split": this_split, "flights": len(fl)})
+            bar.update(1)
+    except BaseException:
+        bar.leave = False  # clear the bar so the error stands alone on its line
+        bar.close()
+        raise
     bar.close()
     extra = {"sources": sources, "repairs": repairs_by_source,
              "topics": sorted({s["odom_topic"] for s in sources} | {s["motor_topic"] for s in sources}),
