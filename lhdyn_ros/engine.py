@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from . import quaternion as quat
 from . import rollout, state
 from .errors import ModelError
 
@@ -44,19 +45,12 @@ _FEATURE_COLUMN = {"v": (0, 3), "q": (6, 10), "w": (3, 6), "u": (10, 14)}  # -> 
 
 
 def _quat_product_matrix() -> torch.Tensor:
-    """(16, 4) matrix E with ``(a ⊗ b) = (a[:, :, None] * b[:, None, :]).reshape(-1, 16) @ E`` (Hamilton)."""
-    e = torch.zeros(4, 4, 4)
-    # rows of the product in terms of a_j b_k, same formula as quaternion.multiply
-    terms = {
-        0: [(0, 0, 1), (1, 1, -1), (2, 2, -1), (3, 3, -1)],
-        1: [(0, 1, 1), (1, 0, 1), (2, 3, 1), (3, 2, -1)],
-        2: [(0, 2, 1), (1, 3, -1), (2, 0, 1), (3, 1, 1)],
-        3: [(0, 3, 1), (1, 2, 1), (2, 1, -1), (3, 0, 1)],
-    }
-    for i, ts in terms.items():
-        for j, k, s in ts:
-            e[j, k, i] = s
-    return e.reshape(16, 4)
+    """(16, 4) matrix E with ``(a ⊗ b) = (a[:, :, None] * b[:, None, :]).reshape(-1, 16) @ E`` (Hamilton).
+
+    Row ``4j + k`` is ``e_j ⊗ e_k`` of the basis quaternions, taken from :func:`lhdyn_ros.quaternion.multiply`.
+    """
+    basis = torch.eye(4)
+    return quat.multiply(basis[:, None, :].expand(4, 4, 4), basis[None, :, :].expand(4, 4, 4)).reshape(16, 4)
 
 
 def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d):
