@@ -65,22 +65,19 @@ def unroll(model, history_rows, future_u, truth=None, protocol: str = "coupled",
     att_window = history_rows if paper else None
     out = []
     for i in range(steps):
-        vqw = model(window, att_window)
+        # paper: the combined forecast, v, w from the velocity network and q from the attitude network
+        x = next_state(window[:, -1], model(window, att_window), dt)
+        out.append(x)
+        if i + 1 == steps:
+            break
         if paper:
-            # the combined forecast: v, w from the velocity network, q from the attitude network
-            x = next_state(window[:, -1], vqw, dt)
             true_i = truth[:, i, :state.STATE_DIM]
             x_vel = torch.cat([x[:, state.P], x[:, state.V], true_i[:, state.Q], x[:, state.W]], dim=1)
             x_att = torch.cat([true_i[:, state.P], true_i[:, state.V], x[:, state.Q], true_i[:, state.W]], dim=1)
-            out.append(x)
-            if i + 1 < steps:
-                window = _slide(window, x_vel, future_u[:, i])
-                att_window = _slide(att_window, x_att, future_u[:, i])
+            window = _slide(window, x_vel, future_u[:, i])
+            att_window = _slide(att_window, x_att, future_u[:, i])
         else:
-            x = next_state(window[:, -1], vqw, dt)
-            out.append(x)
-            if i + 1 < steps:
-                window = _slide(window, x, future_u[:, i])
+            window = _slide(window, x, future_u[:, i])
     return torch.stack(out, dim=1)
 
 
