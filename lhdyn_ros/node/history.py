@@ -68,11 +68,6 @@ class SampleRing:
         self.count = min(self.count + 1, self.capacity)
         return result
 
-    def _ordered(self, n: int):
-        """The newest ``n`` samples, oldest first (copies, n <= count)."""
-        idx = (self.head - n + np.arange(n)) % self.capacity
-        return self.t[idx], self.rows[idx]
-
     def window(self, t_end: float, history: int, dt: float, max_gap_s: float, out: np.ndarray | None = None):
         """(H, 17) rows at ``t_end - (H-1-i)·dt``, i = 0..H-1, interpolated from the ring.
 
@@ -84,16 +79,17 @@ class SampleRing:
             raise NotReady("waiting for odometry" if self.count == 0 else "one odometry sample so far")
         grid = t_end - dt * np.arange(history - 1, -1, -1, dtype=np.float64)
         t_first = grid[0]
-        # Oldest sample needed: the last one at or before t_first. Search from the newest backwards.
-        ts_all, _ = self._ordered(self.count)
+        # Oldest sample needed: the last one at or before t_first. Only the stamps are gathered to find it;
+        # the rows are gathered for the samples from there on.
+        order = (self.head - self.count + np.arange(self.count)) % self.capacity  # oldest first
+        ts_all = self.t[order]
         start = int(np.searchsorted(ts_all, t_first, side="right")) - 1
         if start < 0:
             span = ts_all[-1] - ts_all[0]
             raise NotReady(f"history {span:.3f} s of odometry, need {(history - 1) * dt:.3f} s")
         if t_end > ts_all[-1] + 1e-9:
             raise NotReady("forecast time is after the newest odometry")
-        n = self.count - start
-        ts, rows = self._ordered(n)
+        ts, rows = ts_all[start:], self.rows[order[start:]]
         gaps = np.diff(ts)
         if len(gaps) and gaps.max() > max_gap_s:
             raise NotReady(f"odometry gap of {gaps.max():.3f} s (limit {max_gap_s:.3f} s) in the last "
