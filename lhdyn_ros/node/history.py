@@ -68,7 +68,7 @@ class SampleRing:
         self.count = min(self.count + 1, self.capacity)
         return result
 
-    def window(self, t_end: float, history: int, dt: float, max_gap_s: float, out: np.ndarray | None = None):
+    def window(self, t_end: float, history: int, dt: float, max_gap_s: float) -> np.ndarray:
         """(H, 17) rows at ``t_end - (H-1-i)·dt``, i = 0..H-1, interpolated from the ring.
 
         Raises :class:`NotReady` if the ring does not reach back to the first grid time, if ``t_end`` is
@@ -95,8 +95,7 @@ class SampleRing:
             raise NotReady(f"odometry gap of {gaps.max():.3f} s (limit {max_gap_s:.3f} s) in the last "
                            f"{(history - 1) * dt:.3f} s")
         k, s, _ = resample.bracket(ts, grid)  # bounds and gaps were checked above
-        res = out if out is not None else np.empty((history, state.ROW_DIM), dtype=np.float64)
-        res[:] = resample.lerp(rows, k, s)  # p, v, w, u (q overwritten below)
+        res = resample.lerp(rows, k, s)  # a new (H, 17) array: p, v, w, u (q overwritten below)
         q = quat.make_continuous(rows[:, state.Q])
         res[:, state.Q] = quat.slerp(q[k], q[k + 1], s)
         if res[-1, state.Q.start] < 0:  # one sign for the whole window, current attitude with w >= 0

@@ -135,7 +135,6 @@ class PredictorNode(Node):
         self._path_builder = convert.PathBuilder()      # Path messages for the service
         self._path_serializer = convert.PathSerializer()  # the published Path, as CDR bytes
         self._compute_ms = []        # recent forecast compute times, for diagnostics
-        self._window = np.empty((self.history, state.ROW_DIM))
         self._row = np.empty(state.ROW_DIM)
 
         depth = int(p["qos_depth"])
@@ -322,7 +321,7 @@ class PredictorNode(Node):
             self.health.problem("no_odom", f"{self.p['odom_topic']}: no odometry received yet")
             return None
         try:
-            rows = self.ring.window(t_end, self.history, self.dt, float(self.p["max_gap_s"]), self._window)
+            rows = self.ring.window(t_end, self.history, self.dt, float(self.p["max_gap_s"]))
         except NotReady as exc:
             self.health.problem("not_ready", f"no forecast: {exc}")
             return None
@@ -331,7 +330,7 @@ class PredictorNode(Node):
                      f"motor speeds older than {self.p['motor_stale_s']} s on ")
             self.health.problem("motor_stale", f"no forecast: {cause}{self.p['motor_topic']}")
             return None
-        return rows.copy()
+        return rows  # a new array: callers write step 0's control into it
 
     def _future_controls(self, rows: np.ndarray) -> np.ndarray:
         """(T, 4) controls for steps 1..T (step 0's control is written into the history's last row)."""
