@@ -150,24 +150,8 @@ def ns_to_stamp(ns: int) -> Time:
 
 def forecast_path(stamp_ns: int, dt: float, states: np.ndarray, frame_id: str) -> Path:
     """``nav_msgs/msg/Path`` of a (T, 13) forecast: header stamp ``stamp_ns`` (the odometry's, exactly),
-    pose k (0-based) at ``stamp + (k+1)·dt``."""
-    path = Path()
-    path.header.frame_id = frame_id
-    path.header.stamp = ns_to_stamp(stamp_ns)
-    q_xyzw = quat.to_xyzw(states[:, state.Q]).tolist()
-    pos = states[:, state.P].tolist()
-    dt_ns = int(round(dt * 1e9))
-    poses = []
-    for k in range(states.shape[0]):
-        ps = PoseStamped()
-        ps.header.frame_id = frame_id
-        ps.header.stamp = ns_to_stamp(stamp_ns + (k + 1) * dt_ns)
-        pp, oo = ps.pose.position, ps.pose.orientation
-        pp.x, pp.y, pp.z = pos[k]
-        oo.x, oo.y, oo.z, oo.w = q_xyzw[k]
-        poses.append(ps)
-    path.poses = poses
-    return path
+    pose k (0-based) at ``stamp + (k+1)·dt``. A new message each call (see :class:`PathBuilder`)."""
+    return PathBuilder().fill(stamp_ns, dt, states, frame_id)
 
 
 class PathBuilder:
