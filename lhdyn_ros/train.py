@@ -30,6 +30,7 @@ from .data.flight import Dataset
 from .data.windows import WindowSet
 from .errors import DataError, TrainingError
 from .model import ATTITUDE_FRAMES, ENCODERS, PREDICTORS, PRESETS, build_model, describe, preset
+from .state import Q, V, W
 
 
 @dataclass
@@ -74,9 +75,9 @@ def learning_rate(step: int, cfg: TrainConfig) -> float:
 
 def multistep_loss(pred, truth):
     """Eq. (6) on ``[v, q, w]``: mean over windows and steps of the squared state error (see module doc)."""
-    dv = (pred[..., 3:6] - truth[..., 3:6]).pow(2).sum(-1)
-    dw = (pred[..., 10:13] - truth[..., 10:13]).pow(2).sum(-1)
-    dq = 2.0 - 2.0 * (pred[..., 6:10] * truth[..., 6:10]).sum(-1).abs()
+    dv = (pred[..., V] - truth[..., V]).pow(2).sum(-1)
+    dw = (pred[..., W] - truth[..., W]).pow(2).sum(-1)
+    dq = 2.0 - 2.0 * (pred[..., Q] * truth[..., Q]).sum(-1).abs()
     return (dv + dw + dq).mean()
 
 
