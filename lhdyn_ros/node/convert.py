@@ -28,8 +28,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from .. import quaternion as quat
 from .. import state
-
-RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+from ..data.bagio import RPM_TO_RAD_S
 
 
 class BadInput(ValueError):
@@ -38,14 +37,6 @@ class BadInput(ValueError):
 
 def stamp_to_s(stamp) -> float:
     return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
-
-
-def s_to_stamp(t: float) -> Time:
-    sec = math.floor(t)
-    nsec = int(round((t - sec) * 1e9))
-    if nsec >= 1_000_000_000:
-        sec, nsec = sec + 1, nsec - 1_000_000_000
-    return Time(sec=int(sec), nanosec=nsec)
 
 
 def odometry_in(msg, twist_frame: str = "body", notes: list | None = None):
