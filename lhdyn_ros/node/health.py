@@ -35,24 +35,27 @@ class Health:
         self.count(key)
         if self.fatal is None:
             self.level, self.message = level, text
-        now = self.clock()
-        last = self._last_log.get(key)
-        if last is None or now - last >= self.throttle_s:
+        if self._log_due(key):
             extra = self._suppressed.pop(key, 0)
             more = f" (+{extra} more since the last warning)" if extra else ""
             (self.logger.error if level == ERROR else self.logger.warning)(f"{text}{more}")
-            self._last_log[key] = now
         else:
             self._suppressed[key] = self._suppressed.get(key, 0) + 1
 
     def note(self, key: str, text: str) -> None:
         """A repaired input (message kept): counted and logged throttled, the status stays as it is."""
         self.count(key)
+        if self._log_due(key):
+            self.logger.warning(text)
+
+    def _log_due(self, key: str) -> bool:
+        """Whether ``key`` may be logged now (none in the last ``throttle_s``); if so, from now on not."""
         now = self.clock()
         last = self._last_log.get(key)
-        if last is None or now - last >= self.throttle_s:
-            self.logger.warning(text)
-            self._last_log[key] = now
+        if last is not None and now - last < self.throttle_s:
+            return False
+        self._last_log[key] = now
+        return True
 
     def set_fatal(self, text: str) -> None:
         self.fatal = text
