@@ -286,9 +286,8 @@ class ForecastEngine:
         """(K, H', 17) or (H', 17) rows (the last H are used) and (K, T, 4) or (T, 4) controls, rad/s
         -> (K, T, 13) (or (T, 13)) ``[p, v, q, w]``; NumPy in -> NumPy float64 out, torch in -> torch out."""
         as_numpy = isinstance(history_rows, np.ndarray)
-        hist = torch.as_tensor(np.asarray(history_rows) if as_numpy else history_rows, dtype=torch.float32)
-        fut = torch.as_tensor(np.asarray(future_u) if isinstance(future_u, np.ndarray) else future_u,
-                              dtype=torch.float32)
+        hist = torch.as_tensor(history_rows, dtype=torch.float32)
+        fut = torch.as_tensor(future_u, dtype=torch.float32)
         single = hist.dim() == 2
         if single:
             hist, fut = hist.unsqueeze(0), fut.unsqueeze(0) if fut.dim() == 2 else fut
@@ -299,8 +298,6 @@ class ForecastEngine:
             raise ValueError(f"future_u must be (K, T, 4) with K = {hist.shape[0]}, got {tuple(fut.shape)}")
         if fut.shape[0] != hist.shape[0]:
             fut = fut.expand(hist.shape[0], -1, -1)
-        if hist.shape[0] == 1 and fut.shape[0] > 1:
-            hist = hist.expand(fut.shape[0], -1, -1)
         hist = hist[:, -self.history:]
         with torch.inference_mode():
             out = self._fast_forecast(hist, fut) if self.mode == "fast" else self._exact_forecast(hist, fut)
@@ -310,7 +307,7 @@ class ForecastEngine:
 
     def forecast_candidates(self, history_rows, candidates):
         """One history (H', 17) against K control sequences (K, T, 4) -> (K, T, 13)."""
-        hist = np.asarray(history_rows) if isinstance(history_rows, np.ndarray) else history_rows
+        hist = history_rows
         if isinstance(hist, np.ndarray):
             hist = np.broadcast_to(hist[None], (len(candidates),) + hist.shape)
         else:
