@@ -28,7 +28,7 @@ every level from cached older columns (``lhdyn_ros.engine``) is exactly equal to
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
@@ -430,11 +430,6 @@ def describe(model: DynamicsModel) -> str:
     if cfg.encoder == "tcn":
         text += f", receptive field {cfg.receptive_field}"
     return text
-
-
-def with_overrides(cfg: ModelConfig, **changes) -> ModelConfig:
-    """A copy of ``cfg`` with fields replaced (validated)."""
-    return replace(cfg, **changes)
 
 
 __all__ = ["ModelConfig", "features", "preset", "build_model", "DynamicsModel", "Network", "TCNEncoder",
