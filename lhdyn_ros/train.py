@@ -147,8 +147,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
             raise TrainingError("last.pt has no training state", str(last_path), hint="start a new run")
         state = blob["train"]
         saved = TrainConfig(**state["config"])
-        if cfg.iterations != saved.iterations:
-            saved.iterations = cfg.iterations
+        saved.iterations = cfg.iterations
         cfg = saved
     elif resume:
         log(f"lhdyn train: no {last_path} to resume from, starting a new run")
