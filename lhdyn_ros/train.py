@@ -187,13 +187,14 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
 
     def save(val: dict):
         nonlocal best
-        train_state = {"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "best": best,
-                       "history": history, "torch_rng": torch.get_rng_state(), "fingerprint": ds.fingerprint()}
+        scores = {"step": step, **val}
         if val["loss"] < best:
             best = val["loss"]
-            train_state["best"] = best
-            checkpoint.save_checkpoint(best_path, model, ds.rate_hz, data_info, {"step": step, **val})
-        checkpoint.save_checkpoint(last_path, model, ds.rate_hz, data_info, {"step": step, **val}, train_state)
+            checkpoint.save_checkpoint(best_path, model, ds.rate_hz, data_info, scores)
+        train_state = {"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "best": best,
+                       "history": history, "torch_rng": torch.get_rng_state(),
+                       "fingerprint": data_info["fingerprint"]}
+        checkpoint.save_checkpoint(last_path, model, ds.rate_hz, data_info, scores, train_state)
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
