@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 from .errors import DataError, LhdynError
-from . import resources
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -66,10 +65,11 @@ def _plot(flight, rx, acc, png: Path) -> None:
 def run(args) -> int:
     import rclpy
 
+    from .node.predictor_node import default_model_path
     from .node.replay import ReplayClient, accuracy, latency_summary, launch, load_flights, stop
 
     bag = Path(args.bag) if args.bag else _default_bag()
-    model = Path(args.model) if args.model else resources.pretrained_dir() / "compact_tcn.pt"
+    model = Path(args.model or default_model_path())
     if not model.is_file():
         raise LhdynError("model file does not exist", str(model),
                          hint="pass --model RUN/model.pt, or rebuild the bundled model (see README)")
