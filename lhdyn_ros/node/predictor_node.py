@@ -142,10 +142,9 @@ class PredictorNode(Node):
                        else ReliabilityPolicy.RELIABLE)
         qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=reliability,
                             durability=DurabilityPolicy.VOLATILE)
-        qos_out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
-        qos_cmd = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        # outputs and the command inputs (planned controls, candidates) share one reliable profile
+        qos_out = qos_cmd = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
         self.pub_path = self.create_publisher(Path, "~/forecast", qos_out)
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", qos_out)
         self.pub_cand = self.create_publisher(Float32MultiArray, "~/candidate_forecasts", qos_out)
