@@ -58,7 +58,6 @@ def _clean_odom(odom, repairs, path, topic):
     nonfinite = ~finite & ~bad_q
     if nonfinite.any():
         repairs["odometry: non-finite samples dropped"] += int(nonfinite.sum())
-    finite &= ~bad_q
     if bad_q.any():
         repairs["odometry: non-unit quaternions dropped"] += int(bad_q.sum())
     keep = finite & ~bad_q
