@@ -97,6 +97,14 @@ CHOICES = {
 }
 
 
+def apply_controls(rows: np.ndarray, seq: np.ndarray) -> np.ndarray:
+    """Commanded controls ``seq`` (..., T, 4) from now on: step 0 acts over the history's last row, so it
+    is written into ``rows[..., -1, U]`` (in place); returns the controls of steps 1..T (..., T, 4), the
+    last one held."""
+    rows[..., -1, state.U] = seq[..., 0, :]
+    return np.concatenate([seq[..., 1:, :], seq[..., -1:, :]], axis=-2)
+
+
 def default_model_path() -> str:
     return str(resources.pretrained_dir() / BUNDLED_MODEL)
 
@@ -300,8 +308,7 @@ class PredictorNode(Node):
             return
         k, steps = cand.shape[0], cand.shape[1]
         hist_k = np.repeat(hist[None], k, axis=0)
-        hist_k[:, -1, state.U] = cand[:, 0]        # step 0 of a candidate acts from now on
-        fut = np.concatenate([cand[:, 1:], cand[:, -1:]], axis=1)
+        fut = apply_controls(hist_k, cand)
         out = self.engine.forecast(hist_k, fut)
         if not np.all(np.isfinite(out)):
             self.health.problem("forecast_nonfinite", "candidate forecasts not finite: not published")
@@ -337,9 +344,8 @@ class PredictorNode(Node):
         plan = self._plan
         if plan is not None and time.monotonic() - self._plan_arrival <= self.p["planned_controls_timeout_s"]:
             seq = plan[:T] if len(plan) >= T else np.concatenate([plan, np.repeat(plan[-1:], T - len(plan), 0)])
-            rows[-1, state.U] = seq[0]
             self.health.count("forecasts_with_plan")
-            return np.concatenate([seq[1:], seq[-1:]], axis=0)
+            return apply_controls(rows, seq)
         return np.repeat(rows[-1:, state.U], T, axis=0)
 
     def forecast_and_publish(self, t_end) -> None:

@@ -286,9 +286,6 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
 
 def launch(args: list, log_path=None, env: dict | None = None):
     """Start a ROS process (``[python -m module, ...]`` style args) on the loopback-only DDS profile,
@@ -313,3 +310,7 @@ def stop(proc, timeout: float = 10.0) -> int | None:
             proc.kill()
             proc.wait(5)
     return proc.returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main())
