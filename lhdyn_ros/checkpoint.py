@@ -108,6 +108,11 @@ def load_model(path, map_location="cpu"):
     if list(pre.get("row_columns", [])) != list(state.ROW_COLUMNS) or pre.get("u_scale") != state.U_SCALE:
         raise ModelError("checkpoint uses a different row layout or control scaling", str(path),
                          hint="re-train the model with this version of lhdyn")
+    if int(pre.get("history", cfg.history)) != cfg.history:
+        raise ModelError("checkpoint history does not match its model config", str(path), hint="re-train")
+    if abs(float(pre.get("dt", cfg.dt)) - cfg.dt) > 1e-9 * cfg.dt:
+        raise ModelError(f"checkpoint step {pre.get('dt')} s does not match its model config ({cfg.dt} s)",
+                         str(path), hint="re-train")
     model = build_model(cfg)
     try:
         model.load_state_dict(blob["state_dict"])

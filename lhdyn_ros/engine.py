@@ -32,16 +32,17 @@ from torch import nn
 
 from . import quaternion as quat
 from . import rollout, state
-from .errors import ModelError
 
 MODES = ("fast", "exact")
 
-# Internal column order of the fast engine's state buffer: [v, w, q, u * U_SCALE]. v and w sit together so
-# that the velocity network's (Δv, Δω) is added in one operation; the first level's weights are permuted to
-# read this order instead of model.features' [v, q, w, u].
-_S_V, _S_W, _S_Q, _S_U = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 14)
-_S_DIM = 14
+# Internal column order of the fast engine's state buffer: [v, w, q, u * U_SCALE, v_body]. v and w sit
+# together so that the velocity network's (Δv, Δω) is added in one operation; the first level's weights are
+# permuted to read this order instead of model.features' [v, q, w, u] (v_body = R(q)ᵀ v is what a
+# ``velocity_frame="body"`` model reads as its v input).
+_S_V, _S_W, _S_Q, _S_U, _S_VB = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 14), slice(14, 17)
+_S_DIM = 17
 _FEATURE_COLUMN = {"v": (0, 3), "q": (6, 10), "w": (3, 6), "u": (10, 14)}  # -> columns of the S buffer
+_BODY_V_COLUMN = (14, 17)
 
 
 def _quat_product_matrix() -> torch.Tensor:
@@ -69,14 +70,17 @@ def _tap_matrix(w: torch.Tensor) -> torch.Tensor:
 def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: torch.Tensor,
             Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
             Wd: List[torch.Tensor], bd: List[torch.Tensor], E: torch.Tensor, ident: torch.Tensor,
-            slope: float, first: int, steps: int, kernel: int, body_frame: bool) -> None:
+            slope: float, first: int, steps: int, kernel: int, body_frame: bool, vel_body: bool,
+            rate_prior: bool, dt: float, g_step: torch.Tensor) -> None:
     """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps-1``).
 
     S: (B, L, 14) state buffer; bufs[l]: (B, L, 2, C_l) outputs of TCN level l (both networks);
     W0: (k*14, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs: levels >= 1,
     (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder layers
     (2, in, out), the last one with 6 outputs (attitude padded from 4). ``body_frame``: the attitude output
-    is a body-frame increment, ``q' = q ⊗ δq`` (``ModelConfig.attitude_frame == "body"``), else ``δq ⊗ q``.
+    is a body-frame increment, ``q' = q ⊗ δq`` (``ModelConfig.attitude_frame == "body"``), else ``δq ⊗ q``;
+    ``rate_prior``: ``q' = q ⊗ exp(ω dt) ⊗ δq``; ``vel_body``: Δv is a body-frame increment,
+    ``v' = v + R(q) Δv + g_step``, and columns 14:17 carry ``R(q)ᵀ v`` (``ModelConfig.velocity_frame``).
     """
     B = S.shape[0]
     n_levels = len(Ws) + 1
@@ -104,14 +108,39 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
             e = torch.baddbmm(bd[j], e, Wd[j])
             if j < len(Wd) - 1:
                 e = torch.nn.functional.leaky_relu(e, slope)
-        S[:, c + 1, 0:6] = S[:, c, 0:6] + e[0]
-        dq = e[1, :, 0:4] + ident
         q_prev = S[:, c, 6:10]
+        if vel_body:
+            S[:, c + 1, 0:3] = S[:, c, 0:3] + _rotate(q_prev, e[0, :, 0:3], False) + g_step
+            S[:, c + 1, 3:6] = S[:, c, 3:6] + e[0, :, 3:6]
+        else:
+            S[:, c + 1, 0:6] = S[:, c, 0:6] + e[0]
+        dq = e[1, :, 0:4] + ident
+        if rate_prior:
+            q_prev = (q_prev.unsqueeze(2) * _exp(S[:, c, 3:6] * dt).unsqueeze(1)).reshape(B, 16).mm(E)
         if body_frame:
             q = (q_prev.unsqueeze(2) * dq.unsqueeze(1)).reshape(B, 16).mm(E)
         else:
             q = (dq.unsqueeze(2) * q_prev.unsqueeze(1)).reshape(B, 16).mm(E)
-        S[:, c + 1, 6:10] = q / torch.linalg.vector_norm(q, dim=1, keepdim=True).clamp_min(1e-12)
+        q = q / torch.linalg.vector_norm(q, dim=1, keepdim=True).clamp_min(1e-12)
+        S[:, c + 1, 6:10] = q
+        if vel_body:
+            S[:, c + 1, 14:17] = _rotate(q, S[:, c + 1, 0:3], True)
+
+
+def _rotate(q: torch.Tensor, v: torch.Tensor, inverse: bool) -> torch.Tensor:
+    """:func:`lhdyn_ros.quaternion.rotate` (or ``rotate_inverse``) for (B, 4) and (B, 3), scriptable."""
+    u = -q[:, 1:] if inverse else q[:, 1:]
+    t = 2.0 * torch.linalg.cross(u, v, dim=1)
+    return v + q[:, :1] * t + torch.linalg.cross(u, t, dim=1)
+
+
+def _exp(rotvec: torch.Tensor) -> torch.Tensor:
+    """:func:`lhdyn_ros.quaternion.exp` for (B, 3), scriptable."""
+    angle = torch.linalg.vector_norm(rotvec, dim=1, keepdim=True)
+    half = 0.5 * angle
+    small = angle < 1e-6
+    k = torch.where(small, 0.5 - angle * angle / 48.0, torch.sin(half) / torch.where(small, torch.ones_like(angle), angle))
+    return torch.cat([torch.cos(half), rotvec * k], dim=1)
 
 
 try:  # TorchScript removes the interpreter from the per-step loop; plain Python is the fallback
@@ -183,6 +212,7 @@ class _StreamedDecoupledTCN:
                 self.Wd.append(torch.stack([wa, wb]).contiguous())
                 self.bd.append(torch.stack([ba, bb])[:, None, :].contiguous())
         self.E = _quat_product_matrix()
+        self.g_step = torch.tensor(state.GRAVITY) * float(cfg.dt)
         self.ident = torch.tensor([1.0, 0.0, 0.0, 0.0])
         self.channels = list(cfg.encoder_sizes)
 
@@ -193,6 +223,8 @@ class _StreamedDecoupledTCN:
         offset = 0
         for comp in self.cfg.inputs:
             lo, hi = _FEATURE_COLUMN[comp]
+            if comp == "v" and self.cfg.velocity_frame == "body":
+                lo, hi = _BODY_V_COLUMN
             n = hi - lo
             full[:, lo:hi, :] = w[:, offset:offset + n, :]
             offset += n
@@ -332,9 +364,13 @@ class ForecastEngine:
         S[:, :H, _S_Q] = hist[:, :, state.Q]
         S[:, :H, _S_U] = hist[:, :, state.U] * state.U_SCALE
         S[:, H:, _S_U] = fut * state.U_SCALE
+        vel_body = self.cfg.velocity_frame == "body"
+        if vel_body:
+            S[:, :H, _S_VB] = quat.rotate_inverse(hist[:, :, state.Q], hist[:, :, state.V])
         f.init_levels(S, bufs, H)
         _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.E, f.ident,
-                         f.slope, H - 1, T, f.kernel, self.cfg.attitude_frame == "body")
+                         f.slope, H - 1, T, f.kernel, self.cfg.attitude_frame == "body", vel_body,
+                         bool(self.cfg.rate_prior), float(self.cfg.dt), f.g_step)
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
         vs = S[:, H - 1:H + T, _S_V]
         steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])
@@ -349,7 +385,4 @@ def load_engine(path, mode: str = "fast"):
     """``(ForecastEngine, info)`` for a checkpoint file; :class:`ModelError` if it cannot serve forecasts."""
     from .checkpoint import load_model
     model, info = load_model(path)
-    pre = info.get("preprocessing", {})
-    if int(pre.get("history", model.cfg.history)) != model.cfg.history:
-        raise ModelError("checkpoint history does not match its model config", str(path), hint="re-train")
     return ForecastEngine(model, info, mode=mode), info

@@ -40,7 +40,8 @@ from . import state
 INPUT_ORDER = ("v", "q", "w", "u")
 ENCODERS = ("tcn", "gru", "lstm", "mlp")
 PREDICTORS = ("decoupled", "multi_head", "full_state")
-ATTITUDE_FRAMES = ("world", "body")
+FRAMES = ("world", "body")
+ATTITUDE_FRAMES = FRAMES
 
 
 # ----------------------------------------------------------------------------------------------- config
@@ -63,6 +64,12 @@ class ModelConfig:
     leaky_slope: float = 0.01
     #: how δq composes with q_t (decoupled, multi-head): "world" q' = δq ⊗ q, "body" q' = q ⊗ δq
     attitude_frame: str = "world"
+    #: frame of the velocity input and increment: "world" (the paper's) or "body" (see the module doc)
+    velocity_frame: str = "world"
+    #: compose δq on top of the kinematic increment of the last body rates, q' = q ⊗ exp(ω dt) ⊗ δq
+    rate_prior: bool = False
+    #: model step, s (the dataset's grid); used by ``velocity_frame="body"`` and ``rate_prior`` only
+    dt: float = 0.01
 
     def __post_init__(self):
         self.inputs = tuple(c for c in INPUT_ORDER if c in tuple(self.inputs))
@@ -78,7 +85,13 @@ class ModelConfig:
         if not self.inputs:
             raise ValueError(f"inputs must be a non-empty subset of {INPUT_ORDER}")
         if self.attitude_frame not in ATTITUDE_FRAMES:
-            raise ValueError(f"attitude_frame must be one of {ATTITUDE_FRAMES}, not {self.attitude_frame!r}")
+            raise ValueError(f"attitude_frame must be one of {FRAMES}, not {self.attitude_frame!r}")
+        if self.velocity_frame not in FRAMES:
+            raise ValueError(f"velocity_frame must be one of {FRAMES}, not {self.velocity_frame!r}")
+        if self.rate_prior and (self.attitude_frame != "body" or self.predictor == "full_state"):
+            raise ValueError("rate_prior needs attitude_frame 'body' and a decoupled or multi_head predictor")
+        if not self.dt > 0:
+            raise ValueError(f"dt must be > 0 s, not {self.dt}")
         if self.history < 1:
             raise ValueError(f"history must be >= 1, not {self.history}")
         if self.encoder == "tcn" and self.history < self.receptive_field:
@@ -118,17 +131,20 @@ class ModelConfig:
 _COMPONENT_DIM = {"v": 3, "q": 4, "w": 3, "u": 4}
 
 
-def features(rows, inputs=INPUT_ORDER):
+def features(rows, inputs=INPUT_ORDER, velocity_frame: str = "world"):
     """Network input from rows laid out as :mod:`lhdyn_ros.state`: ``(..., 17) -> (..., F)``.
 
     The selected components of ``[v, q, w, u * U_SCALE]`` concatenated in that order (position is never an
-    input: the dynamics are position independent). Works on torch tensors (and NumPy arrays).
+    input: the dynamics are position independent); ``velocity_frame="body"`` gives ``v`` in the body frame,
+    ``R(q)ᵀ v``. Works on torch tensors (and NumPy arrays).
     """
     parts = []
     for c in INPUT_ORDER:
         if c not in inputs:
             continue
         x = rows[..., state.COMPONENTS[c]]
+        if c == "v" and velocity_frame == "body":
+            x = quat.rotate_inverse(rows[..., state.Q], x)
         parts.append(x * state.U_SCALE if c == "u" else x)
     if isinstance(rows, torch.Tensor):
         return torch.cat(parts, dim=-1)
@@ -331,13 +347,19 @@ class DynamicsModel(nn.Module):
         else:
             self.net = Network(cfg, 10)
         self.register_buffer("identity_q", torch.tensor(_IDENTITY), persistent=False)
+        self.register_buffer("gravity_step", torch.tensor(state.GRAVITY) * cfg.dt, persistent=False)
+        if cfg.velocity_frame == "body":  # start at "hover holds the state": body thrust balances gravity
+            out = {"decoupled": lambda: self.velocity_net.decoder.out, "multi_head": lambda: self.velocity_head.out,
+                   "full_state": lambda: self.net.decoder.out}[cfg.predictor]()
+            with torch.no_grad():
+                out.bias[0:3] = -self.gravity_step
 
     @property
     def history(self) -> int:
         return self.cfg.history
 
     def features(self, rows):
-        return features(rows, self.cfg.inputs)
+        return features(rows, self.cfg.inputs, self.cfg.velocity_frame)
 
     def raw_outputs(self, feat_vel, feat_att=None):
         """Raw network outputs ``(vel (B, 6) = [Δv, Δω], att (B, 4))`` from input features.
@@ -359,13 +381,19 @@ class DynamicsModel(nn.Module):
 
         ``last_att_rows`` gives the attitude the attitude output is applied to (default ``last_vel_rows``).
         """
+        cfg = self.cfg
         last_att_rows = last_vel_rows if last_att_rows is None else last_att_rows
-        v = last_vel_rows[:, state.V] + vel[:, 0:3]
+        dv = vel[:, 0:3]
+        if cfg.velocity_frame == "body":  # a body-frame specific-force increment, gravity added in the world
+            dv = quat.rotate(last_vel_rows[:, state.Q], dv) + self.gravity_step
+        v = last_vel_rows[:, state.V] + dv
         w = last_vel_rows[:, state.W] + vel[:, 3:6]
         q_prev = last_att_rows[:, state.Q]
-        if self.cfg.predictor == "full_state":
+        if cfg.predictor == "full_state":
             q = quat.normalize(q_prev + att)
-        elif self.cfg.attitude_frame == "body":
+        elif cfg.attitude_frame == "body":
+            if cfg.rate_prior:
+                q_prev = quat.multiply(q_prev, quat.exp(last_att_rows[:, state.W] * cfg.dt))
             q = quat.normalize(quat.multiply(q_prev, att + self.identity_q))
         else:
             q = quat.normalize(quat.multiply(att + self.identity_q, q_prev))

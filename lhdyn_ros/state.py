@@ -23,6 +23,8 @@ ROW_DIM = 17
 
 #: Motor speeds are multiplied by this before entering a network (the paper's x1e-3 scaling).
 U_SCALE = 1e-3
+#: Gravitational acceleration in the world frame (z up), m/s².
+GRAVITY = (0.0, 0.0, -9.81)
 
 #: Names of the 17 row columns, in order.
 ROW_COLUMNS = (

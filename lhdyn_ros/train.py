@@ -29,7 +29,7 @@ from . import checkpoint, metrics, rollout
 from .data.flight import Dataset
 from .data.windows import WindowSet
 from .errors import DataError, TrainingError
-from .model import ATTITUDE_FRAMES, ENCODERS, PREDICTORS, PRESETS, build_model, describe, preset
+from .model import ATTITUDE_FRAMES, ENCODERS, FRAMES, PREDICTORS, PRESETS, build_model, describe, preset
 from .state import Q, V, W
 
 
@@ -44,6 +44,8 @@ class TrainConfig:
     unroll: int = 10
     inputs: str = "v,q,w,u"
     attitude_frame: str = "world"
+    velocity_frame: str = "world"
+    rate_prior: bool = False
     iterations: int = 3000
     batch: int = 512
     lr: float = 1e-3
@@ -56,10 +58,11 @@ class TrainConfig:
     eval_every: int = 250
     valid_windows: int = 4096  # validation windows (evenly spaced over the valid flights)
 
-    def model_config(self):
+    def model_config(self, dt: float):
         return preset(self.preset, encoder=self.model, predictor=self.predictor, history=self.history,
                       inputs=tuple(c.strip() for c in self.inputs.split(",") if c.strip()),
-                      attitude_frame=self.attitude_frame)
+                      attitude_frame=self.attitude_frame, velocity_frame=self.velocity_frame,
+                      rate_prior=self.rate_prior, dt=dt)
 
 
 def learning_rate(step: int, cfg: TrainConfig) -> float:
@@ -160,7 +163,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         raise TrainingError("the dataset changed since this run started (fingerprint differs)", cfg.dataset,
                             hint="resume with the same dataset or start a new --out")
     try:
-        mcfg = cfg.model_config()
+        mcfg = cfg.model_config(ds.dt)
     except ValueError as exc:
         raise TrainingError(str(exc), "model options") from None
     train_ws = _windows(ds, "train", cfg.history, cfg.unroll)
@@ -259,6 +262,11 @@ def add_arguments(p):
     p.add_argument("--inputs", default="v,q,w,u", help="input components, a subset of v,q,w,u")
     p.add_argument("--attitude-frame", choices=ATTITUDE_FRAMES, default="world",
                    help="δq composition: world q'=δq⊗q (default) or body q'=q⊗δq (see docs/training.md)")
+    p.add_argument("--velocity-frame", choices=FRAMES, default="world",
+                   help="velocity input and Δv: world (default, the paper's) or body with gravity added "
+                        "(see docs/training.md)")
+    p.add_argument("--rate-prior", action="store_true",
+                   help="δq on top of exp(ω dt) of the last body rates (needs --attitude-frame body)")
     p.add_argument("--iterations", type=int, default=None, help="training iterations (default 3000)")
     p.add_argument("--batch", type=int, default=512, help="windows per iteration (default 512)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
@@ -281,7 +289,8 @@ def run(args) -> int:
             raise TrainingError(f"must be >= 1, got {getattr(args, name)}", f"--{name.replace('_', '-')}")
     cfg = TrainConfig(dataset=args.dataset, out=args.out, preset=args.preset, model=args.model,
                       predictor=args.predictor, history=args.history, unroll=args.unroll, inputs=args.inputs,
-                      attitude_frame=args.attitude_frame,
+                      attitude_frame=args.attitude_frame, velocity_frame=args.velocity_frame,
+                      rate_prior=args.rate_prior,
                       iterations=args.iterations if args.iterations is not None else 3000, batch=args.batch,
                       lr=args.lr, warmup=args.warmup, out_lr_scale=args.out_lr_scale, seed=args.seed, device=args.device,
                       eval_every=args.eval_every)

@@ -37,10 +37,15 @@ def _inputs(batch, history=20, steps=60, seed=1):
     return h, u
 
 
-@pytest.mark.parametrize("attitude_frame", ["world", "body"])
+FRAMES = [dict(attitude_frame="world"), dict(attitude_frame="body"),
+          dict(attitude_frame="body", velocity_frame="body"),
+          dict(attitude_frame="body", velocity_frame="body", rate_prior=True)]
+
+
+@pytest.mark.parametrize("frames", FRAMES, ids=lambda f: "-".join(str(v) for v in f.values()))
 @pytest.mark.parametrize("mode", ["exact", "fast"])
-def test_engine_matches_reference_rollout(mode, attitude_frame):
-    m = _perturbed(M.preset("compact", attitude_frame=attitude_frame))
+def test_engine_matches_reference_rollout(mode, frames):
+    m = _perturbed(M.preset("compact", **frames))
     h, u = _inputs(3)
     with torch.inference_mode():
         ref = rollout.unroll(m, h, u, protocol="coupled")

@@ -179,6 +179,39 @@ def test_attitude_frame_composition(frame):
         M.ModelConfig(attitude_frame="sideways")
 
 
+def test_body_velocity_frame_and_rate_prior_composition():
+    """velocity_frame body: v enters rotated into the body frame and v' = v + R(q) Δv_b + g dt; an untrained
+    model starts at "hover thrust balances gravity". rate_prior: q' = q ⊗ exp(ω dt) ⊗ δq."""
+    m = tiny("tcn", attitude_frame="body", velocity_frame="body", rate_prior=True, dt=0.02).eval()
+    rows = random_rows(3, 20)
+    q, v = rows[..., state.Q], rows[..., state.V]
+    feat = m.features(rows)
+    assert torch.allclose(feat[..., 0:3], quat.rotate_inverse(q, v), atol=1e-6)
+    assert not torch.allclose(feat[..., 0:3], v, atol=1e-2)
+    dv_b = torch.tensor([0.05, -0.02, 0.3])
+    with torch.no_grad():
+        for net in (m.velocity_net, m.attitude_net):
+            net.decoder.out.weight.zero_()
+        m.velocity_net.decoder.out.bias[0:3] = dv_b
+        m.velocity_net.decoder.out.bias[3:6] = 0.0
+        m.attitude_net.decoder.out.bias.zero_()
+    out = m(rows)
+    last = rows[:, -1]
+    g_dt = torch.tensor(state.GRAVITY) * 0.02
+    want_v = last[:, state.V] + quat.rotate(last[:, state.Q], dv_b.expand(3, 3)) + g_dt
+    assert torch.allclose(out[:, 0:3], want_v, atol=1e-6)
+    want_q = quat.integrate_body_rates(last[:, state.Q], last[:, state.W], 0.02)
+    assert torch.allclose(out[:, 3:7], want_q, atol=1e-6)
+    fresh = tiny("tcn", velocity_frame="body").eval()  # untrained: at hover attitude, v stays put
+    hover = random_rows(2, 20)
+    hover[..., state.Q] = torch.tensor([1.0, 0, 0, 0])
+    assert (fresh(hover)[:, 0:3] - hover[:, -1, state.V]).abs().max() < 0.02
+    with pytest.raises(ValueError, match="rate_prior"):
+        M.ModelConfig(rate_prior=True)  # needs attitude_frame body
+    with pytest.raises(ValueError, match="velocity_frame"):
+        M.ModelConfig(velocity_frame="sideways")
+
+
 def test_bundled_model_loads_and_its_table_is_there():
     import json
     from lhdyn_ros import resources
