@@ -32,6 +32,7 @@ from torch import nn
 
 from . import quaternion as quat
 from . import rollout, state
+from .model import RATE_PRIORS
 
 MODES = ("fast", "exact")
 
@@ -71,7 +72,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
             Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
             Wd: List[torch.Tensor], bd: List[torch.Tensor], E: torch.Tensor, ident: torch.Tensor,
             slope: float, first: int, steps: int, kernel: int, body_frame: bool, vel_body: bool,
-            rate_prior: bool, dt: float, g_step: torch.Tensor) -> None:
+            rate_prior: int, dt: float, g_step: torch.Tensor) -> None:
     """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps-1``).
 
     S: (B, L, 14) state buffer; bufs[l]: (B, L, 2, C_l) outputs of TCN level l (both networks);
@@ -79,7 +80,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder layers
     (2, in, out), the last one with 6 outputs (attitude padded from 4). ``body_frame``: the attitude output
     is a body-frame increment, ``q' = q ⊗ δq`` (``ModelConfig.attitude_frame == "body"``), else ``δq ⊗ q``;
-    ``rate_prior``: ``q' = q ⊗ exp(ω dt) ⊗ δq``; ``vel_body``: Δv is a body-frame increment,
+    ``rate_prior`` 1 / 2: ``q' = q ⊗ exp(ω̄ dt) ⊗ δq``, ω̄ the last / midpoint rates; ``vel_body``: Δv is a body-frame increment,
     ``v' = v + R(q) Δv + g_step``, and columns 14:17 carry ``R(q)ᵀ v`` (``ModelConfig.velocity_frame``).
     """
     B = S.shape[0]
@@ -115,8 +116,9 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
         else:
             S[:, c + 1, 0:6] = S[:, c, 0:6] + e[0]
         dq = e[1, :, 0:4] + ident
-        if rate_prior:
-            q_prev = (q_prev.unsqueeze(2) * _exp(S[:, c, 3:6] * dt).unsqueeze(1)).reshape(B, 16).mm(E)
+        if rate_prior > 0:
+            rates = S[:, c, 3:6] if rate_prior == 1 else 0.5 * (S[:, c, 3:6] + S[:, c + 1, 3:6])
+            q_prev = (q_prev.unsqueeze(2) * _exp(rates * dt).unsqueeze(1)).reshape(B, 16).mm(E)
         if body_frame:
             q = (q_prev.unsqueeze(2) * dq.unsqueeze(1)).reshape(B, 16).mm(E)
         else:
@@ -135,12 +137,11 @@ def _rotate(q: torch.Tensor, v: torch.Tensor, inverse: bool) -> torch.Tensor:
 
 
 def _exp(rotvec: torch.Tensor) -> torch.Tensor:
-    """:func:`lhdyn_ros.quaternion.exp` for (B, 3), scriptable."""
+    """:func:`lhdyn_ros.quaternion.exp` for (B, 3), scriptable, with fewer operations: below 1e-12 rad the
+    vector part is off by less than 1e-12 (the clamp), instead of using the series."""
     angle = torch.linalg.vector_norm(rotvec, dim=1, keepdim=True)
     half = 0.5 * angle
-    small = angle < 1e-6
-    k = torch.where(small, 0.5 - angle * angle / 48.0, torch.sin(half) / torch.where(small, torch.ones_like(angle), angle))
-    return torch.cat([torch.cos(half), rotvec * k], dim=1)
+    return torch.cat([torch.cos(half), rotvec * (torch.sin(half) / angle.clamp_min(1e-12))], dim=1)
 
 
 try:  # TorchScript removes the interpreter from the per-step loop; plain Python is the fallback
@@ -370,7 +371,7 @@ class ForecastEngine:
         f.init_levels(S, bufs, H)
         _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.E, f.ident,
                          f.slope, H - 1, T, f.kernel, self.cfg.attitude_frame == "body", vel_body,
-                         bool(self.cfg.rate_prior), float(self.cfg.dt), f.g_step)
+                         RATE_PRIORS.index(self.cfg.rate_prior), float(self.cfg.dt), f.g_step)
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
         vs = S[:, H - 1:H + T, _S_V]
         steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])

@@ -41,6 +41,7 @@ INPUT_ORDER = ("v", "q", "w", "u")
 ENCODERS = ("tcn", "gru", "lstm", "mlp")
 PREDICTORS = ("decoupled", "multi_head", "full_state")
 FRAMES = ("world", "body")
+RATE_PRIORS = ("none", "last", "midpoint")
 ATTITUDE_FRAMES = FRAMES
 
 
@@ -66,8 +67,9 @@ class ModelConfig:
     attitude_frame: str = "world"
     #: frame of the velocity input and increment: "world" (the paper's) or "body" (see the module doc)
     velocity_frame: str = "world"
-    #: compose δq on top of the kinematic increment of the last body rates, q' = q ⊗ exp(ω dt) ⊗ δq
-    rate_prior: bool = False
+    #: compose δq on the kinematic increment of the body rates, q' = q ⊗ exp(ω̄ dt) ⊗ δq: "none", "last"
+    #: (ω̄ = ω_t, the attitude window's last rates) or "midpoint" (ω̄ = (ω_t + ω̂_{t+1}) / 2)
+    rate_prior: str = "none"
     #: model step, s (the dataset's grid); used by ``velocity_frame="body"`` and ``rate_prior`` only
     dt: float = 0.01
 
@@ -88,7 +90,9 @@ class ModelConfig:
             raise ValueError(f"attitude_frame must be one of {FRAMES}, not {self.attitude_frame!r}")
         if self.velocity_frame not in FRAMES:
             raise ValueError(f"velocity_frame must be one of {FRAMES}, not {self.velocity_frame!r}")
-        if self.rate_prior and (self.attitude_frame != "body" or self.predictor == "full_state"):
+        if self.rate_prior not in RATE_PRIORS:
+            raise ValueError(f"rate_prior must be one of {RATE_PRIORS}, not {self.rate_prior!r}")
+        if self.rate_prior != "none" and (self.attitude_frame != "body" or self.predictor == "full_state"):
             raise ValueError("rate_prior needs attitude_frame 'body' and a decoupled or multi_head predictor")
         if not self.dt > 0:
             raise ValueError(f"dt must be > 0 s, not {self.dt}")
@@ -346,6 +350,9 @@ class DynamicsModel(nn.Module):
             self.attitude_head = Decoder(d, cfg.decoder_sizes, 4, cfg.leaky_slope, cfg.dropout)
         else:
             self.net = Network(cfg, 10)
+        #: training only (set by ``lhdyn train --detach-attitude``): the velocity network reads the
+        #: attitude without its gradient, so velocity errors do not train the attitude network
+        self.detach_attitude = False
         self.register_buffer("identity_q", torch.tensor(_IDENTITY), persistent=False)
         self.register_buffer("gravity_step", torch.tensor(state.GRAVITY) * cfg.dt, persistent=False)
         if cfg.velocity_frame == "body":  # start at "hover holds the state": body thrust balances gravity
@@ -392,8 +399,11 @@ class DynamicsModel(nn.Module):
         if cfg.predictor == "full_state":
             q = quat.normalize(q_prev + att)
         elif cfg.attitude_frame == "body":
-            if cfg.rate_prior:
-                q_prev = quat.multiply(q_prev, quat.exp(last_att_rows[:, state.W] * cfg.dt))
+            if cfg.rate_prior != "none":
+                rates = last_att_rows[:, state.W]
+                if cfg.rate_prior == "midpoint":
+                    rates = 0.5 * (rates + w)
+                q_prev = quat.multiply(q_prev, quat.exp(rates * cfg.dt))
             q = quat.normalize(quat.multiply(q_prev, att + self.identity_q))
         else:
             q = quat.normalize(quat.multiply(att + self.identity_q, q_prev))
@@ -402,6 +412,9 @@ class DynamicsModel(nn.Module):
     def forward(self, rows, att_rows=None):
         """``rows`` (B, H, 17) -> next ``[v, q, w]`` (B, 10). ``att_rows``: the attitude network's own window
         (decoupled models, the paper's evaluation protocol); default ``rows``."""
+        if att_rows is None and self.detach_attitude and torch.is_grad_enabled():
+            att_rows = rows  # the attitude network keeps the graph, the velocity network reads a detached q
+            rows = torch.cat([rows[..., :state.Q.start], rows[..., state.Q].detach(), rows[..., state.Q.stop:]], -1)
         fa = None if att_rows is None else self.features(att_rows)
         vel, att = self.raw_outputs(self.features(rows), fa)
         return self.compose(rows[:, -1], vel, att, None if att_rows is None else att_rows[:, -1])

@@ -39,7 +39,8 @@ def _inputs(batch, history=20, steps=60, seed=1):
 
 FRAMES = [dict(attitude_frame="world"), dict(attitude_frame="body"),
           dict(attitude_frame="body", velocity_frame="body"),
-          dict(attitude_frame="body", velocity_frame="body", rate_prior=True)]
+          dict(attitude_frame="body", velocity_frame="body", rate_prior="last"),
+          dict(attitude_frame="body", velocity_frame="world", rate_prior="midpoint")]
 
 
 @pytest.mark.parametrize("frames", FRAMES, ids=lambda f: "-".join(str(v) for v in f.values()))
