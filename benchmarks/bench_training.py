@@ -24,10 +24,10 @@ import types
 import numpy as np
 import torch
 
-from lhdyn_ros import model as M, quaternion as quat, rollout, state
+from lhdyn_ros import model as M, quaternion as quat, rollout
 from lhdyn_ros.data.flight import Dataset, Flight
 from lhdyn_ros.data.windows import WindowSet
-from lhdyn_ros.train import multistep_loss
+from lhdyn_ros.train import train_step
 
 
 def synthetic_flights(n=4, seconds=60, seed=0):
@@ -67,12 +67,7 @@ def measure(model, next_batch, history, iterations, warmup, dtype):
         t0 = time.perf_counter()
         b = next_batch(i)
         batch = len(b)
-        hist, fut_u, truth = rollout.split_window(b, history)
-        loss = multistep_loss(rollout.unroll(model, hist, fut_u), truth)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        train_step(model, opt, b, history, rollout.DEFAULT_DT, clip=1.0)
         if i >= warmup:
             seconds += time.perf_counter() - t0
     return batch * iterations / seconds

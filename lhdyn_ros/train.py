@@ -29,8 +29,11 @@ from . import checkpoint, metrics, rollout
 from .data.flight import Dataset
 from .data.windows import WindowSet
 from .errors import DataError, TrainingError
-from .model import ATTITUDE_FRAMES, ENCODERS, FRAMES, PREDICTORS, PRESETS, build_model, describe, preset
+from .model import ATTITUDE_FRAMES, ENCODERS, FRAMES, PREDICTORS, PRESETS, RATE_PRIORS, build_model, describe, preset
 from .state import Q, V, W
+
+
+DEFAULT_ITERATIONS = 3000
 
 
 @dataclass
@@ -45,8 +48,9 @@ class TrainConfig:
     inputs: str = "v,q,w,u"
     attitude_frame: str = "world"
     velocity_frame: str = "world"
-    rate_prior: bool = False
-    iterations: int = 3000
+    rate_prior: str = "none"
+    detach_attitude: bool = False
+    iterations: int | None = None  # None: DEFAULT_ITERATIONS, or the saved run's on --resume
     batch: int = 512
     lr: float = 1e-3
     warmup: int = -1           # iterations of constant lr/3; -1: 10 % of the run
@@ -96,6 +100,21 @@ def param_groups(model, out_lr_scale: float) -> list:
     rest = [p for p in model.parameters() if id(p) not in out_ids]
     outs = [p for p in model.parameters() if id(p) in out_ids]
     return [{"params": rest, "lr_scale": 1.0}, {"params": outs, "lr_scale": float(out_lr_scale)}]
+
+
+def train_step(model, opt, batch: torch.Tensor, history: int, dt: float, clip: float) -> float:
+    """One iteration on windows ``(B, H + U, 17)``: unroll U steps, eq. (6) loss, backward, gradient-norm
+    clipping, optimizer step. Returns the loss; a non-finite loss leaves the weights untouched."""
+    hist, fut_u, truth = rollout.split_window(batch, history)
+    loss = multistep_loss(rollout.unroll(model, hist, fut_u, dt=dt), truth)
+    value = loss.item()
+    if not math.isfinite(value):
+        return value
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+    opt.step()
+    return value
 
 
 def _windows(ds: Dataset, split: str, history: int, future: int) -> WindowSet:
@@ -150,10 +169,13 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
             raise TrainingError("last.pt has no training state", str(last_path), hint="start a new run")
         state = blob["train"]
         saved = TrainConfig(**state["config"])
-        saved.iterations = cfg.iterations
+        if cfg.iterations is not None:  # --iterations extends (or shortens) the saved run
+            saved.iterations = cfg.iterations
         cfg = saved
     elif resume:
         log(f"lhdyn train: no {last_path} to resume from, starting a new run")
+    if cfg.iterations is None:
+        cfg.iterations = DEFAULT_ITERATIONS
 
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise TrainingError("CUDA requested but not available", "--device", hint="use --device cpu")
@@ -173,6 +195,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
 
     torch.manual_seed(cfg.seed)
     model = build_model(mcfg).to(device)
+    model.detach_attitude = bool(cfg.detach_attitude)
     opt = torch.optim.AdamW(param_groups(model, cfg.out_lr_scale), lr=cfg.lr, betas=(0.9, 0.999),
                             weight_decay=cfg.weight_decay)
     step, best, history = 0, math.inf, []
@@ -214,22 +237,16 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         for g in opt.param_groups:
             g["lr"] = lr * g["lr_scale"]
         rng = np.random.default_rng([cfg.seed, step])
-        b = _to_torch(train_ws.sample(cfg.batch, rng), device)
-        hist, fut_u, truth = rollout.split_window(b, cfg.history)
-        loss = multistep_loss(rollout.unroll(model, hist, fut_u, dt=dt), truth)
-        if not torch.isfinite(loss):
+        value = train_step(model, opt, _to_torch(train_ws.sample(cfg.batch, rng), device), cfg.history, dt,
+                           cfg.clip)
+        if not math.isfinite(value):
             if bar:
                 bar.close()
             kept = history[-1]["step"] if history else 0
-            raise TrainingError(f"loss became {loss.item()} at step {step}; stopped, the last good checkpoint "
+            raise TrainingError(f"loss became {value} at step {step}; stopped, the last good checkpoint "
                                 f"(step {kept}) is kept in {last_path} and {best_path}", str(out),
                                 hint="lower --lr or check the dataset, then --resume")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
-        opt.step()
         step += 1
-        value = loss.item()
         running = value if running is None else 0.95 * running + 0.05 * value
         if step % cfg.eval_every == 0 or step == cfg.iterations:
             val = validate(model, valid_ws, valid_index, cfg.history, dt, device)
@@ -265,8 +282,12 @@ def add_arguments(p):
     p.add_argument("--velocity-frame", choices=FRAMES, default="world",
                    help="velocity input and Δv: world (default, the paper's) or body with gravity added "
                         "(see docs/training.md)")
-    p.add_argument("--rate-prior", action="store_true",
-                   help="δq on top of exp(ω dt) of the last body rates (needs --attitude-frame body)")
+    p.add_argument("--rate-prior", choices=RATE_PRIORS, default="none",
+                   help="δq on top of exp(ω̄ dt) of the body rates: none (default), last or midpoint rates "
+                        "(needs --attitude-frame body)")
+    p.add_argument("--detach-attitude", action="store_true",
+                   help="velocity errors do not train the attitude network (q detached where the velocity "
+                        "network reads it)")
     p.add_argument("--iterations", type=int, default=None, help="training iterations (default 3000)")
     p.add_argument("--batch", type=int, default=512, help="windows per iteration (default 512)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
@@ -290,12 +311,10 @@ def run(args) -> int:
     cfg = TrainConfig(dataset=args.dataset, out=args.out, preset=args.preset, model=args.model,
                       predictor=args.predictor, history=args.history, unroll=args.unroll, inputs=args.inputs,
                       attitude_frame=args.attitude_frame, velocity_frame=args.velocity_frame,
-                      rate_prior=args.rate_prior,
-                      iterations=args.iterations if args.iterations is not None else 3000, batch=args.batch,
+                      rate_prior=args.rate_prior, detach_attitude=args.detach_attitude,
+                      iterations=args.iterations, batch=args.batch,
                       lr=args.lr, warmup=args.warmup, out_lr_scale=args.out_lr_scale, seed=args.seed, device=args.device,
                       eval_every=args.eval_every)
-    if args.resume and args.iterations is None and (Path(args.out) / "last.pt").is_file():
-        cfg.iterations = TrainConfig(**checkpoint.read_checkpoint(Path(args.out) / "last.pt")["train"]["config"]).iterations
     s = train(cfg, resume=args.resume, quiet=args.quiet, log=lambda m: print(m, file=sys.stderr))
     last = s["history"][-1]
     print(f"lhdyn train: {s['steps']} steps, best validation loss {s['best_val_loss']:.5g} "
