@@ -119,14 +119,14 @@ def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=
     dt = ds.dt
     totals = [metrics.Accumulator() for _ in candidates]
     rows, example = [], None
+    sets = [(f, WindowSet.from_flights([f], h_max, horizon, stride=stride, where=f"{ds.root} [{f.name}]"))
+            for f in usable]
     bar = None
     if progress:
         from tqdm import tqdm
-        n_total = sum((len(f) - need) // stride + 1 for f in usable)
-        bar = tqdm(total=n_total * len(candidates), desc="evaluate", unit="win", file=sys.stderr,
-                   dynamic_ncols=True)
-    for f in usable:
-        ws = WindowSet.from_flights([f], h_max, horizon, stride=stride, where=f"{ds.root} [{f.name}]")
+        bar = tqdm(total=sum(len(ws) for _, ws in sets) * len(candidates), desc="evaluate", unit="win",
+                   file=sys.stderr, dynamic_ncols=True)
+    for f, ws in sets:
         accs = [metrics.Accumulator() for _ in candidates]
         for b in ws.iter_batches(batch):
             bt = torch.from_numpy(np.ascontiguousarray(b))

@@ -28,6 +28,7 @@ from nav_msgs.msg import Odometry, Path
 from std_msgs.msg import Float32MultiArray
 
 from .. import quaternion as quat
+from ..data.resample import bracket, lerp
 from . import convert
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -50,7 +51,9 @@ class Flight:
     child_frame_id: str = "base_link"
 
     def position_at(self, t: np.ndarray) -> np.ndarray:
-        return np.stack([np.interp(t, self.t, self.p[:, i], left=np.nan, right=np.nan) for i in range(3)], -1)
+        """Recorded position (m, world) interpolated at times ``t`` (s); NaN outside the recording."""
+        i, s, inside = bracket(self.t, np.asarray(t, dtype=float))
+        return np.where(inside[:, None], lerp(self.p, i, s), np.nan)
 
 
 def load_flights(paths, seconds: float | None = None) -> list:
