@@ -55,6 +55,28 @@ def _quat_product_matrix() -> torch.Tensor:
     return quat.multiply(basis[:, None, :].expand(4, 4, 4), basis[None, :, :].expand(4, 4, 4)).reshape(16, 4)
 
 
+def _rotation_matrix_map() -> torch.Tensor:
+    """(16, 9) matrix M with ``R(q).reshape(-1, 9) = (q[:, :, None] * q[:, None, :]).reshape(-1, 16) @ M``
+    for unit q (row-major R, body -> world), derived from :func:`lhdyn_ros.quaternion.rotate`.
+
+    Each entry of R is a quadratic form in q once the unit norm is written as ``|q|² = 1``: the form's
+    coefficients come from rotating the basis vectors by the basis quaternions and their pairwise sums.
+    """
+    eye = torch.eye(4, dtype=torch.float64)
+
+    def f(q):  # |q|² R(q / |q|), homogeneous of degree 2, as (9,) row-major
+        n2 = float(q.dot(q))
+        cols = quat.rotate((q / n2 ** 0.5).expand(3, 4), torch.eye(3, dtype=torch.float64))  # row j: R e_j
+        return n2 * cols.t().reshape(9)
+
+    M = torch.zeros(4, 4, 9, dtype=torch.float64)
+    for a in range(4):
+        M[a, a] = f(eye[a])
+        for b in range(a + 1, 4):
+            M[a, b] = M[b, a] = 0.5 * (f(eye[a] + eye[b]) - f(eye[a]) - f(eye[b]))
+    return M.reshape(16, 9).float()
+
+
 def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d):
     """Conv weight (C_out, C_in, k) and bias with the eval-mode batch norm folded in."""
     scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
@@ -72,7 +94,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
             Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
             Wd: List[torch.Tensor], bd: List[torch.Tensor], E: torch.Tensor, ident: torch.Tensor,
             slope: float, first: int, steps: int, kernel: int, body_frame: bool, vel_body: bool,
-            rate_prior: int, dt: float, g_step: torch.Tensor) -> None:
+            rate_prior: int, dt: float, g_step: torch.Tensor, Mrot: torch.Tensor) -> None:
     """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps-1``).
 
     S: (B, L, 14) state buffer; bufs[l]: (B, L, 2, C_l) outputs of TCN level l (both networks);
@@ -81,9 +103,13 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     (2, in, out), the last one with 6 outputs (attitude padded from 4). ``body_frame``: the attitude output
     is a body-frame increment, ``q' = q ⊗ δq`` (``ModelConfig.attitude_frame == "body"``), else ``δq ⊗ q``;
     ``rate_prior`` 1 / 2: ``q' = q ⊗ exp(ω̄ dt) ⊗ δq``, ω̄ the last / midpoint rates; ``vel_body``: Δv is a body-frame increment,
-    ``v' = v + R(q) Δv + g_step``, and columns 14:17 carry ``R(q)ᵀ v`` (``ModelConfig.velocity_frame``).
+    ``v' = v + R(q) Δv + g_step``, and columns 14:17 carry ``R(q)ᵀ v`` (``ModelConfig.velocity_frame``);
+    R(q) = quadratic terms of q @ ``Mrot``, computed once per step for the new attitude and used twice (the
+    new column's ``Rᵀ v`` and the next step's ``R Δv``).
     """
     B = S.shape[0]
+    q0 = S[:, first, 6:10]
+    R = (q0.unsqueeze(2) * q0.unsqueeze(1)).reshape(B, 16).mm(Mrot).view(B, 3, 3)
     n_levels = len(Ws) + 1
     C0 = W0.shape[1] // 4
     for i in range(steps):
@@ -111,7 +137,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
                 e = torch.nn.functional.leaky_relu(e, slope)
         q_prev = S[:, c, 6:10]
         if vel_body:
-            S[:, c + 1, 0:3] = S[:, c, 0:3] + _rotate(q_prev, e[0, :, 0:3], False) + g_step
+            S[:, c + 1, 0:3] = S[:, c, 0:3] + torch.bmm(R, e[0, :, 0:3].unsqueeze(2)).squeeze(2) + g_step
             S[:, c + 1, 3:6] = S[:, c, 3:6] + e[0, :, 3:6]
         else:
             S[:, c + 1, 0:6] = S[:, c, 0:6] + e[0]
@@ -126,14 +152,8 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
         q = q / torch.linalg.vector_norm(q, dim=1, keepdim=True).clamp_min(1e-12)
         S[:, c + 1, 6:10] = q
         if vel_body:
-            S[:, c + 1, 14:17] = _rotate(q, S[:, c + 1, 0:3], True)
-
-
-def _rotate(q: torch.Tensor, v: torch.Tensor, inverse: bool) -> torch.Tensor:
-    """:func:`lhdyn_ros.quaternion.rotate` (or ``rotate_inverse``) for (B, 4) and (B, 3), scriptable."""
-    u = -q[:, 1:] if inverse else q[:, 1:]
-    t = 2.0 * torch.linalg.cross(u, v, dim=1)
-    return v + q[:, :1] * t + torch.linalg.cross(u, t, dim=1)
+            R = (q.unsqueeze(2) * q.unsqueeze(1)).reshape(B, 16).mm(Mrot).view(B, 3, 3)
+            S[:, c + 1, 14:17] = torch.bmm(S[:, c + 1, 0:3].unsqueeze(1), R).squeeze(1)  # (Rᵀ v)ᵀ = vᵀ R
 
 
 def _exp(rotvec: torch.Tensor) -> torch.Tensor:
@@ -214,6 +234,7 @@ class _StreamedDecoupledTCN:
                 self.bd.append(torch.stack([ba, bb])[:, None, :].contiguous())
         self.E = _quat_product_matrix()
         self.g_step = torch.tensor(state.GRAVITY) * float(cfg.dt)
+        self.Mrot = _rotation_matrix_map()
         self.ident = torch.tensor([1.0, 0.0, 0.0, 0.0])
         self.channels = list(cfg.encoder_sizes)
 
@@ -371,7 +392,7 @@ class ForecastEngine:
         f.init_levels(S, bufs, H)
         _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.E, f.ident,
                          f.slope, H - 1, T, f.kernel, self.cfg.attitude_frame == "body", vel_body,
-                         RATE_PRIORS.index(self.cfg.rate_prior), float(self.cfg.dt), f.g_step)
+                         RATE_PRIORS.index(self.cfg.rate_prior), float(self.cfg.dt), f.g_step, f.Mrot)
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
         vs = S[:, H - 1:H + T, _S_V]
         steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])
