@@ -102,7 +102,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder layers
     (2, in, out), the last one with 6 outputs (attitude padded from 4). ``body_frame``: the attitude output
     is a body-frame increment, ``q' = q ⊗ δq`` (``ModelConfig.attitude_frame == "body"``), else ``δq ⊗ q``;
-    ``rate_prior`` 1 / 2: ``q' = q ⊗ exp(ω̄ dt) ⊗ δq``, ω̄ the last / midpoint rates; ``vel_body``: Δv is a body-frame increment,
+    ``rate_prior`` 1 / 2: ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: Δv is a body-frame increment,
     ``v' = v + R(q) Δv + g_step``, and columns 14:17 carry ``R(q)ᵀ v`` (``ModelConfig.velocity_frame``);
     R(q) = quadratic terms of q @ ``Mrot``, computed once per step for the new attitude and used twice (the
     new column's ``Rᵀ v`` and the next step's ``R Δv``).
@@ -142,9 +142,10 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
         else:
             S[:, c + 1, 0:6] = S[:, c, 0:6] + e[0]
         dq = e[1, :, 0:4] + ident
-        if rate_prior > 0:
-            rates = S[:, c, 3:6] if rate_prior == 1 else 0.5 * (S[:, c, 3:6] + S[:, c + 1, 3:6])
-            q_prev = (q_prev.unsqueeze(2) * _exp(rates * dt).unsqueeze(1)).reshape(B, 16).mm(E)
+        if rate_prior == 1:
+            dq[:, 1:4] += S[:, c, 3:6] * (0.5 * dt)
+        elif rate_prior == 2:
+            dq[:, 1:4] += (S[:, c, 3:6] + S[:, c + 1, 3:6]) * (0.25 * dt)
         if body_frame:
             q = (q_prev.unsqueeze(2) * dq.unsqueeze(1)).reshape(B, 16).mm(E)
         else:
@@ -154,14 +155,6 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
         if vel_body:
             R = (q.unsqueeze(2) * q.unsqueeze(1)).reshape(B, 16).mm(Mrot).view(B, 3, 3)
             S[:, c + 1, 14:17] = torch.bmm(S[:, c + 1, 0:3].unsqueeze(1), R).squeeze(1)  # (Rᵀ v)ᵀ = vᵀ R
-
-
-def _exp(rotvec: torch.Tensor) -> torch.Tensor:
-    """:func:`lhdyn_ros.quaternion.exp` for (B, 3), scriptable, with fewer operations: below 1e-12 rad the
-    vector part is off by less than 1e-12 (the clamp), instead of using the series."""
-    angle = torch.linalg.vector_norm(rotvec, dim=1, keepdim=True)
-    half = 0.5 * angle
-    return torch.cat([torch.cos(half), rotvec * (torch.sin(half) / angle.clamp_min(1e-12))], dim=1)
 
 
 try:  # TorchScript removes the interpreter from the per-step loop; plain Python is the fallback

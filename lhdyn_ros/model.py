@@ -67,8 +67,8 @@ class ModelConfig:
     attitude_frame: str = "world"
     #: frame of the velocity input and increment: "world" (the paper's) or "body" (see the module doc)
     velocity_frame: str = "world"
-    #: compose δq on the kinematic increment of the body rates, q' = q ⊗ exp(ω̄ dt) ⊗ δq: "none", "last"
-    #: (ω̄ = ω_t, the attitude window's last rates) or "midpoint" (ω̄ = (ω_t + ω̂_{t+1}) / 2)
+    #: add the first-order increment of the body rates to δq, q' = q ⊗ (1 + (0, ω̄ dt / 2) + raw): "none",
+    #: "last" (ω̄ = ω_t, the attitude window's last rates) or "midpoint" (ω̄ = (ω_t + ω̂_{t+1}) / 2)
     rate_prior: str = "none"
     #: model step, s (the dataset's grid); used by ``velocity_frame="body"`` and ``rate_prior`` only
     dt: float = 0.01
@@ -399,12 +399,13 @@ class DynamicsModel(nn.Module):
         if cfg.predictor == "full_state":
             q = quat.normalize(q_prev + att)
         elif cfg.attitude_frame == "body":
-            if cfg.rate_prior != "none":
+            dq = att + self.identity_q
+            if cfg.rate_prior != "none":  # the learned δq is the residual on the kinematic (0, ω̄ dt / 2)
                 rates = last_att_rows[:, state.W]
                 if cfg.rate_prior == "midpoint":
                     rates = 0.5 * (rates + w)
-                q_prev = quat.multiply(q_prev, quat.exp(rates * cfg.dt))
-            q = quat.normalize(quat.multiply(q_prev, att + self.identity_q))
+                dq = dq + nn.functional.pad(rates * (0.5 * cfg.dt), (1, 0))
+            q = quat.normalize(quat.multiply(q_prev, dq))
         else:
             q = quat.normalize(quat.multiply(att + self.identity_q, q_prev))
         return torch.cat([v, q, w], dim=1)
