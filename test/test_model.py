@@ -181,8 +181,8 @@ def test_attitude_frame_composition(frame):
 
 def test_body_velocity_frame_and_rate_prior_composition():
     """velocity_frame body: v enters rotated into the body frame and v' = v + R(q) Δv_b + g dt; an untrained
-    model starts at "hover thrust balances gravity". rate_prior: q' = q ⊗ exp(ω dt) ⊗ δq."""
-    m = tiny("tcn", attitude_frame="body", velocity_frame="body", rate_prior=True, dt=0.02).eval()
+    model starts at "hover thrust balances gravity". rate_prior: q' = q ⊗ (1 + (0, ω dt / 2) + raw)."""
+    m = tiny("tcn", attitude_frame="body", velocity_frame="body", rate_prior="last", dt=0.02).eval()
     rows = random_rows(3, 20)
     q, v = rows[..., state.Q], rows[..., state.V]
     feat = m.features(rows)
@@ -200,16 +200,46 @@ def test_body_velocity_frame_and_rate_prior_composition():
     g_dt = torch.tensor(state.GRAVITY) * 0.02
     want_v = last[:, state.V] + quat.rotate(last[:, state.Q], dv_b.expand(3, 3)) + g_dt
     assert torch.allclose(out[:, 0:3], want_v, atol=1e-6)
-    want_q = quat.integrate_body_rates(last[:, state.Q], last[:, state.W], 0.02)
+    half = torch.nn.functional.pad(last[:, state.W] * 0.01, (1, 0))  # (0, ω dt / 2)
+    want_q = quat.normalize(quat.multiply(last[:, state.Q], torch.tensor([1.0, 0, 0, 0]) + half))
     assert torch.allclose(out[:, 3:7], want_q, atol=1e-6)
     fresh = tiny("tcn", velocity_frame="body").eval()  # untrained: at hover attitude, v stays put
     hover = random_rows(2, 20)
     hover[..., state.Q] = torch.tensor([1.0, 0, 0, 0])
     assert (fresh(hover)[:, 0:3] - hover[:, -1, state.V]).abs().max() < 0.02
     with pytest.raises(ValueError, match="rate_prior"):
-        M.ModelConfig(rate_prior=True)  # needs attitude_frame body
+        M.ModelConfig(rate_prior="last")  # needs attitude_frame body
     with pytest.raises(ValueError, match="velocity_frame"):
         M.ModelConfig(velocity_frame="sideways")
+
+
+def test_midpoint_rate_prior_and_detached_attitude_gradient():
+    m = tiny("tcn", attitude_frame="body", velocity_frame="body", rate_prior="midpoint").eval()
+    with torch.no_grad():
+        m.attitude_net.decoder.out.weight.zero_()
+        m.attitude_net.decoder.out.bias.zero_()
+    rows = random_rows(3, 20)
+    out = m(rows)
+    mid = 0.5 * (rows[:, -1, state.W] + out[:, 7:10])
+    half = torch.nn.functional.pad(mid * 0.005, (1, 0))
+    want = quat.normalize(quat.multiply(rows[:, -1, state.Q], torch.tensor([1.0, 0, 0, 0]) + half))
+    assert torch.allclose(out[:, 3:7], want, atol=1e-6)
+    # to first order the kinematic rotation by the midpoint rates
+    exact = quat.integrate_body_rates(rows[:, -1, state.Q], mid, 0.01)
+    assert quat.error_angle(exact, out[:, 3:7]).max() < 1e-4
+    # --detach-attitude: a velocity loss trains the velocity network only; the attitude loss still
+    # reaches the attitude network through the unroll
+    m = tiny("tcn", attitude_frame="body", velocity_frame="body").train()
+    h, u = random_rows(4, 20), 500 + 10 * torch.rand(4, 5, 4)
+    for detach, reaches in ((False, True), (True, False)):
+        m.zero_grad()
+        m.detach_attitude = detach
+        rollout.unroll(m, h, u)[..., state.V].pow(2).sum().backward()
+        g = sum(p.grad.abs().sum() for p in m.attitude_net.parameters() if p.grad is not None)
+        assert (float(g) > 0) == reaches
+    m.zero_grad()
+    rollout.unroll(m, h, u)[..., state.Q].sum().backward()
+    assert sum(p.grad.abs().sum() for p in m.attitude_net.parameters() if p.grad is not None) > 0
 
 
 def test_bundled_model_loads_and_its_table_is_there():
@@ -223,6 +253,8 @@ def test_bundled_model_loads_and_its_table_is_there():
     r = json.loads((d / "compact_tcn_eval.json").read_text())
     assert r["horizon"] == 60 and r["candidates"][0]["protocol"] == "coupled"
     rows = {cand["label"]: o for cand, o in zip(r["candidates"], r["overall"])}
-    ours, const = rows["TCN H20 U10 (bundled)"], rows["constant velocity"]
+    ours, const, phys = rows["TCN H20 U10 (bundled)"], rows["constant velocity"], rows["nominal physics"]
     assert ours["dv"] < const["dv"] and ours["dq"] < const["dq"]
+    assert ours["dv"] < phys["dv"] and ours["dq"] < phys["dq"]  # issue 3's bar for the bundled model
+    assert (c.velocity_frame, c.attitude_frame) == ("body", "body")  # what build_pretrained.sh trains
     assert "| Flight | v_mean [m/s] |" in (d / "compact_tcn_eval.md").read_text()
