@@ -1,7 +1,8 @@
 """Forecast compute: ForecastEngine against the eager reference rollout, same model, same run.
 
 60-step coupled forecast of the decoupled TCN, batch 1, one thread, for the compact and the paper
-presets (untrained weights: the cost does not depend on their values), plus K candidate sequences per batch.
+presets (untrained weights: the cost does not depend on their values) and the bundled model (compact sizes,
+body-frame velocity), plus K candidate sequences per batch.
 Bar: fast >= 3x the reference for compact.
 
     .venv/bin/python benchmarks/bench_forecast.py [--repeats 20] [--candidates 256]
@@ -11,9 +12,10 @@ import time
 
 import torch
 
-from lhdyn_ros import model as M
+from lhdyn_ros import checkpoint, model as M
 from lhdyn_ros import rollout, state
 from lhdyn_ros.engine import ForecastEngine
+from lhdyn_ros.node.predictor_node import default_model_path
 
 
 def timeit(fn, repeats):
@@ -43,8 +45,9 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, 60 steps, coupled protocol")
-    for name in ("compact", "paper"):
-        m = M.build_model(M.preset(name)).eval()
+    bundled = checkpoint.load_model(default_model_path())[0]  # what the node serves by default
+    for name, m in (("compact", M.build_model(M.preset("compact")).eval()), ("bundled", bundled),
+                    ("paper", M.build_model(M.preset("paper")).eval())):
         h, u = inputs(1)
         with torch.inference_mode():
             ref = timeit(lambda: rollout.unroll(m, h, u), max(5, args.repeats // 4))
