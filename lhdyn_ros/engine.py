@@ -97,13 +97,13 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
             rate_prior: int, dt: float, g_step: torch.Tensor, Mrot: torch.Tensor) -> None:
     """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps-1``).
 
-    S: (B, L, 14) state buffer; bufs[l]: (B, L, 2, C_l) outputs of TCN level l (both networks);
-    W0: (k*14, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs: levels >= 1,
+    S: (B, L, 17) state buffer; bufs[l]: (B, L, 2, C_l) outputs of TCN level l (both networks);
+    W0: (k*17, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs: levels >= 1,
     (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder layers
     (2, in, out), the last one with 6 outputs (attitude padded from 4). ``body_frame``: the attitude output
     is a body-frame increment, ``q' = q ⊗ δq`` (``ModelConfig.attitude_frame == "body"``), else ``δq ⊗ q``;
-    ``rate_prior`` 1 / 2: ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: Δv is a body-frame increment,
-    ``v' = v + R(q) Δv + g_step``, and columns 14:17 carry ``R(q)ᵀ v`` (``ModelConfig.velocity_frame``);
+    ``rate_prior`` 1 / 2: ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: Δv is a
+    body-frame increment, ``v' = v + R(q) Δv + g_step``, and columns 14:17 carry ``R(q)ᵀ v`` (``ModelConfig.velocity_frame``);
     R(q) = quadratic terms of q @ ``Mrot``, computed once per step for the new attitude and used twice (the
     new column's ``Rᵀ v`` and the next step's ``R Δv``).
     """
@@ -179,7 +179,7 @@ class _StreamedDecoupledTCN:
         levels = [net.encoder.levels for net in nets]
         k = self.kernel
         with torch.no_grad():
-            # first level: shared input, both convolutions and both residuals in one (k*14, 4*C0) matrix
+            # first level: shared input, both convolutions and both residuals in one (k*17, 4*C0) matrix
             blocks_w, blocks_b, res_w, res_b = [], [], [], []
             for lv in (levels[0][0], levels[1][0]):
                 w, b = _fold_bn(lv.conv, lv.bn)
@@ -232,7 +232,7 @@ class _StreamedDecoupledTCN:
         self.channels = list(cfg.encoder_sizes)
 
     def _permute_features(self, w: torch.Tensor) -> torch.Tensor:
-        """Weight (C_out, F, k) over model.features' columns -> (k * 14, C_out) over the S buffer's columns."""
+        """Weight (C_out, F, k) over model.features' columns -> (k * 17, C_out) over the S buffer's columns."""
         c_out, _, k = w.shape
         full = torch.zeros(c_out, _S_DIM, k)
         offset = 0
@@ -252,7 +252,7 @@ class _StreamedDecoupledTCN:
         valid columns are ever read (history >= receptive field), so the others are left as they are.
         """
         B, k, slope = S.shape[0], self.kernel, self.slope
-        x = S[:, :history].unfold(1, k, 1)  # (B, n, 14, k)
+        x = S[:, :history].unfold(1, k, 1)  # (B, n, 17, k)
         n = x.shape[1]
         o = torch.addmm(self.b0, x.permute(0, 1, 3, 2).reshape(B * n, -1), self.W0)
         c0 = self.W0.shape[1] // 4

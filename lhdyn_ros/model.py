@@ -20,6 +20,12 @@ Predictor types (the output of step ``k`` is computed from the last row ``x_{k-1
 - ``multi_head``: one shared encoder, a velocity decoder head and an attitude decoder head, same outputs.
 - ``full_state``: one encoder and one decoder giving ``(Δv, Δq, Δω)``; ``q_k = normalize(q_{k-1} + Δq)``.
 
+Known kinematics in the structure (options beyond the paper, default off): ``velocity_frame="body"`` feeds
+``v`` as ``R(q)ᵀ v`` and reads ``Δv`` as a body-frame specific-force increment, ``v_k = v_{k-1} + R(q_{k-1})
+Δv + g dt`` (:data:`lhdyn_ros.state.GRAVITY`); ``rate_prior`` adds the first-order body-rate increment
+``(0, ω̄ dt/2)`` to a body-frame δq; ``DynamicsModel.detach_attitude`` (training only) lets the velocity
+network read ``q`` without its gradient, so velocity errors do not train the attitude network.
+
 TCN receptive field: one causal convolution per level, kernel ``k`` and dilations ``1, 2, 4, ...``, so the
 output at the last step sees ``RF = 1 + (k-1) * (1 + 2 + 4 + ...)`` rows (15 for kernel 3 and 3 levels).
 ``history >= RF`` is required, and then the left zero padding never reaches the last column: only the
@@ -42,7 +48,6 @@ ENCODERS = ("tcn", "gru", "lstm", "mlp")
 PREDICTORS = ("decoupled", "multi_head", "full_state")
 FRAMES = ("world", "body")
 RATE_PRIORS = ("none", "last", "midpoint")
-ATTITUDE_FRAMES = FRAMES
 
 
 # ----------------------------------------------------------------------------------------------- config
@@ -86,7 +91,7 @@ class ModelConfig:
             raise ValueError(f"predictor must be one of {PREDICTORS}, not {self.predictor!r}")
         if not self.inputs:
             raise ValueError(f"inputs must be a non-empty subset of {INPUT_ORDER}")
-        if self.attitude_frame not in ATTITUDE_FRAMES:
+        if self.attitude_frame not in FRAMES:
             raise ValueError(f"attitude_frame must be one of {FRAMES}, not {self.attitude_frame!r}")
         if self.velocity_frame not in FRAMES:
             raise ValueError(f"velocity_frame must be one of {FRAMES}, not {self.velocity_frame!r}")
@@ -356,8 +361,12 @@ class DynamicsModel(nn.Module):
         self.register_buffer("identity_q", torch.tensor(_IDENTITY), persistent=False)
         self.register_buffer("gravity_step", torch.tensor(state.GRAVITY) * cfg.dt, persistent=False)
         if cfg.velocity_frame == "body":  # start at "hover holds the state": body thrust balances gravity
-            out = {"decoupled": lambda: self.velocity_net.decoder.out, "multi_head": lambda: self.velocity_head.out,
-                   "full_state": lambda: self.net.decoder.out}[cfg.predictor]()
+            if cfg.predictor == "decoupled":
+                out = self.velocity_net.decoder.out
+            elif cfg.predictor == "multi_head":
+                out = self.velocity_head.out
+            else:
+                out = self.net.decoder.out
             with torch.no_grad():
                 out.bias[0:3] = -self.gravity_step
 
@@ -476,4 +485,4 @@ def describe(model: DynamicsModel) -> str:
 
 __all__ = ["ModelConfig", "features", "preset", "build_model", "DynamicsModel", "Network", "TCNEncoder",
            "TCNLevel", "RNNEncoder", "MLPEncoder", "Decoder", "count_parameters", "describe", "INPUT_ORDER",
-           "ENCODERS", "PREDICTORS", "PRESETS", "PAPER_PARAM_BOUND"]
+           "ENCODERS", "PREDICTORS", "PRESETS", "FRAMES", "RATE_PRIORS", "PAPER_PARAM_BOUND"]

@@ -29,7 +29,7 @@ from . import checkpoint, metrics, rollout
 from .data.flight import Dataset
 from .data.windows import WindowSet
 from .errors import DataError, TrainingError
-from .model import ATTITUDE_FRAMES, ENCODERS, FRAMES, PREDICTORS, PRESETS, RATE_PRIORS, build_model, describe, preset
+from .model import ENCODERS, FRAMES, PREDICTORS, PRESETS, RATE_PRIORS, build_model, describe, preset
 from .state import Q, V, W
 
 
@@ -188,6 +188,9 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         mcfg = cfg.model_config(ds.dt)
     except ValueError as exc:
         raise TrainingError(str(exc), "model options") from None
+    if cfg.detach_attitude and cfg.predictor != "decoupled":
+        raise TrainingError("--detach-attitude separates the two networks of a decoupled predictor",
+                            f"--predictor {cfg.predictor}", hint="use --predictor decoupled or drop it")
     train_ws = _windows(ds, "train", cfg.history, cfg.unroll)
     valid_ws = _windows(ds, "valid", cfg.history, cfg.unroll)
     valid_index = np.unique(np.linspace(0, len(valid_ws) - 1, min(cfg.valid_windows, len(valid_ws))).astype(int))
@@ -277,7 +280,7 @@ def add_arguments(p):
     p.add_argument("--history", type=int, default=20, help="history length H, steps (default 20)")
     p.add_argument("--unroll", type=int, default=10, help="multi-step loss horizon U, steps (default 10)")
     p.add_argument("--inputs", default="v,q,w,u", help="input components, a subset of v,q,w,u")
-    p.add_argument("--attitude-frame", choices=ATTITUDE_FRAMES, default="world",
+    p.add_argument("--attitude-frame", choices=FRAMES, default="world",
                    help="δq composition: world q'=δq⊗q (default) or body q'=q⊗δq (see docs/training.md)")
     p.add_argument("--velocity-frame", choices=FRAMES, default="world",
                    help="velocity input and Δv: world (default, the paper's) or body with gravity added "

@@ -130,6 +130,12 @@ def test_bad_input_gives_one_clear_line(dataset, tmp_path, capsys):
     write_dataset(tmp_path / "nan", [bad, sf.make_flight("v", 2.0, 8, "valid")], 100.0)
     line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "nan"), "--out", out, "--quiet"])
     assert "NaN" in line and "bad" in line
+    # model options that do not go together
+    line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", out, "--quiet", "--rate-prior", "last"])
+    assert "rate_prior needs attitude_frame 'body'" in line
+    line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", out, "--quiet", "--detach-attitude",
+                                    "--predictor", "full_state"])
+    assert "--detach-attitude" in line and "full_state" in line
 
 
 def test_output_layer_learning_rate_groups():
