@@ -286,8 +286,8 @@ def add_arguments(p):
                    help="velocity input and Δv: world (default, the paper's) or body with gravity added "
                         "(see docs/training.md)")
     p.add_argument("--rate-prior", choices=RATE_PRIORS, default="none",
-                   help="δq on top of exp(ω̄ dt) of the body rates: none (default), last or midpoint rates "
-                        "(needs --attitude-frame body)")
+                   help="add the first-order body-rate increment (0, ω̄ dt/2) to δq: none (default), last or "
+                        "midpoint rates (needs --attitude-frame body)")
     p.add_argument("--detach-attitude", action="store_true",
                    help="velocity errors do not train the attitude network (q detached where the velocity "
                         "network reads it)")
