@@ -289,7 +289,6 @@ def main(argv=None) -> int:
     return 0
 
 
-
 def launch(args: list, log_path=None, env: dict | None = None):
     """Start a ROS process (``[python -m module, ...]`` style args) on the loopback-only DDS profile,
     output to ``log_path``. Callers must terminate it (see :func:`stop`)."""
