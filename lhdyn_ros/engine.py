@@ -15,9 +15,11 @@ Modes:
   full pass over the history, each step computes just the newest column of every level from cached older
   columns. Batch norm is folded into the convolutions, both networks run in one batched matmul per layer
   (the first level shares its input, so its convolution, both networks' and the residuals, is one matmul),
-  the quaternion product is one small matmul, positions are integrated once after the loop, and all
-  buffers are allocated once per batch size. The per-step loop is TorchScript, which removes the Python
-  interpreter from it. Agreement with ``exact`` is float32 rounding (tested).
+  the whole state update (velocity rotated by R(q) plus gravity, rates, quaternion product) is one batched
+  matmul with a matrix quadratic in q (:func:`_update_map`), positions are integrated once after the loop,
+  and all buffers are allocated once per batch size. The per-step loop is TorchScript, which removes the
+  Python interpreter from it; at batch 1 its time is the count of tensor ops (~1 µs each), so it is written
+  with as few as it takes. Agreement with ``exact`` is float32 rounding (tested).
 
 Inputs may be NumPy arrays or torch tensors; the result has the same kind (NumPy float64 / torch float32).
 """
@@ -36,21 +38,21 @@ from .model import RATE_PRIORS
 
 MODES = ("fast", "exact")
 
-# Internal column order of the fast engine's state buffer: [v, w, q, u * U_SCALE, v_body]. v and w sit
-# together so that the velocity network's (Δv, Δω) is added in one operation; the first level's weights are
-# permuted to read this order instead of model.features' [v, q, w, u] (v_body = R(q)ᵀ v is what a
-# ``velocity_frame="body"`` model reads as its v input).
-_S_V, _S_W, _S_Q, _S_U, _S_VB = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 14), slice(14, 17)
-_S_DIM = 17
-_FEATURE_COLUMN = {"v": (0, 3), "q": (6, 10), "w": (3, 6), "u": (10, 14)}  # -> columns of the S buffer
-_BODY_V_COLUMN = (14, 17)
+# Internal column order of the fast engine's state buffer: [v, w, q, 1, u * U_SCALE, v_body]. v, w and q
+# sit together so that the whole state update is one batched matmul (see :func:`_update_map`); the constant
+# 1 after q makes ``[q, 1]`` one view whose outer product gives that update's matrix; the first level's
+# weights are permuted to read this order instead of model.features' [v, q, w, u] (v_body = R(q)ᵀ v is what
+# a ``velocity_frame="body"`` model reads as its v input).
+_S_V, _S_W, _S_Q, _S_ONE, _S_U, _S_VB = slice(0, 3), slice(3, 6), slice(6, 10), 10, slice(11, 15), slice(15, 18)
+_S_DIM = 18
+_FEATURE_COLUMN = {"v": (0, 3), "q": (6, 10), "w": (3, 6), "u": (11, 15)}  # -> columns of the S buffer
+_BODY_V_COLUMN = (15, 18)
+_N_OUT = 7  # decoder outputs per network in the fast engine: velocity [Δv, Δω, 1], attitude [δq, 0, 0, 0]
 
 
 def _quat_product_matrix() -> torch.Tensor:
-    """(16, 4) matrix E with ``(a ⊗ b) = (a[:, :, None] * b[:, None, :]).reshape(-1, 16) @ E`` (Hamilton).
-
-    Row ``4j + k`` is ``e_j ⊗ e_k`` of the basis quaternions, taken from :func:`lhdyn_ros.quaternion.multiply`.
-    """
+    """(16, 4) matrix E whose row ``4j + k`` is ``e_j ⊗ e_k`` of the basis quaternions (Hamilton), taken
+    from :func:`lhdyn_ros.quaternion.multiply`: ``a ⊗ b = Σ_jk a_j b_k E[4j + k]``."""
     basis = torch.eye(4)
     return quat.multiply(basis[:, None, :].expand(4, 4, 4), basis[None, :, :].expand(4, 4, 4)).reshape(16, 4)
 
@@ -74,7 +76,38 @@ def _rotation_matrix_map() -> torch.Tensor:
         M[a, a] = f(eye[a])
         for b in range(a + 1, 4):
             M[a, b] = M[b, a] = 0.5 * (f(eye[a] + eye[b]) - f(eye[a]) - f(eye[b]))
-    return M.reshape(16, 9).float()
+    return M.reshape(16, 9)
+
+
+def _update_map(vel_body: bool, body_frame: bool, g_step: torch.Tensor) -> torch.Tensor:
+    """(25, 10 * 2·_N_OUT) map from ``[q, 1] ⊗ [q, 1]`` (flattened outer product) to the step matrix A(q).
+
+    One step of the coupled model is ``[v, w, q]' = [v, w, q] + A(q) [e_vel, e_att]`` (then q normalised),
+    with the decoders' outputs ``e_vel = [Δv, Δω, 1]`` and ``e_att = [δq, 0, 0, 0]``:
+
+    - v rows: ``R(q)`` on Δv and ``g dt`` on the 1 (``vel_body``), else the identity on Δv;
+    - ω rows: the identity on Δω;
+    - q rows: ``q ⊗ ·`` (``body_frame``) or ``· ⊗ q`` on δq, so that ``q + A δq = q ⊗ (1 + δq)`` (or
+      ``(1 + δq) ⊗ q``): the model's raw attitude output is the offset from the identity quaternion.
+
+    Every entry is a constant, linear or quadratic in q, so with the 1 appended all are quadratic forms in
+    ``[q, 1]`` (constants on ``1·1``, linear terms on ``q_a·1``, R(q) on ``q_a q_b`` for unit q).
+    """
+    n = _N_OUT
+    A = torch.zeros(5, 5, 10, 2 * n, dtype=torch.float64)
+    for j in range(3, 6):
+        A[4, 4, j, j] = 1.0
+    if vel_body:
+        A[:4, :4, 0:3, 0:3] = _rotation_matrix_map().view(4, 4, 3, 3)
+        A[4, 4, 0:3, 6] = g_step.double()
+    else:
+        for j in range(3):
+            A[4, 4, j, j] = 1.0
+    E = _quat_product_matrix().double().view(4, 4, 4)  # E[j, k] = e_j ⊗ e_k
+    for a in range(4):
+        for k in range(4):
+            A[a, 4, 6:10, n + k] = E[a, k] if body_frame else E[k, a]
+    return A.reshape(25, 10 * 2 * n).float()
 
 
 def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d):
@@ -92,69 +125,65 @@ def _tap_matrix(w: torch.Tensor) -> torch.Tensor:
 
 def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: torch.Tensor,
             Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
-            Wd: List[torch.Tensor], bd: List[torch.Tensor], E: torch.Tensor, ident: torch.Tensor,
-            slope: float, first: int, steps: int, kernel: int, body_frame: bool, vel_body: bool,
-            rate_prior: int, dt: float, g_step: torch.Tensor, Mrot: torch.Tensor) -> None:
-    """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps-1``).
+            Wd: List[torch.Tensor], bd: List[torch.Tensor], Amap: torch.Tensor, slope: float, first: int,
+            steps: int, kernel: int, vel_body: bool, rate_prior: int, dt: float) -> None:
+    """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps``).
 
-    S: (B, L, 17) state buffer; bufs[l]: (B, L, 2, C_l) outputs of TCN level l (both networks);
-    W0: (k*17, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs: levels >= 1,
-    (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder layers
-    (2, in, out), the last one with 6 outputs (attitude padded from 4). ``body_frame``: the attitude output
-    is a body-frame increment, ``q' = q ⊗ δq`` (``ModelConfig.attitude_frame == "body"``), else ``δq ⊗ q``;
-    ``rate_prior`` 1 / 2: ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: Δv is a
-    body-frame increment, ``v' = v + R(q) Δv + g_step``, and columns 14:17 carry ``R(q)ᵀ v`` (``ModelConfig.velocity_frame``);
-    R(q) = quadratic terms of q @ ``Mrot``, computed once per step for the new attitude and used twice (the
-    new column's ``Rᵀ v`` and the next step's ``R Δv``).
+    S: (B, L, 18) state buffer (columns ``_S_*``); bufs[l]: (2, B, L, C_l) outputs of TCN level l of both
+    networks; W0: (k*18, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs:
+    levels >= 1, (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder
+    layers (2, in, out), the last with ``_N_OUT`` outputs; Amap: :func:`_update_map`. ``rate_prior`` 1 / 2:
+    ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``.
+    Each operation is written to be one tensor op (narrow/select, not ``[:, ...]`` indexing, which costs a
+    slice per dimension): the loop's time is the number of ops, the arithmetic is a small part of it.
     """
-    B = S.shape[0]
-    q0 = S[:, first, 6:10]
-    R = (q0.unsqueeze(2) * q0.unsqueeze(1)).reshape(B, 16).mm(Mrot).view(B, 3, 3)
+    B, L, D = S.shape
+    Sf = S.view(B, L * D)
     n_levels = len(Ws) + 1
     C0 = W0.shape[1] // 4
+    n2 = Wd[len(Wd) - 1].shape[2] * 2
+    qa = Sf.narrow(1, first * D + 6, 5)  # [q, 1] of column `first`
+    A = torch.bmm(qa.unsqueeze(2), qa.unsqueeze(1)).view(B, 25).mm(Amap).view(B, 10, n2)
+    h = bufs[n_levels - 1].select(2, first)
     for i in range(steps):
         c = first + i
         if i > 0:  # column c's state was written at the end of step i-1; compute all levels at column c
-            taps = S[:, c - (kernel - 1):c + 1].reshape(B, -1)
-            o = torch.addmm(b0, taps, W0)
-            h = torch.nn.functional.leaky_relu(o[:, :2 * C0], slope) + o[:, 2 * C0:]
-            bufs[0][:, c] = h.view(B, 2, C0)
+            o = torch.addmm(b0, Sf.narrow(1, (c - kernel + 1) * D, kernel * D), W0)
+            h = torch.nn.functional.leaky_relu(o.narrow(1, 0, 2 * C0), slope) + o.narrow(1, 2 * C0, 2 * C0)
+            h = h.view(B, 2, C0).transpose(0, 1)
+            bufs[0].select(2, c).copy_(h)
             for l in range(1, n_levels):
                 d = dil[l]
-                prev = bufs[l - 1]
-                tp = prev[:, c - (kernel - 1) * d:c + 1:d].permute(2, 0, 1, 3).reshape(2, B, -1)
-                o = torch.baddbmm(bs[l - 1], tp, Ws[l - 1])
-                C = prev.shape[3] if not res_conv[l - 1] else o.shape[2] // 2
+                taps = torch.ops.aten.slice(bufs[l - 1], 2, c - (kernel - 1) * d, c + 1, d).reshape(2, B, -1)
+                o = torch.baddbmm(bs[l - 1], taps, Ws[l - 1])
                 if res_conv[l - 1]:
-                    h = torch.nn.functional.leaky_relu(o[:, :, :C], slope) + o[:, :, C:]
-                else:
-                    h = torch.nn.functional.leaky_relu(o, slope) + prev[:, c].transpose(0, 1)
-                bufs[l][:, c] = h.transpose(0, 1)
-        e = bufs[n_levels - 1][:, c].transpose(0, 1)  # (2, B, C_last)
+                    C = o.shape[2] // 2
+                    h = torch.nn.functional.leaky_relu(o.narrow(2, 0, C), slope) + o.narrow(2, C, C)
+                else:  # identity residual: the previous level's newest column, which is h
+                    h = torch.nn.functional.leaky_relu(o, slope) + h
+                if l < n_levels - 1:  # the last level's columns are read by the decoder only, right here
+                    bufs[l].select(2, c).copy_(h)
+        e = h
         for j in range(len(Wd)):
             e = torch.baddbmm(bd[j], e, Wd[j])
             if j < len(Wd) - 1:
                 e = torch.nn.functional.leaky_relu(e, slope)
-        q_prev = S[:, c, 6:10]
-        if vel_body:
-            S[:, c + 1, 0:3] = S[:, c, 0:3] + torch.bmm(R, e[0, :, 0:3].unsqueeze(2)).squeeze(2) + g_step
-            S[:, c + 1, 3:6] = S[:, c, 3:6] + e[0, :, 3:6]
-        else:
-            S[:, c + 1, 0:6] = S[:, c, 0:6] + e[0]
-        dq = e[1, :, 0:4] + ident
-        if rate_prior == 1:
-            dq[:, 1:4] += S[:, c, 3:6] * (0.5 * dt)
-        elif rate_prior == 2:
-            dq[:, 1:4] += (S[:, c, 3:6] + S[:, c + 1, 3:6]) * (0.25 * dt)
-        if body_frame:
-            q = (q_prev.unsqueeze(2) * dq.unsqueeze(1)).reshape(B, 16).mm(E)
-        else:
-            q = (dq.unsqueeze(2) * q_prev.unsqueeze(1)).reshape(B, 16).mm(E)
-        q = q / torch.linalg.vector_norm(q, dim=1, keepdim=True).clamp_min(1e-12)
-        S[:, c + 1, 6:10] = q
-        if vel_body:
-            R = (q.unsqueeze(2) * q.unsqueeze(1)).reshape(B, 16).mm(Mrot).view(B, 3, 3)
-            S[:, c + 1, 14:17] = torch.bmm(S[:, c + 1, 0:3].unsqueeze(1), R).squeeze(1)  # (Rᵀ v)ᵀ = vᵀ R
+        ef = e.transpose(0, 1).reshape(B, n2, 1)  # [e_vel, e_att] per sample
+        sc = Sf.narrow(1, c * D, 10)  # [v, w, q] of column c
+        if rate_prior > 0:
+            dq_xyz = ef.narrow(1, n2 // 2 + 1, 3)
+            dq_xyz.add_(sc.narrow(1, 3, 3).unsqueeze(2), alpha=0.5 * dt)
+            if rate_prior == 2:  # ω̄ = ω + Δω / 2
+                dq_xyz.add_(ef.narrow(1, 3, 3), alpha=0.25 * dt)
+        sn = Sf.narrow(1, (c + 1) * D, D)
+        sn.narrow(1, 0, 10).copy_(torch.baddbmm(sc.unsqueeze(2), A, ef).view(B, 10))
+        qn = sn.narrow(1, 6, 4)
+        qn.div_(torch.linalg.vector_norm(qn, dim=1, keepdim=True).clamp_min_(1e-12))
+        qa = sn.narrow(1, 6, 5)
+        A = torch.bmm(qa.unsqueeze(2), qa.unsqueeze(1)).view(B, 25).mm(Amap).view(B, 10, n2)
+        if vel_body:  # vᵀ A[0:3] = vᵀ [R, 0, g dt]: its first 3 entries are (Rᵀ v)ᵀ
+            vb = torch.bmm(sn.narrow(1, 0, 3).unsqueeze(1), A.narrow(1, 0, 3))
+            sn.narrow(1, 15, 3).copy_(vb.view(B, n2).narrow(1, 0, 3))
 
 
 try:  # TorchScript removes the interpreter from the per-step loop; plain Python is the fallback
@@ -175,11 +204,10 @@ class _StreamedDecoupledTCN:
         self.dilations = list(cfg.dilations)
         self.slope = float(cfg.leaky_slope)
         nets = (model.velocity_net, model.attitude_net)
-        self.nets = nets
         levels = [net.encoder.levels for net in nets]
         k = self.kernel
         with torch.no_grad():
-            # first level: shared input, both convolutions and both residuals in one (k*17, 4*C0) matrix
+            # first level: shared input, both convolutions and both residuals in one (k*18, 4*C0) matrix
             blocks_w, blocks_b, res_w, res_b = [], [], [], []
             for lv in (levels[0][0], levels[1][0]):
                 w, b = _fold_bn(lv.conv, lv.bn)
@@ -212,27 +240,27 @@ class _StreamedDecoupledTCN:
                 self.Ws.append(torch.stack(ws).contiguous())
                 self.bs.append(torch.stack(bs)[:, None, :].contiguous())
                 self.res_conv.append(conv_res)
-            # decoder: stacked (2, in, out) matrices; the attitude output (4) padded to the velocity's 6
+            # decoder: stacked (2, in, out) matrices; both output layers padded to _N_OUT outputs, the
+            # velocity one with a constant 1 (weight 0, bias 1) that carries g dt in the step matrix
             dec = [list(net.decoder.hidden) + [net.decoder.out] for net in nets]
             lin = [[m for m in layers if isinstance(m, nn.Linear)] for layers in dec]
             self.Wd, self.bd = [], []
-            for a, b in zip(*lin):
+            for li, (a, b) in enumerate(zip(*lin)):
                 wa, wb = a.weight.t(), b.weight.t()
                 ba, bb = a.bias, b.bias
-                if wa.shape != wb.shape:  # the output layer
-                    pad = wa.shape[1] - wb.shape[1]
-                    wb = torch.cat([wb, torch.zeros(wb.shape[0], pad)], dim=1)
-                    bb = torch.cat([bb, torch.zeros(pad)])
+                if li == len(lin[0]) - 1:  # the output layers: (in, 6) and (in, 4) -> (in, 7)
+                    wa = torch.cat([wa, torch.zeros(wa.shape[0], _N_OUT - wa.shape[1])], dim=1)
+                    ba = torch.cat([ba, torch.ones(_N_OUT - ba.shape[0])])
+                    wb = torch.cat([wb, torch.zeros(wb.shape[0], _N_OUT - wb.shape[1])], dim=1)
+                    bb = torch.cat([bb, torch.zeros(_N_OUT - bb.shape[0])])
                 self.Wd.append(torch.stack([wa, wb]).contiguous())
                 self.bd.append(torch.stack([ba, bb])[:, None, :].contiguous())
-        self.E = _quat_product_matrix()
-        self.g_step = torch.tensor(state.GRAVITY) * float(cfg.dt)
-        self.Mrot = _rotation_matrix_map()
-        self.ident = torch.tensor([1.0, 0.0, 0.0, 0.0])
+        g_step = torch.tensor(state.GRAVITY) * float(cfg.dt)
+        self.Amap = _update_map(cfg.velocity_frame == "body", cfg.attitude_frame == "body", g_step)
         self.channels = list(cfg.encoder_sizes)
 
     def _permute_features(self, w: torch.Tensor) -> torch.Tensor:
-        """Weight (C_out, F, k) over model.features' columns -> (k * 17, C_out) over the S buffer's columns."""
+        """Weight (C_out, F, k) over model.features' columns -> (k * 18, C_out) over the S buffer's columns."""
         c_out, _, k = w.shape
         full = torch.zeros(c_out, _S_DIM, k)
         offset = 0
@@ -252,29 +280,28 @@ class _StreamedDecoupledTCN:
         valid columns are ever read (history >= receptive field), so the others are left as they are.
         """
         B, k, slope = S.shape[0], self.kernel, self.slope
-        x = S[:, :history].unfold(1, k, 1)  # (B, n, 17, k)
+        x = S[:, :history].unfold(1, k, 1)  # (B, n, 18, k)
         n = x.shape[1]
         o = torch.addmm(self.b0, x.permute(0, 1, 3, 2).reshape(B * n, -1), self.W0)
         c0 = self.W0.shape[1] // 4
         h = torch.nn.functional.leaky_relu(o[:, :2 * c0], slope) + o[:, 2 * c0:]
         start = k - 1
-        bufs[0][:, start:history] = h.view(B, n, 2, c0)
+        bufs[0][:, :, start:history] = h.view(B, n, 2, c0).permute(2, 0, 1, 3)
         for li in range(1, len(self.dilations)):
             d = self.dilations[li]
             span = (k - 1) * d
-            prev = bufs[li - 1][:, start:history]  # (B, m, 2, C)
-            win = prev.unfold(1, span + 1, 1)[..., ::d]  # (B, m - span, 2, C, k)
-            m = win.shape[1]
-            taps = win.permute(2, 0, 1, 4, 3).reshape(2, B * m, -1)
+            prev = bufs[li - 1][:, :, start:history]  # (2, B, m, C)
+            win = prev.unfold(2, span + 1, 1)[..., ::d]  # (2, B, m - span, C, k)
+            m = win.shape[2]
+            taps = win.permute(0, 1, 2, 4, 3).reshape(2, B * m, -1)
             o = torch.baddbmm(self.bs[li - 1], taps, self.Ws[li - 1])
             if self.res_conv[li - 1]:
                 c = o.shape[2] // 2
                 h = torch.nn.functional.leaky_relu(o[..., :c], slope) + o[..., c:]
             else:
-                h = torch.nn.functional.leaky_relu(o, slope) + \
-                    prev[:, span:].permute(2, 0, 1, 3).reshape(2, B * m, -1)
+                h = torch.nn.functional.leaky_relu(o, slope) + prev[:, :, span:].reshape(2, B * m, -1)
             start += span
-            bufs[li][:, start:history] = h.view(2, B, m, -1).permute(1, 2, 0, 3)
+            bufs[li][:, :, start:history] = h.view(2, B, m, -1)
 
 
 class ForecastEngine:
@@ -311,7 +338,8 @@ class ForecastEngine:
                 self._buffers.clear()
             if self.mode == "fast":
                 S = torch.zeros(batch, length, _S_DIM)
-                bufs = [torch.zeros(batch, length, 2, c) for c in self._fast.channels]
+                S[:, :, _S_ONE] = 1.0  # constant; never written again
+                bufs = [torch.zeros(2, batch, length, c) for c in self._fast.channels]
                 buf = (S, bufs)
             else:
                 buf = (torch.zeros(batch, length, state.ROW_DIM),)
@@ -383,9 +411,9 @@ class ForecastEngine:
         if vel_body:
             S[:, :H, _S_VB] = quat.rotate_inverse(hist[:, :, state.Q], hist[:, :, state.V])
         f.init_levels(S, bufs, H)
-        _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.E, f.ident,
-                         f.slope, H - 1, T, f.kernel, self.cfg.attitude_frame == "body", vel_body,
-                         RATE_PRIORS.index(self.cfg.rate_prior), float(self.cfg.dt), f.g_step, f.Mrot)
+        _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.Amap,
+                         f.slope, H - 1, T, f.kernel, vel_body, RATE_PRIORS.index(self.cfg.rate_prior),
+                         float(self.cfg.dt))
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
         vs = S[:, H - 1:H + T, _S_V]
         steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])

@@ -63,6 +63,21 @@ def test_engine_matches_reference_rollout(mode, frames):
     assert (out1 - ref[1:2]).abs().max().item() < 1e-5
 
 
+def test_fast_engine_channel_changes_and_one_decoder_layer():
+    """Levels whose channel count changes (a 1x1-conv residual, as in the paper preset's 512 -> 256) and a
+    single hidden decoder layer, both streamed."""
+    cfg = M.preset("compact", encoder_sizes=(32, 24, 24), decoder_sizes=(48,), attitude_frame="body",
+                   velocity_frame="body")
+    m = _perturbed(cfg, seed=6)
+    h, u = _inputs(2, seed=7)
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u, protocol="coupled")
+    eng = ForecastEngine(m, None, mode="fast")
+    assert eng.mode == "fast"
+    assert (ref[:, -1, state.V] - h[:, -1, state.V]).abs().max() > 0.05
+    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5
+
+
 def test_fast_engine_input_subset_and_numpy():
     cfg = M.preset("compact", inputs=("v", "w", "u"))
     m = _perturbed(cfg, seed=3)
