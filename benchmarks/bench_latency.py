@@ -3,7 +3,10 @@
 Runs predictor_node and the echo node (lhdyn_ros.node.replay echo) as separate processes on the loopback
 DDS profile, replays the sample flights of bags/ back to back at 100 Hz odometry in real time (4 x 15 s =
 60 s), and reports for both the p50/p99 of send -> receive, the odometry messages that got no forecast,
-and non-finite forecasts. Bar: forecast p99 <= 2 x echo p99 + the node's own forecast compute p99.
+and non-finite forecasts. Bar: forecast p99 <= 2 x echo p99 + the node's own forecast compute p99 (over
+all forecasts of the run, from the node's ``trace_path`` timings, which also split each forecast's latency
+into its parts: in = send -> node callback start (DDS, executor, waiting behind the previous forecast),
+before = ingest + history, compute, publish, back = published -> received).
 
 ``--phases sequential`` (default): one run, one client, the same messages replayed twice: first into the
 echo node alone, then into predictor_node alone, so neither baseline nor node competes with the other for
@@ -22,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 
@@ -29,6 +33,25 @@ from lhdyn_ros import resources
 from lhdyn_ros.node.replay import ReplayClient, Received, accuracy, latency_summary, launch, load_flights, stop
 
 REPO = Path(__file__).resolve().parents[1]
+TRACE = "/tmp/lhdyn_bench_trace.npz"
+PARTS = ("in", "before", "compute", "publish", "back", "total")
+
+
+def breakdown(rx: Received, trace_file: str) -> dict:
+    """Per-forecast latency parts (ms, see the module docstring) for the forecasts the client received:
+    p50, p99, and their mean over the slowest 1 % of forecasts (what makes the tail)."""
+    tr = np.load(trace_file)
+    rows = []
+    for stamp, (start, c0, c1, pub) in zip(tr["stamp_ns"].tolist(), tr["times"]):
+        sent, lat = rx.sent.get(stamp), rx.path_latency.get(stamp)
+        if sent is not None and lat is not None:
+            rows.append((start - sent, c0 - start, c1 - c0, pub - c1, sent + lat - pub, lat))
+    a = np.array(rows) * 1e3
+    slow = a[a[:, -1] >= np.percentile(a[:, -1], 99)]
+    return {"n": len(a), "compute_all_p50_ms": float(np.percentile(tr["times"][:, 2] - tr["times"][:, 1], 50) * 1e3),
+            "compute_all_p99_ms": float(np.percentile(tr["times"][:, 2] - tr["times"][:, 1], 99) * 1e3),
+            **{name: {"p50": float(np.percentile(a[:, i], 50)), "p99": float(np.percentile(a[:, i], 99)),
+                      "slowest_1pct_mean": float(slow[:, i].mean())} for i, name in enumerate(PARTS)}}
 
 
 def main():
@@ -60,7 +83,9 @@ def main():
             break
         chosen.append(f)
         total += float(f.t[-1])
-    node_cmd = [sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p", f"model_path:={model}"]
+    node_cmd = [sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p", f"model_path:={model}",
+                "-p", f"trace_path:={TRACE}"]
+    Path(TRACE).unlink(missing_ok=True)
     for extra in args.param:
         node_cmd += ["-p", extra]
     echo_cmd = [sys.executable, "-m", "lhdyn_ros.node.replay", "echo"]
@@ -114,17 +139,26 @@ def main():
         acc.pop("per_step_mean_m", None)
     finally:
         for proc in procs:
-            stop(proc)
+            stop(proc)  # the node writes its trace on the way out
         c.destroy_node()
         rclpy.shutdown()
-    compute_p99 = float(diag.get("compute_ms_p99", "nan"))
+    parts = breakdown(rx_node, TRACE) if Path(TRACE).is_file() else None
+    compute_p99 = parts["compute_all_p99_ms"] if parts else float(diag.get("compute_ms_p99", "nan"))
     f, e = lat["forecast"], lat["echo"]
     bound = 2 * e["p99_ms"] + compute_p99
     print(f"replayed {len(chosen)} flights, {total:.1f} s, {lat['odometry_sent']} odometry messages at 100 Hz, "
           f"echo and node {args.phases}, receive {args.receive}")
     print(f"echo     : p50 {e['p50_ms']:.2f} ms  p99 {e['p99_ms']:.2f} ms  (n {e['n']})")
     print(f"forecast : p50 {f['p50_ms']:.2f} ms  p99 {f['p99_ms']:.2f} ms  max {f['max_ms']:.2f} ms (n {f['n']})")
-    print(f"node forecast compute: p50 {diag.get('compute_ms_p50')} ms  p99 {compute_p99:.2f} ms")
+    if parts:
+        print(f"node forecast compute, all {parts['n']} forecasts: p50 {parts['compute_all_p50_ms']:.2f} ms  "
+              f"p99 {compute_p99:.2f} ms")
+        print("forecast latency parts [ms]  " + "  ".join(f"{k:>8s}" for k in PARTS))
+        for stat in ("p50", "p99", "slowest_1pct_mean"):
+            print(f"  {stat:26s}" + "  ".join(f"{parts[k][stat]:8.2f}" for k in PARTS))
+    else:
+        print(f"no trace from the node ({TRACE}); compute from /diagnostics (last 500 forecasts): "
+              f"p50 {diag.get('compute_ms_p50')} ms  p99 {compute_p99:.2f} ms")
     print(f"odometry without forecast: {lat['odometry_without_forecast']} "
           f"(of which {19 * len(chosen)} are the 0.19 s history fill at each flight start)")
     superseded = diag.get("count.odometry_superseded", "0")
@@ -134,7 +168,7 @@ def main():
     print(f"accuracy: {json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in acc.items()})}")
     if args.json:
         Path(args.json).write_text(json.dumps({"latency": lat, "accuracy": acc, "compute_ms_p99": compute_p99,
-                                               "bound_ms": bound}, indent=2))
+                                               "bound_ms": bound, "parts_ms": parts}, indent=2))
 
 
 if __name__ == "__main__":

@@ -64,3 +64,6 @@
     warn_throttle_s: 2.0
     # period of the /diagnostics status
     diagnostics_period_s: 1.0
+    # benchmarks: at shutdown, write each forecast's timing (odometry stamp; callback start, compute start
+    # and end, published, as time.perf_counter s) to this .npz (the last 100 000 forecasts); empty: off
+    trace_path: ""

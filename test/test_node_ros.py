@@ -132,10 +132,11 @@ def test_queued_odometry_all_enter_history_and_only_the_newest_is_forecast(ros_c
     from lhdyn_ros.node.replay import QOS, motor_msg, odometry_msg
 
     topic = f"/odom_queue_test_{int(newest_only)}"
+    trace = tmp_path_factory.mktemp("trace") / "trace.npz"
     node = PredictorNode(namespace="queue_test", parameter_overrides=[
         Parameter("model_path", value=model_for_tests(tmp_path_factory)), Parameter("odom_topic", value=topic),
         Parameter("motor_topic", value="/motor_queue_test"), Parameter("motor_stale_s", value=1e3),
-        Parameter("forecast_newest_only", value=newest_only)])
+        Parameter("forecast_newest_only", value=newest_only), Parameter("trace_path", value=str(trace))])
     pub = ros_client.create_publisher(Odometry, topic, QOS)
     try:
         flight = load_flights([BAG], seconds=1.0)[0]
@@ -168,4 +169,9 @@ def test_queued_odometry_all_enter_history_and_only_the_newest_is_forecast(ros_c
         assert np.all(np.isfinite(convert.path_positions(node.latest_path())))
     finally:
         ros_client.destroy_publisher(pub)
+        forecasts = node.health.counts.get("forecasts", 0)
         node.destroy_node()
+    # trace_path: one row per published forecast, times in order (callback <= compute <= published)
+    tr = np.load(trace)
+    assert len(tr["stamp_ns"]) == forecasts and tr["stamp_ns"][-1] == newest
+    assert np.all(np.diff(tr["times"], axis=1) >= 0)

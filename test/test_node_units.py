@@ -158,3 +158,18 @@ def test_apply_controls_writes_step_0_into_the_history_and_holds_the_last():
     futs = apply_controls(batch, seqs)
     np.testing.assert_array_equal(batch[:, -1, 13:17], seqs[:, 0])
     np.testing.assert_array_equal(futs[1], np.stack([10 * seq[1], 10 * seq[2], 10 * seq[2]]))
+
+
+def test_config_file_mirrors_the_parameter_list():
+    """config/predictor.yaml (what the node loads first) has every parameter, with the code's default."""
+    import yaml
+
+    from lhdyn_ros import resources
+    from lhdyn_ros.node.predictor_node import PARAMETERS
+
+    doc = yaml.safe_load(resources.config_file("predictor.yaml").read_text())
+    params = doc["/**"]["ros__parameters"]
+    assert set(params) == set(PARAMETERS)
+    for name, (default, _) in PARAMETERS.items():
+        assert params[name] == default and type(params[name]) is type(default), name
+

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
 
 import numpy as np
 
@@ -84,6 +85,9 @@ PARAMETERS = {
                                          "best_effort (accepts any publisher) or reliable"),
     "warn_throttle_s": (2.0, "a warning with the same cause is logged at most this often"),
     "diagnostics_period_s": (1.0, "period of the /diagnostics status"),
+    "trace_path": ("", "benchmarks: at shutdown, write each forecast's timing (odometry stamp; callback "
+                       "start, compute start and end, published, as time.perf_counter s) to this .npz (the "
+                       "last 100 000 forecasts); empty: off"),
 }
 
 CHOICES = {
@@ -143,6 +147,8 @@ class PredictorNode(Node):
         self._path_builder = convert.PathBuilder()      # Path messages for the service
         self._path_serializer = convert.PathSerializer()  # the published Path, as CDR bytes
         self._compute_ms = []        # recent forecast compute times, for diagnostics
+        self._trace = deque(maxlen=100_000) if p["trace_path"] else None
+        self._callback_start = 0.0   # perf_counter at the start of the callback that forecasts
         self._row = np.empty(state.ROW_DIM)
 
         depth = int(p["qos_depth"])
@@ -206,6 +212,7 @@ class PredictorNode(Node):
         self._u_arrival = time.monotonic()
 
     def on_odometry(self, msg: Odometry) -> None:
+        self._callback_start = time.perf_counter()
         t = self._ingest_odometry(msg)
         if self.p["publish_mode"] != "every_odometry":
             return
@@ -270,6 +277,7 @@ class PredictorNode(Node):
         return t
 
     def on_timer(self) -> None:
+        self._callback_start = time.perf_counter()
         if self._odom_arrival is None:
             self.health.problem("no_odom", f"{self.p['odom_topic']}: no odometry received yet")
             return
@@ -355,7 +363,8 @@ class PredictorNode(Node):
         fut = self._future_controls(rows)
         t0 = time.perf_counter()
         out = self.engine.forecast(rows, fut)
-        ms = (time.perf_counter() - t0) * 1e3
+        t1 = time.perf_counter()
+        ms = (t1 - t0) * 1e3
         self._compute_ms.append(ms)
         if len(self._compute_ms) > 1000:
             del self._compute_ms[:500]
@@ -367,6 +376,8 @@ class PredictorNode(Node):
         self.pub_path.publish(self._path_serializer.serialize(self._newest_stamp_ns, self.dt, out, frame))
         if self.pub_state.get_subscription_count():  # volatile topic: nobody listening, nothing to build
             self.pub_state.publish(convert.multiarray_out(out, ["step", "state"]))
+        if self._trace is not None:
+            self._trace.append((self._newest_stamp_ns, self._callback_start, t0, t1, time.perf_counter()))
         self._latest = (self._newest_stamp_ns, out, frame)
         self._last_forecast_t = t_end
         self.health.count("forecasts")
@@ -388,6 +399,23 @@ class PredictorNode(Node):
             response.plan.header.frame_id = self.p["frame_id"] or self._odom_frame
             response.plan.header.stamp = self.get_clock().now().to_msg()
         return response
+
+    def write_trace(self) -> None:
+        """The forecast timings to ``trace_path`` (see PARAMETERS): ``stamp_ns`` (N,) int64 and ``times``
+        (N, 4) perf_counter s [callback start, compute start, compute end, published]."""
+        if not self._trace:
+            return
+        rows = list(self._trace)
+        np.savez(self.p["trace_path"], stamp_ns=np.array([r[0] for r in rows], dtype=np.int64),
+                 times=np.array([r[1:] for r in rows], dtype=float))
+
+    def destroy_node(self):
+        if self._trace is not None:
+            try:
+                self.write_trace()
+            except OSError as exc:
+                print(f"predictor_node: error: trace_path {self.p['trace_path']}: {exc}", file=sys.stderr)
+        super().destroy_node()
 
     def publish_diagnostics(self) -> None:
         if self._compute_ms:
