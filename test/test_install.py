@@ -35,10 +35,13 @@ def test_colcon_install_registers_package_and_runs_predictor_node(tmp_path):
              "p = get_package_prefix('lhdyn_ros');"
              "print(p); print(os.path.join(p, 'lib', 'lhdyn_ros', 'predictor_node'));"
              "print(get_package_share_directory('lhdyn_ros')); print(lhdyn_ros.__file__)")
-    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=60)
+    # run from outside the source tree: `python -c` puts the working directory first on sys.path
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=60,
+                         cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     found_prefix, exe, share, module = out.stdout.split()
-    assert Path(found_prefix) == prefix  # (the venv's editable lhdyn_ros may shadow the installed module)
+    assert Path(found_prefix) == prefix
+    assert Path(module).is_relative_to(site)  # the installed copy, not the venv's editable one
     assert os.access(exe, os.X_OK)
     assert (Path(share) / "config" / "predictor.yaml").is_file()
     # the installed executable starts; an untrained checkpoint stands in for the bundled model if absent
