@@ -3,9 +3,10 @@
 60-step coupled forecast of the decoupled TCN, batch 1, one thread, for the compact and the paper
 presets (untrained weights: the cost does not depend on their values) and the bundled model (compact sizes,
 body-frame velocity), plus K candidate sequences per batch.
-Bar: fast >= 3x the reference for compact.
+Bar: fast >= 3x the reference for compact. ``--paced S``: instead, the bundled model's fast forecast
+paced at 100 Hz for S seconds, no ROS, as the node calls it: the spread of compute time on this machine.
 
-    .venv/bin/python benchmarks/bench_forecast.py [--repeats 20] [--candidates 256]
+    .venv/bin/python benchmarks/bench_forecast.py [--repeats 20] [--candidates 256] [--paced 30]
 """
 import argparse
 import time
@@ -42,8 +43,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--candidates", type=int, default=256)
+    ap.add_argument("--paced", type=float, default=0.0, metavar="S")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.paced:
+        return paced(args.paced)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, 60 steps, coupled protocol")
     bundled = checkpoint.load_model(default_model_path())[0]  # what the node serves by default
     for name, m in (("compact", M.build_model(M.preset("compact")).eval()), ("bundled", bundled),
@@ -63,6 +67,25 @@ def main():
             ref_k = timeit(lambda: rollout.unroll(m, hk, uk), 3)
         print(f"{name:8s} K={args.candidates}: reference {ref_k * 1e3:8.2f} ms | fast {t_k * 1e3:8.2f} ms per batch "
               f"({ref_k / t_k:4.1f}x, {t_k / args.candidates * 1e6:.0f} us per candidate)")
+
+
+def paced(seconds: float, rate_hz: float = 100.0) -> None:
+    """The bundled model's batch-1 forecast every 1/rate s for ``seconds``: compute time percentiles."""
+    engine = ForecastEngine(checkpoint.load_model(default_model_path())[0], mode="fast")
+    h, u = inputs(1)
+    engine.warm_up()
+    times, start = [], time.perf_counter()
+    due = start
+    while time.perf_counter() - start < seconds:
+        t = time.perf_counter()
+        engine.forecast(h, u)
+        times.append(time.perf_counter() - t)
+        due += 1.0 / rate_hz
+        time.sleep(max(0.0, due - time.perf_counter()))
+    a = torch.tensor(times) * 1e3
+    q = torch.quantile(a, torch.tensor([0.5, 0.9, 0.99])).tolist()
+    print(f"bundled fast, batch 1, paced {rate_hz:.0f} Hz for {seconds:.0f} s ({len(a)} forecasts): "
+          f"p50 {q[0]:.2f} ms  p90 {q[1]:.2f} ms  p99 {q[2]:.2f} ms  max {a.max().item():.2f} ms")
 
 
 if __name__ == "__main__":
