@@ -39,13 +39,15 @@ PARTS = ("in", "before", "compute", "publish", "back", "total")
 
 def breakdown(rx: Received, trace_file: str) -> dict:
     """Per-forecast latency parts (ms, see the module docstring) for the forecasts the client received:
-    p50, p99, and their mean over the slowest 1 % of forecasts (what makes the tail)."""
+    p50, p99, and their mean over the slowest 1 % of forecasts (what makes the tail); None if none matched."""
     tr = np.load(trace_file)
     rows = []
     for stamp, (start, c0, c1, pub) in zip(tr["stamp_ns"].tolist(), tr["times"]):
         sent, lat = rx.sent.get(stamp), rx.path_latency.get(stamp)
         if sent is not None and lat is not None:
             rows.append((start - sent, c0 - start, c1 - c0, pub - c1, sent + lat - pub, lat))
+    if not rows:
+        return None
     a = np.array(rows) * 1e3
     slow = a[a[:, -1] >= np.percentile(a[:, -1], 99)]
     return {"n": len(a), "compute_all_p50_ms": float(np.percentile(tr["times"][:, 2] - tr["times"][:, 1], 50) * 1e3),
