@@ -50,8 +50,9 @@ def breakdown(rx: Received, trace_file: str) -> dict:
         return None
     a = np.array(rows) * 1e3
     slow = a[a[:, -1] >= np.percentile(a[:, -1], 99)]
-    return {"n": len(a), "compute_all_p50_ms": float(np.percentile(tr["times"][:, 2] - tr["times"][:, 1], 50) * 1e3),
-            "compute_all_p99_ms": float(np.percentile(tr["times"][:, 2] - tr["times"][:, 1], 99) * 1e3),
+    compute = (tr["times"][:, 2] - tr["times"][:, 1]) * 1e3  # every traced forecast, received or not
+    return {"n": len(a), "compute_all_p50_ms": float(np.percentile(compute, 50)),
+            "compute_all_p99_ms": float(np.percentile(compute, 99)),
             **{name: {"p50": float(np.percentile(a[:, i], 50)), "p99": float(np.percentile(a[:, i], 99)),
                       "slowest_1pct_mean": float(slow[:, i].mean())} for i, name in enumerate(PARTS)}}
 
