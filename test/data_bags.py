@@ -80,12 +80,12 @@ def assert_matches_ground_truth(dataset, sim_dir, storage, min_duration):
 
     sim_dir = Path(sim_dir)
     m = json.loads((sim_dir / "manifest.json").read_text())
-    noise = m["noise"]
     entries = [e for e in dataset.entries() if e["storage"] == storage]
     assert entries, f"no {storage} flight"
     for entry in entries:
         f = dataset.load(entry)
         sim = next(s for s in m["flights"] if s["name"] == entry["name"])
+        noise = {k: v * sim.get("noise_scale", 1.0) for k, v in m["noise"].items()}
         assert entry["split"] == sim["split"]
         gt = np.load(sim_dir / sim["ground_truth"])
         # the grid falls on the 200 Hz samples: t in the dataset is s since the first odometry stamp

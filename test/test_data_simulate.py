@@ -7,6 +7,7 @@ import pytest
 from lhdyn_ros import cli
 from lhdyn_ros import quaternion as quat
 from lhdyn_ros.data import bagio, simulate
+from lhdyn_ros.errors import LhdynError
 
 
 def _messages(path):
@@ -20,7 +21,7 @@ def _messages(path):
 def sim_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "a"
     args = ["simulate", "-o", str(out), "--minutes", str(3 * 6 / 60), "--flight-seconds", "6", "--seed", "3",
-            "--storage", "mcap,sqlite3,ros1", "--quiet"]
+            "--storage", "mcap,sqlite3,ros1", "--regime", "classic", "--quiet"]
     assert cli.main(args) == 0
     return out
 
@@ -28,9 +29,13 @@ def sim_dir(tmp_path_factory):
 def test_plans_cover_families_speeds_and_splits():
     plans = simulate.plan_flights(minutes=24, seed=1, flight_seconds=60)
     assert len(plans) == 24
-    assert {p.family for p in plans} == set(simulate.FAMILIES)
+    mixture = simulate.REGIMES["mixture"]
+    assert {p.family for p in plans} == set(mixture.families)
+    assert {p.wind for p in plans} == set(simulate.WINDS)
+    assert {p.vehicle for p in plans} == set(mixture.vehicles)
+    assert min(p.noise_scale for p in plans) < 0.3 and max(p.noise_scale for p in plans) > 1.7
     speeds = [p.speed for p in plans]
-    assert min(speeds) < 1.5 and max(speeds) >= 6.0
+    assert min(speeds) < 0.8 and max(speeds) >= 7.0
     splits = [p.split for p in plans]
     assert splits.count("test") >= 3 and splits.count("valid") >= 3 and splits.count("train") >= 14
     assert plans == simulate.plan_flights(minutes=24, seed=1, flight_seconds=60)
@@ -74,12 +79,46 @@ def test_bag_conventions(sim_dir):
 def test_same_seed_same_bags(sim_dir, tmp_path):
     out = tmp_path / "b"
     assert cli.main(["simulate", "-o", str(out), "--minutes", str(3 * 6 / 60), "--flight-seconds", "6",
-                     "--seed", "3", "--storage", "mcap,sqlite3,ros1", "--quiet", "--jobs", "2"]) == 0
+                     "--seed", "3", "--storage", "mcap,sqlite3,ros1", "--regime", "classic", "--quiet", "--jobs", "2"]) == 0
     m = json.loads((sim_dir / "manifest.json").read_text())
     assert json.loads((out / "manifest.json").read_text())["flights"] == m["flights"]
     for e in m["flights"]:
         assert _messages(out / e["bag"]) == _messages(sim_dir / e["bag"])
         np.testing.assert_array_equal(np.load(out / e["ground_truth"])["v"], np.load(sim_dir / e["ground_truth"])["v"])
+
+
+def test_regimes_reach_the_manifest_and_unseen_ones_stay_out_of_the_mixture():
+    mixture = simulate.REGIMES["mixture"]
+    assert "spiral" not in mixture.families and "large" not in mixture.vehicles
+    slow = simulate.plan_flights(minutes=2, seed=0, flight_seconds=20, regime="slow")
+    assert all(p.speed <= 1.0 and p.regime == "slow" for p in slow)
+    with pytest.raises(LhdynError, match="unknown regime"):
+        simulate.plan_flights(minutes=1, seed=0, regime="storm")
+
+
+def test_vehicle_presets_scale_the_hummingbird():
+    rng = np.random.default_rng(0)
+    base = simulate.vehicle_params("hummingbird", 0.0, rng)
+    large = simulate.vehicle_params("large", 0.0, rng)
+    assert large["mass"] == pytest.approx(2.4 * base["mass"])
+    assert large["tau_m"] == pytest.approx(0.020)
+    jittered = simulate.vehicle_params("hummingbird", 0.1, rng)
+    assert 0.9 * base["mass"] <= jittered["mass"] <= 1.1 * base["mass"] and jittered["mass"] != base["mass"]
+
+
+@pytest.mark.parametrize("family,speed", [("minsnap", 2.5), ("minsnap", 6.0), ("racetrack", 7.0)])
+def test_minsnap_references_stay_below_v_max(family, speed):
+    for seed in range(3):
+        traj = simulate.make_trajectory(family, speed, np.random.default_rng(seed), 20.0)
+        assert simulate.reference_peak_speed(traj, 20.0) <= simulate.v_max(speed)
+
+
+def test_calm_hover_flight_has_no_wind_and_crawls():
+    plan = simulate.Plan(0, "x", "hover", 0.2, 4.0, 5, "test", "mcap", wind="none", vehicle="light")
+    gt = simulate.simulate_flight(plan)
+    assert np.abs(gt["wind"]).max() == 0.0
+    assert np.linalg.norm(gt["v"], axis=1)[200:].max() < 0.6
+    assert gt["vehicle_params"]["mass"] == pytest.approx(0.35)
 
 
 def test_flight_tracks_its_trajectory_with_drag_and_wind():

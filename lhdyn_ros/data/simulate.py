@@ -1,8 +1,11 @@
 """``lhdyn simulate``: RotorPy flights written as real bags, plus their noise-free ground truth.
 
-Each flight: RotorPy's Hummingbird multirotor (aerodynamic frame drag and rotor drag on, first-order motor
-lag), its SE(3) controller tracking one trajectory of the paper's families, Dryden wind gusts, integrated
-with fixed-step RK4 at 400 Hz. Recorded at 200 Hz with motion-capture-like noise:
+Each flight: a RotorPy multirotor (aerodynamic frame drag and rotor drag on, first-order motor lag), its
+SE(3) controller tracking one trajectory, wind, integrated with fixed-step RK4 at 400 Hz. Recorded at
+200 Hz with motion-capture-like noise. What varies from flight to flight is drawn from a :class:`Regime`
+(``--regime``, :data:`REGIMES`) and written into the manifest per flight: trajectory family and mean speed,
+wind (none, steady, Dryden gusts, strong gusts), noise scale, and the vehicle (a :data:`VEHICLES` preset
+scaled from RotorPy's Hummingbird, each parameter randomised by ``± spread``). Messages:
 
 - ``/odom`` ``nav_msgs/msg/Odometry``: header stamp = sample time, frame ``world`` -> ``base_link``, pose in
   the world frame, twist in the body frame (REP 105); bag receive time = stamp + 1-2 ms latency.
@@ -29,6 +32,10 @@ from ..errors import LhdynError
 
 FORMAT = "lhdyn-sim/1"
 FAMILIES = ("circle", "lemniscate", "parabola", "minsnap", "racetrack", "oscillation")
+#: families beyond the paper's: hover (small slow drifts about a point) and spiral (a climbing helix, kept
+#: out of the training mixture so that it tests an unseen trajectory shape)
+ALL_FAMILIES = FAMILIES + ("hover", "spiral")
+WINDS = ("none", "steady", "gusty", "strong")
 PHYSICS_HZ = 400
 RECORD_HZ = 200
 T0_NS = 1_700_000_000 * 1_000_000_000  # bag clock of flight 0; flight i starts 1000 s later per index
@@ -50,6 +57,60 @@ NOISE = Noise()
 
 
 @dataclass(frozen=True)
+class Vehicle:
+    """A quadrotor as factors on RotorPy's Hummingbird (0.5 kg, 0.17 m arms) and its motor time constant."""
+
+    mass: float = 1.0
+    inertia: float = 1.0
+    arm: float = 1.0
+    thrust: float = 1.0   # k_eta, N/(rad/s)^2
+    yaw: float = 1.0      # k_m, Nm/(rad/s)^2
+    drag: float = 1.0     # frame drag c_D and rotor drag k_d, k_z, k_h
+    tau_m: float = 0.005  # motor time constant, s
+
+
+#: Vehicle presets; ``large`` is kept out of the training mixture (an unseen vehicle).
+VEHICLES = {
+    "hummingbird": Vehicle(),
+    "heavy": Vehicle(mass=1.5, inertia=1.6, arm=1.05, thrust=1.3, yaw=1.3, drag=1.3, tau_m=0.010),
+    "light": Vehicle(mass=0.7, inertia=0.65, arm=0.9, thrust=0.85, yaw=0.85, drag=0.8, tau_m=0.004),
+    "large": Vehicle(mass=2.4, inertia=3.6, arm=1.4, thrust=2.0, yaw=2.2, drag=2.0, tau_m=0.020),
+}
+
+
+@dataclass(frozen=True)
+class Regime:
+    """The distribution one ``lhdyn simulate`` run draws its flights from (each a tuple/range per flight)."""
+
+    families: tuple = FAMILIES + ("hover",)
+    speeds: tuple = (0.3, 8.0)          # target mean speed range, m/s (stratified over the flights)
+    winds: tuple = WINDS
+    noise: tuple = (0.0, 2.0)           # range of the noise scale (x :data:`NOISE`)
+    vehicles: tuple = ("hummingbird", "heavy", "light")
+    spread: float = 0.1                 # ± fraction each vehicle factor is randomised by
+
+
+_PAPER = dict(families=FAMILIES, speeds=(1.0, 7.0))
+_TEST = dict(_PAPER, winds=("gusty",), noise=(1.0, 1.0), vehicles=("hummingbird",), spread=0.0)
+#: ``mixture`` covers every training regime; ``classic`` is one setup (the paper's families, Hummingbird,
+#: gusts, one noise level); the others are the test regimes of ``benchmarks/regimes.py``.
+REGIMES = {
+    "mixture": Regime(),
+    "classic": Regime(**_TEST),
+    "calm": Regime(**dict(_TEST, winds=("none",))),
+    "gusty": Regime(**dict(_TEST, winds=("strong",))),
+    "noisy": Regime(**dict(_TEST, noise=(3.0, 3.0))),
+    "slow": Regime(**dict(_TEST, families=("hover", "circle", "lemniscate", "oscillation"), speeds=(0.2, 1.0),
+                          winds=("none", "steady"))),
+    "fast": Regime(**dict(_TEST, speeds=(7.0, 10.0))),
+    "heavy": Regime(**dict(_TEST, vehicles=("heavy",))),
+    "light": Regime(**dict(_TEST, vehicles=("light",))),
+    "unseen-shape": Regime(**dict(_TEST, families=("spiral",))),
+    "unseen-vehicle": Regime(**dict(_TEST, vehicles=("large",))),
+}
+
+
+@dataclass(frozen=True)
 class Plan:
     """What one flight will be."""
 
@@ -61,6 +122,11 @@ class Plan:
     seed: int
     split: str
     storage: str
+    regime: str = "classic"
+    wind: str = "gusty"
+    noise_scale: float = 1.0
+    vehicle: str = "hummingbird"
+    spread: float = 0.0
 
 
 # ------------------------------------------------------------------------------------------ trajectories
@@ -98,6 +164,10 @@ def _harmonic(family, speed, rng, seconds):
     elif family == "parabola":  # x = A sin, z = k x^2 (parabolic arcs), a little sideways motion
         k = rng.uniform(0.3, 0.6)
         terms = [((1, 0, 0), 1, 0.0), ((0, 0, k / 2), 2, -np.pi / 2), ((0, rng.uniform(0, 0.2), 0), 1, np.pi / 2)]
+    elif family == "spiral":  # a helix: a circle climbing and descending
+        terms = [((1, 0, 0), 1, np.pi / 2), ((0, 1, 0), 1, 0.0), ((0, 0, rng.uniform(0.2, 0.4)), 0.5, 0.0)]
+    elif family == "hover":  # small drifts about a point: speeds of a few cm/s to ~0.3 m/s
+        terms = [((1, 0, 0), 1, 0.0), ((0, 1, 0), 2, rng.uniform(0, np.pi)), ((0, 0, 0.5), 1.5, 0.0)]
     elif family == "oscillation":  # back and forth along a mostly horizontal line
         d = np.array([np.cos(a := rng.uniform(0, np.pi)), np.sin(a), rng.uniform(-0.2, 0.2)])
         terms = [(d / np.linalg.norm(d), 1, 0.0)]
@@ -107,7 +177,7 @@ def _harmonic(family, speed, rng, seconds):
     ts = np.linspace(0, 2 * np.pi, 721)[:-1]
     m1 = np.mean([np.linalg.norm(probe.derivative(t, 1)) for t in ts])
     a1 = max(np.linalg.norm(probe.derivative(t, 2)) for t in ts)
-    amp = rng.uniform(1.5, 3.0)
+    amp = rng.uniform(0.05, 0.3) if family == "hover" else rng.uniform(1.5, 3.0)
     amp = min(max(amp, speed ** 2 * a1 / (MAX_ACCEL * m1 ** 2)), 10.0)
     omega = speed / (amp * m1)
     terms = [(amp * np.asarray(a), n, phi) for a, n, phi in terms]
@@ -116,16 +186,37 @@ def _harmonic(family, speed, rng, seconds):
                     yaw_omega=rng.uniform(0.1, 0.6))
 
 
-def _minsnap(points, speed, rng):
+def v_max(speed: float) -> float:
+    """Peak reference speed allowed for a target mean speed, m/s."""
+    return 2 * speed + 1
+
+
+def reference_peak_speed(traj, seconds: float, every: float = 0.02) -> float:
+    """Largest reference speed |ẋ| of ``traj`` over ``[0, seconds]``, sampled every ``every`` s."""
+    return max(float(np.linalg.norm(traj.update(t)["x_dot"])) for t in np.arange(0.0, seconds + every, every))
+
+
+def _minsnap(points, speed, rng, seconds):
+    """A min-snap reference through ``points`` whose speed stays below :func:`v_max`.
+
+    RotorPy's MinSnap does not enforce its ``v_max``: a short segment can make the reference several times
+    faster than planned. Such a plan is re-timed slower (v_avg x 0.8, up to 8 times) until it stays below.
+    """
     from rotorpy.trajectories.minsnap import MinSnap
 
     yaw = rng.uniform(-0.5, 0.5) + np.cumsum(rng.uniform(-0.3, 0.3, len(points)))
-    return MinSnap(points, yaw_angles=yaw, v_avg=speed, v_max=2 * speed + 1, verbose=False)
+    v_avg = speed
+    for _ in range(8):
+        traj = MinSnap(points, yaw_angles=yaw, v_avg=v_avg, v_max=v_max(speed), verbose=False)
+        if reference_peak_speed(traj, seconds) <= v_max(speed):
+            break
+        v_avg *= 0.8
+    return traj
 
 
 def make_trajectory(family, speed, rng, seconds):
     """A RotorPy-style trajectory object (``update(t) -> flat outputs``) for ``seconds`` of flight."""
-    if family in ("circle", "lemniscate", "parabola", "oscillation"):
+    if family in ("circle", "lemniscate", "parabola", "oscillation", "spiral", "hover"):
         return _harmonic(family, speed, rng, seconds)
     length = speed * seconds * 1.15 + 5.0  # path length to cover (min-snap stretches segments a little)
     if family == "minsnap":  # random waypoints in a box
@@ -135,7 +226,7 @@ def make_trajectory(family, speed, rng, seconds):
             nxt = np.array([rng.uniform(-half, half), rng.uniform(-half, half), rng.uniform(0.5, 3.0)])
             if np.linalg.norm(nxt - pts[-1]) > 1.0:
                 pts.append(nxt)
-        return _minsnap(np.array(pts), speed, rng)
+        return _minsnap(np.array(pts), speed, rng, seconds)
     if family == "racetrack":  # laps of a stadium-shaped loop with gates at varying heights
         r = np.clip(0.5 * speed, 1.0, 4.0)
         straight = rng.uniform(2.0, 4.0) * r / 2
@@ -148,7 +239,7 @@ def make_trajectory(family, speed, rng, seconds):
         xy = np.vstack([loop] * laps + [loop[:1]])
         z = 1.5 + rng.uniform(-0.5, 0.5, len(loop))
         zz = np.concatenate([z] * laps + [z[:1]])
-        return _minsnap(np.column_stack([xy, zz]), speed, rng)
+        return _minsnap(np.column_stack([xy, zz]), speed, rng, seconds)
     raise ValueError(f"unknown trajectory family {family!r}")
 
 
@@ -168,24 +259,74 @@ def _initial_state(vehicle, flat):
             "w": np.zeros(3), "wind": np.zeros(3), "rotor_speeds": np.full(4, hover)}
 
 
+def vehicle_params(name: str, spread: float, rng) -> dict:
+    """RotorPy parameters of preset ``name`` (:data:`VEHICLES`), each factor randomised by ``± spread``."""
+    import copy
+
+    from rotorpy.vehicles.hummingbird_params import quad_params
+
+    if name not in VEHICLES:
+        raise LhdynError(f"unknown vehicle {name!r}", "simulate", hint=f"use one of {', '.join(VEHICLES)}")
+    base = VEHICLES[name]
+    draw = lambda x: float(x * (1.0 + rng.uniform(-spread, spread)))  # noqa: E731
+    p = copy.deepcopy(quad_params)
+    p["mass"] *= draw(base.mass)
+    inertia = draw(base.inertia)
+    for k in ("Ixx", "Iyy", "Izz"):
+        p[k] *= inertia * (1.0 + rng.uniform(-0.5 * spread, 0.5 * spread))
+    arm = draw(base.arm)
+    p["rotor_pos"] = {k: v * arm for k, v in p["rotor_pos"].items()}
+    p["k_eta"] *= draw(base.thrust)
+    p["k_m"] *= draw(base.yaw)
+    drag = draw(base.drag)
+    for k in ("c_Dx", "c_Dy", "c_Dz", "k_d", "k_z", "k_h"):
+        p[k] *= drag
+    p["tau_m"] = draw(base.tau_m)
+    return p
+
+
+def _summary(params: dict) -> dict:
+    """The vehicle parameters worth recording in the manifest (SI units)."""
+    keys = ("mass", "Ixx", "Iyy", "Izz", "k_eta", "k_m", "c_Dx", "c_Dz", "k_d", "tau_m")
+    out = {k: float(params[k]) for k in keys}
+    out["arm_length"] = float(np.linalg.norm(params["rotor_pos"]["r1"]))
+    return out
+
+
+def make_wind(kind: str, rng, dt: float):
+    """A RotorPy wind object (``update(t, x) -> world wind, m/s``) of kind :data:`WINDS`."""
+    from rotorpy.wind.default_winds import ConstantWind, NoWind
+    from rotorpy.wind.dryden_winds import DrydenGust
+
+    heading = rng.uniform(0, 2 * np.pi)
+    direction = np.array([np.cos(heading), np.sin(heading), 0.0])
+    if kind == "none":
+        return NoWind()
+    if kind == "steady":
+        w = rng.uniform(0.5, 4.0) * direction
+        return ConstantWind(*w)
+    if kind == "gusty":
+        return DrydenGust(dt=dt, avg_wind=rng.uniform(0.0, 2.0) * direction, sig_wind=rng.uniform(0.1, 0.8, 3))
+    if kind == "strong":
+        return DrydenGust(dt=dt, avg_wind=rng.uniform(2.0, 5.0) * direction, sig_wind=rng.uniform(0.8, 2.0, 3))
+    raise LhdynError(f"unknown wind {kind!r}", "simulate", hint=f"use one of {', '.join(WINDS)}")
+
+
 def simulate_flight(plan: Plan) -> dict:
     """Fly ``plan``; returns the noise-free record at RECORD_HZ (sim time t from 0) and stats."""
     from rotorpy.controllers.quadrotor_control import SE3Control
-    from rotorpy.vehicles.hummingbird_params import quad_params
     from rotorpy.vehicles.multirotor import Multirotor
-    from rotorpy.wind.dryden_winds import DrydenGust
 
     speed = plan.speed
     for attempt in range(4):  # an unflyable plan is retried slower, deterministically
         rng = np.random.default_rng([plan.seed, attempt])
         np.random.seed(int(rng.integers(2 ** 31)))  # Dryden gusts draw from numpy's global generator
         traj = make_trajectory(plan.family, speed, rng, plan.seconds)
-        vehicle = Multirotor(quad_params, aero=True)
-        controller = SE3Control(quad_params)
+        params = vehicle_params(plan.vehicle, plan.spread, rng)
+        vehicle = Multirotor(params, aero=True)
+        controller = SE3Control(params)
         dt = 1.0 / PHYSICS_HZ
-        heading = rng.uniform(0, 2 * np.pi)
-        mean_wind = rng.uniform(0.0, 2.0) * np.array([np.cos(heading), np.sin(heading), 0.0])
-        wind = DrydenGust(dt=dt, avg_wind=mean_wind, sig_wind=rng.uniform(0.1, 0.8, 3))
+        wind = make_wind(plan.wind, rng, dt)
         s = vehicle._pack_state(_initial_state(vehicle, traj.update(0.0)))
         n_rec = int(round(plan.seconds * RECORD_HZ)) + 1
         every = PHYSICS_HZ // RECORD_HZ
@@ -222,7 +363,7 @@ def simulate_flight(plan: Plan) -> dict:
     t = np.arange(n_rec) / RECORD_HZ
     q = quat.make_continuous(rec[:, 6:10])
     return {"t": t, "p": rec[:, 0:3], "v": rec[:, 3:6], "q": q, "w": rec[:, 10:13], "u": rec[:, 13:17],
-            "wind": rec[:, 17:20], "speed_flown": speed}
+            "wind": rec[:, 17:20], "speed_flown": speed, "vehicle_params": _summary(params)}
 
 
 def write_flight_bag(path, storage, gt, t0_ns, rng, noise: Noise = NOISE, odom_topic="/odom",
@@ -263,26 +404,42 @@ def _splits(n, rng):
     return split
 
 
-def plan_flights(minutes, seed, flight_seconds=60.0, storages=("mcap",)):
-    """Plans for ``minutes`` of flight: families in turn, mean speeds spread over 1..7 m/s."""
+def plan_flights(minutes, seed, flight_seconds=60.0, storages=("mcap",), regime: str = "mixture"):
+    """Plans for ``minutes`` of flight drawn from ``REGIMES[regime]``: families in turn, mean speeds
+    stratified over the regime's range, winds and vehicles balanced over the flights."""
+    if regime not in REGIMES:
+        raise LhdynError(f"unknown regime {regime!r}", "--regime", hint=f"use one of {', '.join(REGIMES)}")
+    r = REGIMES[regime]
     total = minutes * 60.0
     n = max(1, int(math.ceil(total / flight_seconds - 1e-9)))
     seconds = total / n
     rng = np.random.default_rng(seed)
-    speeds = 1.0 + 6.0 * (rng.permutation(n) + rng.uniform(0, 1, n)) / n
+    lo, hi = r.speeds
+    speeds = lo + (hi - lo) * (rng.permutation(n) + rng.uniform(0, 1, n)) / n
     splits = _splits(n, rng)
     seeds = rng.integers(0, 2 ** 31, n)
+    winds = rng.permutation(n) % len(r.winds)
+    vehicles = rng.permutation(n) % len(r.vehicles)
+    noise = rng.uniform(r.noise[0], r.noise[1], n)
     plans = []
     for i in range(n):
-        fam = FAMILIES[(i + seed) % len(FAMILIES)]
+        fam = r.families[(i + seed) % len(r.families)]
         plans.append(Plan(index=i, name=f"flight_{i:03d}_{fam}", family=fam, speed=round(float(speeds[i]), 3),
                           seconds=float(seconds), seed=int(seeds[i]), split=splits[i],
-                          storage=storages[i % len(storages)]))
+                          storage=storages[i % len(storages)], regime=regime, wind=r.winds[winds[i]],
+                          noise_scale=round(float(noise[i]), 3), vehicle=r.vehicles[vehicles[i]],
+                          spread=r.spread))
     return plans
 
 
-def run_plan(plan: Plan, out_dir: str, noise: Noise = NOISE) -> dict:
-    """Simulate one plan and write its bag and ground truth; returns its manifest entry."""
+def scaled_noise(scale: float) -> Noise:
+    """:data:`NOISE` with every standard deviation multiplied by ``scale``."""
+    return Noise(**{k: v * scale for k, v in asdict(NOISE).items()})
+
+
+def run_plan(plan: Plan, out_dir: str) -> dict:
+    """Simulate one plan and write its bag (noise: :data:`NOISE` x ``plan.noise_scale``) and ground truth;
+    returns its manifest entry."""
     out = Path(out_dir)
     start = time.perf_counter()
     gt = simulate_flight(plan)
@@ -290,7 +447,8 @@ def run_plan(plan: Plan, out_dir: str, noise: Noise = NOISE) -> dict:
     bag = f"{plan.name}.bag" if plan.storage == "ros1" else plan.name
     t0_ns = T0_NS + plan.index * 1000 * 1_000_000_000
     _remove(out / bag)
-    write_flight_bag(out / bag, plan.storage, gt, t0_ns, np.random.default_rng([plan.seed, 99]), noise)
+    write_flight_bag(out / bag, plan.storage, gt, t0_ns, np.random.default_rng([plan.seed, 99]),
+                     scaled_noise(plan.noise_scale))
     gt_file = f"{plan.name}.gt.npz"
     np.savez_compressed(out / gt_file, t=gt["t"], t0_ns=np.int64(t0_ns), p=gt["p"], v=gt["v"], q=gt["q"], w=gt["w"],
              u=gt["u"], wind=gt["wind"])
@@ -298,7 +456,8 @@ def run_plan(plan: Plan, out_dir: str, noise: Noise = NOISE) -> dict:
     entry = asdict(plan)
     entry.update({"bag": bag, "ground_truth": gt_file, "t0_ns": int(t0_ns), "speed_flown": gt["speed_flown"],
                   "mean_speed": float(speed.mean()), "max_speed": float(speed.max()),
-                  "duration_s": float(gt["t"][-1]), "sim_wall_s": sim_wall})
+                  "duration_s": float(gt["t"][-1]), "vehicle_params": gt["vehicle_params"],
+                  "wind_rms": float(np.sqrt(np.mean(np.sum(gt["wind"] ** 2, axis=1)))), "sim_wall_s": sim_wall})
     return entry
 
 
@@ -315,11 +474,12 @@ def _run_plan_star(args):
     return run_plan(*args)
 
 
-def simulate(out_dir, minutes, seed, storages=("mcap",), flight_seconds=60.0, jobs=1, progress=True) -> dict:
+def simulate(out_dir, minutes, seed, storages=("mcap",), flight_seconds=60.0, jobs=1, progress=True,
+             regime: str = "mixture") -> dict:
     """Simulate and write all flights and the manifest; returns the manifest."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    plans = plan_flights(minutes, seed, flight_seconds, storages)
+    plans = plan_flights(minutes, seed, flight_seconds, storages, regime)
     from tqdm import tqdm
 
     bar = tqdm(total=len(plans), unit="flight", desc="simulate", disable=not progress)
@@ -340,7 +500,8 @@ def simulate(out_dir, minutes, seed, storages=("mcap",), flight_seconds=60.0, jo
     wall_s = sum(e.pop("sim_wall_s") for e in entries)
     manifest = {
         "format": FORMAT, "seed": seed, "minutes": minutes, "storages": list(storages),
-        "flight_seconds": flight_seconds, "vehicle": "rotorpy hummingbird (aero drag, rotor drag, motor lag)",
+        "flight_seconds": flight_seconds, "regime": regime, "regime_spec": asdict(REGIMES[regime]),
+        "vehicle": "rotorpy multirotor (aero drag, rotor drag, motor lag), presets scaled from the hummingbird",
         "physics_hz": PHYSICS_HZ, "record_hz": RECORD_HZ, "noise": asdict(NOISE),
         "topics": {"odom": "/odom", "motors": "/motor_speeds"}, "frames": {"odom": "world", "child": "base_link",
                                                                             "twist": "body"},
@@ -364,6 +525,9 @@ def add_arguments(parser):
                         help="mcap, sqlite3 or ros1, or a comma list used in turn per flight (default mcap)")
     parser.add_argument("--flight-seconds", type=float, default=60.0, help="length of each flight (default 60)")
     parser.add_argument("--jobs", type=int, default=1, help="flights simulated in parallel processes")
+    parser.add_argument("--regime", choices=tuple(REGIMES), default="mixture",
+                        help="what the flights are drawn from: mixture (every training regime, default), classic "
+                             "(one setup: Hummingbird, gusts, the paper's families) or a test regime")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -378,5 +542,6 @@ def run(args) -> int:
     if args.jobs < 1:
         raise LhdynError("need --jobs >= 1", "--jobs")
     jobs = min(args.jobs, os.cpu_count() or 1)
-    simulate(args.out, args.minutes, args.seed, storages, args.flight_seconds, jobs, progress=not args.quiet)
+    simulate(args.out, args.minutes, args.seed, storages, args.flight_seconds, jobs, progress=not args.quiet,
+             regime=args.regime)
     return 0
