@@ -56,7 +56,7 @@ def main(argv=None) -> int:
         print(f"simulating one {args.minutes:g}-minute flight into {cache} (once) ...", flush=True)
         t = time.perf_counter()
         simulate.simulate(cache, args.minutes, seed=0, storages=("mcap",),
-                          flight_seconds=args.minutes * 60, jobs=1, progress=False)
+                          flight_seconds=args.minutes * 60, jobs=1, progress=False, regime="classic")
         print(f"  simulated in {time.perf_counter() - t:.0f} s", flush=True)
     entry = json.loads(manifest.read_text())["flights"][0]
     bag = cache / entry["bag"]

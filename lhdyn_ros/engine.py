@@ -50,6 +50,20 @@ _BODY_V_COLUMN = (15, 18)
 _N_OUT = 7  # decoder outputs per network in the fast engine: velocity [Δv, Δω, 1], attitude [δq, 0, 0, 0]
 
 
+def _prior_map(model) -> torch.Tensor:
+    """(11, 6) map from ``[(u·U_SCALE)², Rᵀv, gyro(ω), 1]`` to the physics prior's ``dt [Δv_body, Δω]``
+    (:meth:`lhdyn_ros.model.DynamicsModel.prior_increment` as one matmul)."""
+    M = torch.zeros(11, 6)
+    if model.cfg.prior == "physics":
+        dt = float(model.cfg.dt)
+        M[0:4, 2] = model.prior_thrust * dt
+        M[0:4, 3:6] = model.prior_mixer.t() * dt
+        M[4:7, 0:3] = torch.diag(-model.prior_drag) * dt
+        M[7:10, 3:6] = torch.diag(model.prior_gyro) * dt
+        M[10, 3:6] = model.prior_bias * dt
+    return M
+
+
 def _quat_product_matrix() -> torch.Tensor:
     """(16, 4) matrix E whose row ``4j + k`` is ``e_j ⊗ e_k`` of the basis quaternions (Hamilton), taken
     from :func:`lhdyn_ros.quaternion.multiply`: ``a ⊗ b = Σ_jk a_j b_k E[4j + k]``."""
@@ -126,14 +140,17 @@ def _tap_matrix(w: torch.Tensor) -> torch.Tensor:
 def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: torch.Tensor,
             Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
             Wd: List[torch.Tensor], bd: List[torch.Tensor], Amap: torch.Tensor, slope: float, first: int,
-            steps: int, kernel: int, vel_body: bool, rate_prior: int, dt: float) -> None:
+            steps: int, kernel: int, vel_body: bool, rate_prior: int, dt: float, prior: bool,
+            Pmap: torch.Tensor, roll1: torch.Tensor, roll2: torch.Tensor) -> None:
     """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps``).
 
     S: (B, L, 18) state buffer (columns ``_S_*``); bufs[l]: (2, B, L, C_l) outputs of TCN level l of both
     networks; W0: (k*18, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs:
     levels >= 1, (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder
     layers (2, in, out), the last with ``_N_OUT`` outputs; Amap: :func:`_update_map`. ``rate_prior`` 1 / 2:
-    ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``.
+    ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``;
+    ``prior``: the physics prior ``[u², Rᵀv, gyro(ω), 1] @ Pmap`` (:func:`_prior_map`) is added to [Δv, Δω],
+    with ``gyro(ω) = ω[roll1] * ω[roll2]``.
     Each operation is written to be one tensor op (narrow/select, not ``[:, ...]`` indexing, which costs a
     slice per dimension): the loop's time is the number of ops, the arithmetic is a small part of it.
     """
@@ -170,6 +187,12 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
                 e = torch.nn.functional.leaky_relu(e, slope)
         ef = e.transpose(0, 1).reshape(B, n2, 1)  # [e_vel, e_att] per sample
         sc = Sf.narrow(1, c * D, 10)  # [v, w, q] of column c
+        if prior:
+            uc = Sf.narrow(1, c * D + 11, 4)
+            wc = sc.narrow(1, 3, 3)
+            phi = torch.cat([uc * uc, Sf.narrow(1, c * D + 15, 3), wc.index_select(1, roll1) *
+                             wc.index_select(1, roll2), Sf.narrow(1, c * D + 10, 1)], 1)
+            ef.narrow(1, 0, 6).add_(phi.mm(Pmap).unsqueeze(2))
         if rate_prior > 0:
             dq_xyz = ef.narrow(1, n2 // 2 + 1, 3)
             dq_xyz.add_(sc.narrow(1, 3, 3).unsqueeze(2), alpha=0.5 * dt)
@@ -255,8 +278,11 @@ class _StreamedDecoupledTCN:
                     bb = torch.cat([bb, torch.zeros(_N_OUT - bb.shape[0])])
                 self.Wd.append(torch.stack([wa, wb]).contiguous())
                 self.bd.append(torch.stack([ba, bb])[:, None, :].contiguous())
-        g_step = torch.tensor(state.GRAVITY) * float(cfg.dt)
-        self.Amap = _update_map(cfg.velocity_frame == "body", cfg.attitude_frame == "body", g_step)
+        self.Amap = _update_map(cfg.velocity_frame == "body", cfg.attitude_frame == "body",
+                                model.g_step().detach().clone())
+        self.prior = cfg.prior == "physics"
+        self.Pmap = _prior_map(model)
+        self.roll1, self.roll2 = torch.tensor([1, 2, 0]), torch.tensor([2, 0, 1])
         self.channels = list(cfg.encoder_sizes)
 
     def _permute_features(self, w: torch.Tensor) -> torch.Tensor:
@@ -413,7 +439,7 @@ class ForecastEngine:
         f.init_levels(S, bufs, H)
         _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.Amap,
                          f.slope, H - 1, T, f.kernel, vel_body, RATE_PRIORS.index(self.cfg.rate_prior),
-                         float(self.cfg.dt))
+                         float(self.cfg.dt), f.prior, f.Pmap, f.roll1, f.roll2)
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
         vs = S[:, H - 1:H + T, _S_V]
         steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])

@@ -28,6 +28,8 @@ from .data.windows import WindowSet
 from .errors import DataError, ModelError
 
 BASELINES = ("constant", "physics")
+#: metrics on which a learned model must be no worse than the best baseline, per flight
+VERDICT_METRICS = ("dv", "dw", "dq", "dp_final")
 
 
 class Candidate:
@@ -71,8 +73,10 @@ def _engine(model, info):
     return engine
 
 
-def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_engine=True) -> list:
-    """Learned models (each under each protocol) followed by the baselines."""
+def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_engine=True,
+                    fit_dataset: Dataset | None = None) -> list:
+    """Learned models (each under each protocol) followed by the baselines; the physics baseline is fitted
+    on the ``train`` split of ``fit_dataset`` (default ``ds``)."""
     out = []
     for i, path in enumerate(model_paths):
         model, info = checkpoint.load_model(path)
@@ -89,10 +93,12 @@ def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_
     if "constant" in baselines:
         out.append(Candidate("constant velocity", ConstantVelocity(ds.dt)))
     if "physics" in baselines:
-        train = ds.flights("train")
+        fit = fit_dataset or ds
+        train = fit.flights("train")
         if not train:
-            raise DataError("the physics baseline is fitted on the 'train' split, which is empty", ds.root,
-                            hint="use --baselines constant, or a dataset with training flights")
+            raise DataError("the physics baseline is fitted on the 'train' split, which is empty", fit.root,
+                            hint="use --baselines constant, --fit-dataset with training flights, or a dataset "
+                                 "with training flights")
         out.append(Candidate("nominal physics", NominalPhysics(ds.dt, fit_physics(train, ds.dt))))
     return out
 
@@ -139,19 +145,36 @@ def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=
         if example is None:
             example = _example(f, candidates, h_max, horizon, dt)
         summary = f.summary()
+        res = [a.result() for a in accs]
         rows.append({"flight": f.name, "mean_speed": summary["mean_speed"], "max_speed": summary["max_speed"],
-                     "windows": accs[0].n, "results": [a.result() for a in accs]})
+                     "windows": accs[0].n, "results": res,
+                     "worse_than_baseline": worse_than_baseline(candidates, res)})
         for t, a in zip(totals, accs):
             t.merge(a)
     if bar:
         bar.close()
+    learned = [i for i, c in enumerate(candidates) if c.info is not None]
+    verdict = {"metrics": list(VERDICT_METRICS),
+               "worse_flights": [sum(1 for r in rows if r["worse_than_baseline"][i]) if i in learned else None
+                                 for i in range(len(candidates))]}
     return {
         "dataset": str(ds.root), "fingerprint": ds.fingerprint(), "split": split, "horizon": horizon,
         "stride": stride, "dt": dt, "skipped_flights": skipped,
         "candidates": [{"label": c.label, "protocol": c.protocol, "history": c.history,
                         "model": (c.info or {}).get("path"), "engine": c.engine is not None} for c in candidates],
-        "flights": rows, "overall": [t.result() for t in totals], "example": example,
+        "flights": rows, "overall": [t.result() for t in totals], "example": example, "verdict": verdict,
     }
+
+
+def worse_than_baseline(candidates, results) -> list:
+    """Per candidate: the :data:`VERDICT_METRICS` on which a learned model does worse than the best
+    baseline of the same flight (``[]`` = no worse on any), ``None`` for a baseline or without baselines."""
+    base = [r for c, r in zip(candidates, results) if c.info is None]
+    if not base:
+        return [None] * len(candidates)
+    best = {k: min(r[k] for r in base) for k in VERDICT_METRICS}
+    return [[k for k in VERDICT_METRICS if r[k] > best[k]] if c.info is not None else None
+            for c, r in zip(candidates, results)]
 
 
 def _example(f, candidates, h_max, horizon, dt) -> dict:
@@ -174,7 +197,9 @@ def markdown(result: dict) -> str:
              f"(stride {result['stride']}). δv [m²/s²]: mean over the horizon of ‖v - v̂‖²; δq [rad]: mean "
              "half-angle atan(‖vec(q ⊗ q̂⁻¹)‖/|w|).", "", head, sep]
     for r in result["flights"]:
-        cells = " | ".join(f"{x['dv']:.4f} | {x['dq']:.4f}" for x in r["results"])
+        marks = r.get("worse_than_baseline") or [None] * len(labels)
+        cells = " | ".join(f"{x['dv']:.4f}{'*' if 'dv' in (m or []) else ''} | "
+                           f"{x['dq']:.4f}{'*' if 'dq' in (m or []) else ''}" for x, m in zip(r["results"], marks))
         lines.append(f"| {r['flight']} | {r['mean_speed']:.2f} | {r['max_speed']:.2f} | {cells} |")
     cells = " | ".join(f"**{x['dv']:.4f}** | **{x['dq']:.4f}**" for x in result["overall"])
     lines.append(f"| **all ({result['overall'][0]['windows']} windows)** | | | {cells} |")
@@ -183,6 +208,13 @@ def markdown(result: dict) -> str:
     for c, x in zip(result["candidates"], result["overall"]):
         lines.append(f"| {c['label']} | {c['protocol']} | {x['dv']:.4f} | {x['dw']:.4f} | {x['dq']:.4f} | "
                      f"{x['dp']:.4f} | {x['dp_final']:.4f} |")
+    verdict = result.get("verdict", {})
+    worse = verdict.get("worse_flights") or []
+    if any(n is not None for n in worse) and any(c["model"] is None for c in result["candidates"]):
+        lines += ["", f"`*`: worse than the best baseline on that flight. Flights where a model is worse than the best "
+                  f"baseline on any of {', '.join(verdict['metrics'])}:"]
+        lines += [f"- {c['label']}: {n} of {len(result['flights'])}" for c, n in zip(result["candidates"], worse)
+                  if n is not None]
     if result["skipped_flights"]:
         lines += ["", f"Skipped (shorter than history + horizon): {', '.join(result['skipped_flights'])}"]
     return "\n".join(lines) + "\n"
@@ -249,6 +281,7 @@ def add_arguments(p):
                    help="coupled: modules read each other's predictions (default); paper: each decoupled "
                         "module reads the recorded state of the other")
     p.add_argument("--baselines", default="constant,physics", help="comma list of constant,physics or none")
+    p.add_argument("--fit-dataset", help="fit the physics baseline on this dataset's train split (default: --dataset)")
     p.add_argument("--stride", type=int, default=1, help="step between window starts (default 1)")
     p.add_argument("--batch", type=int, default=1024, help="windows per forecast batch")
     p.add_argument("--no-engine", action="store_true", help="use the eager rollout instead of the engine")
@@ -270,7 +303,9 @@ def run(args) -> int:
     unknown = set(baselines) - set(BASELINES)
     if unknown:
         raise DataError(f"unknown baseline(s) {sorted(unknown)}", "--baselines", hint=f"choose from {BASELINES}")
-    cands = load_candidates(args.model, args.label, protocols, baselines, ds, use_engine=not args.no_engine)
+    fit = Dataset.open(args.fit_dataset) if args.fit_dataset else None
+    cands = load_candidates(args.model, args.label, protocols, baselines, ds, use_engine=not args.no_engine,
+                            fit_dataset=fit)
     result = evaluate(ds, cands, args.split, args.horizon, args.stride, args.batch, progress=not args.quiet)
     table = markdown(result)
     print(table, end="")

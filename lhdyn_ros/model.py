@@ -26,6 +26,13 @@ Known kinematics in the structure (options beyond the paper, default off): ``vel
 ``(0, ω̄ dt/2)`` to a body-frame δq; ``DynamicsModel.detach_attitude`` (training only) lets the velocity
 network read ``q`` without its gradient, so velocity errors do not train the attitude network.
 
+Physics prior (``prior="physics"``, with ``velocity_frame="body"``): the velocity network predicts the
+residual of the nominal rigid-body model of :mod:`lhdyn_ros.baselines` (its coefficients fitted by least
+squares on the training flights and stored as buffers): ``Δv = dt (c_T Σu² e3 - d ⊙ Rᵀv) + raw`` (body
+frame, then rotated, plus the fitted gravity ``g dt``) and ``Δω = dt (A u² + k ⊙ (ω_y ω_z, ω_z ω_x, ω_x ω_y)
++ b) + raw``. An untrained network then forecasts what the fitted physics does; with ``rate_prior``
+``midpoint`` the attitude too.
+
 TCN receptive field: one causal convolution per level, kernel ``k`` and dilations ``1, 2, 4, ...``, so the
 output at the last step sees ``RF = 1 + (k-1) * (1 + 2 + 4 + ...)`` rows (15 for kernel 3 and 3 levels).
 ``history >= RF`` is required, and then the left zero padding never reaches the last column: only the
@@ -48,6 +55,7 @@ ENCODERS = ("tcn", "gru", "lstm", "mlp")
 PREDICTORS = ("decoupled", "multi_head", "full_state")
 FRAMES = ("world", "body")
 RATE_PRIORS = ("none", "last", "midpoint")
+PRIORS = ("none", "physics")
 
 
 # ----------------------------------------------------------------------------------------------- config
@@ -75,8 +83,10 @@ class ModelConfig:
     #: add the first-order increment of the body rates to δq, q' = q ⊗ (1 + (0, ω̄ dt / 2) + raw): "none",
     #: "last" (ω̄ = ω_t, the attitude window's last rates) or "midpoint" (ω̄ = (ω_t + ω̂_{t+1}) / 2)
     rate_prior: str = "none"
-    #: model step, s (the dataset's grid); used by ``velocity_frame="body"`` and ``rate_prior`` only
+    #: model step, s (the dataset's grid); used by ``velocity_frame="body"``, ``rate_prior`` and ``prior``
     dt: float = 0.01
+    #: "physics": the velocity network learns the residual of the fitted nominal model (module doc)
+    prior: str = "none"
 
     def __post_init__(self):
         self.inputs = tuple(c for c in INPUT_ORDER if c in tuple(self.inputs))
@@ -99,6 +109,10 @@ class ModelConfig:
             raise ValueError(f"rate_prior must be one of {RATE_PRIORS}, not {self.rate_prior!r}")
         if self.rate_prior != "none" and (self.attitude_frame != "body" or self.predictor == "full_state"):
             raise ValueError("rate_prior needs attitude_frame 'body' and a decoupled or multi_head predictor")
+        if self.prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS}, not {self.prior!r}")
+        if self.prior == "physics" and self.velocity_frame != "body":
+            raise ValueError("prior 'physics' needs velocity_frame 'body'")
         if not self.dt > 0:
             raise ValueError(f"dt must be > 0 s, not {self.dt}")
         if self.history < 1:
@@ -360,7 +374,11 @@ class DynamicsModel(nn.Module):
         self.detach_attitude = False
         self.register_buffer("identity_q", torch.tensor(_IDENTITY), persistent=False)
         self.register_buffer("gravity_step", torch.tensor(state.GRAVITY) * cfg.dt, persistent=False)
-        if cfg.velocity_frame == "body":  # start at "hover holds the state": body thrust balances gravity
+        if cfg.prior == "physics":  # coefficients of baselines.NominalPhysics, set by set_physics_prior
+            for name, shape in PHYSICS_PRIOR_SHAPES.items():
+                self.register_buffer(f"prior_{name}", torch.zeros(shape))
+            self.prior_g.copy_(torch.tensor(state.GRAVITY))
+        if cfg.velocity_frame == "body" and cfg.prior == "none":  # start at "hover holds": thrust balances g
             if cfg.predictor == "decoupled":
                 out = self.velocity_net.decoder.out
             elif cfg.predictor == "multi_head":
@@ -373,6 +391,28 @@ class DynamicsModel(nn.Module):
     @property
     def history(self) -> int:
         return self.cfg.history
+
+    def set_physics_prior(self, params: dict) -> None:
+        """Set the prior's coefficients from :func:`lhdyn_ros.baselines.fit_physics`' result."""
+        with torch.no_grad():
+            for name, shape in PHYSICS_PRIOR_SHAPES.items():
+                getattr(self, f"prior_{name}").copy_(torch.as_tensor(params[_PRIOR_KEYS[name]],
+                                                                     dtype=torch.float32).reshape(shape))
+
+    def g_step(self) -> torch.Tensor:
+        """Gravity times dt, world frame (the fitted one under the physics prior)."""
+        return self.prior_g * self.cfg.dt if self.cfg.prior == "physics" else self.gravity_step
+
+    def prior_increment(self, last_rows):
+        """``dt (c_T Σu² e3 - d ⊙ Rᵀv, A u² + k ⊙ gyro(ω) + b)`` (B, 6) of the physics prior, body frame."""
+        q, w = last_rows[:, state.Q], last_rows[:, state.W]
+        vb = quat.rotate_inverse(q, last_rows[:, state.V])
+        u2 = (last_rows[:, state.U] * state.U_SCALE) ** 2
+        f = -self.prior_drag * vb
+        f = torch.cat([f[:, 0:2], f[:, 2:3] + self.prior_thrust * u2.sum(1, keepdim=True)], dim=1)
+        gyro = w[:, [1, 2, 0]] * w[:, [2, 0, 1]]
+        w_dot = u2 @ self.prior_mixer.T + self.prior_gyro * gyro + self.prior_bias
+        return torch.cat([f, w_dot], dim=1) * self.cfg.dt
 
     def features(self, rows):
         return features(rows, self.cfg.inputs, self.cfg.velocity_frame)
@@ -399,9 +439,11 @@ class DynamicsModel(nn.Module):
         """
         cfg = self.cfg
         last_att_rows = last_vel_rows if last_att_rows is None else last_att_rows
+        if cfg.prior == "physics":
+            vel = vel + self.prior_increment(last_vel_rows)
         dv = vel[:, 0:3]
         if cfg.velocity_frame == "body":  # a body-frame specific-force increment, gravity added in the world
-            dv = quat.rotate(last_vel_rows[:, state.Q], dv) + self.gravity_step
+            dv = quat.rotate(last_vel_rows[:, state.Q], dv) + self.g_step()
         v = last_vel_rows[:, state.V] + dv
         w = last_vel_rows[:, state.W] + vel[:, 3:6]
         q_prev = last_att_rows[:, state.Q]
@@ -428,6 +470,11 @@ class DynamicsModel(nn.Module):
         fa = None if att_rows is None else self.features(att_rows)
         vel, att = self.raw_outputs(self.features(rows), fa)
         return self.compose(rows[:, -1], vel, att, None if att_rows is None else att_rows[:, -1])
+
+
+#: buffer name -> shape of the physics prior's coefficients (see :class:`lhdyn_ros.baselines.NominalPhysics`)
+PHYSICS_PRIOR_SHAPES = {"g": (3,), "thrust": (1,), "drag": (3,), "mixer": (3, 4), "gyro": (3,), "bias": (3,)}
+_PRIOR_KEYS = {"g": "g", "thrust": "c_thrust", "drag": "drag", "mixer": "mixer", "gyro": "gyro", "bias": "bias"}
 
 
 # ---------------------------------------------------------------------------------------------- presets
@@ -485,4 +532,5 @@ def describe(model: DynamicsModel) -> str:
 
 __all__ = ["ModelConfig", "features", "preset", "build_model", "DynamicsModel", "Network", "TCNEncoder",
            "TCNLevel", "RNNEncoder", "MLPEncoder", "Decoder", "count_parameters", "describe", "INPUT_ORDER",
-           "ENCODERS", "PREDICTORS", "PRESETS", "FRAMES", "RATE_PRIORS", "PAPER_PARAM_BOUND"]
+           "ENCODERS", "PREDICTORS", "PRESETS", "FRAMES", "RATE_PRIORS", "PRIORS", "PAPER_PARAM_BOUND",
+           "PHYSICS_PRIOR_SHAPES"]

@@ -49,3 +49,12 @@ def loopback_env(base: dict | None = None) -> dict:
 def pretrained_dir() -> Path:
     """Directory of the bundled pretrained model (inside the Python package)."""
     return _HERE / "pretrained"
+
+
+#: file name of the bundled model inside :func:`pretrained_dir`
+BUNDLED_MODEL = "compact_tcn.pt"
+
+
+def bundled_model() -> Path:
+    """Path of the bundled pretrained model."""
+    return pretrained_dir() / BUNDLED_MODEL

@@ -8,7 +8,9 @@ with the recorded controls (:func:`lhdyn_ros.rollout.unroll`), and minimises
 
 (the squared state error; the quaternion term is sign-invariant, ``= 2 - 2 |q·q̂|``). AdamW (β 0.9/0.999,
 weight decay 1e-4), a constant warm-up at lr/3 then cosine annealing to lr/100, gradient-norm clipping.
-Every ``eval_every`` iterations the model is scored on the validation flights; ``RUN/model.pt`` holds the
+``init`` starts from a checkpoint's weights and model options (fine-tuning, e.g. on a new vehicle); a
+physics prior (``prior="physics"``) is fitted on the training flights of the run's dataset at step 0, also
+when fine-tuning. Every ``eval_every`` iterations the model is scored on the validation flights; ``RUN/model.pt`` holds the
 best weights so far, ``RUN/last.pt`` the newest weights with the optimizer state (``--resume``). Both are
 written atomically. Batches are drawn from ``default_rng([seed, step])``, so a resumed run sees the same
 batches as an uninterrupted one.
@@ -29,7 +31,8 @@ from . import checkpoint, metrics, rollout
 from .data.flight import Dataset
 from .data.windows import WindowSet
 from .errors import DataError, TrainingError
-from .model import ENCODERS, FRAMES, PREDICTORS, PRESETS, RATE_PRIORS, build_model, describe, preset
+from .model import (ENCODERS, FRAMES, PREDICTORS, PRESETS, PRIORS, RATE_PRIORS, ModelConfig, build_model, describe,
+                    preset)
 from .state import Q, V, W
 
 
@@ -49,7 +52,9 @@ class TrainConfig:
     attitude_frame: str = "world"
     velocity_frame: str = "world"
     rate_prior: str = "none"
+    prior: str = "none"        # "physics": the velocity network learns the residual of the fitted physics
     detach_attitude: bool = False
+    init: str | None = None    # checkpoint to fine-tune from ("bundled": the bundled model)
     iterations: int | None = None  # None: DEFAULT_ITERATIONS, or the saved run's on --resume
     batch: int = 512
     lr: float = 1e-3
@@ -66,7 +71,44 @@ class TrainConfig:
         return preset(self.preset, encoder=self.model, predictor=self.predictor, history=self.history,
                       inputs=tuple(c.strip() for c in self.inputs.split(",") if c.strip()),
                       attitude_frame=self.attitude_frame, velocity_frame=self.velocity_frame,
-                      rate_prior=self.rate_prior, dt=dt)
+                      rate_prior=self.rate_prior, prior=self.prior, dt=dt)
+
+
+#: TrainConfig fields that define the model: with ``init`` they come from the checkpoint
+_MODEL_FIELDS = {"model": "encoder", "predictor": "predictor", "history": "history", "inputs": "inputs",
+                 "attitude_frame": "attitude_frame", "velocity_frame": "velocity_frame",
+                 "rate_prior": "rate_prior", "prior": "prior"}
+
+
+def _init_from(cfg: TrainConfig, dt: float):
+    """``(model config, state_dict, path)`` of the ``init`` checkpoint; options given that disagree with it,
+    or a different step ``dt``, are refused."""
+    from . import resources
+
+    path = resources.bundled_model() if cfg.init == "bundled" else Path(cfg.init)
+    blob = checkpoint.read_checkpoint(path)
+    try:
+        mcfg = ModelConfig.from_dict(blob["config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise TrainingError(f"its model config is unusable ({exc})", str(path), hint="use another --init") from exc
+    defaults = TrainConfig(dataset="", out="")
+    for field, key in _MODEL_FIELDS.items():
+        given, saved = getattr(cfg, field), getattr(mcfg, key)
+        if field == "inputs":
+            given, saved = tuple(c.strip() for c in given.split(",") if c.strip()), tuple(saved)
+            default = tuple(defaults.inputs.split(","))
+        else:
+            default = getattr(defaults, field)
+        if given != default and given != saved:
+            raise TrainingError(f"--{field.replace('_', '-')} {getattr(cfg, field)} disagrees with the checkpoint's "
+                                f"{saved}", str(path), hint="drop the option: --init takes the model from the checkpoint")
+    if abs(mcfg.dt - dt) > 1e-9:
+        raise TrainingError(f"the checkpoint's step is {mcfg.dt} s, the dataset's {dt} s", str(path),
+                            hint="convert the dataset with `lhdyn bag2dataset --rate` to the checkpoint's rate")
+    for field, key in _MODEL_FIELDS.items():  # the run records the model it trains
+        value = getattr(mcfg, key)
+        setattr(cfg, field, ",".join(value) if field == "inputs" else value)
+    return mcfg, blob["state_dict"], path
 
 
 def learning_rate(step: int, cfg: TrainConfig) -> float:
@@ -184,8 +226,14 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     if state is not None and state.get("fingerprint") != ds.fingerprint():
         raise TrainingError("the dataset changed since this run started (fingerprint differs)", cfg.dataset,
                             hint="resume with the same dataset or start a new --out")
+    init_state = None
     try:
-        mcfg = cfg.model_config(ds.dt)
+        if state is not None:  # the run's own model, whole (also when it was started with --init)
+            mcfg = ModelConfig.from_dict(blob["config"])
+        elif cfg.init:
+            mcfg, init_state, init_path = _init_from(cfg, ds.dt)
+        else:
+            mcfg = cfg.model_config(ds.dt)
     except ValueError as exc:
         raise TrainingError(str(exc), "model options") from None
     if cfg.detach_attitude and cfg.predictor != "decoupled":
@@ -202,6 +250,17 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     opt = torch.optim.AdamW(param_groups(model, cfg.out_lr_scale), lr=cfg.lr, betas=(0.9, 0.999),
                             weight_decay=cfg.weight_decay)
     step, best, history = 0, math.inf, []
+    if init_state is not None:
+        model.load_state_dict(init_state)
+        log(f"lhdyn train: fine-tuning from {init_path}")
+    if mcfg.prior == "physics" and state is None:
+        from .baselines import fit_physics
+        try:
+            params = fit_physics(ds.flights("train"), ds.dt)
+        except ValueError as exc:
+            raise TrainingError(f"cannot fit the physics prior: {exc}", cfg.dataset) from exc
+        model.set_physics_prior(params)
+        log(f"lhdyn train: physics prior fitted on {len(ds.flights('train'))} training flights")
     if state is not None:
         model.load_state_dict(blob["state_dict"])
         opt.load_state_dict(state["optimizer"])
@@ -288,6 +347,11 @@ def add_arguments(p):
     p.add_argument("--rate-prior", choices=RATE_PRIORS, default="none",
                    help="add the first-order body-rate increment (0, ω̄ dt/2) to δq: none (default), last or "
                         "midpoint rates (needs --attitude-frame body)")
+    p.add_argument("--prior", choices=PRIORS, default="none",
+                   help="physics: the velocity network learns the residual of the nominal physics model fitted "
+                        "on the training flights (needs --velocity-frame body; see docs/training.md)")
+    p.add_argument("--init", metavar="MODEL.pt",
+                   help="fine-tune from this checkpoint ('bundled': the bundled model); its model options win")
     p.add_argument("--detach-attitude", action="store_true",
                    help="velocity errors do not train the attitude network (q detached where the velocity "
                         "network reads it)")
@@ -314,7 +378,8 @@ def run(args) -> int:
     cfg = TrainConfig(dataset=args.dataset, out=args.out, preset=args.preset, model=args.model,
                       predictor=args.predictor, history=args.history, unroll=args.unroll, inputs=args.inputs,
                       attitude_frame=args.attitude_frame, velocity_frame=args.velocity_frame,
-                      rate_prior=args.rate_prior, detach_attitude=args.detach_attitude,
+                      rate_prior=args.rate_prior, prior=args.prior, detach_attitude=args.detach_attitude,
+                      init=args.init,
                       iterations=args.iterations, batch=args.batch,
                       lr=args.lr, warmup=args.warmup, out_lr_scale=args.out_lr_scale, seed=args.seed, device=args.device,
                       eval_every=args.eval_every)

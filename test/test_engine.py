@@ -40,13 +40,21 @@ def _inputs(batch, history=20, steps=60, seed=1):
 FRAMES = [dict(attitude_frame="world"), dict(attitude_frame="body"),
           dict(attitude_frame="body", velocity_frame="body"),
           dict(attitude_frame="body", velocity_frame="body", rate_prior="last"),
-          dict(attitude_frame="body", velocity_frame="world", rate_prior="midpoint")]
+          dict(attitude_frame="body", velocity_frame="world", rate_prior="midpoint"),
+          dict(attitude_frame="body", velocity_frame="body", rate_prior="midpoint", prior="physics")]
+
+#: physics-prior coefficients of a plausible quadrotor (see baselines.fit_physics), for the prior's tests
+PHYSICS = {"g": np.array([0.01, -0.02, -9.7]), "c_thrust": 2.0, "drag": np.array([0.2, 0.25, 0.4]),
+           "mixer": np.random.default_rng(0).normal(0, 5, (3, 4)), "gyro": np.array([-0.9, 0.9, 0.01]),
+           "bias": np.array([0.1, -0.1, 0.02])}
 
 
 @pytest.mark.parametrize("frames", FRAMES, ids=lambda f: "-".join(str(v) for v in f.values()))
 @pytest.mark.parametrize("mode", ["exact", "fast"])
 def test_engine_matches_reference_rollout(mode, frames):
     m = _perturbed(M.preset("compact", **frames))
+    if m.cfg.prior == "physics":
+        m.set_physics_prior(PHYSICS)
     h, u = _inputs(3)
     with torch.inference_mode():
         ref = rollout.unroll(m, h, u, protocol="coupled")
@@ -116,3 +124,27 @@ def test_candidates_share_one_history_and_longer_history_is_cut():
         eng.forecast(h[:, :10], u)
     with pytest.raises(ValueError):
         eng.forecast(h, u[..., :3])
+
+
+def test_physics_prior_with_a_zero_residual_is_the_fitted_physics():
+    from lhdyn_ros.baselines import NominalPhysics
+
+    m = M.build_model(M.preset("compact", attitude_frame="body", velocity_frame="body", rate_prior="midpoint",
+                               prior="physics"))
+    m.set_physics_prior(PHYSICS)
+    m.eval()
+    with torch.no_grad():
+        for net in (m.velocity_net, m.attitude_net):
+            net.decoder.out.weight.zero_()
+            net.decoder.out.bias.zero_()
+    h, u = _inputs(4, steps=30)
+    with torch.no_grad():
+        ref = rollout.unroll(NominalPhysics(0.01, PHYSICS), h[:, -1:], u)
+        got = ForecastEngine(m, None, mode="fast").forecast(h, u)
+    assert (ref[..., state.V] - h[:, -1:, state.V]).abs().max() > 0.5  # the physics really moves it
+    assert (got[..., state.W] - ref[..., state.W]).abs().max() < 1e-4
+    # the attitude differs only by the first-order form of the rate increment (and v through it)
+    assert (got[..., state.Q] - ref[..., state.Q]).abs().max() < 2e-3
+    assert (got[..., state.V] - ref[..., state.V]).abs().max() < 2e-3
+    with pytest.raises(ValueError, match="velocity_frame"):
+        M.preset("compact", prior="physics")

@@ -148,3 +148,15 @@ def test_evaluate_checks_the_engine_against_the_eager_rollout(monkeypatch):
 
     monkeypatch.setattr(engine_module, "ForecastEngine", Wrong)
     assert _engine(m, {"path": "wrong"}) is None
+
+
+def test_per_flight_verdict_against_the_best_baseline():
+    from lhdyn_ros.evaluate import Candidate, worse_than_baseline
+
+    learned = Candidate("model", None, info={"path": "m.pt"})
+    const, phys = Candidate("constant velocity", None), Candidate("nominal physics", None)
+    res = [dict(dv=0.5, dw=1.0, dq=0.02, dp_final=0.2), dict(dv=2.0, dw=0.5, dq=0.03, dp_final=0.5),
+           dict(dv=0.6, dw=2.0, dq=0.01, dp_final=0.1)]
+    marks = worse_than_baseline([learned, const, phys], res)
+    assert marks == [["dw", "dq", "dp_final"], None, None]
+    assert worse_than_baseline([learned], res[:1]) == [None]  # no baseline: no verdict

@@ -147,3 +147,26 @@ def test_output_layer_learning_rate_groups():
     want = {id(p) for net in (m.velocity_net, m.attitude_net) for p in net.decoder.out.parameters()}
     assert {id(p) for p in outs["params"]} == want
     assert len(rest["params"]) + len(outs["params"]) == len(list(m.parameters()))
+
+
+def test_physics_prior_is_fitted_and_init_fine_tunes(dataset, tmp_path, capsys):
+    from lhdyn_ros.baselines import fit_physics
+
+    opts = dict(velocity_frame="body", attitude_frame="body", rate_prior="midpoint", prior="physics",
+                detach_attitude=True)
+    quiet_train(dataset=str(dataset), out=str(tmp_path / "a"), iterations=20, batch=32, eval_every=10, **opts)
+    model, _ = checkpoint.load_model(tmp_path / "a" / "model.pt")
+    fitted = fit_physics(Dataset.open(dataset).flights("train"), 0.01)
+    assert model.prior_thrust.item() == pytest.approx(fitted["c_thrust"], rel=1e-5)
+    np.testing.assert_allclose(model.prior_mixer.numpy(), fitted["mixer"], rtol=1e-4, atol=1e-6)
+    # fine-tuning starts from the checkpoint: its step-0 validation equals the checkpoint's score
+    s = quiet_train(dataset=str(dataset), out=str(tmp_path / "b"), iterations=10, batch=32, eval_every=10,
+                    init=str(tmp_path / "a" / "model.pt"))
+    _, info_a = checkpoint.load_model(tmp_path / "a" / "model.pt")
+    assert s["history"][0]["loss"] == pytest.approx(info_a["metrics"]["loss"], rel=1e-4)
+    tuned, _ = checkpoint.load_model(tmp_path / "b" / "model.pt")
+    assert tuned.cfg == model.cfg
+    # a model option that disagrees with the checkpoint is refused in one line
+    line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path / "c"),
+                                    "--init", str(tmp_path / "a" / "model.pt"), "--history", "25"])
+    assert "--history 25 disagrees with the checkpoint's 20" in line
