@@ -34,6 +34,7 @@ class BaselineConfig:
     """Enough of a model config for the rollout and the evaluation (one row of history)."""
 
     name: str
+    dt: float
     predictor: str = "baseline"
     history: int = 1
 
@@ -43,8 +44,8 @@ class ConstantVelocity(nn.Module):
 
     def __init__(self, dt: float):
         super().__init__()
-        self.cfg = BaselineConfig("constant velocity")
-        self.dt = float(dt)
+        self.cfg = BaselineConfig("constant velocity", float(dt))
+        self.dt = self.cfg.dt
 
     def forward(self, rows, att_rows=None):
         last = rows[:, -1]
@@ -64,8 +65,8 @@ class NominalPhysics(nn.Module):
 
     def __init__(self, dt: float, params: dict):
         super().__init__()
-        self.cfg = BaselineConfig("nominal physics")
-        self.dt = float(dt)
+        self.cfg = BaselineConfig("nominal physics", float(dt))
+        self.dt = self.cfg.dt
         self.params = {k: np.asarray(v, dtype=np.float64).tolist() for k, v in params.items()}
         for k in ("g", "c_thrust", "drag", "mixer", "gyro", "bias"):
             self.register_buffer(k, torch.tensor(params[k], dtype=torch.float32))

@@ -23,7 +23,6 @@ from pathlib import Path
 import torch
 
 from . import state
-from .data.flight import FRAMES, UNITS
 from .errors import ModelError
 from .model import DynamicsModel, ModelConfig, build_model
 
@@ -39,8 +38,8 @@ def preprocessing(cfg: ModelConfig, rate_hz: float) -> dict:
         "u_scale": state.U_SCALE,
         "inputs": list(cfg.inputs),
         "row_columns": list(state.ROW_COLUMNS),
-        "frames": dict(FRAMES),
-        "units": dict(UNITS),
+        "frames": dict(state.ROW_FRAMES),
+        "units": dict(state.ROW_UNITS),
         "position_integration": "trapezoid",
     }
 

@@ -47,3 +47,7 @@ class ModelError(LhdynError):
 
 class TrainingError(LhdynError):
     """Training cannot go on (non-finite loss, empty split, ...)."""
+
+
+class UsageError(LhdynError):
+    """A bad command-line argument or option value; ``where`` names the flag (``--rate``)."""

@@ -69,7 +69,7 @@ class ModelConfig:
 
     encoder: str = "tcn"
     predictor: str = "decoupled"
-    history: int = 20
+    history: int = state.HISTORY
     inputs: tuple = INPUT_ORDER
     encoder_sizes: tuple = (512, 256, 256)
     decoder_sizes: tuple = (512, 256, 256)
@@ -84,7 +84,7 @@ class ModelConfig:
     #: "last" (ω̄ = ω_t, the attitude window's last rates) or "midpoint" (ω̄ = (ω_t + ω̂_{t+1}) / 2)
     rate_prior: str = "none"
     #: model step, s (the dataset's grid); used by ``velocity_frame="body"``, ``rate_prior`` and ``prior``
-    dt: float = 0.01
+    dt: float = state.DT
     #: "physics": the velocity network learns the residual of the fitted nominal model (module doc)
     prior: str = "none"
 
@@ -494,7 +494,7 @@ def preset(name: str, **overrides) -> ModelConfig:
     """
     if name not in PRESETS:
         raise ValueError(f"preset must be one of {PRESETS}, not {name!r}")
-    encoder = overrides.get("encoder", "tcn")
+    encoder = overrides.get("encoder", ModelConfig.encoder)
     sizes = (_PAPER_ENCODERS if name == "paper" else _COMPACT_ENCODERS)[encoder]
     decoder = (512, 256, 256) if name == "paper" else (128, 64)
     base = dict(encoder=encoder, encoder_sizes=sizes, decoder_sizes=decoder)

@@ -22,8 +22,8 @@ import torch
 from . import state
 
 PROTOCOLS = ("coupled", "paper")
-#: Default sample period, s (the datasets' 100 Hz grid).
-DEFAULT_DT = 0.01
+#: The grid step, s, for a checkpoint that does not record one (models carry theirs in ``cfg.dt``).
+DEFAULT_DT = state.DT
 
 
 def integrate_position(p_prev, v_prev, v_next, dt: float):
@@ -37,9 +37,11 @@ def next_state(last_row, vqw, dt: float):
     return torch.cat([p, vqw], dim=1)
 
 
-def step(model, window_rows, dt: float = DEFAULT_DT, att_rows=None):
-    """One prediction: window ``(B, H, 17)`` for steps ``[k-H, k)`` -> state at ``k`` (B, 13)."""
-    return next_state(window_rows[:, -1], model(window_rows, att_rows), dt)
+def step(model, window_rows, dt: float | None = None, att_rows=None):
+    """One prediction: window ``(B, H, 17)`` for steps ``[k-H, k)`` -> state at ``k`` (B, 13).
+
+    ``dt`` (s) defaults to the model's own step, ``model.cfg.dt``."""
+    return next_state(window_rows[:, -1], model(window_rows, att_rows), model.cfg.dt if dt is None else dt)
 
 
 def _slide(window, new_state, u):
@@ -47,17 +49,19 @@ def _slide(window, new_state, u):
     return torch.cat([window[:, 1:], row], dim=1)
 
 
-def unroll(model, history_rows, future_u, truth=None, protocol: str = "coupled", dt: float = DEFAULT_DT):
+def unroll(model, history_rows, future_u, truth=None, protocol: str = "coupled", dt: float | None = None):
     """Forecast ``T`` states from a history window and the recorded future controls.
 
     ``history_rows``: (B, H, 17) rows for steps ``[k-H, k)``; ``future_u``: (B, T, 4) controls for steps
     ``k .. k+T-1`` (the last one is not needed: it acts after the horizon); ``truth``: (B, T, >= 13)
     recorded states for steps ``k .. k+T-1`` (only protocol ``paper``). Returns (B, T, 13) ``[p, v, q, w]``
-    for steps ``k .. k+T-1``. Differentiable; call under ``torch.no_grad()`` for evaluation.
+    for steps ``k .. k+T-1``; ``dt`` (s) defaults to the model's own step, ``model.cfg.dt``.
+    Differentiable; call under ``torch.no_grad()`` for evaluation.
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {PROTOCOLS}, not {protocol!r}")
     steps = future_u.shape[1]
+    dt = model.cfg.dt if dt is None else dt
     paper = protocol == "paper" and model.cfg.predictor == "decoupled"
     if paper and truth is None:
         raise ValueError("protocol 'paper' needs the recorded states (truth)")

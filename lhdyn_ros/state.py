@@ -13,6 +13,8 @@ The first 13 entries are the *state* ``x = [p, v, q, w]``. Flight files on disk 
 """
 from __future__ import annotations
 
+import math
+
 P = slice(0, 3)
 V = slice(3, 6)
 Q = slice(6, 10)
@@ -20,6 +22,12 @@ W = slice(10, 13)
 U = slice(13, 17)
 STATE_DIM = 13
 ROW_DIM = 17
+
+#: Rows the models read by default: the history length H (steps).
+HISTORY = 20
+#: The default grid rate, Hz, and its step, s. Trained models carry their own (``ModelConfig.dt``).
+RATE_HZ = 100.0
+DT = 1.0 / RATE_HZ
 
 #: Motor speeds are multiplied by this before entering a network (the paper's x1e-3 scaling).
 U_SCALE = 1e-3
@@ -37,3 +45,21 @@ ROW_COLUMNS = (
 
 #: Slices of the row by component name, for input-subset selection (the paper's input ablation).
 COMPONENTS = {"p": P, "v": V, "q": Q, "w": W, "u": U}
+
+#: Frame, as stored, of each row component (datasets and checkpoints record these).
+ROW_FRAMES = {
+    "p": "world (odometry parent frame)",
+    "v": "world",
+    "q": "body -> world, (w, x, y, z)",
+    "w": "body",
+}
+#: Unit of each row component and of the time column.
+ROW_UNITS = {"t": "s", "p": "m", "v": "m/s", "q": "1", "w": "rad/s", "u": "rad/s"}
+
+#: Frames a recorder may express the odometry twist in: ``body`` (the child frame, REP 105; the default)
+#: or ``world``.
+TWIST_FRAMES = ("body", "world")
+#: Units motor speeds may arrive in (``rad_s``, the default, or ``rpm``); rows always hold rad/s.
+MOTOR_UNITS = ("rad_s", "rpm")
+#: rev/min -> rad/s.
+RPM_TO_RAD_S = 2.0 * math.pi / 60.0

@@ -10,8 +10,8 @@ with the recorded controls (:func:`lhdyn_ros.rollout.unroll`), and minimises
 weight decay 1e-4), a constant warm-up at lr/3 then cosine annealing to lr/100, gradient-norm clipping.
 ``init`` starts from a checkpoint's weights and model options (fine-tuning, e.g. on a new vehicle); a
 physics prior (``prior="physics"``) is fitted on the training flights of the run's dataset at step 0, also
-when fine-tuning. Every ``eval_every`` iterations the model is scored on the validation flights; ``RUN/model.pt`` holds the
-best weights so far, ``RUN/last.pt`` the newest weights with the optimizer state (``--resume``). Both are
+when fine-tuning. Every ``eval_every`` iterations the model is scored on the validation flights;
+``RUN/model.pt`` holds the best weights so far, ``RUN/last.pt`` the newest weights with the optimizer state (``--resume``). Both are
 written atomically. Batches are drawn from ``default_rng([seed, step])``, so a resumed run sees the same
 batches as an uninterrupted one.
 """
@@ -21,18 +21,20 @@ import json
 import math
 import sys
 import time
+import argparse
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from . import checkpoint, metrics, rollout
+from . import checkpoint, metrics, options, rollout
 from .data.flight import Dataset
 from .data.windows import WindowSet
-from .errors import DataError, TrainingError
+from .errors import DataError, TrainingError, UsageError
 from .model import (ENCODERS, FRAMES, PREDICTORS, PRESETS, PRIORS, RATE_PRIORS, ModelConfig, build_model, describe,
                     preset)
+from .options import option
 from .state import Q, V, W
 
 
@@ -41,43 +43,55 @@ DEFAULT_ITERATIONS = 3000
 
 @dataclass
 class TrainConfig:
-    dataset: str
-    out: str
-    preset: str = "compact"
-    model: str = "tcn"
-    predictor: str = "decoupled"
-    history: int = 20
-    unroll: int = 10
-    inputs: str = "v,q,w,u"
-    attitude_frame: str = "world"
-    velocity_frame: str = "world"
-    rate_prior: str = "none"
-    prior: str = "none"        # "physics": the velocity network learns the residual of the fitted physics
-    detach_attitude: bool = False
-    init: str | None = None    # checkpoint to fine-tune from ("bundled": the bundled model)
-    iterations: int | None = None  # None: DEFAULT_ITERATIONS, or the saved run's on --resume
-    batch: int = 512
-    lr: float = 1e-3
-    warmup: int = -1           # iterations of constant lr/3; -1: 10 % of the run
-    weight_decay: float = 1e-4
-    out_lr_scale: float = 1.0  # learning-rate factor of the decoders' output layers (see param_groups)
-    clip: float = 1.0
-    seed: int = 0
-    device: str = "cpu"
-    eval_every: int = 250
-    valid_windows: int = 4096  # validation windows (evenly spaced over the valid flights)
+    """The options of a training run (``lhdyn train``'s flags are generated from these fields)."""
+
+    dataset: str = option(help="dataset directory (from lhdyn bag2dataset)", metavar="DIR")
+    out: str = option(help="run directory: model.pt (best), last.pt (for --resume)", metavar="RUN")
+    preset: str = option("compact", "layer sizes", choices=PRESETS)
+    encoder: str = option(ModelConfig.encoder, "encoder type", choices=ENCODERS)
+    predictor: str = option(ModelConfig.predictor, "predictor type", choices=PREDICTORS)
+    history: int = option(ModelConfig.history, "history length H, steps", minimum=1, metavar="H")
+    unroll: int = option(10, "multi-step loss horizon U, steps", minimum=1, metavar="U")
+    inputs: str = option(",".join(ModelConfig.inputs), "input components, a subset of v,q,w,u", metavar="LIST")
+    attitude_frame: str = option(ModelConfig.attitude_frame, "δq composition: world q'=δq⊗q or body q'=q⊗δq (see docs/training.md)",
+                                 choices=FRAMES)
+    velocity_frame: str = option(ModelConfig.velocity_frame, "velocity input and Δv: world (the paper's) or body with gravity "
+                                 "added (see docs/training.md)", choices=FRAMES)
+    rate_prior: str = option(ModelConfig.rate_prior, "add the first-order body-rate increment (0, ω̄ dt/2) to δq: none, last or "
+                             "midpoint rates (needs --attitude-frame body)", choices=RATE_PRIORS)
+    prior: str = option(ModelConfig.prior, "physics: the velocity network learns the residual of the nominal "
+                        "physics model fitted on the training flights (needs --velocity-frame body; see "
+                        "docs/training.md)", choices=PRIORS)
+    detach_attitude: bool = option(False, "velocity errors do not train the attitude network (q detached where "
+                                   "the velocity network reads it)")
+    init: str | None = option(None, "fine-tune from this checkpoint ('bundled': the bundled model); its model "
+                              "options win", metavar="MODEL.pt", default_text="none")
+    iterations: int | None = option(None, "training iterations", minimum=1, metavar="N",
+                                    default_text=f"{DEFAULT_ITERATIONS}, or the saved run's on --resume")
+    batch: int = option(512, "windows per iteration", minimum=1, metavar="B")
+    lr: float = option(1e-3, "peak learning rate", metavar="LR")
+    warmup: int = option(-1, "iterations of constant lr/3 before the cosine decay; -1: 10% of the run",
+                        metavar="N")
+    weight_decay: float = option(1e-4, "AdamW weight decay", metavar="X")
+    out_lr_scale: float = option(1.0, "learning-rate factor of the decoders' output layers (see param_groups)",
+                                 metavar="F")
+    clip: float = option(1.0, "gradient-norm clipping threshold", metavar="X")
+    seed: int = option(0, "seed of the initial weights and of the batches", metavar="S")
+    device: str = option("cpu", "torch device: cpu or cuda", metavar="DEVICE")
+    eval_every: int = option(250, "validate and checkpoint every N iterations", minimum=1, metavar="N")
+    valid_windows: int = option(4096, "validation windows (evenly spaced over the valid flights)", minimum=1,
+                                metavar="N")
 
     def model_config(self, dt: float):
-        return preset(self.preset, encoder=self.model, predictor=self.predictor, history=self.history,
+        return preset(self.preset, encoder=self.encoder, predictor=self.predictor, history=self.history,
                       inputs=tuple(c.strip() for c in self.inputs.split(",") if c.strip()),
                       attitude_frame=self.attitude_frame, velocity_frame=self.velocity_frame,
                       rate_prior=self.rate_prior, prior=self.prior, dt=dt)
 
 
 #: TrainConfig fields that define the model: with ``init`` they come from the checkpoint
-_MODEL_FIELDS = {"model": "encoder", "predictor": "predictor", "history": "history", "inputs": "inputs",
-                 "attitude_frame": "attitude_frame", "velocity_frame": "velocity_frame",
-                 "rate_prior": "rate_prior", "prior": "prior"}
+_MODEL_FIELDS = ("encoder", "predictor", "history", "inputs", "attitude_frame", "velocity_frame", "rate_prior",
+                 "prior")
 
 
 def _init_from(cfg: TrainConfig, dt: float):
@@ -92,8 +106,8 @@ def _init_from(cfg: TrainConfig, dt: float):
     except (KeyError, TypeError, ValueError) as exc:
         raise TrainingError(f"its model config is unusable ({exc})", str(path), hint="use another --init") from exc
     defaults = TrainConfig(dataset="", out="")
-    for field, key in _MODEL_FIELDS.items():
-        given, saved = getattr(cfg, field), getattr(mcfg, key)
+    for field in _MODEL_FIELDS:
+        given, saved = getattr(cfg, field), getattr(mcfg, field)
         if field == "inputs":
             given, saved = tuple(c.strip() for c in given.split(",") if c.strip()), tuple(saved)
             default = tuple(defaults.inputs.split(","))
@@ -105,8 +119,8 @@ def _init_from(cfg: TrainConfig, dt: float):
     if abs(mcfg.dt - dt) > 1e-9:
         raise TrainingError(f"the checkpoint's step is {mcfg.dt} s, the dataset's {dt} s", str(path),
                             hint="convert the dataset with `lhdyn bag2dataset --rate` to the checkpoint's rate")
-    for field, key in _MODEL_FIELDS.items():  # the run records the model it trains
-        value = getattr(mcfg, key)
+    for field in _MODEL_FIELDS:  # the run records the model it trains
+        value = getattr(mcfg, field)
         setattr(cfg, field, ",".join(value) if field == "inputs" else value)
     return mcfg, blob["state_dict"], path
 
@@ -204,13 +218,17 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     """Run (or resume) training; returns a summary dict. Raises LhdynError subclasses on bad input."""
     out = Path(cfg.out)
     last_path, best_path = out / "last.pt", out / "model.pt"
-    state = None
+    resumed = None
     if resume and last_path.is_file():
         blob = checkpoint.read_checkpoint(last_path)
         if "train" not in blob:
             raise TrainingError("last.pt has no training state", str(last_path), hint="start a new run")
-        state = blob["train"]
-        saved = TrainConfig(**state["config"])
+        resumed = blob["train"]
+        try:
+            saved = TrainConfig(**resumed["config"])
+        except TypeError as exc:
+            raise TrainingError(f"the saved training options do not match this version ({exc})",
+                                str(last_path), hint="start a new run in another --out") from exc
         if cfg.iterations is not None:  # --iterations extends (or shortens) the saved run
             saved.iterations = cfg.iterations
         cfg = saved
@@ -223,12 +241,12 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         raise TrainingError("CUDA requested but not available", "--device", hint="use --device cpu")
     device = torch.device(cfg.device)
     ds = Dataset.open(cfg.dataset)
-    if state is not None and state.get("fingerprint") != ds.fingerprint():
+    if resumed is not None and resumed.get("fingerprint") != ds.fingerprint():
         raise TrainingError("the dataset changed since this run started (fingerprint differs)", cfg.dataset,
                             hint="resume with the same dataset or start a new --out")
     init_state = None
     try:
-        if state is not None:  # the run's own model, whole (also when it was started with --init)
+        if resumed is not None:  # the run's own model, whole (also when it was started with --init)
             mcfg = ModelConfig.from_dict(blob["config"])
         elif cfg.init:
             mcfg, init_state, init_path = _init_from(cfg, ds.dt)
@@ -253,7 +271,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     if init_state is not None:
         model.load_state_dict(init_state)
         log(f"lhdyn train: fine-tuning from {init_path}")
-    if mcfg.prior == "physics" and state is None:
+    if mcfg.prior == "physics" and resumed is None:
         from .baselines import fit_physics
         try:
             params = fit_physics(ds.flights("train"), ds.dt)
@@ -261,11 +279,11 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
             raise TrainingError(f"cannot fit the physics prior: {exc}", cfg.dataset) from exc
         model.set_physics_prior(params)
         log(f"lhdyn train: physics prior fitted on {len(ds.flights('train'))} training flights")
-    if state is not None:
+    if resumed is not None:
         model.load_state_dict(blob["state_dict"])
-        opt.load_state_dict(state["optimizer"])
-        step, best, history = int(state["step"]), float(state["best"]), list(state["history"])
-        torch.set_rng_state(state["torch_rng"])
+        opt.load_state_dict(resumed["optimizer"])
+        step, best, history = int(resumed["step"]), float(resumed["best"]), list(resumed["history"])
+        torch.set_rng_state(resumed["torch_rng"])
         log(f"lhdyn train: resuming {out} at step {step}/{cfg.iterations}")
     log(f"lhdyn train: {describe(model)}")
     log(f"lhdyn train: {len(train_ws)} training windows from {len(train_ws.names)} flights, "
@@ -286,7 +304,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
-    if state is None:
+    if resumed is None:
         val = validate(model, valid_ws, valid_index, cfg.history, dt, device)
         history.append({"step": 0, "train_loss": None, **val})
         save(val)
@@ -330,60 +348,30 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     return summary
 
 
+@dataclass
+class RunOptions:
+    """How ``lhdyn train`` runs (not part of the saved training config)."""
+
+    threads: int = option(0, "torch CPU threads (0: torch's choice)", minimum=0, metavar="N")
+    resume: bool = option(False, "continue RUN/last.pt (its saved options win, except --iterations)")
+    quiet: bool = option(False, "no progress bar")
+
+
 def add_arguments(p):
-    p.add_argument("--dataset", required=True, help="dataset directory (from lhdyn bag2dataset)")
-    p.add_argument("--out", required=True, help="run directory: model.pt (best), last.pt (for --resume)")
-    p.add_argument("--preset", choices=PRESETS, default="compact", help="layer sizes (default compact)")
-    p.add_argument("--model", choices=ENCODERS, default="tcn", help="encoder (default tcn)")
-    p.add_argument("--predictor", choices=PREDICTORS, default="decoupled", help="predictor type")
-    p.add_argument("--history", type=int, default=20, help="history length H, steps (default 20)")
-    p.add_argument("--unroll", type=int, default=10, help="multi-step loss horizon U, steps (default 10)")
-    p.add_argument("--inputs", default="v,q,w,u", help="input components, a subset of v,q,w,u")
-    p.add_argument("--attitude-frame", choices=FRAMES, default="world",
-                   help="δq composition: world q'=δq⊗q (default) or body q'=q⊗δq (see docs/training.md)")
-    p.add_argument("--velocity-frame", choices=FRAMES, default="world",
-                   help="velocity input and Δv: world (default, the paper's) or body with gravity added "
-                        "(see docs/training.md)")
-    p.add_argument("--rate-prior", choices=RATE_PRIORS, default="none",
-                   help="add the first-order body-rate increment (0, ω̄ dt/2) to δq: none (default), last or "
-                        "midpoint rates (needs --attitude-frame body)")
-    p.add_argument("--prior", choices=PRIORS, default="none",
-                   help="physics: the velocity network learns the residual of the nominal physics model fitted "
-                        "on the training flights (needs --velocity-frame body; see docs/training.md)")
-    p.add_argument("--init", metavar="MODEL.pt",
-                   help="fine-tune from this checkpoint ('bundled': the bundled model); its model options win")
-    p.add_argument("--detach-attitude", action="store_true",
-                   help="velocity errors do not train the attitude network (q detached where the velocity "
-                        "network reads it)")
-    p.add_argument("--iterations", type=int, default=None, help="training iterations (default 3000)")
-    p.add_argument("--batch", type=int, default=512, help="windows per iteration (default 512)")
-    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
-    p.add_argument("--out-lr-scale", type=float, default=1.0,
-                   help="learning-rate factor for the decoders' output layers (default 1)")
-    p.add_argument("--warmup", type=int, default=-1, help="constant warm-up iterations (default 10%%)")
-    p.add_argument("--eval-every", type=int, default=250, help="validate and checkpoint every N iterations")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--resume", action="store_true", help="continue RUN/last.pt (its saved options win)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    options.add_arguments(p, TrainConfig)
+    options.add_arguments(p, RunOptions)
+    p.add_argument("--model", dest="renamed_model", help=argparse.SUPPRESS)
 
 
 def run(args) -> int:
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    for name in ("history", "unroll", "batch", "eval_every"):
-        if getattr(args, name) < 1:
-            raise TrainingError(f"must be >= 1, got {getattr(args, name)}", f"--{name.replace('_', '-')}")
-    cfg = TrainConfig(dataset=args.dataset, out=args.out, preset=args.preset, model=args.model,
-                      predictor=args.predictor, history=args.history, unroll=args.unroll, inputs=args.inputs,
-                      attitude_frame=args.attitude_frame, velocity_frame=args.velocity_frame,
-                      rate_prior=args.rate_prior, prior=args.prior, detach_attitude=args.detach_attitude,
-                      init=args.init,
-                      iterations=args.iterations, batch=args.batch,
-                      lr=args.lr, warmup=args.warmup, out_lr_scale=args.out_lr_scale, seed=args.seed, device=args.device,
-                      eval_every=args.eval_every)
-    s = train(cfg, resume=args.resume, quiet=args.quiet, log=lambda m: print(m, file=sys.stderr))
+    if args.renamed_model is not None:
+        raise UsageError("lhdyn train has no --model option", "--model",
+                         hint=f"the encoder type is --encoder (one of {', '.join(ENCODERS)})")
+    cfg = options.from_args(TrainConfig, args)
+    opts = options.from_args(RunOptions, args)
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
+    s = train(cfg, resume=opts.resume, quiet=opts.quiet, log=lambda m: print(m, file=sys.stderr))
     last = s["history"][-1]
     print(f"lhdyn train: {s['steps']} steps, best validation loss {s['best_val_loss']:.5g} "
           f"(last: dv {last['dv']:.4g}, dq {last['dq']:.4g} over {cfg.unroll} steps), "

@@ -170,3 +170,21 @@ def test_physics_prior_is_fitted_and_init_fine_tunes(dataset, tmp_path, capsys):
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path / "c"),
                                     "--init", str(tmp_path / "a" / "model.pt"), "--history", "25"])
     assert "--history 25 disagrees with the checkpoint's 20" in line
+
+
+def test_flags_come_from_the_config_fields(dataset, tmp_path, capsys):
+    """Every TrainConfig field is a flag with the dataclass default; --model (an evaluate flag) is refused."""
+    import argparse
+    import dataclasses
+
+    from lhdyn_ros import train as T
+    p = argparse.ArgumentParser()
+    T.add_arguments(p)
+    args = p.parse_args(["--dataset", "D", "--out", "R"])
+    cfg = T.TrainConfig(dataset="D", out="R")
+    assert all(getattr(args, f.name) == getattr(cfg, f.name) for f in dataclasses.fields(T.TrainConfig))
+    assert p.parse_args(["--dataset", "D", "--out", "R", "--encoder", "gru", "--history", "7"]).encoder == "gru"
+    line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path), "--model", "tcn"])
+    assert "--model" in line and "--encoder" in line
+    line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path), "--unroll", "0"])
+    assert "--unroll: must be >= 1, got 0" in line

@@ -13,7 +13,8 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from ..errors import DataError
+from ..errors import DataError, UsageError
+from ..state import MOTOR_UNITS, RATE_HZ, TWIST_FRAMES
 from . import bagio, importers, resample
 from .flight import SPLITS, write_dataset
 
@@ -26,10 +27,11 @@ def add_arguments(parser):
     parser.add_argument("--odom-topic", default=None, help="nav_msgs/msg/Odometry topic (default: found by type)")
     parser.add_argument("--motor-topic", default=None,
                         help="Float32MultiArray or JointState motor topic (default: found by type)")
-    parser.add_argument("--twist-frame", choices=("body", "world"), default="body",
-                        help="frame of the odometry twist (default body = child frame, REP 105)")
-    parser.add_argument("--motor-units", choices=("rad_s", "rpm"), default="rad_s", help="motor speed units")
-    parser.add_argument("--rate", type=float, default=100.0, help="output grid rate in Hz (default 100)")
+    parser.add_argument("--twist-frame", choices=TWIST_FRAMES, default=TWIST_FRAMES[0],
+                        help="frame of the odometry twist (default %(default)s: body = child frame, REP 105)")
+    parser.add_argument("--motor-units", choices=MOTOR_UNITS, default=MOTOR_UNITS[0],
+                        help="motor speed units (default %(default)s)")
+    parser.add_argument("--rate", type=float, default=RATE_HZ, help="output grid rate in Hz (default %(default)g)")
     parser.add_argument("--split", choices=("auto",) + SPLITS, default="auto",
                         help="split of every flight (default auto: from a simulate manifest, else train)")
     parser.add_argument("--max-gap", type=float, default=None,
@@ -70,13 +72,13 @@ def expand_inputs(inputs):
     return out
 
 
-def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame="body", motor_units="rad_s",
-            rate_hz=100.0, split="auto", max_gap=None, min_seconds=1.0, csv_format="auto", progress=True):
+def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAMES[0],
+            motor_units=MOTOR_UNITS[0], rate_hz=RATE_HZ, split="auto", max_gap=None, min_seconds=1.0, csv_format="auto", progress=True):
     """Convert ``inputs`` into a dataset at ``out``; returns ``(flights, repairs_by_source)``."""
     from tqdm import tqdm
 
     if not rate_hz > 0:
-        raise DataError(f"rate must be > 0 Hz, not {rate_hz}", topic="--rate")
+        raise UsageError(f"rate must be > 0 Hz, not {rate_hz}", "--rate")
     items = expand_inputs(inputs)
     bar = tqdm(total=len(items), unit="bag", desc="bag2dataset", disable=not progress, file=sys.stderr,
                postfix={"msgs": "0"})

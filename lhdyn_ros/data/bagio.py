@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import quaternion as quat
-from ..errors import DataError
+from ..errors import DataError, UsageError
+from ..state import MOTOR_UNITS, RPM_TO_RAD_S, TWIST_FRAMES
 
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 MOTOR_TYPES = ("std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/JointState")
@@ -31,7 +32,6 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 DEFAULT_ODOM_TOPIC = "/odom"
 DEFAULT_MOTOR_TOPIC = "/motor_speeds"
 STORAGES = ("mcap", "sqlite3", "ros1")
-RPM_TO_RAD_S = 2.0 * np.pi / 60.0
 N_MOTORS = 4
 
 
@@ -75,8 +75,8 @@ class Streams:
     motors: MotorStream
     frame_id: str = ""
     child_frame_id: str = ""
-    twist_frame: str = "body"
-    motor_units: str = "rad_s"
+    twist_frame: str = TWIST_FRAMES[0]
+    motor_units: str = MOTOR_UNITS[0]
     storage: str = ""
     repairs: Counter = field(default_factory=Counter)
     t0_ns: int = 0  #: absolute time (bag clock, ns) of t = 0: the first odometry stamp
@@ -145,7 +145,7 @@ def _pick_topic(path, connections, wanted, types, default, what, flag):
     return found[0], by_topic[found[0]]
 
 
-def read_streams(path, odom_topic=None, motor_topic=None, twist_frame="body", motor_units="rad_s",
+def read_streams(path, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAMES[0], motor_units=MOTOR_UNITS[0],
                  progress=None) -> Streams:
     """Read odometry and motor speeds of one bag into raw arrays.
 
@@ -154,10 +154,12 @@ def read_streams(path, odom_topic=None, motor_topic=None, twist_frame="body", mo
     ``progress`` is called with the number of messages read since the last call (for a progress bar).
     Motor messages with other than 4 values are dropped and counted in ``repairs``.
     """
-    if twist_frame not in ("body", "world"):
-        raise DataError(f"unknown twist frame {twist_frame!r}", hint="use --twist-frame body or world")
-    if motor_units not in ("rad_s", "rpm"):
-        raise DataError(f"unknown motor units {motor_units!r}", hint="use --motor-units rad_s or rpm")
+    if twist_frame not in TWIST_FRAMES:
+        raise UsageError(f"unknown twist frame {twist_frame!r}", "--twist-frame",
+                         hint=f"use one of {', '.join(TWIST_FRAMES)}")
+    if motor_units not in MOTOR_UNITS:
+        raise UsageError(f"unknown motor units {motor_units!r}", "--motor-units",
+                         hint=f"use one of {', '.join(MOTOR_UNITS)}")
     path = Path(path)
     reader = _open_reader(path)
     try:

@@ -27,14 +27,6 @@ MANIFEST = "dataset.json"
 FILE_COLUMNS = ("t",) + state.ROW_COLUMNS
 SPLITS = ("train", "valid", "test")
 
-FRAMES = {
-    "p": "world (odometry parent frame)",
-    "v": "world",
-    "q": "body -> world, (w, x, y, z)",
-    "w": "body",
-}
-UNITS = {"t": "s", "p": "m", "v": "m/s", "q": "1", "w": "rad/s", "u": "rad/s"}
-
 
 @dataclass
 class Flight:
@@ -130,8 +122,8 @@ def write_dataset(out_dir, flights, rate_hz: float, extra: dict | None = None) -
         "format": FORMAT,
         "rate_hz": float(rate_hz),
         "columns": list(FILE_COLUMNS),
-        "frames": FRAMES,
-        "units": UNITS,
+        "frames": state.ROW_FRAMES,
+        "units": state.ROW_UNITS,
         "flights": entries,
     }
     if extra:

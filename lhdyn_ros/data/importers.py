@@ -5,8 +5,8 @@
 - **PI-TCN**: columns ``t``, ``v_x/v_y/v_z``, ``q_w/q_x/q_y/q_z``, ``w_x/w_y/w_z``, ``u_0..u_3``; optional
   ``p_x/p_y/p_z``.
 
-``t`` is in seconds. Velocities are taken as world-frame (as both datasets store them; ``twist_frame="body"``
-rotates them), motor speeds as rad/s (``motor_units="rpm"`` converts). Without position columns the position
+``t`` is in seconds. Velocities are world-frame (as both datasets store them), motor speeds rad/s
+(``motor_units="rpm"`` converts). Without position columns the position
 is the integral of the velocity from 0 (trapezoidal), noted in ``repairs``. Extra columns are ignored.
 """
 from __future__ import annotations
@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import quaternion as quat
 from ..errors import DataError
-from .bagio import RPM_TO_RAD_S, MotorStream, OdomStream, Streams
+from ..state import MOTOR_UNITS, RPM_TO_RAD_S
+from .bagio import MotorStream, OdomStream, Streams
 
 FORMATS = {
     "neurobem": {
@@ -43,7 +43,7 @@ def detect_format(header) -> str | None:
     return None
 
 
-def read_csv(path, fmt: str = "auto", twist_frame: str = "world", motor_units: str = "rad_s") -> Streams:
+def read_csv(path, fmt: str = "auto", motor_units: str = MOTOR_UNITS[0]) -> Streams:
     """Read a NeuroBEM or PI-TCN CSV file into raw streams (``fmt``: ``auto``, ``neurobem``, ``pitcn``)."""
     path = Path(path)
     try:
@@ -83,16 +83,13 @@ def read_csv(path, fmt: str = "auto", twist_frame: str = "world", motor_units: s
         dt = np.diff(t, prepend=t[0])[:, None]
         p = np.cumsum(0.5 * (v + np.vstack([v[:1], v[:-1]])) * dt, axis=0)
         repairs["position integrated from velocity (no position columns)"] += 1
-    if twist_frame == "body":
-        with np.errstate(invalid="ignore", divide="ignore"):
-            v = quat.rotate(q / np.linalg.norm(q, axis=1, keepdims=True), v)
     if motor_units == "rpm":
         u = u * RPM_TO_RAD_S
     t0 = float(t[np.isfinite(t)][0]) if np.isfinite(t).any() else 0.0
     t = t - t0  # like bags: t from the first sample, the offset kept in t0_ns
     return Streams(t0_ns=int(round(t0 * 1e9)), path=path, odom_topic=f"{name} csv", motor_topic=f"{name} csv", odom_type=f"{name} csv",
                    motor_type=f"{name} csv", odom=OdomStream(t=t, p=p, q=q, v_world=v, w_body=w),
-                   motors=MotorStream(t=t.copy(), u=u), twist_frame=twist_frame, motor_units=motor_units,
+                   motors=MotorStream(t=t.copy(), u=u), twist_frame="world", motor_units=motor_units,
                    storage=f"csv/{name}", repairs=repairs)
 
 
