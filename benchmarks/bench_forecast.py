@@ -13,10 +13,9 @@ import time
 
 import torch
 
-from lhdyn_ros import checkpoint, model as M
+from lhdyn_ros import checkpoint, model as M, resources
 from lhdyn_ros import rollout, state
 from lhdyn_ros.engine import ForecastEngine
-from lhdyn_ros.node.predictor_node import default_model_path
 
 
 def timeit(fn, repeats):
@@ -49,7 +48,7 @@ def main():
     if args.paced:
         return paced(args.paced)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, 60 steps, coupled protocol")
-    bundled = checkpoint.load_model(default_model_path())[0]  # what the node serves by default
+    bundled = checkpoint.load_model(resources.bundled_model())[0]  # what the node serves by default
     for name, m in (("compact", M.build_model(M.preset("compact")).eval()), ("bundled", bundled),
                     ("paper", M.build_model(M.preset("paper")).eval())):
         h, u = inputs(1)
@@ -71,7 +70,7 @@ def main():
 
 def paced(seconds: float, rate_hz: float = 100.0) -> None:
     """The bundled model's batch-1 forecast every 1/rate s for ``seconds``: compute time percentiles."""
-    engine = ForecastEngine(checkpoint.load_model(default_model_path())[0], mode="fast")
+    engine = ForecastEngine(checkpoint.load_model(resources.bundled_model())[0], mode="fast")
     h, u = inputs(1)
     engine.warm_up()
     times, start = [], time.perf_counter()

@@ -70,7 +70,7 @@ def main():
     ap.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                     help="extra predictor_node parameter, e.g. -p forecast_newest_only:=false")
     args = ap.parse_args()
-    model = args.model or str(resources.pretrained_dir() / "compact_tcn.pt")
+    model = args.model or str(resources.bundled_model())
     if not Path(model).is_file():
         from lhdyn_ros import checkpoint
         from lhdyn_ros import model as M

@@ -15,6 +15,7 @@ any moment leaves either the old or the new checkpoint, never a torn one.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import pickle
 import zipfile
@@ -67,6 +68,15 @@ def save_checkpoint(path, model: DynamicsModel, rate_hz: float, dataset: dict | 
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def file_sha256(path) -> str:
+    """Hex SHA-256 of a checkpoint file (ties an evaluation result to the exact weights it scored)."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def read_checkpoint(path, map_location="cpu") -> dict:

@@ -6,9 +6,11 @@ print forecast accuracy, and write a PNG of forecasts against the real path.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
+from . import resources
 from .errors import DataError, LhdynError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -63,13 +65,13 @@ def _plot(flight, rx, acc, png: Path) -> None:
 
 
 def run(args) -> int:
+    os.environ.update(resources.loopback_env())  # before rclpy starts: DDS traffic stays on 127.0.0.1
     import rclpy
 
-    from .node.predictor_node import default_model_path
     from .node.replay import ReplayClient, accuracy, latency_summary, launch, load_flights, stop
 
     bag = Path(args.bag) if args.bag else _default_bag()
-    model = Path(args.model or default_model_path())
+    model = Path(args.model) if args.model else resources.bundled_model()
     if not model.is_file():
         raise LhdynError("model file does not exist", str(model),
                          hint="pass --model RUN/model.pt, or rebuild the bundled model (see README)")

@@ -80,6 +80,7 @@ def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_
     out = []
     for i, path in enumerate(model_paths):
         model, info = checkpoint.load_model(path)
+        info["sha256"] = checkpoint.file_sha256(path)
         rate = info["preprocessing"].get("rate_hz")
         if rate and abs(float(rate) - ds.rate_hz) > 1e-6:
             raise ModelError(f"model was trained at {rate} Hz, the dataset is {ds.rate_hz} Hz", str(path),
@@ -161,7 +162,8 @@ def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=
         "dataset": str(ds.root), "fingerprint": ds.fingerprint(), "split": split, "horizon": horizon,
         "stride": stride, "dt": dt, "skipped_flights": skipped,
         "candidates": [{"label": c.label, "protocol": c.protocol, "history": c.history,
-                        "model": (c.info or {}).get("path"), "engine": c.engine is not None} for c in candidates],
+                        "model": (c.info or {}).get("path"), "sha256": (c.info or {}).get("sha256"),
+                        "engine": c.engine is not None} for c in candidates],
         "flights": rows, "overall": [t.result() for t in totals], "example": example, "verdict": verdict,
     }
 

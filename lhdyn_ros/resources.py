@@ -38,7 +38,8 @@ def fastdds_profile() -> Path:
 
 
 def loopback_env(base: dict | None = None) -> dict:
-    """Environment for ROS 2 processes that must keep all DDS traffic on 127.0.0.1."""
+    """Environment for ROS 2 processes that must keep all DDS traffic on 127.0.0.1 (the one definition: the
+    demo, the tests and the benchmarks apply it to themselves and to the processes they start)."""
     env = dict(os.environ if base is None else base)
     env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(fastdds_profile())
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -56,5 +57,10 @@ BUNDLED_MODEL = "compact_tcn.pt"
 
 
 def bundled_model() -> Path:
-    """Path of the bundled pretrained model."""
+    """The bundled checkpoint: what predictor_node, the demo and the benchmarks use by default."""
     return pretrained_dir() / BUNDLED_MODEL
+
+
+def bundled_eval() -> Path:
+    """The bundled model's evaluation result (``lhdyn evaluate --json``)."""
+    return pretrained_dir() / BUNDLED_MODEL.replace(".pt", "_eval.json")

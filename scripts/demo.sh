@@ -5,6 +5,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
-export FASTRTPS_DEFAULT_PROFILES_FILE="$(pwd)/config/fastdds_localhost.xml"
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 exec .venv/bin/lhdyn demo "$@"

@@ -4,9 +4,10 @@ from pathlib import Path
 
 import pytest
 
+from lhdyn_ros import resources
+
 REPO = Path(__file__).resolve().parents[1]
-os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(REPO / "config" / "fastdds_localhost.xml")
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.update(resources.loopback_env())
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 

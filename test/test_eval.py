@@ -85,6 +85,7 @@ def test_evaluate_writes_table_json_and_plots(dataset, model_path, tmp_path, cap
     assert labels == ["TCN decoupled H20 [paper]", "TCN decoupled H20 [coupled]", "constant velocity",
                       "nominal physics"]
     assert [f["flight"] for f in r["flights"]] == [e["name"] for e in Dataset.open(dataset).entries("test")]
+    assert r["candidates"][0]["sha256"] == checkpoint.file_sha256(model_path)  # ties the table to the weights
     n = sum((len(f) - 20 - 30) // 3 + 1 for f in Dataset.open(dataset).flights("test"))
     assert all(o["windows"] == n for o in r["overall"])
     phys, const = r["overall"][3], r["overall"][2]

@@ -246,15 +246,18 @@ def test_bundled_model_loads_and_its_table_is_there():
     import json
     from lhdyn_ros import resources
     d = resources.pretrained_dir()
-    m, info = checkpoint.load_model(d / "compact_tcn.pt")
+    m, info = checkpoint.load_model(resources.bundled_model())
     c = info["config"]
     assert (c.encoder, c.predictor, c.history) == ("tcn", "decoupled", 20)
-    assert info["preprocessing"]["rate_hz"] == 100.0 and (d / "compact_tcn.pt").stat().st_size < 5e6
-    r = json.loads((d / "compact_tcn_eval.json").read_text())
+    assert info["preprocessing"]["rate_hz"] == 100.0 and resources.bundled_model().stat().st_size < 5e6
+    r = json.loads(resources.bundled_eval().read_text())
     assert r["horizon"] == 60 and r["candidates"][0]["protocol"] == "coupled"
+    # the table scored these very weights: its first model's SHA-256 is the bundled file's
+    assert r["candidates"][0].get("sha256") == checkpoint.file_sha256(resources.bundled_model()), \
+        "compact_tcn_eval.json was not computed from compact_tcn.pt; re-run scripts/build_pretrained.sh"
     rows = {cand["label"]: o for cand, o in zip(r["candidates"], r["overall"])}
     ours, const, phys = rows["TCN H20 U10 (bundled)"], rows["constant velocity"], rows["nominal physics"]
     assert ours["dv"] < const["dv"] and ours["dq"] < const["dq"]
-    assert ours["dv"] < phys["dv"] and ours["dq"] < phys["dq"]  # issue 3's bar for the bundled model
+    assert ours["dv"] < phys["dv"] and ours["dq"] < phys["dq"]  # the bundled model beats both baselines
     assert (c.velocity_frame, c.attitude_frame) == ("body", "body")  # what build_pretrained.sh trains
     assert "| Flight | v_mean [m/s] |" in (d / "compact_tcn_eval.md").read_text()

@@ -27,7 +27,7 @@ BAG = REPO / "bags" / "flight_000_lemniscate"
 
 
 def model_for_tests(tmp_path_factory) -> str:
-    bundled = resources.pretrained_dir() / "compact_tcn.pt"
+    bundled = resources.bundled_model()
     if bundled.is_file():
         return str(bundled)
     from lhdyn_ros import checkpoint, model
