@@ -92,7 +92,7 @@ def read_checkpoint(path, map_location="cpu") -> dict:
         if "Weights only load failed" in text or not text:
             text = f"{type(exc).__name__}: not a torch file of plain tensors and containers"
         raise ModelError(f"not a readable lhdyn checkpoint ({text.splitlines()[0][:160]})", str(path),
-                         hint="the file is corrupt or not a model; re-train or re-copy it") from None
+                         hint="the file is corrupt or not a model; re-train or re-copy it") from exc
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         found = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
         raise ModelError(f"checkpoint format {found!r}, expected {FORMAT!r}", str(path),
@@ -112,7 +112,7 @@ def load_model(path, map_location="cpu"):
     try:
         cfg = ModelConfig.from_dict(dict(blob["config"]))
     except (TypeError, ValueError) as exc:
-        raise ModelError(f"incompatible model config: {exc}", str(path), hint="re-train the model") from None
+        raise ModelError(f"incompatible model config: {exc}", str(path), hint="re-train the model") from exc
     pre = blob["preprocessing"]
     if list(pre.get("row_columns", [])) != list(state.ROW_COLUMNS) or pre.get("u_scale") != state.U_SCALE:
         raise ModelError("checkpoint uses a different row layout or control scaling", str(path),
@@ -128,7 +128,7 @@ def load_model(path, map_location="cpu"):
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()
         raise ModelError(f"weights do not match the config ({' '.join(first[:2])[:200]})", str(path),
-                         hint="the checkpoint is damaged or from another version; re-train") from None
+                         hint="the checkpoint is damaged or from another version; re-train") from exc
     model.to(map_location).eval()
     info = {k: v for k, v in blob.items() if k not in ("state_dict", "train")}
     info["config"] = cfg

@@ -2,7 +2,8 @@
 
 Each subcommand module defines ``add_arguments(parser)`` and ``run(args) -> int``; only the chosen one is
 imported, so ``lhdyn simulate`` never loads torch and ``lhdyn train`` never loads rotorpy. A
-:class:`~lhdyn_ros.errors.LhdynError` becomes one line on stderr and exit code 2.
+:class:`~lhdyn_ros.errors.LhdynError`, or a ``ValueError`` from a library check, becomes one line on stderr and
+exit code 2.
 """
 from __future__ import annotations
 
@@ -49,6 +50,9 @@ def main(argv=None) -> int:
     except LhdynError as exc:
         print(f"lhdyn {name}: error: {exc.line()}", file=sys.stderr)
         return exc.exit_code
+    except ValueError as exc:  # a library check on a value that reached it from the command line
+        print(f"lhdyn {name}: error: {exc} (check the options; `lhdyn {name} --help`)", file=sys.stderr)
+        return LhdynError.exit_code
     except KeyboardInterrupt:
         print(f"lhdyn {name}: interrupted", file=sys.stderr)
         return 130

@@ -25,7 +25,7 @@ from . import checkpoint, metrics, quaternion as quat, rollout, state
 from .baselines import ConstantVelocity, NominalPhysics, fit_physics
 from .data.flight import Dataset
 from .data.windows import WindowSet
-from .errors import DataError, ModelError
+from .errors import DataError, ModelError, UsageError
 
 BASELINES = ("constant", "physics")
 #: metrics on which a learned model must be no worse than the best baseline, per flight
@@ -50,11 +50,10 @@ class Candidate:
 
 
 def _engine(model, info):
-    """The fast engine for ``model``, if it exists and agrees with the eager rollout on a probe forecast."""
-    try:
-        from .engine import ForecastEngine
-    except ImportError:  # the engine is optional: the eager rollout gives the same numbers
-        return None
+    """The fast engine for ``model`` if it agrees with the eager rollout on a probe forecast, else None (the
+    eager rollout is then used: same numbers, slower)."""
+    from .engine import ForecastEngine
+
     engine = ForecastEngine(model, info, mode="fast")
     g = torch.Generator().manual_seed(0)
     hist = torch.zeros(2, model.cfg.history, state.ROW_DIM)
@@ -100,7 +99,11 @@ def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_
             raise DataError("the physics baseline is fitted on the 'train' split, which is empty", fit.root,
                             hint="use --baselines constant, --fit-dataset with training flights, or a dataset "
                                  "with training flights")
-        out.append(Candidate("nominal physics", NominalPhysics(ds.dt, fit_physics(train, ds.dt))))
+        try:
+            params = fit_physics(train, ds.dt)
+        except ValueError as exc:
+            raise DataError(str(exc), fit.root, hint="use --baselines constant, or longer training flights") from exc
+        out.append(Candidate("nominal physics", NominalPhysics(ds.dt, params)))
     return out
 
 
@@ -297,14 +300,16 @@ def add_arguments(p):
 def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.horizon < 1 or args.stride < 1:
-        raise DataError("--horizon and --stride must be >= 1")
+    for name in ("horizon", "stride", "batch"):
+        if getattr(args, name) < 1:
+            raise UsageError(f"must be >= 1, got {getattr(args, name)}", f"--{name}")
     ds = Dataset.open(args.dataset)
     protocols = ("paper", "coupled") if args.protocol == "both" else (args.protocol,)
     baselines = tuple(b.strip() for b in args.baselines.split(",") if b.strip() and b.strip() != "none")
     unknown = set(baselines) - set(BASELINES)
     if unknown:
-        raise DataError(f"unknown baseline(s) {sorted(unknown)}", "--baselines", hint=f"choose from {BASELINES}")
+        raise UsageError(f"unknown baseline(s) {sorted(unknown)}", "--baselines",
+                         hint=f"choose from {', '.join(BASELINES)} or none")
     fit = Dataset.open(args.fit_dataset) if args.fit_dataset else None
     cands = load_candidates(args.model, args.label, protocols, baselines, ds, use_engine=not args.no_engine,
                             fit_dataset=fit)

@@ -34,7 +34,7 @@ from .data.windows import WindowSet
 from .errors import DataError, TrainingError, UsageError
 from .model import (ENCODERS, FRAMES, PREDICTORS, PRESETS, PRIORS, RATE_PRIORS, ModelConfig, build_model, describe,
                     preset)
-from .options import option
+from .options import flag, option
 from .state import Q, V, W
 
 
@@ -114,8 +114,8 @@ def _init_from(cfg: TrainConfig, dt: float):
         else:
             default = getattr(defaults, field)
         if given != default and given != saved:
-            raise TrainingError(f"--{field.replace('_', '-')} {getattr(cfg, field)} disagrees with the checkpoint's "
-                                f"{saved}", str(path), hint="drop the option: --init takes the model from the checkpoint")
+            raise UsageError(f"{flag(field)} {getattr(cfg, field)} disagrees with the checkpoint's {saved}",
+                             str(path), hint="drop the option: --init takes the model from the checkpoint")
     if abs(mcfg.dt - dt) > 1e-9:
         raise TrainingError(f"the checkpoint's step is {mcfg.dt} s, the dataset's {dt} s", str(path),
                             hint="convert the dataset with `lhdyn bag2dataset --rate` to the checkpoint's rate")
@@ -238,7 +238,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         cfg.iterations = DEFAULT_ITERATIONS
 
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        raise TrainingError("CUDA requested but not available", "--device", hint="use --device cpu")
+        raise UsageError("CUDA requested but not available", "--device", hint="use --device cpu")
     device = torch.device(cfg.device)
     ds = Dataset.open(cfg.dataset)
     if resumed is not None and resumed.get("fingerprint") != ds.fingerprint():
@@ -253,10 +253,10 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         else:
             mcfg = cfg.model_config(ds.dt)
     except ValueError as exc:
-        raise TrainingError(str(exc), "model options") from None
+        raise UsageError(str(exc), "model options") from exc
     if cfg.detach_attitude and cfg.predictor != "decoupled":
-        raise TrainingError("--detach-attitude separates the two networks of a decoupled predictor",
-                            f"--predictor {cfg.predictor}", hint="use --predictor decoupled or drop it")
+        raise UsageError("--detach-attitude separates the two networks of a decoupled predictor",
+                         f"--predictor {cfg.predictor}", hint="use --predictor decoupled or drop it")
     train_ws = _windows(ds, "train", cfg.history, cfg.unroll)
     valid_ws = _windows(ds, "valid", cfg.history, cfg.unroll)
     valid_index = np.unique(np.linspace(0, len(valid_ws) - 1, min(cfg.valid_windows, len(valid_ws))).astype(int))

@@ -11,7 +11,7 @@ from lhdyn_ros import state
 from lhdyn_ros.baselines import NominalPhysics
 from lhdyn_ros.data.flight import Flight, write_dataset
 
-DT = 0.01
+DT = state.DT
 HOVER = 0.55  # krad/s: motor speed that balances gravity below
 PARAMS = {
     "g": [0.0, 0.0, -9.81],

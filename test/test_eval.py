@@ -8,7 +8,7 @@ import torch
 
 from lhdyn_ros import checkpoint, cli, metrics, model as M, quaternion as quat, state
 from lhdyn_ros.baselines import fit_physics
-from lhdyn_ros.data.flight import Dataset, write_dataset
+from lhdyn_ros.data.flight import Dataset, Flight, write_dataset
 
 import synthetic_flights as sf
 
@@ -128,6 +128,14 @@ def test_bad_input_gives_one_clear_line(dataset, model_path, tmp_path, capsys):
         capsys, ["evaluate", "--model", str(tmp_path / "x.pt"), "--dataset", str(dataset)])
     write_dataset(tmp_path / "r50", Dataset.open(dataset).flights(), 50.0)
     assert "trained at 100.0 Hz" in _one_line_error(capsys, base + ["--dataset", str(tmp_path / "r50")])
+    # the physics baseline has nothing to fit on: training flights of one sample
+    one = [f if f.split == "test" else Flight(f.name, np.array(f.data[:1]), f.split)
+           for f in Dataset.open(dataset).flights()]
+    write_dataset(tmp_path / "one", one, 100.0)
+    line = _one_line_error(capsys, base + ["--dataset", str(tmp_path / "one")])
+    assert "no flight with two or more samples" in line and "--baselines constant" in line
+    line = _one_line_error(capsys, base + ["--dataset", str(dataset), "--stride", "0"])
+    assert "--stride: must be >= 1, got 0" in line
 
 
 def test_evaluate_checks_the_engine_against_the_eager_rollout(monkeypatch):

@@ -108,10 +108,26 @@ def _open_reader(path):
     reader = AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY))
     try:
         reader.open()
-    except Exception as exc:  # rosbags raises many kinds on corrupt input
-        raise DataError(f"cannot open bag: {_reason(exc)}", path,
-                        hint="the file is truncated or corrupt; re-record or re-copy it") from None
+    except rosbags_errors() as exc:
+        raise _damaged("cannot open bag", exc, path) from exc
+    except Exception as exc:  # raised below rosbags (sqlite3, struct, zstd, ...) by a damaged file
+        raise _damaged("cannot open bag, damaged file", exc, path) from exc
     return reader
+
+
+def rosbags_errors() -> tuple:
+    """The exception classes rosbags raises for unreadable bags and messages."""
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Ros1ReaderError
+    from rosbags.rosbag2 import ReaderError as Ros2ReaderError
+    from rosbags.serde import SerdeError
+
+    return AnyReaderError, Ros1ReaderError, Ros2ReaderError, SerdeError
+
+
+def _damaged(what: str, exc: BaseException, path, topic: str | None = None) -> DataError:
+    return DataError(f"{what}: {_reason(exc)}", path, topic,
+                     hint="the bag is truncated or corrupt; re-record or re-copy it")
 
 
 def _reason(exc: BaseException) -> str:
@@ -210,11 +226,10 @@ def read_streams(path, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAM
                     if pending >= 2000:
                         progress(pending)
                         pending = 0
-        except DataError:
-            raise
-        except Exception as exc:
-            raise DataError(f"cannot read message: {_reason(exc)}", path, current,
-                            hint="the bag is truncated or corrupt; re-record or re-copy it") from None
+        except rosbags_errors() as exc:
+            raise _damaged("cannot read message", exc, path, current) from exc
+        except Exception as exc:  # raised below rosbags by a damaged file
+            raise _damaged("cannot read message, damaged file", exc, path, current) from exc
         if progress is not None and pending:
             progress(pending)
     finally:

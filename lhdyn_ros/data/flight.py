@@ -155,7 +155,7 @@ class Dataset:
         try:
             manifest = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
-            raise DataError(f"unreadable manifest: {exc}", path, hint="re-run `lhdyn bag2dataset`") from None
+            raise DataError(f"unreadable manifest: {exc}", path, hint="re-run `lhdyn bag2dataset`") from exc
         if manifest.get("format") != FORMAT:
             raise DataError(f"unknown dataset format {manifest.get('format')!r}, expected {FORMAT!r}", path,
                             hint="re-create the dataset with this version of lhdyn")
@@ -177,7 +177,7 @@ class Dataset:
         try:
             data = np.load(path, mmap_mode="r" if mmap else None)
         except (OSError, ValueError) as exc:
-            raise DataError(f"cannot read flight array: {exc}", path, hint="re-run `lhdyn bag2dataset`") from None
+            raise DataError(f"cannot read flight array: {exc}", path, hint="re-run `lhdyn bag2dataset`") from exc
         if data.ndim != 2 or data.shape[1] != len(FILE_COLUMNS):
             raise DataError(f"flight array has shape {data.shape}, expected (N, {len(FILE_COLUMNS)})", path)
         meta = {k: v for k, v in entry.items() if k not in ("file",)}

@@ -50,7 +50,7 @@ def read_csv(path, fmt: str = "auto", motor_units: str = MOTOR_UNITS[0]) -> Stre
         with path.open(newline="") as fh:
             rows = list(csv.reader(fh))
     except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"cannot read CSV: {exc}", path) from None
+        raise DataError(f"cannot read CSV: {exc}", path) from exc
     if not rows:
         raise DataError("CSV file is empty", path, hint="expected a header line and samples")
     header = [h.strip() for h in rows[0]]
@@ -70,7 +70,7 @@ def read_csv(path, fmt: str = "auto", motor_units: str = MOTOR_UNITS[0]) -> Stre
         a = np.array([[float(r[col[c]]) if col[c] < len(r) and r[col[c]].strip() else np.nan
                        for c in header] for r in body], dtype=np.float64)
     except ValueError as exc:
-        raise DataError(f"non-numeric value: {exc}", path) from None
+        raise DataError(f"non-numeric value: {exc}", path) from exc
 
     def cols(key):
         return a[:, [col[c] for c in spec[key]]]
