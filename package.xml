@@ -7,15 +7,28 @@
   <maintainer email="dev@lhdyn-ros.invalid">lhdyn_ros developers</maintainer>
   <license>BSD-3-Clause</license>
 
+  <!-- ROS: the node's client library, messages, parameter descriptors and share-directory lookup -->
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>nav_msgs</exec_depend>
-  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>nav_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>std_srvs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <!-- Python (rosdep keys of rosdistro's rosdep/python.yaml) -->
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-yaml</test_depend>
+  <test_depend>python3-scipy</test_depend>
+  <test_depend>python3-onnxruntime-pip</test_depend>
+  <test_depend>python3-ruff-pip</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -19,6 +19,7 @@ COMMANDS = {
     "bag2dataset": ("lhdyn_ros.data.bag2dataset", "convert bags (ROS 2 sqlite3/mcap, ROS 1) or CSV logs to a dataset"),
     "train": ("lhdyn_ros.train", "train a dynamics model with the multi-step loss"),
     "evaluate": ("lhdyn_ros.evaluate", "60-step open-loop evaluation against baselines"),
+    "export": ("lhdyn_ros.export", "write a checkpoint's one-step model as ONNX (for C++ planners)"),
     "demo": ("lhdyn_ros.demo", "start predictor_node on the bundled model, replay a sample bag, report accuracy"),
 }
 

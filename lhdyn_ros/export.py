@@ -1,0 +1,128 @@
+"""``lhdyn export``: a checkpoint's one-step model as an ONNX graph, for planners outside Python.
+
+    lhdyn export --onnx OUT.onnx RUN/model.pt
+
+The graph is :func:`lhdyn_ros.rollout.step` of the model (eval mode, float32):
+
+- input ``window``: (B, H, 17) rows of steps ``[k-H, k)`` in the row layout of :mod:`lhdyn_ros.state`:
+  ``p`` m and ``v`` m/s in the world frame, ``q = (w, x, y, z)`` body -> world, ``ω`` rad/s body frame, and
+  the four motor speeds ``u`` in rad/s applied over each step (unscaled: the graph applies ``U_SCALE``);
+- output ``next_state``: (B, 13) ``[p, v, q, ω]`` at step ``k``, the position integrated with the
+  trapezoid rule over the model's step ``dt``.
+
+``B`` is free; ``H`` is the model's history. A T-step forecast repeats the graph, sliding the window by one
+row ``[next_state, u_k]`` each step (what :func:`lhdyn_ros.rollout.unroll` does). The file's metadata
+(``metadata_props``) records ``dt``, ``history``, the row columns and the source checkpoint's SHA-256.
+After writing, the graph is run with onnxruntime (when installed) on a probe window and compared with the
+eager step.
+"""
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import checkpoint, quaternion as quat, rollout, state
+from .errors import ModelError, UsageError
+
+INPUT = "window"
+OUTPUT = "next_state"
+OPSET = 17
+#: largest |onnxruntime - eager| accepted on the probe window (float32 arithmetic, states of order 10)
+TOLERANCE = 1e-5
+
+
+class OneStep(torch.nn.Module):
+    """``window (B, H, 17) -> next_state (B, 13)``: :func:`lhdyn_ros.rollout.step` as a module."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, window):
+        return rollout.step(self.model, window)
+
+
+def probe_window(history: int, batch: int = 3, seed: int = 0) -> torch.Tensor:
+    """Plausible rows (B, H, 17): moving, rotating, motors near hover; for checks of an exported graph."""
+    g = torch.Generator().manual_seed(seed)
+    rows = torch.zeros(batch, history, state.ROW_DIM)
+    rows[..., state.P] = torch.randn(batch, history, 3, generator=g)
+    rows[..., state.V] = 3.0 * torch.randn(batch, history, 3, generator=g)
+    rows[..., state.Q] = quat.normalize(torch.randn(batch, 1, 4, generator=g) + 0.05 * torch.randn(batch, history, 4, generator=g))
+    rows[..., state.W] = torch.randn(batch, history, 3, generator=g)
+    rows[..., state.U] = 600.0 + 100.0 * torch.rand(batch, history, 4, generator=g)
+    return rows
+
+
+def export_onnx(model_path, out_path) -> dict:
+    """Write the one-step graph of checkpoint ``model_path`` to ``out_path`` (atomically); returns a summary
+    (history, dt, and the probe's max difference to the eager step, None without onnxruntime)."""
+    try:
+        import onnx
+    except ImportError as exc:
+        raise UsageError("writing ONNX needs the onnx package", "--onnx",
+                         hint="pip install 'lhdyn_ros[export]' (onnx, onnxruntime)") from exc
+    model, info = checkpoint.load_model(model_path)
+    model = model.float().eval()
+    step = OneStep(model).eval()
+    history = int(model.cfg.history)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    example = probe_window(history, batch=2)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the TorchScript-based exporter announces its deprecation
+            torch.onnx.export(step, (example,), str(tmp), dynamo=False, input_names=[INPUT], output_names=[OUTPUT],
+                              dynamic_axes={INPUT: {0: "batch"}, OUTPUT: {0: "batch"}}, opset_version=OPSET)
+        graph = onnx.load(str(tmp))
+        meta = {"dt": repr(float(model.cfg.dt)), "history": str(history),
+                "row_columns": ",".join(state.ROW_COLUMNS), "state_columns": ",".join(state.ROW_COLUMNS[:state.STATE_DIM]),
+                "u_scale": repr(state.U_SCALE), "source_sha256": checkpoint.file_sha256(model_path)}
+        for key, value in meta.items():
+            graph.metadata_props.add(key=key, value=value)
+        onnx.save(graph, str(tmp))
+        diff = check_onnx(tmp, model)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return {"path": str(out), "history": history, "dt": float(model.cfg.dt), "max_abs_diff": diff,
+            "model": info["path"]}
+
+
+def check_onnx(onnx_path, model, batch: int = 3) -> float | None:
+    """Max |onnxruntime - eager step| on a probe window; ModelError above :data:`TOLERANCE`; None when
+    onnxruntime is not installed."""
+    try:
+        import onnxruntime
+    except ImportError:
+        return None
+    window = probe_window(int(model.cfg.history), batch=batch, seed=1)
+    with torch.no_grad():
+        want = rollout.step(model, window).numpy()
+    session = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    got = session.run([OUTPUT], {INPUT: window.numpy()})[0]
+    diff = float(np.abs(got - want).max())
+    if not diff <= TOLERANCE:
+        raise ModelError(f"the exported graph differs from the model by {diff:.3g} (> {TOLERANCE:g})", str(onnx_path),
+                         hint="this model uses an operation the ONNX exporter translates differently")
+    return diff
+
+
+def add_arguments(p) -> None:
+    p.add_argument("model", metavar="MODEL.pt", help="checkpoint (RUN/model.pt or the bundled model)")
+    p.add_argument("--onnx", required=True, metavar="OUT.onnx", help="write the one-step model here")
+
+
+def run(args) -> int:
+    s = export_onnx(args.model, args.onnx)
+    check = "not checked (no onnxruntime)" if s["max_abs_diff"] is None else \
+        f"onnxruntime matches the model to {s['max_abs_diff']:.1e}"
+    print(f"lhdyn export: {s['path']}: window (B, {s['history']}, {state.ROW_DIM}) -> next_state "
+          f"(B, {state.STATE_DIM}), dt {s['dt']:g} s; {check}")
+    return 0

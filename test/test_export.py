@@ -1,0 +1,66 @@
+"""lhdyn export --onnx: the one-step graph run by onnxruntime equals the engine's and the rollout's step."""
+import numpy as np
+import onnx
+import onnxruntime
+import pytest
+import torch
+
+from lhdyn_ros import checkpoint, cli, model as M, resources, rollout, state
+from lhdyn_ros.engine import ForecastEngine
+from lhdyn_ros.export import INPUT, OUTPUT, probe_window
+
+torch.set_num_threads(1)
+
+CONFIGS = {
+    "tcn-decoupled-body": dict(encoder="tcn", attitude_frame="body", velocity_frame="body", rate_prior="midpoint"),
+    "gru-multi_head": dict(encoder="gru", predictor="multi_head", history=5),
+    "mlp-full_state": dict(encoder="mlp", predictor="full_state", history=3, inputs=("v", "w", "u")),
+}
+
+
+def _small(tmp_path, **kw) -> str:
+    torch.manual_seed(0)
+    m = M.build_model(M.preset("compact", **kw)).eval()
+    for p in m.parameters():  # weights away from their initialisation, so every path matters
+        p.data.add_(0.02 * torch.randn_like(p))
+    return str(checkpoint.save_checkpoint(tmp_path / "model.pt", m, 1.0 / m.cfg.dt))
+
+
+def _export(capsys, model_path, out):
+    rc = cli.main(["export", str(model_path), "--onnx", str(out)])
+    text = capsys.readouterr()
+    assert rc == 0, text.err
+    assert "onnxruntime matches the model" in text.out
+    return out
+
+
+@pytest.mark.parametrize("name", ["bundled", *CONFIGS])
+def test_onnx_step_matches_engine_and_rollout(name, tmp_path, capsys):
+    path = str(resources.bundled_model()) if name == "bundled" else _small(tmp_path, **CONFIGS[name])
+    model, info = checkpoint.load_model(path)
+    out = _export(capsys, path, tmp_path / "step.onnx")
+    graph = onnx.load(str(out))
+    meta = {p.key: p.value for p in graph.metadata_props}
+    assert float(meta["dt"]) == model.cfg.dt and int(meta["history"]) == model.cfg.history
+    assert meta["source_sha256"] == checkpoint.file_sha256(path)
+
+    window = probe_window(model.cfg.history, batch=5, seed=7)
+    session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    got = session.run([OUTPUT], {INPUT: window.numpy()})[0]
+    assert got.shape == (5, state.STATE_DIM)
+    with torch.no_grad():
+        eager = rollout.step(model, window).numpy()
+    engine = ForecastEngine(model, info, mode="fast")
+    first = np.asarray(engine.forecast(window.numpy().astype(np.float64), window[:, -1:, state.U].numpy()))[:, 0]
+    assert np.abs(got - eager).max() < 1e-5
+    assert np.abs(got - first).max() < 1e-5
+    # a batch of one (the batch axis is free)
+    one = session.run([OUTPUT], {INPUT: window[:1].numpy()})[0]
+    assert np.abs(one - got[:1]).max() < 1e-6
+
+
+def test_export_errors_are_one_line(tmp_path, capsys):
+    rc = cli.main(["export", str(tmp_path / "missing.pt"), "--onnx", str(tmp_path / "x.onnx")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "model file does not exist" in err[0]
+    assert not (tmp_path / "x.onnx").exists()
