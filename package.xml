@@ -24,10 +24,12 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
 
+  <!-- tests; lhdyn simulate's rotorpy and lhdyn export's onnx have no rosdep key (pip: requirements.txt) -->
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-yaml</test_depend>
   <test_depend>python3-scipy</test_depend>
   <test_depend>python3-onnxruntime-pip</test_depend>
+  <test_depend>python3-tensorboard-pip</test_depend>
   <test_depend>python3-ruff-pip</test_depend>
 
   <export>

@@ -214,8 +214,49 @@ def _progress(total, initial, quiet):
     return tqdm(total=total, initial=initial, desc="train", unit="it", dynamic_ncols=True, file=sys.stderr)
 
 
-def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print) -> dict:
-    """Run (or resume) training; returns a summary dict. Raises LhdynError subclasses on bad input."""
+class Curves:
+    """Training and validation curves as TensorBoard scalars in ``directory`` (nothing without one).
+
+    ``train/loss`` (the running mean of the multi-step loss) and ``train/lr`` every 10 iterations;
+    ``valid/loss``, ``valid/dv``, ``valid/dw``, ``valid/dq`` at every validation (x: the iteration).
+    """
+
+    def __init__(self, directory: str | None):
+        self.directory, self.writer, self._make = directory, None, None
+        if directory:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError as exc:
+                raise UsageError("TensorBoard logging needs the tensorboard package", "--tensorboard",
+                                 hint="pip install tensorboard, or drop --tensorboard") from exc
+            self._make = SummaryWriter
+
+    def _add(self, tag: str, value: float, step: int) -> None:
+        if self._make is None:
+            return
+        if self.writer is None:
+            self.writer = self._make(log_dir=str(self.directory))
+        self.writer.add_scalar(tag, value, step)
+
+    def train(self, step: int, loss: float, lr: float) -> None:
+        self._add("train/loss", loss, step)
+        self._add("train/lr", lr, step)
+
+    def valid(self, step: int, val: dict) -> None:
+        for key in ("loss", "dv", "dw", "dq"):
+            self._add(f"valid/{key}", val[key], step)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print,
+          tensorboard: str | None = None) -> dict:
+    """Run (or resume) training; returns a summary dict. Raises LhdynError subclasses on bad input.
+
+    ``tensorboard``: a directory for the curves (:class:`Curves`)."""
+    curves = Curves(tensorboard)  # first: a missing tensorboard package is reported before any work
     out = Path(cfg.out)
     last_path, best_path = out / "last.pt", out / "model.pt"
     resumed = None
@@ -304,42 +345,49 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
-    if resumed is None:
-        val = validate(model, valid_ws, valid_index, cfg.history, dt, device)
-        history.append({"step": 0, "train_loss": None, **val})
-        save(val)
-
-    bar = _progress(cfg.iterations, step, quiet)
-    model.train()
-    t0, done0, running = time.time(), step, None
-    while step < cfg.iterations:
-        lr = learning_rate(step, cfg)
-        for g in opt.param_groups:
-            g["lr"] = lr * g["lr_scale"]
-        rng = np.random.default_rng([cfg.seed, step])
-        value = train_step(model, opt, _to_torch(train_ws.sample(cfg.batch, rng), device), cfg.history, dt,
-                           cfg.clip)
-        if not math.isfinite(value):
-            if bar:
-                bar.close()
-            kept = history[-1]["step"] if history else 0
-            raise TrainingError(f"loss became {value} at step {step}; stopped, the last good checkpoint "
-                                f"(step {kept}) is kept in {last_path} and {best_path}", str(out),
-                                hint="lower --lr or check the dataset, then --resume")
-        step += 1
-        running = value if running is None else 0.95 * running + 0.05 * value
-        if step % cfg.eval_every == 0 or step == cfg.iterations:
+    try:
+        if resumed is None:
             val = validate(model, valid_ws, valid_index, cfg.history, dt, device)
-            history.append({"step": step, "train_loss": running, **val})
+            history.append({"step": 0, "train_loss": None, **val})
             save(val)
+            curves.valid(0, val)
+
+        bar = _progress(cfg.iterations, step, quiet)
+        model.train()
+        t0, done0, running = time.time(), step, None
+        while step < cfg.iterations:
+            lr = learning_rate(step, cfg)
+            for g in opt.param_groups:
+                g["lr"] = lr * g["lr_scale"]
+            rng = np.random.default_rng([cfg.seed, step])
+            value = train_step(model, opt, _to_torch(train_ws.sample(cfg.batch, rng), device), cfg.history, dt,
+                               cfg.clip)
+            if not math.isfinite(value):
+                if bar:
+                    bar.close()
+                kept = history[-1]["step"] if history else 0
+                raise TrainingError(f"loss became {value} at step {step}; stopped, the last good checkpoint "
+                                    f"(step {kept}) is kept in {last_path} and {best_path}", str(out),
+                                    hint="lower --lr or check the dataset, then --resume")
+            step += 1
+            running = value if running is None else 0.95 * running + 0.05 * value
+            if step % 10 == 0:
+                curves.train(step, running, lr)
+            if step % cfg.eval_every == 0 or step == cfg.iterations:
+                val = validate(model, valid_ws, valid_index, cfg.history, dt, device)
+                history.append({"step": step, "train_loss": running, **val})
+                save(val)
+                curves.valid(step, val)
+                if bar:
+                    bar.set_postfix(loss=f"{running:.4g}", val=f"{val['loss']:.4g}", best=f"{best:.4g}", lr=f"{lr:.2g}")
+            elif bar and step % 10 == 0:
+                bar.set_postfix(loss=f"{running:.4g}", best=f"{best:.4g}", lr=f"{lr:.2g}")
             if bar:
-                bar.set_postfix(loss=f"{running:.4g}", val=f"{val['loss']:.4g}", best=f"{best:.4g}", lr=f"{lr:.2g}")
-        elif bar and step % 10 == 0:
-            bar.set_postfix(loss=f"{running:.4g}", best=f"{best:.4g}", lr=f"{lr:.2g}")
+                bar.update(1)
         if bar:
-            bar.update(1)
-    if bar:
-        bar.close()
+            bar.close()
+    finally:
+        curves.close()
     seconds = time.time() - t0
     summary = {"run": str(out), "model": str(best_path), "steps": step, "best_val_loss": best,
                "seconds": seconds, "samples_per_s": (step - done0) * cfg.batch / max(seconds, 1e-9),
@@ -355,6 +403,8 @@ class RunOptions:
     threads: int = option(0, "torch CPU threads (0: torch's choice)", minimum=0, metavar="N")
     resume: bool = option(False, "continue RUN/last.pt (its saved options win, except --iterations)")
     quiet: bool = option(False, "no progress bar")
+    tensorboard: str | None = option(None, "write training and validation curves for TensorBoard here",
+                                     metavar="DIR", default_text="none")
 
 
 def add_arguments(p):
@@ -371,7 +421,8 @@ def run(args) -> int:
     opts = options.from_args(RunOptions, args)
     if opts.threads:
         torch.set_num_threads(opts.threads)
-    s = train(cfg, resume=opts.resume, quiet=opts.quiet, log=lambda m: print(m, file=sys.stderr))
+    s = train(cfg, resume=opts.resume, quiet=opts.quiet, log=lambda m: print(m, file=sys.stderr),
+              tensorboard=opts.tensorboard)
     last = s["history"][-1]
     print(f"lhdyn train: {s['steps']} steps, best validation loss {s['best_val_loss']:.5g} "
           f"(last: dv {last['dv']:.4g}, dq {last['dq']:.4g} over {cfg.unroll} steps), "

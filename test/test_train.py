@@ -1,4 +1,5 @@
 """lhdyn train on small synthetic flights: learning, resume after a real kill, NaN stop, bad input."""
+import json
 import os
 import signal
 import subprocess
@@ -188,3 +189,24 @@ def test_flags_come_from_the_config_fields(dataset, tmp_path, capsys):
     assert "--model" in line and "--encoder" in line
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path), "--unroll", "0"])
     assert "--unroll: must be >= 1, got 0" in line
+
+
+def test_tensorboard_curves_are_the_history(dataset, tmp_path, capsys, monkeypatch):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    run, tb = tmp_path / "run", tmp_path / "tb"
+    rc = cli.main(["train", "--dataset", str(dataset), "--out", str(run), "--iterations", "30", "--batch", "8",
+                   "--eval-every", "10", "--unroll", "2", "--quiet", "--tensorboard", str(tb)])
+    assert rc == 0, capsys.readouterr().err
+    events = EventAccumulator(str(tb))
+    events.Reload()
+    valid = [(e.step, e.value) for e in events.Scalars("valid/loss")]
+    hist = json.loads((run / "history.json").read_text())["history"]
+    assert [s for s, _ in valid] == [h["step"] for h in hist] == [0, 10, 20, 30]
+    assert [v for _, v in valid] == pytest.approx([h["loss"] for h in hist], rel=1e-6)
+    assert [e.step for e in events.Scalars("train/loss")] == [10, 20, 30]
+    assert {"valid/dv", "valid/dq", "valid/dw", "train/lr"} <= set(events.Tags()["scalars"])
+    # without the tensorboard package: one line, before any work
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)
+    line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "nowhere"), "--out", str(run),
+                                    "--tensorboard", str(tb)])
+    assert "--tensorboard" in line and "tensorboard package" in line
