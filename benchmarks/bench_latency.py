@@ -17,7 +17,8 @@ messages, so the echo's numbers include the node's CPU load (and vice versa).
 bytes are handed over, then converts them (the same for both; rclpy's Python conversion of a 60-pose Path
 alone costs ~1 ms of the client's time). ``--receive message``: after that conversion.
 
-    .venv/bin/python benchmarks/bench_latency.py [--seconds 60] [--phases sequential|concurrent] [--receive raw|message] [-p NAME:=VALUE] [--model PATH] [--json OUT]
+    .venv/bin/python benchmarks/bench_latency.py [--seconds 60] [--phases sequential|concurrent]
+        [--receive raw|message] [-p NAME:=VALUE] [--model PATH] [--json OUT]
 """
 import argparse
 import json

@@ -12,7 +12,8 @@ Same model architecture, batch, unroll and machine, measured in the same process
 Each measures samples/s = batch * iterations / seconds of full training iterations (batch gather, unroll,
 loss, backward, clipping, AdamW step), after warm-up iterations. Bar: lhdyn >= 1.5x the baseline.
 
-    .venv/bin/python benchmarks/bench_training.py [--dataset DIR] [--iterations 20] [--baseline-iterations 3] [--batch 512]
+    .venv/bin/python benchmarks/bench_training.py [--dataset DIR] [--iterations 20] [--baseline-iterations 3]
+        [--batch 512]
 """
 from __future__ import annotations
 

@@ -105,7 +105,8 @@ def main(argv=None) -> int:
         mat = run_child("materialised", tmp / "ds", args.batch)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    assert lazy["windows"] == mat["windows"] and abs(lazy["checksum"] - mat["checksum"]) < 1e-3 * abs(mat["checksum"]) + 1
+    assert lazy["windows"] == mat["windows"]
+    assert abs(lazy["checksum"] - mat["checksum"]) < 1e-3 * abs(mat["checksum"]) + 1
     mb = 1e6
     print(f"{args.minutes}-minute dataset, {lazy['windows']:,} windows of H {H} + U {U} rows (batch {args.batch})")
     print(f"lazy WindowSet (float32 rows, gathered batches): peak traced {lazy['peak_traced'] / mb:8.1f} MB, "
@@ -115,7 +116,8 @@ def main(argv=None) -> int:
     r_traced = lazy["peak_traced"] / mat["peak_traced"]
     r_rss = lazy["rss_growth"] / mat["rss_growth"]
     ok = r_traced <= 0.1 and r_rss <= 0.1
-    print(f"ratio lazy / materialised: traced {r_traced:.4f}, RSS {r_rss:.4f}  (bar <= 0.1: {'PASS' if ok else 'FAIL'})")
+    print(f"ratio lazy / materialised: traced {r_traced:.4f}, RSS {r_rss:.4f}  "
+          f"(bar <= 0.1: {'PASS' if ok else 'FAIL'})")
     return 0 if ok else 1
 
 

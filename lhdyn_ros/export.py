@@ -52,7 +52,8 @@ def probe_window(history: int, batch: int = 3, seed: int = 0) -> torch.Tensor:
     rows = torch.zeros(batch, history, state.ROW_DIM)
     rows[..., state.P] = torch.randn(batch, history, 3, generator=g)
     rows[..., state.V] = 3.0 * torch.randn(batch, history, 3, generator=g)
-    rows[..., state.Q] = quat.normalize(torch.randn(batch, 1, 4, generator=g) + 0.05 * torch.randn(batch, history, 4, generator=g))
+    wobble = 0.05 * torch.randn(batch, history, 4, generator=g)
+    rows[..., state.Q] = quat.normalize(torch.randn(batch, 1, 4, generator=g) + wobble)
     rows[..., state.W] = torch.randn(batch, history, 3, generator=g)
     rows[..., state.U] = 600.0 + 100.0 * torch.rand(batch, history, 4, generator=g)
     return rows
@@ -81,7 +82,8 @@ def export_onnx(model_path, out_path) -> dict:
                               dynamic_axes={INPUT: {0: "batch"}, OUTPUT: {0: "batch"}}, opset_version=OPSET)
         graph = onnx.load(str(tmp))
         meta = {"dt": repr(float(model.cfg.dt)), "history": str(history),
-                "row_columns": ",".join(state.ROW_COLUMNS), "state_columns": ",".join(state.ROW_COLUMNS[:state.STATE_DIM]),
+                "row_columns": ",".join(state.ROW_COLUMNS),
+                "state_columns": ",".join(state.ROW_COLUMNS[:state.STATE_DIM]),
                 "u_scale": repr(state.U_SCALE), "source_sha256": checkpoint.file_sha256(model_path)}
         for key, value in meta.items():
             graph.metadata_props.add(key=key, value=value)
@@ -109,7 +111,8 @@ def check_onnx(onnx_path, model, batch: int = 3) -> float | None:
     got = session.run([OUTPUT], {INPUT: window.numpy()})[0]
     diff = float(np.abs(got - want).max())
     if not diff <= TOLERANCE:
-        raise ModelError(f"the exported graph differs from the model by {diff:.3g} (> {TOLERANCE:g})", str(onnx_path),
+        raise ModelError(f"the exported graph differs from the model by {diff:.3g} (> {TOLERANCE:g})",
+                         str(onnx_path),
                          hint="this model uses an operation the ONNX exporter translates differently")
     return diff
 

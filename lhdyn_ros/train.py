@@ -11,9 +11,9 @@ weight decay 1e-4), a constant warm-up at lr/3 then cosine annealing to lr/100, 
 ``init`` starts from a checkpoint's weights and model options (fine-tuning, e.g. on a new vehicle); a
 physics prior (``prior="physics"``) is fitted on the training flights of the run's dataset at step 0, also
 when fine-tuning. Every ``eval_every`` iterations the model is scored on the validation flights;
-``RUN/model.pt`` holds the best weights so far, ``RUN/last.pt`` the newest weights with the optimizer state (``--resume``). Both are
-written atomically. Batches are drawn from ``default_rng([seed, step])``, so a resumed run sees the same
-batches as an uninterrupted one.
+``RUN/model.pt`` holds the best weights so far, ``RUN/last.pt`` the newest weights with the optimizer state
+(``--resume``). Both are written atomically. Batches are drawn from ``default_rng([seed, step])``, so a
+resumed run sees the same batches as an uninterrupted one.
 """
 from __future__ import annotations
 
@@ -53,12 +53,12 @@ class TrainConfig:
     history: int = option(ModelConfig.history, "history length H, steps", minimum=1, metavar="H")
     unroll: int = option(10, "multi-step loss horizon U, steps", minimum=1, metavar="U")
     inputs: str = option(",".join(ModelConfig.inputs), "input components, a subset of v,q,w,u", metavar="LIST")
-    attitude_frame: str = option(ModelConfig.attitude_frame, "δq composition: world q'=δq⊗q or body q'=q⊗δq (see docs/training.md)",
-                                 choices=FRAMES)
-    velocity_frame: str = option(ModelConfig.velocity_frame, "velocity input and Δv: world (the paper's) or body with gravity "
-                                 "added (see docs/training.md)", choices=FRAMES)
-    rate_prior: str = option(ModelConfig.rate_prior, "add the first-order body-rate increment (0, ω̄ dt/2) to δq: none, last or "
-                             "midpoint rates (needs --attitude-frame body)", choices=RATE_PRIORS)
+    attitude_frame: str = option(ModelConfig.attitude_frame, "δq composition: world q'=δq⊗q or body q'=q⊗δq "
+                                 "(see docs/training.md)", choices=FRAMES)
+    velocity_frame: str = option(ModelConfig.velocity_frame, "velocity input and Δv: world (the paper's) or body "
+                                 "with gravity added (see docs/training.md)", choices=FRAMES)
+    rate_prior: str = option(ModelConfig.rate_prior, "add the first-order body-rate increment (0, ω̄ dt/2) to δq: "
+                             "none, last or midpoint rates (needs --attitude-frame body)", choices=RATE_PRIORS)
     prior: str = option(ModelConfig.prior, "physics: the velocity network learns the residual of the nominal "
                         "physics model fitted on the training flights (needs --velocity-frame body; see "
                         "docs/training.md)", choices=PRIORS)

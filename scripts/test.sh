@@ -1,7 +1,13 @@
 #!/usr/bin/env bash
-# Set up the environment and run the test suite (the README's test command; .ci/run calls it).
-# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m "not slow"`.
+# Set up the environment, lint, and run the test suite (the README's test command; .ci/run calls it).
+# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m "not slow"`. test/conftest.py keeps all DDS
+# traffic of the tests on 127.0.0.1.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
+if ! .venv/bin/ruff check --quiet .; then
+  echo "lint failed: ruff check . reports the lines above (rules: [tool.ruff] in pyproject.toml);" \
+       "fix them (.venv/bin/ruff check --fix . fixes the ones marked [*]), then re-run" >&2
+  exit 1
+fi
 exec .venv/bin/python -m pytest "$@"

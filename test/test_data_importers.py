@@ -1,6 +1,5 @@
 """The paper's CSV formats (NeuroBEM 400 Hz, PI-TCN) -> dataset, on fixture files written in those formats
 (test/fixtures/*.csv: the analytic yawing circle of data_bags.make_flight)."""
-import json
 from pathlib import Path
 
 import numpy as np

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from lhdyn_ros import cli
-from lhdyn_ros import quaternion as quat
 from lhdyn_ros.data import bagio, resample
 from lhdyn_ros.data.flight import Dataset
 from lhdyn_ros.data.windows import WindowSet

@@ -79,7 +79,8 @@ def test_bag_conventions(sim_dir):
 def test_same_seed_same_bags(sim_dir, tmp_path):
     out = tmp_path / "b"
     assert cli.main(["simulate", "-o", str(out), "--minutes", str(3 * 6 / 60), "--flight-seconds", "6",
-                     "--seed", "3", "--storage", "mcap,sqlite3,ros1", "--regime", "classic", "--quiet", "--jobs", "2"]) == 0
+                     "--seed", "3", "--storage", "mcap,sqlite3,ros1", "--regime", "classic", "--quiet",
+                     "--jobs", "2"]) == 0
     m = json.loads((sim_dir / "manifest.json").read_text())
     assert json.loads((out / "manifest.json").read_text())["flights"] == m["flights"]
     for e in m["flights"]:

@@ -1,6 +1,5 @@
 """Metrics (δv, δω, δq, δp) and lhdyn evaluate on synthetic flights, with its baselines and bad input."""
 import json
-import math
 
 import numpy as np
 import pytest

@@ -1,16 +1,13 @@
 """Bad input into a live predictor_node: it stays up, never publishes a NaN forecast, names the cause on
 /diagnostics, and forecasts again once good data returns."""
-import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Path as PathMsg
-from nav_msgs.srv import GetPlan
 from std_msgs.msg import Float32MultiArray
 
 from lhdyn_ros.node import convert

@@ -5,7 +5,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -132,7 +131,8 @@ def test_bad_input_gives_one_clear_line(dataset, tmp_path, capsys):
     line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "nan"), "--out", out, "--quiet"])
     assert "NaN" in line and "bad" in line
     # model options that do not go together
-    line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", out, "--quiet", "--rate-prior", "last"])
+    line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", out, "--quiet",
+                                    "--rate-prior", "last"])
     assert "rate_prior needs attitude_frame 'body'" in line
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", out, "--quiet", "--detach-attitude",
                                     "--predictor", "full_state"])

@@ -35,7 +35,8 @@ def add_arguments(parser):
     parser.add_argument("--split", choices=("auto",) + SPLITS, default="auto",
                         help="split of every flight (default auto: from a simulate manifest, else train)")
     parser.add_argument("--max-gap", type=float, default=None,
-                        help="split recordings at gaps longer than this many s (default 5 x median spacing, within 0.05..0.2 s)")
+                        help="split recordings at gaps longer than this many s "
+                             "(default 5 x median spacing, within 0.05..0.2 s)")
     parser.add_argument("--min-seconds", type=float, default=1.0, help="drop pieces shorter than this (default 1)")
     parser.add_argument("--csv-format", choices=("auto", "neurobem", "pitcn"), default="auto")
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
@@ -73,7 +74,8 @@ def expand_inputs(inputs):
 
 
 def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAMES[0],
-            motor_units=MOTOR_UNITS[0], rate_hz=RATE_HZ, split="auto", max_gap=None, min_seconds=1.0, csv_format="auto", progress=True):
+            motor_units=MOTOR_UNITS[0], rate_hz=RATE_HZ, split="auto", max_gap=None, min_seconds=1.0,
+            csv_format="auto", progress=True):
     """Convert ``inputs`` into a dataset at ``out``; returns ``(flights, repairs_by_source)``."""
     from tqdm import tqdm
 

@@ -38,7 +38,8 @@ N_MOTORS = 4
 # --------------------------------------------------------------------------------------------- reading
 @dataclass
 class OdomStream:
-    """Odometry samples in stamp order as recorded. ``t`` s (header stamp, from ``Streams.t0_ns``), ``p`` m world, ``q`` (w,x,y,z)
+    """Odometry samples in stamp order as recorded. ``t`` s (header stamp, from ``Streams.t0_ns``), ``p`` m
+    world, ``q`` (w,x,y,z)
     body -> world as recorded (not yet renormalised), ``v_world`` m/s, ``w_body`` rad/s."""
 
     t: np.ndarray

@@ -87,7 +87,8 @@ def read_csv(path, fmt: str = "auto", motor_units: str = MOTOR_UNITS[0]) -> Stre
         u = u * RPM_TO_RAD_S
     t0 = float(t[np.isfinite(t)][0]) if np.isfinite(t).any() else 0.0
     t = t - t0  # like bags: t from the first sample, the offset kept in t0_ns
-    return Streams(t0_ns=int(round(t0 * 1e9)), path=path, odom_topic=f"{name} csv", motor_topic=f"{name} csv", odom_type=f"{name} csv",
+    return Streams(t0_ns=int(round(t0 * 1e9)), path=path, odom_topic=f"{name} csv", motor_topic=f"{name} csv",
+                   odom_type=f"{name} csv",
                    motor_type=f"{name} csv", odom=OdomStream(t=t, p=p, q=q, v_world=v, w_body=w),
                    motors=MotorStream(t=t.copy(), u=u), twist_frame="world", motor_units=motor_units,
                    storage=f"csv/{name}", repairs=repairs)
