@@ -37,30 +37,31 @@ N_MOTORS = 4
 
 # --------------------------------------------------------------------------------------------- reading
 @dataclass
-class OdomStream:
-    """Odometry samples in stamp order as recorded. ``t`` s (header stamp, from ``Streams.t0_ns``), ``p`` m
-    world, ``q`` (w,x,y,z)
-    body -> world as recorded (not yet renormalised), ``v_world`` m/s, ``w_body`` rad/s."""
+class Samples:
+    """Timestamped samples; ``t`` in s from ``Streams.t0_ns``. ``len()`` is the sample count."""
 
     t: np.ndarray
-    p: np.ndarray
-    q: np.ndarray
-    v_world: np.ndarray
-    w_body: np.ndarray
 
     def __len__(self) -> int:
         return len(self.t)
 
 
 @dataclass
-class MotorStream:
-    """Motor speed samples: ``t`` s (receive time or header stamp, from ``Streams.t0_ns``), ``u`` (N, 4) rad/s."""
+class OdomStream(Samples):
+    """Odometry samples in stamp order as recorded (``t``: header stamps): ``p`` m world, ``q`` (w,x,y,z)
+    body -> world as recorded (not yet renormalised), ``v_world`` m/s, ``w_body`` rad/s."""
 
-    t: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    v_world: np.ndarray
+    w_body: np.ndarray
+
+
+@dataclass
+class MotorStream(Samples):
+    """Motor speed samples (``t``: receive time or header stamp): ``u`` (N, 4) rad/s."""
+
     u: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.t)
 
 
 @dataclass

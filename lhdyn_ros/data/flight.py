@@ -28,6 +28,12 @@ FILE_COLUMNS = ("t",) + state.ROW_COLUMNS
 SPLITS = ("train", "valid", "test")
 
 
+def _component(name: str, doc: str) -> property:
+    """A read-only view of one row component (:data:`lhdyn_ros.state.COMPONENTS`) of a flight."""
+    columns = state.COMPONENTS[name]
+    return property(lambda self: self.rows[:, columns], doc=doc)
+
+
 @dataclass
 class Flight:
     """One contiguous flight on a uniform time grid.
@@ -50,25 +56,11 @@ class Flight:
         """(N, 17) view without the time column."""
         return self.data[:, 1:]
 
-    @property
-    def p(self):
-        return self.rows[:, state.P]
-
-    @property
-    def v(self):
-        return self.rows[:, state.V]
-
-    @property
-    def q(self):
-        return self.rows[:, state.Q]
-
-    @property
-    def w(self):
-        return self.rows[:, state.W]
-
-    @property
-    def u(self):
-        return self.rows[:, state.U]
+    p = _component("p", "(N, 3) position, m, world frame")
+    v = _component("v", "(N, 3) velocity, m/s, world frame")
+    q = _component("q", "(N, 4) attitude (w, x, y, z), body -> world")
+    w = _component("w", "(N, 3) body rates, rad/s, body frame")
+    u = _component("u", "(N, 4) motor speeds, rad/s")
 
     def __len__(self) -> int:
         return len(self.data)
