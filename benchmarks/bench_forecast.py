@@ -68,7 +68,7 @@ def main():
               f"({ref_k / t_k:4.1f}x, {t_k / args.candidates * 1e6:.0f} us per candidate)")
 
 
-def paced(seconds: float, rate_hz: float = 100.0) -> None:
+def paced(seconds: float, rate_hz: float = state.RATE_HZ) -> None:
     """The bundled model's batch-1 forecast every 1/rate s for ``seconds``: compute time percentiles."""
     engine = ForecastEngine(checkpoint.load_model(resources.bundled_model())[0], mode="fast")
     h, u = inputs(1)

@@ -30,7 +30,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 
-from lhdyn_ros import resources
+from lhdyn_ros import resources, state
 from lhdyn_ros.node.replay import ReplayClient, Received, accuracy, latency_summary, launch, load_flights, stop
 
 REPO = Path(__file__).resolve().parents[1]
@@ -76,7 +76,7 @@ def main():
         from lhdyn_ros import checkpoint
         from lhdyn_ros import model as M
         model = "/tmp/lhdyn_bench_untrained.pt"
-        checkpoint.save_checkpoint(model, M.build_model(M.preset("compact")), 100.0)
+        checkpoint.save_checkpoint(model, M.build_model(M.preset("compact")), state.RATE_HZ)
         print(f"no bundled model yet: untrained compact model of the same shape ({model})")
     manifest = json.loads((REPO / "bags" / "manifest.json").read_text())
     bags = [REPO / "bags" / f["bag"] for f in manifest["flights"]]
@@ -121,7 +121,7 @@ def main():
 
     def phase():
         c.rx = Received()
-        c.replay(chosen, rate_hz=100.0)
+        c.replay(chosen, rate_hz=state.RATE_HZ)
         c.spin_for(1.5)
         return c.rx
     try:

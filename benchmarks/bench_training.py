@@ -25,7 +25,7 @@ import types
 import numpy as np
 import torch
 
-from lhdyn_ros import model as M, quaternion as quat, rollout
+from lhdyn_ros import model as M, quaternion as quat, state
 from lhdyn_ros.data.flight import Dataset, Flight
 from lhdyn_ros.data.windows import WindowSet
 from lhdyn_ros.train import train_step
@@ -37,14 +37,14 @@ def synthetic_flights(n=4, seconds=60, seed=0):
     out = []
     for i in range(n):
         m = int(seconds * 100)
-        t = np.arange(m) * 0.01
+        t = np.arange(m) * state.DT
         v = np.cumsum(rng.normal(0, 0.02, (m, 3)), 0)
         w = np.cumsum(rng.normal(0, 0.02, (m, 3)), 0)
         q = np.zeros((m, 4))
         q[0] = [1, 0, 0, 0]
         for k in range(1, m):
-            q[k] = quat.integrate_body_rates(q[k - 1], w[k - 1], 0.01)
-        p = np.cumsum(v, 0) * 0.01
+            q[k] = quat.integrate_body_rates(q[k - 1], w[k - 1], state.DT)
+        p = np.cumsum(v, 0) * state.DT
         u = 550 + np.cumsum(rng.normal(0, 1, (m, 4)), 0)
         out.append(Flight.from_arrays(f"f{i}", t, p, v, q, w, u))
     return out
@@ -68,7 +68,7 @@ def measure(model, next_batch, history, iterations, warmup, dtype):
         t0 = time.perf_counter()
         b = next_batch(i)
         batch = len(b)
-        train_step(model, opt, b, history, rollout.DEFAULT_DT, clip=1.0)
+        train_step(model, opt, b, history, model.cfg.dt, clip=1.0)
         if i >= warmup:
             seconds += time.perf_counter() - t0
     return batch * iterations / seconds

@@ -18,7 +18,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-H, U = 20, 10
+from lhdyn_ros import state
+
+H, U = state.HISTORY, 10
 
 CHILD = r"""
 import json, sys, tracemalloc
@@ -32,8 +34,7 @@ def hwm():  # peak resident set of this process image, bytes (VmHWM restarts at 
 import numpy as np
 from lhdyn_ros.data.flight import Dataset
 from lhdyn_ros.data.windows import WindowSet
-mode, root, batch = sys.argv[1], sys.argv[2], int(sys.argv[3])
-H, U = 20, 10
+mode, root, batch, H, U = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
 rss0 = hwm()
 tracemalloc.start()
 flights = Dataset.open(root).flights("train")
@@ -72,7 +73,7 @@ def make_dataset(root: Path, minutes: int, seed: int = 0):
     flights = []
     for i in range(minutes):  # one-minute flights of smooth random motion
         n = 6000
-        t = np.arange(n) / 100.0
+        t = np.arange(n) * state.DT
         freqs = rng.uniform(0.1, 1.0, (3, 3))
         p = sum(np.sin(np.outer(t, freqs[k]) + k) for k in range(3))
         v = np.gradient(p, t, axis=0)
@@ -80,16 +81,16 @@ def make_dataset(root: Path, minutes: int, seed: int = 0):
         q = np.empty((n, 4))
         q[0] = (1, 0, 0, 0)
         for k in range(1, n):
-            q[k] = quat.integrate_body_rates(q[k - 1], w[k - 1], 0.01)
+            q[k] = quat.integrate_body_rates(q[k - 1], w[k - 1], state.DT)
         u = 700 + 100 * np.sin(np.outer(t, rng.uniform(0.5, 3.0, 4)))
         flights.append(Flight.from_arrays(f"f{i:02d}", t, p, v, q, w, u, split="train"))
-    write_dataset(root, flights, 100.0)
+    write_dataset(root, flights, state.RATE_HZ)
 
 
 def run_child(mode, root, batch):
     repo = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, "-c", CHILD, mode, str(root), str(batch)], capture_output=True,
-                         text=True, check=True, cwd=repo)
+    out = subprocess.run([sys.executable, "-c", CHILD, mode, str(root), str(batch), str(H), str(U)],
+                         capture_output=True, text=True, check=True, cwd=repo)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

@@ -10,7 +10,7 @@ import os
 import sys
 from pathlib import Path
 
-from . import resources
+from . import resources, state
 from .errors import DataError, LhdynError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -89,8 +89,9 @@ def run(args) -> int:
         if not client.wait_for({client.pub_odom: 1, client.pub_motor: 1}, 60) or node.poll() is not None:
             raise LhdynError("predictor_node did not start", str(log), hint="read the log")
         client.spin_for(1.0)
-        print(f"replaying {bag.name}: {flight.t[-1]:.1f} s at 100 Hz odometry, in real time ...", flush=True)
-        client.replay(flights, rate_hz=100.0)
+        print(f"replaying {bag.name}: {flight.t[-1]:.1f} s at {state.RATE_HZ:g} Hz odometry, in real time ...",
+              flush=True)
+        client.replay(flights, rate_hz=state.RATE_HZ)
         client.spin_for(1.0)
         lat = latency_summary(client.rx)
         acc = accuracy(flights, client.rx)

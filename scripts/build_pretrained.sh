@@ -20,7 +20,7 @@ cd "$WORK"
 # (docs/training.md, "Known kinematics in the structure")
 nice -n 10 "$LHDYN" train --dataset ds30 --out run_tcn --preset compact --encoder tcn --predictor decoupled \
     --attitude-frame body --velocity-frame body --detach-attitude --out-lr-scale 0.03 \
-    --history 20 --unroll 10 --iterations 3200 --batch 512 --eval-every 400 --seed 0 --threads 2 --quiet
+    --iterations 3200 --batch 512 --eval-every 400 --seed 0 --threads 2 --quiet
 # the MLP H 1 U 1 comparisons: the paper's parametrization, and the bundled model's options
 nice -n 10 "$LHDYN" train --dataset ds30 --out run_mlp_h1u1 --preset compact --encoder mlp --predictor decoupled \
     --history 1 --unroll 1 --iterations 3500 --batch 512 --eval-every 500 --seed 0 --threads 2 --quiet

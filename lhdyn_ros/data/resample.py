@@ -24,7 +24,7 @@ from collections import Counter
 
 import numpy as np
 
-from .. import quaternion as quat
+from .. import quaternion as quat, state
 from ..errors import DataError
 from .flight import Flight
 
@@ -117,7 +117,7 @@ def _runs(mask):
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
 
 
-def to_flights(streams, rate_hz: float = 100.0, name: str | None = None, split: str = "train",
+def to_flights(streams, rate_hz: float = state.RATE_HZ, name: str | None = None, split: str = "train",
                max_gap: float | None = None, min_seconds: float = 1.0, meta: dict | None = None):
     """Resample one recording's :class:`~lhdyn_ros.data.bagio.Streams` into contiguous :class:`Flight` s.
 
