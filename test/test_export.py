@@ -15,6 +15,7 @@ CONFIGS = {
     "tcn-decoupled-body": dict(encoder="tcn", attitude_frame="body", velocity_frame="body", rate_prior="midpoint"),
     "gru-multi_head": dict(encoder="gru", predictor="multi_head", history=5),
     "mlp-full_state": dict(encoder="mlp", predictor="full_state", history=3, inputs=("v", "w", "u")),
+    "tcn-physics-prior": dict(encoder="tcn", velocity_frame="body", attitude_frame="body", prior="physics"),
 }
 
 
@@ -23,6 +24,9 @@ def _small(tmp_path, **kw) -> str:
     m = M.build_model(M.preset("compact", **kw)).eval()
     for p in m.parameters():  # weights away from their initialisation, so every path matters
         p.data.add_(0.02 * torch.randn_like(p))
+    if m.cfg.prior == "physics":
+        m.set_physics_prior({"g": [0.1, -0.2, -9.7], "c_thrust": 8.0, "drag": [0.3, 0.3, 0.1],
+                             "mixer": torch.randn(3, 4) * 10, "gyro": [0.1, -0.1, 0.05], "bias": [0.01, 0.0, -0.02]})
     return str(checkpoint.save_checkpoint(tmp_path / "model.pt", m, 1.0 / m.cfg.dt))
 
 
