@@ -16,9 +16,11 @@ _HERE = Path(__file__).resolve().parent
 def _share_dirs():
     try:
         from ament_index_python.packages import get_package_share_directory
-        yield Path(get_package_share_directory(PACKAGE))
-    except Exception:  # not in an ament prefix, or AMENT_PREFIX_PATH unset
+        share = Path(get_package_share_directory(PACKAGE))
+    except (ImportError, LookupError, OSError):  # no ament_index_python, not in a prefix, AMENT_PREFIX_PATH unset
         pass
+    else:
+        yield share
     yield Path(sys.prefix) / "share" / PACKAGE
     yield _HERE.parent  # source checkout / editable install: repo root holds config/
 
