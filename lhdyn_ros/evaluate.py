@@ -43,10 +43,11 @@ class Candidate:
         return int(self.model.cfg.history)
 
     @torch.no_grad()
-    def forecast(self, hist, fut_u, truth, dt):
+    def forecast(self, hist, fut_u, truth):
+        """(B, T, 13) forecast from ``hist`` with controls ``fut_u``, over the forecaster's own step ``dt``."""
         if self.engine is not None and self.protocol == "coupled":
             return self.engine.forecast(hist, fut_u)
-        return rollout.unroll(self.model, hist, fut_u, truth, protocol=self.protocol, dt=dt)
+        return rollout.unroll(self.model, hist, fut_u, truth, protocol=self.protocol)
 
 
 def _engine(model, info):
@@ -142,12 +143,12 @@ def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=
             bt = torch.from_numpy(np.ascontiguousarray(b))
             hist_all, fut_u, truth = rollout.split_window(bt, h_max)
             for c, acc in zip(candidates, accs):
-                pred = c.forecast(hist_all[:, h_max - c.history:], fut_u, truth, dt)
+                pred = c.forecast(hist_all[:, h_max - c.history:], fut_u, truth)
                 acc.add(pred.cpu().numpy() if isinstance(pred, torch.Tensor) else pred, truth.numpy())
                 if bar:
                     bar.update(len(b))
         if example is None:
-            example = _example(f, candidates, h_max, horizon, dt)
+            example = _example(f, candidates, h_max, horizon)
         summary = f.summary()
         res = [a.result() for a in accs]
         rows.append({"flight": f.name, "mean_speed": summary["mean_speed"], "max_speed": summary["max_speed"],
@@ -182,12 +183,12 @@ def worse_than_baseline(candidates, results) -> list:
             for c, r in zip(candidates, results)]
 
 
-def _example(f, candidates, h_max, horizon, dt) -> dict:
+def _example(f, candidates, h_max, horizon) -> dict:
     """One forecast from the middle of flight ``f`` for the forecast-vs-flight plot."""
     ws = WindowSet.from_flights([f], h_max, horizon)
     b = torch.from_numpy(np.ascontiguousarray(ws.batch([len(ws) // 2])))
     hist_all, fut_u, truth = rollout.split_window(b, h_max)
-    preds = {c.label: np.asarray(c.forecast(hist_all[:, h_max - c.history:], fut_u, truth, dt))[0].tolist()
+    preds = {c.label: np.asarray(c.forecast(hist_all[:, h_max - c.history:], fut_u, truth))[0].tolist()
              for c in candidates}
     return {"flight": f.name, "history": hist_all[0, :, :state.STATE_DIM].numpy().tolist(),
             "truth": truth[0].numpy().tolist(), "predictions": preds}

@@ -301,7 +301,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     train_ws = _windows(ds, "train", cfg.history, cfg.unroll)
     valid_ws = _windows(ds, "valid", cfg.history, cfg.unroll)
     valid_index = np.unique(np.linspace(0, len(valid_ws) - 1, min(cfg.valid_windows, len(valid_ws))).astype(int))
-    dt = ds.dt
+    dt = mcfg.dt  # the model's step (the dataset's grid)
 
     torch.manual_seed(cfg.seed)
     model = build_model(mcfg).to(device)
