@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
-if ! .venv/bin/ruff check --quiet .; then
+if ! .venv/bin/ruff check --quiet --output-format concise .; then
   echo "lint failed: ruff check . reports the lines above (rules: [tool.ruff] in pyproject.toml);" \
        "fix them (.venv/bin/ruff check --fix . fixes the ones marked [*]), then re-run" >&2
   exit 1
