@@ -185,6 +185,9 @@ def test_flags_come_from_the_config_fields(dataset, tmp_path, capsys):
     cfg = T.TrainConfig(dataset="D", out="R")
     assert all(getattr(args, f.name) == getattr(cfg, f.name) for f in dataclasses.fields(T.TrainConfig))
     assert p.parse_args(["--dataset", "D", "--out", "R", "--encoder", "gru", "--history", "7"]).encoder == "gru"
+    text = " ".join(p.format_help().split())
+    assert "history length H, steps (default 20)" in text and "-1: 10% of the run (default -1)" in text
+    assert "--model" not in text and "(default 3000, or the saved run's on --resume)" in text
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path), "--model", "tcn"])
     assert "--model" in line and "--encoder" in line
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path), "--unroll", "0"])
