@@ -1,6 +1,6 @@
 """``lhdyn export``: a checkpoint's one-step model as an ONNX graph, for planners outside Python.
 
-    lhdyn export --onnx OUT.onnx RUN/model.pt
+    lhdyn export --onnx OUT.onnx RUN/model.pt       (or ``bundled`` for the bundled model)
 
 The graph is :func:`lhdyn_ros.rollout.step` of the model (eval mode, float32):
 
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import checkpoint, quaternion as quat, rollout, state
+from . import checkpoint, quaternion as quat, resources, rollout, state
 from .errors import ModelError, UsageError
 
 INPUT = "window"
@@ -118,12 +118,12 @@ def check_onnx(onnx_path, model, batch: int = 3) -> float | None:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("model", metavar="MODEL.pt", help="checkpoint (RUN/model.pt or the bundled model)")
+    p.add_argument("model", metavar="MODEL.pt", help="checkpoint: RUN/model.pt, or 'bundled' for the bundled model")
     p.add_argument("--onnx", required=True, metavar="OUT.onnx", help="write the one-step model here")
 
 
 def run(args) -> int:
-    s = export_onnx(args.model, args.onnx)
+    s = export_onnx(resources.bundled_model() if args.model == "bundled" else args.model, args.onnx)
     check = "not checked (no onnxruntime)" if s["max_abs_diff"] is None else \
         f"onnxruntime matches the model to {s['max_abs_diff']:.1e}"
     print(f"lhdyn export: {s['path']}: window (B, {s['history']}, {state.ROW_DIM}) -> next_state "

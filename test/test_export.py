@@ -42,7 +42,7 @@ def _export(capsys, model_path, out):
 def test_onnx_step_matches_engine_and_rollout(name, tmp_path, capsys):
     path = str(resources.bundled_model()) if name == "bundled" else _small(tmp_path, **CONFIGS[name])
     model, info = checkpoint.load_model(path)
-    out = _export(capsys, path, tmp_path / "step.onnx")
+    out = _export(capsys, "bundled" if name == "bundled" else path, tmp_path / "step.onnx")
     graph = onnx.load(str(out))
     meta = {p.key: p.value for p in graph.metadata_props}
     assert float(meta["dt"]) == model.cfg.dt and int(meta["history"]) == model.cfg.history
