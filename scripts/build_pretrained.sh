@@ -1,38 +1,50 @@
 #!/usr/bin/env bash
-# Rebuild the bundled model lhdyn_ros/pretrained/compact_tcn.pt and its evaluation table from scratch:
-# simulate 30 minutes of RotorPy flights, convert them, train the compact decoupled TCN (H 20, U 10) and the
-# MLP H 1 U 1 comparison on CPU, evaluate both on the test flights (coupled protocol, 60 steps) against the
-# constant-velocity and physics baselines. About 25 min on 2 cores (simulation ~6 with 2 jobs, TCN training ~14, MLPs ~3, evaluation ~1).
-# Usage: bash scripts/build_pretrained.sh [WORKDIR]   (default /tmp/lhdyn_pretrained; nothing is kept there)
+# Rebuild the bundled model lhdyn_ros/pretrained/compact_tcn.pt and its tables from scratch, on CPU:
+#   1. simulate and convert the regime benchmark (benchmarks/regimes.py build): 30 min of training flights
+#      over every training regime (train-mixture), the test regimes, and 12 min of an unseen vehicle;
+#   2. train the compact decoupled TCN (H 20, U 10) with the physics prior on train-mixture, and the MLP H1 U1
+#      comparisons (the paper's parametrization, and the bundled model's options);
+#   3. evaluate on train-mixture's test flights (compact_tcn_eval.md/.json) and on every test regime
+#      (compact_tcn_regimes.md/.json), then splice the tables into the docs (scripts/update_docs_tables.py).
+# Every step whose output exists is skipped, so a killed build resumes. About 90 min on 2 free cores
+# (simulation ~25, TCN ~20, MLPs ~10, evaluation ~5).
+# Usage: bash scripts/build_pretrained.sh [WORKDIR]   (default /tmp/lhdyn_pretrained)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REPO=$(pwd)
 WORK=${1:-/tmp/lhdyn_pretrained}
+PY="$REPO/.venv/bin/python"
 LHDYN="$REPO/.venv/bin/lhdyn"
 OUT="$REPO/lhdyn_ros/pretrained"
+DATA="$WORK/data"
 mkdir -p "$WORK" "$OUT"
+export OMP_NUM_THREADS=1
+
+nice -n 10 "$PY" "$REPO/benchmarks/regimes.py" build --out "$DATA" --jobs 2
+DS="$DATA/ds/train-mixture"
 cd "$WORK"
 
-[ -f sim30/manifest.json ] || nice -n 10 "$LHDYN" simulate -o sim30 --minutes 30 --seed 3 --jobs 2 --quiet
-[ -f ds30/dataset.json ] || nice -n 10 "$LHDYN" bag2dataset sim30 -o ds30 --quiet
-
-# the bundled model: body-frame velocity, attitude detached from the velocity loss
-# (docs/training.md, "Known kinematics in the structure")
-nice -n 10 "$LHDYN" train --dataset ds30 --out run_tcn --preset compact --encoder tcn --predictor decoupled \
-    --attitude-frame body --velocity-frame body --detach-attitude --out-lr-scale 0.03 \
-    --iterations 3200 --batch 512 --eval-every 400 --seed 0 --threads 2 --quiet
+train() {  # train RUN ARGS...: skipped when RUN finished (history.json written at the end)
+  local run=$1; shift
+  [ -f "$run/history.json" ] || nice -n 10 "$LHDYN" train --dataset "$DS" --out "$run" --preset compact \
+      --predictor decoupled --batch 512 --seed 0 --threads 1 --quiet --resume "$@"
+}
+# the bundled model (docs/training.md, "Known kinematics in the structure" and "Physics prior")
+train run_tcn --encoder tcn --attitude-frame body --velocity-frame body --detach-attitude --out-lr-scale 0.03 \
+    --prior physics --rate-prior midpoint --history 20 --unroll 10 --iterations 2000 --eval-every 250
 # the MLP H 1 U 1 comparisons: the paper's parametrization, and the bundled model's options
-nice -n 10 "$LHDYN" train --dataset ds30 --out run_mlp_h1u1 --preset compact --encoder mlp --predictor decoupled \
-    --history 1 --unroll 1 --iterations 3500 --batch 512 --eval-every 500 --seed 0 --threads 2 --quiet
-nice -n 10 "$LHDYN" train --dataset ds30 --out run_mlp_h1u1_kin --preset compact --encoder mlp \
-    --predictor decoupled --attitude-frame body --velocity-frame body --detach-attitude \
-    --out-lr-scale 0.03 --history 1 --unroll 1 --iterations 3500 --batch 512 --eval-every 500 --seed 0 \
-    --threads 2 --quiet
+train run_mlp_h1u1 --encoder mlp --history 1 --unroll 1 --iterations 3500 --eval-every 500
+train run_mlp_h1u1_kin --encoder mlp --attitude-frame body --velocity-frame body --detach-attitude \
+    --out-lr-scale 0.03 --prior physics --rate-prior midpoint --history 1 --unroll 1 --iterations 3500 --eval-every 500
 
 cp run_tcn/model.pt "$OUT/compact_tcn.pt"
 nice -n 10 "$LHDYN" evaluate --model "$OUT/compact_tcn.pt" --label "TCN H20 U10 (bundled)" \
     --model run_mlp_h1u1/model.pt --label "MLP H1 U1 (paper's)" \
     --model run_mlp_h1u1_kin/model.pt --label "MLP H1 U1 (bundled's options)" \
-    --dataset ds30 --split test --horizon 60 --protocol coupled --baselines constant,physics --threads 2 --quiet \
+    --dataset "$DS" --split test --horizon 60 --protocol coupled --baselines constant,physics --threads 1 --quiet \
     --json "$OUT/compact_tcn_eval.json" --markdown "$OUT/compact_tcn_eval.md" --plots "$WORK/plots"
-echo "wrote $OUT/compact_tcn.pt, $OUT/compact_tcn_eval.md, $OUT/compact_tcn_eval.json (plots in $WORK/plots)"
+nice -n 10 "$PY" "$REPO/benchmarks/regimes.py" run --out "$DATA" --model "$OUT/compact_tcn.pt" \
+    --label "bundled" --fit train-mixture --json "$OUT/compact_tcn_regimes.json" \
+    --markdown "$OUT/compact_tcn_regimes.md" > /dev/null
+"$PY" "$REPO/scripts/update_docs_tables.py"
+echo "wrote $OUT/compact_tcn.pt and its tables (compact_tcn_eval.md/.json, compact_tcn_regimes.md/.json)"

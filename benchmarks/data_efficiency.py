@@ -1,0 +1,158 @@
+"""Data-efficiency on an unseen vehicle: minutes of its flights -> error of a fine-tuned model, a model trained
+from scratch, and the physics model fitted on the same minutes.
+
+    python benchmarks/data_efficiency.py --data DATA --init MODEL.pt --out RESULTS_DIR \
+        [--minutes 1 2 5 10] [--finetune-iterations 500] [--scratch-iterations 1500] \
+        [--markdown OUT.md] [--plot OUT.png]
+
+``DATA`` is the output of ``benchmarks/regimes.py build``: the first N minutes of the ``train`` flights of
+``DATA/ds/train-large`` (and all its ``valid`` flights) make each training set; every model is scored on
+``DATA/ds/unseen-vehicle`` (coupled, 60 steps). Fine-tuning starts from ``--init`` (``lhdyn train --init``,
+physics prior refitted on the N minutes); from scratch uses the same model options as ``--init``. Each
+finished point is written to ``RESULTS_DIR/POINT.json`` and skipped on a rerun, so a killed study resumes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+METRICS = ("dv", "dw", "dq", "dp_final")
+
+
+def subset(src, out: Path, minutes: float) -> Path:
+    """A dataset of the first ``minutes`` of ``src``'s train flights (whole flights, then one cut) + its valid."""
+    from lhdyn_ros.data.flight import Dataset, Flight, write_dataset
+
+    if (out / "dataset.json").is_file():
+        return out
+    ds = Dataset.open(src)
+    left, flights = minutes * 60.0, []
+    for f in ds.flights("train", mmap=False):
+        if left <= 0:
+            break
+        n = min(len(f), int(round(left / ds.dt)) + 1)
+        flights.append(Flight(f.name, f.data[:n].copy(), "train", dict(f.meta)))
+        left -= (n - 1) * ds.dt
+    flights += ds.flights("valid", mmap=False)
+    write_dataset(out, flights, ds.rate_hz, {"subset_of": str(src), "train_minutes": minutes})
+    return out
+
+
+def score(model_path, test, fit) -> dict:
+    from lhdyn_ros import evaluate
+    from lhdyn_ros.data.flight import Dataset
+
+    ds = Dataset.open(test)
+    cands = evaluate.load_candidates([model_path] if model_path else [], None, ["coupled"],
+                                     ("physics",) if model_path is None else (), ds,
+                                     fit_dataset=Dataset.open(fit))
+    res = evaluate.evaluate(ds, cands, split="test", horizon=60, stride=2, progress=False)
+    return {k: res["overall"][0][k] for k in METRICS}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True)
+    p.add_argument("--init", required=True, help="checkpoint to fine-tune (its options are used from scratch too)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--minutes", type=float, nargs="+", default=[1, 2, 5, 10])
+    p.add_argument("--finetune-iterations", type=int, default=500)
+    p.add_argument("--scratch-iterations", type=int, default=1500)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--markdown")
+    p.add_argument("--plot")
+    a = p.parse_args(argv)
+    import torch
+
+    from lhdyn_ros import checkpoint
+    from lhdyn_ros.train import TrainConfig, train
+
+    torch.set_num_threads(a.threads)
+    data, out = Path(a.data), Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    test = data / "ds" / "unseen-vehicle"
+    mcfg = checkpoint.read_checkpoint(a.init)["config"]
+    opts = dict(encoder=mcfg["encoder"], predictor=mcfg["predictor"], history=mcfg["history"],
+                inputs=",".join(mcfg["inputs"]), attitude_frame=mcfg["attitude_frame"],
+                velocity_frame=mcfg["velocity_frame"], rate_prior=mcfg["rate_prior"],
+                prior=mcfg.get("prior", "none"), detach_attitude=True, out_lr_scale=0.03)
+    rows = []
+    for minutes in a.minutes:
+        ds = subset(data / "ds" / "train-large", out / f"ds_{minutes:g}min", minutes)
+        for kind in ("physics", "finetune", "scratch"):
+            res_path = out / f"{kind}_{minutes:g}min.json"
+            if res_path.is_file():
+                rows.append(json.loads(res_path.read_text()))
+                continue
+            run = out / f"run_{kind}_{minutes:g}min"
+            if kind == "physics":
+                model = None
+            else:
+                cfg = TrainConfig(dataset=str(ds), out=str(run), eval_every=100, **(
+                    dict(init=a.init, iterations=a.finetune_iterations, detach_attitude=True,
+                         out_lr_scale=0.03) if kind == "finetune" else dict(opts, iterations=a.scratch_iterations)))
+                train(cfg, resume=True, quiet=True, log=lambda m: None)
+                model = run / "model.pt"
+            row = {"minutes": minutes, "kind": kind, **score(model, test, ds)}
+            tmp = res_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(row) + "\n")
+            tmp.replace(res_path)
+            rows.append(row)
+            print(f"{minutes:g} min {kind}: " + ", ".join(f"{k} {row[k]:.4f}" for k in METRICS), flush=True)
+    text = table(rows, a)
+    print(text)
+    if a.markdown:
+        Path(a.markdown).write_text(text)
+    if a.plot:
+        plot(rows, a.plot)
+    return 0
+
+
+def table(rows, a) -> str:
+    lines = [f"Unseen vehicle (`large` preset): N minutes of its flights; coupled 60-step errors on its test "
+             f"flights. Fine-tuned from `{Path(a.init).name}` for {a.finetune_iterations} iterations; from "
+             f"scratch {a.scratch_iterations} iterations with the same model options; physics fitted on the same "
+             "minutes. δv [m²/s²], δω [rad²/s²], δq [rad], δp@60 [m].", "",
+             "| minutes | physics δv / δω / δq / δp@60 | fine-tuned | from scratch |", "|---|---|---|---|"]
+    by = {(r["minutes"], r["kind"]): r for r in rows}
+    for m in sorted({r["minutes"] for r in rows}):
+        cells = []
+        for kind in ("physics", "finetune", "scratch"):
+            r = by.get((m, kind))
+            if r is None:
+                cells.append("")
+                continue
+            phys = by.get((m, "physics"))
+            mark = lambda k: "**" if kind != "physics" and phys and r[k] < phys[k] else ""  # noqa: E731
+            cells.append(" / ".join(f"{mark(k)}{r[k]:.4f}{mark(k)}" for k in METRICS))
+        lines.append(f"| {m:g} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Bold: better than the physics fit of the same minutes.")
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4))
+    for kind, style in (("physics", "k--o"), ("finetune", "b-o"), ("scratch", "r-s")):
+        pts = sorted((r["minutes"], r) for r in rows if r["kind"] == kind)
+        for axis, k, title in zip(ax, ("dv", "dq", "dp_final"), ("δv [m²/s²]", "δq [rad]", "δp@60 [m]")):
+            axis.plot([m for m, _ in pts], [r[k] for _, r in pts], style, label=kind)
+            axis.set_xscale("log")
+            axis.set_yscale("log")
+            axis.set_xlabel("minutes of the vehicle's flights")
+            axis.set_title(title)
+            axis.grid(True, which="both", alpha=0.3)
+    ax[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
