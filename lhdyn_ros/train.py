@@ -39,6 +39,7 @@ from .state import Q, V, W
 
 
 DEFAULT_ITERATIONS = 3000
+LOSSES = ("mse", "log")
 
 
 @dataclass
@@ -68,6 +69,9 @@ class TrainConfig:
                               "options win", metavar="MODEL.pt", default_text="none")
     iterations: int | None = option(None, "training iterations", minimum=1, metavar="N",
                                     default_text=f"{DEFAULT_ITERATIONS}, or the saved run's on --resume")
+    loss: str = option("mse", "multi-step loss: mse (eq. 6) or log (each window's log error; see "
+                       "docs/training.md)", choices=LOSSES)
+    w_weight: float = option(1.0, "weight of the body-rate term in the loss", metavar="X")
     batch: int = option(512, "windows per iteration", minimum=1, metavar="B")
     lr: float = option(1e-3, "peak learning rate", metavar="LR")
     warmup: int = option(-1, "iterations of constant lr/3 before the cosine decay; -1: 10% of the run",
@@ -136,12 +140,26 @@ def learning_rate(step: int, cfg: TrainConfig) -> float:
     return low + 0.5 * (cfg.lr - low) * (1 + math.cos(math.pi * t))
 
 
-def multistep_loss(pred, truth):
-    """Eq. (6) on ``[v, q, w]``: mean over windows and steps of the squared state error (see module doc)."""
+#: floors of the ``log`` loss: about the squared measurement noise of v [m²/s²], ω [rad²/s²] and the q term
+_LOG_FLOOR = (1e-4, 1e-4, 1e-6)
+
+
+def multistep_loss(pred, truth, kind: str = "mse", w_weight: float = 1.0):
+    """The multi-step loss on ``[v, q, w]`` (see module doc).
+
+    ``mse`` is eq. (6): mean over windows and steps of ``‖v - v̂‖² + w_weight ‖ω - ω̂‖² + (2 - 2|q·q̂|)``.
+    ``log``: per window, the log of each term's mean over the steps (plus a noise floor), averaged over the
+    windows: a window's weight is then inverse to its own error, so gentle flights (small absolute errors)
+    count as much as gusty, fast ones.
+    """
     dv = (pred[..., V] - truth[..., V]).pow(2).sum(-1)
     dw = (pred[..., W] - truth[..., W]).pow(2).sum(-1)
     dq = 2.0 - 2.0 * (pred[..., Q] * truth[..., Q]).sum(-1).abs()
-    return (dv + dw + dq).mean()
+    if kind == "log":
+        fv, fw, fq = _LOG_FLOOR
+        terms = (dv.mean(-1) + fv).log() + w_weight * (dw.mean(-1) + fw).log() + (dq.mean(-1) + fq).log()
+        return terms.mean()
+    return (dv + w_weight * dw + dq).mean()
 
 
 def param_groups(model, out_lr_scale: float) -> list:
@@ -158,11 +176,12 @@ def param_groups(model, out_lr_scale: float) -> list:
     return [{"params": rest, "lr_scale": 1.0}, {"params": outs, "lr_scale": float(out_lr_scale)}]
 
 
-def train_step(model, opt, batch: torch.Tensor, history: int, dt: float, clip: float) -> float:
-    """One iteration on windows ``(B, H + U, 17)``: unroll U steps, eq. (6) loss, backward, gradient-norm
-    clipping, optimizer step. Returns the loss; a non-finite loss leaves the weights untouched."""
+def train_step(model, opt, batch: torch.Tensor, history: int, dt: float, clip: float, loss: str = "mse",
+               w_weight: float = 1.0) -> float:
+    """One iteration on windows ``(B, H + U, 17)``: unroll U steps, the multi-step loss, backward,
+    gradient-norm clipping, optimizer step. Returns the loss; a non-finite loss leaves the weights untouched."""
     hist, fut_u, truth = rollout.split_window(batch, history)
-    loss = multistep_loss(rollout.unroll(model, hist, fut_u, dt=dt), truth)
+    loss = multistep_loss(rollout.unroll(model, hist, fut_u, dt=dt), truth, loss, w_weight)
     value = loss.item()
     if not math.isfinite(value):
         return value
@@ -190,7 +209,8 @@ def _to_torch(batch: np.ndarray, device) -> torch.Tensor:
 
 
 @torch.no_grad()
-def validate(model, ws: WindowSet, index, history: int, dt: float, device, batch: int = 2048) -> dict:
+def validate(model, ws: WindowSet, index, history: int, dt: float, device, batch: int = 2048, loss: str = "mse",
+             w_weight: float = 1.0) -> dict:
     """Multi-step loss and the §V-C metrics over the ``unroll``-step forecasts of windows ``index``."""
     model.eval()
     loss_sum, n = 0.0, 0
@@ -199,7 +219,7 @@ def validate(model, ws: WindowSet, index, history: int, dt: float, device, batch
         b = _to_torch(ws.batch(index[k:k + batch]), device)
         hist, fut_u, truth = rollout.split_window(b, history)
         pred = rollout.unroll(model, hist, fut_u, dt=dt)
-        loss_sum += float(multistep_loss(pred, truth)) * len(b)
+        loss_sum += float(multistep_loss(pred, truth, loss, w_weight)) * len(b)
         n += len(b)
         acc.add(pred.cpu().numpy(), truth.cpu().numpy())
     model.train()
@@ -347,7 +367,8 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     try:
         if resumed is None:
-            val = validate(model, valid_ws, valid_index, cfg.history, dt, device)
+            val = validate(model, valid_ws, valid_index, cfg.history, dt, device, loss=cfg.loss,
+                           w_weight=cfg.w_weight)
             history.append({"step": 0, "train_loss": None, **val})
             save(val)
             curves.valid(0, val)
@@ -361,7 +382,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
                 g["lr"] = lr * g["lr_scale"]
             rng = np.random.default_rng([cfg.seed, step])
             value = train_step(model, opt, _to_torch(train_ws.sample(cfg.batch, rng), device), cfg.history, dt,
-                               cfg.clip)
+                               cfg.clip, cfg.loss, cfg.w_weight)
             if not math.isfinite(value):
                 if bar:
                     bar.close()
@@ -374,7 +395,8 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
             if step % 10 == 0:
                 curves.train(step, running, lr)
             if step % cfg.eval_every == 0 or step == cfg.iterations:
-                val = validate(model, valid_ws, valid_index, cfg.history, dt, device)
+                val = validate(model, valid_ws, valid_index, cfg.history, dt, device, loss=cfg.loss,
+                           w_weight=cfg.w_weight)
                 history.append({"step": step, "train_loss": running, **val})
                 save(val)
                 curves.valid(step, val)
