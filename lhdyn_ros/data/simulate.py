@@ -40,6 +40,7 @@ PHYSICS_HZ = 400
 RECORD_HZ = 200
 T0_NS = 1_700_000_000 * 1_000_000_000  # bag clock of flight 0; flight i starts 1000 s later per index
 MAX_ACCEL = 15.0  # m/s^2, the harmonic trajectories are scaled to stay below this
+HOVER_SPEED = 0.3  # m/s, the hover family's target mean speed is capped at this
 
 
 @dataclass(frozen=True)
@@ -215,7 +216,11 @@ def _minsnap(points, speed, rng, seconds):
 
 
 def make_trajectory(family, speed, rng, seconds):
-    """A RotorPy-style trajectory object (``update(t) -> flat outputs``) for ``seconds`` of flight."""
+    """A RotorPy-style trajectory object (``update(t) -> flat outputs``) for ``seconds`` of flight.
+
+    ``speed`` is the target mean speed, m/s (for ``hover`` at most :data:`HOVER_SPEED`)."""
+    if family == "hover":
+        speed = min(speed, HOVER_SPEED)
     if family in ("circle", "lemniscate", "parabola", "oscillation", "spiral", "hover"):
         return _harmonic(family, speed, rng, seconds)
     length = speed * seconds * 1.15 + 5.0  # path length to cover (min-snap stretches segments a little)
