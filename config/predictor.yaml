@@ -1,5 +1,6 @@
 # predictor_node parameters and their defaults (the node loads this file first; override with
-# `--ros-args -p name:=value` or your own --params-file). Descriptions: docs/node.md.
+# `--ros-args -p name:=value` or your own --params-file). Generated from
+# lhdyn_ros/node/parameters.py (python -m lhdyn_ros.node.parameters > config/predictor.yaml).
 /**:
   ros__parameters:
     # checkpoint file (.pt from `lhdyn train`); empty: the bundled model
@@ -7,7 +8,7 @@
     model_path: ""
     # fast (streamed TCN) or exact (the reference computation)
     engine_mode: "fast"
-    # torch intra-op threads (1 is fastest for one forecast at a time)
+    # torch intra-op threads (1 is fastest for one forecast at a time) (from 1 to 64)
     torch_threads: 1
     # nav_msgs/msg/Odometry input
     odom_topic: "/odom"
@@ -19,51 +20,63 @@
     motor_units: "rad_s"
     # frame of the odometry twist: body (REP 105 child frame) or world
     twist_frame: "body"
-    # forecast steps of dt = 1/rate of the model (10 ms)
+    # forecast steps of the model's dt (from 1 to 1000)
     horizon: 60
     # every_odometry: forecast on each odometry message (at most max_forecast_rate_hz); rate: on a timer
     # at publish_rate_hz
     publish_mode: "every_odometry"
-    # forecast rate in publish_mode 'rate'
+    # forecast rate in publish_mode 'rate' (from 0.1 to 1000.0)
     publish_rate_hz: 50.0
-    # every_odometry: odometry messages already waiting behind the current one all enter the history, but
-    # only the newest is forecast (when forecasting falls behind, a stale message's forecast is wasted
-    # work and delays the rest)
+    # every_odometry: odometry messages already waiting behind the current one all enter the history,
+    # but only the newest is forecast (when forecasting falls behind, a stale message's forecast is
+    # wasted work and delays the rest)
     forecast_newest_only: true
     # every_odometry: skip a message less than 0.8/this after the last forecast, in odometry time (1 kHz
-    # bursts)
+    # bursts) (from 0.1 to 10000.0)
     max_forecast_rate_hz: 200.0
-    # future controls without a fresh plan: hold_last (the last motor speeds, held over the horizon)
-    control_assumption: "hold_last"
-    # a ~/planned_controls message is used for this long after arrival
+    # a ~/planned_controls message is used for this long after arrival (from 0.0 to 3600.0)
     planned_controls_timeout_s: 0.2
-    # motor speeds older than this (arrival time) at an odometry message are stale
+    # motor speeds older than this (arrival time) at an odometry message are stale (from 0.001 to
+    # 1000000.0)
     motor_stale_s: 0.1
-    # publish_mode 'rate': no forecast when the newest odometry arrived longer ago
+    # publish_mode 'rate': no forecast when the newest odometry arrived longer ago (from 0.001 to
+    # 3600.0)
     odom_stale_s: 0.25
-    # largest odometry gap interpolated over inside the history window
+    # largest odometry gap interpolated over inside the history window (from 0.001 to 10.0)
     max_gap_s: 0.05
     # odometry stamps this far backwards restart the history (clock reset); smaller backward steps drop
-    # the message
+    # the message (from 0.001 to 1000000000.0)
     reset_backwards_s: 1.0
+    # an odometry stamp more than this ahead of both the node clock and the previous stamp plus the time
+    # since it arrived is dropped as future; 10 such in a row that follow each other are taken as a
+    # clock jump (from 0.001 to 1000000000.0)
+    future_stamp_s: 0.2
     # frame of the published Path; empty: the odometry header frame_id
     frame_id: ""
-    # odometry samples kept (bounded memory whatever the input rate)
+    # odometry samples kept (bounded memory whatever the input rate) (from 2 to 1000000)
     ring_capacity: 1024
-    # largest K accepted on ~/candidates
+    # largest K accepted on ~/candidates (from 1 to 65536)
     max_candidates: 1024
-    # queue depth of the publishers and of the command subscriptions
+    # MiB a ~/candidates batch may use: half for the engine's buffers (the batch is computed in as many
+    # parts as that takes), half for its controls and results; a batch whose controls and results alone
+    # need more is refused (from 4 to 65536)
+    candidate_memory_mb: 256
+    # queue depth of the publishers and of the command subscriptions (from 1 to 10000)
     qos_depth: 10
-    # queue depth of the odometry subscription: when forecasting falls behind, older messages are shed, so
-    # latency stays bounded
+    # queue depth of the odometry subscription: when forecasting falls behind, older messages are shed,
+    # so latency stays bounded (from 1 to 10000)
     odom_qos_depth: 5
+    # queue depth of ~/get_forecast requests: calls arriving at once beyond it are lost by DDS (from 1
+    # to 100000)
+    service_qos_depth: 1000
     # QoS reliability of the odometry and motor subscriptions: best_effort (accepts any publisher) or
     # reliable
     input_reliability: "best_effort"
-    # a warning with the same cause is logged at most this often
+    # a warning with the same cause is logged at most this often (from 0.0 to 3600.0)
     warn_throttle_s: 2.0
-    # period of the /diagnostics status
+    # period of the /diagnostics status (from 0.01 to 3600.0)
     diagnostics_period_s: 1.0
-    # benchmarks: at shutdown, write each forecast's timing (odometry stamp; callback start, compute start
-    # and end, published, as time.perf_counter s) to this .npz (the last 100 000 forecasts); empty: off
+    # benchmarks: at shutdown, write each forecast's timing (odometry stamp; callback start, compute
+    # start and end, published, as time.perf_counter s) to this .npz (the last 100 000 forecasts);
+    # empty: off
     trace_path: ""

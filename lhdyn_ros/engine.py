@@ -4,6 +4,8 @@
 ``(K, H, 17)`` (layout of :mod:`lhdyn_ros.state`, u in rad/s) and future controls ``(K, T, 4)`` (rad/s, the
 controls of steps ``k .. k+T-1`` as in :func:`lhdyn_ros.rollout.unroll`) -> ``(K, T, 13)`` states
 ``[p, v, q, w]`` for steps ``k .. k+T-1``, coupled protocol (each network reads the other's predictions).
+:meth:`ForecastEngine.forecast_candidates` takes one history and K control sequences in the planners'
+convention instead (:func:`candidate_inputs`: control j acts over ``[t + j·dt, t + (j+1)·dt)``).
 
 Modes:
 
@@ -330,38 +332,85 @@ class _StreamedDecoupledTCN:
             bufs[li][:, :, start:history] = h.view(2, B, m, -1)
 
 
+class BufferLimit(ValueError):
+    """A forecast whose buffers would exceed the engine's byte bound (``str(exc)`` names the bound)."""
+
+
+def candidate_inputs(history_rows, controls):
+    """One history ``(H', 17)`` and K candidate control sequences ``(K, T, 4)`` -> the ``(K, H', 17)``
+    rows and ``(K, T, 4)`` future controls of :meth:`ForecastEngine.forecast`.
+
+    The candidate convention (engine, node and ``~/candidates`` alike): ``controls[:, j]`` is the control
+    commanded over ``[t + j·dt, t + (j+1)·dt)``, t the time of the history's last row. So ``controls[:, 0]``
+    replaces that row's motor speeds (it produces forecast step 1), ``controls[:, j]`` produces step j + 1,
+    and the last one is held for step T. NumPy or torch, the kind of ``controls``.
+    """
+    if isinstance(controls, np.ndarray):
+        hist = np.repeat(np.asarray(history_rows, dtype=np.float64)[None], len(controls), axis=0)
+        fut = np.concatenate([controls[:, 1:], controls[:, -1:]], axis=1)
+    else:
+        hist = torch.as_tensor(history_rows, dtype=torch.float32).unsqueeze(0).repeat(controls.shape[0], 1, 1)
+        fut = torch.cat([controls[:, 1:], controls[:, -1:]], dim=1)
+    hist[:, -1, state.U] = controls[:, 0]
+    return hist, fut
+
+
 class ForecastEngine:
     """Coupled multi-step forecasts of one model; see the module docstring.
 
-    ``info`` is the ``info`` of :func:`lhdyn_ros.checkpoint.load_model` (for ``dt``); without it 100 Hz.
+    The step dt (s) is the model's (``model.cfg.dt``, which :func:`lhdyn_ros.checkpoint.load_model` checks
+    against the checkpoint's preprocessing). ``max_buffer_bytes``: the bound on the buffers kept for all
+    batch shapes together (least recently used shapes are freed first); a forecast that alone needs more
+    raises :class:`BufferLimit` (None: unbounded). One engine is not for concurrent calls: give each thread
+    its own (they share the model's weights).
     """
 
-    def __init__(self, model, info: dict | None = None, mode: str = "fast", dt: float | None = None):
+    def __init__(self, model, info: dict | None = None, mode: str = "fast",
+                 max_buffer_bytes: int | None = None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, not {mode!r}")
         self.model = model.eval()
         self.cfg = model.cfg
-        pre = (info or {}).get("preprocessing", {})
-        self.dt = float(dt if dt is not None else pre.get("dt", rollout.DEFAULT_DT))
+        self.dt = float(self.cfg.dt)
         self.history = int(self.cfg.history)
-        self.requested_mode = mode
         streamable = self.cfg.encoder == "tcn" and self.cfg.predictor == "decoupled"
         self.mode = "fast" if (mode == "fast" and streamable) else "exact"
         self._fast = _StreamedDecoupledTCN(model) if self.mode == "fast" else None
-        self._buffers: dict = {}
+        self.max_buffer_bytes = None if max_buffer_bytes is None else int(max_buffer_bytes)
+        self._buffers: dict = {}  # (batch, steps) -> tensors, least recently used first
 
     def __repr__(self) -> str:
         return (f"ForecastEngine(mode={self.mode!r}, {self.cfg.predictor} {self.cfg.encoder}, "
                 f"H={self.history}, dt={self.dt})")
 
     # ------------------------------------------------------------------------------------------ buffers
+    def buffer_bytes(self, batch: int, steps: int) -> int:
+        """Bytes of the buffers one forecast of ``batch`` x ``steps`` uses (float32)."""
+        columns = _S_DIM + 2 * sum(self._fast.channels) if self.mode == "fast" else state.ROW_DIM
+        return 4 * int(batch) * (self.history + int(steps)) * columns
+
+    def buffered_bytes(self) -> int:
+        """Bytes of the buffers kept now."""
+        return sum(self.buffer_bytes(b, s) for b, s in self._buffers)
+
+    def max_batch(self, steps: int) -> int:
+        """The largest batch whose buffers fit ``max_buffer_bytes`` at ``steps`` (0: none; no bound: huge)."""
+        if self.max_buffer_bytes is None:
+            return 1 << 30
+        return self.max_buffer_bytes // self.buffer_bytes(1, steps)
+
     def _get_buffers(self, batch: int, steps: int):
         key = (batch, steps)
-        buf = self._buffers.get(key)
+        buf = self._buffers.pop(key, None)
         if buf is None:
+            need = self.buffer_bytes(batch, steps)
+            if self.max_buffer_bytes is not None:
+                if need > self.max_buffer_bytes:
+                    raise BufferLimit(f"{batch} x {steps} steps needs {need / 2**20:.1f} MiB of engine buffers, "
+                                      f"over the bound of {self.max_buffer_bytes / 2**20:.1f} MiB")
+                while self._buffers and self.buffered_bytes() + need > self.max_buffer_bytes:
+                    del self._buffers[next(iter(self._buffers))]
             length = self.history + steps
-            if len(self._buffers) > 8:  # bounded: a node sees few distinct batch sizes
-                self._buffers.clear()
             if self.mode == "fast":
                 S = torch.zeros(batch, length, _S_DIM)
                 S[:, :, _S_ONE] = 1.0  # constant; never written again
@@ -369,7 +418,7 @@ class ForecastEngine:
                 buf = (S, bufs)
             else:
                 buf = (torch.zeros(batch, length, state.ROW_DIM),)
-            self._buffers[key] = buf
+        self._buffers[key] = buf  # now the most recently used
         return buf
 
     def warm_up(self, steps: int = 60, batch: int = 1, calls: int = 3) -> None:
@@ -406,14 +455,23 @@ class ForecastEngine:
             out = out[0]
         return out.double().numpy() if as_numpy else out
 
-    def forecast_candidates(self, history_rows, candidates):
-        """One history (H', 17) against K control sequences (K, T, 4) -> (K, T, 13)."""
-        hist = history_rows
-        if isinstance(hist, np.ndarray):
-            hist = np.broadcast_to(hist[None], (len(candidates),) + hist.shape)
-        else:
-            hist = hist.unsqueeze(0).expand(candidates.shape[0], -1, -1)
-        return self.forecast(hist, candidates)
+    def forecast_candidates(self, history_rows, controls, out=None):
+        """One history (H', 17) against K control sequences (K, T, 4), rad/s, in the candidate convention
+        of :func:`candidate_inputs` -> (K, T, 13) states of steps 1..T (NumPy float64 or torch float32, the
+        kind of ``controls``; ``out``: an array of that shape to fill instead). Computed in as many batches
+        as ``max_buffer_bytes`` needs, so any K fits; :class:`BufferLimit` if not even one candidate does."""
+        k, steps = controls.shape[0], controls.shape[1]
+        chunk = self.max_batch(steps)
+        if chunk < 1:
+            self._get_buffers(1, steps)  # raises BufferLimit with the figures
+        numpy = isinstance(controls, np.ndarray)
+        if out is None:
+            out = np.empty((k, steps, state.STATE_DIM)) if numpy else torch.empty(k, steps, state.STATE_DIM)
+        for lo in range(0, k, chunk):
+            hist, fut = candidate_inputs(history_rows, controls[lo:lo + chunk])
+            res = self.forecast(hist, fut)
+            out[lo:lo + len(res)] = res
+        return out
 
     def _exact_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         (R,) = self._get_buffers(hist.shape[0], fut.shape[1])
@@ -439,7 +497,7 @@ class ForecastEngine:
         f.init_levels(S, bufs, H)
         _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.Amap,
                          f.slope, H - 1, T, f.kernel, vel_body, RATE_PRIORS.index(self.cfg.rate_prior),
-                         float(self.cfg.dt), f.prior, f.Pmap, f.roll1, f.roll2)
+                         self.dt, f.prior, f.Pmap, f.roll1, f.roll2)
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
         vs = S[:, H - 1:H + T, _S_V]
         steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])
@@ -450,8 +508,21 @@ class ForecastEngine:
         return out
 
 
-def load_engine(path, mode: str = "fast"):
-    """``(ForecastEngine, info)`` for a checkpoint file; :class:`ModelError` if it cannot serve forecasts."""
+def check_weights(model, where: str) -> None:
+    """:class:`ModelError` naming the first parameter or buffer of ``model`` that is not finite, or batch-norm
+    running variance below 0 (a model that cannot give finite forecasts whatever its input)."""
+    from .errors import ModelError
+    for name, t in list(model.named_parameters()) + list(model.named_buffers()):
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ModelError(f"weights not finite in {name}", where, hint="use a checkpoint of a finite training run")
+        if name.endswith("running_var") and bool((t < 0).any()):
+            raise ModelError(f"batch-norm {name} < 0", where, hint="the checkpoint is damaged; re-train")
+
+
+def load_engine(path, mode: str = "fast", max_buffer_bytes: int | None = None):
+    """``(ForecastEngine, info)`` for a checkpoint file; :class:`ModelError` if it cannot serve forecasts
+    (unreadable, incompatible, or weights that are not finite: :func:`check_weights`)."""
     from .checkpoint import load_model
     model, info = load_model(path)
-    return ForecastEngine(model, info, mode=mode), info
+    check_weights(model, str(path))
+    return ForecastEngine(model, info, mode=mode, max_buffer_bytes=max_buffer_bytes), info

@@ -5,7 +5,7 @@ import torch
 
 from lhdyn_ros import model as M
 from lhdyn_ros import rollout, state
-from lhdyn_ros.engine import ForecastEngine
+from lhdyn_ros.engine import BufferLimit, ForecastEngine
 
 torch.set_num_threads(1)
 
@@ -112,14 +112,21 @@ def test_non_streamable_model_falls_back_to_exact():
 
 
 def test_candidates_share_one_history_and_longer_history_is_cut():
+    """Candidate control j acts over [t + j dt, t + (j+1) dt): control 0 replaces the history's last row's
+    motor speeds, and the rest are the reference unroll's future controls, the last one held."""
     m = _perturbed(M.preset("compact"), seed=5)
     h, u = _inputs(4, history=30)
     eng = ForecastEngine(m)
     cand = eng.forecast_candidates(h[0], u)
     assert cand.shape == (4, 60, 13)
+    hist = h[:1, -20:].repeat(4, 1, 1)
+    hist[:, -1, state.U] = u[:, 0]
     with torch.inference_mode():
-        ref = rollout.unroll(m, h[:1, -20:].expand(4, -1, -1), u)
+        ref = rollout.unroll(m, hist, torch.cat([u[:, 1:], u[:, -1:]], dim=1))
     assert (cand - ref).abs().max().item() < 1e-5
+    # NumPy in, NumPy out, the same numbers
+    np.testing.assert_allclose(eng.forecast_candidates(h[0].numpy(), u.numpy().astype(np.float64)), ref.numpy(),
+                               atol=1e-5)
     with pytest.raises(ValueError):
         eng.forecast(h[:, :10], u)
     with pytest.raises(ValueError):
@@ -148,3 +155,36 @@ def test_physics_prior_with_a_zero_residual_is_the_fitted_physics():
     assert (got[..., state.V] - ref[..., state.V]).abs().max() < 2e-3
     with pytest.raises(ValueError, match="velocity_frame"):
         M.preset("compact", prior="physics")
+
+
+@pytest.mark.parametrize("mode", ["exact", "fast"])
+def test_positions_integrate_with_the_models_dt(mode):
+    m = _perturbed(M.preset("compact", dt=0.02, attitude_frame="body"), seed=8)
+    h, u = _inputs(2, steps=20)
+    eng = ForecastEngine(m, None, mode=mode)
+    assert eng.dt == 0.02
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u, dt=0.02)
+    assert (ref[:, -1, state.P] - h[:, -1, state.P]).abs().max() > 0.05
+    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5
+
+
+def test_buffers_bounded_in_bytes_and_candidates_computed_in_parts():
+    m = _perturbed(M.preset("compact"), seed=9)
+    free = ForecastEngine(m)
+    one = free.buffer_bytes(1, 60)
+    bounded = ForecastEngine(m, max_buffer_bytes=5 * one)
+    h, u = _inputs(12, steps=60)
+    want = free.forecast_candidates(h[0], u)
+    # 12 candidates in parts of 5, the buffers never above the bound
+    got = bounded.forecast_candidates(h[0], u)
+    assert (got - want).abs().max().item() < 1e-5
+    assert bounded.buffered_bytes() <= 5 * one
+    for k in (1, 2, 3, 4, 5):  # distinct shapes: the least recently used are freed
+        bounded.forecast(h[:k], u[:k])
+        assert bounded.buffered_bytes() <= 5 * one
+    with pytest.raises(BufferLimit, match="over the bound"):
+        bounded.forecast(h[:6], u[:6])
+    tiny = ForecastEngine(m, max_buffer_bytes=one // 2)
+    with pytest.raises(BufferLimit):
+        tiny.forecast_candidates(h[0], u)

@@ -1,13 +1,15 @@
 """What the node tells the operator: throttled warnings per cause, counters, and a /diagnostics status.
 
-Every problem has a short *cause key* (``odom_nonfinite``, ``motor_stale``, ...). :meth:`Health.problem`
+Every problem has a short *cause key* (``odom_bad``, ``motor_stale``, ...). :meth:`Health.problem`
 counts it, logs it at most once per ``throttle_s`` per cause (with how many happened meanwhile), and makes it
 the current state shown on ``/diagnostics`` until a forecast is published again.
 """
 from __future__ import annotations
 
 import time
+from collections import deque
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
@@ -26,6 +28,7 @@ class Health:
         self.message = "starting: waiting for odometry"
         self.fatal: str | None = None  # set when the node cannot forecast at all (no model)
         self.values: dict[str, str] = {}
+        self.compute_ms: deque = deque(maxlen=500)  # recent forecast compute times (p50/p99 shown)
 
     def count(self, key: str, n: int = 1) -> None:
         self.counts[key] = self.counts.get(key, 0) + n
@@ -67,6 +70,10 @@ class Health:
             self.level, self.message = OK, text
 
     def diagnostics(self, stamp) -> DiagnosticArray:
+        if self.compute_ms:
+            arr = np.asarray(self.compute_ms)
+            self.values["compute_ms_p50"] = f"{np.percentile(arr, 50):.3f}"
+            self.values["compute_ms_p99"] = f"{np.percentile(arr, 99):.3f}"
         msg = DiagnosticArray()
         msg.header.stamp = stamp
         st = DiagnosticStatus(level=self.level, name=self.name, message=self.message,

@@ -1,0 +1,338 @@
+"""predictor_node's logic without ROS: messages in, forecasts out, each refusal a :class:`Skip`.
+
+:class:`Forecaster` holds the motor and plan state, the odometry ring (:class:`~.history.SampleRing`) and
+its resets, makes the history window, the future controls and the candidate forecasts, and checks every
+result is finite. Its methods take message objects (read by duck typing through :mod:`.convert`) and
+times passed in by the caller, so it runs the same under rclpy, in a test, or in a replay script:
+``now`` is a monotonic arrival time (s), ``clock_ns`` the node clock (ns). Each refusal is a
+:class:`Skip` (a cause key for counters and diagnostics and one line of text); an accepted message that
+still needs saying (a repaired quaternion, a restarted history) carries :class:`Note` s.
+
+Controls, everywhere (plans, candidates, held motor speeds): control j of a sequence is commanded over
+``[t + j·dt, t + (j+1)·dt)`` from the forecast time t (:func:`lhdyn_ros.engine.candidate_inputs`).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import state
+from ..errors import LhdynError, ModelError
+from . import convert
+from .history import NotReady, SampleRing
+
+BUNDLED_MODEL = "compact_tcn.pt"
+#: longest accepted odometry header.frame_id (characters); it is copied into every published pose
+MAX_FRAME_ID = 256
+#: builtin_interfaces/Time seconds are int32: no forecast stamp may pass this
+MAX_STAMP_NS = (2**31 - 1) * 1_000_000_000
+#: consecutive future stamps that follow each other at the odometry rate: a clock that jumped forward
+FUTURE_CONFIRM = 10
+
+
+@dataclass(frozen=True)
+class Skip:
+    """A message or request not served: ``key`` (the ``count.`` key of /diagnostics), ``text`` (one line)."""
+
+    key: str
+    text: str
+    error: bool = False  # ERROR level (the model's fault) rather than WARN
+
+
+@dataclass(frozen=True)
+class Note:
+    """Something to report about an accepted message; ``status``: it also becomes the diagnostics status."""
+
+    key: str
+    text: str
+    status: bool = False
+
+
+@dataclass(frozen=True)
+class Accepted:
+    """An odometry sample in the history: its time ``t`` (s) and what to report about it."""
+
+    t: float
+    notes: tuple = ()
+
+
+@dataclass(frozen=True)
+class Forecast:
+    """``states`` (T, 13) ``[p, v, q, w]`` of steps 1..T after ``stamp_ns``; compute start/end (perf_counter s)."""
+
+    stamp_ns: int
+    states: np.ndarray
+    frame_id: str
+    with_plan: bool
+    compute: tuple = field(default=(0.0, 0.0))
+
+
+@dataclass(frozen=True)
+class CandidateForecasts:
+    """``states`` (K, T, 13) float32 for a ``~/candidates`` message whose first dim label is ``label``."""
+
+    states: np.ndarray
+    label: str
+
+
+def default_model_path() -> str:
+    """The bundled model, served when ``model_path`` is empty."""
+    from .. import resources
+    return str(resources.pretrained_dir() / BUNDLED_MODEL)
+
+
+def load_engines(p: dict):
+    """``(engine for the odometry forecasts, engine for candidate batches)`` of the checkpoint
+    ``p["model_path"]`` (empty: the bundled model); :class:`~lhdyn_ros.errors.ModelError` if the node cannot
+    serve it (see :func:`lhdyn_ros.engine.load_engine`; a history longer than the ring)."""
+    from ..engine import ForecastEngine, load_engine
+
+    path = p["model_path"] or default_model_path()
+    engine, info = load_engine(path, mode=p["engine_mode"])
+    if engine.history > int(p["ring_capacity"]):
+        raise ModelError(f"config history {engine.history} is longer than ring_capacity {p['ring_capacity']}",
+                         path, hint="raise ring_capacity or use a model with a shorter history")
+    half = int(p["candidate_memory_mb"]) * 2**20 // 2
+    return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=half)
+
+
+def build(p: dict) -> "Forecaster":
+    """The forecaster of the parameters ``p``, its engines loaded and warmed up; a model that cannot be
+    served gives one without a model whose ``fatal`` says why (the node stays up and reports it)."""
+    import torch
+    torch.set_num_threads(int(p["torch_threads"]))
+    path = p["model_path"] or default_model_path()
+    try:
+        engines = load_engines(p)
+        engines[0].warm_up(int(p["horizon"]))
+    except LhdynError as exc:
+        return Forecaster(p, None, f"model: {exc.line()}; no forecasts until restarted with a valid model_path")
+    except Exception as exc:  # anything torch raises on a damaged file
+        return Forecaster(p, None, f"model: {path}: cannot load ({type(exc).__name__}: {exc}); no forecasts")
+    return Forecaster(p, engines)
+
+
+class Forecaster:
+    """See the module docstring. ``p``: the node's parameter values (:mod:`.parameters`); ``engines``: the
+    pair of :func:`load_engines`, or None when there is no model (``fatal`` says why): every forecast is
+    then a :class:`Skip`."""
+
+    def __init__(self, p: dict, engines=None, fatal: str | None = None):
+        self.p = p
+        self.engine, self.candidate_engine = engines if engines is not None else (None, None)
+        self.fatal = fatal or (None if engines is not None else "no model")
+        self.dt = self.engine.dt if self.engine is not None else 0.01
+        self.history = self.engine.history if self.engine is not None else 1
+        self.horizon = int(p["horizon"])
+        self.info = {"model": p["model_path"] or default_model_path()}  # for /diagnostics
+        if self.engine is not None:
+            self.info["engine"] = repr(self.engine)
+        self.ring = SampleRing(int(p["ring_capacity"]), float(p["reset_backwards_s"]))
+        self.lock = threading.Lock()  # the ring and the motor state: odometry and candidates run in two threads
+        self.u_last = None           # latest motor speeds (rad/s)
+        self.u_arrival = None        # their arrival time
+        self.plan = None             # (T, 4) rad/s
+        self.plan_arrival = None
+        self.odom_arrival = None     # arrival time of the newest accepted odometry
+        self.odom_frame = ""
+        self.newest_stamp_ns = 0
+        self.last_forecast_t = None
+        self._future = []            # (t, arrival) of consecutive future stamps
+        self._row = np.empty(state.ROW_DIM)
+
+    # ---------------------------------------------------------------------------------------- inputs
+    def motors(self, msg, now: float) -> Skip | None:
+        try:
+            u = convert.motors_in(msg, self.p["motor_units"])
+        except convert.BadInput as exc:
+            return Skip("motor_bad", f"{self.p['motor_topic']}: dropped motor message: {exc}")
+        with self.lock:
+            self.u_last, self.u_arrival = u, now
+        return None
+
+    def planned_controls(self, msg, now: float) -> Skip | None:
+        try:
+            plan = convert.multiarray_in(msg, (4,), self.p["motor_units"], "~/planned_controls",
+                                         max_lead=10 * self.horizon)
+        except convert.BadInput as exc:
+            return Skip("plan_bad", f"dropped planned controls: {exc}")
+        self.plan, self.plan_arrival = plan, now
+        return None
+
+    def odometry(self, msg, now: float, clock_ns: int) -> Accepted | Skip:
+        """Check, convert and store one odometry message."""
+        topic = self.p["odom_topic"]
+        notes = []
+        try:
+            t, x = convert.odometry_in(msg, self.p["twist_frame"], notes)
+            stamp_ns = convert.stamp_to_ns(msg.header.stamp)
+            if not 0 <= int(msg.header.stamp.nanosec) < 1_000_000_000:
+                raise convert.BadInput(f"header.stamp.nanosec {msg.header.stamp.nanosec} is not below 1e9")
+            last_ns = stamp_ns + int(round(self.horizon * self.dt * 1e9))
+            if last_ns > MAX_STAMP_NS:
+                raise convert.BadInput(f"stamp {stamp_ns * 1e-9:.3f} s: the forecast's stamps would pass the "
+                                       "int32 seconds of builtin_interfaces/Time")
+            frame = msg.header.frame_id
+            if len(frame) > MAX_FRAME_ID:
+                raise convert.BadInput(f"header.frame_id of {len(frame)} characters (limit {MAX_FRAME_ID})")
+        except convert.BadInput as exc:
+            return Skip("odom_bad", f"{topic}: dropped odometry: {exc}")
+        reports = [Note("odom_repaired", f"{topic}: {n}") for n in notes]
+        with self.lock:
+            future = self._is_future(t, stamp_ns, now, clock_ns)
+            if future:
+                return Skip("odom_future", f"{topic}: dropped odometry: stamp {t:.6f} s is {future}")
+            row = self._row
+            row[:state.STATE_DIM] = x
+            fresh = self.u_last is not None and now - self.u_arrival <= self.p["motor_stale_s"]
+            row[state.U] = self.u_last if fresh else np.nan  # the history is kept, forecasts wait for motors
+            result = self.ring.push(t, row)  # copies the row into the ring
+            if result == "reset":
+                reports.append(Note("odom_clock_reset", f"{topic}: stamp jumped back more than "
+                                    f"{self.p['reset_backwards_s']} s: history restarted", status=True))
+                self.last_forecast_t = None
+            elif result is not None:
+                return Skip("odom_backwards", f"{topic}: dropped odometry: {result}")
+            if self._future:
+                reports.append(Note("odom_clock_jump", f"{topic}: {len(self._future)} stamps in a row ahead of "
+                                    "the history at the odometry rate: taken as a clock jump", status=True))
+                self._future = []
+            self.odom_arrival = now
+            self.odom_frame = frame
+            self.newest_stamp_ns = stamp_ns
+        return Accepted(t, tuple(reports))
+
+    def _is_future(self, t: float, stamp_ns: int, now: float, clock_ns: int) -> str:
+        """Why stamp ``t`` is too far in the future to adopt ('' if it is not): more than ``future_stamp_s``
+        ahead of the node clock and of the newest stamp advanced by the time since it arrived. A run of
+        ``FUTURE_CONFIRM`` such stamps that follow each other at that rate is a forward clock jump: adopted."""
+        tol = float(self.p["future_stamp_s"])
+        last = self.ring.newest_t
+        if last is None or stamp_ns <= clock_ns + tol * 1e9:
+            self._future = []
+            return ""
+        ahead = (t - last) - (now - self.odom_arrival)
+        if ahead <= tol:
+            self._future = []
+            return ""
+        if self._future:
+            t_prev, a_prev = self._future[-1]
+            if not 0 < t - t_prev <= (now - a_prev) + tol:
+                self._future = []
+        self._future.append((t, now))
+        if len(self._future) >= FUTURE_CONFIRM:
+            return ""
+        return (f"{ahead:.3f} s ahead of the odometry rate and {(stamp_ns - clock_ns) * 1e-9:.3f} s ahead of the "
+                f"node clock (limit future_stamp_s {tol} s)")
+
+    # -------------------------------------------------------------------------------------- forecast
+    def rate_limited(self, t: float) -> bool:
+        """Whether a forecast at odometry time ``t`` is too soon after the last one (``max_forecast_rate_hz``)."""
+        last = self.last_forecast_t
+        return last is not None and t - last < 0.8 / float(self.p["max_forecast_rate_hz"])
+
+    def history_rows(self, t_end, now: float) -> np.ndarray | Skip:
+        """(H, 17) rows ending at ``t_end`` (a new array) or why not."""
+        if self.engine is None:
+            return Skip("no_model", self.fatal, error=True)
+        if t_end is None:
+            return Skip("no_odom", f"{self.p['odom_topic']}: no odometry received yet")
+        try:
+            with self.lock:
+                rows = self.ring.window(t_end, self.history, self.dt, float(self.p["max_gap_s"]))
+        except NotReady as exc:
+            return Skip("not_ready", f"no forecast: {exc}")
+        if not np.all(np.isfinite(rows[:, state.U])):
+            cause = ("no motor speeds received yet on " if self.u_last is None else
+                     f"motor speeds older than {self.p['motor_stale_s']} s on ")
+            return Skip("motor_stale", f"no forecast: {cause}{self.p['motor_topic']}")
+        return rows
+
+    def future_controls(self, rows: np.ndarray, now: float):
+        """``(future controls (T, 4) for the engine, whether a plan was used)``; a fresh plan's step 0 is
+        written into ``rows[-1]`` (the control convention of the module docstring), else the last motor
+        speeds are held."""
+        T, plan = self.horizon, self.plan
+        if plan is not None and now - self.plan_arrival <= self.p["planned_controls_timeout_s"]:
+            seq = plan[:T] if len(plan) >= T else np.concatenate([plan, np.repeat(plan[-1:], T - len(plan), 0)])
+            rows[-1, state.U] = seq[0]
+            return np.concatenate([seq[1:], seq[-1:]]), True
+        return np.repeat(rows[-1:, state.U], T, axis=0), False
+
+    def forecast(self, t_end, now: float) -> Forecast | Skip:
+        """The forecast from odometry time ``t_end`` (the newest accepted sample's)."""
+        rows = self.history_rows(t_end, now)
+        if isinstance(rows, Skip):
+            return rows
+        fut, with_plan = self.future_controls(rows, now)
+        t0 = time.perf_counter()
+        out = self.engine.forecast(rows, fut)
+        t1 = time.perf_counter()
+        if not np.all(np.isfinite(out)):
+            return self._model_fault("forecast")
+        self.last_forecast_t = t_end
+        return Forecast(self.newest_stamp_ns, out, self.p["frame_id"] or self.odom_frame, with_plan, (t0, t1))
+
+    def timer_forecast(self, now: float) -> Forecast | Skip:
+        """publish_mode 'rate': the forecast from the newest odometry, unless it is stale."""
+        if self.odom_arrival is None:
+            return Skip("no_odom", f"{self.p['odom_topic']}: no odometry received yet")
+        if now - self.odom_arrival > self.p["odom_stale_s"]:
+            return Skip("odom_stale", f"{self.p['odom_topic']}: no odometry for more than {self.p['odom_stale_s']} s")
+        return self.forecast(self.ring.newest_t, now)
+
+    def _model_fault(self, what: str) -> Skip:
+        # every input was checked finite (odometry, motors, plans, candidates): the model diverged
+        return Skip("forecast_nonfinite", f"{what} not finite from finite inputs: the model "
+                    f"({self.p['model_path'] or 'bundled'}) diverges on this state; not published", error=True)
+
+    def candidates(self, msg, now: float) -> CandidateForecasts | Skip:
+        """The forecasts of a ``~/candidates`` message (K, T, 4) from the newest odometry."""
+        if self.engine is None:
+            return Skip("no_model", "candidates ignored: no model loaded", error=True)
+        dims = [int(d.size) for d in msg.layout.dim]
+        try:
+            if len(dims) != 3:
+                raise convert.BadInput(f"~/candidates: layout has {len(dims)} dims, expected 3 (K, T, 4)")
+            if dims[1] < 1 or dims[1] > 10 * self.horizon:
+                raise convert.BadInput(f"~/candidates: {dims[1]} steps out of range 1..{10 * self.horizon}")
+            k, steps = dims[0], dims[1]
+            need = k * steps * (4 * 8 + state.STATE_DIM * 4 * 2)  # controls (f64), results and message (f32)
+            limit = int(self.p["candidate_memory_mb"]) * 2**20 // 2
+            if need > limit:
+                return Skip("candidates_too_large", f"dropped candidates: {k} x {steps} steps needs "
+                            f"{need / 2**20:.0f} MiB for controls and results, over half of candidate_memory_mb "
+                            f"{self.p['candidate_memory_mb']} MiB")
+            cand = convert.multiarray_in(msg, (steps, 4), self.p["motor_units"], "~/candidates",
+                                         max_lead=int(self.p["max_candidates"]))
+        except convert.BadInput as exc:
+            return Skip("candidates_bad", f"dropped candidates: {exc}")
+        rows = self.history_rows(self.ring.newest_t, now)
+        if isinstance(rows, Skip):
+            return rows
+        out = np.empty((len(cand), steps, state.STATE_DIM), dtype=np.float32)
+        self.candidate_engine.forecast_candidates(rows, cand, out=out)
+        if not np.all(np.isfinite(out)):
+            return self._model_fault("candidate forecasts")
+        return CandidateForecasts(out, msg.layout.dim[0].label or "candidate")
+
+
+class Trace:
+    """Benchmarks: the timing of the last ``maxlen`` forecasts (odometry stamp ns; callback start, compute
+    start and end, published, perf_counter s), written to an .npz (``stamp_ns`` (N,), ``times`` (N, 4))."""
+
+    def __init__(self, path: str, maxlen: int = 100_000):
+        from collections import deque
+        self.path, self.rows = path, deque(maxlen=maxlen)
+
+    def add(self, stamp_ns: int, callback_start: float, compute: tuple, published: float) -> None:
+        self.rows.append((stamp_ns, callback_start, compute[0], compute[1], published))
+
+    def write(self) -> None:
+        if self.rows:
+            rows = list(self.rows)
+            np.savez(self.path, stamp_ns=np.array([r[0] for r in rows], dtype=np.int64),
+                     times=np.array([r[1:] for r in rows], dtype=float))
