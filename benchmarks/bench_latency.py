@@ -1,6 +1,6 @@
 """End-to-end latency: odometry in -> Path out, measured by the replay client, against a bare rclpy echo.
 
-Runs predictor_node and the echo node (lhdyn_ros.node.replay echo) as separate processes on the loopback
+Runs predictor_node and the echo node (lhdyn_ros.tools.replay echo) as separate processes on the loopback
 DDS profile, replays the sample flights of bags/ back to back at 100 Hz odometry in real time (4 x 15 s =
 60 s), and reports for both the p50/p99 of send -> receive, the odometry messages that got no forecast,
 and non-finite forecasts. Bar: forecast p99 <= 2 x echo p99 + the node's own forecast compute p99 (over
@@ -31,7 +31,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 
 from lhdyn_ros import resources, state
-from lhdyn_ros.node.replay import ReplayClient, Received, accuracy, latency_summary, launch, load_flights, stop
+from lhdyn_ros.tools.replay import ReplayClient, Received, accuracy, latency_summary, launch, load_flights, stop
 
 REPO = Path(__file__).resolve().parents[1]
 TRACE = "/tmp/lhdyn_bench_trace.npz"
@@ -92,7 +92,7 @@ def main():
     Path(TRACE).unlink(missing_ok=True)
     for extra in args.param:
         node_cmd += ["-p", extra]
-    echo_cmd = [sys.executable, "-m", "lhdyn_ros.node.replay", "echo"]
+    echo_cmd = [sys.executable, "-m", "lhdyn_ros.tools.replay", "echo"]
     node_log, echo_log = "/tmp/lhdyn_bench_node.log", "/tmp/lhdyn_bench_echo.log"
     diag = {}
     procs = []

@@ -68,7 +68,7 @@ def run(args) -> int:
     os.environ.update(resources.loopback_env())  # before rclpy starts: DDS traffic stays on 127.0.0.1
     import rclpy
 
-    from .node.replay import ReplayClient, accuracy, latency_summary, launch, load_flights, stop
+    from .tools.replay import ReplayClient, accuracy, latency_summary, launch, load_flights, stop
 
     bag = Path(args.bag) if args.bag else _default_bag()
     model = Path(args.model) if args.model else resources.bundled_model()

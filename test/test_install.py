@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from lhdyn_ros.node.replay import launch, stop
+from lhdyn_ros.tools.replay import launch, stop
 
 REPO = Path(__file__).resolve().parents[1]
 COLCON = Path(sys.executable).with_name("colcon")

@@ -185,7 +185,7 @@ def test_bad_plans_and_candidates_are_dropped(live):
     long = convert.multiarray_out(np.full((1, 601, 4), 800.0), ["c", "step", "motor"])
     assert "601 steps" in fc.candidates(long, live.now).text
     many = convert.multiarray_out(np.full((1025, 2, 4), 800.0), ["c", "step", "motor"])
-    assert "limit of 1024" in fc.candidates(many, live.now).text
+    assert "max_candidates 1024" in fc.candidates(many, live.now).text
 
 
 def test_a_candidate_is_forecast_as_the_same_plan_would_be(live):

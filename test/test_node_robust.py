@@ -1,19 +1,22 @@
-"""Bad input into a live predictor_node: it stays up, never publishes a NaN forecast, names the cause on
-/diagnostics, and forecasts again once good data returns."""
+"""Bad input into a live predictor_node over DDS: it stays up, never publishes a NaN forecast, names the cause
+on /diagnostics, and forecasts again once good data returns. The whole bad-input table is unit-tested on the
+Forecaster (test_node_forecaster.py); these are the cases that also exercise the node's wiring."""
 import sys
 import time
 
 import numpy as np
 import pytest
 import rclpy
+import rclpy.qos
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Path as PathMsg
+from nav_msgs.srv import GetPlan
 from std_msgs.msg import Float32MultiArray
 
 from lhdyn_ros.node import convert
-from lhdyn_ros.node.replay import QOS, ReplayClient, launch, load_flights, motor_msg, odometry_msg, stop
+from lhdyn_ros.tools.replay import QOS, ReplayClient, launch, load_flights, motor_msg, odometry_msg, stop
 
-from test_node_ros import BAG, model_for_tests
+from test_node_ros import BAG
 
 pytestmark = pytest.mark.ros
 
@@ -71,10 +74,10 @@ class Feeder:
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
+def live(tmp_path_factory, node_model):
     log = tmp_path_factory.mktemp("robust") / "node.log"
     proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
-                   "-p", f"model_path:={model_for_tests(tmp_path_factory)}", "-p", "warn_throttle_s:=0.5"], log)
+                   "-p", f"model_path:={node_model}", "-p", "warn_throttle_s:=0.5"], log)
     try:
         rclpy.init()
         client = ReplayClient()
@@ -97,15 +100,6 @@ def _set_position_nan(m):
     m.pose.pose.position.y = float("nan")
 
 
-def _set_twist_inf(m):
-    m.twist.twist.angular.z = float("inf")
-
-
-def _zero_quaternion(m):
-    o = m.pose.pose.orientation
-    o.w = o.x = o.y = o.z = 0.0
-
-
 def _scaled_quaternion(m):
     o = m.pose.pose.orientation
     o.w, o.x, o.y, o.z = 1.3 * o.w, 1.3 * o.x, 1.3 * o.y, 1.3 * o.z
@@ -113,11 +107,8 @@ def _scaled_quaternion(m):
 
 @pytest.mark.parametrize("fault, kwargs, cause, silent", [
     ("nan_position", dict(mutate=_set_position_nan), "odom_bad", True),
-    ("inf_twist", dict(mutate=_set_twist_inf), "odom_bad", True),
-    ("zero_quaternion", dict(mutate=_zero_quaternion), "odom_bad", True),
     ("stamps_backwards", dict(dstamp_ns=-3_000_000), "odom_backwards", True),
     ("no_motor_data", dict(motors=False), "motor_stale", True),
-    ("motor_array_length_3", dict(motor_data=[500.0, 500.0, 500.0]), "motor_bad", True),
     ("motor_nan", dict(motor_data=[500.0, float("nan"), 500.0, 500.0]), "motor_bad", True),
     ("non_unit_quaternion", dict(mutate=_scaled_quaternion), "odom_repaired", False),
     ("burst_1khz", dict(rate=1000.0), "odometry", False),
@@ -133,10 +124,13 @@ def test_bad_input_leaves_node_alive_and_output_correct_or_silent(live, fault, k
         assert during <= 6, fault
     else:
         assert during > 10, fault
-    feeder.settle(1.1)  # one diagnostics period
+    feeder.settle(1.1)  # one diagnostics period, no input meanwhile: the status still names the fault
     assert feeder.count(cause) > before, (fault, feeder.diag)
     if silent:
-        assert feeder.diag["level"] != DiagnosticStatus.OK or feeder.count("forecasts") > 0
+        assert feeder.diag["level"] == DiagnosticStatus.WARN, (fault, feeder.diag)
+        assert feeder.diag["message"].split(":")[0] in ("/odom", "/motor_speeds", "no forecast"), feeder.diag
+    else:
+        assert feeder.diag["level"] == DiagnosticStatus.OK, (fault, feeder.diag)
     # good data again: forecasts resume within the 0.19 s history refill
     assert feeder.forecasts_during(0.8) > 10, (fault, log.read_text()[-2000:])
     assert _all_finite(feeder.paths[n_paths:]), fault
@@ -170,3 +164,23 @@ def test_clock_reset_restarts_history_and_bad_commands_are_dropped(live):
     feeder.settle(1.1)
     assert feeder.count("forecasts_with_plan") > before_plan
     assert _all_finite(feeder.paths[n:])
+
+
+def test_every_concurrent_service_call_is_answered(live):
+    """200 ~/get_forecast calls at once from 10 clients: every one answered with the latest forecast."""
+    proc, feeder, log = live
+    feeder.run(0.3)
+    qos = rclpy.qos.QoSProfile(depth=1000, reliability=rclpy.qos.ReliabilityPolicy.RELIABLE)
+    clients = [feeder.c.create_client(GetPlan, "/predictor_node/get_forecast", qos_profile=qos) for _ in range(10)]
+    try:
+        assert all(c.wait_for_service(timeout_sec=10.0) for c in clients)
+        futures = [c.call_async(GetPlan.Request()) for c in clients for _ in range(20)]
+        end = time.monotonic() + 30
+        while not all(f.done() for f in futures) and time.monotonic() < end:
+            rclpy.spin_once(feeder.c, timeout_sec=0.05)
+        answered = [f.result() for f in futures if f.done()]
+        assert len(answered) == 200, (len(answered), log.read_text()[-2000:])
+        assert all(len(a.plan.poses) == 60 for a in answered)
+    finally:
+        for c in clients:
+            feeder.c.destroy_client(c)

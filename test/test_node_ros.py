@@ -17,23 +17,12 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.srv import GetPlan
 from std_msgs.msg import Float32MultiArray
 
-from lhdyn_ros import resources
 from lhdyn_ros.node import convert
-from lhdyn_ros.node.replay import ReplayClient, accuracy, launch, latency_summary, load_flights, stop
+from lhdyn_ros.tools.replay import ReplayClient, accuracy, launch, latency_summary, load_flights, stop
 
 pytestmark = pytest.mark.ros
 REPO = Path(__file__).resolve().parents[1]
 BAG = REPO / "bags" / "flight_000_lemniscate"
-
-
-def model_for_tests(tmp_path_factory) -> str:
-    bundled = resources.bundled_model()
-    if bundled.is_file():
-        return str(bundled)
-    from lhdyn_ros import checkpoint, model
-    path = tmp_path_factory.mktemp("model") / "untrained.pt"
-    checkpoint.save_checkpoint(path, model.build_model(model.preset("compact")), 100.0)
-    return str(path)
 
 
 @pytest.fixture(scope="module")
@@ -46,10 +35,10 @@ def ros_client():
 
 
 @pytest.fixture(scope="module")
-def node(tmp_path_factory, ros_client):
+def node(tmp_path_factory, ros_client, node_model):
     log = tmp_path_factory.mktemp("node") / "predictor_node.log"
     proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
-                   "-p", f"model_path:={model_for_tests(tmp_path_factory)}"], log)
+                   "-p", f"model_path:={node_model}"], log)
     try:
         assert ros_client.wait_for({ros_client.pub_odom: 1, ros_client.pub_motor: 1}, 60), log.read_text()
         yield proc, log
@@ -122,19 +111,19 @@ def test_candidate_batch_in_one_message_out(node, ros_client):
 
 @pytest.mark.parametrize("newest_only", [True, False])
 def test_queued_odometry_all_enter_history_and_only_the_newest_is_forecast(ros_client, tmp_path_factory,
-                                                                         newest_only):
+                                                                         node_model, newest_only):
     """A node that fell behind (5 odometry messages waiting): with forecast_newest_only every message still
     enters the history but one forecast is made, for the newest; without it, one forecast per message."""
     from nav_msgs.msg import Odometry
     from rclpy.parameter import Parameter
 
     from lhdyn_ros.node.predictor_node import PredictorNode
-    from lhdyn_ros.node.replay import QOS, motor_msg, odometry_msg
+    from lhdyn_ros.tools.replay import QOS, motor_msg, odometry_msg
 
     topic = f"/odom_queue_test_{int(newest_only)}"
     trace = tmp_path_factory.mktemp("trace") / "trace.npz"
     node = PredictorNode(namespace="queue_test", parameter_overrides=[
-        Parameter("model_path", value=model_for_tests(tmp_path_factory)), Parameter("odom_topic", value=topic),
+        Parameter("model_path", value=node_model), Parameter("odom_topic", value=topic),
         Parameter("motor_topic", value="/motor_queue_test"), Parameter("motor_stale_s", value=1e3),
         Parameter("forecast_newest_only", value=newest_only), Parameter("trace_path", value=str(trace))])
     pub = ros_client.create_publisher(Odometry, topic, QOS)

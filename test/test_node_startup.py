@@ -6,7 +6,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticStatus
 from nav_msgs.srv import GetPlan
 
-from lhdyn_ros.node.replay import ReplayClient, launch, stop
+from lhdyn_ros.tools.replay import ReplayClient, launch, stop
 
 from test_node_robust import Feeder
 
@@ -43,3 +43,53 @@ def test_bad_model_keeps_node_up_and_reports_it(tmp_path, kind):
         stop(proc)
         if rclpy.ok():
             rclpy.shutdown()
+
+
+def test_parameters_are_described_and_read_only(tmp_path, node_model):
+    """A real rclpy parameter client against the node: descriptors carry the ranges and choices, and a
+    runtime set of any parameter is refused (the node reads them once at start-up)."""
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    log = tmp_path / "node.log"
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
+                   "-p", f"model_path:={node_model}"], log)
+    rclpy.init()
+    node = Node("param_test_client")
+    try:
+        cli = AsyncParameterClient(node, "predictor_node")
+        assert cli.wait_for_services(timeout_sec=60.0), log.read_text()
+
+        def call(fut):
+            rclpy.spin_until_future_complete(node, fut, timeout_sec=20.0)
+            assert fut.done(), log.read_text()
+            return fut.result()
+        desc = {d.name: d for d in call(cli.describe_parameters(["horizon", "twist_frame", "max_gap_s"])).descriptors}
+        assert desc["horizon"].read_only and desc["horizon"].integer_range[0].to_value == 1000
+        assert desc["twist_frame"].additional_constraints == "one of: body, world"
+        assert desc["max_gap_s"].floating_point_range[0].from_value == 0.001
+        results = call(cli.set_parameters([Parameter("horizon", value=30), Parameter("twist_frame", value="world")]))
+        assert [r.successful for r in results.results] == [False, False]
+        assert all("read-only" in r.reason for r in results.results), results
+        values = call(cli.get_parameters(["horizon", "twist_frame"])).values
+        assert (values[0].integer_value, values[1].string_value) == (60, "body")
+        assert proc.poll() is None
+    finally:
+        node.destroy_node()
+        stop(proc)
+        rclpy.shutdown()
+
+
+@pytest.mark.parametrize("arg, text", [("horizon:=0", "parameter horizon"), ("twist_frame:=up", "one of: body, world"),
+                                       ("max_gap_s:=1", "parameter max_gap_s")])
+def test_bad_parameter_value_exits_with_one_line(tmp_path, arg, text):
+    import subprocess
+
+    from lhdyn_ros import resources
+    r = subprocess.run([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p", arg],
+                       env=resources.loopback_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    errors = [line for line in r.stderr.splitlines() if line.startswith("predictor_node: error:")]
+    assert len(errors) == 1 and text in errors[0], r.stderr
+    assert "Traceback" not in r.stderr

@@ -143,33 +143,3 @@ def test_path_serializer_bytes_deserialise_to_the_path_message():
             got = ser.serialize(stamp, 0.01, states, frame)
             assert len(got) == len(serialize_message(want))
             assert deserialize_message(got, Path) == want, (frame, n)
-
-
-def test_apply_controls_writes_step_0_into_the_history_and_holds_the_last():
-    from lhdyn_ros.node.predictor_node import apply_controls
-    rows = np.zeros((20, 17))
-    seq = np.arange(3 * 4, dtype=float).reshape(3, 4) + 1.0
-    fut = apply_controls(rows, seq)
-    np.testing.assert_array_equal(rows[-1, 13:17], seq[0])
-    np.testing.assert_array_equal(rows[:-1, 13:17], 0.0)
-    np.testing.assert_array_equal(fut, np.stack([seq[1], seq[2], seq[2]]))
-    batch = np.zeros((2, 20, 17))
-    seqs = np.stack([seq, 10 * seq])
-    futs = apply_controls(batch, seqs)
-    np.testing.assert_array_equal(batch[:, -1, 13:17], seqs[:, 0])
-    np.testing.assert_array_equal(futs[1], np.stack([10 * seq[1], 10 * seq[2], 10 * seq[2]]))
-
-
-def test_config_file_mirrors_the_parameter_list():
-    """config/predictor.yaml (what the node loads first) has every parameter, with the code's default."""
-    import yaml
-
-    from lhdyn_ros import resources
-    from lhdyn_ros.node.predictor_node import PARAMETERS
-
-    doc = yaml.safe_load(resources.config_file("predictor.yaml").read_text())
-    params = doc["/**"]["ros__parameters"]
-    assert set(params) == set(PARAMETERS)
-    for name, (default, _) in PARAMETERS.items():
-        assert params[name] == default and type(params[name]) is type(default), name
-

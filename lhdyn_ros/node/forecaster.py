@@ -289,31 +289,40 @@ class Forecaster:
         return Skip("forecast_nonfinite", f"{what} not finite from finite inputs: the model "
                     f"({self.p['model_path'] or 'bundled'}) diverges on this state; not published", error=True)
 
-    def candidates(self, msg, now: float) -> CandidateForecasts | Skip:
-        """The forecasts of a ``~/candidates`` message (K, T, 4) from the newest odometry."""
+    def candidate_layout(self, msg) -> tuple | Skip:
+        """``(K, T)`` of a ``~/candidates`` message from its layout alone (cheap: no data read), or why not."""
         if self.engine is None:
             return Skip("no_model", "candidates ignored: no model loaded", error=True)
         dims = [int(d.size) for d in msg.layout.dim]
+        if len(dims) != 3:
+            return Skip("candidates_bad", f"dropped candidates: layout has {len(dims)} dims, expected 3 (K, T, 4)")
+        k, steps = dims[0], dims[1]
+        if not 1 <= steps <= 10 * self.horizon:
+            return Skip("candidates_bad", f"dropped candidates: {steps} steps out of range 1..{10 * self.horizon}")
+        if not 1 <= k <= int(self.p["max_candidates"]):
+            return Skip("candidates_bad", f"dropped candidates: {k} candidates, the limit is max_candidates "
+                        f"{self.p['max_candidates']}")
+        need = k * steps * (4 * 8 + state.STATE_DIM * 4 * 2)  # controls (f64), results and message (f32)
+        if need > int(self.p["candidate_memory_mb"]) * 2**20 // 2:
+            return Skip("candidates_too_large", f"dropped candidates: {k} x {steps} steps needs {need / 2**20:.0f} "
+                        f"MiB for controls and results, over half of candidate_memory_mb "
+                        f"{self.p['candidate_memory_mb']} MiB")
+        return k, steps
+
+    def candidates(self, msg, now: float) -> CandidateForecasts | Skip:
+        """The forecasts of a ``~/candidates`` message (K, T, 4) from the newest odometry."""
+        layout = self.candidate_layout(msg)
+        if isinstance(layout, Skip):
+            return layout
         try:
-            if len(dims) != 3:
-                raise convert.BadInput(f"~/candidates: layout has {len(dims)} dims, expected 3 (K, T, 4)")
-            if dims[1] < 1 or dims[1] > 10 * self.horizon:
-                raise convert.BadInput(f"~/candidates: {dims[1]} steps out of range 1..{10 * self.horizon}")
-            k, steps = dims[0], dims[1]
-            need = k * steps * (4 * 8 + state.STATE_DIM * 4 * 2)  # controls (f64), results and message (f32)
-            limit = int(self.p["candidate_memory_mb"]) * 2**20 // 2
-            if need > limit:
-                return Skip("candidates_too_large", f"dropped candidates: {k} x {steps} steps needs "
-                            f"{need / 2**20:.0f} MiB for controls and results, over half of candidate_memory_mb "
-                            f"{self.p['candidate_memory_mb']} MiB")
-            cand = convert.multiarray_in(msg, (steps, 4), self.p["motor_units"], "~/candidates",
+            cand = convert.multiarray_in(msg, (layout[1], 4), self.p["motor_units"], "~/candidates",
                                          max_lead=int(self.p["max_candidates"]))
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
         rows = self.history_rows(self.ring.newest_t, now)
         if isinstance(rows, Skip):
             return rows
-        out = np.empty((len(cand), steps, state.STATE_DIM), dtype=np.float32)
+        out = np.empty((len(cand), layout[1], state.STATE_DIM), dtype=np.float32)
         self.candidate_engine.forecast_candidates(rows, cand, out=out)
         if not np.all(np.isfinite(out)):
             return self._model_fault("candidate forecasts")

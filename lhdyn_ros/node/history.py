@@ -48,9 +48,6 @@ class SampleRing:
     def newest_t(self) -> float | None:
         return float(self.t[(self.head - 1) % self.capacity]) if self.count else None
 
-    def newest_row(self) -> np.ndarray | None:
-        return self.rows[(self.head - 1) % self.capacity] if self.count else None
-
     def push(self, t: float, row: np.ndarray) -> str | None:
         """Add one sample. Returns ``None`` when accepted, else why it was not (the ring is unchanged),
         or ``"reset"`` when a large backwards jump restarted the history with this sample."""

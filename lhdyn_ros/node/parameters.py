@@ -134,8 +134,10 @@ def declare(node) -> dict:
         try:
             node.declare_parameter(p.name, p.default, descriptor(p))
         except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
-            must = f"a {type(p.default).__name__} {p.constraint()}".strip()
-            raise LhdynError(f"{exc} (must be {must})", f"parameter {p.name}",
+            kind = {bool: "true or false", int: "an integer", float: "a floating-point number (1.0, not 1)",
+                    str: "a string"}[type(p.default)]
+            what = "wrong type" if isinstance(exc, InvalidParameterTypeException) else "out of range"
+            raise LhdynError(f"{what}: must be {kind} {p.constraint()}".rstrip(), f"parameter {p.name}",
                              hint="fix config/predictor.yaml or the --ros-args -p value") from None
     return check({p.name: node.get_parameter(p.name).value for p in PARAMETERS})
 

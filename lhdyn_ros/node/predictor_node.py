@@ -17,9 +17,8 @@ Service ``~/get_forecast`` (``nav_msgs/srv/GetPlan``; the request fields are ign
 forecast Path. Future controls: the last motor command held, or the latest ``~/planned_controls`` while it
 is younger than ``planned_controls_timeout_s``. Parameters: :mod:`.parameters` (read-only, declared with their
 ranges and choices; ``config/predictor.yaml`` is generated from them). The node is wiring only: parameters ->
-QoS -> callbacks -> publish; what it does with a message is :class:`.forecaster.Forecaster`'s. Candidate
-batches and the service have their own callback groups, so on the multi-threaded executor of :func:`main`
-neither holds up the odometry forecasts. Bad input never crashes the node and never yields a NaN
+QoS -> callbacks -> publish; what it does with a message is :class:`.forecaster.Forecaster`'s. A candidate
+batch is computed in a thread of its own, so it never holds up the odometry forecasts. Bad input never crashes the node and never yields a NaN
 forecast: the message is dropped, a throttled warning names the cause, ``/diagnostics`` shows it, and forecasts resume with good data.
 """
 from __future__ import annotations
@@ -30,7 +29,6 @@ import time
 
 import rclpy
 import rclpy.executors
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, DurabilityPolicy
 from nav_msgs.msg import Odometry, Path
@@ -46,7 +44,6 @@ from .forecaster import Skip, default_model_path
 from .health import ERROR, WARN, Health
 
 __all__ = ["PredictorNode", "default_model_path", "main"]
-EXECUTOR_THREADS = 4  # odometry, a candidate batch, refusing the next one meanwhile, the service
 
 
 def _qos(depth, reliable: bool = True) -> QoSProfile:
@@ -92,11 +89,8 @@ class PredictorNode(Node):
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         self.create_subscription(motor_cls, p["motor_topic"], self.on_motors, _qos(p["qos_depth"], reliable_in))
         self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, _qos(p["qos_depth"]))
-        # a batch computes in its own executor thread; one arriving meanwhile is refused at once, not queued
-        self.create_subscription(Float32MultiArray, "~/candidates", self.on_candidates, _qos(p["qos_depth"]),
-                                 callback_group=ReentrantCallbackGroup())
-        self.create_service(GetPlan, "~/get_forecast", self.on_get_forecast, qos_profile=_qos(p["service_qos_depth"]),
-                            callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(Float32MultiArray, "~/candidates", self.on_candidates, _qos(p["qos_depth"]))
+        self.create_service(GetPlan, "~/get_forecast", self.on_get_forecast, qos_profile=_qos(p["service_qos_depth"]))
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         if p["publish_mode"] == "rate":
             self.create_timer(1.0 / float(p["publish_rate_hz"]), self.on_timer)
@@ -155,8 +149,16 @@ class PredictorNode(Node):
         self.publish(self.fc.timer_forecast(time.monotonic()))
 
     def on_candidates(self, msg: Float32MultiArray) -> None:
+        """A batch is computed in a thread of its own (torch releases the GIL), so odometry forecasts go on;
+        one arriving meanwhile is refused at once rather than queued."""
+        layout = self.fc.candidate_layout(msg)
+        if isinstance(layout, Skip):
+            return self.report(layout)
         if not self._candidates_busy.acquire(blocking=False):
             return self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
+        threading.Thread(target=self._candidates_job, args=(msg,), name="candidates", daemon=True).start()
+
+    def _candidates_job(self, msg: Float32MultiArray) -> None:
         try:
             r = self.fc.candidates(msg, time.monotonic())
             if isinstance(r, Skip):
@@ -226,9 +228,7 @@ def main(argv=None) -> int:
     code = 0
     try:
         node = PredictorNode()
-        executor = rclpy.executors.MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
-        executor.add_node(node)
-        executor.spin()
+        rclpy.spin(node)
     except LhdynError as exc:
         print(f"predictor_node: error: {exc.line()}", file=sys.stderr)
         code = 2

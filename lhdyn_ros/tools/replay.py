@@ -7,7 +7,7 @@ recorded pace, subscribes to the node's ``~/forecast`` (and optionally to an ech
 :class:`EchoNode`), and records receive latencies and every forecast. :func:`accuracy` compares the
 forecasts with the flight's recorded future.
 
-``python -m lhdyn_ros.node.replay echo`` runs the bare echo node (odometry in, the same message out on
+``python -m lhdyn_ros.tools.replay echo`` runs the bare echo node (odometry in, the same message out on
 ``/odom_echo``): the latency floor of rclpy + DDS on this machine, the baseline of the latency bar.
 """
 from __future__ import annotations
@@ -29,13 +29,13 @@ from std_msgs.msg import Float32MultiArray
 
 from .. import quaternion as quat
 from ..data.resample import bracket, lerp
-from . import convert
+from ..node import convert
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
 
 
 @dataclass
-class Flight:
+class RecordedFlight:
     """One recorded flight's raw streams: odometry ``t`` (s from the flight start), ``p``, ``q`` (w,x,y,z),
     ``v_world``, ``w_body``; motors ``tu``, ``u`` (rad/s)."""
 
@@ -68,14 +68,14 @@ def load_flights(paths, seconds: float | None = None) -> list:
         keep = slice(None) if seconds is None else t <= seconds
         tu = s.motors.t - t0
         keep_u = slice(None) if seconds is None else tu <= seconds
-        flights.append(Flight(
+        flights.append(RecordedFlight(
             name=str(getattr(path, "name", path)), t=t[keep], p=s.odom.p[keep], q=quat.normalize(s.odom.q[keep]),
             v_world=s.odom.v_world[keep], w_body=s.odom.w_body[keep], tu=tu[keep_u], u=s.motors.u[keep_u],
             frame_id=s.frame_id or "world", child_frame_id=s.child_frame_id or "base_link"))
     return flights
 
 
-def odometry_msg(flight: Flight, i: int, stamp_ns: int, frame_id: str | None = None) -> Odometry:
+def odometry_msg(flight: RecordedFlight, i: int, stamp_ns: int, frame_id: str | None = None) -> Odometry:
     m = Odometry()
     m.header.stamp = convert.ns_to_stamp(stamp_ns)
     m.header.frame_id = frame_id or flight.frame_id
@@ -179,8 +179,7 @@ class ReplayClient(Node):
         while time.monotonic() < end:
             rclpy.spin_once(self, timeout_sec=min(0.02, max(0.0, end - time.monotonic())))
 
-    def replay(self, flights, rate_hz: float | None = 100.0, gap_s: float = 0.5, speed: float = 1.0,
-               motor_units_scale: float = 1.0) -> None:
+    def replay(self, flights, rate_hz: float | None = 100.0, gap_s: float = 0.5, speed: float = 1.0) -> None:
         """Publish the flights one after the other (``gap_s`` of silence between them) at ``speed`` x real
         time; odometry decimated to ``rate_hz`` (None: as recorded). Stamps: now + time in flight."""
         base_ns = self.get_clock().now().nanoseconds
@@ -205,7 +204,7 @@ class ReplayClient(Node):
                     else:
                         time.sleep(left)
                 if kind < 0:
-                    self.pub_motor.publish(motor_msg(f.u[i] * motor_units_scale))
+                    self.pub_motor.publish(motor_msg(f.u[i]))
                 else:
                     stamp = base_ns + int(round((offset + t) * 1e9))
                     msg = odometry_msg(f, i, stamp)
@@ -264,8 +263,8 @@ class EchoNode(Node):
 
     def __init__(self, topic: str = "/odom", out: str = "/odom_echo"):
         super().__init__("lhdyn_odom_echo")
-        from .predictor_node import PARAMETERS
-        depth = PARAMETERS["qos_depth"][0]
+        from ..node.parameters import BY_NAME
+        depth = BY_NAME["qos_depth"].default
         qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
         self.pub = self.create_publisher(Odometry, out, QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                                                                    reliability=ReliabilityPolicy.RELIABLE))
@@ -273,7 +272,7 @@ class EchoNode(Node):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m lhdyn_ros.node.replay")
+    ap = argparse.ArgumentParser(prog="python -m lhdyn_ros.tools.replay")
     ap.add_argument("what", choices=["echo"])
     args, rest = ap.parse_known_args(sys.argv[1:] if argv is None else argv)
     rclpy.init(args=[sys.argv[0]] + rest)
