@@ -57,18 +57,18 @@
     ring_capacity: 1024
     # largest K accepted on ~/candidates (from 1 to 65536)
     max_candidates: 1024
-    # MiB a ~/candidates batch may use: half for the engine's buffers (the batch is computed in as many
-    # parts as that takes), half for its controls and results; a batch whose controls and results alone
-    # need more is refused (from 4 to 65536)
+    # MiB a ~/candidates batch may use: its controls and results (K x T x 204 bytes) and, in the rest,
+    # the engine's buffers (the batch is computed in as many parts as that takes); a batch whose
+    # controls and results alone do not fit is refused (from 4 to 65536)
     candidate_memory_mb: 256
     # queue depth of the publishers and of the command subscriptions (from 1 to 10000)
     qos_depth: 10
     # queue depth of the odometry subscription: when forecasting falls behind, older messages are shed,
     # so latency stays bounded (from 1 to 10000)
     odom_qos_depth: 5
-    # queue depth of ~/get_forecast requests: calls arriving at once beyond it are lost by DDS (from 1
-    # to 100000)
-    service_qos_depth: 1000
+    # queue depth of ~/get_forecast requests and responses: calls in flight at once beyond it are lost
+    # by DDS (from 1 to 100000)
+    service_qos_depth: 4096
     # QoS reliability of the odometry and motor subscriptions: best_effort (accepts any publisher) or
     # reliable
     input_reliability: "best_effort"

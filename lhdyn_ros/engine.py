@@ -385,13 +385,23 @@ class ForecastEngine:
 
     # ------------------------------------------------------------------------------------------ buffers
     def buffer_bytes(self, batch: int, steps: int) -> int:
-        """Bytes of the buffers one forecast of ``batch`` x ``steps`` uses (float32)."""
+        """Bytes one forecast of ``batch`` x ``steps`` holds: its buffers (float32, kept) and the temporaries
+        of the call (inputs as float32, the result in float32 and float64, the history pass's im2col)."""
         columns = _S_DIM + 2 * sum(self._fast.channels) if self.mode == "fast" else state.ROW_DIM
-        return 4 * int(batch) * (self.history + int(steps)) * columns
+        kernel = self._fast.kernel if self.mode == "fast" else 1
+        per_sample = (4 * (self.history + steps) * columns + steps * (4 * 4 + state.STATE_DIM * 12)
+                      + self.history * 4 * (state.ROW_DIM + 2 * kernel * max(columns, _S_DIM)))
+        return int(batch) * per_sample
 
     def buffered_bytes(self) -> int:
         """Bytes of the buffers kept now."""
         return sum(self.buffer_bytes(b, s) for b, s in self._buffers)
+
+    def trim(self, room: int = 0) -> None:
+        """Free the least recently used buffers until ``room`` more bytes fit under ``max_buffer_bytes``."""
+        while self._buffers and self.max_buffer_bytes is not None and \
+                self.buffered_bytes() + room > self.max_buffer_bytes:
+            del self._buffers[next(iter(self._buffers))]
 
     def max_batch(self, steps: int) -> int:
         """The largest batch whose buffers fit ``max_buffer_bytes`` at ``steps`` (0: none; no bound: huge)."""
@@ -408,8 +418,7 @@ class ForecastEngine:
                 if need > self.max_buffer_bytes:
                     raise BufferLimit(f"{batch} x {steps} steps needs {need / 2**20:.1f} MiB of engine buffers, "
                                       f"over the bound of {self.max_buffer_bytes / 2**20:.1f} MiB")
-                while self._buffers and self.buffered_bytes() + need > self.max_buffer_bytes:
-                    del self._buffers[next(iter(self._buffers))]
+                self.trim(need)
             length = self.history + steps
             if self.mode == "fast":
                 S = torch.zeros(batch, length, _S_DIM)
@@ -461,6 +470,7 @@ class ForecastEngine:
         kind of ``controls``; ``out``: an array of that shape to fill instead). Computed in as many batches
         as ``max_buffer_bytes`` needs, so any K fits; :class:`BufferLimit` if not even one candidate does."""
         k, steps = controls.shape[0], controls.shape[1]
+        self.trim()
         chunk = self.max_batch(steps)
         if chunk < 1:
             self._get_buffers(1, steps)  # raises BufferLimit with the figures

@@ -12,7 +12,7 @@ from lhdyn_ros import checkpoint, quaternion as quat, state
 from lhdyn_ros import model as M
 from lhdyn_ros.errors import ModelError
 from lhdyn_ros.node import convert, parameters
-from lhdyn_ros.node.forecaster import (FUTURE_CONFIRM, MAX_FRAME_ID, Accepted, Forecast, Forecaster, Skip,
+from lhdyn_ros.node.forecaster import (FUTURE_CONFIRM, candidate_bytes, MAX_FRAME_ID, Accepted, Forecast, Forecaster, Skip,
                                        load_engines)
 
 DT_NS = 10_000_000
@@ -213,7 +213,14 @@ def test_candidate_batch_over_the_memory_bound_is_refused_naming_it(engines):
     c.feed(30)
     big = convert.multiarray_out(np.full((1024, 600, 4), 800.0, np.float32), ["c", "step", "motor"])
     r = c.fc.candidates(big, c.now)
-    assert r.key == "candidates_too_large" and "candidate_memory_mb 4 MiB" in r.text
+    assert r.key == "candidates_too_large" and "over candidate_memory_mb 4 MiB" in r.text
+    # a batch that fits is computed in parts, the engine's buffers within what the batch leaves
+    small = np.tile(U, (40, 60, 1))  # the held motor speeds: each equals the odometry forecast
+    r = c.fc.candidates(convert.multiarray_out(small, ["c", "step", "motor"]), c.now)
+    assert r.states.shape == (40, 60, 13)
+    assert c.fc.candidate_engine.buffered_bytes() <= 4 * 2**20 - candidate_bytes(40, 60)
+    f = c.forecast()
+    np.testing.assert_allclose(r.states[17], f.states, atol=2e-4)
 
 
 def test_one_future_stamp_is_dropped_not_adopted(live):
@@ -307,3 +314,21 @@ def test_parameter_records_checks_and_config_file():
         with pytest.raises(LhdynError, match=f"parameter {name}"):
             parameters.check(dict(parameters.defaults(), **{name: bad}))
     assert math.isclose(parameters.check(parameters.defaults())["max_gap_s"], 0.05)
+
+
+def test_worker_runs_one_job_at_a_time_and_refuses_meanwhile():
+    import threading
+
+    from lhdyn_ros.node.forecaster import Worker
+    gate, done = threading.Event(), []
+    w = Worker(lambda x: (gate.wait(5), done.append(x)), "test")
+    assert w.submit(1) and not w.submit(2)
+    gate.set()
+    for _ in range(100):
+        if done and w.submit(3):
+            break
+        threading.Event().wait(0.01)
+    else:
+        raise AssertionError("the worker did not become free")
+    w.stop()
+    assert done[0] == 1

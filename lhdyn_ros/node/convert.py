@@ -126,7 +126,7 @@ def multiarray_out(arr: np.ndarray, labels: list[str]) -> Float32MultiArray:
         msg.layout.dim.append(MultiArrayDimension(label=label, size=int(size), stride=int(stride)))
         stride //= max(int(size), 1)
     data = array.array("f")
-    data.frombytes(arr.tobytes())
+    data.frombytes(memoryview(arr).cast("B"))  # one copy, straight from the array's buffer
     msg.data = data
     return msg
 

@@ -13,6 +13,9 @@ Controls, everywhere (plans, candidates, held motor speeds): control j of a sequ
 """
 from __future__ import annotations
 
+import os
+import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -78,6 +81,13 @@ class CandidateForecasts:
     label: str
 
 
+def candidate_bytes(k: int, steps: int) -> int:
+    """Bytes a batch of ``k`` candidates of ``steps`` holds besides the engine's buffers: the message's
+    controls (float32) and their float64 copy, the results (float32), the outgoing message's copy of them
+    and its serialized form."""
+    return k * steps * (4 * 4 + 4 * 8 + 3 * state.STATE_DIM * 4)
+
+
 def default_model_path() -> str:
     """The bundled model, served when ``model_path`` is empty."""
     from .. import resources
@@ -95,8 +105,8 @@ def load_engines(p: dict):
     if engine.history > int(p["ring_capacity"]):
         raise ModelError(f"config history {engine.history} is longer than ring_capacity {p['ring_capacity']}",
                          path, hint="raise ring_capacity or use a model with a shorter history")
-    half = int(p["candidate_memory_mb"]) * 2**20 // 2
-    return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=half)
+    budget = int(p["candidate_memory_mb"]) * 2**20  # lowered by each batch's own arrays (candidate_bytes)
+    return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=budget)
 
 
 def build(p: dict) -> "Forecaster":
@@ -302,11 +312,11 @@ class Forecaster:
         if not 1 <= k <= int(self.p["max_candidates"]):
             return Skip("candidates_bad", f"dropped candidates: {k} candidates, the limit is max_candidates "
                         f"{self.p['max_candidates']}")
-        need = k * steps * (4 * 8 + state.STATE_DIM * 4 * 2)  # controls (f64), results and message (f32)
-        if need > int(self.p["candidate_memory_mb"]) * 2**20 // 2:
-            return Skip("candidates_too_large", f"dropped candidates: {k} x {steps} steps needs {need / 2**20:.0f} "
-                        f"MiB for controls and results, over half of candidate_memory_mb "
-                        f"{self.p['candidate_memory_mb']} MiB")
+        budget = int(self.p["candidate_memory_mb"]) * 2**20
+        if candidate_bytes(k, steps) + self.candidate_engine.buffer_bytes(1, steps) > budget:
+            return Skip("candidates_too_large", f"dropped candidates: {k} x {steps} steps needs "
+                        f"{candidate_bytes(k, steps) / 2**20:.0f} MiB for its controls and results alone, "
+                        f"over candidate_memory_mb {self.p['candidate_memory_mb']} MiB")
         return k, steps
 
     def candidates(self, msg, now: float) -> CandidateForecasts | Skip:
@@ -321,9 +331,11 @@ class Forecaster:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
         rows = self.history_rows(self.ring.newest_t, now)
         if isinstance(rows, Skip):
-            return rows
+            return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)
         out = np.empty((len(cand), layout[1], state.STATE_DIM), dtype=np.float32)
-        self.candidate_engine.forecast_candidates(rows, cand, out=out)
+        engine = self.candidate_engine  # the rest of the budget for its buffers: computed in that many parts
+        engine.max_buffer_bytes = int(self.p["candidate_memory_mb"]) * 2**20 - candidate_bytes(*layout)
+        engine.forecast_candidates(rows, cand, out=out)
         if not np.all(np.isfinite(out)):
             return self._model_fault("candidate forecasts")
         return CandidateForecasts(out, msg.layout.dim[0].label or "candidate")
@@ -345,3 +357,38 @@ class Trace:
             rows = list(self.rows)
             np.savez(self.path, stamp_ns=np.array([r[0] for r in rows], dtype=np.int64),
                      times=np.array([r[1:] for r in rows], dtype=float))
+
+
+class Worker:
+    """One job at a time in a thread of its own, at a lower CPU priority than its caller (Linux: nice is
+    per thread), so that on a busy CPU the caller's work goes first. :meth:`submit` refuses (False) while
+    a job runs: nothing queues up behind it."""
+
+    def __init__(self, job, name: str, nice: int = 10):
+        self.job, self.nice = job, nice
+        self._busy = threading.Lock()  # held from submit until the job has finished
+        self._jobs = queue.SimpleQueue()
+        threading.Thread(target=self._run, name=name, daemon=True).start()
+
+    def submit(self, item) -> bool:
+        if not self._busy.acquire(blocking=False):
+            return False
+        self._jobs.put(item)
+        return True
+
+    def stop(self) -> None:
+        self._jobs.put(None)
+
+    def _run(self) -> None:
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+        except (AttributeError, OSError):
+            pass
+        while (item := self._jobs.get()) is not None:
+            try:
+                self.job(item)
+            except Exception as exc:  # a bug in one job must not end the thread
+                print(f"lhdyn_ros: {threading.current_thread().name}: {type(exc).__name__}: {exc}", file=sys.stderr)
+            finally:
+                item = None  # the job's input is freed before the next is accepted
+                self._busy.release()

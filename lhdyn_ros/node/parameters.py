@@ -72,14 +72,14 @@ PARAMETERS = (
     Param("ring_capacity", 1024, "odometry samples kept (bounded memory whatever the input rate)",
           range=(2, 1_000_000)),
     Param("max_candidates", 1024, "largest K accepted on ~/candidates", range=(1, 65536)),
-    Param("candidate_memory_mb", 256, "MiB a ~/candidates batch may use: half for the engine's buffers (the "
-          "batch is computed in as many parts as that takes), half for its controls and results; a batch "
-          "whose controls and results alone need more is refused", range=(4, 65536)),
+    Param("candidate_memory_mb", 256, "MiB a ~/candidates batch may use: its controls and results (K x T x 204 "
+          "bytes) and, in the rest, the engine's buffers (the batch is computed in as many parts as that "
+          "takes); a batch whose controls and results alone do not fit is refused", range=(4, 65536)),
     Param("qos_depth", 10, "queue depth of the publishers and of the command subscriptions", range=(1, 10000)),
     Param("odom_qos_depth", 5, "queue depth of the odometry subscription: when forecasting falls behind, older "
           "messages are shed, so latency stays bounded", range=(1, 10000)),
-    Param("service_qos_depth", 1000, "queue depth of ~/get_forecast requests: calls arriving at once beyond it "
-          "are lost by DDS", range=(1, 100000)),
+    Param("service_qos_depth", 4096, "queue depth of ~/get_forecast requests and responses: calls in flight at "
+          "once beyond it are lost by DDS", range=(1, 100000)),
     Param("input_reliability", "best_effort", "QoS reliability of the odometry and motor subscriptions: "
           "best_effort (accepts any publisher) or reliable", ("best_effort", "reliable")),
     Param("warn_throttle_s", 2.0, "a warning with the same cause is logged at most this often",

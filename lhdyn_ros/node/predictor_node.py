@@ -24,7 +24,6 @@ forecast: the message is dropped, a throttled warning names the cause, ``/diagno
 from __future__ import annotations
 
 import sys
-import threading
 import time
 
 import rclpy
@@ -77,7 +76,7 @@ class PredictorNode(Node):
         self._path_serializer = convert.PathSerializer()  # the published Path, as CDR bytes
         self._trace = forecaster.Trace(p["trace_path"]) if p["trace_path"] else None
         self._callback_start = 0.0   # perf_counter at the start of the callback that forecasts
-        self._candidates_busy = threading.Lock()
+        self._candidate_worker = forecaster.Worker(self._candidates_job, "candidates")
         reliable_in = p["input_reliability"] == "reliable"
         self.pub_path = self.create_publisher(Path, "~/forecast", _qos(p["qos_depth"]))
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", _qos(p["qos_depth"]))
@@ -149,24 +148,20 @@ class PredictorNode(Node):
         self.publish(self.fc.timer_forecast(time.monotonic()))
 
     def on_candidates(self, msg: Float32MultiArray) -> None:
-        """A batch is computed in a thread of its own (torch releases the GIL), so odometry forecasts go on;
-        one arriving meanwhile is refused at once rather than queued."""
+        """Checked here, computed in the worker thread (torch releases the GIL, so odometry forecasts go on);
+        a batch arriving while one computes is refused at once rather than queued."""
         layout = self.fc.candidate_layout(msg)
         if isinstance(layout, Skip):
-            return self.report(layout)
-        if not self._candidates_busy.acquire(blocking=False):
-            return self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
-        threading.Thread(target=self._candidates_job, args=(msg,), name="candidates", daemon=True).start()
+            self.report(layout)
+        elif not self._candidate_worker.submit(msg):
+            self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
 
     def _candidates_job(self, msg: Float32MultiArray) -> None:
-        try:
-            r = self.fc.candidates(msg, time.monotonic())
-            if isinstance(r, Skip):
-                return self.report(r)
-            self.pub_cand.publish(convert.multiarray_out(r.states, [r.label, "step", "state"]))
-            self.health.count("candidate_batches")
-        finally:
-            self._candidates_busy.release()
+        r = self.fc.candidates(msg, time.monotonic())
+        if isinstance(r, Skip):
+            return self.report(r)
+        self.pub_cand.publish(convert.multiarray_out(r.states, [r.label, "step", "state"]))
+        self.health.count("candidate_batches")
 
     def publish(self, r) -> None:
         """A forecaster result: a :class:`~.forecaster.Forecast` published, a :class:`Skip` reported."""
@@ -185,8 +180,7 @@ class PredictorNode(Node):
         self.health.good()
 
     def latest_path(self) -> Path | None:
-        """The last published forecast as a ``nav_msgs/msg/Path`` (None before the first one), built once
-        per forecast however many calls ask for it."""
+        """The last published forecast as a Path (None before the first), built once however many ask."""
         latest = self._latest
         if latest is not None and self._served[0] != latest[0]:
             self._served = (latest[0], self._path_builder.fill(latest[0], self.dt, latest[1], latest[2]))
@@ -204,6 +198,7 @@ class PredictorNode(Node):
         self.pub_diag.publish(self.health.diagnostics(self.get_clock().now().to_msg()))
 
     def destroy_node(self):
+        self._candidate_worker.stop()
         try:
             if self._trace is not None:
                 self._trace.write()

@@ -1,0 +1,173 @@
+"""predictor_node under load: large candidate batches beside 100 Hz odometry, then a burst of service calls.
+
+1. The same sample flights (``--seconds``, default 30) are replayed twice at 100 Hz odometry into one node:
+   first alone, then while a second process publishes K x T candidate batches (default 1024 x 600, the
+   largest valid request) on ``~/candidates`` at ``--rate`` Hz. Reported: odometry -> Path latency p50/p99 of
+   both runs (bar: p99 with candidates <= 1.5 x p99 without), the node's peak RSS before and after the
+   candidate run (bar: the growth stays under ``candidate_memory_mb``), and what became of every batch sent
+   (answered on ``~/candidate_forecasts`` or refused, counted on /diagnostics; bar: sent = answered + refused).
+2. ``--calls`` (default 1000) ``~/get_forecast`` calls made at once from ``--clients`` (default 50) clients
+   (each with a response queue as deep as all the calls in flight: on Fast DDS every client's reader
+   receives the responses to all clients of the service); bar: every call answered.
+
+    .venv/bin/python benchmarks/bench_candidates_load.py [--seconds 30] [--k 1024] [--steps 600] [--rate 2] [--calls 1000] [--clients 50]
+"""
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.srv import GetPlan
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float32MultiArray
+
+from lhdyn_ros.node import convert
+from lhdyn_ros.node.forecaster import default_model_path
+from lhdyn_ros.node.parameters import BY_NAME
+from lhdyn_ros.tools.replay import ReplayClient, Received, latency_summary, launch, load_flights, stop
+
+REPO = Path(__file__).resolve().parents[1]
+REFUSALS = ("candidates_busy", "candidates_too_large", "candidates_bad", "candidates_not_ready", "no_model")
+
+
+def publisher(args) -> None:
+    """The candidate source (its own process): K x T batches at ``rate`` Hz for ``seconds``, answers counted."""
+    rclpy.init()
+    node = rclpy.create_node("bench_candidates")
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Float32MultiArray, "/predictor_node/candidates", qos)
+    answers = []
+    node.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts",
+                             lambda m: answers.append(m.layout.dim[0].label), qos)
+    rng = np.random.default_rng(0)
+    cand = (800.0 + rng.uniform(-50, 50, size=(args.k, args.steps, 4))).astype(np.float32)
+    end = time.monotonic() + 30
+    while pub.get_subscription_count() < 1 and time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    sent, start = 0, time.monotonic()
+    while time.monotonic() - start < args.seconds:
+        msg = convert.multiarray_out(cand, [f"batch#{sent}", "step", "motor"])
+        pub.publish(msg)
+        sent += 1
+        due = start + sent / args.rate
+        while time.monotonic() < due:
+            rclpy.spin_once(node, timeout_sec=max(0.0, due - time.monotonic()))
+    end = time.monotonic() + 10  # answers still computing
+    while len(answers) < sent and time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    Path(args.out).write_text(json.dumps({"sent": sent, "answered": len(answers)}))
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def peak_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--k", type=int, default=1024)
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--rate", type=float, default=2.0)
+    ap.add_argument("--calls", type=int, default=1000)
+    ap.add_argument("--clients", type=int, default=50)
+    ap.add_argument("--role", choices=("main", "publisher"), default="main")
+    ap.add_argument("--out", default="/tmp/lhdyn_bench_candidates.json")
+    args = ap.parse_args()
+    if args.role == "publisher":
+        return publisher(args)
+
+    manifest = json.loads((REPO / "bags" / "manifest.json").read_text())
+    flights, total = [], 0.0
+    for f in load_flights([REPO / "bags" / m["bag"] for m in manifest["flights"]]):
+        if total < args.seconds:
+            flights.append(f)
+            total += float(f.t[-1])
+    node_log = "/tmp/lhdyn_bench_candidates_node.log"
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
+                   "-p", f"model_path:={default_model_path()}"], node_log)
+    rclpy.init()
+    c = ReplayClient(receive_raw=True, keep_paths=False)
+    diag = {}
+
+    def on_diag(msg):
+        for s in msg.status:
+            if s.name == "lhdyn_ros: predictor_node":
+                diag.update({kv.key: kv.value for kv in s.values})
+    c.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    pub_proc = None
+    try:
+        if not c.wait_for({c.pub_odom: 1, c.pub_motor: 1}, 60):
+            sys.exit(f"predictor_node did not come up; see {node_log}")
+        c.spin_for(1.0)
+
+        def run():
+            c.rx = Received()
+            c.replay(flights, rate_hz=100.0)
+            c.spin_for(1.5)
+            return latency_summary(c.rx)
+        alone = run()
+        rss_alone = peak_rss_mb(proc.pid)
+        Path(args.out).unlink(missing_ok=True)
+        pub_proc = launch([sys.executable, __file__, "--role", "publisher", "--seconds", str(total), "--k",
+                           str(args.k), "--steps", str(args.steps), "--rate", str(args.rate), "--out", args.out],
+                          "/tmp/lhdyn_bench_candidates_pub.log")
+        c.spin_for(2.0)
+        loaded = run()
+        pub_proc.wait(60)
+        c.spin_for(2.5)  # two diagnostics periods
+        rss_loaded = peak_rss_mb(proc.pid)
+        batches = json.loads(Path(args.out).read_text())
+
+        # the service burst
+        # every client's response reader sees the responses to all clients: as deep as all calls in flight
+        qos = QoSProfile(depth=args.calls + 10, reliability=ReliabilityPolicy.RELIABLE)
+        clients = [c.create_client(GetPlan, "/predictor_node/get_forecast", qos_profile=qos)
+                   for _ in range(args.clients)]
+        for cli in clients:
+            cli.wait_for_service(timeout_sec=10.0)
+        t0 = time.perf_counter()
+        futures = [clients[i % args.clients].call_async(GetPlan.Request()) for i in range(args.calls)]
+        end = time.monotonic() + 60
+        while not all(f.done() for f in futures) and time.monotonic() < end:
+            rclpy.spin_once(c, timeout_sec=0.05)
+        took = time.perf_counter() - t0
+        answered = sum(1 for f in futures if f.done() and len(f.result().plan.poses) > 0)
+    finally:
+        if pub_proc is not None:
+            stop(pub_proc)
+        stop(proc)
+        c.destroy_node()
+        rclpy.shutdown()
+    a, b = alone["forecast"], loaded["forecast"]
+    refused = {k: int(diag.get(f"count.{k}", 0)) for k in REFUSALS if int(diag.get(f"count.{k}", 0))}
+    done = int(diag.get("count.candidate_batches", 0))
+    bound = BY_NAME["candidate_memory_mb"].default
+    print(f"replayed {len(flights)} flights, {total:.1f} s at 100 Hz odometry, twice; candidates {args.k} x "
+          f"{args.steps} at {args.rate} Hz in the second run")
+    print(f"odometry -> Path without candidates: p50 {a['p50_ms']:.2f} ms  p99 {a['p99_ms']:.2f} ms  "
+          f"(n {a['n']} of {alone['odometry_sent']})")
+    print(f"odometry -> Path with candidates   : p50 {b['p50_ms']:.2f} ms  p99 {b['p99_ms']:.2f} ms  "
+          f"(n {b['n']} of {loaded['odometry_sent']})")
+    print(f"bar: p99 ratio {b['p99_ms'] / a['p99_ms']:.2f} <= 1.5: {'PASS' if b['p99_ms'] <= 1.5 * a['p99_ms'] else 'FAIL'}")
+    print(f"node peak RSS: {rss_alone:.0f} MiB without candidates, {rss_loaded:.0f} MiB after; growth "
+          f"{rss_loaded - rss_alone:.0f} MiB <= candidate_memory_mb {bound}: "
+          f"{'PASS' if rss_loaded - rss_alone <= bound else 'FAIL'}")
+    total_refused = sum(refused.values())
+    print(f"candidate batches: sent {batches['sent']}, answered {batches['answered']} (node: computed {done}), "
+          f"refused {refused}; bar sent = answered + refused: "
+          f"{'PASS' if batches['sent'] == batches['answered'] + total_refused else 'FAIL'}")
+    print(f"service: {answered} of {args.calls} calls from {args.clients} clients answered with a forecast in "
+          f"{took:.2f} s: {'PASS' if answered == args.calls else 'FAIL'}")
+
+
+if __name__ == "__main__":
+    main()
