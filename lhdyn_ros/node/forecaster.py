@@ -27,7 +27,6 @@ from ..errors import LhdynError, ModelError
 from . import convert
 from .history import NotReady, SampleRing
 
-BUNDLED_MODEL = "compact_tcn.pt"
 #: longest accepted odometry header.frame_id (characters); it is copied into every published pose
 MAX_FRAME_ID = 256
 #: builtin_interfaces/Time seconds are int32: no forecast stamp may pass this
@@ -91,7 +90,7 @@ def candidate_bytes(k: int, steps: int) -> int:
 def default_model_path() -> str:
     """The bundled model, served when ``model_path`` is empty."""
     from .. import resources
-    return str(resources.pretrained_dir() / BUNDLED_MODEL)
+    return str(resources.bundled_model())
 
 
 def load_engines(p: dict):
