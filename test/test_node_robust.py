@@ -8,73 +8,18 @@ import numpy as np
 import pytest
 import rclpy
 import rclpy.qos
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from nav_msgs.msg import Path as PathMsg
+from diagnostic_msgs.msg import DiagnosticStatus
 from nav_msgs.srv import GetPlan
 from std_msgs.msg import Float32MultiArray
 
 from lhdyn_ros.node import convert
-from lhdyn_ros.tools.replay import QOS, ReplayClient, launch, load_flights, motor_msg, odometry_msg, stop
-
-from test_node_ros import BAG
+from lhdyn_ros.tools.replay import ReplayClient, launch, stop
 
 pytestmark = pytest.mark.ros
 
 
-class Feeder:
-    """Streams the sample flight at 100 Hz in real time, sample by sample, with optional corruption."""
-
-    def __init__(self, client: ReplayClient):
-        self.c = client
-        self.f = load_flights([BAG], seconds=14.0)[0]
-        self.i = 0
-        self.stamp = client.get_clock().now().nanoseconds
-        self.paths, self.diag = [], {}
-        client.create_subscription(PathMsg, "/predictor_node/forecast", self.paths.append, QOS)
-        client.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
-
-    def _on_diag(self, msg):
-        for s in msg.status:
-            if s.name == "lhdyn_ros: predictor_node":
-                self.diag = {"level": s.level, "message": s.message, **{kv.key: kv.value for kv in s.values}}
-
-    def count(self, key):
-        return int(self.diag.get(f"count.{key}", 0))
-
-    def run(self, seconds, rate=100.0, motors=True, motor_data=None, mutate=None, dstamp_ns=None):
-        step = int(round(1e9 / rate))
-        t_end = time.monotonic() + seconds
-        next_due = time.monotonic()
-        while time.monotonic() < t_end:
-            i = self.i % len(self.f.t)
-            if motors:
-                self.c.pub_motor.publish(motor_msg(self.f.u[min(i * 2, len(self.f.u) - 1)])
-                                         if motor_data is None else Float32MultiArray(data=motor_data))
-            self.stamp += step if dstamp_ns is None else dstamp_ns
-            msg = odometry_msg(self.f, min(i * 2, len(self.f.t) - 1), self.stamp)
-            if mutate:
-                mutate(msg)
-            self.c.pub_odom.publish(msg)
-            self.i += 1
-            next_due += 1.0 / rate
-            while True:
-                left = next_due - time.monotonic()
-                if left <= 0:
-                    break
-                rclpy.spin_once(self.c, timeout_sec=left)
-
-    def settle(self, seconds=1.2):
-        self.c.spin_for(seconds)
-
-    def forecasts_during(self, seconds, **kw):
-        n0 = len(self.paths)
-        self.run(seconds, **kw)
-        self.c.spin_for(0.2)
-        return len(self.paths) - n0
-
-
 @pytest.fixture(scope="module")
-def live(tmp_path_factory, node_model):
+def live(tmp_path_factory, node_model, make_feeder):
     log = tmp_path_factory.mktemp("robust") / "node.log"
     proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
                    "-p", f"model_path:={node_model}", "-p", "warn_throttle_s:=0.5"], log)
@@ -82,7 +27,7 @@ def live(tmp_path_factory, node_model):
         rclpy.init()
         client = ReplayClient()
         assert client.wait_for({client.pub_odom: 1, client.pub_motor: 1}, 60), log.read_text()
-        feeder = Feeder(client)
+        feeder = make_feeder(client)
         assert feeder.forecasts_during(1.0) > 40, log.read_text()[-3000:]
         yield proc, feeder, log
     finally:

@@ -22,7 +22,7 @@ from lhdyn_ros.tools.replay import ReplayClient, accuracy, launch, latency_summa
 
 pytestmark = pytest.mark.ros
 REPO = Path(__file__).resolve().parents[1]
-BAG = REPO / "bags" / "flight_000_lemniscate"
+BAG = REPO / "bags" / "flight_000_lemniscate"  # conftest.SAMPLE_BAG
 
 
 @pytest.fixture(scope="module")

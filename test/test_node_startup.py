@@ -8,13 +8,11 @@ from nav_msgs.srv import GetPlan
 
 from lhdyn_ros.tools.replay import ReplayClient, launch, stop
 
-from test_node_robust import Feeder
-
 pytestmark = pytest.mark.ros
 
 
 @pytest.mark.parametrize("kind", ["missing", "incompatible"])
-def test_bad_model_keeps_node_up_and_reports_it(tmp_path, kind):
+def test_bad_model_keeps_node_up_and_reports_it(tmp_path, kind, make_feeder):
     log = tmp_path / "node.log"
     missing = tmp_path / "nope.pt"
     if kind == "incompatible":
@@ -26,7 +24,7 @@ def test_bad_model_keeps_node_up_and_reports_it(tmp_path, kind):
         rclpy.init()
         client = ReplayClient()
         assert client.wait_for({client.pub_odom: 1}, 60), log.read_text()
-        feeder = Feeder(client)
+        feeder = make_feeder(client)
         n = feeder.forecasts_during(0.6)
         feeder.settle(0.8)
         assert proc.poll() is None, log.read_text()
