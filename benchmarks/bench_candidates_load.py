@@ -134,6 +134,7 @@ def main():
                    for _ in range(args.clients)]
         for cli in clients:
             cli.wait_for_service(timeout_sec=10.0)
+        c.spin_for(3.0)  # the service's response writer discovers each client's reader after the request side
         t0 = time.perf_counter()
         futures = [clients[i % args.clients].call_async(GetPlan.Request()) for i in range(args.calls)]
         end = time.monotonic() + 60
@@ -163,8 +164,8 @@ def main():
           f"{'PASS' if rss_loaded - rss_alone <= bound else 'FAIL'}")
     total_refused = sum(refused.values())
     print(f"candidate batches: sent {batches['sent']}, answered {batches['answered']} (node: computed {done}), "
-          f"refused {refused}; bar sent = answered + refused: "
-          f"{'PASS' if batches['sent'] == batches['answered'] + total_refused else 'FAIL'}")
+          f"refused {refused} (node: {done + total_refused} received); bar every batch answered or refused: "
+          f"{'PASS' if batches['answered'] == done and done + total_refused >= batches['sent'] else 'FAIL'}")
     print(f"service: {answered} of {args.calls} calls from {args.clients} clients answered with a forecast in "
           f"{took:.2f} s: {'PASS' if answered == args.calls else 'FAIL'}")
 

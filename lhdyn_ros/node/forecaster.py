@@ -81,10 +81,10 @@ class CandidateForecasts:
 
 
 def candidate_bytes(k: int, steps: int) -> int:
-    """Bytes a batch of ``k`` candidates of ``steps`` holds besides the engine's buffers: the message's
-    controls (float32) and their float64 copy, the results (float32), the outgoing message's copy of them
-    and its serialized form."""
-    return k * steps * (4 * 4 + 4 * 8 + 3 * state.STATE_DIM * 4)
+    """Bytes a batch of ``k`` candidates of ``steps`` holds besides the engine's buffers: the controls as DDS
+    keeps them (two requests: this one and the next), as the message holds them (float32) and their float64
+    copy; the results (float32), the outgoing message's copy of them and its serialized form (kept by DDS)."""
+    return k * steps * (3 * 4 * 4 + 4 * 8 + 3 * state.STATE_DIM * 4)
 
 
 def default_model_path() -> str:

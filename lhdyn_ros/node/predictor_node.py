@@ -80,7 +80,9 @@ class PredictorNode(Node):
         reliable_in = p["input_reliability"] == "reliable"
         self.pub_path = self.create_publisher(Path, "~/forecast", _qos(p["qos_depth"]))
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", _qos(p["qos_depth"]))
-        self.pub_cand = self.create_publisher(Float32MultiArray, "~/candidate_forecasts", _qos(p["qos_depth"]))
+        # candidate batches are large: DDS keeps the last answer and at most two requests (the one computing
+        # and the next, which is refused) - those copies are part of candidate_memory_mb
+        self.pub_cand = self.create_publisher(Float32MultiArray, "~/candidate_forecasts", _qos(1))
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
         self._odom_sub = self.create_subscription(Odometry, p["odom_topic"], self.on_odometry,
                                                   _qos(p["odom_qos_depth"], reliable_in))
@@ -88,7 +90,7 @@ class PredictorNode(Node):
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         self.create_subscription(motor_cls, p["motor_topic"], self.on_motors, _qos(p["qos_depth"], reliable_in))
         self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, _qos(p["qos_depth"]))
-        self.create_subscription(Float32MultiArray, "~/candidates", self.on_candidates, _qos(p["qos_depth"]))
+        self.create_subscription(Float32MultiArray, "~/candidates", self.on_candidates, _qos(2))
         self.create_service(GetPlan, "~/get_forecast", self.on_get_forecast, qos_profile=_qos(p["service_qos_depth"]))
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         if p["publish_mode"] == "rate":
