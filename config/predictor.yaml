@@ -57,7 +57,7 @@
     ring_capacity: 1024
     # largest K accepted on ~/candidates (from 1 to 65536)
     max_candidates: 1024
-    # MiB a ~/candidates batch may use: its controls and results (K x T x 236 bytes) and, in the rest,
+    # MiB a ~/candidates batch may use: its controls and results (K x T x 304 bytes) and, in the rest,
     # the engine's buffers (the batch is computed in as many parts as that takes); a batch whose
     # controls and results alone do not fit is refused (from 4 to 65536)
     candidate_memory_mb: 256

@@ -81,10 +81,12 @@ class CandidateForecasts:
 
 
 def candidate_bytes(k: int, steps: int) -> int:
-    """Bytes a batch of ``k`` candidates of ``steps`` holds besides the engine's buffers: the controls as DDS
-    keeps them (two requests: this one and the next), as the message holds them (float32) and their float64
-    copy; the results (float32), the outgoing message's copy of them and its serialized form (kept by DDS)."""
-    return k * steps * (3 * 4 * 4 + 4 * 8 + 3 * state.STATE_DIM * 4)
+    """Bytes a batch of ``k`` candidates of ``steps`` holds besides the engine's buffers (measured against the
+    node's peak RSS by benchmarks/bench_candidates_load.py). Controls, 96 bytes a (candidate, step): serialized
+    in DDS (this request and the next, refused), rclpy's C message, the Python message (float32) and the
+    float64 copy. Results, 4 x 52 bytes: the float32 array, the outgoing Python message, its C message and its
+    serialized form (kept by DDS)."""
+    return k * steps * (4 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM * 4)
 
 
 def default_model_path() -> str:
