@@ -8,7 +8,7 @@ import torch
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float32MultiArray
 
-from lhdyn_ros import checkpoint, quaternion as quat, state
+from lhdyn_ros import checkpoint, quaternion as quat
 from lhdyn_ros import model as M
 from lhdyn_ros.errors import ModelError
 from lhdyn_ros.node import convert, parameters

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import state
+from ..rollout import DEFAULT_DT
 from ..errors import LhdynError, ModelError
 from . import convert
 from .history import NotReady, SampleRing
@@ -135,7 +136,7 @@ class Forecaster:
         self.p = p
         self.engine, self.candidate_engine = engines if engines is not None else (None, None)
         self.fatal = fatal or (None if engines is not None else "no model")
-        self.dt = self.engine.dt if self.engine is not None else 0.01
+        self.dt = self.engine.dt if self.engine is not None else DEFAULT_DT  # without a model: only logged
         self.history = self.engine.history if self.engine is not None else 1
         self.horizon = int(p["horizon"])
         self.info = {"model": p["model_path"] or default_model_path()}  # for /diagnostics
