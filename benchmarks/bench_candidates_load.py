@@ -1,10 +1,11 @@
 """predictor_node under load: large candidate batches beside 100 Hz odometry, then a burst of service calls.
 
-1. The same sample flights (``--seconds``, default 30) are replayed twice at 100 Hz odometry into one node:
-   first alone, then while a second process publishes K x T candidate batches (default 1024 x 600, the
-   largest valid request) on ``~/candidates`` at ``--rate`` Hz. Reported: odometry -> Path latency p50/p99 of
+1. Each sample flight (15 s; ``--seconds``, default 30, of them) is replayed twice at 100 Hz odometry into
+   one node: first alone, then while a second process publishes K x T candidate batches (default 1024 x 600,
+   the largest valid request) on ``~/candidates`` at ``--rate`` Hz (alternating, so that both halves see
+   the machine's load alike). Reported: odometry -> Path latency p50/p99 of
    both runs (bar: p99 with candidates <= 1.5 x p99 without), the node's peak RSS before and after the
-   candidate run (bar: the growth stays under ``candidate_memory_mb``), and what became of every batch sent
+   candidate runs (bar: the growth stays under ``candidate_memory_mb``), and what became of every batch sent
    (answered on ``~/candidate_forecasts`` or refused, counted on /diagnostics; bar: sent = answered + refused).
 2. ``--calls`` (default 1000) ``~/get_forecast`` calls made at once from ``--clients`` (default 50) clients
    (each with a response queue as deep as all the calls in flight: on Fast DDS every client's reader
@@ -64,6 +65,12 @@ def publisher(args) -> None:
     rclpy.shutdown()
 
 
+def merge(into: Received, rx: Received) -> None:
+    into.sent.update(rx.sent)
+    into.path_latency.update(rx.path_latency)
+    into.nonfinite += rx.nonfinite
+
+
 def peak_rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
@@ -109,23 +116,29 @@ def main():
             sys.exit(f"predictor_node did not come up; see {node_log}")
         c.spin_for(1.0)
 
-        def run():
+        def run(flight):
             c.rx = Received()
-            c.replay(flights, rate_hz=100.0)
+            c.replay([flight], rate_hz=100.0)
             c.spin_for(1.5)
-            return latency_summary(c.rx)
-        alone = run()
-        rss_alone = peak_rss_mb(proc.pid)
-        Path(args.out).unlink(missing_ok=True)
-        pub_proc = launch([sys.executable, __file__, "--role", "publisher", "--seconds", str(total), "--k",
-                           str(args.k), "--steps", str(args.steps), "--rate", str(args.rate), "--out", args.out],
-                          "/tmp/lhdyn_bench_candidates_pub.log")
-        c.spin_for(2.0)
-        loaded = run()
-        pub_proc.wait(60)
+            return c.rx
+        # one flight at a time, without then with candidates, so both see the machine's load alike
+        rx_alone, rx_loaded, rss_alone, sent, answered_batches = Received(), Received(), None, 0, 0
+        for flight in flights:
+            merge(rx_alone, run(flight))
+            rss_alone = rss_alone or peak_rss_mb(proc.pid)
+            Path(args.out).unlink(missing_ok=True)
+            pub_proc = launch([sys.executable, __file__, "--role", "publisher", "--seconds", str(flight.t[-1]),
+                               "--k", str(args.k), "--steps", str(args.steps), "--rate", str(args.rate),
+                               "--out", args.out], "/tmp/lhdyn_bench_candidates_pub.log")
+            c.spin_for(2.0)
+            merge(rx_loaded, run(flight))
+            pub_proc.wait(60)
+            batches = json.loads(Path(args.out).read_text())
+            sent, answered_batches = sent + batches["sent"], answered_batches + batches["answered"]
+        alone, loaded = latency_summary(rx_alone), latency_summary(rx_loaded)
         c.spin_for(2.5)  # two diagnostics periods
         rss_loaded = peak_rss_mb(proc.pid)
-        batches = json.loads(Path(args.out).read_text())
+        batches = {"sent": sent, "answered": answered_batches}
 
         # the service burst
         # every client's response reader sees the responses to all clients: as deep as all calls in flight
@@ -152,8 +165,8 @@ def main():
     refused = {k: int(diag.get(f"count.{k}", 0)) for k in REFUSALS if int(diag.get(f"count.{k}", 0))}
     done = int(diag.get("count.candidate_batches", 0))
     bound = BY_NAME["candidate_memory_mb"].default
-    print(f"replayed {len(flights)} flights, {total:.1f} s at 100 Hz odometry, twice; candidates {args.k} x "
-          f"{args.steps} at {args.rate} Hz in the second run")
+    print(f"replayed {len(flights)} flights, {total:.1f} s at 100 Hz odometry, each twice; candidates {args.k} x "
+          f"{args.steps} at {args.rate} Hz in every second run")
     print(f"odometry -> Path without candidates: p50 {a['p50_ms']:.2f} ms  p99 {a['p99_ms']:.2f} ms  "
           f"(n {a['n']} of {alone['odometry_sent']})")
     print(f"odometry -> Path with candidates   : p50 {b['p50_ms']:.2f} ms  p99 {b['p99_ms']:.2f} ms  "

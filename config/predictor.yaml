@@ -57,10 +57,11 @@
     ring_capacity: 1024
     # largest K accepted on ~/candidates (from 1 to 65536)
     max_candidates: 1024
-    # MiB a ~/candidates batch may use: its controls and results (K x T x 304 bytes) and, in the rest,
-    # the engine's buffers (the batch is computed in as many parts as that takes); a batch whose
-    # controls and results alone do not fit is refused (from 4 to 65536)
-    candidate_memory_mb: 256
+    # MiB a ~/candidates batch may add to the node's memory: its controls and results (K x T x 336
+    # bytes, every copy rclpy and DDS make) and, in the rest of 90 % of it, the engine's buffers (the
+    # batch is computed in as many parts as that takes); a batch whose controls and results alone do not
+    # fit is refused (from 4 to 65536)
+    candidate_memory_mb: 384
     # queue depth of the publishers and of the command subscriptions (from 1 to 10000)
     qos_depth: 10
     # queue depth of the odometry subscription: when forecasting falls behind, older messages are shed,

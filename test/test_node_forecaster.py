@@ -12,7 +12,7 @@ from lhdyn_ros import checkpoint, quaternion as quat
 from lhdyn_ros import model as M
 from lhdyn_ros.errors import ModelError
 from lhdyn_ros.node import convert, parameters
-from lhdyn_ros.node.forecaster import (FUTURE_CONFIRM, candidate_bytes, MAX_FRAME_ID, Accepted, Forecast, Forecaster, Skip,
+from lhdyn_ros.node.forecaster import (FUTURE_CONFIRM, candidate_budget, candidate_bytes, MAX_FRAME_ID, Accepted, Forecast, Forecaster, Skip,
                                        load_engines)
 
 DT_NS = 10_000_000
@@ -218,7 +218,7 @@ def test_candidate_batch_over_the_memory_bound_is_refused_naming_it(engines):
     small = np.tile(U, (40, 60, 1))  # the held motor speeds: each equals the odometry forecast
     r = c.fc.candidates(convert.multiarray_out(small, ["c", "step", "motor"]), c.now)
     assert r.states.shape == (40, 60, 13)
-    assert c.fc.candidate_engine.buffered_bytes() <= 4 * 2**20 - candidate_bytes(40, 60)
+    assert c.fc.candidate_engine.buffered_bytes() <= candidate_budget(p) - candidate_bytes(40, 60)
     f = c.forecast()
     np.testing.assert_allclose(r.states[17], f.states, atol=2e-4)
 

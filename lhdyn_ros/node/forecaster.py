@@ -81,13 +81,22 @@ class CandidateForecasts:
     label: str
 
 
+#: the share of candidate_memory_mb planned for a batch's arrays and buffers; the rest is the allocator's slack
+CANDIDATE_MEMORY_PLANNED = 0.9
+
+
 def candidate_bytes(k: int, steps: int) -> int:
     """Bytes a batch of ``k`` candidates of ``steps`` holds besides the engine's buffers (measured against the
-    node's peak RSS by benchmarks/bench_candidates_load.py). Controls, 96 bytes a (candidate, step): serialized
-    in DDS (this request and the next, refused), rclpy's C message, the Python message (float32) and the
-    float64 copy. Results, 4 x 52 bytes: the float32 array, the outgoing Python message, its C message and its
-    serialized form (kept by DDS)."""
-    return k * steps * (4 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM * 4)
+    node's peak RSS by benchmarks/bench_candidates_load.py). Controls, 128 bytes a (candidate, step): for
+    this request and the next (refused meanwhile) each serialized in DDS, as rclpy's C message and as the
+    Python message (float32), and the float64 copy. Results, 4 x 52 bytes: the float32 array, the outgoing
+    Python message, its C message and its serialized form (kept by DDS)."""
+    return k * steps * (2 * 3 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM * 4)
+
+
+def candidate_budget(p: dict) -> int:
+    """Bytes planned for one candidate batch (arrays and engine buffers) under ``candidate_memory_mb``."""
+    return int(CANDIDATE_MEMORY_PLANNED * int(p["candidate_memory_mb"]) * 2**20)
 
 
 def default_model_path() -> str:
@@ -107,8 +116,7 @@ def load_engines(p: dict):
     if engine.history > int(p["ring_capacity"]):
         raise ModelError(f"config history {engine.history} is longer than ring_capacity {p['ring_capacity']}",
                          path, hint="raise ring_capacity or use a model with a shorter history")
-    budget = int(p["candidate_memory_mb"]) * 2**20  # lowered by each batch's own arrays (candidate_bytes)
-    return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=budget)
+    return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=candidate_budget(p))
 
 
 def build(p: dict) -> "Forecaster":
@@ -314,8 +322,7 @@ class Forecaster:
         if not 1 <= k <= int(self.p["max_candidates"]):
             return Skip("candidates_bad", f"dropped candidates: {k} candidates, the limit is max_candidates "
                         f"{self.p['max_candidates']}")
-        budget = int(self.p["candidate_memory_mb"]) * 2**20
-        if candidate_bytes(k, steps) + self.candidate_engine.buffer_bytes(1, steps) > budget:
+        if candidate_bytes(k, steps) + self.candidate_engine.buffer_bytes(1, steps) > candidate_budget(self.p):
             return Skip("candidates_too_large", f"dropped candidates: {k} x {steps} steps needs "
                         f"{candidate_bytes(k, steps) / 2**20:.0f} MiB for its controls and results alone, "
                         f"over candidate_memory_mb {self.p['candidate_memory_mb']} MiB")
@@ -336,7 +343,7 @@ class Forecaster:
             return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)
         out = np.empty((len(cand), layout[1], state.STATE_DIM), dtype=np.float32)
         engine = self.candidate_engine  # the rest of the budget for its buffers: computed in that many parts
-        engine.max_buffer_bytes = int(self.p["candidate_memory_mb"]) * 2**20 - candidate_bytes(*layout)
+        engine.max_buffer_bytes = candidate_budget(self.p) - candidate_bytes(*layout)
         engine.forecast_candidates(rows, cand, out=out)
         if not np.all(np.isfinite(out)):
             return self._model_fault("candidate forecasts")
