@@ -12,8 +12,8 @@ from lhdyn_ros import checkpoint, quaternion as quat
 from lhdyn_ros import model as M
 from lhdyn_ros.errors import ModelError
 from lhdyn_ros.node import convert, parameters
-from lhdyn_ros.node.forecaster import (FUTURE_CONFIRM, candidate_budget, candidate_bytes, MAX_FRAME_ID, Accepted, Forecast, Forecaster, Skip,
-                                       load_engines)
+from lhdyn_ros.node.forecaster import (FUTURE_CONFIRM, MAX_FRAME_ID, Accepted, Forecast, Forecaster, Skip,
+                                       candidate_budget, candidate_bytes, load_engines)
 
 DT_NS = 10_000_000
 T0_NS = 1_700_000_000 * 10**9  # a wall-clock-like stamp: the node clock below is the same clock
@@ -205,6 +205,23 @@ def test_a_candidate_is_forecast_as_the_same_plan_would_be(live):
     with_plan = live.forecast().states
     live.fc.plan = None
     np.testing.assert_allclose(with_plan, live.forecast().states, atol=1e-9)
+
+
+def test_serialized_candidates_in_serialized_forecasts_out(live):
+    """The node's path: the request read in place from its CDR bytes, the answer written into its own."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    cand = np.tile(U, (5, 60, 1)).astype(np.float32)
+    raw = serialize_message(convert.multiarray_out(cand, ["plan#3", "step", "motor"]))
+    req = live.fc.candidate_request(raw)
+    assert not isinstance(req, Skip)
+    answer = deserialize_message(live.fc.candidate_answer(req, live.now), Float32MultiArray)
+    assert [(d.label, d.size) for d in answer.layout.dim] == [("plan#3", 5), ("step", 60), ("state", 13)]
+    states = np.asarray(answer.data, dtype=np.float32).reshape(5, 60, 13)
+    np.testing.assert_allclose(states[4], live.forecast().states, atol=2e-4)
+    assert live.fc.candidate_request(raw[:30]).key == "candidates_bad"
+    two_dims = serialize_message(convert.multiarray_out(cand[0], ["step", "motor"]))
+    assert "2 dims" in live.fc.candidate_request(two_dims).text
 
 
 def test_candidate_batch_over_the_memory_bound_is_refused_naming_it(engines):

@@ -143,3 +143,23 @@ def test_path_serializer_bytes_deserialise_to_the_path_message():
             got = ser.serialize(stamp, 0.01, states, frame)
             assert len(got) == len(serialize_message(want))
             assert deserialize_message(got, Path) == want, (frame, n)
+
+
+def test_multiarray_cdr_read_in_place_and_written_in_place():
+    """RawMultiArray reads what rclpy serializes, multiarray_cdr writes what it deserializes (label lengths
+    0..5 move every alignment boundary)."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    rng = np.random.default_rng(1)
+    for label in ["", "a", "ab", "abc", "abcd", "abcde"]:
+        a = rng.normal(size=(3, 2, 4)).astype(np.float32)
+        m = convert.multiarray_out(a, [label, "step", "motor"])
+        r = convert.RawMultiArray(serialize_message(m))
+        assert [(d.label, d.size, d.stride) for d in r.layout.dim] == [(d.label, d.size, d.stride)
+                                                                       for d in m.layout.dim]
+        np.testing.assert_array_equal(r.data, a.reshape(-1))
+        buf, view = convert.multiarray_cdr(a.shape, [label, "step", "motor"])
+        view[...] = a
+        assert deserialize_message(bytes(buf), Float32MultiArray) == m, label
+    with pytest.raises(convert.BadInput, match="overruns"):
+        convert.RawMultiArray(serialize_message(m)[:-4])

@@ -131,6 +131,63 @@ def multiarray_out(arr: np.ndarray, labels: list[str]) -> Float32MultiArray:
     return msg
 
 
+class RawMultiArray:
+    """A serialized ``Float32MultiArray`` (XCDR1 little endian, as rmw_fastrtps delivers it) read in place:
+    ``layout.dim`` (label, size, stride) and ``data``, a float32 view into the bytes. Taking a large array
+    this way skips rclpy's conversion to a Python message, which holds the GIL (~10 ms for 2.4 M values)."""
+
+    class _Layout:
+        def __init__(self):
+            self.dim = []
+
+    def __init__(self, raw: bytes):
+        self.layout = self._Layout()
+        pos = 4
+
+        def u32():
+            nonlocal pos
+            if pos + 4 > len(raw):
+                raise BadInput(f"serialized Float32MultiArray of {len(raw)} bytes ends inside its header")
+            pos += 4
+            return int.from_bytes(raw[pos - 4:pos], "little")
+        if raw[:2] != b"\x00\x01":
+            raise BadInput("not a little-endian CDR Float32MultiArray")
+        n = u32()
+        if n > 32:
+            raise BadInput(f"layout has {n} dims")
+        for _ in range(n):
+            length = u32()
+            label = raw[pos:pos + max(length - 1, 0)].decode("utf-8", "replace")
+            pos += length + (-(pos + length - 4) % 4)
+            size, stride = u32(), u32()
+            self.layout.dim.append(MultiArrayDimension(label=label[:256], size=size, stride=stride))
+        self.layout.data_offset = u32()
+        count = u32()
+        if pos + 4 * count > len(raw):
+            raise BadInput(f"data of {count} values overruns the {len(raw)}-byte message")
+        self.data = np.frombuffer(raw, dtype="<f4", count=count, offset=pos)
+
+
+def multiarray_cdr(shape: tuple, labels: list[str]):
+    """``(buffer, view)``: the serialized ``Float32MultiArray`` of an array of ``shape`` with one labelled dim
+    per axis (the bytes of :func:`multiarray_out`), and a float32 view of its data to fill in place; publish
+    ``bytes(buffer)``."""
+    head = bytearray(b"\x00\x01\x00\x00")
+    head += len(shape).to_bytes(4, "little")
+    stride = count = int(np.prod(shape))
+    for label, size in zip(labels, shape):
+        text = label.encode() + b"\x00"
+        head += len(text).to_bytes(4, "little") + text
+        head += b"\x00" * (-(len(head) - 4) % 4)
+        head += int(size).to_bytes(4, "little") + int(stride).to_bytes(4, "little")
+        stride //= max(int(size), 1)
+    head += (0).to_bytes(4, "little") + count.to_bytes(4, "little")
+    buf = bytearray(len(head) + 4 * count)  # allocated once, at its final size
+    buf[:len(head)] = head
+    view = np.frombuffer(buf, dtype="<f4", count=count, offset=len(head)).reshape(shape)
+    return buf, view
+
+
 def stamp_to_ns(stamp) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 

@@ -87,11 +87,11 @@ CANDIDATE_MEMORY_PLANNED = 0.9
 
 def candidate_bytes(k: int, steps: int) -> int:
     """Bytes a batch of ``k`` candidates of ``steps`` holds besides the engine's buffers (measured against the
-    node's peak RSS by benchmarks/bench_candidates_load.py). Controls, 128 bytes a (candidate, step): for
-    this request and the next (refused meanwhile) each serialized in DDS, as rclpy's C message and as the
-    Python message (float32), and the float64 copy. Results, 4 x 52 bytes: the float32 array, the outgoing
-    Python message, its C message and its serialized form (kept by DDS)."""
-    return k * steps * (2 * 3 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM * 4)
+    node's peak RSS by benchmarks/bench_candidates_load.py). Controls, 96 bytes a (candidate, step): for this
+    request and the next (refused meanwhile) each serialized in DDS and as the bytes rclpy takes (float32),
+    and the float64 copy. Results, 4 x 52 bytes: the serialized answer the engine writes into, its bytes
+    copy, rclpy's copy of that and the one DDS keeps."""
+    return k * steps * (2 * 2 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM * 4)
 
 
 def candidate_budget(p: dict) -> int:
@@ -328,8 +328,28 @@ class Forecaster:
                         f"over candidate_memory_mb {self.p['candidate_memory_mb']} MiB")
         return k, steps
 
-    def candidates(self, msg, now: float) -> CandidateForecasts | Skip:
-        """The forecasts of a ``~/candidates`` message (K, T, 4) from the newest odometry."""
+    def candidate_request(self, raw) -> object | Skip:
+        """A serialized ``~/candidates`` message read in place (:class:`~.convert.RawMultiArray`; rclpy's
+        conversion of a large message holds the GIL for ~10 ms) with its layout checked, or why not."""
+        try:
+            msg = convert.RawMultiArray(raw) if isinstance(raw, (bytes, bytearray)) else raw
+        except convert.BadInput as exc:
+            return Skip("candidates_bad", f"dropped candidates: {exc}")
+        layout = self.candidate_layout(msg)
+        return layout if isinstance(layout, Skip) else msg
+
+    def candidate_answer(self, msg, now: float) -> bytes | Skip:
+        """The serialized ``~/candidate_forecasts`` message for a request of :meth:`candidate_request`, the
+        forecasts written by the engine straight into it (:func:`~.convert.multiarray_cdr`)."""
+        dims = msg.layout.dim
+        buf, out = convert.multiarray_cdr((dims[0].size, dims[1].size, state.STATE_DIM),
+                                          [dims[0].label or "candidate", "step", "state"])
+        r = self.candidates(msg, now, out=out)
+        return r if isinstance(r, Skip) else bytes(buf)
+
+    def candidates(self, msg, now: float, out=None) -> CandidateForecasts | Skip:
+        """The forecasts of a ``~/candidates`` message (K, T, 4) from the newest odometry (a message object
+        or a :class:`~.convert.RawMultiArray`); ``out``: a float32 (K, T, 13) array to write them into."""
         layout = self.candidate_layout(msg)
         if isinstance(layout, Skip):
             return layout
@@ -341,7 +361,8 @@ class Forecaster:
         rows = self.history_rows(self.ring.newest_t, now)
         if isinstance(rows, Skip):
             return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)
-        out = np.empty((len(cand), layout[1], state.STATE_DIM), dtype=np.float32)
+        if out is None:
+            out = np.empty((len(cand), layout[1], state.STATE_DIM), dtype=np.float32)
         engine = self.candidate_engine  # the rest of the budget for its buffers: computed in that many parts
         engine.max_buffer_bytes = candidate_budget(self.p) - candidate_bytes(*layout)
         engine.forecast_candidates(rows, cand, out=out)

@@ -18,8 +18,9 @@ forecast Path. Future controls: the last motor command held, or the latest ``~/p
 is younger than ``planned_controls_timeout_s``. Parameters: :mod:`.parameters` (read-only, declared with their
 ranges and choices; ``config/predictor.yaml`` is generated from them). The node is wiring only: parameters ->
 QoS -> callbacks -> publish; what it does with a message is :class:`.forecaster.Forecaster`'s. A candidate
-batch is computed in a thread of its own, so it never holds up the odometry forecasts. Bad input never crashes the node and never yields a NaN
-forecast: the message is dropped, a throttled warning names the cause, ``/diagnostics`` shows it, and forecasts resume with good data.
+batch is computed in a thread of its own, so it never holds up the odometry forecasts. Bad input never
+crashes the node and never yields a NaN forecast: the message is dropped, a throttled warning names the
+cause, ``/diagnostics`` shows it, and forecasts resume with good data.
 """
 from __future__ import annotations
 
@@ -80,8 +81,7 @@ class PredictorNode(Node):
         reliable_in = p["input_reliability"] == "reliable"
         self.pub_path = self.create_publisher(Path, "~/forecast", _qos(p["qos_depth"]))
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", _qos(p["qos_depth"]))
-        # candidate batches are large: DDS keeps the last answer and at most two requests (the one computing
-        # and the next, which is refused) - those copies are part of candidate_memory_mb
+        # DDS keeps the last answer and two requests (the one computing, the next): part of candidate_memory_mb
         self.pub_cand = self.create_publisher(Float32MultiArray, "~/candidate_forecasts", _qos(1))
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
         self._odom_sub = self.create_subscription(Odometry, p["odom_topic"], self.on_odometry,
@@ -90,15 +90,14 @@ class PredictorNode(Node):
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         self.create_subscription(motor_cls, p["motor_topic"], self.on_motors, _qos(p["qos_depth"], reliable_in))
         self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, _qos(p["qos_depth"]))
-        self.create_subscription(Float32MultiArray, "~/candidates", self.on_candidates, _qos(2))
+        self.create_subscription(Float32MultiArray, "~/candidates", self.on_candidates, _qos(2), raw=True)
         self.create_service(GetPlan, "~/get_forecast", self.on_get_forecast, qos_profile=_qos(p["service_qos_depth"]))
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         if p["publish_mode"] == "rate":
             self.create_timer(1.0 / float(p["publish_rate_hz"]), self.on_timer)
-        self.get_logger().info(
-            f"forecasting {p['horizon']} steps of {self.dt * 1e3:.0f} ms from {p['odom_topic']} + "
-            f"{p['motor_topic']} ({p['motor_type'].split('/')[-1]}, {p['motor_units']}), publish "
-            f"{p['publish_mode']}; engine {self.fc.engine!r}")
+        self.get_logger().info(f"forecasting {p['horizon']} steps of {self.dt * 1e3:.0f} ms from {p['odom_topic']} + "
+                               f"{p['motor_topic']} ({p['motor_type'].split('/')[-1]}, {p['motor_units']}), "
+                               f"publish {p['publish_mode']}; engine {self.fc.engine!r}")
 
     def report(self, r) -> None:
         """A forecaster :class:`Skip` or :class:`~.forecaster.Note` to the log and /diagnostics (None: nothing)."""
@@ -149,20 +148,20 @@ class PredictorNode(Node):
         self._callback_start = time.perf_counter()
         self.publish(self.fc.timer_forecast(time.monotonic()))
 
-    def on_candidates(self, msg: Float32MultiArray) -> None:
-        """Checked here, computed in the worker thread (torch releases the GIL, so odometry forecasts go on);
-        a batch arriving while one computes is refused at once rather than queued."""
-        layout = self.fc.candidate_layout(msg)
-        if isinstance(layout, Skip):
-            self.report(layout)
+    def on_candidates(self, raw: bytes) -> None:
+        """Read in place and checked here, computed in the worker thread (torch releases the GIL, so odometry
+        forecasts go on); one arriving while a batch computes is refused at once, not queued."""
+        msg = self.fc.candidate_request(raw)
+        if isinstance(msg, Skip):
+            self.report(msg)
         elif not self._candidate_worker.submit(msg):
             self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
 
-    def _candidates_job(self, msg: Float32MultiArray) -> None:
-        r = self.fc.candidates(msg, time.monotonic())
+    def _candidates_job(self, msg) -> None:
+        r = self.fc.candidate_answer(msg, time.monotonic())
         if isinstance(r, Skip):
             return self.report(r)
-        self.pub_cand.publish(convert.multiarray_out(r.states, [r.label, "step", "state"]))
+        self.pub_cand.publish(r)
         self.health.count("candidate_batches")
 
     def publish(self, r) -> None:
