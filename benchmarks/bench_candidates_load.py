@@ -49,6 +49,9 @@ def publisher(args) -> None:
     end = time.monotonic() + 30
     while pub.get_subscription_count() < 1 and time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
+    end = time.monotonic() + 1.0  # the node's reader matches this writer a little after the reverse
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
     sent, start = 0, time.monotonic()
     while time.monotonic() - start < args.seconds:
         msg = convert.multiarray_out(cand, [f"batch#{sent}", "step", "motor"])

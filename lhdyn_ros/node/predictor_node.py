@@ -217,7 +217,19 @@ def with_default_params(args: list) -> list:
     return [args[0], "--ros-args", "--params-file", defaults] + list(args[1:])
 
 
+def release_large_blocks() -> None:
+    """glibc: serve every allocation of 1 MiB or more with its own mapping, returned to the system when freed.
+    Its default threshold rises to 32 MiB after the first large free, after which batch-sized arrays come
+    from the heap and fragment it, so the node's peak memory would drift above ``candidate_memory_mb``."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 def main(argv=None) -> int:
+    release_large_blocks()
     args = with_default_params(sys.argv if argv is None else argv)
     rclpy.init(args=args)
     node = None
