@@ -11,7 +11,8 @@
    (each with a response queue as deep as all the calls in flight: on Fast DDS every client's reader
    receives the responses to all clients of the service); bar: every call answered.
 
-    .venv/bin/python benchmarks/bench_candidates_load.py [--seconds 30] [--k 1024] [--steps 600] [--rate 2] [--calls 1000] [--clients 50]
+    .venv/bin/python benchmarks/bench_candidates_load.py [--seconds 30] [--k 1024] [--steps 600] [--rate 2]
+        [--calls 1000] [--clients 50]
 """
 import argparse
 import json
@@ -174,7 +175,8 @@ def main():
           f"(n {a['n']} of {alone['odometry_sent']})")
     print(f"odometry -> Path with candidates   : p50 {b['p50_ms']:.2f} ms  p99 {b['p99_ms']:.2f} ms  "
           f"(n {b['n']} of {loaded['odometry_sent']})")
-    print(f"bar: p99 ratio {b['p99_ms'] / a['p99_ms']:.2f} <= 1.5: {'PASS' if b['p99_ms'] <= 1.5 * a['p99_ms'] else 'FAIL'}")
+    ok = b["p99_ms"] <= 1.5 * a["p99_ms"]
+    print(f"bar: p99 ratio {b['p99_ms'] / a['p99_ms']:.2f} <= 1.5: {'PASS' if ok else 'FAIL'}")
     print(f"node peak RSS: {rss_alone:.0f} MiB without candidates, {rss_loaded:.0f} MiB after; growth "
           f"{rss_loaded - rss_alone:.0f} MiB <= candidate_memory_mb {bound}: "
           f"{'PASS' if rss_loaded - rss_alone <= bound else 'FAIL'}")
