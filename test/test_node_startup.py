@@ -1,5 +1,6 @@
 """predictor_node start-up: a missing or incompatible model keeps the node up, reporting the cause."""
 import sys
+import time
 
 import pytest
 import rclpy
@@ -58,9 +59,12 @@ def test_parameters_are_described_and_read_only(tmp_path, node_model):
     try:
         cli = AsyncParameterClient(node, "predictor_node")
         assert cli.wait_for_services(timeout_sec=60.0), log.read_text()
+        end = time.monotonic() + 2.0  # the services' response writers match this client's readers a little later
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
 
-        def call(fut):
-            rclpy.spin_until_future_complete(node, fut, timeout_sec=20.0)
+        def call(fut):  # answered once the node spins, after loading its model
+            rclpy.spin_until_future_complete(node, fut, timeout_sec=60.0)
             assert fut.done(), log.read_text()
             return fut.result()
         desc = {d.name: d for d in call(cli.describe_parameters(["horizon", "twist_frame", "max_gap_s"])).descriptors}
