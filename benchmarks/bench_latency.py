@@ -10,7 +10,7 @@ before = ingest + history, compute, publish, back = published -> received).
 
 ``--phases sequential`` (default): one run, one client, the same messages replayed twice: first into the
 echo node alone, then into predictor_node alone, so neither baseline nor node competes with the other for
-the 2 CPU cores. ``--phases concurrent`` (the original form): both processes up at once and fed the same
+the 2 CPU cores. ``--phases concurrent``: both processes up at once and fed the same
 messages, so the echo's numbers include the node's CPU load (and vice versa).
 
 ``--receive raw`` (default): the client notes the receive time of a forecast or echo when its serialized

@@ -2,9 +2,8 @@
 
 Accuracy bound (stated): on the first 6 s of the lemniscate sample flight (2.1 m/s mean) the forecast
 positions, averaged over the 60 steps, are within 0.35 m of the recorded future on average and at most
-0.6x the error of assuming the vehicle stays where it is. The untrained model of the bundled shape
-(the engine's fallback here until a bundled model exists) already meets it: it extrapolates the
-current velocity; a trained model does better.
+0.6x the error of assuming the vehicle stays where it is (the bundled model; without one the tests serve an
+untrained model of its shape, which meets the bound too: it extrapolates the current velocity).
 """
 import sys
 import time
