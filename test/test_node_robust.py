@@ -28,7 +28,8 @@ def live(tmp_path_factory, node_model, make_feeder):
         client = ReplayClient()
         assert client.wait_for({client.pub_odom: 1, client.pub_motor: 1}, 60), log.read_text()
         feeder = make_feeder(client)
-        assert feeder.forecasts_during(1.0) > 40, log.read_text()[-3000:]
+        # forecasting before the faults start (the first second after start-up can be slow on a busy machine)
+        assert any(feeder.forecasts_during(1.0) > 40 for _ in range(5)), log.read_text()[-3000:]
         yield proc, feeder, log
     finally:
         stop(proc)

@@ -84,11 +84,12 @@ class PredictorNode(Node):
         # DDS keeps the last answer and two requests (the one computing, the next): part of candidate_memory_mb
         self.pub_cand = self.create_publisher(Float32MultiArray, "~/candidate_forecasts", _qos(1))
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
+        motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
+        # before odometry: the executor serves ready subscriptions in creation order, so motor speeds stay fresh
+        self.create_subscription(motor_cls, p["motor_topic"], self.on_motors, _qos(p["qos_depth"], reliable_in))
         self._odom_sub = self.create_subscription(Odometry, p["odom_topic"], self.on_odometry,
                                                   _qos(p["odom_qos_depth"], reliable_in))
         self._drain_limit = 4 * int(p["odom_qos_depth"]) if p["forecast_newest_only"] else 0
-        motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
-        self.create_subscription(motor_cls, p["motor_topic"], self.on_motors, _qos(p["qos_depth"], reliable_in))
         self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, _qos(p["qos_depth"]))
         self.create_subscription(Float32MultiArray, "~/candidates", self.on_candidates, _qos(2), raw=True)
         self.create_service(GetPlan, "~/get_forecast", self.on_get_forecast, qos_profile=_qos(p["service_qos_depth"]))
