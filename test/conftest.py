@@ -11,6 +11,9 @@ from lhdyn_ros import resources
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "flight_000_lemniscate"
 os.environ.update(resources.loopback_env())
+# one DDS domain per test session: concurrent sessions on one machine (each with its own /predictor_node)
+# must not answer each other's clients
+os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
