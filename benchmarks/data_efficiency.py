@@ -60,6 +60,7 @@ def main(argv=None) -> int:
     p.add_argument("--minutes", type=float, nargs="+", default=[1, 2, 5, 10])
     p.add_argument("--finetune-iterations", type=int, default=500)
     p.add_argument("--scratch-iterations", type=int, default=1500)
+    p.add_argument("--loss", default="mse", help="training loss of both trained models (lhdyn train --loss)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--markdown")
     p.add_argument("--plot")
@@ -77,7 +78,7 @@ def main(argv=None) -> int:
     opts = dict(encoder=mcfg["encoder"], predictor=mcfg["predictor"], history=mcfg["history"],
                 inputs=",".join(mcfg["inputs"]), attitude_frame=mcfg["attitude_frame"],
                 velocity_frame=mcfg["velocity_frame"], rate_prior=mcfg["rate_prior"],
-                prior=mcfg.get("prior", "none"), detach_attitude=True, out_lr_scale=0.03)
+                prior=mcfg.get("prior", "none"), detach_attitude=True, out_lr_scale=0.03, loss=a.loss)
     rows = []
     for minutes in a.minutes:
         ds = subset(data / "ds" / "train-large", out / f"ds_{minutes:g}min", minutes)
@@ -90,9 +91,12 @@ def main(argv=None) -> int:
             if kind == "physics":
                 model = None
             else:
-                cfg = TrainConfig(dataset=str(ds), out=str(run), eval_every=100, **(
-                    dict(init=a.init, iterations=a.finetune_iterations, detach_attitude=True,
-                         out_lr_scale=0.03) if kind == "finetune" else dict(opts, iterations=a.scratch_iterations)))
+                if kind == "finetune":
+                    kw = dict(init=a.init, iterations=a.finetune_iterations, detach_attitude=True,
+                              out_lr_scale=0.03, loss=a.loss)
+                else:
+                    kw = dict(opts, iterations=a.scratch_iterations)
+                cfg = TrainConfig(dataset=str(ds), out=str(run), eval_every=100, **kw)
                 train(cfg, resume=True, quiet=True, log=lambda m: None)
                 model = run / "model.pt"
             row = {"minutes": minutes, "kind": kind, **score(model, test, ds)}
