@@ -92,5 +92,5 @@ def test_input_variants_agree(tmp_path):
     np.testing.assert_allclose(joint.v, f["v"][j], atol=1e-9)
     np.testing.assert_allclose(ref.u, f["u"][i], atol=0.1)
     # without --twist-frame world the same bag gives different (wrong-frame) velocities
-    wrong = _dataset(tmp_path, tmp_path / "world.bag", "--odom-topic", "/mocap/odom")
+    wrong = _dataset(tmp_path, tmp_path / "world.bag", "--odom-topic", "/mocap/odom", "--overwrite")
     assert np.abs(wrong.v - ref.v).max() > 0.5

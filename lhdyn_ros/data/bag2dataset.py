@@ -4,10 +4,14 @@ Every input is read (:mod:`.bagio` / :mod:`.importers`), resampled onto one grid
 (:mod:`.resample`), and written with :func:`~lhdyn_ros.data.flight.write_dataset`. Splits: ``--split auto``
 takes each flight's split from an ``lhdyn simulate`` manifest.json beside the bag (whole recordings stay in
 one split), else ``train``. Any unusable input stops the run with one line naming file, topic and reason
-(exit code 2) before anything is written; repairs are counted and printed in the summary.
+(exit code 2) before anything is written; repairs (implausible samples against
+:class:`~lhdyn_ros.data.resample.Limits` among them) are counted and printed in the summary. The dataset
+appears whole or not at all (:func:`~lhdyn_ros.data.flight.write_dataset`); an existing one is replaced
+only with ``--overwrite``.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from collections import Counter
@@ -16,7 +20,7 @@ from pathlib import Path
 from ..errors import DataError, UsageError
 from ..state import MOTOR_UNITS, RATE_HZ, TWIST_FRAMES
 from . import bagio, importers, resample
-from .flight import SPLITS, write_dataset
+from .flight import SPLITS, check_output, write_dataset
 
 
 def add_arguments(parser):
@@ -39,7 +43,10 @@ def add_arguments(parser):
                              "(default 5 x median spacing, within 0.05..0.2 s)")
     parser.add_argument("--min-seconds", type=float, default=1.0, help="drop pieces shorter than this (default 1)")
     parser.add_argument("--csv-format", choices=("auto", "neurobem", "pitcn"), default="auto")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing dataset at -o whole (default: refuse)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    resample.Limits.add_arguments(parser)
 
 
 def _sim_manifest(directory: Path) -> dict | None:
@@ -75,12 +82,14 @@ def expand_inputs(inputs):
 
 def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAMES[0],
             motor_units=MOTOR_UNITS[0], rate_hz=RATE_HZ, split="auto", max_gap=None, min_seconds=1.0,
-            csv_format="auto", progress=True):
+            csv_format="auto", progress=True, limits: resample.Limits = resample.LIMITS, overwrite=False):
     """Convert ``inputs`` into a dataset at ``out``; returns ``(flights, repairs_by_source)``."""
     from tqdm import tqdm
 
     if not rate_hz > 0:
         raise UsageError(f"rate must be > 0 Hz, not {rate_hz}", "--rate")
+    limits.check()
+    check_output(out, overwrite, inputs)  # before the (long) reading, again when writing
     items = expand_inputs(inputs)
     bar = tqdm(total=len(items), unit="bag", desc="bag2dataset", disable=not progress, file=sys.stderr,
                postfix={"msgs": "0"})
@@ -105,7 +114,7 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
                 meta.update({k: entry[k] for k in ("family", "speed", "seed") if k in entry})
             name = path.name[:-len(path.suffix)] if path.suffix else path.name
             fl, rep = resample.to_flights(streams, rate_hz=rate_hz, name=name, split=this_split, max_gap=max_gap,
-                                          min_seconds=min_seconds, meta=meta)
+                                          min_seconds=min_seconds, meta=meta, limits=limits)
             flights.extend(fl)
             repairs_by_source[str(path)] = dict(rep)
             sources.append({"path": str(path), "storage": streams.storage, "odom_topic": streams.odom_topic,
@@ -121,8 +130,8 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
              "topics": sorted({s["odom_topic"] for s in sources} | {s["motor_topic"] for s in sources}),
              "conversion": {"twist_frame": twist_frame, "motor_units": motor_units,
                             "interpolation": "linear (p, v, w, u), slerp (q)", "max_gap_s": max_gap,
-                            "min_seconds": min_seconds}}
-    write_dataset(out, flights, rate_hz, extra)
+                            "min_seconds": min_seconds, "limits": dataclasses.asdict(limits)}}
+    write_dataset(out, flights, rate_hz, extra, overwrite=overwrite, inputs=[p for p, _, _ in items] + list(inputs))
     return flights, repairs_by_source
 
 
@@ -145,7 +154,8 @@ def summary_lines(flights, repairs_by_source):
 def run(args) -> int:
     flights, reps = convert(args.inputs, args.out, args.odom_topic, args.motor_topic, args.twist_frame,
                             args.motor_units, args.rate, args.split, args.max_gap, args.min_seconds,
-                            args.csv_format, progress=not args.quiet)
+                            args.csv_format, progress=not args.quiet, limits=resample.Limits.from_args(args),
+                            overwrite=args.overwrite)
     if not args.quiet:
         for line in summary_lines(flights, reps):
             print(line)

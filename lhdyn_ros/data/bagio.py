@@ -16,6 +16,10 @@ as ``std_msgs/msg/Float32MultiArray`` (no header: stamped by the bag's receive t
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import struct
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,11 +106,160 @@ def bag_kind(path) -> str:
     raise DataError("not a bag (expected a ROS 2 bag directory or a ROS 1 .bag file)", path)
 
 
+# ----------------------------------------------------------------------------------------- integrity
+# mcap carries its own CRC-32s (chunks, data section, summary). sqlite3 and ROS 1 bags have no checksums, so
+# BagWriter puts a SHA-256 of each storage file beside it (``FILE.sha256``, sha256sum format).
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER, _OP_CHUNK, _OP_DATA_END = 0x02, 0x06, 0x0F
+DIGEST_SUFFIX = ".sha256"
+
+
+def _storage_files(path: Path) -> list[Path]:
+    """The files holding a bag's messages: the ``.bag`` itself, or the ``.mcap`` / ``.db3`` in a bag directory."""
+    if path.is_file():
+        return [path]
+    return sorted(f for f in path.iterdir() if f.suffix in (".mcap", ".db3") and f.is_file())
+
+
+def _mcap_records(buf, start: int, stop: int):
+    """``(opcode, record offset, body offset, body length)`` of the records in ``buf[start:stop]``."""
+    pos = start
+    while pos < stop:
+        if pos + 9 > stop:
+            raise ValueError(f"record header at byte {pos} runs past the data")
+        op = buf[pos]
+        (n,) = struct.unpack_from("<Q", buf, pos + 1)
+        if pos + 9 + n > stop:
+            raise ValueError(f"record at byte {pos} runs past the data")
+        yield op, pos, pos + 9, n
+        pos += 9 + n
+
+
+def _mcap_layout(buf):
+    """Offsets of the data section end (the DataEnd record), the footer and the summary start."""
+    if len(buf) < 8 + 29 + 8 or bytes(buf[:8]) != MCAP_MAGIC or bytes(buf[-8:]) != MCAP_MAGIC:
+        raise ValueError("no mcap magic at both ends")
+    footer = len(buf) - 8 - 29
+    if buf[footer] != _OP_FOOTER or struct.unpack_from("<Q", buf, footer + 1)[0] != 20:
+        raise ValueError("no mcap footer")
+    summary_start = struct.unpack_from("<Q", buf, footer + 9)[0]
+    data_stop = summary_start or footer
+    if not 8 <= data_stop <= footer:
+        raise ValueError("summary offset outside the file")
+    data_end = None
+    for op, rec, body, n in _mcap_records(buf, 8, data_stop):
+        if op == _OP_DATA_END:
+            data_end = rec
+    if data_end is None:
+        raise ValueError("no DataEnd record")
+    return data_end, footer, summary_start
+
+
+def _chunk_crc_offset(buf, body: int, n: int):
+    """Offset of a chunk's CRC field and its uncompressed records (``None`` when compressed)."""
+    crc_at = body + 24
+    (clen,) = struct.unpack_from("<I", buf, crc_at + 4)
+    rec_len_at = crc_at + 8 + clen
+    (rlen,) = struct.unpack_from("<Q", buf, rec_len_at)
+    if rec_len_at + 8 + rlen > body + n:
+        raise ValueError("chunk records run past the chunk")
+    compressed = clen != 0
+    return crc_at, (None if compressed else (rec_len_at + 8, rec_len_at + 8 + rlen))
+
+
+def seal_mcap(path) -> None:
+    """Fill in the CRC-32s of an mcap file written without them: every uncompressed chunk, the data
+    section (DataEnd) and the summary (Footer), so any flipped byte is found when the file is read."""
+    path = Path(path)
+    buf = bytearray(path.read_bytes())
+    data_end, footer, summary_start = _mcap_layout(buf)
+    for op, rec, body, n in _mcap_records(buf, 8, data_end):
+        if op == _OP_CHUNK:
+            crc_at, records = _chunk_crc_offset(buf, body, n)
+            if records is not None:
+                struct.pack_into("<I", buf, crc_at, zlib.crc32(buf[records[0]:records[1]]))
+    struct.pack_into("<I", buf, data_end + 9, zlib.crc32(buf[:data_end]))
+    if summary_start:
+        struct.pack_into("<I", buf, footer + 25, zlib.crc32(buf[summary_start:footer + 25]))
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(buf)
+    os.replace(tmp, path)
+
+
+def check_mcap(path) -> None:
+    """Verify every CRC-32 an mcap file carries (a zero CRC means "not computed"); DataError naming the file."""
+    path = Path(path)
+    buf = memoryview(path.read_bytes())
+    try:
+        data_end, footer, summary_start = _mcap_layout(buf)
+        checks = []
+        (data_crc,) = struct.unpack_from("<I", buf, data_end + 9)
+        if data_crc:
+            checks.append(("data section", data_crc, zlib.crc32(buf[:data_end])))
+        (summary_crc,) = struct.unpack_from("<I", buf, footer + 25)
+        if summary_start and summary_crc:
+            checks.append(("summary", summary_crc, zlib.crc32(buf[summary_start:footer + 25])))
+        for op, rec, body, n in _mcap_records(buf, 8, data_end):
+            if op == _OP_CHUNK:
+                crc_at, records = _chunk_crc_offset(buf, body, n)
+                (crc,) = struct.unpack_from("<I", buf, crc_at)
+                if crc and records is not None:
+                    checks.append((f"chunk at byte {rec}", crc, zlib.crc32(buf[records[0]:records[1]])))
+    except (ValueError, struct.error) as exc:
+        raise DataError(f"corrupt mcap structure ({exc})", path,
+                        hint="the file is truncated or corrupt; re-record or re-copy it") from None
+    for what, stored, actual in checks:
+        if stored != actual:
+            raise DataError(f"CRC mismatch in the {what} (stored {stored:08x}, data {actual:08x})", path,
+                            hint="the file is truncated or corrupt; re-record or re-copy it")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_digest(path) -> Path:
+    """Write ``PATH.sha256`` (sha256sum format) for a storage file; returns the digest file."""
+    path = Path(path)
+    out = path.with_name(path.name + DIGEST_SUFFIX)
+    out.write_text(f"{_sha256(path)}  {path.name}\n")
+    return out
+
+
+def check_digest(path) -> None:
+    """Compare a storage file with its ``PATH.sha256`` when there is one; DataError naming the file."""
+    path = Path(path)
+    side = path.with_name(path.name + DIGEST_SUFFIX)
+    if not side.is_file():
+        return
+    try:
+        stored = side.read_text(errors="replace").split()[0].lower()
+    except (OSError, IndexError):
+        stored = ""
+    if len(stored) != 64 or stored != _sha256(path):
+        raise DataError(f"content does not match its checksum file {side.name}", path,
+                        hint=f"the file is truncated or corrupt; re-record or re-copy it, or delete {side.name} "
+                             "if the change is intended")
+
+
+def check_integrity(path) -> None:
+    """Every checksum a bag carries, verified before it is read: mcap CRCs and ``.sha256`` files."""
+    for f in _storage_files(Path(path)):
+        check_digest(f)
+        if f.suffix == ".mcap":
+            check_mcap(f)
+
+
 def _open_reader(path):
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
     bag_kind(path)
+    check_integrity(path)
     reader = AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY))
     try:
         reader.open()
@@ -182,8 +335,7 @@ def read_streams(path, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAM
     reader = _open_reader(path)
     try:
         conns = list(reader.connections)
-        total = sum(c.msgcount for c in conns)
-        if total == 0:
+        if sum(c.msgcount for c in conns) == 0 and next(reader.messages(), None) is None:
             raise DataError("bag holds no messages", path, hint="record odometry and motor speeds into it")
         otopic, otype = _pick_topic(path, conns, odom_topic, (ODOM_TYPE,), DEFAULT_ODOM_TOPIC,
                                     "odometry", "--odom-topic")
@@ -234,8 +386,14 @@ def read_streams(path, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAM
             raise _damaged("cannot read message, damaged file", exc, path, current) from exc
         if progress is not None and pending:
             progress(pending)
+        if not odom_rows and not motor_t and not repairs and next(reader.messages(), None) is None:
+            raise DataError("bag holds no messages", path, hint="record odometry and motor speeds into it")
     finally:
         reader.close()
+    # the index's message counts (metadata.yaml, mcap statistics) are not trusted: the data read decides
+    listed = sum(c.msgcount for c in wanted)
+    if listed != len(odom_rows) + len(motor_t) + repairs["motor messages of wrong length dropped"]:
+        repairs["bag index: message counts disagree with the data (data used)"] += 1
 
     if not odom_rows:
         raise DataError("topic holds no messages", path, otopic, hint="record odometry into the bag")
@@ -365,6 +523,16 @@ class BagWriter:
 
     def __exit__(self, *exc):
         self._w.close()
+        if exc[0] is None:
+            self.seal()
+
+    def seal(self):
+        """Checksums for every storage file: CRC-32s inside an mcap, a ``.sha256`` file beside the others."""
+        for f in _storage_files(self.path):
+            if f.suffix == ".mcap":
+                seal_mcap(f)
+            else:
+                write_digest(f)
 
     def add_topic(self, topic: str, msgtype: str):
         self._conns[topic] = (self._w.add_connection(topic, msgtype, typestore=self.ts), msgtype)

@@ -6,14 +6,23 @@ Layout of a dataset directory::
       dataset.json          # format, rate, frames, units, and one entry per flight (split, sources, stats)
       flights/NAME.npy      # float64 (N, 18): t [s] followed by the 17-column row of lhdyn_ros.state
 
+``dataset.json`` records each flight file's size and SHA-256; :meth:`Dataset.open` checks them, so a
+dataset whose files disagree with its manifest is refused, and the fingerprint covers the content.
+:func:`write_dataset` builds the whole dataset in a hidden sibling directory and moves it into place
+when complete, so a reader (or a kill at any moment) sees the complete old or the complete new dataset.
+
 Flights are on a uniform grid (``rate_hz``, default 100 Hz), contiguous (recordings are split at gaps),
 with ``v`` in the world frame, ``w`` in the body frame, ``q = (w, x, y, z)`` body -> world and ``u`` in
 rad/s. Arrays are opened memory-mapped, so windows over them cost no copies (:mod:`.windows`).
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import hashlib
 import json
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -90,15 +99,124 @@ def _safe_name(name: str) -> str:
     return keep.strip("._") or "flight"
 
 
-def write_dataset(out_dir, flights, rate_hz: float, extra: dict | None = None) -> Path:
-    """Write flights and the manifest to ``out_dir`` (created). Returns the manifest path."""
+def file_sha256(path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _inside(a: Path, b: Path) -> bool:
+    """``a`` is ``b`` or lies under it (both resolved)."""
+    return a == b or b in a.parents
+
+
+def check_output(out_dir, overwrite: bool = False, inputs=()) -> Path:
+    """Refuse an output directory that cannot take a new dataset (one line each): an existing file, a
+    directory holding something other than a dataset, a dataset without ``overwrite``, a place inside an
+    input or holding one, an unwritable parent. Returns the resolved path."""
     out = Path(out_dir)
-    (out / "flights").mkdir(parents=True, exist_ok=True)
-    entries = []
-    used = set()
+    where = "-o " + str(out_dir)
+    res = out.resolve()
+    for raw in inputs:
+        src = Path(raw).resolve()
+        if _inside(res, src) or _inside(src, res):
+            raise DataError(f"the output {'is inside' if _inside(res, src) else 'holds'} the input {raw}", where,
+                            hint="write the dataset to a directory of its own")
+    if out.exists() or out.is_symlink():
+        if not out.is_dir():
+            raise DataError("exists and is not a directory", where, hint="choose a new directory for the dataset")
+        if (out / MANIFEST).exists():
+            if not overwrite:
+                raise DataError("already holds a dataset", where,
+                                hint="pass --overwrite to replace it whole, or choose a new directory")
+        elif any(out.iterdir()):
+            raise DataError("exists and is not an lhdyn dataset (not empty, no dataset.json)", where,
+                            hint="choose a new or empty directory")
+    parent = res.parent
+    probe = parent
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+        raise DataError(f"cannot write in {probe}", where, hint="choose a directory you can write to")
+    return res
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _clean_stale(out: Path):
+    """Remove hidden siblings left by conversions that were killed (their process is gone)."""
+    for tag in (".tmp-", ".old-"):
+        for d in out.parent.glob(f".{out.name}{tag}*"):
+            pid = d.name.rsplit("-", 1)[-1]
+            if pid.isdigit() and not _pid_alive(int(pid)):
+                shutil.rmtree(d, ignore_errors=True)
+
+
+_RENAME_EXCHANGE = 2
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two directories in one step (Linux renameat2); False where that is not available."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError, TypeError):
+        return False
+    AT_FDCWD = -100
+    rc = fn(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
+    return rc == 0
+
+
+def write_dataset(out_dir, flights, rate_hz: float, extra: dict | None = None, overwrite: bool = False,
+                  inputs=()) -> Path:
+    """Write flights and the manifest as a new dataset at ``out_dir``. Returns the manifest path.
+
+    The dataset is built in a hidden sibling directory and moved into place when complete; an existing
+    dataset is refused unless ``overwrite``, which replaces it whole (an atomic swap on Linux). A kill at
+    any moment leaves the complete old or the complete new dataset (and a hidden directory that the next
+    conversion to the same place removes). ``inputs``: paths the output must not be inside of.
+    """
+    out = check_output(out_dir, overwrite, inputs)
     for f in flights:
         if f.split not in SPLITS:
             raise ValueError(f"flight {f.name}: split must be one of {SPLITS}, not {f.split!r}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _clean_stale(out)
+        tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        (tmp / "flights").mkdir(parents=True)
+    except OSError as exc:
+        raise DataError(f"cannot create the dataset directory: {exc.strerror or exc}", "-o " + str(out_dir),
+                        hint="choose a directory you can write to") from None
+    try:
+        _build(tmp, flights, rate_hz, extra)
+        _move_into_place(tmp, out)
+    except OSError as exc:
+        raise DataError(f"cannot write the dataset: {exc.strerror or exc}", "-o " + str(out_dir),
+                        hint="check free space and permissions") from None
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out / MANIFEST
+
+
+def _build(root: Path, flights, rate_hz, extra):
+    entries = []
+    used = set()
+    for f in flights:
         base = _safe_name(f.name)
         name, k = base, 1
         while name in used:
@@ -106,8 +224,9 @@ def write_dataset(out_dir, flights, rate_hz: float, extra: dict | None = None) -
             name = f"{base}_{k}"
         used.add(name)
         rel = f"flights/{name}.npy"
-        np.save(out / rel, np.ascontiguousarray(f.data, dtype=np.float64))
-        entry = {"name": name, "file": rel, "split": f.split, **f.summary()}
+        np.save(root / rel, np.ascontiguousarray(f.data, dtype=np.float64))
+        entry = {"name": name, "file": rel, "split": f.split, **f.summary(),
+                 "bytes": (root / rel).stat().st_size, "sha256": file_sha256(root / rel)}
         entry.update({k: v for k, v in f.meta.items() if k not in entry})
         entries.append(entry)
     manifest = {
@@ -120,11 +239,20 @@ def write_dataset(out_dir, flights, rate_hz: float, extra: dict | None = None) -
     }
     if extra:
         manifest.update(extra)
-    path = out / MANIFEST
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
-    tmp.replace(path)
-    return path
+    (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def _move_into_place(tmp: Path, out: Path):
+    """``tmp`` becomes ``out``; what was at ``out`` (a dataset or an empty directory) is removed."""
+    if not out.exists():
+        os.rename(tmp, out)
+        return
+    if _exchange(tmp, out):  # tmp now holds the old dataset (removed by the caller)
+        return
+    old = out.parent / f".{out.name}.old-{os.getpid()}"
+    os.rename(out, old)
+    os.rename(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 @dataclass
@@ -148,10 +276,35 @@ class Dataset:
             manifest = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise DataError(f"unreadable manifest: {exc}", path, hint="re-run `lhdyn bag2dataset`") from exc
-        if manifest.get("format") != FORMAT:
-            raise DataError(f"unknown dataset format {manifest.get('format')!r}, expected {FORMAT!r}", path,
+        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+            found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+            raise DataError(f"unknown dataset format {found!r}, expected {FORMAT!r}", path,
                             hint="re-create the dataset with this version of lhdyn")
-        return cls(root=root, manifest=manifest)
+        ds = cls(root=root, manifest=manifest)
+        ds.verify()
+        return ds
+
+    def verify(self):
+        """Every flight file exists and, where the manifest records them, has its size and SHA-256."""
+        path = self.root / MANIFEST
+        try:
+            entries = list(self.manifest["flights"])
+            float(self.manifest["rate_hz"])
+            for e in entries:
+                str(e["name"]), str(e["file"]), str(e["split"])
+        except (KeyError, TypeError, ValueError):
+            raise DataError("manifest lacks rate_hz or a flight's name, file or split", path,
+                            hint="re-create the dataset with `lhdyn bag2dataset`") from None
+        for e in entries:
+            f = self.root / str(e["file"])
+            if not f.is_file():
+                raise DataError("flight file listed in dataset.json is missing", f,
+                                hint="the dataset is incomplete; re-create it with `lhdyn bag2dataset`")
+            if "sha256" not in e:
+                continue
+            if f.stat().st_size != e.get("bytes", f.stat().st_size) or file_sha256(f) != e["sha256"]:
+                raise DataError("flight file does not match dataset.json (changed since it was written)", f,
+                                hint="the dataset is damaged; re-create it with `lhdyn bag2dataset`")
 
     @property
     def rate_hz(self) -> float:
@@ -168,8 +321,9 @@ class Dataset:
         path = self.root / entry["file"]
         try:
             data = np.load(path, mmap_mode="r" if mmap else None)
-        except (OSError, ValueError) as exc:
-            raise DataError(f"cannot read flight array: {exc}", path, hint="re-run `lhdyn bag2dataset`") from exc
+        except (OSError, ValueError, EOFError) as exc:
+            why = str(exc).strip().splitlines()[0] if str(exc).strip() else "the file is empty or truncated"
+            raise DataError(f"cannot read flight array: {why}", path, hint="re-run `lhdyn bag2dataset`") from exc
         if data.ndim != 2 or data.shape[1] != len(FILE_COLUMNS):
             raise DataError(f"flight array has shape {data.shape}, expected (N, {len(FILE_COLUMNS)})", path)
         meta = {k: v for k, v in entry.items() if k not in ("file",)}
@@ -179,7 +333,9 @@ class Dataset:
         return [self.load(e, mmap=mmap) for e in self.entries(split)]
 
     def fingerprint(self) -> str:
-        """Short hash of the manifest's flight list (names, files, splits, sample counts)."""
-        key = [(e["name"], e["file"], e["split"], e.get("samples")) for e in self.manifest["flights"]]
+        """Short hash of the manifest's flight list (names, files, splits, sample counts, and the content
+        hash of each file where the manifest records it)."""
+        key = [(e["name"], e["file"], e["split"], e.get("samples")) + ((e["sha256"],) if "sha256" in e else ())
+               for e in self.manifest["flights"]]
         key.append(self.rate_hz)
         return hashlib.sha256(json.dumps(key).encode()).hexdigest()[:16]

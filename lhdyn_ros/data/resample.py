@@ -14,13 +14,18 @@ Repairs (each counted in the returned ``Counter``, documented in docs/data.md):
 - stamps equal to or before the previous kept stamp: dropped (``duplicate`` / ``backwards``);
 - gaps longer than ``max_gap`` s in either stream (default: 5 x the stream's median spacing, within
   0.05..0.2 s): the recording is split there;
-- pieces shorter than ``min_seconds``: dropped.
+- pieces shorter than ``min_seconds``: dropped;
+- physically implausible samples (:class:`Limits`: position, speed, body rate and motor speed outside
+  their range; position or velocity jumps between samples no quadrotor makes): dropped; a run of
+  ``Limits.jump_run`` or more rejected jumps in a row is a discontinuity (the recording is split there).
 
-A recording with nothing usable left raises :class:`~lhdyn_ros.errors.DataError` naming file and topic.
+A recording with nothing usable left, or a stream mostly outside the limits, raises
+:class:`~lhdyn_ros.errors.DataError` naming file and topic.
 """
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -31,6 +36,128 @@ from .flight import Flight
 QUAT_RENORM_TOL = 1e-6
 QUAT_DROP_TOL = 0.1
 MAX_AUTO_GAP = 0.2  # s; the automatic gap threshold never exceeds this
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Physical plausibility limits of a quadrotor's recorded state (defaults: any multirotor flown today,
+    from slow indoor flights to racing; ``lhdyn simulate``'s most aggressive flights stay well inside).
+
+    A sample outside the absolute limits is dropped; between consecutive kept odometry samples ``Δt`` s
+    apart, ``|Δp| <= max_speed Δt + position_step`` and ``|Δv| <= max_accel Δt + velocity_step`` (the
+    step terms absorb measurement noise), else the later sample is dropped. Each field is a
+    ``lhdyn bag2dataset`` option (``--max-speed`` ...).
+    """
+
+    max_position: float = field(default=1e5, metadata={"unit": "m", "help": "largest |x|, |y|, |z| of a position"})
+    max_speed: float = field(default=60.0, metadata={"unit": "m/s", "help": "largest speed"})
+    max_body_rate: float = field(default=60.0, metadata={"unit": "rad/s", "help": "largest body rate |ω|"})
+    max_accel: float = field(default=150.0, metadata={"unit": "m/s²",
+                                                      "help": "largest acceleration between samples"})
+    velocity_step: float = field(default=2.0, metadata={"unit": "m/s",
+                                                        "help": "velocity noise allowed on top of max-accel"})
+    position_step: float = field(default=0.5, metadata={"unit": "m",
+                                                        "help": "position noise allowed on top of max-speed"})
+    min_motor_speed: float = field(default=0.0, metadata={"unit": "rad/s", "help": "smallest motor speed"})
+    max_motor_speed: float = field(default=5000.0, metadata={"unit": "rad/s", "help": "largest motor speed"})
+    jump_run: int = field(default=10, metadata={"unit": "samples",
+                                                "help": "this many rejected jumps in a row are a discontinuity "
+                                                        "(split there)"})
+
+    @staticmethod
+    def flag(name: str) -> str:
+        return "--" + name.replace("_", "-")
+
+    @classmethod
+    def add_arguments(cls, parser):
+        """One option per field (``--max-speed`` ...), its default and unit in the help."""
+        group = parser.add_argument_group("plausibility limits (samples outside are dropped and counted)")
+        for f in fields(cls):
+            group.add_argument(cls.flag(f.name), dest=f"limit_{f.name}",
+                               type=int if f.type in (int, "int") else float, default=f.default,
+                               metavar=f.metadata["unit"],
+                               help=f"{f.metadata['help']} (default {f.default:g} {f.metadata['unit']})")
+
+    @classmethod
+    def from_args(cls, args) -> "Limits":
+        lim = cls(**{f.name: getattr(args, f"limit_{f.name}") for f in fields(cls)})
+        lim.check()
+        return lim
+
+    def check(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (np.isfinite(value) and (value > 0 or f.name in ("min_motor_speed", "velocity_step",
+                                                                     "position_step") and value >= 0)):
+                raise DataError(f"must be a finite number > 0, not {value}", topic=self.flag(f.name))
+        if self.min_motor_speed >= self.max_motor_speed:
+            raise DataError(f"{self.min_motor_speed} is not below --max-motor-speed {self.max_motor_speed}",
+                            topic="--min-motor-speed")
+
+
+LIMITS = Limits()
+#: a stream with more than this fraction of its samples outside the absolute limits is refused whole
+IMPLAUSIBLE_STREAM = 0.5
+
+
+def _absolute(checks, n, repairs, path, topic):
+    """Mask of samples inside every absolute limit; ``checks``: ``(label, outside mask, worst value, hint)``.
+    Outside samples are counted per check; a stream mostly outside one limit is a DataError."""
+    keep = np.ones(n, dtype=bool)
+    for label, outside, worst, hint in checks:
+        count = int(outside.sum())
+        if not count:
+            continue
+        if count > IMPLAUSIBLE_STREAM * n:
+            raise DataError(f"implausible stream: {label} in {count} of {n} samples (worst {worst:.6g})", path,
+                            topic, hint=hint)
+        repairs[f"{label}: samples dropped"] += count
+        keep &= ~outside
+    return keep
+
+
+def _jumps(t, p, v, lim: Limits, repairs):
+    """Indices of odometry samples kept by the jump test and the discontinuities between them.
+
+    Each sample is compared with the last kept one; ``jump_run`` rejections in a row mean the motion
+    really jumped (an odometry reset): the first rejected sample starts a new piece. Returns
+    ``(kept indices, break_after)`` where ``break_after[j]`` marks a discontinuity after kept sample j.
+    """
+    n = len(t)
+
+    def ok(a, b):
+        dt = t[b] - t[a]
+        return (np.linalg.norm(p[b] - p[a]) <= lim.max_speed * dt + lim.position_step
+                and np.linalg.norm(v[b] - v[a]) <= lim.max_accel * dt + lim.velocity_step)
+
+    dt = np.diff(t)
+    fine = ((np.linalg.norm(np.diff(p, axis=0), axis=1) <= lim.max_speed * dt + lim.position_step)
+            & (np.linalg.norm(np.diff(v, axis=0), axis=1) <= lim.max_accel * dt + lim.velocity_step))
+    if fine.all():
+        return np.arange(n), np.zeros(n, dtype=bool)
+    first = int(np.flatnonzero(~fine)[0]) + 1  # samples before this one pass against their predecessor
+    kept, breaks = list(range(first)), []
+    last, rejected, k = first - 1, [], first
+    while k < n:
+        if ok(last, k):
+            kept.append(k)
+            last, rejected = k, []
+        else:
+            rejected.append(k)
+            if len(rejected) >= lim.jump_run:
+                breaks.append(len(kept) - 1)
+                k = rejected[0]
+                kept.append(k)
+                last, rejected = k, []
+        k += 1
+    dropped = n - len(kept)
+    if dropped:
+        repairs["odometry: position or velocity jumps dropped"] += dropped
+    if breaks:
+        repairs["odometry: discontinuities (recording split)"] += len(breaks)
+    brk = np.zeros(len(kept), dtype=bool)
+    brk[breaks] = True
+    return np.asarray(kept, dtype=np.int64), brk
 
 
 def _monotone(t, repairs, label):
@@ -48,7 +175,7 @@ def _monotone(t, repairs, label):
     return np.flatnonzero(~(dup | back))
 
 
-def _clean_odom(odom, repairs, path, topic):
+def _clean_odom(odom, repairs, path, topic, lim: Limits = LIMITS):
     t, p, q, v, w = odom.t, odom.p, odom.q, odom.v_world, odom.w_body
     finite_q = np.isfinite(q).all(1)
     norm = np.linalg.norm(np.where(finite_q[:, None], q, 0.0), axis=1)
@@ -65,10 +192,27 @@ def _clean_odom(odom, repairs, path, topic):
     if renorm.any():
         repairs["odometry: quaternions renormalised"] += int(renorm.sum())
     idx = np.flatnonzero(keep)
+    pi, vi, wi = p[idx], v[idx], w[idx]
+    speed, rate, reach = (np.linalg.norm(vi, axis=1), np.linalg.norm(wi, axis=1),
+                          np.abs(pi).max(1) if len(idx) else np.zeros(0))
+    checks = [
+        (f"odometry: position beyond {lim.max_position:g} m", reach > lim.max_position,
+         reach.max(initial=0.0), "is the odometry in a local frame? or raise --max-position"),
+        (f"odometry: speed above {lim.max_speed:g} m/s", speed > lim.max_speed, speed.max(initial=0.0),
+         "check --twist-frame, or raise --max-speed"),
+        (f"odometry: body rate above {lim.max_body_rate:g} rad/s", rate > lim.max_body_rate,
+         rate.max(initial=0.0), "check --twist-frame (body rates in rad/s), or raise --max-body-rate"),
+    ]
+    idx = idx[_absolute(checks, len(idx), repairs, path, topic)]
     idx = idx[_monotone(t[idx], repairs, "odometry")]
     if len(idx) < 2:
         raise DataError(f"fewer than 2 usable odometry samples ({len(odom)} recorded)", path, topic,
-                        hint="the odometry is empty, non-finite or has no increasing stamps")
+                        hint="the odometry is empty, non-finite, implausible or has no increasing stamps")
+    kept, brk = _jumps(t[idx], p[idx], v[idx], lim, repairs)
+    idx = idx[kept]
+    if len(idx) < 2:
+        raise DataError(f"fewer than 2 usable odometry samples ({len(odom)} recorded)", path, topic,
+                        hint="the odometry jumps between every pair of samples")
     qk = quat.normalize(q[idx])
     dots = np.einsum("ij,ij->i", qk[1:], qk[:-1])
     if (dots < 0).any():
@@ -76,15 +220,22 @@ def _clean_odom(odom, repairs, path, topic):
     qk = quat.make_continuous(qk)
     if qk[0, 0] < 0:
         qk = -qk
-    return t[idx], p[idx], qk, v[idx], w[idx]
+    return t[idx], p[idx], qk, v[idx], w[idx], brk
 
 
-def _clean_motors(motors, repairs, path, topic):
+def _clean_motors(motors, repairs, path, topic, lim: Limits = LIMITS):
     t, u = motors.t, motors.u
     finite = np.isfinite(t) & np.isfinite(u).all(1)
     if (~finite).any():
         repairs["motors: non-finite samples dropped"] += int((~finite).sum())
     idx = np.flatnonzero(finite)
+    ui = u[idx]
+    outside = ((ui < lim.min_motor_speed) | (ui > lim.max_motor_speed)).any(1)
+    worst = ui[np.unravel_index(np.argmax(np.abs(ui - np.clip(ui, lim.min_motor_speed, lim.max_motor_speed))),
+                                ui.shape)] if outside.any() else 0.0
+    checks = [(f"motors: speed outside {lim.min_motor_speed:g}..{lim.max_motor_speed:g} rad/s", outside,
+               float(worst), "recorded in rpm? use --motor-units rpm, or set --min/--max-motor-speed")]
+    idx = idx[_absolute(checks, len(idx), repairs, path, topic)]
     idx = idx[_monotone(t[idx], repairs, "motors")]
     if len(idx) < 2:
         raise DataError(f"fewer than 2 usable motor samples ({len(motors)} recorded)", path, topic,
@@ -118,19 +269,21 @@ def _runs(mask):
 
 
 def to_flights(streams, rate_hz: float = state.RATE_HZ, name: str | None = None, split: str = "train",
-               max_gap: float | None = None, min_seconds: float = 1.0, meta: dict | None = None):
+               max_gap: float | None = None, min_seconds: float = 1.0, meta: dict | None = None,
+               limits: Limits = LIMITS):
     """Resample one recording's :class:`~lhdyn_ros.data.bagio.Streams` into contiguous :class:`Flight` s.
 
     Flight times ``t`` are seconds since ``streams.t0_ns`` (the first odometry stamp, saved as ``t0_ns`` in
     each flight's metadata), so pieces of one recording share one clock.
     Returns ``(flights, repairs)``; flights are named ``name`` (``name_partK`` when split at gaps).
     ``max_gap`` (s) defaults to ``max(0.05, 5 x the median sample spacing)`` of each stream, at most 0.2 s.
+    ``limits``: the plausibility limits (:class:`Limits`).
     """
     path = getattr(streams, "path", None)
     repairs = Counter(getattr(streams, "repairs", {}) or {})
     name = name or (path.stem if path is not None else "flight")
-    ot, op, oq, ov, ow = _clean_odom(streams.odom, repairs, path, streams.odom_topic)
-    mt, mu = _clean_motors(streams.motors, repairs, path, streams.motor_topic)
+    ot, op, oq, ov, ow, obreak = _clean_odom(streams.odom, repairs, path, streams.odom_topic, limits)
+    mt, mu = _clean_motors(streams.motors, repairs, path, streams.motor_topic, limits)
     dt = 1.0 / rate_hz
 
     def gap_of(ts):
@@ -148,7 +301,7 @@ def to_flights(streams, rate_hz: float = state.RATE_HZ, name: str | None = None,
     grid = ot[0] + (k0 + np.arange(n)) * dt
     oi, os_, ovalid = bracket(ot, grid, gap_of(ot))
     mi, ms, mvalid = bracket(mt, grid, gap_of(mt))
-    valid = ovalid & mvalid
+    valid = ovalid & mvalid & ~obreak[oi]
     runs = _runs(valid)
     if len(runs) > 1:
         repairs["recordings split at gaps"] += len(runs) - 1
