@@ -79,6 +79,29 @@ def file_sha256(path) -> str:
     return digest.hexdigest()
 
 
+def clean_stale(directory) -> int:
+    """Remove temporary files of checkpoint writes whose process is gone (killed mid-write). Returns how
+    many were removed."""
+    removed = 0
+    for tmp in Path(directory).glob(".*.tmp*"):
+        pid = tmp.name.rsplit(".tmp", 1)[-1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # a live process is writing it
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        try:
+            tmp.unlink()
+            removed += 1
+        except OSError:
+            pass
+    return removed
+
+
 def read_checkpoint(path, map_location="cpu") -> dict:
     """The raw checkpoint dict, checked for format; :class:`ModelError` if missing or unreadable."""
     path = Path(path)
@@ -123,6 +146,10 @@ def load_model(path, map_location="cpu"):
         raise ModelError(f"checkpoint step {pre.get('dt')} s does not match its model config ({cfg.dt} s)",
                          str(path), hint="re-train")
     model = build_model(cfg)
+    for name, t in blob["state_dict"].items() if isinstance(blob["state_dict"], dict) else ():
+        if isinstance(t, torch.Tensor) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ModelError(f"weights are not finite ({name} holds NaN or inf)", str(path),
+                             hint="the training diverged or the file is damaged; use an earlier checkpoint")
     try:
         model.load_state_dict(blob["state_dict"])
     except RuntimeError as exc:

@@ -15,6 +15,7 @@ PNG plots in ``--plots`` (error against step; one forecast against the recorded 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -24,6 +25,7 @@ import torch
 from . import checkpoint, metrics, quaternion as quat, rollout, state
 from .baselines import ConstantVelocity, NominalPhysics, fit_physics
 from .data.flight import Dataset
+from .data.resample import Limits
 from .data.windows import WindowSet
 from .errors import DataError, ModelError, UsageError
 
@@ -119,6 +121,9 @@ def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=
     if not flights:
         raise DataError(f"the {split!r} split has no flights", ds.root,
                         hint=f"choose another --split or assign flights to {split!r} in dataset.json")
+    limits = Limits.of_dataset(ds.manifest)
+    for f in flights:
+        limits.check_rows(f.rows, ds.root / f.meta.get("file", f.name))
     h_max = max(c.history for c in candidates)
     need = h_max + horizon
     usable = [f for f in flights if len(f) >= need]
@@ -192,6 +197,19 @@ def _example(f, candidates, h_max, horizon) -> dict:
              for c in candidates}
     return {"flight": f.name, "history": hist_all[0, :, :state.STATE_DIM].numpy().tolist(),
             "truth": truth[0].numpy().tolist(), "predictions": preds}
+
+
+def json_safe(obj):
+    """``obj`` with every non-finite float as ``None``, so that it dumps as strict JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
 
 
 def markdown(result: dict) -> str:
@@ -276,6 +294,19 @@ def plots(result: dict, out_dir) -> list:
     return paths
 
 
+def _write_whole(path, text: str):
+    """Write ``text`` to ``path`` through a temporary sibling and a rename: a kill leaves the old file or
+    the new one, never a torn one."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise DataError(f"cannot write: {exc.strerror or exc}", str(path), hint="choose a writable path") from None
+
+
 def add_arguments(p):
     p.add_argument("--model", action="append", required=True,
                    help="model checkpoint (RUN/model.pt); repeat to compare several")
@@ -318,11 +349,9 @@ def run(args) -> int:
     table = markdown(result)
     print(table, end="")
     if args.markdown:
-        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(table)
+        _write_whole(args.markdown, table)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+        _write_whole(args.json, json.dumps(json_safe(result), indent=1, allow_nan=False) + "\n")
     if args.plots:
         for path in plots(result, args.plots):
             print(f"lhdyn evaluate: wrote {path}", file=sys.stderr)

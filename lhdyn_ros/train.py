@@ -30,6 +30,7 @@ import torch
 
 from . import checkpoint, metrics, options, rollout
 from .data.flight import Dataset
+from .data.resample import Limits
 from .data.windows import WindowSet
 from .errors import DataError, TrainingError, UsageError
 from .model import (ENCODERS, FRAMES, PREDICTORS, PRESETS, PRIORS, RATE_PRIORS, ModelConfig, build_model, describe,
@@ -179,7 +180,8 @@ def param_groups(model, out_lr_scale: float) -> list:
 def train_step(model, opt, batch: torch.Tensor, history: int, dt: float, clip: float, loss: str = "mse",
                w_weight: float = 1.0) -> float:
     """One iteration on windows ``(B, H + U, 17)``: unroll U steps, the multi-step loss, backward,
-    gradient-norm clipping, optimizer step. Returns the loss; a non-finite loss leaves the weights untouched."""
+    gradient-norm clipping, optimizer step. Returns the loss; a non-finite loss or gradient leaves the
+    weights untouched (and is returned as ``nan`` for a non-finite gradient)."""
     hist, fut_u, truth = rollout.split_window(batch, history)
     loss = multistep_loss(rollout.unroll(model, hist, fut_u, dt=dt), truth, loss, w_weight)
     value = loss.item()
@@ -187,9 +189,79 @@ def train_step(model, opt, batch: torch.Tensor, history: int, dt: float, clip: f
         return value
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+    if not math.isfinite(float(norm)):
+        opt.zero_grad(set_to_none=True)
+        return math.nan
     opt.step()
     return value
+
+
+def weights_finite(model) -> bool:
+    """Every parameter and buffer of ``model`` is finite."""
+    return all(bool(torch.isfinite(t).all()) for t in model.state_dict().values() if t.is_floating_point())
+
+
+def _resume_state(blob, path: Path) -> dict:
+    """The training state of a ``last.pt``, checked field by field; TrainingError naming the bad one."""
+    def bad(what):
+        return TrainingError(f"last.pt is damaged: {what}", str(path),
+                             hint="restore a good copy, or delete it to start the run over")
+
+    state = blob.get("train")
+    if not isinstance(state, dict):
+        raise TrainingError("last.pt has no training state", str(path), hint="start a new run")
+    for key, kind in (("step", int), ("best", (int, float)), ("history", list), ("config", dict),
+                      ("optimizer", dict), ("torch_rng", torch.Tensor)):
+        if key not in state:
+            raise bad(f"no {key!r}")
+        value = state[key]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise bad(f"{key!r} is a {type(value).__name__}, not a {getattr(kind, '__name__', 'number')}")
+    if state["step"] < 0:
+        raise bad(f"'step' is {state['step']}")
+    if not all(isinstance(h, dict) and isinstance(h.get("step"), int) for h in state["history"]):
+        raise bad("'history' entries are not step records")
+    rng = state["torch_rng"]
+    if rng.dtype != torch.uint8 or rng.dim() != 1:
+        raise bad(f"'torch_rng' is a {rng.dtype} tensor of shape {tuple(rng.shape)}, not a byte state")
+    try:
+        TrainConfig(**state["config"])
+    except TypeError as exc:
+        raise bad(f"'config' does not fit this version ({exc})") from None
+    return state
+
+
+def _restore(model, opt, blob, state, path: Path):
+    """Load weights, optimizer and RNG state of a checked ``last.pt`` into ``model`` and ``opt``."""
+    def bad(what, exc):
+        text = " ".join(str(exc).strip().splitlines()[:1])[:200]
+        return TrainingError(f"last.pt is damaged: {what} ({text})", str(path),
+                             hint="restore a good copy, or delete it to start the run over")
+
+    try:
+        model.load_state_dict(blob["state_dict"])
+    except (RuntimeError, KeyError, TypeError, ValueError) as exc:
+        raise bad("weights do not fit the saved config", exc) from None
+    if not weights_finite(model):
+        raise TrainingError("last.pt is damaged: weights are not finite", str(path),
+                            hint="restore a good copy, or delete it to start the run over")
+    try:
+        opt.load_state_dict(state["optimizer"])
+    except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as exc:
+        raise bad("optimizer state does not fit the model", exc) from None
+    for group in opt.param_groups:
+        for p in group["params"]:
+            for key, value in opt.state.get(p, {}).items():
+                if isinstance(value, torch.Tensor) and value.dim() and value.shape != p.shape:
+                    raise bad("optimizer state does not fit the model",
+                              f"{key} has shape {tuple(value.shape)}, the weight {tuple(p.shape)}") from None
+                if isinstance(value, torch.Tensor) and not bool(torch.isfinite(value).all()):
+                    raise bad("optimizer state is not finite", key)
+    try:
+        torch.set_rng_state(state["torch_rng"])
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise bad("'torch_rng' is not a valid RNG state", exc) from None
 
 
 def _windows(ds: Dataset, split: str, history: int, future: int) -> WindowSet:
@@ -197,10 +269,9 @@ def _windows(ds: Dataset, split: str, history: int, future: int) -> WindowSet:
     if not flights:
         raise DataError(f"the {split!r} split has no flights", ds.root,
                         hint=f"assign some flights to {split!r} in dataset.json (lhdyn bag2dataset does this)")
+    limits = Limits.of_dataset(ds.manifest)
     for f in flights:
-        if not np.isfinite(np.asarray(f.rows)).all():
-            raise DataError("flight contains NaN or infinite values", ds.root / f.meta.get("file", f.name),
-                            hint="re-create the dataset; bag2dataset drops bad samples")
+        limits.check_rows(f.rows, ds.root / f.meta.get("file", f.name))
     return WindowSet.from_flights(flights, history, future, where=f"{ds.root} [{split} split]")
 
 
@@ -280,18 +351,14 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     out = Path(cfg.out)
     last_path, best_path = out / "last.pt", out / "model.pt"
     resumed = None
+    checkpoint.clean_stale(out)
     if resume and last_path.is_file():
         blob = checkpoint.read_checkpoint(last_path)
-        if "train" not in blob:
-            raise TrainingError("last.pt has no training state", str(last_path), hint="start a new run")
-        resumed = blob["train"]
-        try:
-            saved = TrainConfig(**resumed["config"])
-        except TypeError as exc:
-            raise TrainingError(f"the saved training options do not match this version ({exc})",
-                                str(last_path), hint="start a new run in another --out") from exc
+        resumed = _resume_state(blob, last_path)
+        saved = TrainConfig(**resumed["config"])
         if cfg.iterations is not None:  # --iterations extends (or shortens) the saved run
             saved.iterations = cfg.iterations
+        saved.dataset, saved.out = cfg.dataset, cfg.out  # the given dataset must be the run's (checked below)
         cfg = saved
     elif resume:
         log(f"lhdyn train: no {last_path} to resume from, starting a new run")
@@ -303,8 +370,9 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     device = torch.device(cfg.device)
     ds = Dataset.open(cfg.dataset)
     if resumed is not None and resumed.get("fingerprint") != ds.fingerprint():
-        raise TrainingError("the dataset changed since this run started (fingerprint differs)", cfg.dataset,
-                            hint="resume with the same dataset or start a new --out")
+        raise TrainingError("not the dataset this run was trained on, or it changed since (fingerprint "
+                            f"{ds.fingerprint()}, the run's {resumed.get('fingerprint')})", cfg.dataset,
+                            hint="resume with the run's dataset or start a new --out")
     init_state = None
     try:
         if resumed is not None:  # the run's own model, whole (also when it was started with --init)
@@ -313,7 +381,10 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
             mcfg, init_state, init_path = _init_from(cfg, ds.dt)
         else:
             mcfg = cfg.model_config(ds.dt)
-    except ValueError as exc:
+    except (ValueError, TypeError, KeyError) as exc:
+        if resumed is not None:
+            raise TrainingError(f"last.pt is damaged: its model config does not load ({exc})", str(last_path),
+                                hint="restore a good copy, or delete it to start the run over") from exc
         raise UsageError(str(exc), "model options") from exc
     if cfg.detach_attitude and cfg.predictor != "decoupled":
         raise UsageError("--detach-attitude separates the two networks of a decoupled predictor",
@@ -341,10 +412,8 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         model.set_physics_prior(params)
         log(f"lhdyn train: physics prior fitted on {len(ds.flights('train'))} training flights")
     if resumed is not None:
-        model.load_state_dict(blob["state_dict"])
-        opt.load_state_dict(resumed["optimizer"])
+        _restore(model, opt, blob, resumed, last_path)
         step, best, history = int(resumed["step"]), float(resumed["best"]), list(resumed["history"])
-        torch.set_rng_state(resumed["torch_rng"])
         log(f"lhdyn train: resuming {out} at step {step}/{cfg.iterations}")
     log(f"lhdyn train: {describe(model)}")
     log(f"lhdyn train: {len(train_ws)} training windows from {len(train_ws.names)} flights, "
@@ -354,6 +423,11 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
 
     def save(val: dict):
         nonlocal best
+        if not (math.isfinite(val["loss"]) and weights_finite(model)):
+            kept = history[-2]["step"] if len(history) > 1 else 0
+            raise TrainingError(f"weights or validation loss became non-finite by step {step}; stopped, the "
+                                f"last good checkpoint (step {kept}) is kept in {last_path} and {best_path}",
+                                str(out), hint="lower --lr or check the dataset, then --resume")
         scores = {"step": step, **val}
         if val["loss"] < best:
             best = val["loss"]

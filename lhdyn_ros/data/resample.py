@@ -95,6 +95,44 @@ class Limits:
                             topic="--min-motor-speed")
 
 
+    def check_rows(self, rows, where) -> None:
+        """DataError unless every row ``[p, v, q, ω, u]`` of a flight is finite and inside these limits
+        (for readers of datasets: what evaluation and training can score)."""
+        from .. import state
+
+        rows = np.asarray(rows)
+        if not np.isfinite(rows).all():
+            bad = int((~np.isfinite(rows)).any(1).sum())
+            raise DataError(f"flight holds NaN or infinite values in {bad} of {len(rows)} rows", where,
+                            hint="re-create the dataset with `lhdyn bag2dataset`, which drops such samples")
+        qn = np.linalg.norm(rows[:, state.Q], axis=1)
+        u = rows[:, state.U]
+        tests = [  # (what, values, largest allowed)
+            ("|position| (m)", np.abs(rows[:, state.P]), self.max_position),
+            ("speed (m/s)", np.linalg.norm(rows[:, state.V], axis=1), self.max_speed),
+            ("body rate (rad/s)", np.linalg.norm(rows[:, state.W], axis=1), self.max_body_rate),
+            ("motor speed above max (rad/s)", u, self.max_motor_speed),
+            ("motor speed below min (rad/s)", -u, -self.min_motor_speed),
+            ("quaternion norm error", np.abs(qn - 1.0), QUAT_DROP_TOL),
+        ]
+        for what, value, limit in tests:
+            if value.size and value.max() > limit:
+                raise DataError(f"flight holds implausible values: {what} {abs(value.max()):.6g} beyond the "
+                                f"limit {abs(limit):g}", where,
+                                hint="re-create the dataset with `lhdyn bag2dataset`, which drops such samples")
+
+    @classmethod
+    def of_dataset(cls, manifest: dict) -> "Limits":
+        """The limits a dataset was converted with (recorded in its manifest), else the defaults."""
+        saved = (manifest.get("conversion") or {}).get("limits")
+        if isinstance(saved, dict):
+            try:
+                return cls(**{f.name: type(f.default)(saved[f.name]) for f in fields(cls) if f.name in saved})
+            except (TypeError, ValueError):
+                pass
+        return cls()
+
+
 LIMITS = Limits()
 #: a stream with more than this fraction of its samples outside the absolute limits is refused whole
 IMPLAUSIBLE_STREAM = 0.5
