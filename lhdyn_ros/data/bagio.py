@@ -17,6 +17,7 @@ as ``std_msgs/msg/Float32MultiArray`` (no header: stamped by the bag's receive t
 from __future__ import annotations
 
 import hashlib
+import mmap
 import os
 import struct
 import zlib
@@ -189,22 +190,33 @@ def seal_mcap(path) -> None:
 def check_mcap(path) -> None:
     """Verify every CRC-32 an mcap file carries (a zero CRC means "not computed"); DataError naming the file."""
     path = Path(path)
-    buf = memoryview(path.read_bytes())
+    with open(path, "rb") as fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            raise DataError("empty mcap file", path, hint="the file is truncated; re-record or re-copy it")
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            buf = memoryview(mm)
+            try:
+                _check_mcap_buffer(buf, path)
+            finally:
+                buf.release()
+
+
+def _check_mcap_buffer(buf, path):
     try:
         data_end, footer, summary_start = _mcap_layout(buf)
-        checks = []
-        (data_crc,) = struct.unpack_from("<I", buf, data_end + 9)
-        if data_crc:
-            checks.append(("data section", data_crc, zlib.crc32(buf[:data_end])))
-        (summary_crc,) = struct.unpack_from("<I", buf, footer + 25)
-        if summary_start and summary_crc:
-            checks.append(("summary", summary_crc, zlib.crc32(buf[summary_start:footer + 25])))
+        checks = []  # (what, stored, computed), the most specific first
         for op, rec, body, n in _mcap_records(buf, 8, data_end):
             if op == _OP_CHUNK:
                 crc_at, records = _chunk_crc_offset(buf, body, n)
                 (crc,) = struct.unpack_from("<I", buf, crc_at)
                 if crc and records is not None:
                     checks.append((f"chunk at byte {rec}", crc, zlib.crc32(buf[records[0]:records[1]])))
+        (data_crc,) = struct.unpack_from("<I", buf, data_end + 9)
+        if data_crc:
+            checks.append(("data section", data_crc, zlib.crc32(buf[:data_end])))
+        (summary_crc,) = struct.unpack_from("<I", buf, footer + 25)
+        if summary_start and summary_crc:
+            checks.append(("summary", summary_crc, zlib.crc32(buf[summary_start:footer + 25])))
     except (ValueError, struct.error) as exc:
         raise DataError(f"corrupt mcap structure ({exc})", path,
                         hint="the file is truncated or corrupt; re-record or re-copy it") from None

@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -139,8 +140,13 @@ def check_output(out_dir, overwrite: bool = False, inputs=()) -> Path:
     probe = parent
     while not probe.exists():
         probe = probe.parent
-    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
-        raise DataError(f"cannot write in {probe}", where, hint="choose a directory you can write to")
+    try:
+        if not probe.is_dir():
+            raise NotADirectoryError(f"{probe} is not a directory")
+        os.rmdir(tempfile.mkdtemp(prefix=f".{res.name}.probe-", dir=probe))
+    except OSError as exc:
+        raise DataError(f"cannot write in {probe} ({exc.strerror or exc})", where,
+                        hint="choose a directory you can write to") from None
     return res
 
 
