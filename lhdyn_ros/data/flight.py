@@ -332,7 +332,7 @@ class Dataset:
             raise DataError(f"cannot read flight array: {why}", path, hint="re-run `lhdyn bag2dataset`") from exc
         if data.ndim != 2 or data.shape[1] != len(FILE_COLUMNS):
             raise DataError(f"flight array has shape {data.shape}, expected (N, {len(FILE_COLUMNS)})", path)
-        meta = {k: v for k, v in entry.items() if k not in ("file",)}
+        meta = dict(entry)
         return Flight(name=entry["name"], data=data, split=entry["split"], meta=meta)
 
     def flights(self, split: str | None = None, mmap: bool = True) -> list[Flight]:

@@ -306,6 +306,13 @@ def _runs(mask):
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
 
 
+def _split_at_changes(label, a, b):
+    """(start, stop) pieces of ``[a, b)`` where ``label`` is constant."""
+    cuts = a + 1 + np.flatnonzero(label[a + 1:b] != label[a:b - 1])
+    edges = [a, *cuts.tolist(), b]
+    return list(zip(edges[:-1], edges[1:]))
+
+
 def to_flights(streams, rate_hz: float = state.RATE_HZ, name: str | None = None, split: str = "train",
                max_gap: float | None = None, min_seconds: float = 1.0, meta: dict | None = None,
                limits: Limits = LIMITS):
@@ -339,10 +346,14 @@ def to_flights(streams, rate_hz: float = state.RATE_HZ, name: str | None = None,
     grid = ot[0] + (k0 + np.arange(n)) * dt
     oi, os_, ovalid = bracket(ot, grid, gap_of(ot))
     mi, ms, mvalid = bracket(mt, grid, gap_of(mt))
-    valid = ovalid & mvalid & ~obreak[oi]
-    runs = _runs(valid)
-    if len(runs) > 1:
-        repairs["recordings split at gaps"] += len(runs) - 1
+    # a grid time between two odometry samples with a discontinuity between them is invalid, and grid
+    # times on either side of one belong to different pieces
+    segment = np.concatenate([[0], np.cumsum(obreak[:-1])])[oi] + (obreak[oi] & (os_ >= 1.0))
+    valid = ovalid & mvalid & ~(obreak[oi] & (os_ > 0.0) & (os_ < 1.0))
+    gap_runs = _runs(valid)
+    if len(gap_runs) > 1:
+        repairs["recordings split at gaps"] += len(gap_runs) - 1
+    runs = [r for a, b in gap_runs for r in _split_at_changes(segment, a, b)]
     min_len = max(2, int(round(min_seconds * rate_hz)))
     flights = []
     t0_ns = int(getattr(streams, "t0_ns", 0) or 0)
