@@ -79,6 +79,21 @@ def file_sha256(path) -> str:
     return digest.hexdigest()
 
 
+def write_text_atomic(path, text: str) -> Path:
+    """Write ``text`` to ``path`` through ``.NAME.tmpPID`` and a rename: a kill leaves the old file or the
+    new one, never a torn one (the temporary file is removed by :func:`clean_stale`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
 def clean_stale(directory) -> int:
     """Remove temporary files of checkpoint writes whose process is gone (killed mid-write). Returns how
     many were removed."""

@@ -15,7 +15,6 @@ PNG plots in ``--plots`` (error against step; one forecast against the recorded 
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -297,12 +296,8 @@ def plots(result: dict, out_dir) -> list:
 def _write_whole(path, text: str):
     """Write ``text`` to ``path`` through a temporary sibling and a rename: a kill leaves the old file or
     the new one, never a torn one."""
-    path = Path(path)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        checkpoint.write_text_atomic(path, text)
     except OSError as exc:
         raise DataError(f"cannot write: {exc.strerror or exc}", str(path), hint="choose a writable path") from None
 

@@ -438,7 +438,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         checkpoint.save_checkpoint(last_path, model, ds.rate_hz, data_info, scores, train_state)
 
     out.mkdir(parents=True, exist_ok=True)
-    (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    checkpoint.write_text_atomic(out / "train_config.json", json.dumps(asdict(cfg), indent=2) + "\n")
     try:
         if resumed is None:
             val = validate(model, valid_ws, valid_index, cfg.history, dt, device, loss=cfg.loss,
@@ -488,7 +488,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     summary = {"run": str(out), "model": str(best_path), "steps": step, "best_val_loss": best,
                "seconds": seconds, "samples_per_s": (step - done0) * cfg.batch / max(seconds, 1e-9),
                "history": history}
-    (out / "history.json").write_text(json.dumps(summary, indent=2) + "\n")
+    checkpoint.write_text_atomic(out / "history.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
