@@ -6,8 +6,8 @@ the dataset is the complete old one or the complete new one, or is refused with 
 Two conversions of the same small bags (mcap, sqlite3, ROS 1; 2 s each) alternate over one directory:
 at 100 Hz and at ``--rate 50``. Each run is a real `python -m lhdyn_ros.cli bag2dataset` process, killed
 with SIGKILL after a random delay between the end of its start-up (imports) and 110 % of an uninterrupted
-run's wall time (so some finish first); every other kill within the last 0.6 s, where the dataset is
-written and moved into place. After each kill the directory is opened as every command opens it (Dataset.open, then
+run's wall time (so some finish first); one in three within the last 0.6 s, and one in three within
+80 ms of the hidden build directory appearing (while flights are written and the result moved into place). After each kill the directory is opened as every command opens it (Dataset.open, then
 every flight read) and compared bit for bit with the two complete datasets; every ``--cli-every`` kills a
 real `lhdyn evaluate` also runs on it (exit 0, or exit 2 with one line). Hidden build directories left by
 kills must be gone after the next conversion. Exit code 1 on any mixed or unreadable state.
@@ -82,6 +82,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()  # the imports before any work: `--help` of the same command
         subprocess.run(cmd("new")[:4] + ["--help"], env=env, check=True, stdout=subprocess.DEVNULL)
         start = min(time.perf_counter() - t0, 0.8 * full)
+        write_s = 0.08  # s; writing 12 small flights, the exchange and removing the old dataset take less
         current = "new"
         print(f"{args.bags} bags, {len(keys['old'])} flights; an uninterrupted conversion takes {full:.2f} s, "
               f"{start:.2f} s of it starting up; kills between {0.9 * start:.2f} and {1.1 * full:.2f} s")
@@ -89,18 +90,23 @@ def main(argv=None) -> int:
         t_start = time.perf_counter()
         for i in range(args.n):
             target = "old" if current == "new" else "new"
-            if i % 2:  # every other kill aimed at the end, where the dataset is written and moved
-                delay = float(rng.uniform(max(0.9 * start, full - 0.6), 1.05 * full))
-            else:
-                delay = float(rng.uniform(0.9 * start, 1.1 * full))
+            mode = ("anywhere", "writing", "end")[i % 3]
+            delay = float(rng.uniform(0.9 * start, 1.1 * full) if mode == "anywhere" else
+                          rng.uniform(max(0.9 * start, full - 0.6), 1.05 * full))
             proc = subprocess.Popen(cmd(target), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            if mode == "writing":  # kill while the dataset is being written or moved into place
+                building = work / f".ds.tmp-{proc.pid}"
+                t_end = time.perf_counter() + 3 * full
+                while proc.poll() is None and not building.exists() and time.perf_counter() < t_end:
+                    time.sleep(0.0005)
+                delay = float(rng.uniform(0.0, write_s))
             try:
                 proc.wait(timeout=delay)
-                tally["finished before the kill"] += 1
+                tally[f"finished before the kill ({mode})"] += 1
             except subprocess.TimeoutExpired:
                 os.kill(proc.pid, signal.SIGKILL)
                 proc.wait()
-                tally["killed"] += 1
+                tally[f"killed ({mode})"] += 1
             if proc.returncode not in (0, -signal.SIGKILL):
                 failures.append((i, "exit", proc.returncode, proc.stderr.read().decode()[-300:]))
             proc.stderr.close()
