@@ -7,8 +7,9 @@ Two conversions of the same small bags (mcap, sqlite3, ROS 1; 2 s each) alternat
 at 100 Hz and at ``--rate 50``. Each run is a real `python -m lhdyn_ros.cli bag2dataset` process, killed
 with SIGKILL after a random delay between the end of its start-up (imports) and 110 % of an uninterrupted
 run's wall time (so some finish first); one in three within the last 0.6 s, and one in three within
-80 ms of the hidden build directory appearing (while flights are written and the result moved into place). After each kill the directory is opened as every command opens it (Dataset.open, then
-every flight read) and compared bit for bit with the two complete datasets; every ``--cli-every`` kills a
+80 ms of the hidden build directory appearing (while flights are written and the result moved into
+place). After each kill the directory is opened as every command opens it (Dataset.open, then every
+flight read) and compared bit for bit with the two complete datasets; every ``--cli-every`` kills a
 real `lhdyn evaluate` also runs on it (exit 0, or exit 2 with one line). Hidden build directories left by
 kills must be gone after the next conversion. Exit code 1 on any mixed or unreadable state.
 """

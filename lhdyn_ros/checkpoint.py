@@ -15,7 +15,6 @@ any moment leaves either the old or the new checkpoint, never a torn one.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import pickle
 import zipfile
@@ -24,6 +23,7 @@ from pathlib import Path
 import torch
 
 from . import state
+from .data.flight import file_sha256  # noqa: F401  (ties an evaluation result to the exact weights)
 from .errors import ModelError
 from .model import DynamicsModel, ModelConfig, build_model
 
@@ -68,15 +68,6 @@ def save_checkpoint(path, model: DynamicsModel, rate_hz: float, dataset: dict | 
         if tmp.exists():
             tmp.unlink()
     return path
-
-
-def file_sha256(path) -> str:
-    """Hex SHA-256 of a checkpoint file (ties an evaluation result to the exact weights it scored)."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def write_text_atomic(path, text: str) -> Path:

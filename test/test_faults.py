@@ -16,7 +16,7 @@ from lhdyn_ros.data.flight import MANIFEST, Dataset, write_dataset
 from lhdyn_ros.evaluate import json_safe
 
 import synthetic_flights as sf
-from data_bags import bag_path, make_flight, write_bag
+from data_bags import make_flight, write_bag
 from fault_injection import FAILURES, dataset_key, fuzz, make_clean_bag, one_error_line, run_cli
 
 torch.set_num_threads(1)

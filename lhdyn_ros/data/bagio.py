@@ -16,7 +16,6 @@ as ``std_msgs/msg/Float32MultiArray`` (no header: stamped by the bag's receive t
 """
 from __future__ import annotations
 
-import hashlib
 import mmap
 import os
 import struct
@@ -30,6 +29,7 @@ import numpy as np
 from .. import quaternion as quat
 from ..errors import DataError, UsageError
 from ..state import MOTOR_UNITS, RPM_TO_RAD_S, TWIST_FRAMES
+from .flight import file_sha256
 
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 MOTOR_TYPES = ("std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/JointState")
@@ -226,19 +226,11 @@ def _check_mcap_buffer(buf, path):
                             hint="the file is truncated or corrupt; re-record or re-copy it")
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_digest(path) -> Path:
     """Write ``PATH.sha256`` (sha256sum format) for a storage file; returns the digest file."""
     path = Path(path)
     out = path.with_name(path.name + DIGEST_SUFFIX)
-    out.write_text(f"{_sha256(path)}  {path.name}\n")
+    out.write_text(f"{file_sha256(path)}  {path.name}\n")
     return out
 
 
@@ -252,7 +244,7 @@ def check_digest(path) -> None:
         stored = side.read_text(errors="replace").split()[0].lower()
     except (OSError, IndexError):
         stored = ""
-    if len(stored) != 64 or stored != _sha256(path):
+    if len(stored) != 64 or stored != file_sha256(path):
         raise DataError(f"content does not match its checksum file {side.name}", path,
                         hint=f"the file is truncated or corrupt; re-record or re-copy it, or delete {side.name} "
                              "if the change is intended")

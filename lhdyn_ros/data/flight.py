@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import state
-from ..errors import DataError
+from ..errors import DataError, UsageError
 
 FORMAT = "lhdyn-dataset/1"
 MANIFEST = "dataset.json"
@@ -124,17 +124,17 @@ def check_output(out_dir, overwrite: bool = False, inputs=()) -> Path:
     for raw in inputs:
         src = Path(raw).resolve()
         if _inside(res, src) or _inside(src, res):
-            raise DataError(f"the output {'is inside' if _inside(res, src) else 'holds'} the input {raw}", where,
+            raise UsageError(f"the output {'is inside' if _inside(res, src) else 'holds'} the input {raw}", where,
                             hint="write the dataset to a directory of its own")
     if out.exists() or out.is_symlink():
         if not out.is_dir():
-            raise DataError("exists and is not a directory", where, hint="choose a new directory for the dataset")
+            raise UsageError("exists and is not a directory", where, hint="choose a new directory for the dataset")
         if (out / MANIFEST).exists():
             if not overwrite:
-                raise DataError("already holds a dataset", where,
+                raise UsageError("already holds a dataset", where,
                                 hint="pass --overwrite to replace it whole, or choose a new directory")
         elif any(out.iterdir()):
-            raise DataError("exists and is not an lhdyn dataset (not empty, no dataset.json)", where,
+            raise UsageError("exists and is not an lhdyn dataset (not empty, no dataset.json)", where,
                             hint="choose a new or empty directory")
     parent = res.parent
     probe = parent
@@ -145,8 +145,8 @@ def check_output(out_dir, overwrite: bool = False, inputs=()) -> Path:
             raise NotADirectoryError(f"{probe} is not a directory")
         os.rmdir(tempfile.mkdtemp(prefix=f".{res.name}.probe-", dir=probe))
     except OSError as exc:
-        raise DataError(f"cannot write in {probe} ({exc.strerror or exc})", where,
-                        hint="choose a directory you can write to") from None
+        raise UsageError(f"cannot write in {probe} ({exc.strerror or exc})", where,
+                        hint="choose a directory you can write to") from exc
     return res
 
 
@@ -205,14 +205,14 @@ def write_dataset(out_dir, flights, rate_hz: float, extra: dict | None = None, o
             shutil.rmtree(tmp)
         (tmp / "flights").mkdir(parents=True)
     except OSError as exc:
-        raise DataError(f"cannot create the dataset directory: {exc.strerror or exc}", "-o " + str(out_dir),
-                        hint="choose a directory you can write to") from None
+        raise UsageError(f"cannot create the dataset directory: {exc.strerror or exc}", "-o " + str(out_dir),
+                        hint="choose a directory you can write to") from exc
     try:
         _build(tmp, flights, rate_hz, extra)
         _move_into_place(tmp, out)
     except OSError as exc:
         raise DataError(f"cannot write the dataset: {exc.strerror or exc}", "-o " + str(out_dir),
-                        hint="check free space and permissions") from None
+                        hint="check free space and permissions") from exc
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

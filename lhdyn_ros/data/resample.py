@@ -25,12 +25,13 @@ A recording with nothing usable left, or a stream mostly outside the limits, rai
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .. import quaternion as quat, state
-from ..errors import DataError
+from .. import options, quaternion as quat, state
+from ..errors import DataError, UsageError
+from ..options import option
 from .flight import Flight
 
 QUAT_RENORM_TOL = 1e-6
@@ -49,38 +50,26 @@ class Limits:
     ``lhdyn bag2dataset`` option (``--max-speed`` ...).
     """
 
-    max_position: float = field(default=1e5, metadata={"unit": "m", "help": "largest |x|, |y|, |z| of a position"})
-    max_speed: float = field(default=60.0, metadata={"unit": "m/s", "help": "largest speed"})
-    max_body_rate: float = field(default=60.0, metadata={"unit": "rad/s", "help": "largest body rate |ω|"})
-    max_accel: float = field(default=150.0, metadata={"unit": "m/s²",
-                                                      "help": "largest acceleration between samples"})
-    velocity_step: float = field(default=2.0, metadata={"unit": "m/s",
-                                                        "help": "velocity noise allowed on top of max-accel"})
-    position_step: float = field(default=0.5, metadata={"unit": "m",
-                                                        "help": "position noise allowed on top of max-speed"})
-    min_motor_speed: float = field(default=0.0, metadata={"unit": "rad/s", "help": "smallest motor speed"})
-    max_motor_speed: float = field(default=5000.0, metadata={"unit": "rad/s", "help": "largest motor speed"})
-    jump_run: int = field(default=10, metadata={"unit": "samples",
-                                                "help": "this many rejected jumps in a row are a discontinuity "
-                                                        "(split there)"})
-
-    @staticmethod
-    def flag(name: str) -> str:
-        return "--" + name.replace("_", "-")
+    max_position: float = option(1e5, "largest |x|, |y|, |z| of a position, m", metavar="M")
+    max_speed: float = option(60.0, "largest speed, m/s", metavar="M/S")
+    max_body_rate: float = option(60.0, "largest body rate |ω|, rad/s", metavar="RAD/S")
+    max_accel: float = option(150.0, "largest acceleration between samples, m/s²", metavar="M/S²")
+    velocity_step: float = option(2.0, "velocity noise allowed on top of --max-accel, m/s", metavar="M/S")
+    position_step: float = option(0.5, "position noise allowed on top of --max-speed, m", metavar="M")
+    min_motor_speed: float = option(0.0, "smallest motor speed, rad/s", metavar="RAD/S")
+    max_motor_speed: float = option(5000.0, "largest motor speed, rad/s", metavar="RAD/S")
+    jump_run: int = option(10, "this many rejected jumps in a row are a discontinuity (split there)",
+                           metavar="N", minimum=1)
 
     @classmethod
     def add_arguments(cls, parser):
-        """One option per field (``--max-speed`` ...), its default and unit in the help."""
-        group = parser.add_argument_group("plausibility limits (samples outside are dropped and counted)")
-        for f in fields(cls):
-            group.add_argument(cls.flag(f.name), dest=f"limit_{f.name}",
-                               type=int if f.type in (int, "int") else float, default=f.default,
-                               metavar=f.metadata["unit"],
-                               help=f"{f.metadata['help']} (default {f.default:g} {f.metadata['unit']})")
+        """One option per field (``--max-speed`` ...) in a group of their own."""
+        options.add_arguments(parser.add_argument_group(
+            "plausibility limits (samples outside are dropped and counted)"), cls)
 
     @classmethod
     def from_args(cls, args) -> "Limits":
-        lim = cls(**{f.name: getattr(args, f"limit_{f.name}") for f in fields(cls)})
+        lim = options.from_args(cls, args)
         lim.check()
         return lim
 
@@ -89,17 +78,15 @@ class Limits:
             value = getattr(self, f.name)
             if not (np.isfinite(value) and (value > 0 or f.name in ("min_motor_speed", "velocity_step",
                                                                      "position_step") and value >= 0)):
-                raise DataError(f"must be a finite number > 0, not {value}", topic=self.flag(f.name))
+                raise UsageError(f"must be a finite number > 0, not {value}", options.flag(f.name))
         if self.min_motor_speed >= self.max_motor_speed:
-            raise DataError(f"{self.min_motor_speed} is not below --max-motor-speed {self.max_motor_speed}",
-                            topic="--min-motor-speed")
+            raise UsageError(f"{self.min_motor_speed} is not below --max-motor-speed {self.max_motor_speed}",
+                             "--min-motor-speed")
 
 
     def check_rows(self, rows, where) -> None:
         """DataError unless every row ``[p, v, q, ω, u]`` of a flight is finite and inside these limits
         (for readers of datasets: what evaluation and training can score)."""
-        from .. import state
-
         rows = np.asarray(rows)
         if not np.isfinite(rows).all():
             bad = int((~np.isfinite(rows)).any(1).sum())
