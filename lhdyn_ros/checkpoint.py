@@ -152,10 +152,6 @@ def load_model(path, map_location="cpu"):
         raise ModelError(f"checkpoint step {pre.get('dt')} s does not match its model config ({cfg.dt} s)",
                          str(path), hint="re-train")
     model = build_model(cfg)
-    for name, t in blob["state_dict"].items() if isinstance(blob["state_dict"], dict) else ():
-        if isinstance(t, torch.Tensor) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
-            raise ModelError(f"weights are not finite ({name} holds NaN or inf)", str(path),
-                             hint="the training diverged or the file is damaged; use an earlier checkpoint")
     try:
         model.load_state_dict(blob["state_dict"])
     except RuntimeError as exc:

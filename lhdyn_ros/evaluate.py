@@ -26,6 +26,7 @@ from .baselines import ConstantVelocity, NominalPhysics, fit_physics
 from .data.flight import Dataset
 from .data.resample import Limits
 from .data.windows import WindowSet
+from .engine import check_weights
 from .errors import DataError, ModelError, UsageError
 
 BASELINES = ("constant", "physics")
@@ -81,6 +82,7 @@ def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_
     out = []
     for i, path in enumerate(model_paths):
         model, info = checkpoint.load_model(path)
+        check_weights(model, str(path))
         info["sha256"] = checkpoint.file_sha256(path)
         rate = info["preprocessing"].get("rate_hz")
         if rate and abs(float(rate) - ds.rate_hz) > 1e-6:

@@ -32,7 +32,8 @@ from . import checkpoint, metrics, options, rollout
 from .data.flight import Dataset
 from .data.resample import Limits
 from .data.windows import WindowSet
-from .errors import DataError, TrainingError, UsageError
+from .engine import check_weights
+from .errors import DataError, ModelError, TrainingError, UsageError
 from .model import (ENCODERS, FRAMES, PREDICTORS, PRESETS, PRIORS, RATE_PRIORS, ModelConfig, build_model, describe,
                     preset)
 from .options import flag, option
@@ -198,8 +199,12 @@ def train_step(model, opt, batch: torch.Tensor, history: int, dt: float, clip: f
 
 
 def weights_finite(model) -> bool:
-    """Every parameter and buffer of ``model`` is finite."""
-    return all(bool(torch.isfinite(t).all()) for t in model.state_dict().values() if t.is_floating_point())
+    """Every parameter and buffer of ``model`` is finite (:func:`lhdyn_ros.engine.check_weights`)."""
+    try:
+        check_weights(model, "model")
+    except ModelError:
+        return False
+    return True
 
 
 def _resume_state(blob, path: Path) -> dict:
@@ -243,9 +248,11 @@ def _restore(model, opt, blob, state, path: Path):
         model.load_state_dict(blob["state_dict"])
     except (RuntimeError, KeyError, TypeError, ValueError) as exc:
         raise bad("weights do not fit the saved config", exc) from None
-    if not weights_finite(model):
-        raise TrainingError("last.pt is damaged: weights are not finite", str(path),
-                            hint="restore a good copy, or delete it to start the run over")
+    try:
+        check_weights(model, str(path))
+    except ModelError as exc:
+        raise TrainingError(f"last.pt is damaged: {exc.what}", str(path),
+                            hint="restore a good copy, or delete it to start the run over") from exc
     try:
         opt.load_state_dict(state["optimizer"])
     except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as exc:

@@ -319,7 +319,7 @@ def test_evaluate_refuses_non_finite_weights(synth, tmp_path):
     name = next(iter(blob["state_dict"]))
     blob["state_dict"][name] = blob["state_dict"][name].clone().fill_(float("nan"))
     torch.save(blob, tmp_path / "nan.pt")
-    assert_one_line(_evaluate(synth, model=tmp_path / "nan.pt"), "weights are not finite", name,
+    assert_one_line(_evaluate(synth, model=tmp_path / "nan.pt"), "weights not finite", name,
                     command="evaluate")
 
 
