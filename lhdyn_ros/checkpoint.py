@@ -15,7 +15,6 @@ any moment leaves either the old or the new checkpoint, never a torn one.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import pickle
 import zipfile
@@ -24,6 +23,7 @@ from pathlib import Path
 import torch
 
 from . import state
+from .data.flight import file_sha256  # noqa: F401  (ties an evaluation result to the exact weights)
 from .errors import ModelError
 from .model import DynamicsModel, ModelConfig, build_model
 
@@ -70,13 +70,42 @@ def save_checkpoint(path, model: DynamicsModel, rate_hz: float, dataset: dict | 
     return path
 
 
-def file_sha256(path) -> str:
-    """Hex SHA-256 of a checkpoint file (ties an evaluation result to the exact weights it scored)."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+def write_text_atomic(path, text: str) -> Path:
+    """Write ``text`` to ``path`` through ``.NAME.tmpPID`` and a rename: a kill leaves the old file or the
+    new one, never a torn one (the temporary file is removed by :func:`clean_stale`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def clean_stale(directory) -> int:
+    """Remove temporary files of checkpoint writes whose process is gone (killed mid-write). Returns how
+    many were removed."""
+    removed = 0
+    for tmp in Path(directory).glob(".*.tmp*"):
+        pid = tmp.name.rsplit(".tmp", 1)[-1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # a live process is writing it
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        try:
+            tmp.unlink()
+            removed += 1
+        except OSError:
+            pass
+    return removed
 
 
 def read_checkpoint(path, map_location="cpu") -> dict:

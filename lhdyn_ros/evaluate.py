@@ -24,7 +24,9 @@ import torch
 from . import checkpoint, metrics, quaternion as quat, rollout, state
 from .baselines import ConstantVelocity, NominalPhysics, fit_physics
 from .data.flight import Dataset
+from .data.resample import Limits
 from .data.windows import WindowSet
+from .engine import check_weights
 from .errors import DataError, ModelError, UsageError
 
 BASELINES = ("constant", "physics")
@@ -80,6 +82,7 @@ def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_
     out = []
     for i, path in enumerate(model_paths):
         model, info = checkpoint.load_model(path)
+        check_weights(model, str(path))
         info["sha256"] = checkpoint.file_sha256(path)
         rate = info["preprocessing"].get("rate_hz")
         if rate and abs(float(rate) - ds.rate_hz) > 1e-6:
@@ -119,6 +122,9 @@ def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=
     if not flights:
         raise DataError(f"the {split!r} split has no flights", ds.root,
                         hint=f"choose another --split or assign flights to {split!r} in dataset.json")
+    limits = Limits.of_dataset(ds.manifest)
+    for f in flights:
+        limits.check_rows(f.rows, ds.root / f.meta.get("file", f.name))
     h_max = max(c.history for c in candidates)
     need = h_max + horizon
     usable = [f for f in flights if len(f) >= need]
@@ -192,6 +198,19 @@ def _example(f, candidates, h_max, horizon) -> dict:
              for c in candidates}
     return {"flight": f.name, "history": hist_all[0, :, :state.STATE_DIM].numpy().tolist(),
             "truth": truth[0].numpy().tolist(), "predictions": preds}
+
+
+def json_safe(obj):
+    """``obj`` with every non-finite float as ``None``, so that it dumps as strict JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
 
 
 def markdown(result: dict) -> str:
@@ -276,6 +295,15 @@ def plots(result: dict, out_dir) -> list:
     return paths
 
 
+def _write_whole(path, text: str):
+    """Write ``text`` to ``path`` through a temporary sibling and a rename: a kill leaves the old file or
+    the new one, never a torn one."""
+    try:
+        checkpoint.write_text_atomic(path, text)
+    except OSError as exc:
+        raise DataError(f"cannot write: {exc.strerror or exc}", str(path), hint="choose a writable path") from None
+
+
 def add_arguments(p):
     p.add_argument("--model", action="append", required=True,
                    help="model checkpoint (RUN/model.pt); repeat to compare several")
@@ -318,11 +346,9 @@ def run(args) -> int:
     table = markdown(result)
     print(table, end="")
     if args.markdown:
-        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(table)
+        _write_whole(args.markdown, table)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+        _write_whole(args.json, json.dumps(json_safe(result), indent=1, allow_nan=False) + "\n")
     if args.plots:
         for path in plots(result, args.plots):
             print(f"lhdyn evaluate: wrote {path}", file=sys.stderr)
