@@ -2,7 +2,7 @@
 
     python benchmarks/regimes.py build --out DATA [--jobs 2]
     python benchmarks/regimes.py run --out DATA --model A.pt [--label A] ... --fit train-mixture \
-        [--json OUT.json] [--markdown OUT.md] [--stride 2]
+        [--json OUT.json] [--markdown OUT.md] [--summary OUT.md] [--stride 2]
 
 ``build`` simulates (``lhdyn simulate``) and converts (``lhdyn bag2dataset``) each set below into
 ``DATA/sim/NAME`` and ``DATA/ds/NAME``; a set whose dataset exists is skipped, so a killed build resumes.
@@ -78,8 +78,9 @@ def run(out: Path, models, labels, fit: str, stride: int, threads: int) -> dict:
     return results
 
 
-def markdown(results: dict, fit: str) -> str:
-    """One row per (regime, flight): each model's δv, δq, δp@60, marked where a baseline does better."""
+def markdown(results: dict, fit: str, summary_only: bool = False) -> str:
+    """One row per (regime, flight): each model's δv, δq, δp@60, marked where a baseline does better; then
+    the count of such flights per model and the overall errors per regime (``summary_only``: those two)."""
     from lhdyn_ros.evaluate import VERDICT_METRICS
 
     first = next(iter(results.values()))
@@ -102,6 +103,9 @@ def markdown(results: dict, fit: str) -> str:
                 if mark:
                     worse[c["label"]] += 1
             lines.append(f"| {name} | {r['flight']} | {r['mean_speed']:.2f} | " + " | ".join(cells) + " |")
+    if summary_only:
+        lines = [f"Coupled 60-step forecasts, physics fitted on `{fit}`; per-flight table: the full markdown of "
+                 "`benchmarks/regimes.py run`."]
     lines += ["", "| model | flights worse than the best baseline on any metric |", "|---|---|"]
     for c in first["candidates"]:
         if c["model"]:
@@ -131,6 +135,7 @@ def main(argv=None) -> int:
     r.add_argument("--threads", type=int, default=1)
     r.add_argument("--json")
     r.add_argument("--markdown")
+    r.add_argument("--summary", help="also write the summary tables alone (counts, overall per regime) here")
     a = p.parse_args(argv)
     out = Path(a.out)
     if a.cmd == "build":
@@ -143,10 +148,14 @@ def main(argv=None) -> int:
         tmp = Path(a.markdown + ".tmp")
         tmp.write_text(text)
         tmp.replace(a.markdown)
+    if a.summary:
+        tmp = Path(a.summary + ".tmp")
+        tmp.write_text(markdown(results, a.fit, summary_only=True))
+        tmp.replace(a.summary)
     if a.json:
         slim = {k: {kk: vv for kk, vv in v.items() if kk != "example"} for k, v in results.items()}
-        for v in slim.values():
-            for x in v["overall"]:
+        for v in slim.values():  # per-step curves stay out: the table's numbers are what is kept
+            for x in v["overall"] + [r for f in v["flights"] for r in f["results"]]:
                 x.pop("per_step", None)
         tmp = Path(a.json + ".tmp")
         tmp.write_text(json.dumps(slim, indent=1, allow_nan=False) + "\n")

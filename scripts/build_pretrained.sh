@@ -29,13 +29,14 @@ train() {  # train RUN ARGS...: skipped when RUN finished (history.json written 
   [ -f "$run/history.json" ] || nice -n 10 "$LHDYN" train --dataset "$DS" --out "$run" --preset compact \
       --predictor decoupled --batch 512 --seed 0 --threads 1 --quiet --resume "$@"
 }
-# the bundled model (docs/training.md, "Known kinematics in the structure" and "Physics prior")
+# the bundled model (docs/training.md: "Known kinematics in the structure", the log loss, the regime table)
 train run_tcn --encoder tcn --attitude-frame body --velocity-frame body --detach-attitude --out-lr-scale 0.03 \
-    --prior physics --rate-prior midpoint --history 20 --unroll 10 --iterations 2000 --eval-every 250
+    --prior physics --rate-prior midpoint --loss log --history 20 --unroll 10 --iterations 2000 --eval-every 250
 # the MLP H 1 U 1 comparisons: the paper's parametrization, and the bundled model's options
 train run_mlp_h1u1 --encoder mlp --history 1 --unroll 1 --iterations 3500 --eval-every 500
 train run_mlp_h1u1_kin --encoder mlp --attitude-frame body --velocity-frame body --detach-attitude \
-    --out-lr-scale 0.03 --prior physics --rate-prior midpoint --history 1 --unroll 1 --iterations 3500 --eval-every 500
+    --out-lr-scale 0.03 --prior physics --rate-prior midpoint --loss log --history 1 --unroll 1 --iterations 3500 \
+    --eval-every 500
 
 cp run_tcn/model.pt "$OUT/compact_tcn.pt"
 nice -n 10 "$LHDYN" evaluate --model "$OUT/compact_tcn.pt" --label "TCN H20 U10 (bundled)" \
@@ -45,6 +46,6 @@ nice -n 10 "$LHDYN" evaluate --model "$OUT/compact_tcn.pt" --label "TCN H20 U10 
     --json "$OUT/compact_tcn_eval.json" --markdown "$OUT/compact_tcn_eval.md" --plots "$WORK/plots"
 nice -n 10 "$PY" "$REPO/benchmarks/regimes.py" run --out "$DATA" --model "$OUT/compact_tcn.pt" \
     --label "bundled" --fit train-mixture --json "$OUT/compact_tcn_regimes.json" \
-    --markdown "$OUT/compact_tcn_regimes.md" > /dev/null
+    --markdown "$OUT/compact_tcn_regimes.md" --summary "$OUT/compact_tcn_regimes_summary.md" > /dev/null
 "$PY" "$REPO/scripts/update_docs_tables.py"
 echo "wrote $OUT/compact_tcn.pt and its tables (compact_tcn_eval.md/.json, compact_tcn_regimes.md/.json)"

@@ -6,6 +6,7 @@
 
 in README.md and docs/*.md is replaced by the contents of PATH (relative to the repository root), so the
 tables in the docs are always the output of the command that wrote PATH, never typed by hand.
+``PATH#TEXT`` takes only the first markdown table of PATH whose header line contains TEXT.
 
     .venv/bin/python scripts/update_docs_tables.py [--check]
 """
@@ -15,13 +16,28 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-BLOCK = re.compile(r"(<!-- table: (?P<path>\S+) -->\n)(?P<body>.*?)(<!-- end table -->)", re.S)
+BLOCK = re.compile(r"(<!-- table: (?P<path>[^\n]+?) -->\n)(?P<body>.*?)(<!-- end table -->)", re.S)
+
+
+def source(ref: str) -> str:
+    """The text ``ref`` (``PATH`` or ``PATH#TEXT``, see the module doc) stands for."""
+    path, _, header = ref.partition("#")
+    text = (ROOT / path).read_text()
+    if not header:
+        return text
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        if line.startswith("|") and header in line:
+            end = i
+            while end < len(lines) and lines[end].startswith("|"):
+                end += 1
+            return "\n".join(lines[i:end]) + "\n"
+    raise SystemExit(f"update_docs_tables: no table with {header!r} in its header in {path}")
 
 
 def splice(text: str) -> str:
     def repl(m):
-        src = (ROOT / m.group("path")).read_text()
-        return m.group(1) + src.rstrip("\n") + "\n" + m.group(4)
+        return m.group(1) + source(m.group("path")).rstrip("\n") + "\n" + m.group(4)
     return BLOCK.sub(repl, text)
 
 
