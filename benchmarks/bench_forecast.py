@@ -7,6 +7,7 @@ Bar: fast >= 3x the reference for compact. ``--paced S``: instead, the bundled m
 paced at 100 Hz for S seconds, no ROS, as the node calls it: the spread of compute time on this machine.
 
     .venv/bin/python benchmarks/bench_forecast.py [--repeats 20] [--candidates 256] [--paced 30]
+    .venv/bin/python benchmarks/bench_forecast.py --compare OTHER.pt   # the bundled model against another
 """
 import argparse
 import time
@@ -43,10 +44,14 @@ def main():
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--candidates", type=int, default=256)
     ap.add_argument("--paced", type=float, default=0.0, metavar="S")
+    ap.add_argument("--compare", metavar="OTHER.pt",
+                    help="instead: the bundled model's fast forecast against OTHER.pt's, interleaved, and the ratio")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.paced:
         return paced(args.paced)
+    if args.compare:
+        return compare(args.compare, args.repeats)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, 60 steps, coupled protocol")
     bundled = checkpoint.load_model(resources.bundled_model())[0]  # what the node serves by default
     for name, m in (("compact", M.build_model(M.preset("compact")).eval()), ("bundled", bundled),
@@ -66,6 +71,21 @@ def main():
             ref_k = timeit(lambda: rollout.unroll(m, hk, uk), 3)
         print(f"{name:8s} K={args.candidates}: reference {ref_k * 1e3:8.2f} ms | fast {t_k * 1e3:8.2f} ms per batch "
               f"({ref_k / t_k:4.1f}x, {t_k / args.candidates * 1e6:.0f} us per candidate)")
+
+
+def compare(other: str, repeats: int, rounds: int = 5) -> None:
+    """Batch-1 fast forecasts of the bundled model and ``other``, alternated ``rounds`` times (same machine
+    state for both); the median of each and their ratio."""
+    engines = {name: ForecastEngine(checkpoint.load_model(path)[0], mode="fast")
+               for name, path in (("bundled", resources.bundled_model()), ("other", other))}
+    h, u = inputs(1)
+    times = {name: [] for name in engines}
+    for _ in range(rounds):
+        for name, eng in engines.items():
+            times[name].append(timeit(lambda: eng.forecast(h, u), repeats))
+    med = {name: sorted(t)[len(t) // 2] for name, t in times.items()}
+    print(f"bundled {med['bundled'] * 1e3:.2f} ms, {other} {med['other'] * 1e3:.2f} ms (batch 1, fast, "
+          f"{rounds} alternating rounds of {repeats}): ratio {med['bundled'] / med['other']:.2f}")
 
 
 def paced(seconds: float, rate_hz: float = state.RATE_HZ) -> None:
