@@ -35,9 +35,10 @@ frame, then rotated, plus the fitted gravity ``g dt``) and ``Δω = dt (A u² + 
 
 TCN receptive field: one causal convolution per level, kernel ``k`` and dilations ``1, 2, 4, ...``, so the
 output at the last step sees ``RF = 1 + (k-1) * (1 + 2 + 4 + ...)`` rows (15 for kernel 3 and 3 levels).
-``history >= RF`` is required, and then the left zero padding never reaches the last column: only the
-last ``RF`` rows of the window matter, and a streaming implementation that computes the newest column of
-every level from cached older columns (``lhdyn_ros.engine``) is exactly equal to recomputing the window.
+The encoder reads exactly the last ``RF`` rows: a window with ``history < RF`` (the paper's H 1, 5, 10) is
+left-padded with zero feature rows up to ``RF``; with ``history >= RF`` the older rows never reach the
+last column, and a streaming implementation that computes the newest column of every level from cached
+older columns (``lhdyn_ros.engine``, ``fast`` mode) is exactly equal to recomputing the window.
 """
 from __future__ import annotations
 
@@ -117,9 +118,6 @@ class ModelConfig:
             raise ValueError(f"dt must be > 0 s, not {self.dt}")
         if self.history < 1:
             raise ValueError(f"history must be >= 1, not {self.history}")
-        if self.encoder == "tcn" and self.history < self.receptive_field:
-            raise ValueError(f"TCN receptive field is {self.receptive_field} steps, history {self.history} is "
-                             f"shorter; use --history >= {self.receptive_field} or fewer levels")
 
     @property
     def n_features(self) -> int:
@@ -236,7 +234,8 @@ class TCNLevel(nn.Module):
 class TCNEncoder(nn.Module):
     """Causal temporal convolutions (kernel 3, dilations 1, 2, 4); the embedding is the last column.
 
-    Only the last ``receptive_field`` rows of the window can influence that column. :meth:`forward` runs
+    Only the last ``receptive_field`` rows of the window can influence that column; a shorter window is
+    left-padded with zero rows to that length (:meth:`crop`), so any history works. :meth:`forward` runs
     the levels on the columns that column actually depends on (7 of level 1, 3 of level 2, 1 of level 3
     for kernel 3): in eval mode this equals :meth:`forward_full` exactly; in training mode batch norm takes
     its batch statistics over those columns. It computes each conv as one matmul over the gathered
@@ -257,8 +256,13 @@ class TCNEncoder(nn.Module):
             self.register_buffer(f"_gather{i}", torch.tensor(gather), persistent=False)
             self.register_buffer(f"_res{i}", torch.tensor(res), persistent=False)
 
+    def crop(self, x):
+        """``(B, H, F) -> (B, RF, F)``: the last RF rows, or the window left-padded with zero rows."""
+        short = self.receptive_field - x.shape[1]
+        return nn.functional.pad(x, (0, 0, short, 0)) if short > 0 else x[:, -self.receptive_field:]
+
     def forward(self, x):  # x: (B, H, F) -> (B, C)
-        h = x[:, -self.receptive_field:]  # (B, RF, F), channels last; all RF columns feed level 1
+        h = self.crop(x)  # (B, RF, F), channels last; all RF columns feed level 1
         batch = h.shape[0]
         for i, level in enumerate(self.levels):
             gather, res = getattr(self, f"_gather{i}"), getattr(self, f"_res{i}")
@@ -275,7 +279,7 @@ class TCNEncoder(nn.Module):
         return h[:, -1]
 
     def forward_full(self, x):  # every column of every level, then the last one
-        h = x[:, -self.receptive_field:].transpose(1, 2)
+        h = self.crop(x).transpose(1, 2)
         for level in self.levels:
             h = level(h)
         return h[:, :, -1]

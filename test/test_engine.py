@@ -188,3 +188,16 @@ def test_buffers_bounded_in_bytes_and_candidates_computed_in_parts():
     tiny = ForecastEngine(m, max_buffer_bytes=one // 2)
     with pytest.raises(BufferLimit):
         tiny.forecast_candidates(h[0], u)
+
+
+@pytest.mark.parametrize("history", [5, 10, 20])
+def test_tcn_any_history_matches_reference(history):
+    """H below the receptive field (15) runs the zero-padded window in exact mode; H >= 15 streams."""
+    m = _perturbed(M.preset("compact", history=history, attitude_frame="body", velocity_frame="body"), seed=8)
+    h, u = _inputs(3, history=history, seed=9)
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u, protocol="coupled")
+    eng = ForecastEngine(m, None, mode="fast")
+    assert eng.mode == ("fast" if history >= 15 else "exact")
+    assert (ref[:, -1, state.V] - h[:, -1, state.V]).abs().max() > 0.05
+    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5

@@ -84,8 +84,23 @@ def test_tcn_receptive_field_pruned_equals_full():
     z = x.clone()
     z[:, 20 - 15] += 1.0  # the oldest row inside it does
     assert not torch.allclose(enc(z), enc(x), atol=1e-6)
-    with pytest.raises(ValueError, match="receptive field"):
-        M.ModelConfig(encoder="tcn", history=10)
+
+
+@pytest.mark.parametrize("history", [1, 5, 10])
+def test_tcn_shorter_history_is_the_zero_padded_window(history):
+    m = M.build_model(M.ModelConfig(encoder="tcn", **dict(TINY, history=history)))
+    m.train()
+    for _ in range(3):
+        m(random_rows(16, history, seed=5))
+    m.eval()
+    enc = m.velocity_net.encoder
+    x = M.features(random_rows(4, history, seed=1))
+    padded = torch.cat([torch.zeros(4, 15 - history, x.shape[2]), x], dim=1)
+    assert torch.allclose(enc(x), enc(padded), atol=1e-6)
+    assert torch.allclose(enc(x), enc.forward_full(x), atol=1e-5)
+    z = x.clone()
+    z[:, 0] += 1.0  # the oldest row of the short window reaches the embedding
+    assert not torch.allclose(enc(z), enc(x), atol=1e-6)
 
 
 def test_gradients_flow_through_the_whole_unroll():

@@ -39,6 +39,16 @@ def test_a_few_hundred_steps_lower_the_validation_loss(dataset, tmp_path):
     assert info["preprocessing"]["rate_hz"] == 100.0 and info["preprocessing"]["history"] == 20
 
 
+def test_tcn_with_history_one_trains(dataset, tmp_path):
+    """H = 1 (the paper's first Table I row) is below the TCN's receptive field: the window is zero-padded."""
+    s = quiet_train(dataset=str(dataset), out=str(tmp_path / "run"), iterations=60, batch=32, eval_every=30,
+                    history=1, unroll=3)
+    vals = [h["loss"] for h in s["history"]]
+    assert vals[-1] < vals[0], vals
+    model, info = checkpoint.load_model(tmp_path / "run" / "model.pt")
+    assert model.cfg.encoder == "tcn" and info["preprocessing"]["history"] == 1
+
+
 def test_learning_rate_schedule():
     cfg = TrainConfig(dataset="", out="", iterations=1000, lr=1e-3, warmup=100)
     assert learning_rate(0, cfg) == learning_rate(99, cfg) == pytest.approx(1e-3 / 3)
