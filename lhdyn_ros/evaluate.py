@@ -183,6 +183,29 @@ def worse_than_baseline(candidates, results) -> list:
             for c, r in zip(candidates, results)]
 
 
+def evaluate_models(dataset, model_paths, labels=None, protocol="coupled", baselines=BASELINES, split="test",
+                    horizon=60, stride=1, batch=1024, use_engine=True, fit_dataset=None, progress=True) -> dict:
+    """What ``lhdyn evaluate`` computes, as a library call: open ``dataset`` (a directory or a
+    :class:`Dataset`), load the checkpoints (each under ``protocol`` ``paper``, ``coupled`` or ``both``) and
+    the ``baselines``, score them all (:func:`evaluate`) and return the result dict (``overall`` and
+    ``flights`` metrics per candidate)."""
+    for name, value in (("horizon", horizon), ("stride", stride), ("batch", batch)):
+        if value < 1:
+            raise UsageError(f"must be >= 1, got {value}", f"--{name}")
+    baselines = tuple(baselines)
+    unknown = set(baselines) - set(BASELINES)
+    if unknown:
+        raise UsageError(f"unknown baseline(s) {sorted(unknown)}", "--baselines",
+                         hint=f"choose from {', '.join(BASELINES)} or none")
+    ds = dataset if isinstance(dataset, Dataset) else Dataset.open(dataset)
+    protocols = ("paper", "coupled") if protocol == "both" else (protocol,)
+    if fit_dataset is not None and not isinstance(fit_dataset, Dataset):
+        fit_dataset = Dataset.open(fit_dataset)
+    cands = load_candidates(model_paths, labels, protocols, baselines, ds, use_engine=use_engine,
+                            fit_dataset=fit_dataset)
+    return evaluate(ds, cands, split, horizon, stride, batch, progress=progress)
+
+
 def _example(f, candidates, h_max, horizon) -> dict:
     """One forecast from the middle of flight ``f`` for the forecast-vs-flight plot."""
     ws = WindowSet.from_flights([f], h_max, horizon)
@@ -301,20 +324,10 @@ def add_arguments(p):
 def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
-    for name in ("horizon", "stride", "batch"):
-        if getattr(args, name) < 1:
-            raise UsageError(f"must be >= 1, got {getattr(args, name)}", f"--{name}")
-    ds = Dataset.open(args.dataset)
-    protocols = ("paper", "coupled") if args.protocol == "both" else (args.protocol,)
     baselines = tuple(b.strip() for b in args.baselines.split(",") if b.strip() and b.strip() != "none")
-    unknown = set(baselines) - set(BASELINES)
-    if unknown:
-        raise UsageError(f"unknown baseline(s) {sorted(unknown)}", "--baselines",
-                         hint=f"choose from {', '.join(BASELINES)} or none")
-    fit = Dataset.open(args.fit_dataset) if args.fit_dataset else None
-    cands = load_candidates(args.model, args.label, protocols, baselines, ds, use_engine=not args.no_engine,
-                            fit_dataset=fit)
-    result = evaluate(ds, cands, args.split, args.horizon, args.stride, args.batch, progress=not args.quiet)
+    result = evaluate_models(args.dataset, args.model, args.label, args.protocol, baselines, args.split,
+                             args.horizon, args.stride, args.batch, use_engine=not args.no_engine,
+                             fit_dataset=args.fit_dataset, progress=not args.quiet)
     table = markdown(result)
     print(table, end="")
     if args.markdown:
