@@ -1,9 +1,9 @@
 """The ``lhdyn`` command: one entry point, one module per subcommand.
 
 Each subcommand module defines ``add_arguments(parser)`` and ``run(args) -> int``; only the chosen one is
-imported, so ``lhdyn simulate`` never loads torch and ``lhdyn train`` never loads rotorpy. A
-:class:`~lhdyn_ros.errors.LhdynError`, or a ``ValueError`` from a library check, becomes one line on stderr and
-exit code 2.
+imported, so ``lhdyn simulate`` never loads torch, ``lhdyn train`` never loads rotorpy and only ``lhdyn sweep``
+loads Ray. A :class:`~lhdyn_ros.errors.LhdynError`, or a ``ValueError`` from a library check, becomes one line
+on stderr and exit code 2.
 """
 from __future__ import annotations
 
@@ -20,6 +20,8 @@ COMMANDS = {
     "train": ("lhdyn_ros.train", "train a dynamics model with the multi-step loss"),
     "evaluate": ("lhdyn_ros.evaluate", "60-step open-loop evaluation against baselines"),
     "export": ("lhdyn_ros.export", "write a checkpoint's one-step model as ONNX (for C++ planners)"),
+    "sweep": ("lhdyn_ros.sweep", "run a study (studies/*.yaml) of train + evaluate trials on Ray Tune, resumable"),
+    "sweep-report": ("lhdyn_ros.sweep_report", "the paper's tables and orderings from a sweep's results"),
     "demo": ("lhdyn_ros.demo", "start predictor_node on the bundled model, replay a sample bag, report accuracy"),
 }
 
