@@ -218,7 +218,7 @@ def run_trial(spec: dict, ctx: dict, threads: int, log=None) -> dict:
                     for r in result["flights"]],
         "evaluation": {k: result[k] for k in ("split", "horizon", "stride", "skipped_flights")},
         "steps": summary["steps"], "best_val_loss": summary["best_val_loss"], "resumed": resumed,
-        "train_seconds": t1 - t0, "eval_seconds": t2 - t1, "threads": torch.get_num_threads(),
+        "train_seconds": t1 - t0, "eval_seconds": t2 - t1, "started_at": t0, "finished_at": time.time(), "threads": torch.get_num_threads(),
         "host": os.uname().nodename,
     }
     _atomic_json(res_path, record)
@@ -268,6 +268,9 @@ def _progress_callback(out: Path, total: int, log):
             if not res.is_file():
                 return
             r = json.loads(res.read_text())
+            if r.get("finished_at", 0) < self.t0:  # the driver stopped before Tune recorded it: not re-run
+                log(f"lhdyn sweep: [{done}/{total}] {key}: finished before, kept")
+                return
             parts = [f"{p} δv {m['dv']:.4g} δq {m['dq']:.4g}" for p, m in r["metrics"].items()]
             log(f"lhdyn sweep: [{done}/{total}] {key}: {', '.join(parts)} "
                 f"(train {r['train_seconds']:.0f} s, evaluate {r['eval_seconds']:.0f} s"
