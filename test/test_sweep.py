@@ -1,0 +1,235 @@
+"""lhdyn sweep and sweep-report: 2-trial sweeps of a few iterations through a local Ray and through a
+separately started ``ray start --head`` on 127.0.0.1, resume, the report, bad study files.
+
+Every Ray process of these tests runs with its own ``RAY_TMPDIR``; the teardown ends exactly those (found by
+that variable in their environment) and the tests check that none outlives a sweep.
+"""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+import synthetic_flights as sf
+
+REPO = Path(__file__).resolve().parents[1]
+ray = pytest.importorskip("ray", reason="ray[tune] is in requirements.txt; lhdyn sweep needs it")
+
+STUDY = """
+name: tiny_history
+table: history_unroll
+fixed: {predictor: decoupled, batch: 16, eval_every: 3, valid_windows: 64}
+grid: {model: [mlp, tcn]}
+cases: [{history: 1, unroll: 1}, {history: 20, unroll: 10}]
+exclude: [{history: 1, model: tcn}, {history: 20, model: mlp}]
+parametrisations: {paper: {}}
+evaluation: {horizon: 60, stride: 40, protocols: [paper, coupled]}
+budgets:
+  cpu: {preset: compact, iterations: 6, seeds: [0]}
+"""
+
+
+def _ray_pids(tmpdir: str) -> list:
+    """Processes started with ``RAY_TMPDIR=tmpdir`` (this test's Ray processes, nobody else's)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == os.getpid():
+            continue
+        try:
+            with open(f"/proc/{entry}/environ", "rb") as f:
+                env = f.read().split(b"\0")
+            with open(f"/proc/{entry}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    continue  # already exited (a zombie waiting for its parent)
+        except OSError:
+            continue
+        if f"RAY_TMPDIR={tmpdir}".encode() in env:
+            pids.append(int(entry))
+    return pids
+
+
+def _end(pids, grace=5.0):
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for p in pids:
+            try:
+                os.kill(p, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.time() + grace
+        while time.time() < deadline and any(Path(f"/proc/{p}").exists() and not _zombie(p) for p in pids):
+            time.sleep(0.2)
+
+
+def _zombie(pid) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+@pytest.fixture
+def ray_env(tmp_path):
+    tmpdir = tempfile.mkdtemp(prefix="lhr-", dir="/tmp")  # short: Ray's socket paths live under it
+    env = dict(os.environ, RAY_TMPDIR=tmpdir, OMP_NUM_THREADS="1",
+               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    yield env
+    _end(_ray_pids(tmpdir))  # the started head of the cluster test; a local Ray has stopped by itself
+    left = _ray_pids(tmpdir)
+    assert not left, f"Ray processes outlived the test: {left}"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return sf.make_dataset(tmp_path_factory.mktemp("sweep") / "ds", n_train=2, n_valid=1, n_test=1, seconds=4)
+
+
+def _study(tmp_path, text=STUDY):
+    p = tmp_path / "study.yaml"
+    p.write_text(text)
+    return p
+
+
+def _lhdyn(env, *args, timeout=240):
+    return subprocess.run([sys.executable, "-m", "lhdyn_ros.cli", *map(str, args)], env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _check_results(out: Path):
+    results = sorted((out / "results").glob("*.json"))
+    assert [p.stem for p in results] == ["paper-mlp-decoupled-H1-U1-vqwu-s0", "paper-tcn-decoupled-H20-U10-vqwu-s0"]
+    for p in results:
+        r = json.loads(p.read_text())
+        assert r["status"] == "ok" and r["steps"] == 6
+        for prot in ("paper", "coupled"):
+            m = r["metrics"][prot]
+            assert m["windows"] > 0 and all(0 < m[k] < 100 for k in ("dv", "dw", "dq", "dp"))
+        assert r["flights"] and r["flights"][0]["coupled"]["windows"] == r["metrics"]["coupled"]["windows"]
+        assert (out / "runs" / p.stem / "model.pt").is_file()
+    return [json.loads(p.read_text()) for p in results]
+
+
+@pytest.mark.slow
+def test_local_sweep_resume_and_report(dataset, tmp_path, ray_env):
+    out = tmp_path / "sweep"
+    study = _study(tmp_path)
+    r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 2)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "[1/2]" in r.stderr and "[2/2]" in r.stderr and "on a local Ray" in r.stderr
+    records = _check_results(out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ran_now"] == 2 and summary["failed"] == []
+    assert not _ray_pids(ray_env["RAY_TMPDIR"]), "the local Ray did not stop with the sweep"
+
+    # a second run refuses to overwrite; --resume re-runs nothing finished
+    r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 2)
+    assert r.returncode == 2 and "--resume" in r.stderr
+    stamps = {p.name: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")}
+    r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 2, "--resume")
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ran_now"] == 0 and summary["finished_before"] == 2 and summary["finished"] == 2
+    assert stamps == {p.name: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")}
+
+    # the report: our numbers in the Table I layout next to the paper's, the orderings, the plots
+    md, plots = tmp_path / "report.md", tmp_path / "plots"
+    r = _lhdyn(ray_env, "sweep-report", out, "--markdown", md, "--plots", plots)
+    assert r.returncode == 0, r.stderr
+    text = md.read_text()
+    mlp = next(x for x in records if x["train"]["model"] == "mlp")["metrics"]["coupled"]
+    tcn = next(x for x in records if x["train"]["model"] == "tcn")["metrics"]["paper"]
+    assert f"| 1 | 1 | {mlp['dv']:.3f} (1.325 / 1.335) | {mlp['dq']:.3f} (0.366 / 0.334) |" in text
+    assert f"{tcn['dv']:.3f} (0.062 / 0.042) | {tcn['dq']:.3f} (0.016 / 0.006) |" in text
+    assert "TCN best in every (H, U) row | paper | coupled | no data" in text  # one row, no other encoders
+    tcn_coupled = next(x for x in records if x["train"]["model"] == "tcn")["metrics"]["coupled"]
+    assert f"MLP H1 U1 / TCN H20 U10: δv {mlp['dv'] / tcn_coupled['dv']:.1f}× δq {mlp['dq'] / tcn_coupled['dq']:.1f}×" in text
+    assert "| paper | TCN best in every (H, U) row | pitcn | paper's numbers | held (dv 9/9, dq 9/9) |" in text
+    assert sorted(p.name for p in plots.glob("*.png")) == ["tiny_history_paper_coupled_vs_H.png",
+                                                           "tiny_history_paper_paper_vs_H.png"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_env):
+    port = _free_port()
+    ray_cli = str(Path(sys.executable).parent / "ray")
+    start = subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
+                            "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
+                           env=ray_env, capture_output=True, text=True, timeout=120)
+    assert start.returncode == 0, start.stderr[-2000:]
+    head = _ray_pids(ray_env["RAY_TMPDIR"])
+    assert head
+    out = tmp_path / "sweep"
+    r = _lhdyn(ray_env, "sweep", _study(tmp_path), "--dataset", dataset, "--out", out,
+               "--address", f"127.0.0.1:{port}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"on Ray at 127.0.0.1:{port}" in r.stderr
+    _check_results(out)
+    assert all(Path(f"/proc/{p}").exists() for p in head[:1])  # the cluster is left running by the driver
+    r = _lhdyn(ray_env, "sweep-report", out)
+    assert r.returncode == 0 and "Table I, parametrisation `paper`" in r.stdout
+
+
+def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
+    """A trial whose options lhdyn train refuses fails; the others finish; the report lists it."""
+    bad = STUDY.replace("exclude: [{history: 1, model: tcn}, {history: 20, model: mlp}]",
+                        "exclude: [{history: 20}]").replace("fixed: {predictor: decoupled,",
+                                                           "fixed: {predictor: decoupled, rate_prior: last,")
+    out = tmp_path / "sweep"
+    r = _lhdyn(ray_env, "sweep", _study(tmp_path, bad), "--dataset", dataset, "--out", out, "--num-cpus", 2)
+    assert r.returncode == 1, r.stderr[-3000:]
+    assert "[failed] paper-mlp-decoupled-H1-U1-vqwu-s0" in r.stderr and "rate_prior needs" in r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["failed"]) == 2 and summary["finished"] == 0
+    r = _lhdyn(ray_env, "sweep-report", out)
+    assert "Failed trials of `tiny_history`" in r.stdout and "rate_prior needs" in r.stdout
+
+
+@pytest.mark.parametrize("text, message", [
+    ("name: x\ntable: nope\nbudgets: {cpu: {}}\n", "table must be one of"),
+    ("name: x\ntable: inputs\ngrid: {colour: [1]}\nbudgets: {cpu: {}}\n", "unknown option(s) ['colour']"),
+    ("name: x\ntable: inputs\nbudgets: {paper: {}}\n", "no budget 'cpu'"),
+    ("name: x\ntable: inputs\n: : :\n", "not valid YAML"),
+])
+def test_bad_study_file_gives_one_line(dataset, tmp_path, text, message):
+    from lhdyn_ros import cli
+    r = _lhdyn(dict(os.environ, PYTHONPATH=str(REPO)), "sweep", _study(tmp_path, text), "--dataset", dataset,
+               "--out", tmp_path / "o")
+    assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (tmp_path / "o").exists()
+    assert cli.COMMANDS["sweep"][0] == "lhdyn_ros.sweep"
+
+
+def test_studies_expand_as_the_paper_tables():
+    from lhdyn_ros.sweep import load_study
+    t1 = load_study(REPO / "studies" / "table1_history_unroll.yaml", "cpu")
+    assert len(t1["trials"]) == 2 * (1 + 9 * 4)
+    assert {t["parametrisation"] for t in t1["trials"]} == {"paper", "bundled"}
+    bundled = next(t for t in t1["trials"] if t["parametrisation"] == "bundled")["train"]
+    assert bundled["velocity_frame"] == "body" and bundled["detach_attitude"] is True
+    t2 = load_study(REPO / "studies" / "table2_predictors.yaml", "paper")
+    assert len({t["seed"] for t in t2["trials"]}) == 10 and t2["trials"][0]["train"]["iterations"] == 50000
+    mh = next(t for t in t2["trials"] if t["train"]["predictor"] == "multi_head" and t["parametrisation"] == "bundled")
+    assert mh["train"]["detach_attitude"] is False  # a decoupled-only option
+    t3 = load_study(REPO / "studies" / "table3_inputs.yaml", "cpu")
+    assert len(t3["trials"]) == 14 and all(t["train"]["inputs"].endswith("u") for t in t3["trials"])
+
+
+def test_other_commands_never_import_ray():
+    code = ("import sys, lhdyn_ros.cli, lhdyn_ros.train, lhdyn_ros.evaluate, lhdyn_ros.engine, "
+            "lhdyn_ros.sweep, lhdyn_ros.sweep_report, lhdyn_ros.node.predictor_node; "
+            "assert 'ray' not in sys.modules, 'ray imported'")
+    r = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(REPO)),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
