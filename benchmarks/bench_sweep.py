@@ -83,7 +83,8 @@ def main():
     print(f"ratio sweep / direct                 : {t_sweep / direct:7.2f}x  (bar <= 1.1x)")
     print(f"fixed cost of the sweep (Ray, Tune)  : {t_sweep - inside:7.1f} s per sweep; per-trial ratio inside "
           f"the sweep {inside / direct:.2f}x")
-    print(f"same coupled δv both ways            : {same} ({a[-1]['dv']:.6g} vs {rec['metrics']['coupled']['dv']:.6g})")
+    print(f"same coupled δv both ways            : {same} "
+          f"({a[-1]['dv']:.6g} vs {rec['metrics']['coupled']['dv']:.6g})")
 
 
 if __name__ == "__main__":

@@ -218,7 +218,8 @@ def run_trial(spec: dict, ctx: dict, threads: int, log=None) -> dict:
                     for r in result["flights"]],
         "evaluation": {k: result[k] for k in ("split", "horizon", "stride", "skipped_flights")},
         "steps": summary["steps"], "best_val_loss": summary["best_val_loss"], "resumed": resumed,
-        "train_seconds": t1 - t0, "eval_seconds": t2 - t1, "started_at": t0, "finished_at": time.time(), "threads": torch.get_num_threads(),
+        "train_seconds": t1 - t0, "eval_seconds": t2 - t1, "started_at": t0, "finished_at": time.time(),
+        "threads": torch.get_num_threads(),
         "host": os.uname().nodename,
     }
     _atomic_json(res_path, record)
@@ -315,6 +316,9 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
                             f"budget {old.get('budget')})", out, hint="resume with the same study and --budget")
     if cpus_per_trial <= 0 or gpus_per_trial < 0:
         raise DataError("--cpus-per-trial must be > 0 and --gpus-per-trial >= 0")
+    if gpus_per_trial == 0 and any(str(t["train"].get("device", "cpu")).startswith("cuda") for t in study["trials"]):
+        raise DataError(f"budget {budget!r} trains on CUDA but no GPU is asked for", "--gpus-per-trial",
+                        hint="pass --gpus-per-trial 1 (or 0.5 to share a GPU between two trials)")
     out.mkdir(parents=True, exist_ok=True)
     _atomic_json(saved, study)
     total = len(study["trials"])

@@ -314,7 +314,8 @@ def report(sweeps) -> str:
     lines = ["# Reproduction of the paper's Tables I-III", ""] + body
     lines += ["## The paper's orderings", "",
               "Each ordering is checked case by case on the means over seeds (strictly lower error); \"held\" "
-              "means every case, for δv and δq (and δω for the inputs), with the count of cases that held. The same "
+              "means every case, for δv and δq (and δω for the inputs), with the count of cases that held. "
+              "The same "
               "check on the paper's own numbers is listed under `paper`.", "",
               "| study | ordering | parametrisation / dataset | protocol | result |", "|---|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in orderings]

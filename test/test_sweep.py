@@ -148,7 +148,8 @@ def test_local_sweep_resume_and_report(dataset, tmp_path, ray_env):
     assert f"{tcn['dv']:.3f} (0.062 / 0.042) | {tcn['dq']:.3f} (0.016 / 0.006) |" in text
     assert "TCN best in every (H, U) row | paper | coupled | no data" in text  # one row, no other encoders
     tcn_coupled = next(x for x in records if x["train"]["model"] == "tcn")["metrics"]["coupled"]
-    assert f"MLP H1 U1 / TCN H20 U10: δv {mlp['dv'] / tcn_coupled['dv']:.1f}× δq {mlp['dq'] / tcn_coupled['dq']:.1f}×" in text
+    ratios = f"δv {mlp['dv'] / tcn_coupled['dv']:.1f}× δq {mlp['dq'] / tcn_coupled['dq']:.1f}×"
+    assert f"MLP H1 U1 / TCN H20 U10: {ratios}" in text
     assert "| paper | TCN best in every (H, U) row | pitcn | paper's numbers | held (dv 9/9, dq 9/9) |" in text
     assert sorted(p.name for p in plots.glob("*.png")) == ["tiny_history_paper_coupled_vs_H.png",
                                                            "tiny_history_paper_paper_vs_H.png"]
