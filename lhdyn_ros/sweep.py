@@ -288,6 +288,59 @@ def _progress_callback(out: Path, total: int, log):
     return Progress()
 
 
+def processes_under(prefix: str) -> list:
+    """PIDs (Linux /proc) of live processes with a file open under ``prefix`` or ``RAY_TMPDIR=prefix`` in
+    their environment: the processes of one Ray session (its logs and sockets live under its directory)."""
+    pids, me = [], os.getpid()
+    proc = Path("/proc")
+    if not proc.is_dir():
+        return pids
+    for entry in proc.iterdir():
+        if not entry.name.isdigit() or int(entry.name) == me:
+            continue
+        try:
+            if (entry / "stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                continue
+            hit = f"RAY_TMPDIR={prefix}".encode() in (entry / "environ").read_bytes().split(b"\0")
+            if not hit:
+                for fd in (entry / "fd").iterdir():
+                    try:
+                        if os.readlink(fd).startswith(prefix):
+                            hit = True
+                            break
+                    except OSError:
+                        continue
+        except OSError:
+            continue
+        if hit:
+            pids.append(int(entry.name))
+    return pids
+
+
+def _reap_stale_session(out: Path, log) -> None:
+    """End what is left of the local Ray of a sweep driver that was killed (its agents can outlive it)."""
+    info = out / "ray_session.json"
+    if not info.is_file():
+        return
+    old = json.loads(info.read_text())
+    try:
+        os.kill(int(old["driver_pid"]), 0)
+        return  # that driver still runs (or the pid was reused): leave everything alone
+    except (ProcessLookupError, ValueError, KeyError):
+        pass
+    except PermissionError:
+        return
+    pids = processes_under(old.get("session_dir", "/nonexistent/"))
+    for pid in pids:
+        try:
+            os.kill(pid, 9)
+        except OSError:
+            pass
+    if pids:
+        log(f"lhdyn sweep: ended {len(pids)} process(es) left by the stopped sweep's Ray session")
+    info.unlink()
+
+
 def _quiet_ray_env() -> None:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
@@ -343,7 +396,13 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
         init.update(num_cpus=num_cpus or os.cpu_count() or 1, object_store_memory=200 * 1024 ** 2,
                     _node_ip_address="127.0.0.1")
     started = time.time()
+    if not address:
+        _reap_stale_session(out, log)
     ray.init(**init)
+    if not address:
+        session = getattr(getattr(ray._private.worker, "_global_node", None), "get_session_dir_path", None)
+        if session:
+            _atomic_json(out / "ray_session.json", {"driver_pid": os.getpid(), "session_dir": session()})
     try:
         trainable = tune.with_resources(_tune_trial, {"cpu": cpus_per_trial, "gpu": gpus_per_trial})
         callback = _progress_callback(out, total, log)
@@ -375,6 +434,8 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
                 errors[key] = _error_line(r.error)
     finally:
         ray.shutdown()
+        if not address and (out / "ray_session.json").is_file():
+            (out / "ray_session.json").unlink()
     results = {p.stem for p in (out / "results").glob("*.json")}
     for key, line in errors.items():
         if key not in results and not (out / "failed" / f"{key}.json").exists():

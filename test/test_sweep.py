@@ -26,7 +26,7 @@ name: tiny_history
 table: history_unroll
 fixed: {predictor: decoupled, batch: 16, eval_every: 3, valid_windows: 64}
 grid: {model: [mlp, tcn]}
-cases: [{history: 1, unroll: 1}, {history: 20, unroll: 10}]
+cases: [{history: 1, unroll: 1}, {history: 20, unroll: 10, iterations: 6}]
 exclude: [{history: 1, model: tcn}, {history: 20, model: mlp}]
 parametrisations: {paper: {}}
 evaluation: {horizon: 60, stride: 40, protocols: [paper, coupled]}
@@ -36,22 +36,23 @@ budgets:
 
 
 def _ray_pids(tmpdir: str) -> list:
-    """Processes started with ``RAY_TMPDIR=tmpdir`` (this test's Ray processes, nobody else's)."""
-    pids = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit() or int(entry) == os.getpid():
-            continue
+    """Processes of this test's Ray (environment or open files under its RAY_TMPDIR), nobody else's."""
+    from lhdyn_ros.sweep import processes_under
+    return processes_under(tmpdir)
+
+
+def _gone(tmpdir: str, wait=15.0) -> list:
+    """The test's Ray processes still alive after up to ``wait`` s (a stopping Ray takes a moment)."""
+    deadline = time.time() + wait
+    while _ray_pids(tmpdir) and time.time() < deadline:
+        time.sleep(0.25)
+    left = []
+    for p in _ray_pids(tmpdir):
         try:
-            with open(f"/proc/{entry}/environ", "rb") as f:
-                env = f.read().split(b"\0")
-            with open(f"/proc/{entry}/stat") as f:
-                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
-                    continue  # already exited (a zombie waiting for its parent)
+            left.append((p, Path(f"/proc/{p}/cmdline").read_bytes()[:80]))
         except OSError:
-            continue
-        if f"RAY_TMPDIR={tmpdir}".encode() in env:
-            pids.append(int(entry))
-    return pids
+            pass
+    return left
 
 
 def _end(pids, grace=5.0):
@@ -81,7 +82,7 @@ def ray_env(tmp_path):
                PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     yield env
     _end(_ray_pids(tmpdir))  # the started head of the cluster test; a local Ray has stopped by itself
-    left = _ray_pids(tmpdir)
+    left = _gone(tmpdir)
     assert not left, f"Ray processes outlived the test: {left}"
 
 
@@ -101,12 +102,12 @@ def _lhdyn(env, *args, timeout=240):
                           text=True, timeout=timeout)
 
 
-def _check_results(out: Path):
+def _check_results(out: Path, tcn_steps=6):
     results = sorted((out / "results").glob("*.json"))
     assert [p.stem for p in results] == ["paper-mlp-decoupled-H1-U1-vqwu-s0", "paper-tcn-decoupled-H20-U10-vqwu-s0"]
     for p in results:
         r = json.loads(p.read_text())
-        assert r["status"] == "ok" and r["steps"] == 6
+        assert r["status"] == "ok" and r["steps"] == (tcn_steps if r["train"]["model"] == "tcn" else 6)
         for prot in ("paper", "coupled"):
             m = r["metrics"][prot]
             assert m["windows"] > 0 and all(0 < m[k] < 100 for k in ("dv", "dw", "dq", "dp"))
@@ -116,25 +117,41 @@ def _check_results(out: Path):
 
 
 @pytest.mark.slow
-def test_local_sweep_resume_and_report(dataset, tmp_path, ray_env):
+def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env):
+    """kill -9 of the driver while the second trial trains; --resume runs only what was unfinished, the
+    interrupted training continues from its checkpoint, and no Ray process of the killed driver is left."""
     out = tmp_path / "sweep"
-    study = _study(tmp_path)
-    r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 2)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "[1/2]" in r.stderr and "[2/2]" in r.stderr and "on a local Ray" in r.stderr
-    records = _check_results(out)
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["ran_now"] == 2 and summary["failed"] == []
-    assert not _ray_pids(ray_env["RAY_TMPDIR"]), "the local Ray did not stop with the sweep"
+    study = _study(tmp_path, STUDY.replace("iterations: 6}]", "iterations: 150}]"))
+    cmd = [sys.executable, "-m", "lhdyn_ros.cli", "sweep", str(study), "--dataset", str(dataset), "--out", str(out),
+           "--num-cpus", "1"]
+    driver = subprocess.Popen(cmd, env=ray_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    ckpt = out / "runs" / "paper-tcn-decoupled-H20-U10-vqwu-s0" / "last.pt"
+    deadline = time.time() + 180
+    while not ckpt.exists() and driver.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    driver.kill()  # SIGKILL: no cleanup in the driver
+    driver.wait()
+    assert ckpt.exists(), driver.stderr.read()[-3000:]
+    finished = {p.stem for p in (out / "results").glob("*.json")}
+    assert "paper-mlp-decoupled-H1-U1-vqwu-s0" in finished
 
-    # a second run refuses to overwrite; --resume re-runs nothing finished
-    r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 2)
-    assert r.returncode == 2 and "--resume" in r.stderr
+    r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 1)
+    assert r.returncode == 2 and "--resume" in r.stderr  # never overwrites a sweep
+    r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 1, "--resume")
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["finished"] == 2 and summary["failed"] == []
+    assert summary["finished_before"] == len(finished) and summary["ran_now"] == 2 - len(finished)
+    assert summary["resumed_from_checkpoint"] == summary["ran_now"]  # the interrupted one, from last.pt
+    records = _check_results(out, tcn_steps=150)
+    left = _gone(ray_env["RAY_TMPDIR"])
+    assert not left, f"Ray processes left after the resumed sweep: {left}"
+
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")}
     r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 2, "--resume")
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["ran_now"] == 0 and summary["finished_before"] == 2 and summary["finished"] == 2
+    assert summary["ran_now"] == 0 and summary["finished_before"] == 2  # nothing finished is re-run
     assert stamps == {p.name: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")}
 
     # the report: our numbers in the Table I layout next to the paper's, the orderings, the plots
