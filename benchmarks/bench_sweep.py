@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 STUDY = """
 name: bench
 table: history_unroll
-fixed: {{model: tcn, predictor: decoupled, history: 20, unroll: 10, batch: {batch}, eval_every: {every},
+fixed: {{encoder: tcn, predictor: decoupled, history: 20, unroll: 10, batch: {batch}, eval_every: {every},
          valid_windows: 1024}}
 parametrisations: {{paper: {{}}}}
 evaluation: {{horizon: 60, stride: {stride}, protocols: [paper, coupled]}}
@@ -58,7 +58,7 @@ def main():
     lhdyn = [sys.executable, "-m", "lhdyn_ros.cli"]
 
     run = work / "direct"
-    t_train, _ = _run(lhdyn + ["train", "--dataset", dataset, "--out", str(run), "--model", "tcn", "--history", "20",
+    t_train, _ = _run(lhdyn + ["train", "--dataset", dataset, "--out", str(run), "--encoder", "tcn", "--history", "20",
                                "--unroll", "10", "--iterations", str(args.iterations), "--batch", str(args.batch),
                                "--eval-every", str(every), "--threads", "1", "--quiet"], env)
     # lhdyn train validates on 4096 windows by default; the sweep's study sets the same through valid_windows

@@ -12,8 +12,8 @@ Modes:
 - ``exact``: the model's own modules on a sliding view of one preallocated row buffer; the same arithmetic
   as the eager reference :func:`lhdyn_ros.rollout.unroll`, so it equals it to float rounding (tested to
   1e-5). Works for every encoder and predictor type.
-- ``fast`` (decoupled TCN with ``H >= RF`` only; other models fall back to ``exact``): the TCN is
-  *streamed*. A TCN's last output column depends only on the last ``RF <= H`` rows (see :mod:`lhdyn_ros.model`), so after one
+- ``fast`` (decoupled TCN, H >= RF only; other models fall back to ``exact``): the TCN is *streamed*. A TCN's last
+  output column depends only on the last ``RF <= H`` rows (see :mod:`lhdyn_ros.model`), so after one
   full pass over the history, each step computes just the newest column of every level from cached older
   columns. Batch norm is folded into the convolutions, both networks run in one batched matmul per layer
   (the first level shares its input, so its convolution, both networks' and the residuals, is one matmul),

@@ -34,7 +34,7 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
-from .errors import DataError, LhdynError
+from .errors import DataError, LhdynError, UsageError
 
 TABLES = ("history_unroll", "predictors", "inputs")
 _STUDY_KEYS = {"name", "table", "description", "fixed", "grid", "cases", "exclude", "parametrisations",
@@ -87,7 +87,7 @@ def load_study(path, budget: str = "cpu") -> dict:
         raise DataError(f"table must be one of {TABLES}, not {table!r}", path)
     budgets = doc.get("budgets") or {}
     if budget not in budgets:
-        raise DataError(f"no budget {budget!r} in the study", path, hint=f"budgets: {sorted(budgets)}")
+        raise UsageError(f"no budget {budget!r} in the study", f"{path} (--budget)", hint=f"budgets: {sorted(budgets)}")
     bud = dict(budgets[budget] or {})
     seeds = bud.pop("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
@@ -155,7 +155,7 @@ def trial_key(parametrisation: str, opts: dict) -> str:
     d = TrainConfig(dataset="", out="")
     g = lambda k: opts.get(k, getattr(d, k))  # noqa: E731
     inputs = "".join(c.strip() for c in str(g("inputs")).split(","))
-    key = f"{parametrisation}-{g('model')}-{g('predictor')}-H{g('history')}-U{g('unroll')}-{inputs}-s{g('seed')}"
+    key = f"{parametrisation}-{g('encoder')}-{g('predictor')}-H{g('history')}-U{g('unroll')}-{inputs}-s{g('seed')}"
     return key
 
 
@@ -362,15 +362,16 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
     if saved.is_file():
         old = json.loads(saved.read_text())
         if not resume:
-            raise DataError("the sweep directory already holds a sweep", out,
+            raise UsageError("the sweep directory already holds a sweep", str(out),
                             hint="add --resume to continue it, or choose a new --out")
         if old.get("fingerprint") != study["fingerprint"]:
-            raise DataError(f"the study differs from the one this sweep started with ({old.get('file')}, "
-                            f"budget {old.get('budget')})", out, hint="resume with the same study and --budget")
+            raise UsageError(f"the study differs from the one this sweep started with ({old.get('file')}, "
+                             f"budget {old.get('budget')})", str(out), hint="resume with the same study and --budget")
     if cpus_per_trial <= 0 or gpus_per_trial < 0:
-        raise DataError("--cpus-per-trial must be > 0 and --gpus-per-trial >= 0")
+        raise UsageError(f"--cpus-per-trial must be > 0 and --gpus-per-trial >= 0, got {cpus_per_trial:g} and "
+                         f"{gpus_per_trial:g}", "lhdyn sweep")
     if gpus_per_trial == 0 and any(str(t["train"].get("device", "cpu")).startswith("cuda") for t in study["trials"]):
-        raise DataError(f"budget {budget!r} trains on CUDA but no GPU is asked for", "--gpus-per-trial",
+        raise UsageError(f"budget {budget!r} trains on CUDA but no GPU is asked for", "--gpus-per-trial",
                         hint="pass --gpus-per-trial 1 (or 0.5 to share a GPU between two trials)")
     out.mkdir(parents=True, exist_ok=True)
     _atomic_json(saved, study)

@@ -175,7 +175,7 @@ def section_history_unroll(sweep, orderings: list) -> list:
     lines = _header(sweep)
     lines.append("Cells: ours, mean ± std; in parentheses the paper's PI-TCN / NeuroBEM value. "
                  "δv [m²/s²], δq [rad].")
-    keyfn = lambda r: (_opt(r, "model", "tcn"), _opt(r, "history", 20), _opt(r, "unroll", 10))  # noqa: E731
+    keyfn = lambda r: (_opt(r, "encoder", "tcn"), _opt(r, "history", 20), _opt(r, "unroll", 10))  # noqa: E731
     for param in _params(sweep):
         for prot in _protocols(sweep):
             stats = {m: _group(recs, param, prot, keyfn, m) for m in ("dv", "dq")}
@@ -337,7 +337,7 @@ def plots(sweeps, out_dir) -> list:
     for sw in sweeps:
         if sw["study"]["table"] != "history_unroll" or not sw["records"]:
             continue
-        keyfn = lambda r: (_opt(r, "model", "tcn"), _opt(r, "history", 20), _opt(r, "unroll", 10))  # noqa: E731
+        keyfn = lambda r: (_opt(r, "encoder", "tcn"), _opt(r, "history", 20), _opt(r, "unroll", 10))  # noqa: E731
         for param in _params(sw):
             for prot in _protocols(sw):
                 fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))

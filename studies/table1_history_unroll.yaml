@@ -13,7 +13,7 @@ description: "Impact of the history length H and the multi-step loss horizon U (
 fixed:
   predictor: decoupled
 grid:
-  model: [mlp, lstm, gru, tcn]
+  encoder: [mlp, lstm, gru, tcn]
 cases:
   - {history: 1, unroll: 1}
   - {history: 5, unroll: 1}
@@ -26,7 +26,7 @@ cases:
   - {history: 20, unroll: 5}
   - {history: 20, unroll: 10}
 exclude:
-  - {history: 1, model: [lstm, gru, tcn]}
+  - {history: 1, encoder: [lstm, gru, tcn]}
 # Every study runs twice: the paper's model (no kinematic options), and the bundled model's options
 # (known kinematics in the structure, see docs/training.md).
 parametrisations:

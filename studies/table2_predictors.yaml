@@ -6,7 +6,7 @@ name: table2_predictors
 table: predictors
 description: "Predictor types across flights of different aggressiveness (paper Table II)"
 fixed:
-  model: tcn
+  encoder: tcn
   history: 20
   unroll: 10
 grid:

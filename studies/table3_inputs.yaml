@@ -7,7 +7,7 @@ name: table3_inputs
 table: inputs
 description: "Input state configurations (paper Table III)"
 fixed:
-  model: tcn
+  encoder: tcn
   predictor: decoupled
   history: 20
   unroll: 10

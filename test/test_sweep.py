@@ -25,9 +25,9 @@ STUDY = """
 name: tiny_history
 table: history_unroll
 fixed: {predictor: decoupled, batch: 16, eval_every: 3, valid_windows: 64}
-grid: {model: [mlp, tcn]}
+grid: {encoder: [mlp, tcn]}
 cases: [{history: 1, unroll: 1}, {history: 20, unroll: 10, iterations: 6}]
-exclude: [{history: 1, model: tcn}, {history: 20, model: mlp}]
+exclude: [{history: 1, encoder: tcn}, {history: 20, encoder: mlp}]
 parametrisations: {paper: {}}
 evaluation: {horizon: 60, stride: 40, protocols: [paper, coupled]}
 budgets:
@@ -107,7 +107,7 @@ def _check_results(out: Path, tcn_steps=6):
     assert [p.stem for p in results] == ["paper-mlp-decoupled-H1-U1-vqwu-s0", "paper-tcn-decoupled-H20-U10-vqwu-s0"]
     for p in results:
         r = json.loads(p.read_text())
-        assert r["status"] == "ok" and r["steps"] == (tcn_steps if r["train"]["model"] == "tcn" else 6)
+        assert r["status"] == "ok" and r["steps"] == (tcn_steps if r["train"]["encoder"] == "tcn" else 6)
         for prot in ("paper", "coupled"):
             m = r["metrics"][prot]
             assert m["windows"] > 0 and all(0 < m[k] < 100 for k in ("dv", "dw", "dq", "dp"))
@@ -159,12 +159,12 @@ def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env):
     r = _lhdyn(ray_env, "sweep-report", out, "--markdown", md, "--plots", plots)
     assert r.returncode == 0, r.stderr
     text = md.read_text()
-    mlp = next(x for x in records if x["train"]["model"] == "mlp")["metrics"]["coupled"]
-    tcn = next(x for x in records if x["train"]["model"] == "tcn")["metrics"]["paper"]
+    mlp = next(x for x in records if x["train"]["encoder"] == "mlp")["metrics"]["coupled"]
+    tcn = next(x for x in records if x["train"]["encoder"] == "tcn")["metrics"]["paper"]
     assert f"| 1 | 1 | {mlp['dv']:.3f} (1.325 / 1.335) | {mlp['dq']:.3f} (0.366 / 0.334) |" in text
     assert f"{tcn['dv']:.3f} (0.062 / 0.042) | {tcn['dq']:.3f} (0.016 / 0.006) |" in text
     assert "TCN best in every (H, U) row | paper | coupled | no data" in text  # one row, no other encoders
-    tcn_coupled = next(x for x in records if x["train"]["model"] == "tcn")["metrics"]["coupled"]
+    tcn_coupled = next(x for x in records if x["train"]["encoder"] == "tcn")["metrics"]["coupled"]
     ratios = f"δv {mlp['dv'] / tcn_coupled['dv']:.1f}× δq {mlp['dq'] / tcn_coupled['dq']:.1f}×"
     assert f"MLP H1 U1 / TCN H20 U10: {ratios}" in text
     assert "| paper | TCN best in every (H, U) row | pitcn | paper's numbers | held (dv 9/9, dq 9/9) |" in text
@@ -201,7 +201,7 @@ def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_env):
 
 def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
     """A trial whose options lhdyn train refuses fails; the others finish; the report lists it."""
-    bad = STUDY.replace("exclude: [{history: 1, model: tcn}, {history: 20, model: mlp}]",
+    bad = STUDY.replace("exclude: [{history: 1, encoder: tcn}, {history: 20, encoder: mlp}]",
                         "exclude: [{history: 20}]").replace("fixed: {predictor: decoupled,",
                                                            "fixed: {predictor: decoupled, rate_prior: last,")
     out = tmp_path / "sweep"
