@@ -39,12 +39,12 @@ evaluation:
   stride: 1
   batch: 1024
 budgets:
-  # cpu: 74 trials in about 45 minutes on 2 cores (1 CPU per trial, 2 at a time). What is cut against the
+  # cpu: 74 trials in about 40 minutes on 2 cores (1 CPU per trial, 2 at a time). What is cut against the
   # paper: the compact preset (TCN 64/64/64, LSTM/GRU 2 x 64, MLP 256/128/128, decoder 128/64) instead of
-  # §V-B's sizes; 400 iterations at batch 256 instead of 50 k at batch 512 (a training step of the compact
-  # LSTM at H 20 U 10 costs ~2.4 s at batch 512 on one core, the TCN ~0.2 s, the MLP ~0.13 s, so the
-  # sequence encoders set the budget); 1 seed instead of 3 (no spread); validation on 1024 windows; the
-  # test windows every 40 steps (~600 windows on 4 test flights of 60 s) instead of every step.
+  # §V-B's sizes; 400 iterations at batch 256 instead of 50 k at batch 512 (one training step at batch 256,
+  # H 20, U 10, one core: LSTM 0.68 s, GRU 0.73 s, TCN 0.14 s, MLP 0.11 s; the sequence encoders at long
+  # H x U set the budget); 1 seed instead of 3 (no spread); validation on 1024 windows; the test windows
+  # every 40 steps (~600 windows on 4 test flights of 60 s) instead of every step.
   cpu:
     preset: compact
     iterations: 400

@@ -26,7 +26,7 @@ evaluation:
   stride: 1
   batch: 1024
 budgets:
-  # cpu: 12 trials in about 10 minutes on 2 cores. Cut against the paper: the compact preset, 600
+  # cpu: 12 trials in about 12 minutes on 2 cores. Cut against the paper: the compact preset, 600
   # iterations at batch 512 instead of 50 k, 2 seeds instead of 10, validation on 1024 windows, the test
   # windows every 40 steps.
   cpu:

@@ -23,7 +23,7 @@ evaluation:
   stride: 1
   batch: 1024
 budgets:
-  # cpu: 14 trials in about 15 minutes on 2 cores. Cut against the paper: the compact preset, 600
+  # cpu: 14 trials in about 20 minutes on 2 cores. Cut against the paper: the compact preset, 600
   # iterations at batch 512 instead of 50 k, 1 seed instead of 3, validation on 1024 windows, the test
   # windows every 40 steps.
   cpu:
