@@ -231,7 +231,7 @@ def section_predictors(sweep, orderings: list) -> list:
                 fl = None if name == "all" else name
                 stats = {m: _group(recs, param, prot, keyfn, m, flight=fl) for m in ("dv", "dq")}
                 cells = [_fmt(stats[m].get(p)) for p in P.PREDICTORS for m in ("dv", "dq")]
-                speed = "| |" if vmean is None else f"| {vmean:.2f} | {vmax:.2f} |"
+                speed = "| | |" if vmean is None else f"| {vmean:.2f} | {vmax:.2f} |"
                 lines.append(f"| {'**all windows**' if fl is None else name} {speed} " + " | ".join(cells) + " |")
                 if fl is not None:
                     for m in ("dv", "dq"):

@@ -251,3 +251,65 @@ def test_other_commands_never_import_ray():
     r = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(REPO)),
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def _fake_sweep(root: Path, study_file: str, metric_fn, flights=(("slow", 1.0, 2.0), ("fast", 3.0, 5.0))):
+    """A sweep directory with the real study's trials and results made up by ``metric_fn(train) -> (dv, dq)``
+    (no Ray, no training): for the report's layouts and ordering checks."""
+    from lhdyn_ros.sweep import load_study
+    study = load_study(REPO / "studies" / study_file, "cpu")
+    (root / "results").mkdir(parents=True)
+    (root / "study.json").write_text(json.dumps(study))
+    for t in study["trials"]:
+        dv, dq = metric_fn(t["train"])
+        m = {"dv": dv, "dw": 2 * dv, "dq": dq, "dp": 0.1, "dp_final": 0.2, "windows": 10}
+        rec = {"key": t["key"], "parametrisation": t["parametrisation"], "seed": t["seed"], "train": t["train"],
+               "metrics": {"paper": m, "coupled": m},
+               "flights": [{"flight": n, "mean_speed": a, "max_speed": b, "windows": 5,
+                            "paper": {**m, "dv": dv * a}, "coupled": {**m, "dv": dv * a}} for n, a, b in flights]}
+        (root / "results" / f"{t['key']}.json").write_text(json.dumps(rec))
+    return root
+
+
+def test_report_layouts_and_orderings(tmp_path):
+    from lhdyn_ros import sweep_report as R
+
+    def t1(o):  # H and U help, TCN best, except that GRU is best at H 20 U 10 (one row not held)
+        enc = {"mlp": 4.0, "lstm": 2.0, "gru": 3.0, "tcn": 1.0}[o["encoder"]]
+        if o["encoder"] == "gru" and o["history"] == 20 and o["unroll"] == 10:
+            enc = 0.1
+        return enc / (o["history"] * o["unroll"]), 0.5 * enc / o["history"]
+
+    def t2(o):
+        return {"full_state": 3.0, "multi_head": 2.0, "decoupled": 1.0}[o["predictor"]], 0.01
+
+    def t3(o):  # every input lowers every error
+        n = len(o["inputs"].split(","))
+        return 1.0 / n, 0.1 / n
+
+    sweeps = [R.load_sweep(_fake_sweep(tmp_path / name, f, fn)) for name, f, fn in
+              (("t1", "table1_history_unroll.yaml", t1), ("t2", "table2_predictors.yaml", t2),
+               ("t3", "table3_inputs.yaml", t3))]
+    text = R.report(sweeps)
+    row = "| table1_history_unroll | {} | {} | coupled | {} |"
+    assert row.format("TCN best in every (H, U) row", "paper", "not held (dv 8/9, dq 8/9)") in text
+    assert row.format("U↑: a longer multi-step loss lowers the error (each encoder and H over U 1→5→10)", "bundled",
+                      "held (dv 12/12, dq 0/12)".replace("held", "not held")) in text  # δq does not depend on U
+    assert "| table1_history_unroll | H↑: a longer history lowers the error (MLP H1→5, each encoder and U over H " \
+           "5→10→20) | paper | paper | held (dv 13/13, dq 13/13) |" in text
+    assert "| table1_history_unroll | TCN H20 U10 against MLP H1 U1 | paper | paper | MLP H1 U1 / TCN H20 U10: " \
+           "δv 800.0× δq 80.0×" in text
+    assert "| table2_predictors | decoupled best on every flight | bundled | paper | not held (dv 2/2, dq 0/2) |" \
+        in text  # equal δq is not lower
+    assert "| slow | 1.00 | 2.00 | 3.000 ± 0.000 | 0.010 ± 0.000 | 2.000 ± 0.000 | 0.010 ± 0.000 | 1.000 ± 0.000 |" \
+        in text
+    assert "| **all windows** | | | 3.000 ± 0.000 | 0.010 ± 0.000 | 2.000 ± 0.000 |" in text
+    assert "| fast | 3.00 | 5.00 | 9.000 ± 0.000 |" in text.split("### Table II")[1]
+    assert "| table3_inputs | all inputs best (each error against every subset holding its quantity) | paper | " \
+           "coupled | held (dv 3/3, dw 3/3, dq 3/3) |" in text
+    assert "| ✓ | ✓ | ✓ | 0.250 (0.009 / 0.072) | 0.500 (0.008 / 0.091) | 0.025 (0.021 / 0.006) |" in text
+    # the paper's own Table II: decoupled has the larger δq on one NeuroBEM flight (Race Track, 9.94 m/s)
+    assert ("| paper | decoupled best on every flight | neurobem | paper's numbers | "
+            "not held (dv 12/12, dq 11/12) |") in text
+    paths = R.plots(sweeps, tmp_path / "plots")
+    assert len(paths) == 4 and all(p.stat().st_size > 10_000 for p in paths)
