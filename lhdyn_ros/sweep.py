@@ -363,17 +363,21 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
         old = json.loads(saved.read_text())
         if not resume:
             raise UsageError("the sweep directory already holds a sweep", str(out),
-                            hint="add --resume to continue it, or choose a new --out")
+                             hint="add --resume to continue it, or choose a new --out")
         if old.get("fingerprint") != study["fingerprint"]:
             raise UsageError(f"the study differs from the one this sweep started with ({old.get('file')}, "
                              f"budget {old.get('budget')})", str(out), hint="resume with the same study and --budget")
+        if old.get("dataset_fingerprint") not in (None, ds.fingerprint()):
+            raise UsageError(f"the dataset differs from the one this sweep started with ({old.get('dataset')})",
+                             str(out), hint="resume with the same --dataset")
     if cpus_per_trial <= 0 or gpus_per_trial < 0:
         raise UsageError(f"--cpus-per-trial must be > 0 and --gpus-per-trial >= 0, got {cpus_per_trial:g} and "
                          f"{gpus_per_trial:g}", "lhdyn sweep")
     if gpus_per_trial == 0 and any(str(t["train"].get("device", "cpu")).startswith("cuda") for t in study["trials"]):
         raise UsageError(f"budget {budget!r} trains on CUDA but no GPU is asked for", "--gpus-per-trial",
-                        hint="pass --gpus-per-trial 1 (or 0.5 to share a GPU between two trials)")
+                         hint="pass --gpus-per-trial 1 (or 0.5 to share a GPU between two trials)")
     out.mkdir(parents=True, exist_ok=True)
+    study.update(dataset=str(Path(dataset).resolve()), dataset_fingerprint=ds.fingerprint())
     _atomic_json(saved, study)
     total = len(study["trials"])
     finished_before = {p.stem for p in (out / "results").glob("*.json")}

@@ -229,6 +229,24 @@ def test_bad_study_file_gives_one_line(dataset, tmp_path, text, message):
     assert cli.COMMANDS["sweep"][0] == "lhdyn_ros.sweep"
 
 
+def test_resume_refuses_another_study_or_dataset(dataset, tmp_path):
+    from lhdyn_ros.sweep import load_study
+    study = _study(tmp_path)
+    out = tmp_path / "sweep"
+    out.mkdir()
+    saved = load_study(study)
+    saved["dataset_fingerprint"] = "another"
+    (out / "study.json").write_text(json.dumps(saved))
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    r = _lhdyn(env, "sweep", study, "--dataset", dataset, "--out", out, "--resume")
+    assert r.returncode == 2 and "the dataset differs" in r.stderr, r.stderr
+    saved["fingerprint"] = "another"
+    (out / "study.json").write_text(json.dumps(saved))
+    r = _lhdyn(env, "sweep", study, "--dataset", dataset, "--out", out, "--resume")
+    assert r.returncode == 2 and "the study differs" in r.stderr, r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["study.json"]  # nothing started
+
+
 def test_studies_expand_as_the_paper_tables():
     from lhdyn_ros.sweep import load_study
     t1 = load_study(REPO / "studies" / "table1_history_unroll.yaml", "cpu")
