@@ -79,7 +79,7 @@ def load_study(path, budget: str = "cpu") -> dict:
         bad = set(d) - allowed
         if bad:
             raise DataError(f"{where}: unknown option(s) {sorted(bad)}", path,
-                            hint="options are lhdyn train's (TrainConfig fields, e.g. model, history, unroll)")
+                            hint="options are lhdyn train's (TrainConfig fields, e.g. encoder, history, unroll)")
         return dict(d)
 
     table = doc.get("table")
@@ -388,13 +388,14 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
     import ray
     from ray import tune
 
+    # a local Ray's workers inherit this environment (lhdyn_ros importable, one thread per CPU of a trial);
+    # on a cluster, lhdyn_ros must be installed (or on PYTHONPATH) where `ray start` runs
     pkg_root = str(Path(__file__).resolve().parents[1])
-    env = {"PYTHONPATH": os.pathsep.join([pkg_root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep)
-                                                       if p and p != pkg_root])}
+    paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p and p != pkg_root]
+    os.environ["PYTHONPATH"] = os.pathsep.join([pkg_root] + paths)
     for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        env[k] = str(max(1, int(cpus_per_trial)))
-    init = dict(include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env},
-                logging_level="ERROR", configure_logging=True)
+        os.environ[k] = str(max(1, int(cpus_per_trial)))
+    init = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR", configure_logging=True)
     if address:
         init["address"] = address
     else:
