@@ -135,14 +135,19 @@ class ReplayClient(Node):
         self.keep_paths = keep_paths
         self.dt_ns = int(round(dt * 1e9))
 
-    def _on_path(self, msg: Path) -> None:
+    def _arrival(self, msg, msg_type, latencies: dict):
+        """``(message, stamp in ns)`` of an arrival; its latency since it was sent goes into ``latencies``."""
         now = time.perf_counter()
         if self.receive_raw:
-            msg = deserialize_message(msg, Path)
+            msg = deserialize_message(msg, msg_type)
         key = convert.stamp_to_ns(msg.header.stamp)
         sent = self.rx.sent.get(key)
         if sent is not None:
-            self.rx.path_latency[key] = now - sent
+            latencies[key] = now - sent
+        return msg, key
+
+    def _on_path(self, msg: Path) -> None:
+        msg, key = self._arrival(msg, Path, self.rx.path_latency)
         self.rx.frames.add(msg.header.frame_id)
         self.rx.lengths.add(len(msg.poses))
         ok = all(convert.stamp_to_ns(p.header.stamp) == key + (k + 1) * self.dt_ns for k, p in enumerate(msg.poses))
@@ -157,13 +162,7 @@ class ReplayClient(Node):
             self.rx.paths[key] = pos
 
     def _on_echo(self, msg: Odometry) -> None:
-        now = time.perf_counter()
-        if self.receive_raw:
-            msg = deserialize_message(msg, Odometry)
-        key = convert.stamp_to_ns(msg.header.stamp)
-        sent = self.rx.sent.get(key)
-        if sent is not None:
-            self.rx.echo_latency[key] = now - sent
+        self._arrival(msg, Odometry, self.rx.echo_latency)
 
     def wait_for(self, topic_subscribers: dict, timeout: float = 20.0) -> bool:
         """Spin until each publisher has the wanted number of subscribers (discovery done)."""
