@@ -24,7 +24,6 @@ import torch
 from . import checkpoint, metrics, quaternion as quat, rollout, state
 from .baselines import ConstantVelocity, NominalPhysics, fit_physics
 from .data.flight import Dataset
-from .data.resample import Limits
 from .data.windows import WindowSet
 from .engine import check_weights
 from .errors import DataError, ModelError, UsageError
@@ -118,13 +117,7 @@ def _default_label(model, path) -> str:
 
 def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=1024, progress=True) -> dict:
     """Score every candidate on every window of ``split``. Returns the JSON-able result dict."""
-    flights = ds.flights(split)
-    if not flights:
-        raise DataError(f"the {split!r} split has no flights", ds.root,
-                        hint=f"choose another --split or assign flights to {split!r} in dataset.json")
-    limits = Limits.of_dataset(ds.manifest)
-    for f in flights:
-        limits.check_rows(f.rows, ds.root / f.meta.get("file", f.name))
+    flights = ds.checked_flights(split, f"choose another --split or assign flights to {split!r} in dataset.json")
     h_max = max(c.history for c in candidates)
     need = h_max + horizon
     usable = [f for f in flights if len(f) >= need]

@@ -30,10 +30,9 @@ import torch
 
 from . import checkpoint, metrics, options, rollout
 from .data.flight import Dataset
-from .data.resample import Limits
 from .data.windows import WindowSet
 from .engine import check_weights
-from .errors import DataError, ModelError, TrainingError, UsageError
+from .errors import ModelError, TrainingError, UsageError
 from .model import (ENCODERS, FRAMES, PREDICTORS, PRESETS, PRIORS, RATE_PRIORS, ModelConfig, build_model, describe,
                     preset)
 from .options import flag, option
@@ -272,13 +271,8 @@ def _restore(model, opt, blob, state, path: Path):
 
 
 def _windows(ds: Dataset, split: str, history: int, future: int) -> WindowSet:
-    flights = ds.flights(split)
-    if not flights:
-        raise DataError(f"the {split!r} split has no flights", ds.root,
-                        hint=f"assign some flights to {split!r} in dataset.json (lhdyn bag2dataset does this)")
-    limits = Limits.of_dataset(ds.manifest)
-    for f in flights:
-        limits.check_rows(f.rows, ds.root / f.meta.get("file", f.name))
+    flights = ds.checked_flights(split, f"assign some flights to {split!r} in dataset.json (lhdyn bag2dataset "
+                                        "does this)")
     return WindowSet.from_flights(flights, history, future, where=f"{ds.root} [{split} split]")
 
 

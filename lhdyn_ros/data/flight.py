@@ -338,6 +338,19 @@ class Dataset:
     def flights(self, split: str | None = None, mmap: bool = True) -> list[Flight]:
         return [self.load(e, mmap=mmap) for e in self.entries(split)]
 
+    def checked_flights(self, split: str, hint: str) -> list[Flight]:
+        """The flights of ``split``, each checked against the dataset's plausibility limits; an empty split
+        is a :class:`DataError` with ``hint``."""
+        from .resample import Limits  # resample builds Flights: imported here, not at the top
+
+        flights = self.flights(split)
+        if not flights:
+            raise DataError(f"the {split!r} split has no flights", self.root, hint=hint)
+        limits = Limits.of_dataset(self.manifest)
+        for f in flights:
+            limits.check_rows(f.rows, self.root / f.meta.get("file", f.name))
+        return flights
+
     def fingerprint(self) -> str:
         """Short hash of the manifest's flight list (names, files, splits, sample counts, and the content
         hash of each file where the manifest records it)."""
