@@ -53,16 +53,16 @@ _N_OUT = 7  # decoder outputs per network in the fast engine: velocity [Δv, Δ�
 
 
 def _prior_map(model) -> torch.Tensor:
-    """(11, 6) map from ``[(u·U_SCALE)², Rᵀv, gyro(ω), 1]`` to the physics prior's ``dt [Δv_body, Δω]``
-    (:meth:`lhdyn_ros.model.DynamicsModel.prior_increment` as one matmul)."""
-    M = torch.zeros(11, 6)
+    """(10, 6) map from ``[(u·U_SCALE)², Rᵀv, gyro(ω)]`` to the physics prior's ``dt [Δv_body, Δω]``
+    (:meth:`lhdyn_ros.model.DynamicsModel.prior_increment` as one matmul); its constant ``dt b`` is folded
+    into the velocity decoder's output bias instead (:class:`_StreamedDecoupledTCN`)."""
+    M = torch.zeros(10, 6)
     if model.cfg.prior == "physics":
         dt = float(model.cfg.dt)
         M[0:4, 2] = model.prior_thrust * dt
         M[0:4, 3:6] = model.prior_mixer.t() * dt
         M[4:7, 0:3] = torch.diag(-model.prior_drag) * dt
         M[7:10, 3:6] = torch.diag(model.prior_gyro) * dt
-        M[10, 3:6] = model.prior_bias * dt
     return M
 
 
@@ -151,7 +151,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     levels >= 1, (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder
     layers (2, in, out), the last with ``_N_OUT`` outputs; Amap: :func:`_update_map`. ``rate_prior`` 1 / 2:
     ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``;
-    ``prior``: the physics prior ``[u², Rᵀv, gyro(ω), 1] @ Pmap`` (:func:`_prior_map`) is added to [Δv, Δω],
+    ``prior``: the physics prior ``[u², Rᵀv, gyro(ω)] @ Pmap`` (:func:`_prior_map`) is added to [Δv, Δω],
     with ``gyro(ω) = ω[roll1] * ω[roll2]``.
     Each operation is written to be one tensor op (narrow/select, not ``[:, ...]`` indexing, which costs a
     slice per dimension): the loop's time is the number of ops, the arithmetic is a small part of it.
@@ -193,7 +193,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
             uc = Sf.narrow(1, c * D + 11, 4)
             wc = sc.narrow(1, 3, 3)
             phi = torch.cat([uc * uc, Sf.narrow(1, c * D + 15, 3), wc.index_select(1, roll1) *
-                             wc.index_select(1, roll2), Sf.narrow(1, c * D + 10, 1)], 1)
+                             wc.index_select(1, roll2)], 1)
             ef.narrow(1, 0, 6).add_(phi.mm(Pmap).unsqueeze(2))
         if rate_prior > 0:
             dq_xyz = ef.narrow(1, n2 // 2 + 1, 3)
@@ -276,6 +276,8 @@ class _StreamedDecoupledTCN:
                 if li == len(lin[0]) - 1:  # the output layers: (in, 6) and (in, 4) -> (in, 7)
                     wa = torch.cat([wa, torch.zeros(wa.shape[0], _N_OUT - wa.shape[1])], dim=1)
                     ba = torch.cat([ba, torch.ones(_N_OUT - ba.shape[0])])
+                    if cfg.prior == "physics":  # the prior's constant torque term, dt b, as a bias
+                        ba = ba + nn.functional.pad(model.prior_bias * float(cfg.dt), (3, _N_OUT - 6))
                     wb = torch.cat([wb, torch.zeros(wb.shape[0], _N_OUT - wb.shape[1])], dim=1)
                     bb = torch.cat([bb, torch.zeros(_N_OUT - bb.shape[0])])
                 self.Wd.append(torch.stack([wa, wb]).contiguous())
