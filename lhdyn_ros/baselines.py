@@ -60,6 +60,16 @@ def _gyro(w):
     return np.stack([w[..., 1] * w[..., 2], w[..., 2] * w[..., 0], w[..., 0] * w[..., 1]], axis=-1)
 
 
+def body_accelerations(last_rows, c_thrust, drag, mixer, gyro, bias):
+    """The nominal model's ``(c_T Σu² e3 - d ⊙ Rᵀv [m/s², body], A u² + k ⊙ gyro(ω) + b [rad/s²])`` for rows
+    (B, 17); u enters as ``(u · U_SCALE)²``, the scale the coefficients use. Torch tensors."""
+    q, w = last_rows[:, state.Q], last_rows[:, state.W]
+    u2 = (last_rows[:, state.U] * state.U_SCALE) ** 2
+    f = -drag * quat.rotate_inverse(q, last_rows[:, state.V])
+    f = torch.cat([f[:, 0:2], f[:, 2:3] + c_thrust * u2.sum(1, keepdim=True)], dim=1)
+    return f, u2 @ mixer.T + gyro * _gyro(w) + bias
+
+
 class NominalPhysics(nn.Module):
     """Rigid-body quadrotor with linear drag (coefficients from :func:`fit_physics`)."""
 
@@ -74,11 +84,8 @@ class NominalPhysics(nn.Module):
     def forward(self, rows, att_rows=None):
         last = rows[:, -1]
         v, q, w = last[:, state.V], last[:, state.Q], last[:, state.W]
-        u2 = (last[:, state.U] * state.U_SCALE) ** 2  # (krad/s)^2, the scale the coefficients use
-        thrust = torch.zeros_like(v)
-        thrust[:, 2] = self.c_thrust * u2.sum(1)
-        a = self.g + quat.rotate(q, thrust - self.drag * quat.rotate_inverse(q, v))
-        w_dot = u2 @ self.mixer.T + self.gyro * _gyro(w) + self.bias
+        f_body, w_dot = body_accelerations(last, self.c_thrust, self.drag, self.mixer, self.gyro, self.bias)
+        a = self.g + quat.rotate(q, f_body)
         v_next = v + a * self.dt
         w_next = w + w_dot * self.dt
         q_next = quat.integrate_body_rates(q, 0.5 * (w + w_next), self.dt)

@@ -49,6 +49,7 @@ from torch import nn
 
 from . import quaternion as quat
 from . import state
+from .baselines import body_accelerations
 
 #: Order of the input components inside the feature vector (any subset keeps this order).
 INPUT_ORDER = ("v", "q", "w", "u")
@@ -409,13 +410,8 @@ class DynamicsModel(nn.Module):
 
     def prior_increment(self, last_rows):
         """``dt (c_T Σu² e3 - d ⊙ Rᵀv, A u² + k ⊙ gyro(ω) + b)`` (B, 6) of the physics prior, body frame."""
-        q, w = last_rows[:, state.Q], last_rows[:, state.W]
-        vb = quat.rotate_inverse(q, last_rows[:, state.V])
-        u2 = (last_rows[:, state.U] * state.U_SCALE) ** 2
-        f = -self.prior_drag * vb
-        f = torch.cat([f[:, 0:2], f[:, 2:3] + self.prior_thrust * u2.sum(1, keepdim=True)], dim=1)
-        gyro = w[:, [1, 2, 0]] * w[:, [2, 0, 1]]
-        w_dot = u2 @ self.prior_mixer.T + self.prior_gyro * gyro + self.prior_bias
+        f, w_dot = body_accelerations(last_rows, self.prior_thrust, self.prior_drag, self.prior_mixer,
+                                      self.prior_gyro, self.prior_bias)
         return torch.cat([f, w_dot], dim=1) * self.cfg.dt
 
     def features(self, rows):
