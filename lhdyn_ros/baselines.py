@@ -16,6 +16,8 @@ Both are ``nn.Module`` s with the learned models' call signature (window rows ->
   ``b`` a constant torque bias. Mass, thrust coefficient and inertia are not separately identifiable from
   motion alone; these combinations are. Integration per step (semi-implicit Euler):
   ``v' = v + a dt``, ``ω' = ω + ω̇ dt``, ``q' = q ⊗ exp((ω + ω')/2 dt)``.
+- ``NominalPhysics(..., observer_history=H)`` ("physics + observer"): the same model plus the disturbance
+  of :func:`window_disturbance`, estimated from the forecast's history window and held over the forecast.
 """
 from __future__ import annotations
 
@@ -37,6 +39,8 @@ class BaselineConfig:
     dt: float
     predictor: str = "baseline"
     history: int = 1
+    #: holds a disturbance estimated from the forecast's history (see :func:`lhdyn_ros.rollout.unroll`)
+    observer: bool = False
 
 
 class ConstantVelocity(nn.Module):
@@ -70,21 +74,59 @@ def body_accelerations(last_rows, c_thrust, drag, mixer, gyro, bias):
     return f, u2 @ mixer.T + gyro * _gyro(w) + bias
 
 
-class NominalPhysics(nn.Module):
-    """Rigid-body quadrotor with linear drag (coefficients from :func:`fit_physics`)."""
+def window_disturbance(rows, g, c_thrust, drag, mixer, gyro, bias, dt: float):
+    """The disturbance observer: what the nominal model leaves unexplained over a window ``(B, H, 17)``,
+    ``H >= 3``, as ``(B, 6)`` ``[d_a, d_ω]``: ``d_a`` m/s² in the body frame of the window's last row, ``d_ω``
+    rad/s² body frame.
 
-    def __init__(self, dt: float, params: dict):
+    Per component, the residual ``x_k - dt Σ_{j<k} ẋ_j`` of the measured ``x`` (world ``v``; body ``ω``)
+    against the nominal model's accelerations ``ẋ_j`` (rows ``j < k``) is fitted with a straight line in
+    time by least squares; its slope is the disturbance. (A least-squares slope over H samples has 12/(H²-1)
+    the variance of the two-point difference that the mean of the per-step residuals is.) A forecast holds
+    it constant: thrust and torque constants unlike the fitted ones, and slowly varying wind."""
+    B, H, _ = rows.shape
+    flat = rows.reshape(B * H, -1)
+    f, w_dot = body_accelerations(flat, c_thrust, drag, mixer, gyro, bias)
+    a = (g + quat.rotate(flat[:, state.Q], f)).reshape(B, H, 3)
+    k = torch.arange(H, dtype=rows.dtype, device=rows.device)
+    k = k - k.mean()
+    weights = (k / (dt * (k * k).sum())).view(1, H, 1)
+
+    def slope(x, x_dot):
+        before = torch.cumsum(x_dot, dim=1) - x_dot  # Σ_{j<k} ẋ_j
+        return ((x - dt * before) * weights).sum(1)
+
+    d_a = quat.rotate_inverse(rows[:, -1, state.Q], slope(rows[..., state.V], a))
+    return torch.cat([d_a, slope(rows[..., state.W], w_dot.reshape(B, H, 3))], dim=1)
+
+
+class NominalPhysics(nn.Module):
+    """Rigid-body quadrotor with linear drag (coefficients from :func:`fit_physics`); with
+    ``observer_history`` H, plus the disturbance of :func:`window_disturbance` over the last H rows of the
+    forecast's history (pass it as ``disturbance``; :func:`lhdyn_ros.rollout.unroll` does)."""
+
+    def __init__(self, dt: float, params: dict, observer_history: int = 0):
         super().__init__()
-        self.cfg = BaselineConfig("nominal physics", float(dt))
+        observer = observer_history > 0
+        self.cfg = BaselineConfig("physics + observer" if observer else "nominal physics", float(dt),
+                                  history=observer_history if observer else 1, observer=observer)
         self.dt = self.cfg.dt
         self.params = {k: np.asarray(v, dtype=np.float64).tolist() for k, v in params.items()}
         for k in ("g", "c_thrust", "drag", "mixer", "gyro", "bias"):
             self.register_buffer(k, torch.tensor(params[k], dtype=torch.float32))
 
-    def forward(self, rows, att_rows=None):
+    def disturbance(self, rows):
+        """``(B, 6)`` :func:`window_disturbance` of the window ``rows``, times dt (the per-step increments)."""
+        return window_disturbance(rows, self.g, self.c_thrust, self.drag, self.mixer, self.gyro, self.bias,
+                                  self.dt) * self.dt
+
+    def forward(self, rows, att_rows=None, disturbance=None):
         last = rows[:, -1]
         v, q, w = last[:, state.V], last[:, state.Q], last[:, state.W]
         f_body, w_dot = body_accelerations(last, self.c_thrust, self.drag, self.mixer, self.gyro, self.bias)
+        if self.cfg.observer:
+            d = self.disturbance(rows) if disturbance is None else disturbance
+            f_body, w_dot = f_body + d[:, 0:3] / self.dt, w_dot + d[:, 3:6] / self.dt
         a = self.g + quat.rotate(q, f_body)
         v_next = v + a * self.dt
         w_next = w + w_dot * self.dt

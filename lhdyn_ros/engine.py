@@ -143,7 +143,8 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
             Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
             Wd: List[torch.Tensor], bd: List[torch.Tensor], Amap: torch.Tensor, slope: float, first: int,
             steps: int, kernel: int, vel_body: bool, rate_prior: int, dt: float, prior: bool,
-            Pmap: torch.Tensor, roll1: torch.Tensor, roll2: torch.Tensor) -> None:
+            Pmap: torch.Tensor, roll1: torch.Tensor, roll2: torch.Tensor, observer: bool,
+            dist: torch.Tensor) -> None:
     """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps``).
 
     S: (B, L, 18) state buffer (columns ``_S_*``); bufs[l]: (2, B, L, C_l) outputs of TCN level l of both
@@ -152,7 +153,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     layers (2, in, out), the last with ``_N_OUT`` outputs; Amap: :func:`_update_map`. ``rate_prior`` 1 / 2:
     ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``;
     ``prior``: the physics prior ``[u², Rᵀv, gyro(ω)] @ Pmap`` (:func:`_prior_map`) is added to [Δv, Δω],
-    with ``gyro(ω) = ω[roll1] * ω[roll2]``.
+    with ``gyro(ω) = ω[roll1] * ω[roll2]``; ``observer``: the held disturbance ``dist`` (B, 6, 1) is added too.
     Each operation is written to be one tensor op (narrow/select, not ``[:, ...]`` indexing, which costs a
     slice per dimension): the loop's time is the number of ops, the arithmetic is a small part of it.
     """
@@ -195,6 +196,8 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
             phi = torch.cat([uc * uc, Sf.narrow(1, c * D + 15, 3), wc.index_select(1, roll1) *
                              wc.index_select(1, roll2)], 1)
             ef.narrow(1, 0, 6).add_(phi.mm(Pmap).unsqueeze(2))
+        if observer:
+            ef.narrow(1, 0, 6).add_(dist)
         if rate_prior > 0:
             dq_xyz = ef.narrow(1, n2 // 2 + 1, 3)
             dq_xyz.add_(sc.narrow(1, 3, 3).unsqueeze(2), alpha=0.5 * dt)
@@ -287,6 +290,7 @@ class _StreamedDecoupledTCN:
         self.prior = cfg.prior == "physics"
         self.Pmap = _prior_map(model)
         self.roll1, self.roll2 = torch.tensor([1, 2, 0]), torch.tensor([2, 0, 1])
+        self.no_dist = torch.zeros(1, 6, 1)  # the disturbance argument of a model without an observer
         self.channels = list(cfg.encoder_sizes)
 
     def _permute_features(self, w: torch.Tensor) -> torch.Tensor:
@@ -491,9 +495,10 @@ class ForecastEngine:
         H, T = self.history, fut.shape[1]
         R[:, :H] = hist
         R[:, H:, state.U] = fut
+        dist = self.model.disturbance(hist) if rollout.observes(self.model) else None
         for i in range(T):
             window = R[:, i:i + H]
-            R[:, H + i, :state.STATE_DIM] = rollout.step(self.model, window, self.dt)
+            R[:, H + i, :state.STATE_DIM] = rollout.step(self.model, window, self.dt, disturbance=dist)
         return R[:, H:, :state.STATE_DIM].clone()
 
     def _fast_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
@@ -508,9 +513,11 @@ class ForecastEngine:
         if vel_body:
             S[:, :H, _S_VB] = quat.rotate_inverse(hist[:, :, state.Q], hist[:, :, state.V])
         f.init_levels(S, bufs, H)
+        observer = rollout.observes(self.model)
+        dist = self.model.disturbance(hist).unsqueeze(2) if observer else f.no_dist
         _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.Amap,
                          f.slope, H - 1, T, f.kernel, vel_body, RATE_PRIORS.index(self.cfg.rate_prior),
-                         self.dt, f.prior, f.Pmap, f.roll1, f.roll2)
+                         self.dt, f.prior, f.Pmap, f.roll1, f.roll2, observer, dist)
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
         vs = S[:, H - 1:H + T, _S_V]
         steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])

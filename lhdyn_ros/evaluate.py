@@ -28,7 +28,10 @@ from .data.windows import WindowSet
 from .engine import check_weights
 from .errors import DataError, ModelError, UsageError
 
-BASELINES = ("constant", "physics")
+#: constant velocity; nominal physics; physics + observer (the disturbance of the history window held,
+#: :func:`lhdyn_ros.baselines.window_disturbance`, over :data:`OBSERVER_HISTORY` rows)
+BASELINES = ("constant", "physics", "observer")
+OBSERVER_HISTORY = state.HISTORY
 #: metrics on which a learned model must be no worse than the best baseline, per flight
 VERDICT_METRICS = ("dv", "dw", "dq", "dp_final")
 
@@ -95,7 +98,7 @@ def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_
             out.append(Candidate(label if len(protocols) == 1 else f"{label} [{p}]", model, p, engine, info))
     if "constant" in baselines:
         out.append(Candidate("constant velocity", ConstantVelocity(ds.dt)))
-    if "physics" in baselines:
+    if "physics" in baselines or "observer" in baselines:
         fit = fit_dataset or ds
         train = fit.flights("train")
         if not train:
@@ -106,7 +109,10 @@ def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_
             params = fit_physics(train, ds.dt)
         except ValueError as exc:
             raise DataError(str(exc), fit.root, hint="use --baselines constant, or longer training flights") from exc
-        out.append(Candidate("nominal physics", NominalPhysics(ds.dt, params)))
+        if "physics" in baselines:
+            out.append(Candidate("nominal physics", NominalPhysics(ds.dt, params)))
+        if "observer" in baselines:
+            out.append(Candidate("physics + observer", NominalPhysics(ds.dt, params, OBSERVER_HISTORY)))
     return out
 
 
@@ -330,7 +336,8 @@ def add_arguments(p):
     p.add_argument("--protocol", choices=("paper", "coupled", "both"), default="coupled",
                    help="coupled: modules read each other's predictions (default); paper: each decoupled "
                         "module reads the recorded state of the other")
-    p.add_argument("--baselines", default="constant,physics", help="comma list of constant,physics or none")
+    p.add_argument("--baselines", default=",".join(BASELINES),
+                   help=f"comma list of {','.join(BASELINES)} or none (default all)")
     p.add_argument("--fit-dataset", help="fit the physics baseline on this dataset's train split (default: --dataset)")
     p.add_argument("--stride", type=int, default=1, help="step between window starts (default 1)")
     p.add_argument("--batch", type=int, default=1024, help="windows per forecast batch")

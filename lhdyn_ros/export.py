@@ -11,7 +11,10 @@ The graph is :func:`lhdyn_ros.rollout.step` of the model (eval mode, float32):
   trapezoid rule over the model's step ``dt``.
 
 ``B`` is free; ``H`` is the model's history. A T-step forecast repeats the graph, sliding the window by one
-row ``[next_state, u_k]`` each step (what :func:`lhdyn_ros.rollout.unroll` does). The file's metadata
+row ``[next_state, u_k]`` each step (what :func:`lhdyn_ros.rollout.unroll` does). A model with an observer
+(metadata ``observer`` = 1) has a second input ``history``, (B, H, 17): the forecast's first window, the
+recorded one, from which the held disturbance is estimated; pass the same rows as ``window`` at the first
+step and keep passing them while ``window`` slides. The file's metadata
 (``metadata_props``) records ``dt``, ``history``, the row columns and the source checkpoint's SHA-256.
 After writing, the graph is run with onnxruntime (when installed) on a probe window and compared with the
 eager step.
@@ -29,6 +32,7 @@ from . import checkpoint, quaternion as quat, resources, rollout, state
 from .errors import ModelError, UsageError
 
 INPUT = "window"
+HISTORY_INPUT = "history"  # models with an observer only
 OUTPUT = "next_state"
 OPSET = 17
 #: largest |onnxruntime - eager| accepted on the probe window (float32 arithmetic, states of order 10)
@@ -36,14 +40,21 @@ TOLERANCE = 1e-5
 
 
 class OneStep(torch.nn.Module):
-    """``window (B, H, 17) -> next_state (B, 13)``: :func:`lhdyn_ros.rollout.step` as a module."""
+    """``window (B, H, 17) [, history (B, H, 17)] -> next_state (B, 13)``: :func:`lhdyn_ros.rollout.step` as a
+    module; ``history`` (observer models) gives the rows the held disturbance is estimated from."""
 
     def __init__(self, model):
         super().__init__()
         self.model = model
 
-    def forward(self, window):
-        return rollout.step(self.model, window)
+    def forward(self, window, history=None):
+        d = self.model.disturbance(history) if history is not None else None
+        return rollout.step(self.model, window, disturbance=d)
+
+
+def input_names(model) -> list:
+    """The graph's inputs for ``model``: ``window``, and ``history`` for a model with an observer."""
+    return [INPUT, HISTORY_INPUT] if rollout.observes(model) else [INPUT]
 
 
 def probe_window(history: int, batch: int = 3, seed: int = 0) -> torch.Tensor:
@@ -78,13 +89,16 @@ def export_onnx(model_path, out_path) -> dict:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript-based exporter announces its deprecation
-            torch.onnx.export(step, (example,), str(tmp), dynamo=False, input_names=[INPUT], output_names=[OUTPUT],
-                              dynamic_axes={INPUT: {0: "batch"}, OUTPUT: {0: "batch"}}, opset_version=OPSET)
+            names = input_names(model)
+            torch.onnx.export(step, (example,) * len(names), str(tmp), dynamo=False, input_names=names,
+                              output_names=[OUTPUT], dynamic_axes={n: {0: "batch"} for n in names + [OUTPUT]},
+                              opset_version=OPSET)
         graph = onnx.load(str(tmp))
         meta = {"dt": repr(float(model.cfg.dt)), "history": str(history),
                 "row_columns": ",".join(state.ROW_COLUMNS),
                 "state_columns": ",".join(state.ROW_COLUMNS[:state.STATE_DIM]),
-                "u_scale": repr(state.U_SCALE), "source_sha256": checkpoint.file_sha256(model_path)}
+                "u_scale": repr(state.U_SCALE), "source_sha256": checkpoint.file_sha256(model_path),
+                "observer": str(int(rollout.observes(model)))}
         for key, value in meta.items():
             graph.metadata_props.add(key=key, value=value)
         onnx.save(graph, str(tmp))
@@ -94,7 +108,7 @@ def export_onnx(model_path, out_path) -> dict:
         if tmp.exists():
             tmp.unlink()
     return {"path": str(out), "history": history, "dt": float(model.cfg.dt), "max_abs_diff": diff,
-            "model": info["path"]}
+            "model": info["path"], "inputs": input_names(model)}
 
 
 def check_onnx(onnx_path, model, batch: int = 3) -> float | None:
@@ -108,7 +122,7 @@ def check_onnx(onnx_path, model, batch: int = 3) -> float | None:
     with torch.no_grad():
         want = rollout.step(model, window).numpy()
     session = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    got = session.run([OUTPUT], {INPUT: window.numpy()})[0]
+    got = session.run([OUTPUT], {n: window.numpy() for n in input_names(model)})[0]
     diff = float(np.abs(got - want).max())
     if not diff <= TOLERANCE:
         raise ModelError(f"the exported graph differs from the model by {diff:.3g} (> {TOLERANCE:g})",
@@ -126,6 +140,6 @@ def run(args) -> int:
     s = export_onnx(resources.bundled_model() if args.model == "bundled" else args.model, args.onnx)
     check = "not checked (no onnxruntime)" if s["max_abs_diff"] is None else \
         f"onnxruntime matches the model to {s['max_abs_diff']:.1e}"
-    print(f"lhdyn export: {s['path']}: window (B, {s['history']}, {state.ROW_DIM}) -> next_state "
-          f"(B, {state.STATE_DIM}), dt {s['dt']:g} s; {check}")
+    inputs = ", ".join(f"{n} (B, {s['history']}, {state.ROW_DIM})" for n in s["inputs"])
+    print(f"lhdyn export: {s['path']}: {inputs} -> next_state (B, {state.STATE_DIM}), dt {s['dt']:g} s; {check}")
     return 0

@@ -31,7 +31,12 @@ residual of the nominal rigid-body model of :mod:`lhdyn_ros.baselines` (its coef
 squares on the training flights and stored as buffers): ``Δv = dt (c_T Σu² e3 - d ⊙ Rᵀv) + raw`` (body
 frame, then rotated, plus the fitted gravity ``g dt``) and ``Δω = dt (A u² + k ⊙ (ω_y ω_z, ω_z ω_x, ω_x ω_y)
 + b) + raw``. An untrained network then forecasts what the fitted physics does; with ``rate_prior``
-``midpoint`` the attitude too.
+``midpoint`` the attitude too. With ``observer`` the prior also adds the disturbance that the nominal model
+leaves unexplained over the forecast's history window (:func:`lhdyn_ros.baselines.window_disturbance`:
+body-frame specific force and body-rate acceleration), held over the forecast: the thrust-to-mass ratio,
+torque constants and steady wind of *this* vehicle and flight, which one fit over many vehicles cannot
+know. :meth:`DynamicsModel.disturbance` estimates it; :func:`lhdyn_ros.rollout.unroll` passes the
+estimate of the first window to every step.
 
 TCN receptive field: one causal convolution per level, kernel ``k`` and dilations ``1, 2, 4, ...``, so the
 output at the last step sees ``RF = 1 + (k-1) * (1 + 2 + 4 + ...)`` rows (15 for kernel 3 and 3 levels).
@@ -49,7 +54,7 @@ from torch import nn
 
 from . import quaternion as quat
 from . import state
-from .baselines import body_accelerations
+from .baselines import body_accelerations, window_disturbance
 
 #: Order of the input components inside the feature vector (any subset keeps this order).
 INPUT_ORDER = ("v", "q", "w", "u")
@@ -89,6 +94,8 @@ class ModelConfig:
     dt: float = state.DT
     #: "physics": the velocity network learns the residual of the fitted nominal model (module doc)
     prior: str = "none"
+    #: the physics prior adds the disturbance estimated from the forecast's history window (module doc)
+    observer: bool = False
 
     def __post_init__(self):
         self.inputs = tuple(c for c in INPUT_ORDER if c in tuple(self.inputs))
@@ -115,6 +122,8 @@ class ModelConfig:
             raise ValueError(f"prior must be one of {PRIORS}, not {self.prior!r}")
         if self.prior == "physics" and self.velocity_frame != "body":
             raise ValueError("prior 'physics' needs velocity_frame 'body'")
+        if self.observer and (self.prior != "physics" or self.history < 3):
+            raise ValueError("observer needs prior 'physics' and history >= 3")
         if not self.dt > 0:
             raise ValueError(f"dt must be > 0 s, not {self.dt}")
         if self.history < 1:
@@ -414,6 +423,12 @@ class DynamicsModel(nn.Module):
                                       self.prior_gyro, self.prior_bias)
         return torch.cat([f, w_dot], dim=1) * self.cfg.dt
 
+    def disturbance(self, rows):
+        """``dt [d_a, d_ω]`` (B, 6), the observer's per-step increments (body frame) from a window ``rows``
+        (B, H, 17): :func:`lhdyn_ros.baselines.window_disturbance` with the prior's coefficients."""
+        return window_disturbance(rows, self.prior_g, self.prior_thrust, self.prior_drag, self.prior_mixer,
+                                  self.prior_gyro, self.prior_bias, self.cfg.dt) * self.cfg.dt
+
     def features(self, rows):
         return features(rows, self.cfg.inputs, self.cfg.velocity_frame)
 
@@ -432,15 +447,18 @@ class DynamicsModel(nn.Module):
         out = self.net(feat_vel)
         return torch.cat([out[:, 0:3], out[:, 7:10]], dim=1), out[:, 3:7]
 
-    def compose(self, last_vel_rows, vel, att, last_att_rows=None):
+    def compose(self, last_vel_rows, vel, att, last_att_rows=None, disturbance=None):
         """Next ``[v, q, w]`` from the window's last rows ``(B, 17)`` and the raw outputs.
 
-        ``last_att_rows`` gives the attitude the attitude output is applied to (default ``last_vel_rows``).
+        ``last_att_rows`` gives the attitude the attitude output is applied to (default ``last_vel_rows``);
+        ``disturbance`` the observer's ``dt [d_a, d_ω]`` (B, 6), added to the prior (``observer`` only).
         """
         cfg = self.cfg
         last_att_rows = last_vel_rows if last_att_rows is None else last_att_rows
         if cfg.prior == "physics":
             vel = vel + self.prior_increment(last_vel_rows)
+        if disturbance is not None:
+            vel = vel + disturbance
         dv = vel[:, 0:3]
         if cfg.velocity_frame == "body":  # a body-frame specific-force increment, gravity added in the world
             dv = quat.rotate(last_vel_rows[:, state.Q], dv) + self.g_step()
@@ -461,15 +479,18 @@ class DynamicsModel(nn.Module):
             q = quat.normalize(quat.multiply(att + self.identity_q, q_prev))
         return torch.cat([v, q, w], dim=1)
 
-    def forward(self, rows, att_rows=None):
+    def forward(self, rows, att_rows=None, disturbance=None):
         """``rows`` (B, H, 17) -> next ``[v, q, w]`` (B, 10). ``att_rows``: the attitude network's own window
-        (decoupled models, the paper's evaluation protocol); default ``rows``."""
+        (decoupled models, the paper's evaluation protocol); default ``rows``. ``disturbance``: the
+        observer's estimate held over a forecast (``observer`` only; default: estimated from ``rows``)."""
+        if self.cfg.observer and disturbance is None:
+            disturbance = self.disturbance(rows)
         if att_rows is None and self.detach_attitude and torch.is_grad_enabled():
             att_rows = rows  # the attitude network keeps the graph, the velocity network reads a detached q
             rows = torch.cat([rows[..., :state.Q.start], rows[..., state.Q].detach(), rows[..., state.Q.stop:]], -1)
         fa = None if att_rows is None else self.features(att_rows)
         vel, att = self.raw_outputs(self.features(rows), fa)
-        return self.compose(rows[:, -1], vel, att, None if att_rows is None else att_rows[:, -1])
+        return self.compose(rows[:, -1], vel, att, None if att_rows is None else att_rows[:, -1], disturbance)
 
 
 #: buffer name -> shape of the physics prior's coefficients (see :class:`lhdyn_ros.baselines.NominalPhysics`)

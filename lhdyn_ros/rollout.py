@@ -9,6 +9,9 @@ with the trapezoid rule ``p_k = p_{k-1} + dt * (v_{k-1} + v_k) / 2``.
 
 Protocols:
 
+A model with an observer (``cfg.observer``) estimates a disturbance from the recorded history window once
+(``model.disturbance``) and holds it over the forecast; without it, a model reads nothing but its window.
+
 - ``coupled``: every part of the model reads its own predictions (what a deployed forecaster must do).
 - ``paper``: as the paper's evaluation code does for decoupled models, the velocity network's window holds
   the predicted ``v, ω`` with the *recorded* attitude, and the attitude network's window holds the
@@ -37,11 +40,18 @@ def next_state(last_row, vqw, dt: float):
     return torch.cat([p, vqw], dim=1)
 
 
-def step(model, window_rows, dt: float | None = None, att_rows=None):
+def observes(model) -> bool:
+    """Whether ``model`` holds a disturbance estimated from the forecast's history (``cfg.observer``)."""
+    return bool(getattr(model.cfg, "observer", False))
+
+
+def step(model, window_rows, dt: float | None = None, att_rows=None, disturbance=None):
     """One prediction: window ``(B, H, 17)`` for steps ``[k-H, k)`` -> state at ``k`` (B, 13).
 
-    ``dt`` (s) defaults to the model's own step, ``model.cfg.dt``."""
-    return next_state(window_rows[:, -1], model(window_rows, att_rows), model.cfg.dt if dt is None else dt)
+    ``dt`` (s) defaults to the model's own step, ``model.cfg.dt``; ``disturbance``: the estimate a model with
+    an observer holds over a forecast (``model.disturbance(first window)``; default: from this window)."""
+    extra = {} if disturbance is None else {"disturbance": disturbance}
+    return next_state(window_rows[:, -1], model(window_rows, att_rows, **extra), model.cfg.dt if dt is None else dt)
 
 
 def _slide(window, new_state, u):
@@ -67,10 +77,12 @@ def unroll(model, history_rows, future_u, truth=None, protocol: str = "coupled",
         raise ValueError("protocol 'paper' needs the recorded states (truth)")
     window = history_rows
     att_window = history_rows if paper else None
+    # a model with an observer estimates the disturbance once, from the recorded history, and holds it
+    extra = {"disturbance": model.disturbance(history_rows)} if observes(model) else {}
     out = []
     for i in range(steps):
         # paper: the combined forecast, v, w from the velocity network and q from the attitude network
-        x = next_state(window[:, -1], model(window, att_window), dt)
+        x = next_state(window[:, -1], model(window, att_window, **extra), dt)
         out.append(x)
         if i + 1 == steps:
             break

@@ -64,6 +64,8 @@ class TrainConfig:
     prior: str = option(ModelConfig.prior, "physics: the velocity network learns the residual of the nominal "
                         "physics model fitted on the training flights (needs --velocity-frame body; see "
                         "docs/training.md)", choices=PRIORS)
+    observer: bool = option(ModelConfig.observer, "the physics prior adds the disturbance estimated from each "
+                            "forecast's history window (needs --prior physics; see docs/training.md)")
     detach_attitude: bool = option(False, "velocity errors do not train the attitude network (q detached where "
                                    "the velocity network reads it)")
     init: str | None = option(None, "fine-tune from this checkpoint ('bundled': the bundled model); its model "
@@ -91,12 +93,12 @@ class TrainConfig:
         return preset(self.preset, encoder=self.encoder, predictor=self.predictor, history=self.history,
                       inputs=tuple(c.strip() for c in self.inputs.split(",") if c.strip()),
                       attitude_frame=self.attitude_frame, velocity_frame=self.velocity_frame,
-                      rate_prior=self.rate_prior, prior=self.prior, dt=dt)
+                      rate_prior=self.rate_prior, prior=self.prior, observer=self.observer, dt=dt)
 
 
 #: TrainConfig fields that define the model: with ``init`` they come from the checkpoint
 _MODEL_FIELDS = ("encoder", "predictor", "history", "inputs", "attitude_frame", "velocity_frame", "rate_prior",
-                 "prior")
+                 "prior", "observer")
 
 
 def _init_from(cfg: TrainConfig, dt: float):

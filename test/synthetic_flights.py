@@ -23,11 +23,13 @@ PARAMS = {
 }
 
 
-def make_flight(name, seconds, seed, split="train", noise=0.0):
+def make_flight(name, seconds, seed, split="train", noise=0.0, params=None):
+    """One flight of :class:`NominalPhysics` with ``params`` (default :data:`PARAMS`; the controller always
+    uses PARAMS' allocation)."""
     rng = np.random.default_rng(seed)
     n = int(seconds / DT)
     t = np.arange(n) * DT
-    model = NominalPhysics(DT, PARAMS)
+    model = NominalPhysics(DT, PARAMS if params is None else params)
     # excitation: smooth angular-acceleration commands and collective thrust changes, zero mean
     excite = np.zeros((n, 4))
     for _ in range(3):

@@ -41,7 +41,8 @@ FRAMES = [dict(attitude_frame="world"), dict(attitude_frame="body"),
           dict(attitude_frame="body", velocity_frame="body"),
           dict(attitude_frame="body", velocity_frame="body", rate_prior="last"),
           dict(attitude_frame="body", velocity_frame="world", rate_prior="midpoint"),
-          dict(attitude_frame="body", velocity_frame="body", rate_prior="midpoint", prior="physics")]
+          dict(attitude_frame="body", velocity_frame="body", rate_prior="midpoint", prior="physics"),
+          dict(attitude_frame="body", velocity_frame="body", rate_prior="midpoint", prior="physics", observer=True)]
 
 #: physics-prior coefficients of a plausible quadrotor (see baselines.fit_physics), for the prior's tests
 PHYSICS = {"g": np.array([0.01, -0.02, -9.7]), "c_thrust": 2.0, "drag": np.array([0.2, 0.25, 0.4]),
@@ -155,6 +156,39 @@ def test_physics_prior_with_a_zero_residual_is_the_fitted_physics():
     assert (got[..., state.V] - ref[..., state.V]).abs().max() < 2e-3
     with pytest.raises(ValueError, match="velocity_frame"):
         M.preset("compact", prior="physics")
+
+
+def test_observer_with_a_zero_residual_is_physics_plus_observer():
+    """The observer model's prior is the physics + observer baseline; the held disturbance is the history's."""
+    from lhdyn_ros.baselines import NominalPhysics
+
+    m = M.build_model(M.preset("compact", attitude_frame="body", velocity_frame="body", rate_prior="midpoint",
+                               prior="physics", observer=True))
+    m.set_physics_prior(PHYSICS)
+    m.eval()
+    with torch.no_grad():
+        for net in (m.velocity_net, m.attitude_net):
+            net.decoder.out.weight.zero_()
+            net.decoder.out.bias.zero_()
+    # a smooth history (an observer over white-noise rows would see huge disturbances)
+    t = torch.arange(20, dtype=torch.float32)[None, :, None] * 0.01
+    h, u = _inputs(4, steps=30)
+    h[..., state.V] = h[:, -1:, state.V] + 2.0 * t * torch.tensor([0.3, -0.2, 0.5])
+    h[..., state.W] = h[:, -1:, state.W] + t * torch.tensor([1.0, 0.5, -0.5])
+    h[..., state.Q] = h[:, -1:, state.Q]
+    phys = NominalPhysics(0.01, PHYSICS, observer_history=20)
+    with torch.no_grad():
+        ref = rollout.unroll(phys, h, u)
+        plain = rollout.unroll(NominalPhysics(0.01, PHYSICS), h[:, -1:], u)
+        got = ForecastEngine(m, None, mode="fast").forecast(h, u)
+        assert (m.disturbance(h) - phys.disturbance(h)).abs().max() < 1e-6
+    assert (ref - plain)[..., state.V].abs().max() > 0.5  # the disturbance really changes the forecast
+    assert (got[..., state.W] - ref[..., state.W]).abs().max() < 1e-4
+    assert (got[..., state.Q] - ref[..., state.Q]).abs().max() < 2e-3
+    assert (got[..., state.V] - ref[..., state.V]).abs().max() < 2e-3
+    for bad in (dict(prior="none"), dict(prior="physics", history=2)):
+        with pytest.raises(ValueError, match="observer needs"):
+            M.preset("compact", velocity_frame="body", observer=True, **bad)
 
 
 @pytest.mark.parametrize("mode", ["exact", "fast"])

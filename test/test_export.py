@@ -7,7 +7,7 @@ import torch
 
 from lhdyn_ros import checkpoint, cli, model as M, resources, rollout, state
 from lhdyn_ros.engine import ForecastEngine
-from lhdyn_ros.export import INPUT, OUTPUT, probe_window
+from lhdyn_ros.export import HISTORY_INPUT, INPUT, OUTPUT, input_names, probe_window
 
 torch.set_num_threads(1)
 
@@ -16,6 +16,8 @@ CONFIGS = {
     "gru-multi_head": dict(encoder="gru", predictor="multi_head", history=5),
     "mlp-full_state": dict(encoder="mlp", predictor="full_state", history=3, inputs=("v", "w", "u")),
     "tcn-physics-prior": dict(encoder="tcn", velocity_frame="body", attitude_frame="body", prior="physics"),
+    "tcn-observer": dict(encoder="tcn", velocity_frame="body", attitude_frame="body", prior="physics",
+                         observer=True, rate_prior="midpoint"),
 }
 
 
@@ -47,10 +49,12 @@ def test_onnx_step_matches_engine_and_rollout(name, tmp_path, capsys):
     meta = {p.key: p.value for p in graph.metadata_props}
     assert float(meta["dt"]) == model.cfg.dt and int(meta["history"]) == model.cfg.history
     assert meta["source_sha256"] == checkpoint.file_sha256(path)
+    assert meta["observer"] == str(int(rollout.observes(model)))
 
     window = probe_window(model.cfg.history, batch=5, seed=7)
     session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    got = session.run([OUTPUT], {INPUT: window.numpy()})[0]
+    assert [i.name for i in session.get_inputs()] == input_names(model)
+    got = session.run([OUTPUT], {n: window.numpy() for n in input_names(model)})[0]
     assert got.shape == (5, state.STATE_DIM)
     with torch.no_grad():
         eager = rollout.step(model, window).numpy()
@@ -59,8 +63,17 @@ def test_onnx_step_matches_engine_and_rollout(name, tmp_path, capsys):
     assert np.abs(got - eager).max() < 1e-5
     assert np.abs(got - first).max() < 1e-5
     # a batch of one (the batch axis is free)
-    one = session.run([OUTPUT], {INPUT: window[:1].numpy()})[0]
+    one = session.run([OUTPUT], {n: window[:1].numpy() for n in input_names(model)})[0]
     assert np.abs(one - got[:1]).max() < 1e-6
+    if rollout.observes(model):  # the second step: the window slides, the history stays the recorded one
+        u = window[:, -1:, state.U]
+        slid = torch.cat([window[:, 1:], torch.cat([torch.from_numpy(got), u[:, 0]], 1)[:, None]], 1)
+        second = session.run([OUTPUT], {INPUT: slid.numpy(), HISTORY_INPUT: window.numpy()})[0]
+        with torch.no_grad():
+            want = rollout.unroll(model, window, u.repeat(1, 2, 1))[:, 1].numpy()
+        assert np.abs(second - want).max() < 1e-4
+        wrong = session.run([OUTPUT], {INPUT: slid.numpy(), HISTORY_INPUT: slid.numpy()})[0]
+        assert np.abs(wrong - want).max() > 1e-3  # the history input matters
 
 
 def test_export_errors_are_one_line(tmp_path, capsys):
