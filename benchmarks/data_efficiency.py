@@ -1,8 +1,8 @@
 """Data-efficiency on an unseen vehicle: minutes of its flights -> error of a fine-tuned model, a model trained
-from scratch, and the physics model fitted on the same minutes.
+from scratch, and the physics models (nominal, and with the observer) fitted on the same minutes.
 
     python benchmarks/data_efficiency.py --data DATA --init MODEL.pt --out RESULTS_DIR \
-        [--minutes 1 2 5 10] [--finetune-iterations 500] [--scratch-iterations 1500] \
+        [--minutes 1 2 5 10 30] [--finetune-iterations 500] [--scratch-iterations 1500] \
         [--markdown OUT.md] [--plot OUT.png]
 
 ``DATA`` is the output of ``benchmarks/regimes.py build``: the first N minutes of the ``train`` flights of
@@ -19,6 +19,9 @@ import sys
 from pathlib import Path
 
 METRICS = ("dv", "dw", "dq", "dp_final")
+#: the rows of each point: the two physics fits of the N minutes, then the two trained models
+KINDS = ("physics", "observer", "finetune", "scratch")
+BASELINE_KINDS = ("physics", "observer")
 
 
 def subset(src, out: Path, minutes: float) -> Path:
@@ -35,18 +38,23 @@ def subset(src, out: Path, minutes: float) -> Path:
         n = min(len(f), int(round(left / ds.dt)) + 1)
         flights.append(Flight(f.name, f.data[:n].copy(), "train", dict(f.meta)))
         left -= (n - 1) * ds.dt
+    if left > ds.dt:
+        raise SystemExit(f"data_efficiency: {src} has only {minutes - left / 60.0:.1f} min of train flights, "
+                         f"{minutes:g} asked; build a longer set (benchmarks/regimes.py)")
     flights += ds.flights("valid", mmap=False)
     write_dataset(out, flights, ds.rate_hz, {"subset_of": str(src), "train_minutes": minutes})
     return out
 
 
-def score(model_path, test, fit) -> dict:
+def score(model_path, test, fit, baseline: str | None = None) -> dict:
+    """Overall metrics of the checkpoint ``model_path``, or of ``baseline`` (``physics`` / ``observer``)
+    fitted on ``fit``'s train flights, on ``test``'s test flights."""
     from lhdyn_ros import evaluate
     from lhdyn_ros.data.flight import Dataset
 
     ds = Dataset.open(test)
     cands = evaluate.load_candidates([model_path] if model_path else [], None, ["coupled"],
-                                     ("physics",) if model_path is None else (), ds,
+                                     (baseline,) if model_path is None else (), ds,
                                      fit_dataset=Dataset.open(fit))
     res = evaluate.evaluate(ds, cands, split="test", horizon=60, stride=2, progress=False)
     return {k: res["overall"][0][k] for k in METRICS}
@@ -57,7 +65,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", required=True)
     p.add_argument("--init", required=True, help="checkpoint to fine-tune (its options are used from scratch too)")
     p.add_argument("--out", required=True)
-    p.add_argument("--minutes", type=float, nargs="+", default=[1, 2, 5, 10])
+    p.add_argument("--minutes", type=float, nargs="+", default=[1, 2, 5, 10, 30])
     p.add_argument("--finetune-iterations", type=int, default=500)
     p.add_argument("--scratch-iterations", type=int, default=1500)
     p.add_argument("--loss", default="mse", help="training loss of both trained models (lhdyn train --loss)")
@@ -78,17 +86,18 @@ def main(argv=None) -> int:
     opts = dict(encoder=mcfg["encoder"], predictor=mcfg["predictor"], history=mcfg["history"],
                 inputs=",".join(mcfg["inputs"]), attitude_frame=mcfg["attitude_frame"],
                 velocity_frame=mcfg["velocity_frame"], rate_prior=mcfg["rate_prior"],
-                prior=mcfg.get("prior", "none"), detach_attitude=True, out_lr_scale=0.03, loss=a.loss)
+                prior=mcfg.get("prior", "none"), observer=mcfg.get("observer", False), detach_attitude=True,
+                out_lr_scale=0.03, loss=a.loss)
     rows = []
     for minutes in a.minutes:
         ds = subset(data / "ds" / "train-large", out / f"ds_{minutes:g}min", minutes)
-        for kind in ("physics", "finetune", "scratch"):
+        for kind in KINDS:
             res_path = out / f"{kind}_{minutes:g}min.json"
             if res_path.is_file():
                 rows.append(json.loads(res_path.read_text()))
                 continue
             run = out / f"run_{kind}_{minutes:g}min"
-            if kind == "physics":
+            if kind in BASELINE_KINDS:
                 model = None
             else:
                 if kind == "finetune":
@@ -99,7 +108,8 @@ def main(argv=None) -> int:
                 cfg = TrainConfig(dataset=str(ds), out=str(run), eval_every=100, **kw)
                 train(cfg, resume=True, quiet=True, log=lambda m: None)
                 model = run / "model.pt"
-            row = {"minutes": minutes, "kind": kind, **score(model, test, ds)}
+            row = {"minutes": minutes, "kind": kind,
+                   **score(model, test, ds, kind if kind in BASELINE_KINDS else None)}
             tmp = res_path.with_suffix(".tmp")
             tmp.write_text(json.dumps(row) + "\n")
             tmp.replace(res_path)
@@ -117,23 +127,25 @@ def main(argv=None) -> int:
 def table(rows, a) -> str:
     lines = [f"Unseen vehicle (`large` preset): N minutes of its flights; coupled 60-step errors on its test "
              f"flights. Fine-tuned from `{Path(a.init).name}` for {a.finetune_iterations} iterations; from "
-             f"scratch {a.scratch_iterations} iterations with the same model options; physics fitted on the same "
-             "minutes. δv [m²/s²], δω [rad²/s²], δq [rad], δp@60 [m].", "",
-             "| minutes | physics δv / δω / δq / δp@60 | fine-tuned | from scratch |", "|---|---|---|---|"]
+             f"scratch {a.scratch_iterations} iterations with the same model options; both physics models "
+             "fitted on the same minutes. δv [m²/s²], δω [rad²/s²], δq [rad], δp@60 [m].", "",
+             "| minutes | physics δv / δω / δq / δp@60 | physics + observer | fine-tuned | from scratch |",
+             "|---|---|---|---|---|"]
     by = {(r["minutes"], r["kind"]): r for r in rows}
     for m in sorted({r["minutes"] for r in rows}):
         cells = []
-        for kind in ("physics", "finetune", "scratch"):
+        base = [by[(m, k)] for k in BASELINE_KINDS if (m, k) in by]
+        for kind in KINDS:
             r = by.get((m, kind))
             if r is None:
                 cells.append("")
                 continue
-            phys = by.get((m, "physics"))
-            mark = lambda k: "**" if kind != "physics" and phys and r[k] < phys[k] else ""  # noqa: E731
+            mark = lambda k: "**" if kind not in BASELINE_KINDS and base and \
+                r[k] < min(b[k] for b in base) else ""  # noqa: E731
             cells.append(" / ".join(f"{mark(k)}{r[k]:.4f}{mark(k)}" for k in METRICS))
         lines.append(f"| {m:g} | " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append("Bold: better than the physics fit of the same minutes.")
+    lines.append("Bold: better than both physics models fitted on the same minutes.")
     return "\n".join(lines) + "\n"
 
 
@@ -143,7 +155,7 @@ def plot(rows, path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 3, figsize=(14, 4))
-    for kind, style in (("physics", "k--o"), ("finetune", "b-o"), ("scratch", "r-s")):
+    for kind, style in (("physics", "k--o"), ("observer", "g--^"), ("finetune", "b-o"), ("scratch", "r-s")):
         pts = sorted((r["minutes"], r) for r in rows if r["kind"] == kind)
         for axis, k, title in zip(ax, ("dv", "dq", "dp_final"), ("δv [m²/s²]", "δq [rad]", "δp@60 [m]")):
             axis.plot([m for m, _ in pts], [r[k] for _, r in pts], style, label=kind)

@@ -9,7 +9,8 @@
 Test sets (every flight in the ``test`` split), one per regime of :data:`lhdyn_ros.data.simulate.REGIMES`:
 calm, gusty, noisy, slow, fast, heavy, light, unseen-shape (the spiral family, never trained on) and
 unseen-vehicle (the ``large`` preset, never trained on). Training sets: ``train-mixture`` (every training
-regime) and ``train-large`` (the unseen vehicle, for fine-tuning and the data-efficiency study).
+regime) and ``train-large`` (45 min of the unseen vehicle, 30 of them in ``train``, for fine-tuning and the
+data-efficiency study).
 
 ``run`` evaluates the models on every test set (``lhdyn evaluate``, coupled protocol, 60 steps) with the
 constant-velocity baseline and the physics model fitted on the ``train`` split of ``--fit``, and marks per
@@ -34,7 +35,7 @@ SETS = {
     "unseen-shape": ("unseen-shape", 1.0, 20.0, 108, True),
     "unseen-vehicle": ("unseen-vehicle", 1.0, 20.0, 109, True),
     "train-mixture": ("mixture", 30.0, 30.0, 5, False),
-    "train-large": ("unseen-vehicle", 12.0, 30.0, 7, False),
+    "train-large": ("unseen-vehicle", 45.0, 30.0, 7, False),  # 30 min of it in the train split
 }
 TEST_SETS = [k for k, v in SETS.items() if v[4]]
 

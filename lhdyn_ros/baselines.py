@@ -75,29 +75,26 @@ def body_accelerations(last_rows, c_thrust, drag, mixer, gyro, bias):
 
 
 def window_disturbance(rows, g, c_thrust, drag, mixer, gyro, bias, dt: float):
-    """The disturbance observer: what the nominal model leaves unexplained over a window ``(B, H, 17)``,
-    ``H >= 3``, as ``(B, 6)`` ``[d_a, d_ω]``: ``d_a`` m/s² in the body frame of the window's last row, ``d_ω``
-    rad/s² body frame.
+    """The disturbance observer: the specific force (B, 3), m/s² in the body frame of the window's last row,
+    that the nominal model leaves unexplained over a window ``(B, H, 17)``, ``H >= 3``.
 
-    Per component, the residual ``x_k - dt Σ_{j<k} ẋ_j`` of the measured ``x`` (world ``v``; body ``ω``)
-    against the nominal model's accelerations ``ẋ_j`` (rows ``j < k``) is fitted with a straight line in
-    time by least squares; its slope is the disturbance. (A least-squares slope over H samples has 12/(H²-1)
-    the variance of the two-point difference that the mean of the per-step residuals is.) A forecast holds
-    it constant: thrust and torque constants unlike the fitted ones, and slowly varying wind."""
+    The residual ``v_k - dt Σ_{j<k} a_j`` of the measured world velocity against the nominal model's
+    accelerations ``a_j`` (rows ``j < k``) is fitted with a straight line in time by least squares; its
+    slope is the disturbance. (A least-squares slope over H samples has 12/(H²-1) the variance of the
+    two-point difference that the mean of the per-step residuals is.) A forecast holds it constant: a
+    thrust-to-mass ratio unlike the fitted one, and slowly varying wind. Body rates get no such term: the
+    torques that the controller commands change within the horizon, and holding their window mean made the
+    rate forecasts worse (docs/training.md)."""
     B, H, _ = rows.shape
     flat = rows.reshape(B * H, -1)
-    f, w_dot = body_accelerations(flat, c_thrust, drag, mixer, gyro, bias)
+    f, _ = body_accelerations(flat, c_thrust, drag, mixer, gyro, bias)
     a = (g + quat.rotate(flat[:, state.Q], f)).reshape(B, H, 3)
     k = torch.arange(H, dtype=rows.dtype, device=rows.device)
     k = k - k.mean()
     weights = (k / (dt * (k * k).sum())).view(1, H, 1)
-
-    def slope(x, x_dot):
-        before = torch.cumsum(x_dot, dim=1) - x_dot  # Σ_{j<k} ẋ_j
-        return ((x - dt * before) * weights).sum(1)
-
-    d_a = quat.rotate_inverse(rows[:, -1, state.Q], slope(rows[..., state.V], a))
-    return torch.cat([d_a, slope(rows[..., state.W], w_dot.reshape(B, H, 3))], dim=1)
+    before = torch.cumsum(a, dim=1) - a  # Σ_{j<k} a_j
+    slope = ((rows[..., state.V] - dt * before) * weights).sum(1)
+    return quat.rotate_inverse(rows[:, -1, state.Q], slope)
 
 
 class NominalPhysics(nn.Module):
@@ -116,7 +113,7 @@ class NominalPhysics(nn.Module):
             self.register_buffer(k, torch.tensor(params[k], dtype=torch.float32))
 
     def disturbance(self, rows):
-        """``(B, 6)`` :func:`window_disturbance` of the window ``rows``, times dt (the per-step increments)."""
+        """``(B, 3)`` :func:`window_disturbance` of the window ``rows``, times dt (the per-step increment)."""
         return window_disturbance(rows, self.g, self.c_thrust, self.drag, self.mixer, self.gyro, self.bias,
                                   self.dt) * self.dt
 
@@ -126,7 +123,7 @@ class NominalPhysics(nn.Module):
         f_body, w_dot = body_accelerations(last, self.c_thrust, self.drag, self.mixer, self.gyro, self.bias)
         if self.cfg.observer:
             d = self.disturbance(rows) if disturbance is None else disturbance
-            f_body, w_dot = f_body + d[:, 0:3] / self.dt, w_dot + d[:, 3:6] / self.dt
+            f_body = f_body + d / self.dt
         a = self.g + quat.rotate(q, f_body)
         v_next = v + a * self.dt
         w_next = w + w_dot * self.dt

@@ -153,7 +153,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     layers (2, in, out), the last with ``_N_OUT`` outputs; Amap: :func:`_update_map`. ``rate_prior`` 1 / 2:
     ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``;
     ``prior``: the physics prior ``[u², Rᵀv, gyro(ω)] @ Pmap`` (:func:`_prior_map`) is added to [Δv, Δω],
-    with ``gyro(ω) = ω[roll1] * ω[roll2]``; ``observer``: the held disturbance ``dist`` (B, 6, 1) is added too.
+    with ``gyro(ω) = ω[roll1] * ω[roll2]``; ``observer``: the held disturbance ``dist`` (B, 3, 1) is added to Δv.
     Each operation is written to be one tensor op (narrow/select, not ``[:, ...]`` indexing, which costs a
     slice per dimension): the loop's time is the number of ops, the arithmetic is a small part of it.
     """
@@ -197,7 +197,7 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
                              wc.index_select(1, roll2)], 1)
             ef.narrow(1, 0, 6).add_(phi.mm(Pmap).unsqueeze(2))
         if observer:
-            ef.narrow(1, 0, 6).add_(dist)
+            ef.narrow(1, 0, 3).add_(dist)
         if rate_prior > 0:
             dq_xyz = ef.narrow(1, n2 // 2 + 1, 3)
             dq_xyz.add_(sc.narrow(1, 3, 3).unsqueeze(2), alpha=0.5 * dt)
@@ -290,7 +290,7 @@ class _StreamedDecoupledTCN:
         self.prior = cfg.prior == "physics"
         self.Pmap = _prior_map(model)
         self.roll1, self.roll2 = torch.tensor([1, 2, 0]), torch.tensor([2, 0, 1])
-        self.no_dist = torch.zeros(1, 6, 1)  # the disturbance argument of a model without an observer
+        self.no_dist = torch.zeros(1, 3, 1)  # the disturbance argument of a model without an observer
         self.channels = list(cfg.encoder_sizes)
 
     def _permute_features(self, w: torch.Tensor) -> torch.Tensor:

@@ -32,11 +32,10 @@ squares on the training flights and stored as buffers): ``Δv = dt (c_T Σu² e3
 frame, then rotated, plus the fitted gravity ``g dt``) and ``Δω = dt (A u² + k ⊙ (ω_y ω_z, ω_z ω_x, ω_x ω_y)
 + b) + raw``. An untrained network then forecasts what the fitted physics does; with ``rate_prior``
 ``midpoint`` the attitude too. With ``observer`` the prior also adds the disturbance that the nominal model
-leaves unexplained over the forecast's history window (:func:`lhdyn_ros.baselines.window_disturbance`:
-body-frame specific force and body-rate acceleration), held over the forecast: the thrust-to-mass ratio,
-torque constants and steady wind of *this* vehicle and flight, which one fit over many vehicles cannot
-know. :meth:`DynamicsModel.disturbance` estimates it; :func:`lhdyn_ros.rollout.unroll` passes the
-estimate of the first window to every step.
+leaves unexplained over the forecast's history window (:func:`lhdyn_ros.baselines.window_disturbance`, a
+body-frame specific force), held over the forecast: the thrust-to-mass ratio and steady wind of *this*
+vehicle and flight, which one fit over many vehicles cannot know. :meth:`DynamicsModel.disturbance`
+estimates it; :func:`lhdyn_ros.rollout.unroll` passes the estimate of the first window to every step.
 
 TCN receptive field: one causal convolution per level, kernel ``k`` and dilations ``1, 2, 4, ...``, so the
 output at the last step sees ``RF = 1 + (k-1) * (1 + 2 + 4 + ...)`` rows (15 for kernel 3 and 3 levels).
@@ -424,7 +423,7 @@ class DynamicsModel(nn.Module):
         return torch.cat([f, w_dot], dim=1) * self.cfg.dt
 
     def disturbance(self, rows):
-        """``dt [d_a, d_ω]`` (B, 6), the observer's per-step increments (body frame) from a window ``rows``
+        """``dt d_a`` (B, 3), the observer's per-step velocity increment (body frame) from a window ``rows``
         (B, H, 17): :func:`lhdyn_ros.baselines.window_disturbance` with the prior's coefficients."""
         return window_disturbance(rows, self.prior_g, self.prior_thrust, self.prior_drag, self.prior_mixer,
                                   self.prior_gyro, self.prior_bias, self.cfg.dt) * self.cfg.dt
@@ -451,14 +450,14 @@ class DynamicsModel(nn.Module):
         """Next ``[v, q, w]`` from the window's last rows ``(B, 17)`` and the raw outputs.
 
         ``last_att_rows`` gives the attitude the attitude output is applied to (default ``last_vel_rows``);
-        ``disturbance`` the observer's ``dt [d_a, d_ω]`` (B, 6), added to the prior (``observer`` only).
+        ``disturbance`` the observer's ``dt d_a`` (B, 3), added to the prior's Δv (``observer`` only).
         """
         cfg = self.cfg
         last_att_rows = last_vel_rows if last_att_rows is None else last_att_rows
         if cfg.prior == "physics":
             vel = vel + self.prior_increment(last_vel_rows)
         if disturbance is not None:
-            vel = vel + disturbance
+            vel = torch.cat([vel[:, 0:3] + disturbance, vel[:, 3:6]], dim=1)
         dv = vel[:, 0:3]
         if cfg.velocity_frame == "body":  # a body-frame specific-force increment, gravity added in the world
             dv = quat.rotate(last_vel_rows[:, state.Q], dv) + self.g_step()

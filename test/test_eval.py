@@ -173,11 +173,11 @@ def test_per_flight_verdict_against_the_best_baseline():
 
 
 def test_observer_recovers_a_constant_disturbance():
-    """A flight of the nominal model with another gravity vector and torque bias: over any window the
-    observer returns that world acceleration (in the last row's body frame) and that rate acceleration."""
+    """A flight of the nominal model with another gravity vector: over any window the observer returns that
+    world acceleration, in the last row's body frame."""
     from lhdyn_ros.baselines import window_disturbance
 
-    true = dict(sf.PARAMS, g=[0.4, -0.3, -9.5], bias=[0.5, -0.2, 0.1])
+    true = dict(sf.PARAMS, g=[0.4, -0.3, -9.5])
     f = sf.make_flight("f", 2.0, 3, params=true)
     rows = torch.tensor(f.rows[None, 50:70], dtype=torch.float32)
     nominal = {k: torch.tensor(v, dtype=torch.float32) for k, v in sf.PARAMS.items()}
@@ -185,5 +185,5 @@ def test_observer_recovers_a_constant_disturbance():
                            nominal["gyro"], nominal["bias"], sf.DT)[0]
     delta_g = torch.tensor(true["g"]) - nominal["g"]
     want = quat.rotate_inverse(rows[0, -1, state.Q], delta_g)
-    assert (d[0:3] - want).abs().max() < 1e-3 and (d[3:6] - torch.tensor(true["bias"])).abs().max() < 1e-3
+    assert (d - want).abs().max() < 1e-3
     assert (quat.rotate_inverse(rows[0, 0, state.Q], delta_g) - want).abs().max() > 5e-3  # the last row's frame
