@@ -3,6 +3,7 @@
     python benchmarks/regimes.py build --out DATA [--jobs 2]
     python benchmarks/regimes.py run --out DATA --model A.pt [--label A] ... --fit train-mixture \
         [--json OUT.json] [--markdown OUT.md] [--summary OUT.md] [--stride 2]
+    python benchmarks/regimes.py render OUT.json [--markdown OUT.md] [--summary OUT.md]
 
 ``build`` simulates (``lhdyn simulate``) and converts (``lhdyn bag2dataset``) each set below into
 ``DATA/sim/NAME`` and ``DATA/ds/NAME``; a set whose dataset exists is skipped, so a killed build resumes.
@@ -87,8 +88,8 @@ def markdown(results: dict, fit: str, summary_only: bool = False) -> str:
     first = next(iter(results.values()))
     labels = [c["label"] for c in first["candidates"]]
     lines = [f"Coupled 60-step forecasts per test flight; physics fitted on `{fit}`. δv [m²/s²], δq [rad], "
-             "δp@60 [m]. `*` marks a model cell where the best baseline (constant velocity or physics) does "
-             "better on that metric; a model is 'no worse' on a flight when none of "
+             "δp@60 [m]. `*` marks a model cell where the best baseline (constant velocity, nominal physics or "
+             "physics + observer) does better on that metric; a model is 'no worse' on a flight when none of "
              f"{', '.join(VERDICT_METRICS)} is marked.", "",
              "| regime | flight | v_mean | " + " | ".join(f"{l} δv / δq / δp@60" for l in labels) + " |",
              "|" + "---|" * (3 + len(labels))]
@@ -107,17 +108,49 @@ def markdown(results: dict, fit: str, summary_only: bool = False) -> str:
     if summary_only:
         lines = [f"Coupled 60-step forecasts, physics fitted on `{fit}`; per-flight table: the full markdown of "
                  "`benchmarks/regimes.py run`."]
-    lines += ["", "| model | flights worse than the best baseline on any metric |", "|---|---|"]
+    plain = [c["label"] for c in first["candidates"] if not c["model"] and c["label"] != OBSERVER_LABEL]
+    worse_plain = count_worse(results, plain)
+    lines += ["", "| model | flights worse than the best baseline on any metric | ... than constant velocity "
+              "or nominal physics |", "|---|---|---|"]
     for c in first["candidates"]:
         if c["model"]:
-            lines.append(f"| {c['label']} | {worse[c['label']]} of {n_flights} |")
+            lines.append(f"| {c['label']} | {worse[c['label']]} of {n_flights} | "
+                         f"{worse_plain[c['label']]} of {n_flights} |")
     lines += ["", "Overall per regime (all windows):", "",
               "| regime | " + " | ".join(f"{l} δv / δq / δp@60" for l in labels) + " |",
               "|" + "---|" * (1 + len(labels))]
     for name, res in results.items():
         cells = [f"{x['dv']:.4f} / {x['dq']:.4f} / {x['dp_final']:.3f}" for x in res["overall"]]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    pooled = [pool([res["overall"][i] for res in results.values()]) for i in range(len(labels))]
+    lines.append("| **all regimes** | " + " | ".join(f"{x['dv']:.4f} / {x['dq']:.4f} / {x['dp_final']:.3f}"
+                                                   for x in pooled) + " |")
     return "\n".join(lines) + "\n"
+
+
+OBSERVER_LABEL = "physics + observer"
+
+
+def count_worse(results: dict, baseline_labels: list) -> dict:
+    """Per model label: the flights on which one of ``baseline_labels`` does better on a verdict metric."""
+    from lhdyn_ros.evaluate import VERDICT_METRICS
+
+    out = {}
+    for res in results.values():
+        labels = [c["label"] for c in res["candidates"]]
+        base = [labels.index(b) for b in baseline_labels]
+        for r in res["flights"]:
+            best = {k: min(r["results"][i][k] for i in base) for k in VERDICT_METRICS}
+            for c, x in zip(res["candidates"], r["results"]):
+                if c["model"]:
+                    out[c["label"]] = out.get(c["label"], 0) + any(x[k] > best[k] for k in VERDICT_METRICS)
+    return out
+
+
+def pool(overall: list) -> dict:
+    """Window-weighted means of per-regime overall metrics: the metrics over all windows of all regimes."""
+    n = sum(o["windows"] for o in overall)
+    return {k: sum(o[k] * o["windows"] for o in overall) / n for k in ("dv", "dw", "dq", "dp_final")}
 
 
 def main(argv=None) -> int:
@@ -137,12 +170,20 @@ def main(argv=None) -> int:
     r.add_argument("--json")
     r.add_argument("--markdown")
     r.add_argument("--summary", help="also write the summary tables alone (counts, overall per regime) here")
+    t = sub.add_parser("render", help="the tables again from a run's --json (no evaluation)")
+    t.add_argument("json_in", metavar="RUN.json")
+    t.add_argument("--fit", default="train-mixture", help="the --fit of that run (named in the table)")
+    t.add_argument("--markdown")
+    t.add_argument("--summary")
     a = p.parse_args(argv)
-    out = Path(a.out)
     if a.cmd == "build":
-        build(out, a.jobs, a.only)
+        build(Path(a.out), a.jobs, a.only)
         return 0
-    results = run(out, a.model, a.label, a.fit, a.stride, a.threads)
+    if a.cmd == "render":
+        a.json = None
+        results = json.loads(Path(a.json_in).read_text())
+    else:
+        results = run(Path(a.out), a.model, a.label, a.fit, a.stride, a.threads)
     text = markdown(results, a.fit)
     print(text)
     if a.markdown:
