@@ -187,3 +187,36 @@ def test_observer_recovers_a_constant_disturbance():
     want = quat.rotate_inverse(rows[0, -1, state.Q], delta_g)
     assert (d - want).abs().max() < 1e-3
     assert (quat.rotate_inverse(rows[0, 0, state.Q], delta_g) - want).abs().max() > 5e-3  # the last row's frame
+
+
+def test_regime_table_counts_each_baseline_set_and_pools_windows():
+    """benchmarks/regimes.py: a flight is 'worse' when any verdict metric loses to the best baseline of the
+    set; the 'all regimes' row weights each regime by its windows."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "regimes.py"
+    spec = importlib.util.spec_from_file_location("regimes_bench", path)
+    regimes = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(regimes)
+
+    def m(dv, n=10):
+        return {"dv": dv, "dw": 1.0, "dq": 0.1, "dp_final": 0.1, "windows": n}
+
+    cands = [{"label": "model", "model": "m.pt"}, {"label": "constant velocity", "model": None},
+             {"label": "nominal physics", "model": None}, {"label": regimes.OBSERVER_LABEL, "model": None}]
+    # flight a: the model beats all; flight b: only the observer beats it
+    results = {"calm": {"candidates": cands, "flights": [
+        {"flight": "a", "mean_speed": 1.0, "results": [m(0.1), m(0.5), m(0.3), m(0.2)],
+         "worse_than_baseline": [[], None, None, None]},
+        {"flight": "b", "mean_speed": 1.0, "results": [m(0.2), m(0.5), m(0.3), m(0.1)],
+         "worse_than_baseline": [["dv"], None, None, None]}],
+        "overall": [m(0.15, 10), m(0.5, 10), m(0.3, 10), m(0.15, 10)]},
+        "gusty": {"candidates": cands, "flights": [], "overall": [m(1.0, 30), m(2.0, 30), m(1.5, 30), m(1.2, 30)]}}
+    assert regimes.count_worse(results, ["constant velocity", "nominal physics"]) == {"model": 0}
+    assert regimes.count_worse(results, ["constant velocity", "nominal physics", regimes.OBSERVER_LABEL]) == \
+        {"model": 1}
+    assert regimes.pool(results["calm"]["overall"][:1] + results["gusty"]["overall"][:1])["dv"] == \
+        pytest.approx((0.15 * 10 + 1.0 * 30) / 40)
+    text = regimes.markdown(results, "train-mixture", summary_only=True)
+    assert "| model | 1 of 2 | 0 of 2 |" in text and "| **all regimes** | 0.7875 /" in text
