@@ -2,8 +2,9 @@
 # Rebuild the bundled model lhdyn_ros/pretrained/compact_tcn.pt and its tables from scratch, on CPU:
 #   1. simulate and convert the regime benchmark (benchmarks/regimes.py build): 30 min of training flights
 #      over every training regime (train-mixture), the test regimes, and 12 min of an unseen vehicle;
-#   2. train the compact decoupled TCN (H 20, U 10) with the physics prior on train-mixture, and the MLP H1 U1
-#      comparisons (the paper's parametrization, and the bundled model's options);
+#   2. train the compact decoupled TCN (H 20, U 10) with the physics prior and its observer on train-mixture,
+#      and the MLP H1 U1 comparisons (the paper's parametrization, and the bundled model's options but the
+#      observer, which needs a history);
 #   3. evaluate on train-mixture's test flights (compact_tcn_eval.md/.json) and on every test regime
 #      (compact_tcn_regimes.md/.json), then splice the tables into the docs (scripts/update_docs_tables.py).
 # Every step whose output exists is skipped, so a killed build resumes. About 90 min on 2 free cores
@@ -31,7 +32,8 @@ train() {  # train RUN ARGS...: skipped when RUN finished (history.json written 
 }
 # the bundled model (docs/training.md: "Known kinematics in the structure", the log loss, the regime table)
 train run_tcn --encoder tcn --attitude-frame body --velocity-frame body --detach-attitude --out-lr-scale 0.03 \
-    --prior physics --rate-prior midpoint --loss log --history 20 --unroll 10 --iterations 2000 --eval-every 250
+    --prior physics --observer --rate-prior midpoint --loss log --history 20 --unroll 10 --iterations 2000 \
+    --eval-every 250
 # the MLP H 1 U 1 comparisons: the paper's parametrization, and the bundled model's options
 train run_mlp_h1u1 --encoder mlp --history 1 --unroll 1 --iterations 3500 --eval-every 500
 train run_mlp_h1u1_kin --encoder mlp --attitude-frame body --velocity-frame body --detach-attitude \
@@ -42,7 +44,7 @@ cp run_tcn/model.pt "$OUT/compact_tcn.pt"
 nice -n 10 "$LHDYN" evaluate --model "$OUT/compact_tcn.pt" --label "TCN H20 U10 (bundled)" \
     --model run_mlp_h1u1/model.pt --label "MLP H1 U1 (paper's)" \
     --model run_mlp_h1u1_kin/model.pt --label "MLP H1 U1 (bundled's options)" \
-    --dataset "$DS" --split test --horizon 60 --protocol coupled --baselines constant,physics --threads 1 --quiet \
+    --dataset "$DS" --split test --horizon 60 --protocol coupled --threads 1 --quiet \
     --json "$OUT/compact_tcn_eval.json" --markdown "$OUT/compact_tcn_eval.md" --plots "$WORK/plots"
 nice -n 10 "$PY" "$REPO/benchmarks/regimes.py" run --out "$DATA" --model "$OUT/compact_tcn.pt" \
     --label "bundled" --fit train-mixture --json "$OUT/compact_tcn_regimes.json" \
