@@ -186,6 +186,10 @@ def test_observer_with_a_zero_residual_is_physics_plus_observer():
     assert (got[..., state.W] - ref[..., state.W]).abs().max() < 1e-4
     assert (got[..., state.Q] - ref[..., state.Q]).abs().max() < 2e-3
     assert (got[..., state.V] - ref[..., state.V]).abs().max() < 2e-3
+    # the newest row's motor speeds (a candidate's first control) do not enter the estimate
+    h2 = h.clone()
+    h2[:, -1, state.U] += 100.0
+    assert torch.equal(m.disturbance(h2), m.disturbance(h))
     for bad in (dict(prior="none"), dict(prior="physics", history=2)):
         with pytest.raises(ValueError, match="observer needs"):
             M.preset("compact", velocity_frame="body", observer=True, **bad)
