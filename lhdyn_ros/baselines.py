@@ -92,7 +92,7 @@ def window_disturbance(rows, g, c_thrust, drag, mixer, gyro, bias, dt: float):
     k = torch.arange(H, dtype=rows.dtype, device=rows.device)
     k = k - k.mean()
     weights = (k / (dt * (k * k).sum())).view(1, H, 1)
-    before = torch.cumsum(a, dim=1) - a  # Σ_{j<k} a_j
+    before = nn.functional.pad(torch.cumsum(a[:, :-1], dim=1), (0, 0, 1, 0))  # Σ_{j<k} a_j (the last row's u unused)
     slope = ((rows[..., state.V] - dt * before) * weights).sum(1)
     return quat.rotate_inverse(rows[:, -1, state.Q], slope)
 
