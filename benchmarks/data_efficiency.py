@@ -49,14 +49,16 @@ def subset(src, out: Path, minutes: float) -> Path:
 def score(model_path, test, fit, baseline: str | None = None) -> dict:
     """Overall metrics of the checkpoint ``model_path``, or of ``baseline`` (``physics`` / ``observer``)
     fitted on ``fit``'s train flights, on ``test``'s test flights."""
-    from lhdyn_ros import evaluate
+    from lhdyn_ros import evaluate, state
     from lhdyn_ros.data.flight import Dataset
 
     ds = Dataset.open(test)
     cands = evaluate.load_candidates([model_path] if model_path else [], None, ["coupled"],
                                      (baseline,) if model_path is None else (), ds,
                                      fit_dataset=Dataset.open(fit))
-    res = evaluate.evaluate(ds, cands, split="test", horizon=60, stride=2, progress=False)
+    # every kind on the same windows: those where the longest history of any kind (20 rows) fits
+    res = evaluate.evaluate(ds, cands, split="test", horizon=60, stride=2, progress=False,
+                            min_history=state.HISTORY)
     return {k: res["overall"][0][k] for k in METRICS}
 
 

@@ -121,10 +121,13 @@ def _default_label(model, path) -> str:
     return f"{c.encoder.upper()} {c.predictor} H{c.history}"
 
 
-def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=1024, progress=True) -> dict:
-    """Score every candidate on every window of ``split``. Returns the JSON-able result dict."""
+def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=1024, progress=True,
+             min_history: int = 1) -> dict:
+    """Score every candidate on every window of ``split``. Returns the JSON-able result dict. Windows start
+    where the longest history of the candidates, and at least ``min_history`` rows, fit (so that scores of
+    separate calls can be compared window for window)."""
     flights = ds.checked_flights(split, f"choose another --split or assign flights to {split!r} in dataset.json")
-    h_max = max(c.history for c in candidates)
+    h_max = max([int(min_history)] + [c.history for c in candidates])
     need = h_max + horizon
     usable = [f for f in flights if len(f) >= need]
     skipped = [f.name for f in flights if len(f) < need]
