@@ -41,7 +41,11 @@ class Health:
         if self._log_due(key):
             extra = self._suppressed.pop(key, 0)
             more = f" (+{extra} more since the last warning)" if extra else ""
-            (self.logger.error if level == ERROR else self.logger.warning)(f"{text}{more}")
+            # two call sites: rclpy's logger refuses one site logging at two severities
+            if level == ERROR:
+                self.logger.error(f"{text}{more}")
+            else:
+                self.logger.warning(f"{text}{more}")
         else:
             self._suppressed[key] = self._suppressed.get(key, 0) + 1
 
