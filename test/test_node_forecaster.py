@@ -207,18 +207,19 @@ def test_a_candidate_is_forecast_as_the_same_plan_would_be(live):
     np.testing.assert_allclose(with_plan, live.forecast().states, atol=1e-9)
 
 
-def test_serialized_candidates_in_serialized_forecasts_out(live):
-    """The node's path: the request read in place from its CDR bytes, the answer written into its own."""
-    from rclpy.serialization import deserialize_message, serialize_message
+def test_serialized_candidates_in_forecasts_written_into_a_given_array(live):
+    """The node's path: the request read in place from its CDR bytes, the forecasts written into the array
+    it passes (the candidate publisher process's shared buffer, float32)."""
+    from rclpy.serialization import serialize_message
 
     cand = np.tile(U, (5, 60, 1)).astype(np.float32)
     raw = serialize_message(convert.multiarray_out(cand, ["plan#3", "step", "motor"]))
     req = live.fc.candidate_request(raw)
     assert not isinstance(req, Skip)
-    answer = deserialize_message(live.fc.candidate_answer(req, live.now), Float32MultiArray)
-    assert [(d.label, d.size) for d in answer.layout.dim] == [("plan#3", 5), ("step", 60), ("state", 13)]
-    states = np.asarray(answer.data, dtype=np.float32).reshape(5, 60, 13)
-    np.testing.assert_allclose(states[4], live.forecast().states, atol=2e-4)
+    out = np.full((5, 60, 13), np.nan, dtype="<f4")
+    r = live.fc.candidates(req, live.now, out=out)
+    assert r.label == "plan#3" and r.states is out
+    np.testing.assert_allclose(out[4], live.forecast().states, atol=2e-4)
     assert live.fc.candidate_request(raw[:30]).key == "candidates_bad"
     two_dims = serialize_message(convert.multiarray_out(cand[0], ["step", "motor"]))
     assert "2 dims" in live.fc.candidate_request(two_dims).text

@@ -145,21 +145,47 @@ def test_path_serializer_bytes_deserialise_to_the_path_message():
             assert deserialize_message(got, Path) == want, (frame, n)
 
 
-def test_multiarray_cdr_read_in_place_and_written_in_place():
-    """RawMultiArray reads what rclpy serializes, multiarray_cdr writes what it deserializes (label lengths
-    0..5 move every alignment boundary)."""
+def test_multiarray_read_in_place_and_its_header_written_by_hand():
+    """RawMultiArray reads what rclpy serializes; multiarray_header + the data is what rclpy serializes, byte
+    for byte but for the alignment padding, which rclpy leaves unset (label lengths 0..5 move every alignment
+    boundary; labels of 3 characters need none: the whole message is equal)."""
     from rclpy.serialization import deserialize_message, serialize_message
 
     rng = np.random.default_rng(1)
-    for label in ["", "a", "ab", "abc", "abcd", "abcde"]:
+    for labels in [[x, "step", "motor"] for x in ["", "a", "ab", "abc", "abcd", "abcde"]] + [["abc", "stp", "mot"]]:
+        label = labels[0]
         a = rng.normal(size=(3, 2, 4)).astype(np.float32)
-        m = convert.multiarray_out(a, [label, "step", "motor"])
-        r = convert.RawMultiArray(serialize_message(m))
+        m = convert.multiarray_out(a, labels)
+        ser = serialize_message(m)
+        r = convert.RawMultiArray(ser)
         assert [(d.label, d.size, d.stride) for d in r.layout.dim] == [(d.label, d.size, d.stride)
                                                                        for d in m.layout.dim]
         np.testing.assert_array_equal(r.data, a.reshape(-1))
-        buf, view = convert.multiarray_cdr(a.shape, [label, "step", "motor"])
-        view[...] = a
-        assert deserialize_message(bytes(buf), Float32MultiArray) == m, label
+        mine = convert.multiarray_header(a.shape, labels) + a.tobytes()
+        assert len(mine) == len(ser) and deserialize_message(mine, Float32MultiArray) == m, label
+        # padding: after each label string up to the next 4-byte boundary (counted after the 4-byte header)
+        pad, pos = set(), 8
+        for text in labels:
+            pos += 4 + len(text) + 1
+            pad.update(range(pos, pos + (-(pos - 4) % 4)))
+            pos += (-(pos - 4) % 4) + 8
+        assert [i for i in range(len(ser)) if mine[i] != ser[i] and i not in pad] == [], label
+    assert not pad and mine == ser  # the last: no padding, the very bytes
     with pytest.raises(convert.BadInput, match="overruns"):
         convert.RawMultiArray(serialize_message(m)[:-4])
+
+
+def test_health_logs_warnings_and_errors_through_rclpy():
+    """One cause at WARN, another at ERROR, through a real rclpy logger (which refuses a call site that logs
+    at two severities): both logged, counted, the last made the status."""
+    import rclpy.logging
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from lhdyn_ros.node.health import ERROR, WARN, Health
+
+    h = Health(rclpy.logging.get_logger("lhdyn_health_test"), "test", throttle_s=0.0)
+    h.problem("odom_bad", "a warning", WARN)
+    h.problem("candidates_unavailable", "an error", ERROR)
+    h.problem("odom_bad", "a warning again", WARN)
+    assert h.counts == {"odom_bad": 2, "candidates_unavailable": 1}
+    assert (h.level, h.message) == (DiagnosticStatus.WARN, "a warning again")

@@ -27,6 +27,7 @@ from nav_msgs.msg import Path
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from .. import quaternion as quat
+from .cdr import multiarray_header  # noqa: F401  (the header of multiarray_out's bytes; torch-free module)
 from .. import state
 from ..data.bagio import RPM_TO_RAD_S
 
@@ -166,26 +167,6 @@ class RawMultiArray:
         if pos + 4 * count > len(raw):
             raise BadInput(f"data of {count} values overruns the {len(raw)}-byte message")
         self.data = np.frombuffer(raw, dtype="<f4", count=count, offset=pos)
-
-
-def multiarray_cdr(shape: tuple, labels: list[str]):
-    """``(buffer, view)``: the serialized ``Float32MultiArray`` of an array of ``shape`` with one labelled dim
-    per axis (the bytes of :func:`multiarray_out`), and a float32 view of its data to fill in place; publish
-    ``bytes(buffer)``."""
-    head = bytearray(b"\x00\x01\x00\x00")
-    head += len(shape).to_bytes(4, "little")
-    stride = count = int(np.prod(shape))
-    for label, size in zip(labels, shape):
-        text = label.encode() + b"\x00"
-        head += len(text).to_bytes(4, "little") + text
-        head += b"\x00" * (-(len(head) - 4) % 4)
-        head += int(size).to_bytes(4, "little") + int(stride).to_bytes(4, "little")
-        stride //= max(int(size), 1)
-    head += (0).to_bytes(4, "little") + count.to_bytes(4, "little")
-    buf = bytearray(len(head) + 4 * count)  # allocated once, at its final size
-    buf[:len(head)] = head
-    view = np.frombuffer(buf, dtype="<f4", count=count, offset=len(head)).reshape(shape)
-    return buf, view
 
 
 def stamp_to_ns(stamp) -> int:

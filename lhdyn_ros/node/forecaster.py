@@ -86,12 +86,20 @@ CANDIDATE_MEMORY_PLANNED = 0.9
 
 
 def candidate_bytes(k: int, steps: int) -> int:
-    """Bytes a batch of ``k`` candidates of ``steps`` holds besides the engine's buffers (measured against the
-    node's peak RSS by benchmarks/bench_candidates_load.py). Controls, 96 bytes a (candidate, step): for this
-    request and the next (refused meanwhile) each serialized in DDS and as the bytes rclpy takes (float32),
-    and the float64 copy. Results, 4 x 52 bytes: the serialized answer the engine writes into, its bytes
-    copy, rclpy's copy of that and the one DDS keeps."""
-    return k * steps * (2 * 2 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM * 4)
+    """Bytes a batch of ``k`` candidates of ``steps`` holds in the node besides the engine's buffers (measured
+    against the node's peak RSS by benchmarks/bench_candidates_load.py). Controls, 96 bytes a (candidate,
+    step): for this request and the next (refused meanwhile) each serialized in DDS and as the bytes rclpy
+    takes (float32), and the float64 copy. Results, 52 bytes: the shared buffer the engine writes into (the
+    serialized answer and its copies in rclpy and DDS are the candidate publisher process's,
+    :mod:`.candidate_publisher`)."""
+    return k * steps * (2 * 2 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM)
+
+
+def candidate_capacity(p: dict) -> int:
+    """float32 values of the largest answer the node accepts (K x T x 13 with K <= ``max_candidates``,
+    T <= 10 x ``horizon`` and its arrays within :func:`candidate_budget`): the shared buffer's size."""
+    kt = min(int(p["max_candidates"]) * 10 * int(p["horizon"]), candidate_budget(p) // candidate_bytes(1, 1))
+    return kt * state.STATE_DIM
 
 
 def candidate_budget(p: dict) -> int:
@@ -337,15 +345,6 @@ class Forecaster:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
         layout = self.candidate_layout(msg)
         return layout if isinstance(layout, Skip) else msg
-
-    def candidate_answer(self, msg, now: float) -> bytes | Skip:
-        """The serialized ``~/candidate_forecasts`` message for a request of :meth:`candidate_request`, the
-        forecasts written by the engine straight into it (:func:`~.convert.multiarray_cdr`)."""
-        dims = msg.layout.dim
-        buf, out = convert.multiarray_cdr((dims[0].size, dims[1].size, state.STATE_DIM),
-                                          [dims[0].label or "candidate", "step", "state"])
-        r = self.candidates(msg, now, out=out)
-        return r if isinstance(r, Skip) else bytes(buf)
 
     def candidates(self, msg, now: float, out=None) -> CandidateForecasts | Skip:
         """The forecasts of a ``~/candidates`` message (K, T, 4) from the newest odometry (a message object

@@ -10,7 +10,8 @@ and publishes:
   attitude; header stamp ``t`` (the odometry stamp) and frame the odometry frame (or ``frame_id``).
 - ``~/forecast_state`` ``std_msgs/msg/Float32MultiArray`` (horizon x 13): ``p, v, q, w`` per step
   (layout in :mod:`lhdyn_ros.node.convert`).
-- ``~/candidate_forecasts`` (K x T x 13) for each ``~/candidates`` (K x T x 4) message.
+- ``~/candidate_forecasts`` (K x T x 13) for each ``~/candidates`` (K x T x 4) message, published by a
+  child process (:mod:`.candidate_publisher`) from a shared-memory buffer the node's worker writes into.
 - ``/diagnostics`` ``diagnostic_msgs/msg/DiagnosticArray`` once per ``diagnostics_period_s``.
 
 Service ``~/get_forecast`` (``nav_msgs/srv/GetPlan``; the request fields are ignored) returns the latest
@@ -18,7 +19,8 @@ forecast Path. Future controls: the last motor command held, or the latest ``~/p
 is younger than ``planned_controls_timeout_s``. Parameters: :mod:`.parameters` (read-only, declared with their
 ranges and choices; ``config/predictor.yaml`` is generated from them). The node is wiring only: parameters ->
 QoS -> callbacks -> publish; what it does with a message is :class:`.forecaster.Forecaster`'s. A candidate
-batch is computed in a thread of its own, so it never holds up the odometry forecasts. Bad input never
+batch is computed in a thread of its own and published by another process, so it never holds up the
+odometry forecasts. Bad input never
 crashes the node and never yields a NaN forecast: the message is dropped, a throttled warning names the
 cause, ``/diagnostics`` shows it, and forecasts resume with good data.
 """
@@ -37,9 +39,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 from diagnostic_msgs.msg import DiagnosticArray
 
-from .. import resources
+from .. import resources, state
 from ..errors import LhdynError
 from . import convert, forecaster, parameters
+from .candidate_publisher import CandidatePublisher
 from .forecaster import Skip, default_model_path
 from .health import ERROR, WARN, Health
 
@@ -81,8 +84,16 @@ class PredictorNode(Node):
         reliable_in = p["input_reliability"] == "reliable"
         self.pub_path = self.create_publisher(Path, "~/forecast", _qos(p["qos_depth"]))
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", _qos(p["qos_depth"]))
-        # DDS keeps the last answer and two requests (the one computing, the next): part of candidate_memory_mb
-        self.pub_cand = self.create_publisher(Float32MultiArray, "~/candidate_forecasts", _qos(1))
+        # the answers: published by a child process from a shared buffer (DDS keeps two requests, the one
+        # computing and the next: part of candidate_memory_mb)
+        self._answers = None
+        self._answers_reported = False
+        if self.fc.engine is not None:
+            self._answers = CandidatePublisher(self.get_name(), self.get_namespace(),
+                                               self.resolve_topic_name("~/candidate_forecasts"),
+                                               forecaster.candidate_capacity(p))
+            self.health.values["candidate_buffer"] = f"/dev/shm/{self._answers.segment}"
+        self._check_answers()
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         # before odometry: the executor serves ready subscriptions in creation order, so motor speeds stay fresh
@@ -154,16 +165,50 @@ class PredictorNode(Node):
         forecasts go on); one arriving while a batch computes is refused at once, not queued."""
         msg = self.fc.candidate_request(raw)
         if isinstance(msg, Skip):
-            self.report(msg)
+            return self.report(msg)
+        answers = self._answers
+        if answers.failure is not None:
+            self._check_answers()
+            self.report(Skip("candidates_unavailable", f"dropped candidates: {answers.failure}; candidates are "
+                             "refused until the node is restarted", error=True))
+        elif not answers.ready.is_set():
+            self.report(Skip("candidates_not_ready", "dropped candidates: the candidate publisher process is "
+                             "still starting"))
         elif not self._candidate_worker.submit(msg):
             self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
 
     def _candidates_job(self, msg) -> None:
-        r = self.fc.candidate_answer(msg, time.monotonic())
+        """Computed into the shared buffer, published by the candidate publisher process (which acknowledges
+        before the next batch is accepted)."""
+        dims = msg.layout.dim
+        shape = (int(dims[0].size), int(dims[1].size), state.STATE_DIM)
+        out = self._answers.array(shape)
+        if out is None:  # cannot happen within the checked bounds; kept as a guard
+            return self.report(Skip("candidates_too_large", f"dropped candidates: {shape} does not fit the "
+                                    "answer buffer"))
+        r = self.fc.candidates(msg, time.monotonic(), out=out)
+        out = None
         if isinstance(r, Skip):
             return self.report(r)
-        self.pub_cand.publish(r)
+        error = self._answers.publish(shape, [r.label, "step", "state"])
+        if error is not None:
+            return self.report(Skip("candidates_unavailable", f"dropped candidates: {error}", error=True))
         self.health.count("candidate_batches")
+
+    def _check_answers(self) -> None:
+        """The candidate publisher's state on /diagnostics; its end reported once, as an ERROR."""
+        answers = self._answers
+        values = self.health.values
+        if answers is None:
+            values["candidate_publisher"] = "none (no model)"
+        elif answers.failure is not None:
+            values["candidate_publisher"] = f"failed: {answers.failure}"
+            if not self._answers_reported:
+                self._answers_reported = True
+                self.health.problem("candidate_publisher_failed", f"{answers.failure}; candidates are refused "
+                                    "until the node is restarted, odometry forecasts go on", ERROR)
+        else:
+            values["candidate_publisher"] = f"{'running' if answers.ready.is_set() else 'starting'}, pid {answers.pid}"
 
     def publish(self, r) -> None:
         """A forecaster result: a :class:`~.forecaster.Forecast` published, a :class:`Skip` reported."""
@@ -197,10 +242,13 @@ class PredictorNode(Node):
         return response
 
     def publish_diagnostics(self) -> None:
+        self._check_answers()
         self.pub_diag.publish(self.health.diagnostics(self.get_clock().now().to_msg()))
 
     def destroy_node(self):
         self._candidate_worker.stop()
+        if self._answers is not None:
+            self._answers.close()
         try:
             if self._trace is not None:
                 self._trace.write()

@@ -1,0 +1,169 @@
+"""Candidate batches answered by the candidate publisher process (lhdyn_ros/node/candidate_publisher.py): the
+bytes it publishes are the in-process answer's, one batch at a time, and its death, the node's stop and the
+node's SIGKILL leave no process and no shared memory behind, while odometry forecasts go on."""
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import Float32MultiArray
+
+from lhdyn_ros.node import convert
+from lhdyn_ros.tools.replay import ReplayClient, launch, load_flights, stop
+
+pytestmark = pytest.mark.ros
+BAG = Path(__file__).resolve().parents[1] / "bags" / "flight_000_lemniscate"  # conftest.SAMPLE_BAG
+
+
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (a zombie waiting for a parent that does not reap counts as ended)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+    return fields[0] in ("Z", "X")
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int(d.joinpath("stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (FileNotFoundError, ProcessLookupError, IndexError):
+                continue
+            if ppid == pid:
+                kids.append(int(d.name))
+    return kids
+
+
+def _wait(cond, timeout: float, spin=None) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        if spin is not None:
+            spin(0.1)
+        else:
+            time.sleep(0.05)
+    return cond()
+
+
+@pytest.fixture(scope="module")
+def ros_client():
+    rclpy.init()
+    client = ReplayClient()
+    yield client
+    client.destroy_node()
+    rclpy.shutdown()
+
+
+def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, node_model):
+    """A node in this process, its history filled by direct calls: the candidate publisher process publishes
+    exactly the bytes rclpy serializes for the Forecaster's in-process answer; a batch arriving while one is in
+    flight is refused as busy; the node's stop ends the process and unlinks the shared memory."""
+    from rclpy.parameter import Parameter
+
+    from lhdyn_ros.node.predictor_node import PredictorNode
+    from lhdyn_ros.tools.replay import motor_msg, odometry_msg
+
+    node = PredictorNode(namespace="cand_test", parameter_overrides=[
+        Parameter("model_path", value=node_model), Parameter("odom_topic", value="/odom_cand_test"),
+        Parameter("motor_topic", value="/motor_cand_test"), Parameter("motor_stale_s", value=1e3)])
+    answers = node._answers
+    segment = Path(f"/dev/shm/{answers.segment}")
+    topic = node.resolve_topic_name("~/candidate_forecasts")
+    assert topic == "/cand_test/predictor_node/candidate_forecasts"
+    got = []
+    sub = ros_client.create_subscription(Float32MultiArray, topic, got.append, 10, raw=True)
+    try:
+        assert segment.exists() and answers.ready.wait(60), answers.failure
+        assert _wait(lambda: sub.get_publisher_count() >= 1, 20, ros_client.spin_for)
+        flight = load_flights([BAG], seconds=1.0)[0]
+        node.on_motors(motor_msg(flight.u[0]))
+        for i in range(30):
+            node.on_odometry(odometry_msg(flight, i, 10**18 + i * 10_000_000))
+        rng = np.random.default_rng(3)
+        cand = (flight.u[0] * rng.uniform(0.9, 1.1, size=(64, 600, 4))).astype(np.float32)
+        raw = serialize_message(convert.multiarray_out(cand, ["batch#5", "step", "motor"]))
+        node.on_candidates(raw)
+        node.on_candidates(raw)  # the first is still computing (or being published): refused at once
+        assert node.health.counts.get("candidates_busy") == 1
+        assert _wait(lambda: got, 60, ros_client.spin_for), (answers.failure, node.health.counts)
+        assert _wait(lambda: node.health.counts.get("candidate_batches") == 1, 10)
+        want = node.fc.candidates(convert.RawMultiArray(raw), time.monotonic())
+        assert want.states.shape == (64, 600, 13)
+        labels = ["batch#5", "step", "state"]
+        # the bytes the in-process path published (header written by the node, data straight from the engine)
+        assert got[0] == convert.multiarray_header(want.states.shape, labels) + want.states.tobytes()
+        assert deserialize_message(got[0], Float32MultiArray) == convert.multiarray_out(want.states, labels)
+        pid = answers.pid
+    finally:
+        ros_client.destroy_subscription(sub)
+        node.destroy_node()
+    assert _gone(pid) and not segment.exists()
+
+
+def test_publisher_process_killed_candidates_refused_forecasts_go_on(tmp_path, node_model, make_feeder, ros_client):
+    """SIGKILL of the candidate publisher process: the node logs and shows it (ERROR once, /diagnostics),
+    refuses each later batch naming the cause, and its odometry forecasts go on; at the node's stop nothing
+    is left (no child process, no shared memory)."""
+    log = tmp_path / "node.log"
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
+                   "-p", f"model_path:={node_model}", "-p", "diagnostics_period_s:=0.3"], log)
+    client = ros_client
+    try:
+        assert client.wait_for({client.pub_odom: 1, client.pub_motor: 1}, 60), log.read_text()
+        feeder = make_feeder(client)
+        assert _wait(lambda: feeder.diag.get("candidate_publisher", "").startswith("running"), 60,
+                     client.spin_for), (feeder.diag, log.read_text()[-2000:])
+        child = int(feeder.diag["candidate_publisher"].rsplit(" ", 1)[1])
+        segment = Path(feeder.diag["candidate_buffer"])
+        assert segment.exists() and child in _children(proc.pid)
+        os.kill(child, signal.SIGKILL)
+        assert _wait(lambda: feeder.diag.get("candidate_publisher", "").startswith("failed"), 10, client.spin_for)
+        assert "was killed by SIGKILL" in feeder.diag["candidate_publisher"]
+        pub = client.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
+        assert client.wait_for({pub: 1}, 20)
+        feeder.run(0.4)
+        cand = np.tile(feeder.f.u[0], (4, 60, 1)).astype(np.float32)
+        pub.publish(convert.multiarray_out(cand, ["after_kill", "step", "motor"]))
+        assert feeder.forecasts_during(1.0) > 40, log.read_text()[-2000:]
+        feeder.settle(0.7)
+        assert proc.poll() is None
+        assert feeder.count("candidates_unavailable") >= 1, feeder.diag
+        assert feeder.count("candidate_publisher_failed") == 1 and feeder.count("candidate_batches") == 0
+        text = log.read_text()
+        assert "candidates are refused until the node is restarted" in text and "was killed by SIGKILL" in text
+        kids = _children(proc.pid)
+    finally:
+        code = stop(proc)
+    assert code == 0, log.read_text()[-2000:]
+    assert not segment.exists()
+    # the resource tracker ends when it sees the node's end of its pipe close
+    assert _wait(lambda: all(_gone(k) for k in kids), 10), (kids, log.read_text()[-2000:])
+
+
+def test_sigkill_of_the_node_leaves_no_process_or_shared_memory(tmp_path, node_model):
+    """The node killed by SIGKILL: the candidate publisher process sees its socket close and exits, and the
+    resource tracker unlinks the shared memory."""
+    log = tmp_path / "node.log"
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
+                   "-p", f"model_path:={node_model}"], log)
+    try:
+        segments = lambda: [p for p in Path("/dev/shm").glob(f"lhdyn_candidates_{proc.pid}_*")]  # noqa: E731
+        kids = lambda: [k for k in _children(proc.pid) if not _gone(k)]  # noqa: E731
+        # the publisher process and the resource tracker
+        assert _wait(lambda: segments() and len(kids()) >= 2, 60), log.read_text()[-2000:]
+        children, segment = kids(), segments()[0]
+        time.sleep(1.0)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    assert _wait(lambda: all(_gone(k) for k in children) and not segment.exists(), 15), \
+        ([(k, _gone(k)) for k in children], segment.exists(), log.read_text()[-2000:])
