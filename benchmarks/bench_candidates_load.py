@@ -33,8 +33,8 @@ from lhdyn_ros.node.parameters import BY_NAME
 from lhdyn_ros.tools.replay import ReplayClient, Received, latency_summary, launch, load_flights, stop
 
 REPO = Path(__file__).resolve().parents[1]
-REFUSALS = ("candidates_busy", "candidates_too_large", "candidates_bad", "candidates_not_ready", "candidates_unavailable",
-            "no_model")
+REFUSALS = ("candidates_busy", "candidates_too_large", "candidates_bad", "candidates_not_ready",
+            "candidates_unavailable", "no_model")
 
 
 def publisher(args) -> None:

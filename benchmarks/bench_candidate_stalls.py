@@ -1,0 +1,178 @@
+"""How long candidate batches stall the node's odometry forecasts, without DDS on the odometry side.
+
+One predictor_node in this process, its odometry callback called directly at 100 Hz from this thread (as the
+executor would: same GIL, same node) while a second process subscribes to ``~/candidate_forecasts`` (so each
+answer really is serialised and sent). Phases alternate: ``--seconds`` of odometry alone, then as long with
+K x T candidate batches (default 1024 x 600, the largest valid request) handed to the node's candidate
+callback at ``--rate`` Hz; ``--rounds`` times (an alone phase starts once the last batch is done). Reported:
+the latency of each odometry call from its due time to the end of its forecast (p50, p99, max) alone and
+with candidates, and their p99 ratio (the same process, interleaved, so both see the machine's load alike);
+then the calls made with candidates (and while the last batch finishes) split by the step of the batch they
+overlapped: ``request`` (the controls checked and converted), ``engine`` (the forecasts computed),
+``answer`` (from the engine's end to the published answer, acknowledged where a publisher process does
+it), ``idle`` (no batch in flight);
+batches answered and refused. Whatever holds the GIL in the node's process during a step shows up as the
+odometry latency of that step. Runs against any version of the node with a candidate worker.
+
+    .venv/bin/python benchmarks/bench_candidate_stalls.py [--seconds 8] [--rounds 2] [--k 1024] [--steps 600] [--rate 2]
+"""
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def subscriber(topic: str) -> None:
+    """The answers' reader (its own process): takes each serialized answer and drops it."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float32MultiArray
+
+    rclpy.init()
+    node = rclpy.create_node("bench_candidate_stalls_sub")
+    node.create_subscription(Float32MultiArray, topic, lambda m: None,
+                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, Exception):
+        pass
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=8.0, help="length of each phase (s)")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--k", type=int, default=1024)
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--rate", type=float, default=2.0)
+    ap.add_argument("--role", choices=("main", "subscriber"), default="main")
+    ap.add_argument("--topic", default="")
+    args = ap.parse_args()
+    if args.role == "subscriber":
+        return subscriber(args.topic)
+
+    from lhdyn_ros import resources
+    os.environ.update(resources.loopback_env())
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import serialize_message
+
+    from lhdyn_ros.node import convert
+    from lhdyn_ros.node.predictor_node import PredictorNode, release_large_blocks
+    from lhdyn_ros.tools.replay import launch, load_flights, motor_msg, odometry_msg, stop
+
+    release_large_blocks()
+    rclpy.init()
+    node = PredictorNode(namespace="stall_bench", parameter_overrides=[
+        Parameter("odom_topic", value="/stall_bench/odom"), Parameter("motor_topic", value="/stall_bench/motors"),
+        Parameter("motor_stale_s", value=1e3)])
+    topic = node.resolve_topic_name("~/candidate_forecasts")
+    sub = launch([sys.executable, __file__, "--role", "subscriber", "--topic", topic],
+                 "/tmp/lhdyn_bench_candidate_stalls_sub.log")
+    try:
+        end = time.monotonic() + 60
+        while node.count_subscribers(topic) < 1 and time.monotonic() < end:
+            time.sleep(0.1)
+        answers = getattr(node, "_answers", None)  # the candidate publisher process, where there is one
+        if answers is not None:
+            answers.ready.wait(60)
+        time.sleep(2.0)  # the answer's writer matches the reader
+        steps = []  # (step, start, end) perf_counter s
+
+        def timed(fn, record):
+            def call(*a, **kw):
+                t = time.perf_counter()
+                try:
+                    return fn(*a, **kw)
+                finally:
+                    record(t, time.perf_counter())
+            return call
+        engine = node.fc.candidate_engine
+        engine_span = []
+        engine.forecast_candidates = timed(engine.forecast_candidates, lambda a, b: engine_span.append((a, b)))
+
+        def job_done(a, b):
+            e0, e1 = engine_span.pop() if engine_span else (b, b)
+            steps.extend([("request", a, e0), ("engine", e0, e1), ("answer", e1, b)])
+        node._candidate_worker.job = timed(node._candidate_worker.job, job_done)
+        flight = load_flights([REPO / "bags" / "flight_000_lemniscate"])[0]
+        node.on_motors(motor_msg(flight.u[0]))
+        rng = np.random.default_rng(0)
+        cand = (flight.u[0] * rng.uniform(0.95, 1.05, size=(args.k, args.steps, 4))).astype(np.float32)
+        raw = serialize_message(convert.multiarray_out(cand, ["batch", "step", "motor"]))
+        i, base = 0, 10**18
+        calls = []  # (due, end) of the odometry calls with candidates
+
+        def odometry(seconds: float, with_candidates: bool, record: bool = False) -> list:
+            nonlocal i
+            lat = []
+            t0 = time.perf_counter()
+            next_batch = t0
+            for k in range(int(seconds * 100)):
+                due = t0 + k * 0.01
+                while (left := due - time.perf_counter()) > 0:
+                    time.sleep(left)
+                if with_candidates and time.perf_counter() >= next_batch:
+                    node.on_candidates(raw)
+                    next_batch += 1.0 / args.rate
+                node.on_odometry(odometry_msg(flight, i % len(flight.t), base + i * 10_000_000))
+                i += 1
+                lat.append(time.perf_counter() - due)
+                if with_candidates or record:
+                    calls.append((due, time.perf_counter()))
+            return lat
+
+        def until_idle():
+            end = time.monotonic() + 120
+            while node._candidate_worker._busy.locked() and time.monotonic() < end:
+                odometry(0.2, False, record=True)
+
+        odometry(2.0, False)  # history filled, caches warm
+        alone, loaded = [], []
+        counts0 = dict(node.health.counts)
+        for _ in range(args.rounds):
+            alone += odometry(args.seconds, False)
+            loaded += odometry(args.seconds, True)
+            until_idle()
+        counts = {k: v - counts0.get(k, 0) for k, v in node.health.counts.items() if v != counts0.get(k, 0)}
+    finally:
+        stop(sub)
+        node.destroy_node()
+        rclpy.shutdown()
+
+    def summary(lat):
+        a = np.asarray(lat) * 1e3
+        return np.percentile(a, 50), np.percentile(a, 99), a.max()
+    a, b = summary(alone), summary(loaded)
+    print(f"candidates {args.k} x {args.steps} at {args.rate} Hz, {args.rounds} x {args.seconds:.0f} s phases")
+    print(f"odometry call latency without candidates: p50 {a[0]:.2f} ms  p99 {a[1]:.2f} ms  max {a[2]:.1f} ms "
+          f"(n {len(alone)})")
+    print(f"odometry call latency with candidates   : p50 {b[0]:.2f} ms  p99 {b[1]:.2f} ms  max {b[2]:.1f} ms "
+          f"(n {len(loaded)})")
+    print(f"p99 ratio {b[1] / a[1]:.2f}, max ratio {b[2] / a[2]:.2f}")
+    by_step = {}
+    for due, end in calls:  # the step a call overlapped (the later one if it overlapped two)
+        step = "idle"
+        for name, a, b in steps:
+            if a < end and b > due:
+                step = name
+        by_step.setdefault(step, []).append(end - due)
+    for name in ("request", "engine", "answer", "idle"):
+        if name in by_step:
+            s = summary(by_step[name])
+            print(f"  with candidates, during {name:8s}: p99 {s[1]:7.2f} ms  max {s[2]:6.1f} ms "
+                  f"(n {len(by_step[name])})")
+    answer_s = [b - a for name, a, b in steps if name == "answer"]
+    if answer_s:
+        print(f"  answer step: {np.mean(answer_s) * 1e3:.1f} ms on average over {len(answer_s)} batches")
+    print(f"batches answered {counts.get('candidate_batches', 0)}, refused "
+          f"{ {k: v for k, v in counts.items() if k.startswith('candidates_')} }")
+
+
+if __name__ == "__main__":
+    main()
