@@ -1,14 +1,16 @@
 """How long candidate batches stall the node's odometry forecasts, without DDS on the odometry side.
 
-One predictor_node in this process, its odometry callback called directly at 100 Hz from this thread (as the
-executor would: same GIL, same node) while a second process subscribes to ``~/candidate_forecasts`` (so each
-answer really is serialised and sent). Phases alternate: ``--seconds`` of odometry alone, then as long with
-K x T candidate batches (default 1024 x 600, the largest valid request) handed to the node's candidate
-callback at ``--rate`` Hz; ``--rounds`` times (an alone phase starts once the last batch is done). Reported:
+One predictor_node in this process, its odometry callback called directly at 100 Hz from this thread, which
+also spins the node between calls (as its executor would: same GIL, same node), while a second process
+publishes K x T candidate batches (default 1024 x 600, the largest valid request) on ``~/candidates`` when
+told to and subscribes to ``~/candidate_forecasts`` (so each answer really is serialised and sent). Phases
+alternate: ``--seconds`` of odometry alone, then as long with batches at ``--rate`` Hz; ``--rounds`` times
+(an alone phase starts once the last batch is done). Reported:
 the latency of each odometry call from its due time to the end of its forecast (p50, p99, max) alone and
 with candidates, and their p99 ratio (the same process, interleaved, so both see the machine's load alike);
 then the calls made with candidates (and while the last batch finishes) split by the step of the batch they
-overlapped: ``request`` (the controls checked and converted), ``engine`` (the forecasts computed),
+overlapped: ``take`` (a spin of the node that took more than 2 ms: a request taken in this process),
+``request`` (the controls checked and converted), ``engine`` (the forecasts computed),
 ``answer`` (from the engine's end to the published answer, acknowledged where a publisher process does
 it), ``idle`` (no batch in flight);
 batches answered and refused. Whatever holds the GIL in the node's process during a step shows up as the
@@ -18,6 +20,7 @@ odometry latency of that step. Runs against any version of the node with a candi
 """
 import argparse
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -27,18 +30,37 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def subscriber(topic: str) -> None:
-    """The answers' reader (its own process): takes each serialized answer and drops it."""
+def peer(node_ns: str, k: int, steps: int, rate: float) -> None:
+    """The planner (its own process): publishes batches on ``~/candidates`` at ``rate`` Hz between SIGUSR1 and
+    SIGUSR2, and takes each answer on ``~/candidate_forecasts`` (serialized) and drops it."""
+    import signal
+
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float32MultiArray
 
+    from lhdyn_ros.node import convert
+
+    active = []
+    signal.signal(signal.SIGUSR1, lambda *_: active.append(1))
+    signal.signal(signal.SIGUSR2, lambda *_: active.clear())
     rclpy.init()
-    node = rclpy.create_node("bench_candidate_stalls_sub")
-    node.create_subscription(Float32MultiArray, topic, lambda m: None,
-                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+    node = rclpy.create_node("bench_candidate_stalls_peer")
+    qos = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Float32MultiArray, f"{node_ns}/candidates", qos)
+    node.create_subscription(Float32MultiArray, f"{node_ns}/candidate_forecasts", lambda m: None, qos, raw=True)
+    rng = np.random.default_rng(0)
+    cand = (800.0 * rng.uniform(0.95, 1.05, size=(k, steps, 4))).astype(np.float32)
+    msg = convert.multiarray_out(cand, ["batch", "step", "motor"])
+    due = time.monotonic()
     try:
-        rclpy.spin(node)
+        while True:
+            rclpy.spin_once(node, timeout_sec=0.01)
+            if active and time.monotonic() >= due:
+                pub.publish(msg)
+                due = max(due + 1.0 / rate, time.monotonic())
+            elif not active:
+                due = time.monotonic()
     except (KeyboardInterrupt, Exception):
         pass
 
@@ -50,19 +72,16 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--rate", type=float, default=2.0)
-    ap.add_argument("--role", choices=("main", "subscriber"), default="main")
-    ap.add_argument("--topic", default="")
+    ap.add_argument("--role", choices=("main", "peer"), default="main")
+    ap.add_argument("--node", default="")
     args = ap.parse_args()
-    if args.role == "subscriber":
-        return subscriber(args.topic)
+    if args.role == "peer":
+        return peer(args.node, args.k, args.steps, args.rate)
 
     from lhdyn_ros import resources
     os.environ.update(resources.loopback_env())
     import rclpy
     from rclpy.parameter import Parameter
-    from rclpy.serialization import serialize_message
-
-    from lhdyn_ros.node import convert
     from lhdyn_ros.node.predictor_node import PredictorNode, release_large_blocks
     from lhdyn_ros.tools.replay import launch, load_flights, motor_msg, odometry_msg, stop
 
@@ -71,17 +90,21 @@ def main() -> None:
     node = PredictorNode(namespace="stall_bench", parameter_overrides=[
         Parameter("odom_topic", value="/stall_bench/odom"), Parameter("motor_topic", value="/stall_bench/motors"),
         Parameter("motor_stale_s", value=1e3)])
-    topic = node.resolve_topic_name("~/candidate_forecasts")
-    sub = launch([sys.executable, __file__, "--role", "subscriber", "--topic", topic],
-                 "/tmp/lhdyn_bench_candidate_stalls_sub.log")
+    node_ns = node.resolve_topic_name("~")
+    topic = f"{node_ns}/candidate_forecasts"
+    peer_proc = launch([sys.executable, __file__, "--role", "peer", "--node", node_ns, "--k", str(args.k),
+                        "--steps", str(args.steps), "--rate", str(args.rate)], "/tmp/lhdyn_bench_candidate_stalls.log")
     try:
         end = time.monotonic() + 60
-        while node.count_subscribers(topic) < 1 and time.monotonic() < end:
-            time.sleep(0.1)
-        answers = getattr(node, "_answers", None)  # the candidate publisher process, where there is one
+        while (node.count_subscribers(topic) < 1 or node.count_publishers(f"{node_ns}/candidates") < 1) and \
+                time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        answers = getattr(node, "_answers", None)  # the candidate process, in versions with one
         if answers is not None:
             answers.ready.wait(60)
-        time.sleep(2.0)  # the answer's writer matches the reader
+        end = time.monotonic() + 2.0  # the writers match the readers
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.1)
         steps = []  # (step, start, end) perf_counter s
 
         def timed(fn, record):
@@ -101,10 +124,7 @@ def main() -> None:
             steps.extend([("request", a, e0), ("engine", e0, e1), ("answer", e1, b)])
         node._candidate_worker.job = timed(node._candidate_worker.job, job_done)
         flight = load_flights([REPO / "bags" / "flight_000_lemniscate"])[0]
-        node.on_motors(motor_msg(flight.u[0]))
-        rng = np.random.default_rng(0)
-        cand = (flight.u[0] * rng.uniform(0.95, 1.05, size=(args.k, args.steps, 4))).astype(np.float32)
-        raw = serialize_message(convert.multiarray_out(cand, ["batch", "step", "motor"]))
+        node.on_motors(motor_msg(np.full(4, 800.0)))
         i, base = 0, 10**18
         calls = []  # (due, end) of the odometry calls with candidates
 
@@ -112,14 +132,14 @@ def main() -> None:
             nonlocal i
             lat = []
             t0 = time.perf_counter()
-            next_batch = t0
             for k in range(int(seconds * 100)):
                 due = t0 + k * 0.01
                 while (left := due - time.perf_counter()) > 0:
-                    time.sleep(left)
-                if with_candidates and time.perf_counter() >= next_batch:
-                    node.on_candidates(raw)
-                    next_batch += 1.0 / args.rate
+                    a = time.perf_counter()
+                    rclpy.spin_once(node, timeout_sec=0.0)
+                    if time.perf_counter() - a > 0.002 and (with_candidates or record):
+                        steps.append(("take", a, time.perf_counter()))
+                    time.sleep(min(left, 0.001))
                 node.on_odometry(odometry_msg(flight, i % len(flight.t), base + i * 10_000_000))
                 i += 1
                 lat.append(time.perf_counter() - due)
@@ -137,11 +157,14 @@ def main() -> None:
         counts0 = dict(node.health.counts)
         for _ in range(args.rounds):
             alone += odometry(args.seconds, False)
+            os.kill(peer_proc.pid, signal.SIGUSR1)
             loaded += odometry(args.seconds, True)
+            os.kill(peer_proc.pid, signal.SIGUSR2)
+            odometry(0.5, False, record=True)  # a batch on its way
             until_idle()
         counts = {k: v - counts0.get(k, 0) for k, v in node.health.counts.items() if v != counts0.get(k, 0)}
     finally:
-        stop(sub)
+        stop(peer_proc)
         node.destroy_node()
         rclpy.shutdown()
 
@@ -162,7 +185,7 @@ def main() -> None:
             if a < end and b > due:
                 step = name
         by_step.setdefault(step, []).append(end - due)
-    for name in ("request", "engine", "answer", "idle"):
+    for name in ("take", "request", "engine", "answer", "idle"):
         if name in by_step:
             s = summary(by_step[name])
             print(f"  with candidates, during {name:8s}: p99 {s[1]:7.2f} ms  max {s[2]:6.1f} ms "

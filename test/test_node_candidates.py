@@ -1,4 +1,4 @@
-"""Candidate batches answered by the candidate publisher process (lhdyn_ros/node/candidate_publisher.py): the
+"""Candidate batches taken and answered by the candidate process (lhdyn_ros/node/candidate_process.py): the
 bytes it publishes are the in-process answer's, one batch at a time, and its death, the node's stop and the
 node's SIGKILL leave no process and no shared memory behind, while odometry forecasts go on."""
 import os
@@ -64,9 +64,9 @@ def ros_client():
 
 
 def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, node_model):
-    """A node in this process, its history filled by direct calls: the candidate publisher process publishes
-    exactly the bytes rclpy serializes for the Forecaster's in-process answer; a batch arriving while one is in
-    flight is refused as busy; the node's stop ends the process and unlinks the shared memory."""
+    """A node in this process, its history filled by direct calls, requests published over DDS: the candidate
+    process publishes exactly the bytes of the Forecaster's in-process answer; a batch arriving while one is
+    in flight is refused as busy; the node's stop ends the process and unlinks the shared memory."""
     from rclpy.parameter import Parameter
 
     from lhdyn_ros.node.predictor_node import PredictorNode
@@ -81,9 +81,11 @@ def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, nod
     assert topic == "/cand_test/predictor_node/candidate_forecasts"
     got = []
     sub = ros_client.create_subscription(Float32MultiArray, topic, got.append, 10, raw=True)
+    pub = ros_client.create_publisher(Float32MultiArray, "/cand_test/predictor_node/candidates", 10)
     try:
         assert segment.exists() and answers.ready.wait(60), answers.failure
-        assert _wait(lambda: sub.get_publisher_count() >= 1, 20, ros_client.spin_for)
+        assert _wait(lambda: sub.get_publisher_count() >= 1 and pub.get_subscription_count() >= 1, 20,
+                     ros_client.spin_for)
         flight = load_flights([BAG], seconds=1.0)[0]
         node.on_motors(motor_msg(flight.u[0]))
         for i in range(30):
@@ -91,11 +93,11 @@ def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, nod
         rng = np.random.default_rng(3)
         cand = (flight.u[0] * rng.uniform(0.9, 1.1, size=(64, 600, 4))).astype(np.float32)
         raw = serialize_message(convert.multiarray_out(cand, ["batch#5", "step", "motor"]))
-        node.on_candidates(raw)
-        node.on_candidates(raw)  # the first is still computing (or being published): refused at once
-        assert node.health.counts.get("candidates_busy") == 1
+        pub.publish(raw)
+        pub.publish(raw)  # the first is still computing (or being published): refused at once
         assert _wait(lambda: got, 60, ros_client.spin_for), (answers.failure, node.health.counts)
         assert _wait(lambda: node.health.counts.get("candidate_batches") == 1, 10)
+        assert node.health.counts.get("candidates_busy") == 1, node.health.counts
         want = node.fc.candidates(convert.RawMultiArray(raw), time.monotonic())
         assert want.states.shape == (64, 600, 13)
         labels = ["batch#5", "step", "state"]
@@ -105,14 +107,15 @@ def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, nod
         pid = answers.pid
     finally:
         ros_client.destroy_subscription(sub)
+        ros_client.destroy_publisher(pub)
         node.destroy_node()
-    assert _gone(pid) and not segment.exists()
+    assert _gone(pid) and answers.proc.returncode == 0 and not segment.exists()
 
 
 def test_publisher_process_killed_candidates_refused_forecasts_go_on(tmp_path, node_model, make_feeder, ros_client):
-    """SIGKILL of the candidate publisher process: the node logs and shows it (ERROR once, /diagnostics),
-    refuses each later batch naming the cause, and its odometry forecasts go on; at the node's stop nothing
-    is left (no child process, no shared memory)."""
+    """SIGKILL of the candidate process: the node logs and shows it (ERROR once, /diagnostics), takes
+    ``~/candidates`` itself and refuses each later batch naming the cause, and its odometry forecasts go on;
+    at the node's stop nothing is left (no child process, no shared memory)."""
     log = tmp_path / "node.log"
     proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
                    "-p", f"model_path:={node_model}", "-p", "diagnostics_period_s:=0.3"], log)
@@ -120,16 +123,19 @@ def test_publisher_process_killed_candidates_refused_forecasts_go_on(tmp_path, n
     try:
         assert client.wait_for({client.pub_odom: 1, client.pub_motor: 1}, 60), log.read_text()
         feeder = make_feeder(client)
-        assert _wait(lambda: feeder.diag.get("candidate_publisher", "").startswith("running"), 60,
+        assert _wait(lambda: feeder.diag.get("candidate_process", "").startswith("running"), 60,
                      client.spin_for), (feeder.diag, log.read_text()[-2000:])
-        child = int(feeder.diag["candidate_publisher"].rsplit(" ", 1)[1])
+        child = int(feeder.diag["candidate_process"].rsplit(" ", 1)[1])
         segment = Path(feeder.diag["candidate_buffer"])
         assert segment.exists() and child in _children(proc.pid)
         os.kill(child, signal.SIGKILL)
-        assert _wait(lambda: feeder.diag.get("candidate_publisher", "").startswith("failed"), 10, client.spin_for)
-        assert "was killed by SIGKILL" in feeder.diag["candidate_publisher"]
+        assert _wait(lambda: feeder.diag.get("candidate_process", "").startswith("failed"), 10, client.spin_for)
+        assert "was killed by SIGKILL" in feeder.diag["candidate_process"]
         pub = client.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
-        assert client.wait_for({pub: 1}, 20)
+        assert _wait(lambda: any(i.node_name == "predictor_node" for i in
+                                 client.get_subscriptions_info_by_topic("/predictor_node/candidates")), 20,
+                     client.spin_for)
+        client.spin_for(1.0)  # the node's reader matches this writer
         feeder.run(0.4)
         cand = np.tile(feeder.f.u[0], (4, 60, 1)).astype(np.float32)
         pub.publish(convert.multiarray_out(cand, ["after_kill", "step", "motor"]))
@@ -137,7 +143,7 @@ def test_publisher_process_killed_candidates_refused_forecasts_go_on(tmp_path, n
         feeder.settle(0.7)
         assert proc.poll() is None
         assert feeder.count("candidates_unavailable") >= 1, feeder.diag
-        assert feeder.count("candidate_publisher_failed") == 1 and feeder.count("candidate_batches") == 0
+        assert feeder.count("candidate_process_failed") == 1 and feeder.count("candidate_batches") == 0
         text = log.read_text()
         assert "candidates are refused until the node is restarted" in text and "was killed by SIGKILL" in text
         kids = _children(proc.pid)
@@ -150,15 +156,15 @@ def test_publisher_process_killed_candidates_refused_forecasts_go_on(tmp_path, n
 
 
 def test_sigkill_of_the_node_leaves_no_process_or_shared_memory(tmp_path, node_model):
-    """The node killed by SIGKILL: the candidate publisher process sees its socket close and exits, and the
-    resource tracker unlinks the shared memory."""
+    """The node killed by SIGKILL: the candidate process sees its socket close and exits, and the resource
+    tracker unlinks the shared memory."""
     log = tmp_path / "node.log"
     proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
                    "-p", f"model_path:={node_model}"], log)
     try:
         segments = lambda: [p for p in Path("/dev/shm").glob(f"lhdyn_candidates_{proc.pid}_*")]  # noqa: E731
         kids = lambda: [k for k in _children(proc.pid) if not _gone(k)]  # noqa: E731
-        # the publisher process and the resource tracker
+        # the candidate process and the resource tracker
         assert _wait(lambda: segments() and len(kids()) >= 2, 60), log.read_text()[-2000:]
         children, segment = kids(), segments()[0]
         time.sleep(1.0)

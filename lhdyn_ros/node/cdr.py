@@ -1,5 +1,5 @@
 """CDR bytes the node writes by hand, in a module that imports nothing heavy (no torch, no numpy), so that the
-candidate publisher process (:mod:`.candidate_publisher`) starts fast and small."""
+candidate process (:mod:`.candidate_process`) starts fast and small."""
 from __future__ import annotations
 
 import math

@@ -134,14 +134,15 @@ def multiarray_out(arr: np.ndarray, labels: list[str]) -> Float32MultiArray:
 
 class RawMultiArray:
     """A serialized ``Float32MultiArray`` (XCDR1 little endian, as rmw_fastrtps delivers it) read in place:
-    ``layout.dim`` (label, size, stride) and ``data``, a float32 view into the bytes. Taking a large array
-    this way skips rclpy's conversion to a Python message, which holds the GIL (~10 ms for 2.4 M values)."""
+    ``layout.dim`` (label, size, stride) and ``data``, a float32 view into the bytes (``bytes`` or any
+    buffer: a ``memoryview`` of shared memory). Taking a large array this way skips rclpy's conversion to a
+    Python message, which holds the GIL (~10 ms for 2.4 M values)."""
 
     class _Layout:
         def __init__(self):
             self.dim = []
 
-    def __init__(self, raw: bytes):
+    def __init__(self, raw):
         self.layout = self._Layout()
         pos = 4
 
@@ -158,7 +159,7 @@ class RawMultiArray:
             raise BadInput(f"layout has {n} dims")
         for _ in range(n):
             length = u32()
-            label = raw[pos:pos + max(length - 1, 0)].decode("utf-8", "replace")
+            label = bytes(raw[pos:pos + max(length - 1, 0)]).decode("utf-8", "replace")
             pos += length + (-(pos + length - 4) % 4)
             size, stride = u32(), u32()
             self.layout.dim.append(MultiArrayDimension(label=label[:256], size=size, stride=stride))

@@ -87,19 +87,17 @@ CANDIDATE_MEMORY_PLANNED = 0.9
 
 def candidate_bytes(k: int, steps: int) -> int:
     """Bytes a batch of ``k`` candidates of ``steps`` holds in the node besides the engine's buffers (measured
-    against the node's peak RSS by benchmarks/bench_candidates_load.py). Controls, 96 bytes a (candidate,
-    step): for this request and the next (refused meanwhile) each serialized in DDS and as the bytes rclpy
-    takes (float32), and the float64 copy. Results, 52 bytes: the shared buffer the engine writes into (the
-    serialized answer and its copies in rclpy and DDS are the candidate publisher process's,
-    :mod:`.candidate_publisher`)."""
-    return k * steps * (2 * 2 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM)
+    against the node's peak RSS by benchmarks/bench_candidates_load.py): 116 a (candidate, step). Controls,
+    64: the bytes of this request and of the next (refused meanwhile) in the shared segment's two request
+    slots (float32), and the float64 copy. Results, 52: the shared answer region the engine writes into. The
+    DDS and rclpy copies of requests and answers are the candidate process's (:mod:`.candidate_process`)."""
+    return k * steps * (2 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM)
 
 
-def candidate_capacity(p: dict) -> int:
-    """float32 values of the largest answer the node accepts (K x T x 13 with K <= ``max_candidates``,
-    T <= 10 x ``horizon`` and its arrays within :func:`candidate_budget`): the shared buffer's size."""
-    kt = min(int(p["max_candidates"]) * 10 * int(p["horizon"]), candidate_budget(p) // candidate_bytes(1, 1))
-    return kt * state.STATE_DIM
+def max_candidate_steps(p: dict) -> int:
+    """The largest K x T the node accepts (K <= ``max_candidates``, T <= 10 x ``horizon``, its arrays within
+    :func:`candidate_budget`): what the shared segment is sized for."""
+    return min(int(p["max_candidates"]) * 10 * int(p["horizon"]), candidate_budget(p) // candidate_bytes(1, 1))
 
 
 def candidate_budget(p: dict) -> int:
@@ -337,10 +335,11 @@ class Forecaster:
         return k, steps
 
     def candidate_request(self, raw) -> object | Skip:
-        """A serialized ``~/candidates`` message read in place (:class:`~.convert.RawMultiArray`; rclpy's
-        conversion of a large message holds the GIL for ~10 ms) with its layout checked, or why not."""
+        """A serialized ``~/candidates`` message (bytes or a memoryview) read in place
+        (:class:`~.convert.RawMultiArray`; rclpy's conversion of a large message holds the GIL for ~10 ms)
+        with its layout checked, or why not."""
         try:
-            msg = convert.RawMultiArray(raw) if isinstance(raw, (bytes, bytearray)) else raw
+            msg = convert.RawMultiArray(raw) if isinstance(raw, (bytes, bytearray, memoryview)) else raw
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
         layout = self.candidate_layout(msg)

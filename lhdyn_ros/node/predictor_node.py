@@ -10,8 +10,9 @@ and publishes:
   attitude; header stamp ``t`` (the odometry stamp) and frame the odometry frame (or ``frame_id``).
 - ``~/forecast_state`` ``std_msgs/msg/Float32MultiArray`` (horizon x 13): ``p, v, q, w`` per step
   (layout in :mod:`lhdyn_ros.node.convert`).
-- ``~/candidate_forecasts`` (K x T x 13) for each ``~/candidates`` (K x T x 4) message, published by a
-  child process (:mod:`.candidate_publisher`) from a shared-memory buffer the node's worker writes into.
+- ``~/candidate_forecasts`` (K x T x 13) for each ``~/candidates`` (K x T x 4) message; both are taken and
+  published by a child process (:mod:`.candidate_process`) through shared memory, the forecasts computed
+  here.
 - ``/diagnostics`` ``diagnostic_msgs/msg/DiagnosticArray`` once per ``diagnostics_period_s``.
 
 Service ``~/get_forecast`` (``nav_msgs/srv/GetPlan``; the request fields are ignored) returns the latest
@@ -19,8 +20,8 @@ forecast Path. Future controls: the last motor command held, or the latest ``~/p
 is younger than ``planned_controls_timeout_s``. Parameters: :mod:`.parameters` (read-only, declared with their
 ranges and choices; ``config/predictor.yaml`` is generated from them). The node is wiring only: parameters ->
 QoS -> callbacks -> publish; what it does with a message is :class:`.forecaster.Forecaster`'s. A candidate
-batch is computed in a thread of its own and published by another process, so it never holds up the
-odometry forecasts. Bad input never
+batch is received and answered by another process and computed in a thread of its own, so it never holds
+up the odometry forecasts. Bad input never
 crashes the node and never yields a NaN forecast: the message is dropped, a throttled warning names the
 cause, ``/diagnostics`` shows it, and forecasts resume with good data.
 """
@@ -42,7 +43,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from .. import resources, state
 from ..errors import LhdynError
 from . import convert, forecaster, parameters
-from .candidate_publisher import CandidatePublisher
+from .candidate_process import CandidateProcess, request_qos
 from .forecaster import Skip, default_model_path
 from .health import ERROR, WARN, Health
 
@@ -84,16 +85,17 @@ class PredictorNode(Node):
         reliable_in = p["input_reliability"] == "reliable"
         self.pub_path = self.create_publisher(Path, "~/forecast", _qos(p["qos_depth"]))
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", _qos(p["qos_depth"]))
-        # the answers: published by a child process from a shared buffer (DDS keeps two requests, the one
-        # computing and the next: part of candidate_memory_mb)
+        # candidate requests and answers: taken and published by a child process through shared memory
         self._answers = None
         self._answers_reported = False
+        self._refusing_sub = None  # ~/candidates in this node when there is no candidate process
         if self.fc.engine is not None:
-            self._answers = CandidatePublisher(self.get_name(), self.get_namespace(),
-                                               self.resolve_topic_name("~/candidate_forecasts"),
-                                               forecaster.candidate_capacity(p))
+            kt = forecaster.max_candidate_steps(p)
+            self._answers = CandidateProcess(
+                self.get_name(), self.get_namespace(), self.resolve_topic_name("~/candidates"),
+                self.resolve_topic_name("~/candidate_forecasts"), kt * state.STATE_DIM, kt * 4,
+                self._on_candidate_request, self._on_candidates_refused)
             self.health.values["candidate_buffer"] = f"/dev/shm/{self._answers.segment}"
-        self._check_answers()
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         # before odometry: the executor serves ready subscriptions in creation order, so motor speeds stay fresh
@@ -102,7 +104,7 @@ class PredictorNode(Node):
                                                   _qos(p["odom_qos_depth"], reliable_in))
         self._drain_limit = 4 * int(p["odom_qos_depth"]) if p["forecast_newest_only"] else 0
         self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, _qos(p["qos_depth"]))
-        self.create_subscription(Float32MultiArray, "~/candidates", self.on_candidates, _qos(2), raw=True)
+        self._check_answers()
         self.create_service(GetPlan, "~/get_forecast", self.on_get_forecast, qos_profile=_qos(p["service_qos_depth"]))
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         if p["publish_mode"] == "rate":
@@ -160,55 +162,69 @@ class PredictorNode(Node):
         self._callback_start = time.perf_counter()
         self.publish(self.fc.timer_forecast(time.monotonic()))
 
-    def on_candidates(self, raw: bytes) -> None:
-        """Read in place and checked here, computed in the worker thread (torch releases the GIL, so odometry
-        forecasts go on); one arriving while a batch computes is refused at once, not queued."""
+    def _on_candidate_request(self, seq: int, raw) -> None:
+        """A ``~/candidates`` request taken by the candidate process (``raw``: its bytes in shared memory), read
+        in place and checked here (the process's reader thread), computed in the worker thread (torch releases
+        the GIL, so odometry forecasts go on); one arriving while a batch computes is refused at once."""
         msg = self.fc.candidate_request(raw)
         if isinstance(msg, Skip):
-            return self.report(msg)
-        answers = self._answers
-        if answers.failure is not None:
-            self._check_answers()
-            self.report(Skip("candidates_unavailable", f"dropped candidates: {answers.failure}; candidates are "
-                             "refused until the node is restarted", error=True))
-        elif not answers.ready.is_set():
-            self.report(Skip("candidates_not_ready", "dropped candidates: the candidate publisher process is "
-                             "still starting"))
-        elif not self._candidate_worker.submit(msg):
+            self.report(msg)
+            self._answers.release(seq)
+        elif not self._candidate_worker.submit((seq, msg)):
             self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
+            self._answers.release(seq)
 
-    def _candidates_job(self, msg) -> None:
-        """Computed into the shared buffer, published by the candidate publisher process (which acknowledges
-        before the next batch is accepted)."""
+    def _on_candidates_refused(self, what: str, nbytes: int) -> None:
+        if what == "busy":
+            self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
+        else:
+            self.report(Skip("candidates_bad", f"dropped candidates: a {nbytes}-byte message, larger than the "
+                             f"largest valid request ({self._answers.request_bytes} bytes)"))
+
+    def _candidates_job(self, item) -> None:
+        """Computed into the shared answer region, published by the candidate process (which acknowledges
+        before it takes the next request)."""
+        seq, msg = item
         dims = msg.layout.dim
         shape = (int(dims[0].size), int(dims[1].size), state.STATE_DIM)
         out = self._answers.array(shape)
-        if out is None:  # cannot happen within the checked bounds; kept as a guard
-            return self.report(Skip("candidates_too_large", f"dropped candidates: {shape} does not fit the "
-                                    "answer buffer"))
-        r = self.fc.candidates(msg, time.monotonic(), out=out)
-        out = None
+        r = (self.fc.candidates(msg, time.monotonic(), out=out) if out is not None else  # out: always, in bounds
+             Skip("candidates_too_large", f"dropped candidates: {shape} does not fit the answer region"))
+        out = msg = None
         if isinstance(r, Skip):
-            return self.report(r)
-        error = self._answers.publish(shape, [r.label, "step", "state"])
+            self.report(r)
+            return self._answers.release(seq)
+        error = self._answers.publish(seq, shape, [r.label, "step", "state"])
         if error is not None:
             return self.report(Skip("candidates_unavailable", f"dropped candidates: {error}", error=True))
         self.health.count("candidate_batches")
 
+    def _on_candidates_here(self, raw: bytes) -> None:
+        """``~/candidates`` while there is no candidate process: refused, naming why."""
+        if self._answers is None:
+            return self.report(Skip("no_model", "candidates ignored: no model loaded", error=True))
+        self.report(Skip("candidates_unavailable", f"dropped candidates: {self._answers.failure}; candidates "
+                         "are refused until the node is restarted", error=True))
+
     def _check_answers(self) -> None:
-        """The candidate publisher's state on /diagnostics; its end reported once, as an ERROR."""
+        """The candidate process's state on /diagnostics; its end reported once, as an ERROR, after which
+        this node takes ``~/candidates`` itself to refuse them."""
         answers = self._answers
         values = self.health.values
+        if answers is None or answers.failure is not None:
+            if self._refusing_sub is None:
+                self._refusing_sub = self.create_subscription(Float32MultiArray, "~/candidates",
+                                                              self._on_candidates_here, request_qos(), raw=True)
         if answers is None:
-            values["candidate_publisher"] = "none (no model)"
+            values["candidate_process"] = "none (no model)"
         elif answers.failure is not None:
-            values["candidate_publisher"] = f"failed: {answers.failure}"
+            values["candidate_process"] = f"failed: {answers.failure}"
             if not self._answers_reported:
                 self._answers_reported = True
-                self.health.problem("candidate_publisher_failed", f"{answers.failure}; candidates are refused "
+                self.health.problem("candidate_process_failed", f"{answers.failure}; candidates are refused "
                                     "until the node is restarted, odometry forecasts go on", ERROR)
         else:
-            values["candidate_publisher"] = f"{'running' if answers.ready.is_set() else 'starting'}, pid {answers.pid}"
+            values["candidate_process"] = f"{'running' if answers.ready.is_set() else 'starting'}, pid {answers.pid}"
 
     def publish(self, r) -> None:
         """A forecaster result: a :class:`~.forecaster.Forecast` published, a :class:`Skip` reported."""
