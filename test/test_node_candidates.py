@@ -74,7 +74,8 @@ def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, nod
 
     node = PredictorNode(namespace="cand_test", parameter_overrides=[
         Parameter("model_path", value=node_model), Parameter("odom_topic", value="/odom_cand_test"),
-        Parameter("motor_topic", value="/motor_cand_test"), Parameter("motor_stale_s", value=1e3)])
+        Parameter("motor_topic", value="/motor_cand_test"), Parameter("motor_stale_s", value=1e3),
+        Parameter("max_candidates", value=64)])
     answers = node._answers
     segment = Path(f"/dev/shm/{answers.segment}")
     topic = node.resolve_topic_name("~/candidate_forecasts")
@@ -98,6 +99,11 @@ def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, nod
         assert _wait(lambda: got, 60, ros_client.spin_for), (answers.failure, node.health.counts)
         assert _wait(lambda: node.health.counts.get("candidate_batches") == 1, 10)
         assert node.health.counts.get("candidates_busy") == 1, node.health.counts
+        # larger than the largest valid request (K 65 > max_candidates 64, and a label): refused by the process
+        big = np.concatenate([cand, cand[:1]])
+        pub.publish(serialize_message(convert.multiarray_out(big, ["x" * 4096, "step", "motor"])))
+        assert _wait(lambda: node.health.counts.get("candidates_bad") == 1, 20, ros_client.spin_for)
+        assert "larger than the largest valid request" in node.health.message
         want = node.fc.candidates(convert.RawMultiArray(raw), time.monotonic())
         assert want.states.shape == (64, 600, 13)
         labels = ["batch#5", "step", "state"]
@@ -112,7 +118,7 @@ def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, nod
     assert _gone(pid) and answers.proc.returncode == 0 and not segment.exists()
 
 
-def test_publisher_process_killed_candidates_refused_forecasts_go_on(tmp_path, node_model, make_feeder, ros_client):
+def test_candidate_process_killed_candidates_refused_forecasts_go_on(tmp_path, node_model, make_feeder, ros_client):
     """SIGKILL of the candidate process: the node logs and shows it (ERROR once, /diagnostics), takes
     ``~/candidates`` itself and refuses each later batch naming the cause, and its odometry forecasts go on;
     at the node's stop nothing is left (no child process, no shared memory)."""
