@@ -73,7 +73,7 @@ PARAMETERS = (
           range=(2, 1_000_000)),
     Param("max_candidates", 1024, "largest K accepted on ~/candidates", range=(1, 65536)),
     Param("candidate_memory_mb", 384, "MiB a ~/candidates batch may add to the node's memory: its controls and "
-          "results (K x T x 116 bytes: the request and the next in shared memory, their float64 copy, the "
+          "results (K x T x 116 bytes: the request and the next in shared memory, a float64 copy, the "
           "shared answer; the DDS and rclpy copies are the candidate process's) and, in the rest of "
           "90 % of it, the engine's buffers (the batch is computed in as many parts as that takes); a batch "
           "whose controls and results alone do not fit is refused", range=(4, 65536)),
