@@ -99,7 +99,7 @@ def main() -> None:
         while (node.count_subscribers(topic) < 1 or node.count_publishers(f"{node_ns}/candidates") < 1) and \
                 time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.1)
-        answers = getattr(node, "_answers", None)  # the candidate process, in versions with one
+        answers = getattr(node, "_candidate_process", None)  # the candidate process, in versions with one
         if answers is not None:
             answers.ready.wait(60)
         end = time.monotonic() + 2.0  # the writers match the readers

@@ -76,7 +76,7 @@ def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, nod
         Parameter("model_path", value=node_model), Parameter("odom_topic", value="/odom_cand_test"),
         Parameter("motor_topic", value="/motor_cand_test"), Parameter("motor_stale_s", value=1e3),
         Parameter("max_candidates", value=64)])
-    answers = node._answers
+    answers = node._candidate_process
     segment = Path(f"/dev/shm/{answers.segment}")
     topic = node.resolve_topic_name("~/candidate_forecasts")
     assert topic == "/cand_test/predictor_node/candidate_forecasts"

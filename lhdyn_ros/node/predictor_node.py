@@ -21,9 +21,8 @@ is younger than ``planned_controls_timeout_s``. Parameters: :mod:`.parameters` (
 ranges and choices; ``config/predictor.yaml`` is generated from them). The node is wiring only: parameters ->
 QoS -> callbacks -> publish; what it does with a message is :class:`.forecaster.Forecaster`'s. A candidate
 batch is received and answered by another process and computed in a thread of its own, so it never holds
-up the odometry forecasts. Bad input never
-crashes the node and never yields a NaN forecast: the message is dropped, a throttled warning names the
-cause, ``/diagnostics`` shows it, and forecasts resume with good data.
+up the odometry forecasts. Bad input never crashes the node and never yields a NaN forecast: the message is
+dropped, a throttled warning names the cause, ``/diagnostics`` shows it, and forecasts resume with good data.
 """
 from __future__ import annotations
 
@@ -86,16 +85,16 @@ class PredictorNode(Node):
         self.pub_path = self.create_publisher(Path, "~/forecast", _qos(p["qos_depth"]))
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", _qos(p["qos_depth"]))
         # candidate requests and answers: taken and published by a child process through shared memory
-        self._answers = None
-        self._answers_reported = False
+        self._candidate_process = None
+        self._candidate_process_reported = False
         self._refusing_sub = None  # ~/candidates in this node when there is no candidate process
         if self.fc.engine is not None:
             kt = forecaster.max_candidate_steps(p)
-            self._answers = CandidateProcess(
+            self._candidate_process = CandidateProcess(
                 self.get_name(), self.get_namespace(), self.resolve_topic_name("~/candidates"),
                 self.resolve_topic_name("~/candidate_forecasts"), kt * state.STATE_DIM, kt * 4,
                 self._on_candidate_request, self._on_candidates_refused)
-            self.health.values["candidate_buffer"] = f"/dev/shm/{self._answers.segment}"
+            self.health.values["candidate_buffer"] = f"/dev/shm/{self._candidate_process.segment}"
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         # before odometry: the executor serves ready subscriptions in creation order, so motor speeds stay fresh
@@ -104,7 +103,7 @@ class PredictorNode(Node):
                                                   _qos(p["odom_qos_depth"], reliable_in))
         self._drain_limit = 4 * int(p["odom_qos_depth"]) if p["forecast_newest_only"] else 0
         self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, _qos(p["qos_depth"]))
-        self._check_answers()
+        self._check_candidate_process()
         self.create_service(GetPlan, "~/get_forecast", self.on_get_forecast, qos_profile=_qos(p["service_qos_depth"]))
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         if p["publish_mode"] == "rate":
@@ -169,17 +168,17 @@ class PredictorNode(Node):
         msg = self.fc.candidate_request(raw)
         if isinstance(msg, Skip):
             self.report(msg)
-            self._answers.release(seq)
+            self._candidate_process.release(seq)
         elif not self._candidate_worker.submit((seq, msg)):
             self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
-            self._answers.release(seq)
+            self._candidate_process.release(seq)
 
     def _on_candidates_refused(self, what: str, nbytes: int) -> None:
         if what == "busy":
             self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
         else:
             self.report(Skip("candidates_bad", f"dropped candidates: a {nbytes}-byte message, larger than the "
-                             f"largest valid request ({self._answers.request_bytes} bytes)"))
+                             f"largest valid request ({self._candidate_process.request_bytes} bytes)"))
 
     def _candidates_job(self, item) -> None:
         """Computed into the shared answer region, published by the candidate process (which acknowledges
@@ -187,44 +186,44 @@ class PredictorNode(Node):
         seq, msg = item
         dims = msg.layout.dim
         shape = (int(dims[0].size), int(dims[1].size), state.STATE_DIM)
-        out = self._answers.array(shape)
+        out = self._candidate_process.array(shape)
         r = (self.fc.candidates(msg, time.monotonic(), out=out) if out is not None else  # out: always, in bounds
              Skip("candidates_too_large", f"dropped candidates: {shape} does not fit the answer region"))
         out = msg = None
         if isinstance(r, Skip):
             self.report(r)
-            return self._answers.release(seq)
-        error = self._answers.publish(seq, shape, [r.label, "step", "state"])
+            return self._candidate_process.release(seq)
+        error = self._candidate_process.publish(seq, shape, [r.label, "step", "state"])
         if error is not None:
             return self.report(Skip("candidates_unavailable", f"dropped candidates: {error}", error=True))
         self.health.count("candidate_batches")
 
     def _on_candidates_here(self, raw: bytes) -> None:
         """``~/candidates`` while there is no candidate process: refused, naming why."""
-        if self._answers is None:
+        if self._candidate_process is None:
             return self.report(Skip("no_model", "candidates ignored: no model loaded", error=True))
-        self.report(Skip("candidates_unavailable", f"dropped candidates: {self._answers.failure}; candidates "
+        self.report(Skip("candidates_unavailable", f"dropped candidates: {self._candidate_process.failure}; candidates "
                          "are refused until the node is restarted", error=True))
 
-    def _check_answers(self) -> None:
+    def _check_candidate_process(self) -> None:
         """The candidate process's state on /diagnostics; its end reported once, as an ERROR, after which
         this node takes ``~/candidates`` itself to refuse them."""
-        answers = self._answers
+        cp = self._candidate_process
         values = self.health.values
-        if answers is None or answers.failure is not None:
+        if cp is None or cp.failure is not None:
             if self._refusing_sub is None:
                 self._refusing_sub = self.create_subscription(Float32MultiArray, "~/candidates",
                                                               self._on_candidates_here, request_qos(), raw=True)
-        if answers is None:
+        if cp is None:
             values["candidate_process"] = "none (no model)"
-        elif answers.failure is not None:
-            values["candidate_process"] = f"failed: {answers.failure}"
-            if not self._answers_reported:
-                self._answers_reported = True
-                self.health.problem("candidate_process_failed", f"{answers.failure}; candidates are refused "
+        elif cp.failure is not None:
+            values["candidate_process"] = f"failed: {cp.failure}"
+            if not self._candidate_process_reported:
+                self._candidate_process_reported = True
+                self.health.problem("candidate_process_failed", f"{cp.failure}; candidates are refused "
                                     "until the node is restarted, odometry forecasts go on", ERROR)
         else:
-            values["candidate_process"] = f"{'running' if answers.ready.is_set() else 'starting'}, pid {answers.pid}"
+            values["candidate_process"] = f"{'running' if cp.ready.is_set() else 'starting'}, pid {cp.pid}"
 
     def publish(self, r) -> None:
         """A forecaster result: a :class:`~.forecaster.Forecast` published, a :class:`Skip` reported."""
@@ -258,13 +257,13 @@ class PredictorNode(Node):
         return response
 
     def publish_diagnostics(self) -> None:
-        self._check_answers()
+        self._check_candidate_process()
         self.pub_diag.publish(self.health.diagnostics(self.get_clock().now().to_msg()))
 
     def destroy_node(self):
         self._candidate_worker.stop()
-        if self._answers is not None:
-            self._answers.close()
+        if self._candidate_process is not None:
+            self._candidate_process.close()
         try:
             if self._trace is not None:
                 self._trace.write()
