@@ -54,8 +54,18 @@ def _wait(cond, timeout: float, spin=None) -> bool:
     return cond()
 
 
+@pytest.fixture(scope="module", autouse=True)
+def own_domain():
+    """This module's nodes on a DDS domain of their own: a SIGKILLed participant stays in the others'
+    discovery until its lease ends (20 s), and its endpoints would match the next tests' clients."""
+    before = os.environ["ROS_DOMAIN_ID"]
+    os.environ["ROS_DOMAIN_ID"] = str(200 + os.getpid() % 30)
+    yield
+    os.environ["ROS_DOMAIN_ID"] = before
+
+
 @pytest.fixture(scope="module")
-def ros_client():
+def ros_client(own_domain):
     rclpy.init()
     client = ReplayClient()
     yield client
