@@ -134,17 +134,23 @@ def test_candidates_share_one_history_and_longer_history_is_cut():
         eng.forecast(h, u[..., :3])
 
 
-def test_physics_prior_with_a_zero_residual_is_the_fitted_physics():
-    from lhdyn_ros.baselines import NominalPhysics
-
+def _zero_residual(**options):
+    """A decoupled TCN with the physics prior (:data:`PHYSICS`) whose networks output zero: the prior alone."""
     m = M.build_model(M.preset("compact", attitude_frame="body", velocity_frame="body", rate_prior="midpoint",
-                               prior="physics"))
+                               prior="physics", **options))
     m.set_physics_prior(PHYSICS)
     m.eval()
     with torch.no_grad():
         for net in (m.velocity_net, m.attitude_net):
             net.decoder.out.weight.zero_()
             net.decoder.out.bias.zero_()
+    return m
+
+
+def test_physics_prior_with_a_zero_residual_is_the_fitted_physics():
+    from lhdyn_ros.baselines import NominalPhysics
+
+    m = _zero_residual()
     h, u = _inputs(4, steps=30)
     with torch.no_grad():
         ref = rollout.unroll(NominalPhysics(0.01, PHYSICS), h[:, -1:], u)
@@ -162,14 +168,7 @@ def test_observer_with_a_zero_residual_is_physics_plus_observer():
     """The observer model's prior is the physics + observer baseline; the held disturbance is the history's."""
     from lhdyn_ros.baselines import NominalPhysics
 
-    m = M.build_model(M.preset("compact", attitude_frame="body", velocity_frame="body", rate_prior="midpoint",
-                               prior="physics", observer=True))
-    m.set_physics_prior(PHYSICS)
-    m.eval()
-    with torch.no_grad():
-        for net in (m.velocity_net, m.attitude_net):
-            net.decoder.out.weight.zero_()
-            net.decoder.out.bias.zero_()
+    m = _zero_residual(observer=True)
     # a smooth history (an observer over white-noise rows would see huge disturbances)
     t = torch.arange(20, dtype=torch.float32)[None, :, None] * 0.01
     h, u = _inputs(4, steps=30)
