@@ -132,25 +132,27 @@ OBSERVER_LABEL = "physics + observer"
 
 
 def count_worse(results: dict, baseline_labels: list) -> dict:
-    """Per model label: the flights on which one of ``baseline_labels`` does better on a verdict metric."""
-    from lhdyn_ros.evaluate import VERDICT_METRICS
+    """Per model label: the flights on which one of ``baseline_labels`` does better on a verdict metric
+    (:func:`lhdyn_ros.evaluate.worse_metrics`)."""
+    from lhdyn_ros.evaluate import worse_metrics
 
     out = {}
     for res in results.values():
-        labels = [c["label"] for c in res["candidates"]]
-        base = [labels.index(b) for b in baseline_labels]
+        learned = [bool(c["model"]) for c in res["candidates"]]
+        baseline = [c["label"] in baseline_labels for c in res["candidates"]]
         for r in res["flights"]:
-            best = {k: min(r["results"][i][k] for i in base) for k in VERDICT_METRICS}
-            for c, x in zip(res["candidates"], r["results"]):
-                if c["model"]:
-                    out[c["label"]] = out.get(c["label"], 0) + any(x[k] > best[k] for k in VERDICT_METRICS)
+            for c, marks in zip(res["candidates"], worse_metrics(r["results"], learned, baseline)):
+                if marks is not None:
+                    out[c["label"]] = out.get(c["label"], 0) + bool(marks)
     return out
 
 
 def pool(overall: list) -> dict:
     """Window-weighted means of per-regime overall metrics: the metrics over all windows of all regimes."""
+    from lhdyn_ros.evaluate import VERDICT_METRICS
+
     n = sum(o["windows"] for o in overall)
-    return {k: sum(o[k] * o["windows"] for o in overall) / n for k in ("dv", "dw", "dq", "dp_final")}
+    return {k: sum(o[k] * o["windows"] for o in overall) / n for k in VERDICT_METRICS}
 
 
 def main(argv=None) -> int:

@@ -183,12 +183,18 @@ def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=
 def worse_than_baseline(candidates, results) -> list:
     """Per candidate: the :data:`VERDICT_METRICS` on which a learned model does worse than the best
     baseline of the same flight (``[]`` = no worse on any), ``None`` for a baseline or without baselines."""
-    base = [r for c, r in zip(candidates, results) if c.info is None]
+    learned = [c.info is not None for c in candidates]
+    return worse_metrics(results, learned, [not x for x in learned])
+
+
+def worse_metrics(results, learned, baseline) -> list:
+    """:func:`worse_than_baseline` on one flight's metric dicts: for each ``learned`` entry the
+    :data:`VERDICT_METRICS` on which the best of the ``baseline`` entries does better (flags per entry)."""
+    base = [r for r, b in zip(results, baseline) if b]
     if not base:
-        return [None] * len(candidates)
+        return [None] * len(results)
     best = {k: min(r[k] for r in base) for k in VERDICT_METRICS}
-    return [[k for k in VERDICT_METRICS if r[k] > best[k]] if c.info is not None else None
-            for c, r in zip(candidates, results)]
+    return [[k for k in VERDICT_METRICS if r[k] > best[k]] if m else None for r, m in zip(results, learned)]
 
 
 def evaluate_models(dataset, model_paths, labels=None, protocol="coupled", baselines=BASELINES, split="test",
