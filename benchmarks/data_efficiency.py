@@ -78,18 +78,17 @@ def main(argv=None) -> int:
     import torch
 
     from lhdyn_ros import checkpoint
-    from lhdyn_ros.train import TrainConfig, train
+    from lhdyn_ros.model import ModelConfig
+    from lhdyn_ros.train import _MODEL_FIELDS as MODEL_FIELDS, TrainConfig, train
 
     torch.set_num_threads(a.threads)
     data, out = Path(a.data), Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     test = data / "ds" / "unseen-vehicle"
-    mcfg = checkpoint.read_checkpoint(a.init)["config"]
-    opts = dict(encoder=mcfg["encoder"], predictor=mcfg["predictor"], history=mcfg["history"],
-                inputs=",".join(mcfg["inputs"]), attitude_frame=mcfg["attitude_frame"],
-                velocity_frame=mcfg["velocity_frame"], rate_prior=mcfg["rate_prior"],
-                prior=mcfg.get("prior", "none"), observer=mcfg.get("observer", False), detach_attitude=True,
-                out_lr_scale=0.03, loss=a.loss)
+    # from scratch: every model option of --init (the fields lhdyn train --init takes from a checkpoint)
+    mcfg = ModelConfig.from_dict(checkpoint.read_checkpoint(a.init)["config"])
+    opts = {f: ",".join(mcfg.inputs) if f == "inputs" else getattr(mcfg, f) for f in MODEL_FIELDS}
+    opts.update(detach_attitude=True, out_lr_scale=0.03, loss=a.loss)
     rows = []
     for minutes in a.minutes:
         ds = subset(data / "ds" / "train-large", out / f"ds_{minutes:g}min", minutes)
