@@ -84,7 +84,6 @@ def test_resume_after_kill_continues_from_the_saved_step(dataset, tmp_path):
     assert proc.returncode == -signal.SIGKILL
     saved = checkpoint.read_checkpoint(last)["train"]["step"]  # still loadable after the kill
     assert 30 <= saved < 3000
-    assert not [p for p in run.iterdir() if ".tmp" in p.name]
     target = saved + 20
     res = subprocess.run(_cmd(*args[:4], "--iterations", target, "--resume", "--threads", 1, "--quiet"),
                          env=env, capture_output=True, text=True, timeout=300)
@@ -95,6 +94,8 @@ def test_resume_after_kill_continues_from_the_saved_step(dataset, tmp_path):
     steps = [h["step"] for h in blob["train"]["history"]]
     assert steps[0] == 0 and steps[-1] == target and saved in steps
     assert blob["train"]["config"]["unroll"] == 3  # the saved options win
+    # a kill mid-write may leave the temporary file; the resumed run removes it
+    assert not [p for p in run.iterdir() if ".tmp" in p.name]
 
 
 def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(dataset, tmp_path, capsys):
@@ -223,3 +224,14 @@ def test_tensorboard_curves_are_the_history(dataset, tmp_path, capsys, monkeypat
     line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "nowhere"), "--out", str(run),
                                     "--tensorboard", str(tb)])
     assert "--tensorboard" in line and "tensorboard package" in line
+
+
+def test_clean_stale_removes_a_dead_writers_temporary_file_and_keeps_a_live_one(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".last.pt.tmp{dead.pid}"
+    live = tmp_path / f".model.pt.tmp{os.getppid()}"
+    for p in (stale, live):
+        p.write_bytes(b"torn")
+    assert checkpoint.clean_stale(tmp_path) == 1
+    assert not stale.exists() and live.exists()
