@@ -130,6 +130,21 @@ def test_flight_tracks_its_trajectory_with_drag_and_wind():
     assert np.abs(gt["wind"]).max() > 0.05  # Dryden wind is on
     assert np.all(np.abs(np.linalg.norm(gt["q"], axis=1) - 1) < 1e-9)
     assert 200 < gt["u"].mean() < 1500
+    assert gt["retries"] == [] and gt["speed_flown"] == 5.0 and gt["tracking_m"] < 0.5
+
+
+def test_a_flight_not_flown_as_planned_is_flown_again_slower(monkeypatch):
+    # the large vehicle loses this 6.4 m/s min-snap plan in gusts (mean 20.9 m/s, 34 m from the reference)
+    plan = simulate.Plan(56, "x", "minsnap", 6.401, 30.0, 2132154065, "train", "mcap", wind="gusty",
+                         vehicle="large")
+    gt = simulate.simulate_flight(plan)
+    assert len(gt["retries"]) == 1 and gt["retries"][0].startswith("not followed at 6.40 m/s")
+    assert gt["speed_flown"] == pytest.approx(0.75 * 6.401)
+    assert np.linalg.norm(gt["v"], axis=1).mean() < simulate.FOLLOW_SPEED * gt["speed_flown"]
+    monkeypatch.setattr(simulate, "FOLLOW_DISTANCE", 0.0)  # nothing is followed that closely
+    with pytest.raises(LhdynError, match="not flown as planned at any speed tried") as err:
+        simulate.simulate_flight(simulate.Plan(0, "x", "circle", 2.0, 1.0, 1, "train", "mcap"))
+    assert str(err.value).count("not followed at") == 4
 
 
 def test_bad_arguments(capsys, tmp_path):

@@ -41,6 +41,10 @@ RECORD_HZ = 200
 T0_NS = 1_700_000_000 * 1_000_000_000  # bag clock of flight 0; flight i starts 1000 s later per index
 MAX_ACCEL = 15.0  # m/s^2, the harmonic trajectories are scaled to stay below this
 HOVER_SPEED = 0.3  # m/s, the hover family's target mean speed is capped at this
+#: a flight is kept only if it followed its plan: mean flown speed at most FOLLOW_SPEED x max(target, 1 m/s)
+#: and median distance to the reference at most FOLLOW_DISTANCE; otherwise it is flown again, slower
+FOLLOW_SPEED = 1.5
+FOLLOW_DISTANCE = 2.0  # m
 
 
 @dataclass(frozen=True)
@@ -201,7 +205,8 @@ def _minsnap(points, speed, rng, seconds):
     """A min-snap reference through ``points`` whose speed stays below :func:`v_max`.
 
     RotorPy's MinSnap does not enforce its ``v_max``: a short segment can make the reference several times
-    faster than planned. Such a plan is re-timed slower (v_avg x 0.8, up to 8 times) until it stays below.
+    faster than planned. Such a plan is re-timed slower (v_avg x 0.8, up to 8 times) until it stays below;
+    one still above after that is returned as it is (:func:`simulate_flight` checks and draws another).
     """
     from rotorpy.trajectories.minsnap import MinSnap
 
@@ -323,10 +328,17 @@ def simulate_flight(plan: Plan) -> dict:
     from rotorpy.vehicles.multirotor import Multirotor
 
     speed = plan.speed
-    for attempt in range(4):  # an unflyable plan is retried slower, deterministically
+    retries = []  # why each earlier attempt was not kept
+    for attempt in range(4):  # a plan that was not flown as planned is retried slower, deterministically
         rng = np.random.default_rng([plan.seed, attempt])
         np.random.seed(int(rng.integers(2 ** 31)))  # Dryden gusts draw from numpy's global generator
         traj = make_trajectory(plan.family, speed, rng, plan.seconds)
+        if plan.family in ("minsnap", "racetrack"):
+            peak = reference_peak_speed(traj, plan.seconds)
+            if peak > v_max(speed):
+                retries.append(f"reference peak {peak:.1f} m/s over v_max {v_max(speed):.1f} at {speed:.2f} m/s")
+                speed *= 0.75
+                continue
         params = vehicle_params(plan.vehicle, plan.spread, rng)
         vehicle = Multirotor(params, aero=True)
         controller = SE3Control(params)
@@ -336,18 +348,21 @@ def simulate_flight(plan: Plan) -> dict:
         n_rec = int(round(plan.seconds * RECORD_HZ)) + 1
         every = PHYSICS_HZ // RECORD_HZ
         rec = np.zeros((n_rec, 3 + 3 + 4 + 3 + 4 + 3))
+        ref = np.zeros((n_rec, 3))  # the reference position at the record times, m world
         ok = True
         for k in range((n_rec - 1) * every + 1):
             t = k * dt
             st = vehicle._unpack_state(s)
+            flat = traj.update(t)
             if k % every == 0:
                 rec[k // every] = np.concatenate([st["x"], st["v"], quat.from_xyzw(st["q"]), st["w"],
                                                   st["rotor_speeds"], s[13:16]])
+                ref[k // every] = flat["x"]
             if k == (n_rec - 1) * every:
                 break
             s[13:16] = wind.update(t, st["x"])
             st["wind"] = s[13:16]
-            cmd = controller.update(t, st, traj.update(t))["cmd_motor_speeds"]
+            cmd = controller.update(t, st, flat)["cmd_motor_speeds"]
             cmd = np.clip(cmd, vehicle.rotor_speed_min, vehicle.rotor_speed_max)
             f = lambda y: vehicle._s_dot_fn(t, y, cmd)  # noqa: E731 - RK4 on RotorPy's own dynamics
             k1 = f(s)
@@ -359,16 +374,25 @@ def simulate_flight(plan: Plan) -> dict:
             if not np.all(np.isfinite(s)) or np.linalg.norm(s[3:6]) > 40 or np.linalg.norm(s[10:13]) > 40:
                 ok = False
                 break
-        if ok:
-            break
+        if not ok:
+            retries.append(f"diverged at {speed:.2f} m/s")
+        else:
+            mean_speed = float(np.linalg.norm(rec[:, 3:6], axis=1).mean())
+            distance = float(np.median(np.linalg.norm(rec[:, 0:3] - ref, axis=1)))
+            if mean_speed > FOLLOW_SPEED * max(speed, 1.0) or distance > FOLLOW_DISTANCE:
+                retries.append(f"not followed at {speed:.2f} m/s (mean speed {mean_speed:.1f} m/s, median "
+                               f"distance to the reference {distance:.1f} m)")
+            else:
+                break
         speed *= 0.75
     else:
-        raise LhdynError(f"flight {plan.name} ({plan.family}) diverged at every speed tried", "simulate",
-                         hint="try another --seed")
+        raise LhdynError(f"flight {plan.name} ({plan.family}) was not flown as planned at any speed tried: "
+                         + "; ".join(retries), "simulate", hint="try another --seed")
     t = np.arange(n_rec) / RECORD_HZ
     q = quat.make_continuous(rec[:, 6:10])
     return {"t": t, "p": rec[:, 0:3], "v": rec[:, 3:6], "q": q, "w": rec[:, 10:13], "u": rec[:, 13:17],
-            "wind": rec[:, 17:20], "speed_flown": speed, "vehicle_params": _summary(params)}
+            "wind": rec[:, 17:20], "speed_flown": speed, "vehicle_params": _summary(params),
+            "tracking_m": distance, "retries": retries}
 
 
 def write_flight_bag(path, storage, gt, t0_ns, rng, noise: Noise = NOISE, odom_topic="/odom",
@@ -460,6 +484,7 @@ def run_plan(plan: Plan, out_dir: str) -> dict:
     speed = np.linalg.norm(gt["v"], axis=1)
     entry = asdict(plan)
     entry.update({"bag": bag, "ground_truth": gt_file, "t0_ns": int(t0_ns), "speed_flown": gt["speed_flown"],
+                  "retries": gt["retries"], "tracking_m": gt["tracking_m"],
                   "mean_speed": float(speed.mean()), "max_speed": float(speed.max()),
                   "duration_s": float(gt["t"][-1]), "vehicle_params": gt["vehicle_params"],
                   "wind_rms": float(np.sqrt(np.mean(np.sum(gt["wind"] ** 2, axis=1)))), "sim_wall_s": sim_wall})
