@@ -16,8 +16,9 @@ Both are ``nn.Module`` s with the learned models' call signature (window rows ->
   ``b`` a constant torque bias. Mass, thrust coefficient and inertia are not separately identifiable from
   motion alone; these combinations are. Integration per step (semi-implicit Euler):
   ``v' = v + a dt``, ``ω' = ω + ω̇ dt``, ``q' = q ⊗ exp((ω + ω')/2 dt)``.
-- ``NominalPhysics(..., observer_history=H)`` ("physics + observer"): the same model plus the disturbance
-  of :func:`window_disturbance`, estimated from the forecast's history window and held over the forecast.
+- ``NominalPhysics(..., observer_history=H)`` ("physics + observer"): the same model started from the
+  observer's estimate of the last state, plus its disturbance (:func:`window_estimate`, over the forecast's
+  history window), held over the forecast.
 """
 from __future__ import annotations
 
@@ -74,33 +75,88 @@ def body_accelerations(last_rows, c_thrust, drag, mixer, gyro, bias):
     return f, u2 @ mixer.T + gyro * _gyro(w) + bias
 
 
-def window_disturbance(rows, g, c_thrust, drag, mixer, gyro, bias, dt: float):
-    """The disturbance observer: the specific force (B, 3), m/s² in the body frame of the window's last row,
-    that the nominal model leaves unexplained over a window ``(B, H, 17)``, ``H >= 3``.
+#: the observer keeps its disturbance in proportion to how far it stands out of its own noise: scaled by
+#: ``max(0, 1 - SHRINK² tr(Var d̂) / |d̂|²)`` (positive-part James-Stein; 0 below SHRINK standard errors)
+OBSERVER_SHRINK = 2.0
 
-    The residual ``v_k - dt Σ_{j<k} a_j`` of the measured world velocity against the nominal model's
-    accelerations ``a_j`` (rows ``j < k``) is fitted with a straight line in time by least squares; its
-    slope is the disturbance. (A least-squares slope over H samples has 12/(H²-1) the variance of the
-    two-point difference that the mean of the per-step residuals is.) A forecast holds it constant: a
-    thrust-to-mass ratio unlike the fitted one, and slowly varying wind. Body rates get no such term: the
-    torques that the controller commands change within the horizon, and holding their window mean made the
-    rate forecasts worse (docs/training.md)."""
+
+def _line_fit(r, dt: float):
+    """Least-squares line through ``r`` (B, H, 3) sampled every ``dt``: slope (B, 3), the variance of each
+    slope component (B, 3), the mean (B, 3), the last sample's time from the window's middle (s) and the
+    variance of the scatter about the line (B, 3)."""
+    H = r.shape[1]
+    k = (torch.arange(H, dtype=r.dtype, device=r.device) - (H - 1) / 2.0) * dt
+    sxx = (k * k).sum()
+    mean = r.mean(1)
+    slope = (r * (k / sxx).view(1, H, 1)).sum(1)
+    scatter = r - mean.unsqueeze(1) - slope.unsqueeze(1) * k.view(1, H, 1)
+    s2 = (scatter * scatter).sum(1) / (H - 2)
+    return slope, s2 / sxx, mean, k[-1], s2
+
+
+def _white_variance(x):
+    """Variance of white measurement noise on ``x`` (B, H, 3) from its second differences (6 σ² each)."""
+    d2 = x[:, 2:] - 2.0 * x[:, 1:-1] + x[:, :-2]
+    return (d2 * d2).mean(1) / 6.0
+
+
+def _quadratic_end_weights(H: int, like) -> torch.Tensor:
+    """Weights (H,) whose dot product with H samples is the least-squares parabola's value at the last one."""
+    t = np.arange(H, dtype=np.float64) - (H - 1)
+    design = np.stack([np.ones(H), t, t * t], axis=1)
+    return torch.tensor(np.linalg.pinv(design)[0], dtype=like.dtype, device=like.device)
+
+
+def window_estimate(rows, g, c_thrust, drag, mixer, gyro, bias, dt: float):
+    """The observer over a window ``(B, H, 17)``, ``H >= 3``: ``(d, v, w)`` = the disturbance (B, 3), m/s² in
+    the body frame of the last row, and the last row's velocity (m/s world) and body rates (rad/s body) as
+    estimated from the whole window.
+
+    Velocity: the residual ``r_k = v_k - dt Σ_{j<k} a_j`` of the measured world velocity against the nominal
+    model's accelerations ``a_j`` (rows ``j < k``; the last row's u is not used) is fitted with a straight
+    line in time by least squares. Its slope is the disturbance, shrunk by its own standard error
+    (:data:`OBSERVER_SHRINK`): a slope within the noise of 20 noisy rows is no evidence of a force. A
+    forecast holds it constant: a thrust-to-mass ratio unlike the fitted one, and slowly varying wind. The
+    line's value at the last row, plus the model's accelerations, estimates the last velocity (an end-point
+    variance 0.19 of one sample's at H = 20); it replaces the measurement in proportion to how much of the
+    scatter about the line is white measurement noise (from second differences), so a window the line does
+    not fit keeps its measurement. Body rates: the same residual ``ω_k - dt Σ_{j<k} ω̇_j`` fitted with a
+    parabola (the commanded torques curve it within 0.2 s), its value at the last row; no held term."""
     B, H, _ = rows.shape
     flat = rows.reshape(B * H, -1)
-    f, _ = body_accelerations(flat, c_thrust, drag, mixer, gyro, bias)
+    f, w_dot = body_accelerations(flat, c_thrust, drag, mixer, gyro, bias)
     a = (g + quat.rotate(flat[:, state.Q], f)).reshape(B, H, 3)
-    k = torch.arange(H, dtype=rows.dtype, device=rows.device)
-    k = k - k.mean()
-    weights = (k / (dt * (k * k).sum())).view(1, H, 1)
-    before = nn.functional.pad(torch.cumsum(a[:, :-1], dim=1), (0, 0, 1, 0))  # Σ_{j<k} a_j (the last row's u unused)
-    slope = ((rows[..., state.V] - dt * before) * weights).sum(1)
-    return quat.rotate_inverse(rows[:, -1, state.Q], slope)
+
+    def before(x):  # Σ_{j<k} x_j for each k
+        return nn.functional.pad(torch.cumsum(x[:, :-1], dim=1), (0, 0, 1, 0))
+
+    sum_a = before(a)
+    slope, var, mean, k_last, scatter = _line_fit(rows[..., state.V] - dt * sum_a, dt)
+    keep = 1.0 - OBSERVER_SHRINK ** 2 * var.sum(1, keepdim=True) / (slope * slope).sum(1, keepdim=True).clamp_min(1e-12)
+    slope = slope * keep.clamp_min(0.0)
+    v_fit = mean + slope * k_last + dt * sum_a[:, -1]
+    trust = (_white_variance(rows[..., state.V]) / scatter.clamp_min(1e-12)).clamp(0.0, 1.0)
+    v_last = rows[:, -1, state.V]
+    v = v_last + trust * (v_fit - v_last)
+    sum_w = before(w_dot.reshape(B, H, 3))
+    weights = _quadratic_end_weights(int(H), rows).view(1, H, 1)
+    w = ((rows[..., state.W] - dt * sum_w) * weights).sum(1) + dt * sum_w[:, -1]
+    return quat.rotate_inverse(rows[:, -1, state.Q], slope), v, w
+
+
+def observed_start(rows, v, w):
+    """``rows`` with the last row's velocity and body rates replaced by the observer's estimates."""
+    last = rows[:, -1:].clone()
+    last[..., state.V] = v.unsqueeze(1)
+    last[..., state.W] = w.unsqueeze(1)
+    return torch.cat([rows[:, :-1], last], dim=1)
 
 
 class NominalPhysics(nn.Module):
     """Rigid-body quadrotor with linear drag (coefficients from :func:`fit_physics`); with
-    ``observer_history`` H, plus the disturbance of :func:`window_disturbance` over the last H rows of the
-    forecast's history (pass it as ``disturbance``; :func:`lhdyn_ros.rollout.unroll` does)."""
+    ``observer_history`` H, started from the observer's state estimate and with its disturbance
+    (:func:`window_estimate` over the last H rows of the forecast's history; :func:`lhdyn_ros.rollout.unroll`
+    applies :meth:`observe`)."""
 
     def __init__(self, dt: float, params: dict, observer_history: int = 0):
         super().__init__()
@@ -112,17 +168,18 @@ class NominalPhysics(nn.Module):
         for k in ("g", "c_thrust", "drag", "mixer", "gyro", "bias"):
             self.register_buffer(k, torch.tensor(params[k], dtype=torch.float32))
 
-    def disturbance(self, rows):
-        """``(B, 3)`` :func:`window_disturbance` of the window ``rows``, times dt (the per-step increment)."""
-        return window_disturbance(rows, self.g, self.c_thrust, self.drag, self.mixer, self.gyro, self.bias,
-                                  self.dt) * self.dt
+    def observe(self, rows):
+        """``(rows with the estimated last state, dt d (B, 3))`` of :func:`window_estimate` over ``rows``."""
+        d, v, w = window_estimate(rows, self.g, self.c_thrust, self.drag, self.mixer, self.gyro, self.bias,
+                                  self.dt)
+        return observed_start(rows, v, w), d * self.dt
 
     def forward(self, rows, att_rows=None, disturbance=None):
         last = rows[:, -1]
         v, q, w = last[:, state.V], last[:, state.Q], last[:, state.W]
         f_body, w_dot = body_accelerations(last, self.c_thrust, self.drag, self.mixer, self.gyro, self.bias)
         if self.cfg.observer:
-            d = self.disturbance(rows) if disturbance is None else disturbance
+            d = self.observe(rows)[1] if disturbance is None else disturbance
             f_body = f_body + d / self.dt
         a = self.g + quat.rotate(q, f_body)
         v_next = v + a * self.dt

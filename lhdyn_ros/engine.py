@@ -493,9 +493,10 @@ class ForecastEngine:
     def _exact_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         (R,) = self._get_buffers(hist.shape[0], fut.shape[1])
         H, T = self.history, fut.shape[1]
+        hist, extra = rollout.observe(self.model, hist)
         R[:, :H] = hist
         R[:, H:, state.U] = fut
-        dist = self.model.disturbance(hist) if rollout.observes(self.model) else None
+        dist = extra.get("disturbance")
         for i in range(T):
             window = R[:, i:i + H]
             R[:, H + i, :state.STATE_DIM] = rollout.step(self.model, window, self.dt, disturbance=dist)
@@ -504,6 +505,7 @@ class ForecastEngine:
     def _fast_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         S, bufs = self._get_buffers(hist.shape[0], fut.shape[1])
         H, T, f = self.history, fut.shape[1], self._fast
+        hist, extra = rollout.observe(self.model, hist)
         S[:, :H, _S_V] = hist[:, :, state.V]
         S[:, :H, _S_W] = hist[:, :, state.W]
         S[:, :H, _S_Q] = hist[:, :, state.Q]
@@ -513,8 +515,8 @@ class ForecastEngine:
         if vel_body:
             S[:, :H, _S_VB] = quat.rotate_inverse(hist[:, :, state.Q], hist[:, :, state.V])
         f.init_levels(S, bufs, H)
-        observer = rollout.observes(self.model)
-        dist = self.model.disturbance(hist).unsqueeze(2) if observer else f.no_dist
+        observer = "disturbance" in extra
+        dist = extra["disturbance"].unsqueeze(2) if observer else f.no_dist
         _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.Amap,
                          f.slope, H - 1, T, f.kernel, vel_body, RATE_PRIORS.index(self.cfg.rate_prior),
                          self.dt, f.prior, f.Pmap, f.roll1, f.roll2, observer, dist)

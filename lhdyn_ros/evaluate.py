@@ -28,8 +28,8 @@ from .data.windows import WindowSet
 from .engine import check_weights
 from .errors import DataError, ModelError, UsageError
 
-#: constant velocity; nominal physics; physics + observer (the disturbance of the history window held,
-#: :func:`lhdyn_ros.baselines.window_disturbance`, over :data:`OBSERVER_HISTORY` rows)
+#: constant velocity; nominal physics; physics + observer (started from the observer's state estimate, the
+#: disturbance held: :func:`lhdyn_ros.baselines.window_estimate` over :data:`OBSERVER_HISTORY` rows)
 BASELINES = ("constant", "physics", "observer")
 OBSERVER_HISTORY = state.HISTORY
 #: metrics on which a learned model must be no worse than the best baseline, per flight

@@ -13,8 +13,9 @@ The graph is :func:`lhdyn_ros.rollout.step` of the model (eval mode, float32):
 ``B`` is free; ``H`` is the model's history. A T-step forecast repeats the graph, sliding the window by one
 row ``[next_state, u_k]`` each step (what :func:`lhdyn_ros.rollout.unroll` does). A model with an observer
 (metadata ``observer`` = 1) has a second input ``history``, (B, H, 17): the forecast's first window, the
-recorded one, from which the held disturbance is estimated; pass the same rows as ``window`` at the first
-step and keep passing them while ``window`` slides. The file's metadata
+recorded one, from which the held disturbance and the estimated last state are computed; pass the same rows
+as ``window`` at the first step and keep passing them while ``window`` slides (the graph puts the estimate
+in place of the recorded last row wherever that row is in ``window``). The file's metadata
 (``metadata_props``) records ``dt``, ``history``, the row columns and the source checkpoint's SHA-256.
 After writing, the graph is run with onnxruntime (when installed) on a probe window and compared with the
 eager step.
@@ -48,8 +49,13 @@ class OneStep(torch.nn.Module):
         self.model = model
 
     def forward(self, window, history=None):
-        d = self.model.disturbance(history) if history is not None else None
-        return rollout.step(self.model, window, disturbance=d)
+        if history is None:
+            return rollout.step(self.model, window)
+        start, extra = rollout.observe(self.model, history)
+        # rows of the window equal to the recorded last row are that row: the observer's estimate replaces it
+        recorded = (window == history[:, -1:]).all(dim=2, keepdim=True)
+        window = torch.where(recorded, start[:, -1:], window)
+        return rollout.step(self.model, window, **extra)
 
 
 def input_names(model) -> list:
@@ -112,17 +118,18 @@ def export_onnx(model_path, out_path) -> dict:
 
 
 def check_onnx(onnx_path, model, batch: int = 3) -> float | None:
-    """Max |onnxruntime - eager step| on a probe window; ModelError above :data:`TOLERANCE`; None when
-    onnxruntime is not installed."""
+    """Max |onnxruntime - eager :class:`OneStep`| on a probe window (the first step of a forecast);
+    ModelError above :data:`TOLERANCE`; None when onnxruntime is not installed."""
     try:
         import onnxruntime
     except ImportError:
         return None
     window = probe_window(int(model.cfg.history), batch=batch, seed=1)
+    names = input_names(model)
     with torch.no_grad():
-        want = rollout.step(model, window).numpy()
+        want = OneStep(model)(*(window,) * len(names)).numpy()
     session = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    got = session.run([OUTPUT], {n: window.numpy() for n in input_names(model)})[0]
+    got = session.run([OUTPUT], {n: window.numpy() for n in names})[0]
     diff = float(np.abs(got - want).max())
     if not diff <= TOLERANCE:
         raise ModelError(f"the exported graph differs from the model by {diff:.3g} (> {TOLERANCE:g})",

@@ -32,10 +32,12 @@ squares on the training flights and stored as buffers): ``Δv = dt (c_T Σu² e3
 frame, then rotated, plus the fitted gravity ``g dt``) and ``Δω = dt (A u² + k ⊙ (ω_y ω_z, ω_z ω_x, ω_x ω_y)
 + b) + raw``. An untrained network then forecasts what the fitted physics does; with ``rate_prior``
 ``midpoint`` the attitude too. With ``observer`` the prior also adds the disturbance that the nominal model
-leaves unexplained over the forecast's history window (:func:`lhdyn_ros.baselines.window_disturbance`, a
+leaves unexplained over the forecast's history window (:func:`lhdyn_ros.baselines.window_estimate`, a
 body-frame specific force), held over the forecast: the thrust-to-mass ratio and steady wind of *this*
-vehicle and flight, which one fit over many vehicles cannot know. :meth:`DynamicsModel.disturbance`
-estimates it; :func:`lhdyn_ros.rollout.unroll` passes the estimate of the first window to every step.
+vehicle and flight, which one fit over many vehicles cannot know; and the forecast starts from the same
+fit's estimate of the last velocity and body rates instead of their last noisy measurement.
+:meth:`DynamicsModel.observe` estimates both; :func:`lhdyn_ros.rollout.unroll` replaces the history's last
+row by the estimate and passes the disturbance of the first window to every step.
 
 TCN receptive field: one causal convolution per level, kernel ``k`` and dilations ``1, 2, 4, ...``, so the
 output at the last step sees ``RF = 1 + (k-1) * (1 + 2 + 4 + ...)`` rows (15 for kernel 3 and 3 levels).
@@ -53,7 +55,7 @@ from torch import nn
 
 from . import quaternion as quat
 from . import state
-from .baselines import body_accelerations, window_disturbance
+from .baselines import body_accelerations, observed_start, window_estimate
 
 #: Order of the input components inside the feature vector (any subset keeps this order).
 INPUT_ORDER = ("v", "q", "w", "u")
@@ -422,11 +424,13 @@ class DynamicsModel(nn.Module):
                                       self.prior_gyro, self.prior_bias)
         return torch.cat([f, w_dot], dim=1) * self.cfg.dt
 
-    def disturbance(self, rows):
-        """``dt d_a`` (B, 3), the observer's per-step velocity increment (body frame) from a window ``rows``
-        (B, H, 17): :func:`lhdyn_ros.baselines.window_disturbance` with the prior's coefficients."""
-        return window_disturbance(rows, self.prior_g, self.prior_thrust, self.prior_drag, self.prior_mixer,
-                                  self.prior_gyro, self.prior_bias, self.cfg.dt) * self.cfg.dt
+    def observe(self, rows):
+        """``(rows with the estimated last state, dt d_a (B, 3))``: the observer over a window ``rows``
+        (B, H, 17), :func:`lhdyn_ros.baselines.window_estimate` with the prior's coefficients; ``dt d_a`` is the
+        per-step velocity increment, body frame."""
+        d, v, w = window_estimate(rows, self.prior_g, self.prior_thrust, self.prior_drag, self.prior_mixer,
+                                  self.prior_gyro, self.prior_bias, self.cfg.dt)
+        return observed_start(rows, v, w), d * self.cfg.dt
 
     def features(self, rows):
         return features(rows, self.cfg.inputs, self.cfg.velocity_frame)
@@ -483,7 +487,7 @@ class DynamicsModel(nn.Module):
         (decoupled models, the paper's evaluation protocol); default ``rows``. ``disturbance``: the
         observer's estimate held over a forecast (``observer`` only; default: estimated from ``rows``)."""
         if self.cfg.observer and disturbance is None:
-            disturbance = self.disturbance(rows)
+            disturbance = self.observe(rows)[1]
         if att_rows is None and self.detach_attitude and torch.is_grad_enabled():
             att_rows = rows  # the attitude network keeps the graph, the velocity network reads a detached q
             rows = torch.cat([rows[..., :state.Q.start], rows[..., state.Q].detach(), rows[..., state.Q.stop:]], -1)

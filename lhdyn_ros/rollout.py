@@ -41,15 +41,25 @@ def next_state(last_row, vqw, dt: float):
 
 
 def observes(model) -> bool:
-    """Whether ``model`` holds a disturbance estimated from the forecast's history (``cfg.observer``)."""
+    """Whether ``model`` has an observer (``cfg.observer``): it starts a forecast from its estimate of the last
+    state and holds a disturbance, both from the forecast's history (``model.observe``)."""
     return bool(getattr(model.cfg, "observer", False))
+
+
+def observe(model, history_rows):
+    """``(rows, extra)`` a forecast starts from: for a model with an observer the history with its last row's
+    v, ω replaced by the estimate and ``{"disturbance": dt d}`` for every step; else the history and ``{}``."""
+    if not observes(model):
+        return history_rows, {}
+    rows, d = model.observe(history_rows)
+    return rows, {"disturbance": d}
 
 
 def step(model, window_rows, dt: float | None = None, att_rows=None, disturbance=None):
     """One prediction: window ``(B, H, 17)`` for steps ``[k-H, k)`` -> state at ``k`` (B, 13).
 
     ``dt`` (s) defaults to the model's own step, ``model.cfg.dt``; ``disturbance``: the estimate a model with
-    an observer holds over a forecast (``model.disturbance(first window)``; default: from this window)."""
+    an observer holds over a forecast (:func:`observe` of the first window; default: from this window)."""
     extra = {} if disturbance is None else {"disturbance": disturbance}
     return next_state(window_rows[:, -1], model(window_rows, att_rows, **extra), model.cfg.dt if dt is None else dt)
 
@@ -75,10 +85,9 @@ def unroll(model, history_rows, future_u, truth=None, protocol: str = "coupled",
     paper = protocol == "paper" and model.cfg.predictor == "decoupled"
     if paper and truth is None:
         raise ValueError("protocol 'paper' needs the recorded states (truth)")
-    window = history_rows
     att_window = history_rows if paper else None
-    # a model with an observer estimates the disturbance once, from the recorded history, and holds it
-    extra = {"disturbance": model.disturbance(history_rows)} if observes(model) else {}
+    # a model with an observer estimates the start and the disturbance once, from the recorded history
+    window, extra = observe(model, history_rows)
     out = []
     for i in range(steps):
         # paper: the combined forecast, v, w from the velocity network and q from the attitude network

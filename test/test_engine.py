@@ -180,7 +180,8 @@ def test_observer_with_a_zero_residual_is_physics_plus_observer():
         ref = rollout.unroll(phys, h, u)
         plain = rollout.unroll(NominalPhysics(0.01, PHYSICS), h[:, -1:], u)
         got = ForecastEngine(m, None, mode="fast").forecast(h, u)
-        assert (m.disturbance(h) - phys.disturbance(h)).abs().max() < 1e-6
+        (start_m, d_m), (start_p, d_p) = m.observe(h), phys.observe(h)
+        assert (d_m - d_p).abs().max() < 1e-6 and (start_m - start_p).abs().max() < 1e-5
     assert (ref - plain)[..., state.V].abs().max() > 0.5  # the disturbance really changes the forecast
     assert (got[..., state.W] - ref[..., state.W]).abs().max() < 1e-4
     assert (got[..., state.Q] - ref[..., state.Q]).abs().max() < 2e-3
@@ -188,7 +189,8 @@ def test_observer_with_a_zero_residual_is_physics_plus_observer():
     # the newest row's motor speeds (a candidate's first control) do not enter the estimate
     h2 = h.clone()
     h2[:, -1, state.U] += 100.0
-    assert torch.equal(m.disturbance(h2), m.disturbance(h))
+    (s2, d2), (s1, d1) = m.observe(h2), m.observe(h)
+    assert torch.equal(d2, d1) and torch.equal(s2[:, -1, :state.STATE_DIM], s1[:, -1, :state.STATE_DIM])
     for bad in (dict(prior="none"), dict(prior="physics", history=2)):
         with pytest.raises(ValueError, match="observer needs"):
             M.preset("compact", velocity_frame="body", observer=True, **bad)

@@ -172,21 +172,44 @@ def test_per_flight_verdict_against_the_best_baseline():
     assert worse_than_baseline([learned], res[:1]) == [None]  # no baseline: no verdict
 
 
+def _observer(rows, params=sf.PARAMS):
+    from lhdyn_ros.baselines import window_estimate
+
+    nominal = {k: torch.tensor(v, dtype=torch.float32) for k, v in params.items()}
+    return window_estimate(rows, nominal["g"], nominal["c_thrust"], nominal["drag"], nominal["mixer"],
+                           nominal["gyro"], nominal["bias"], sf.DT)
+
+
 def test_observer_recovers_a_constant_disturbance():
     """A flight of the nominal model with another gravity vector: over any window the observer returns that
-    world acceleration, in the last row's body frame."""
-    from lhdyn_ros.baselines import window_disturbance
-
+    world acceleration, in the last row's body frame, and the last row's own v and ω."""
     true = dict(sf.PARAMS, g=[0.4, -0.3, -9.5])
     f = sf.make_flight("f", 2.0, 3, params=true)
     rows = torch.tensor(f.rows[None, 50:70], dtype=torch.float32)
-    nominal = {k: torch.tensor(v, dtype=torch.float32) for k, v in sf.PARAMS.items()}
-    d = window_disturbance(rows, nominal["g"], nominal["c_thrust"], nominal["drag"], nominal["mixer"],
-                           nominal["gyro"], nominal["bias"], sf.DT)[0]
-    delta_g = torch.tensor(true["g"]) - nominal["g"]
+    d, v, w = (x[0] for x in _observer(rows))
+    delta_g = torch.tensor(true["g"]) - torch.tensor(sf.PARAMS["g"], dtype=torch.float32)
     want = quat.rotate_inverse(rows[0, -1, state.Q], delta_g)
     assert (d - want).abs().max() < 1e-3
     assert (quat.rotate_inverse(rows[0, 0, state.Q], delta_g) - want).abs().max() > 5e-3  # the last row's frame
+    assert (v - rows[0, -1, state.V]).abs().max() < 1e-4 and (w - rows[0, -1, state.W]).abs().max() < 1e-4
+
+
+def test_observer_shrinks_noise_and_starts_from_a_less_noisy_state():
+    """Measurement noise on v and ω of a nominal flight: the disturbance is mostly shrunk to exactly zero,
+    and the estimated last v and ω are nearer the truth than the last noisy sample (error variance ~0.19x
+    for the line's end point, ~0.43x for the parabola's)."""
+    f = sf.make_flight("f", 2.0, 4)
+    clean = torch.tensor(np.stack([f.rows[i:i + 20] for i in range(0, len(f.rows) - 20, 7)]), dtype=torch.float32)
+    noisy = clean.clone()
+    gen = torch.Generator().manual_seed(0)
+    for cols in (state.V, state.W):
+        noisy[..., cols] += 0.02 * torch.randn(noisy[..., cols].shape, generator=gen)
+    d, v, w = _observer(noisy)
+    assert (d.norm(dim=1) == 0).float().mean() > 0.6
+    assert d.norm(dim=1).max() < 0.2  # m/s², the few kept are small
+    for est, cols, bound in ((v, state.V, 0.35), (w, state.W, 0.6)):
+        ratio = (est - clean[:, -1, cols]).pow(2).mean() / (noisy[:, -1, cols] - clean[:, -1, cols]).pow(2).mean()
+        assert ratio < bound, ratio
 
 
 def test_regime_table_counts_each_baseline_set_and_pools_windows():

@@ -56,8 +56,8 @@ def test_onnx_step_matches_engine_and_rollout(name, tmp_path, capsys):
     assert [i.name for i in session.get_inputs()] == input_names(model)
     got = session.run([OUTPUT], {n: window.numpy() for n in input_names(model)})[0]
     assert got.shape == (5, state.STATE_DIM)
-    with torch.no_grad():
-        eager = rollout.step(model, window).numpy()
+    with torch.no_grad():  # the first step of a forecast (for an observer model, from its estimated start)
+        eager = rollout.unroll(model, window, window[:, -1:, state.U])[:, 0].numpy()
     engine = ForecastEngine(model, info, mode="fast")
     first = np.asarray(engine.forecast(window.numpy().astype(np.float64), window[:, -1:, state.U].numpy()))[:, 0]
     assert np.abs(got - eager).max() < 1e-5
