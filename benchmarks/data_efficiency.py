@@ -72,6 +72,8 @@ def main(argv=None) -> int:
     p.add_argument("--scratch-iterations", type=int, default=1500)
     p.add_argument("--loss", default="mse", help="training loss of both trained models (lhdyn train --loss)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS),
+                   help="compute only these rows (the others are read where their results exist)")
     p.add_argument("--markdown")
     p.add_argument("--plot")
     a = p.parse_args(argv)
@@ -96,6 +98,8 @@ def main(argv=None) -> int:
             res_path = out / f"{kind}_{minutes:g}min.json"
             if res_path.is_file():
                 rows.append(json.loads(res_path.read_text()))
+                continue
+            if kind not in a.kinds:
                 continue
             run = out / f"run_{kind}_{minutes:g}min"
             if kind in BASELINE_KINDS:
