@@ -8,13 +8,11 @@ alternate: ``--seconds`` of odometry alone, then as long with batches at ``--rat
 (an alone phase starts once the last batch is done). Reported:
 the latency of each odometry call from its due time to the end of its forecast (p50, p99, max) alone and
 with candidates, and their p99 ratio (the same process, interleaved, so both see the machine's load alike);
-then the calls made with candidates (and while the last batch finishes) split by the step of the batch they
-overlapped: ``take`` (a spin of the node that took more than 2 ms: a request taken in this process),
-``request`` (the controls checked and converted), ``engine`` (the forecasts computed),
-``answer`` (from the engine's end to the published answer, acknowledged where a publisher process does
-it), ``idle`` (no batch in flight);
-batches answered and refused. Whatever holds the GIL in the node's process during a step shows up as the
-odometry latency of that step. Runs against any version of the node with a candidate worker.
+then the calls made with candidates (and while the last batch finishes) split by what they overlapped:
+``take`` (a spin of the node that took more than 2 ms), ``batch`` (from the node handing a batch to the
+candidate process to its report that the answer is published: taken, computed and answered there),
+``idle`` (no batch in flight); batches answered and refused. Whatever holds the GIL in the node's process,
+or its CPU, during a step shows up as the odometry latency of that step.
 
     .venv/bin/python benchmarks/bench_candidate_stalls.py [--seconds 8] [--rounds 2] [--k 1024] [--steps 600] [--rate 2]
 """
@@ -99,9 +97,8 @@ def main() -> None:
         while (node.count_subscribers(topic) < 1 or node.count_publishers(f"{node_ns}/candidates") < 1) and \
                 time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.1)
-        answers = getattr(node, "_candidate_process", None)  # the candidate process, in versions with one
-        if answers is not None:
-            answers.ready.wait(60)
+        answers = node._candidate_process
+        answers.ready.wait(60)
         end = time.monotonic() + 2.0  # the writers match the readers
         while time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.1)
@@ -115,14 +112,10 @@ def main() -> None:
                 finally:
                     record(t, time.perf_counter())
             return call
-        engine = node.fc.candidate_engine
-        engine_span = []
-        engine.forecast_candidates = timed(engine.forecast_candidates, lambda a, b: engine_span.append((a, b)))
-
-        def job_done(a, b):
-            e0, e1 = engine_span.pop() if engine_span else (b, b)
-            steps.extend([("request", a, e0), ("engine", e0, e1), ("answer", e1, b)])
-        node._candidate_worker.job = timed(node._candidate_worker.job, job_done)
+        sent_at = []
+        answers.compute = timed(answers.compute, lambda a, b: sent_at.append(a))
+        answers.on_done = timed(answers.on_done,
+                                lambda a, b: steps.append(("batch", sent_at.pop() if sent_at else a, b)))
         flight = load_flights([REPO / "bags" / "flight_000_lemniscate"])[0]
         node.on_motors(motor_msg(np.full(4, 800.0)))
         i, base = 0, 10**18
@@ -149,7 +142,7 @@ def main() -> None:
 
         def until_idle():
             end = time.monotonic() + 120
-            while node._candidate_worker._busy.locked() and time.monotonic() < end:
+            while answers.computing is not None and time.monotonic() < end:
                 odometry(0.2, False, record=True)
 
         odometry(2.0, False)  # history filled, caches warm
@@ -185,14 +178,14 @@ def main() -> None:
             if a < end and b > due:
                 step = name
         by_step.setdefault(step, []).append(end - due)
-    for name in ("take", "request", "engine", "answer", "idle"):
+    for name in ("take", "batch", "idle"):
         if name in by_step:
             s = summary(by_step[name])
             print(f"  with candidates, during {name:8s}: p99 {s[1]:7.2f} ms  max {s[2]:6.1f} ms "
                   f"(n {len(by_step[name])})")
-    answer_s = [b - a for name, a, b in steps if name == "answer"]
-    if answer_s:
-        print(f"  answer step: {np.mean(answer_s) * 1e3:.1f} ms on average over {len(answer_s)} batches")
+    batch_s = [b - a for name, a, b in steps if name == "batch"]
+    if batch_s:
+        print(f"  batch: {np.mean(batch_s):.2f} s on average over {len(batch_s)} batches")
     print(f"batches answered {counts.get('candidate_batches', 0)}, refused "
           f"{ {k: v for k, v in counts.items() if k.startswith('candidates_')} }")
 

@@ -3,10 +3,12 @@
 1. Each sample flight (15 s; ``--seconds``, default 30, of them) is replayed twice at 100 Hz odometry into
    one node: first alone, then while a second process publishes K x T candidate batches (default 1024 x 600,
    the largest valid request) on ``~/candidates`` at ``--rate`` Hz (alternating, so that both halves see
-   the machine's load alike). Reported: odometry -> Path latency p50/p99 of
-   both runs (bar: p99 with candidates <= 1.5 x p99 without), the node's peak RSS before and after the
-   candidate runs (bar: the growth stays under ``candidate_memory_mb``), and what became of every batch sent
-   (answered on ``~/candidate_forecasts`` or refused, counted on /diagnostics; bar: sent = answered + refused).
+   the machine's load alike; the publisher waits for the node's verdict on its last batch, so no batch
+   computes during the next run alone). Reported: odometry -> Path latency p50/p99 of both runs (bar: p99
+   with candidates <= 1.5 x p99 without), the peak RSS of the node and of its candidate process before and
+   after the candidate runs (bar: their growth together stays under ``candidate_memory_mb``), and what
+   became of every batch sent (answered on ``~/candidate_forecasts`` or refused, counted on /diagnostics;
+   bar: sent = answered + refused).
 2. ``--calls`` (default 1000) ``~/get_forecast`` calls made at once from ``--clients`` (default 50) clients
    (each with a response queue as deep as all the calls in flight: on Fast DDS every client's reader
    receives the responses to all clients of the service); bar: every call answered.
@@ -43,17 +45,27 @@ def publisher(args) -> None:
     node = rclpy.create_node("bench_candidates")
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     pub = node.create_publisher(Float32MultiArray, "/predictor_node/candidates", qos)
-    answers = []
+    answers, counts = [], {}
     node.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts",
                              lambda m: answers.append(m.layout.dim[0].label), qos)
+
+    def on_diag(msg):
+        for s in msg.status:
+            if s.name == "lhdyn_ros: predictor_node":
+                counts.update({kv.key: int(kv.value) for kv in s.values if kv.key.startswith("count.")})
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+
+    def decided() -> int:  # batches the node has answered or refused so far
+        return sum(counts.get(f"count.{k}", 0) for k in ("candidate_batches",) + REFUSALS)
     rng = np.random.default_rng(0)
     cand = (800.0 + rng.uniform(-50, 50, size=(args.k, args.steps, 4))).astype(np.float32)
     end = time.monotonic() + 30
     while pub.get_subscription_count() < 1 and time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
-    end = time.monotonic() + 1.0  # the node's reader matches this writer a little after the reverse
-    while time.monotonic() < end:
+    end = time.monotonic() + 1.5  # the node's reader matches this writer a little after the reverse
+    while time.monotonic() < end or (not counts and time.monotonic() < end + 10):  # and a diagnostics message
         rclpy.spin_once(node, timeout_sec=0.05)
+    before, answered_before = decided(), counts.get("count.candidate_batches", 0)
     sent, start = 0, time.monotonic()
     while time.monotonic() - start < args.seconds:
         msg = convert.multiarray_out(cand, [f"batch#{sent}", "step", "motor"])
@@ -62,8 +74,10 @@ def publisher(args) -> None:
         due = start + sent / args.rate
         while time.monotonic() < due:
             rclpy.spin_once(node, timeout_sec=max(0.0, due - time.monotonic()))
-    end = time.monotonic() + 10  # answers still computing
-    while len(answers) < sent and time.monotonic() < end:
+    # the batch still computing (at nice +10: many seconds on a busy machine), and the counts after it
+    end = time.monotonic() + 150
+    while time.monotonic() < end and (decided() - before < sent or
+                                      len(answers) < counts.get("count.candidate_batches", 0) - answered_before):
         rclpy.spin_once(node, timeout_sec=0.1)
     Path(args.out).write_text(json.dumps({"sent": sent, "answered": len(answers)}))
     node.destroy_node()
@@ -81,6 +95,22 @@ def peak_rss_mb(pid: int) -> float:
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def candidate_process_pid(node_pid: int) -> int | None:
+    """The node's candidate process (lhdyn_ros/node/candidate_process.py), None in versions without one."""
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == node_pid and \
+                    b"candidate_process" in (d / "cmdline").read_bytes():
+                return int(d.name)
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            continue
+    return None
+
+
+def peak_rss(pids) -> list:
+    return [peak_rss_mb(p) if p is not None else 0.0 for p in pids]
 
 
 def main():
@@ -128,21 +158,22 @@ def main():
             return c.rx
         # one flight at a time, without then with candidates, so both see the machine's load alike
         rx_alone, rx_loaded, rss_alone, sent, answered_batches = Received(), Received(), None, 0, 0
+        pids = (proc.pid, candidate_process_pid(proc.pid))
         for flight in flights:
             merge(rx_alone, run(flight))
-            rss_alone = rss_alone or peak_rss_mb(proc.pid)
+            rss_alone = rss_alone or peak_rss(pids)
             Path(args.out).unlink(missing_ok=True)
             pub_proc = launch([sys.executable, __file__, "--role", "publisher", "--seconds", str(flight.t[-1]),
                                "--k", str(args.k), "--steps", str(args.steps), "--rate", str(args.rate),
                                "--out", args.out], "/tmp/lhdyn_bench_candidates_pub.log")
             c.spin_for(2.0)
             merge(rx_loaded, run(flight))
-            pub_proc.wait(60)
+            pub_proc.wait(200)
             batches = json.loads(Path(args.out).read_text())
             sent, answered_batches = sent + batches["sent"], answered_batches + batches["answered"]
         alone, loaded = latency_summary(rx_alone), latency_summary(rx_loaded)
         c.spin_for(2.5)  # two diagnostics periods
-        rss_loaded = peak_rss_mb(proc.pid)
+        rss_loaded = peak_rss(pids)
         batches = {"sent": sent, "answered": answered_batches}
 
         # the service burst
@@ -178,9 +209,10 @@ def main():
           f"(n {b['n']} of {loaded['odometry_sent']})")
     ok = b["p99_ms"] <= 1.5 * a["p99_ms"]
     print(f"bar: p99 ratio {b['p99_ms'] / a['p99_ms']:.2f} <= 1.5: {'PASS' if ok else 'FAIL'}")
-    print(f"node peak RSS: {rss_alone:.0f} MiB without candidates, {rss_loaded:.0f} MiB after; growth "
-          f"{rss_loaded - rss_alone:.0f} MiB <= candidate_memory_mb {bound}: "
-          f"{'PASS' if rss_loaded - rss_alone <= bound else 'FAIL'}")
+    growth = sum(rss_loaded) - sum(rss_alone)
+    print(f"peak RSS, node + candidate process: {rss_alone[0]:.0f} + {rss_alone[1]:.0f} MiB without candidates, "
+          f"{rss_loaded[0]:.0f} + {rss_loaded[1]:.0f} MiB after; growth {growth:.0f} MiB <= candidate_memory_mb "
+          f"{bound}: {'PASS' if growth <= bound else 'FAIL'}")
     total_refused = sum(refused.values())
     print(f"candidate batches: sent {batches['sent']}, answered {batches['answered']} (node: computed {done}), "
           f"refused {refused} (node: {done + total_refused} received); bar every batch answered or refused: "

@@ -57,11 +57,12 @@
     ring_capacity: 1024
     # largest K accepted on ~/candidates (from 1 to 65536)
     max_candidates: 1024
-    # MiB a ~/candidates batch may add to the node's memory: its controls and results (K x T x 116
-    # bytes: the request and the next in shared memory, a float64 copy, the shared answer; the DDS and
-    # rclpy copies are the candidate process's) and, in the rest of 90 % of it, the engine's buffers
-    # (the batch is computed in as many parts as that takes); a batch whose controls and results alone
-    # do not fit is refused (from 4 to 65536)
+    # MiB a ~/candidates batch may add to the memory of the node and its candidate process together (the
+    # process takes, computes and answers it): its controls and results with their DDS copies (K x T x
+    # 320 bytes: the request and the next in shared memory, a float64 copy, the shared answer, the
+    # messages in rclpy and DDS) and, in the rest of 90 % of it, the engine's buffers (the batch is
+    # computed in as many parts as that takes); a batch whose controls and results alone do not fit is
+    # refused (from 4 to 65536)
     candidate_memory_mb: 384
     # queue depth of the publishers and of the command subscriptions (from 1 to 10000)
     qos_depth: 10

@@ -332,21 +332,3 @@ def test_parameter_records_checks_and_config_file():
         with pytest.raises(LhdynError, match=f"parameter {name}"):
             parameters.check(dict(parameters.defaults(), **{name: bad}))
     assert math.isclose(parameters.check(parameters.defaults())["max_gap_s"], 0.05)
-
-
-def test_worker_runs_one_job_at_a_time_and_refuses_meanwhile():
-    import threading
-
-    from lhdyn_ros.node.forecaster import Worker
-    gate, done = threading.Event(), []
-    w = Worker(lambda x: (gate.wait(5), done.append(x)), "test")
-    assert w.submit(1) and not w.submit(2)
-    gate.set()
-    for _ in range(100):
-        if done and w.submit(3):
-            break
-        threading.Event().wait(0.01)
-    else:
-        raise AssertionError("the worker did not become free")
-    w.stop()
-    assert done[0] == 1

@@ -1,30 +1,37 @@
-"""The candidate process: a child process of predictor_node that takes ``~/candidates`` requests and publishes
-``~/candidate_forecasts`` answers, so that moving a batch's megabytes never holds the node's GIL.
+"""The candidate process: a child process of predictor_node that takes ``~/candidates`` requests, computes their
+forecasts and publishes them on ``~/candidate_forecasts``, so that neither a batch's megabytes nor its seconds
+of compute ever hold the node's GIL.
 
-A 1024 x 600 request is 9.8 MB and its answer 32 MB. In the node's Python process, taking the request
-(~10-30 ms), building the answer's message (~20 ms) and publishing it (30-60 ms) each hold the GIL and so
-freeze every odometry callback meanwhile. Instead, one shared-memory segment (:class:`CandidateProcess`,
-sized for the largest batch the node accepts) holds an answer region and two request slots, and the node
-and this process pass only small messages over a socket:
+A 1024 x 600 request is 9.8 MB, its answer 32 MB, and its forecasts take seconds of CPU. In the node's Python
+process, taking the request (~10-30 ms), building and publishing the answer (50-80 ms) and the engine's
+Python between its torch calls each hold the GIL and so delay every odometry callback meanwhile. Instead,
+one shared-memory segment (:class:`CandidateProcess`, sized for the largest batch the node accepts) holds an
+answer region and two request slots, this process loads the node's model itself (the same checkpoint,
+parameters and engine mode, :func:`.forecaster.load_engines`, one torch thread), and the node and it pass only
+small messages over a socket:
 
 1. this process takes a request (serialized, raw), copies its bytes into a free slot and sends
    ``("request", seq, slot, nbytes)``; with both slots taken (a batch computing and a request the node has
-   not yet decided on) it refuses the request at once (``("busy",)``), and one larger than a slot
-   (``("oversize", nbytes)``);
+   not yet decided on) it refuses the request at once (``("busy",)``), one larger than a slot
+   (``("oversize", nbytes)``), and any while it is still loading the model (``("starting",)``);
 2. the node reads the request in place (:class:`.convert.RawMultiArray` over the slot) and checks it; a
-   request it refuses (bad, or a batch already computing: ``candidates_busy``) it hands back with
-   ``("release", seq)``; an accepted one it computes into the answer region and sends
-   ``("publish", seq, shape, labels)``;
-3. this process puts the CDR header (:func:`.cdr.multiarray_header`) before the answer's bytes, publishes
-   them, and acknowledges with ``("done", seq, error or None)``; the slot and the answer region are free.
+   request it refuses (bad, not ready, or a batch already computing: ``candidates_busy``) it hands back with
+   ``("release", seq)``; for an accepted one it sends ``("compute", seq, rows)``: the history the batch
+   starts from (:meth:`.forecaster.Forecaster.candidate_rows`, H x 17 float64, taken under the
+   forecaster's lock when the request is accepted), so this process needs no copy of the node's ring;
+3. this process computes the batch with :meth:`.forecaster.Forecaster.candidates` (the node's own code) into
+   the answer region, puts the CDR header (:func:`.cdr.multiarray_header`) before the answer's bytes,
+   publishes them, and reports ``("done", seq, error or None, refusal or None)`` (a refusal: the
+   :class:`~.forecaster.Skip` fields, counted on the node's /diagnostics); the slot and the region are free.
 
 The process (``python -m lhdyn_ros.node.candidate_process``, started by the node) has its own rclpy
 context and node, ``<node name>_candidates`` in the node's namespace, and subscribes to the node's fully
 resolved ``~/candidates`` and publishes on its ``~/candidate_forecasts`` with :func:`request_qos` and
-:func:`answer_qos`. It inherits the node's environment (DDS domain and Fast DDS profile), runs at nice +10
-relative to the node, ignores SIGINT (the node ends it) and exits when the node closes the socket or dies
-(end of file on the socket; the parent pid is checked every second too). It imports rclpy and std_msgs only
-(no torch, no numpy): about 65 MB resident, plus the DDS copies of requests and answers.
+:func:`answer_qos` before it imports torch (so requests are counted from then on). It inherits the node's
+environment (DDS domain and Fast DDS profile), runs at nice +10 relative to the node, ignores SIGINT (the
+node ends it) and exits when the node closes the socket or dies (end of file on the socket; the parent pid
+is checked every second too). A process that dies, or does not answer a batch within
+:data:`ANSWER_TIMEOUT_S` (then ended), is restarted up to :data:`MAX_RESTARTS` times in the node's life.
 
 Lifetime of the shared memory (``/dev/shm/lhdyn_candidates_<pid>_<n>``): created by the node, unlinked by
 :meth:`CandidateProcess.close` when the node stops; if the node dies without doing so (SIGKILL), the
@@ -35,15 +42,16 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import math
 import mmap
 import os
-import queue
 import signal
 import socket
 import subprocess
 import sys
 import threading
+import time
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -51,8 +59,11 @@ from pathlib import Path
 _F32 = 4
 #: room for a request's header (dims, labels) beyond its controls
 REQUEST_HEADER_BYTES = 4096
-#: seconds the node waits for an answer's acknowledgement before it takes the process as hung (and ends it)
-ACK_TIMEOUT_S = 20.0
+#: seconds the node waits for a batch's answer (computed at nice +10: many seconds on a busy machine) before
+#: it takes the process as hung and ends it
+ANSWER_TIMEOUT_S = 120.0
+#: times a candidate process that died or hung is started again in one node's life
+MAX_RESTARTS = 3
 _SEGMENTS = itertools.count()
 
 
@@ -84,112 +95,122 @@ def _exit_text(code) -> str:
 
 
 class CandidateProcess:
-    """The node's side: the shared segment, the child process and its messages.
+    """The node's side: the shared segment, the child process (restarted when it dies) and its messages.
 
     ``node_name``/``namespace``: the node's (the child is ``<node_name>_candidates``); ``request_topic``,
     ``answer_topic``: the fully resolved topic names; ``answer_values``: float32 values of the largest
-    answer (K x T x 13), ``request_values`` those of the largest request's controls (K x T x 4).
-    ``on_request(seq, view)`` is called (in this object's reader thread) with a request's serialized bytes,
-    a memoryview of its slot; the node must answer it with :meth:`publish` or :meth:`release`.
-    ``on_refused(what, nbytes)`` is called for a request the process refused (``"busy"`` or ``"oversize"``).
-    ``failure`` is None while the process serves, else one line saying why it does not (it could not start,
-    died or hung); ``ready`` is set once its subscription and publisher exist.
+    answer (K x T x 13), ``request_values`` those of the largest request's controls (K x T x 4); ``params``:
+    the node's parameter values (:mod:`.parameters`), from which the child loads the same model.
+    Callbacks, all called in this object's reader thread:
+
+    - ``on_request(seq, view)``: a request's serialized bytes, a memoryview of its slot; the node answers
+      it with :meth:`compute` or :meth:`release`;
+    - ``on_refused(what, nbytes)``: a request the process refused (``"busy"``, ``"oversize"``, ``"starting"``);
+    - ``on_done(seq, error, refusal)``: batch ``seq`` published (both None), not published (``error``: one
+      line) or refused by the forecaster (``refusal``: the ``(key, text, error)`` of a
+      :class:`~.forecaster.Skip`);
+    - ``on_failed(text, restarted)``: the process died or hung (``text``: one line) and was started again
+      (``restarted``), or was not and candidates are over (:attr:`failure` is set).
+
+    ``failure`` is None while a process serves or is being started, else one line saying why there is none
+    (it could not start, could not load the model, or died or hung once too often); ``ready`` is set while
+    one has its subscription, publisher and model.
     """
 
     def __init__(self, node_name: str, namespace: str, request_topic: str, answer_topic: str,
-                 answer_values: int, request_values: int, on_request, on_refused):
+                 answer_values: int, request_values: int, params: dict, on_request, on_refused, on_done,
+                 on_failed, max_restarts: int = MAX_RESTARTS):
         from multiprocessing import shared_memory
 
         self.failure: str | None = None
         self.ready = threading.Event()
-        self.on_request, self.on_refused = on_request, on_refused
+        self.on_request, self.on_refused, self.on_done, self.on_failed = on_request, on_refused, on_done, on_failed
         self.proc = None
         self.shm = None
-        self._acks: queue.SimpleQueue = queue.SimpleQueue()
+        self.restarts, self.max_restarts = 0, int(max_restarts)
+        self.computing: tuple | None = None  # (seq, monotonic time sent) of the batch being computed
+        self._hung = None  # why the process was ended as hung
+        self._conn = None
         self._closing = False
-        self._send_lock = threading.Lock()
+        self._lock = threading.Lock()  # the connection and the process, between the node's threads
         self.answer_bytes = max(1, answer_values) * _F32
         self.request_bytes = max(1, request_values) * _F32 + REQUEST_HEADER_BYTES  # each of the two slots
         self.segment = f"lhdyn_candidates_{os.getpid()}_{next(_SEGMENTS)}"
+        self._argv = ["--segment", self.segment, "--answer-bytes", str(self.answer_bytes),
+                      "--request-bytes", str(self.request_bytes), "--node-name", f"{node_name}_candidates",
+                      "--namespace", namespace or "/", "--request-topic", request_topic,
+                      "--answer-topic", answer_topic, "--parent", str(os.getpid()), "--params", json.dumps(params)]
         try:
             self.shm = shared_memory.SharedMemory(name=self.segment, create=True,
                                                   size=self.answer_bytes + 2 * self.request_bytes)
         except (OSError, ValueError) as exc:
             self.failure = f"cannot create the shared memory for candidate batches ({exc})"
             return
+        self.failure = self._start()
+
+    def _start(self) -> str | None:
+        """Start a child process and its reader thread; why not (one line) if it cannot be started."""
         parent_sock, child_sock = socket.socketpair()
         env = dict(os.environ)
         # the child imports this same package, wherever the node found it
         root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         try:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", __name__, "--fd", str(child_sock.fileno()), "--segment", self.segment,
-                 "--answer-bytes", str(self.answer_bytes), "--request-bytes", str(self.request_bytes),
-                 "--node-name", f"{node_name}_candidates",
-                 "--namespace", namespace or "/", "--request-topic", request_topic, "--answer-topic", answer_topic,
-                 "--parent", str(os.getpid())],
-                pass_fds=(child_sock.fileno(),), env=env, stdin=subprocess.DEVNULL)
+            proc = subprocess.Popen([sys.executable, "-m", __name__, "--fd", str(child_sock.fileno())] + self._argv,
+                                    pass_fds=(child_sock.fileno(),), env=env, stdin=subprocess.DEVNULL)
         except OSError as exc:
-            self.failure = f"cannot start the candidate process ({exc})"
             parent_sock.close()
-            return
+            return f"cannot start the candidate process ({exc})"
         finally:
             child_sock.close()
-        self._conn = Connection(parent_sock.detach())
-        threading.Thread(target=self._read, name="candidate_process", daemon=True).start()
+        conn = Connection(parent_sock.detach())
+        with self._lock:
+            self.proc, self._conn = proc, conn
+        threading.Thread(target=self._read, args=(proc, conn), name="candidate_process", daemon=True).start()
+        return None
 
     @property
     def pid(self) -> int | None:
         return None if self.proc is None else self.proc.pid
 
-    def array(self, shape: tuple):
-        """A float32 array of ``shape`` over the answer region to write a batch's forecasts into (None if it
-        does not fit). Valid until the batch is published; one batch at a time."""
-        import numpy as np
-
-        if self.shm is None or math.prod(shape) * _F32 > self.answer_bytes:
-            return None
-        return np.ndarray(shape, dtype="<f4", buffer=self.shm.buf)
-
     def _send(self, m) -> bool:
         try:
-            with self._send_lock:
+            with self._lock:
                 self._conn.send(m)
             return True
-        except (OSError, ValueError):  # the process is gone (the reader thread records how) or closed
+        except (OSError, ValueError, AttributeError):  # the process is gone (the reader records how) or closed
             return False
 
     def release(self, seq: int) -> None:
         """Request ``seq`` is refused by the node: the process may take the next."""
         self._send(("release", seq))
 
-    def publish(self, seq: int, shape: tuple, labels: list[str], timeout: float = ACK_TIMEOUT_S) -> str | None:
-        """Have the process publish the answer to request ``seq``, of ``shape``, now in the answer region;
-        waits for its acknowledgement. None when published, else why not (one line)."""
-        if self.failure is not None:
-            return self.failure
-        if not self._send(("publish", seq, tuple(int(s) for s in shape), list(labels))):
-            return self.failure or "the candidate process is gone"
-        while True:
-            try:
-                ack = self._acks.get(timeout=timeout)
-            except queue.Empty:
-                self.failure = (f"the candidate process (pid {self.proc.pid}) did not acknowledge an answer "
-                                f"within {timeout:.0f} s: ended")
-                self.proc.kill()
-                return self.failure
-            if ack is None:  # the process ended
-                self._acks.put(None)
-                return self.failure or "the candidate process is gone"
-            if ack[1] == seq:
-                return ack[2]
+    def compute(self, seq: int, rows) -> None:
+        """Have the process compute request ``seq`` from the history ``rows`` ((H, 17) float64) and publish it;
+        :attr:`computing` until its ``on_done``."""
+        import numpy as np
 
-    def _read(self) -> None:
-        """The process's messages (see the module docstring), until it closes the socket."""
+        self.computing = (seq, time.monotonic())
+        if not self._send(("compute", seq, np.ascontiguousarray(rows, dtype=np.float64).tobytes())):
+            self.computing = None
+            self.on_done(seq, self.failure or "the candidate process is gone", None)
+
+    def check(self, timeout: float = ANSWER_TIMEOUT_S) -> None:
+        """End a process that has not answered its batch within ``timeout`` s (it is then restarted, or not)."""
+        busy = self.computing
+        if busy is not None and time.monotonic() - busy[1] > timeout and self.proc is not None:
+            self._hung = (f"the candidate process (pid {self.proc.pid}) did not answer a batch within "
+                          f"{timeout:.0f} s: ended")
+            self.proc.kill()
+
+    def _read(self, proc, conn) -> None:
+        """One process's messages (see the module docstring), until it closes the socket; then its end is
+        reported and, within :attr:`max_restarts`, another one started."""
+        self._hung = None
+        cause = None  # the process's own last word: it could not load the model
         while True:
             try:
-                m = self._conn.recv()
+                m = conn.recv()
             except (EOFError, OSError):
                 break
             try:
@@ -197,40 +218,58 @@ class CandidateProcess:
                     start = self.answer_bytes + m[2] * self.request_bytes
                     self.on_request(m[1], self.shm.buf[start:start + m[3]])
                 elif m[0] == "done":
-                    self._acks.put(m)
-                elif m[0] in ("busy", "oversize"):
+                    self.computing = None
+                    self.on_done(m[1], m[2], m[3])
+                elif m[0] in ("busy", "oversize", "starting"):
                     self.on_refused(m[0], m[1] if len(m) > 1 else 0)
                 elif m[0] == "ready":
                     self.ready.set()
+                elif m[0] == "failed":
+                    cause = m[1]
             except Exception as exc:  # a bug in a handler must not end the reader
                 print(f"lhdyn_ros: candidate_process: {type(exc).__name__}: {exc}", file=sys.stderr)
+        self.ready.clear()
         try:
-            code = self.proc.wait(10)
+            code = proc.wait(10)
         except subprocess.TimeoutExpired:  # closed its socket but did not exit
-            self.proc.kill()
-            code = self.proc.wait()
-        if not self._closing and self.failure is None:
-            self.failure = f"the candidate process (pid {self.proc.pid}) {_exit_text(code)}"
-        self._acks.put(None)
+            proc.kill()
+            code = proc.wait()
+        if self._closing:
+            return
+        text = cause or self._hung or f"the candidate process (pid {proc.pid}) {_exit_text(code)}"
+        busy, self.computing = self.computing, None
+        if busy is not None:
+            self.on_done(busy[0], text, None)
+        restart = cause is None and self.restarts < self.max_restarts
+        if restart:
+            self.restarts += 1
+            error = self._start()
+            if error is not None:
+                text, restart = f"{text}; {error}", False
+        if not restart:
+            self.failure = text
+        self.on_failed(text, restart)
 
     def close(self, timeout: float = 5.0) -> None:
         """End the process (asked first, killed after ``timeout`` s) and unlink the shared memory."""
         self._closing = True
-        if self.proc is not None:
+        with self._lock:
+            proc, conn = self.proc, self._conn
+        if proc is not None:
             self._send(("stop",))
             try:
-                self.proc.wait(timeout)
+                proc.wait(timeout)
             except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+                proc.kill()
+                proc.wait()
             try:
-                self._conn.close()
+                conn.close()
             except OSError:
                 pass
         if self.shm is not None:
             try:
                 self.shm.close()
-            except BufferError:  # a batch's arrays are still referenced: the mapping goes with the process
+            except BufferError:  # a request's view is still referenced: the mapping goes with the process
                 pass
             try:
                 self.shm.unlink()
@@ -240,42 +279,51 @@ class CandidateProcess:
 
 
 class _Child:
-    """This process's side: the request callback (executor thread) and the answers (main thread)."""
+    """This process's side: the request callback (executor thread) and the batches (main thread)."""
 
     def __init__(self, conn: Connection, buf: mmap.mmap, answer_bytes: int, request_bytes: int):
-        self.conn, self.buf = conn, buf
+        self.conn, self.buf, self.view = conn, buf, memoryview(buf)
         self.answer_bytes, self.request_bytes = answer_bytes, request_bytes
         self.lock = threading.Lock()  # the slots, and one sender at a time
-        self.slots = [None, None]  # seq of the request each slot holds, or None
+        self.slots = [None, None]  # (seq, nbytes) of the request each slot holds, or None
         self.seq = 0
+        self.fc = None  # the forecaster, once the model is loaded
 
     def send(self, m) -> None:
         with self.lock:
             self.conn.send(m)
 
-    def _free(self, seq: int) -> None:
+    def _slot(self, seq: int, free: bool = False) -> tuple | None:
+        """``(start, size)`` in the segment of request ``seq`` (None if no slot holds it); ``free``: the slot
+        is free from now on."""
         with self.lock:
-            self.slots = [None if s == seq else s for s in self.slots]
+            for i, s in enumerate(self.slots):
+                if s is not None and s[0] == seq:
+                    if free:
+                        self.slots[i] = None
+                    return self.answer_bytes + i * self.request_bytes, s[1]
+        return None
 
     def on_request(self, raw: bytes) -> None:
         n = len(raw)
         with self.lock:
+            if self.fc is None:
+                self.conn.send(("starting",))
+                return
             if n > self.request_bytes:
                 self.conn.send(("oversize", n))
                 return
-            if None not in self.slots:
+            free = [i for i, s in enumerate(self.slots) if s is None]
+            if not free:
                 self.conn.send(("busy",))
                 return
-            slot = self.slots.index(None)
-            start = self.answer_bytes + slot * self.request_bytes
+            start = self.answer_bytes + free[0] * self.request_bytes
             self.buf[start:start + n] = raw
             self.seq += 1
-            self.slots[slot] = self.seq
-            self.conn.send(("request", self.seq, slot, n))
+            self.slots[free[0]] = (self.seq, n)
+            self.conn.send(("request", self.seq, free[0], n))
 
     def serve(self, pub, parent: int) -> None:
-        from .cdr import multiarray_header
-
         while True:
             if not self.conn.poll(1.0):
                 if os.getppid() != parent:
@@ -283,24 +331,63 @@ class _Child:
                 continue
             m = self.conn.recv()
             if m[0] == "release":
-                self._free(m[1])
-                continue
-            if m[0] != "publish":
+                self._slot(m[1], free=True)
+            elif m[0] == "compute":
+                self.send(("done", m[1]) + self._batch(pub, m[1], m[2]))
+            else:
                 return
-            _, seq, shape, labels = m
-            error = None
-            try:
-                n = math.prod(shape) * _F32
-                if n > self.answer_bytes:
-                    raise ValueError(f"{n} bytes of forecasts do not fit the {self.answer_bytes}-byte region")
-                with memoryview(self.buf) as view:
-                    raw = b"".join((multiarray_header(shape, labels), view[:n]))
-                pub.publish(raw)
-                raw = None
-            except Exception as exc:  # one bad batch is reported to the node, the process goes on
-                error = f"publishing failed in the candidate process: {type(exc).__name__}: {exc}"
-            self._free(seq)
-            self.send(("done", seq, error))
+
+    def _batch(self, pub, seq: int, rows: bytes) -> tuple:
+        """Request ``seq`` computed from the history ``rows`` and published: ``(error, refusal)`` (see
+        :class:`CandidateProcess`); its slot is free afterwards."""
+        import numpy as np
+
+        from .. import state
+        from .cdr import multiarray_header
+        from .convert import BadInput, RawMultiArray
+        from .forecaster import Skip
+
+        where = self._slot(seq)
+        if where is None:
+            return f"the candidate process holds no request {seq}", None
+        msg = out = None
+        try:
+            start, n = where
+            msg = RawMultiArray(self.view[start:start + n])
+            dims = msg.layout.dim
+            shape = (int(dims[0].size), int(dims[1].size), state.STATE_DIM)  # checked by the node
+            if math.prod(shape) * _F32 > self.answer_bytes:
+                return None, ("candidates_too_large", f"dropped candidates: {shape} does not fit the answer region",
+                              False)
+            out = np.ndarray(shape, dtype="<f4", buffer=self.buf)
+            r = self.fc.candidates(msg, time.monotonic(), out=out,
+                                   rows=np.frombuffer(rows, dtype=np.float64).reshape(-1, state.ROW_DIM))
+            if isinstance(r, Skip):
+                return None, (r.key, r.text, r.error)
+            raw = b"".join((multiarray_header(shape, [r.label, "step", "state"]), self.view[:out.nbytes]))
+            msg = out = r = None
+            pub.publish(raw)
+            return None, None
+        except BadInput as exc:
+            return None, ("candidates_bad", f"dropped candidates: {exc}", False)
+        except Exception as exc:  # one bad batch is reported to the node, the process goes on
+            return f"the candidate process failed on a batch: {type(exc).__name__}: {exc}", None
+        finally:
+            msg = out = None
+            self._slot(seq, free=True)
+
+
+def _load(params: dict):
+    """The node's forecaster for candidate batches: the same model and engine mode, one torch thread."""
+    import torch
+
+    from .forecaster import Forecaster, load_engines, release_large_blocks
+
+    release_large_blocks()
+    torch.set_num_threads(1)
+    fc = Forecaster(params, load_engines(params))
+    fc.candidate_engine.warm_up(int(params["horizon"]))  # TorchScript's first calls, before the first batch
+    return fc
 
 
 def main(argv=None) -> int:
@@ -314,9 +401,10 @@ def main(argv=None) -> int:
     ap.add_argument("--request-topic", required=True)
     ap.add_argument("--answer-topic", required=True)
     ap.add_argument("--parent", type=int, required=True)
+    ap.add_argument("--params", required=True, help="the node's parameter values, JSON")
     args = ap.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the node ends this process (Ctrl-C reaches the whole group)
-    try:  # below the node's odometry forecasts, as the node's candidate worker (every thread inherits it)
+    try:  # below the node's odometry forecasts (every thread inherits it)
         os.nice(10)
     except OSError:
         pass
@@ -341,11 +429,22 @@ def main(argv=None) -> int:
     executor = SingleThreadedExecutor(context=context)
     child = _Child(conn, buf, args.answer_bytes, args.request_bytes)
     spinner = threading.Thread(target=_spin, args=(executor,), name="requests")
+    code = 0
     try:
         pub = node.create_publisher(Float32MultiArray, args.answer_topic, answer_qos())
         node.create_subscription(Float32MultiArray, args.request_topic, child.on_request, request_qos(), raw=True)
         executor.add_node(node)
-        spinner.start()
+        spinner.start()  # requests are refused ("starting") until the model is loaded
+        try:
+            fc = _load(json.loads(args.params))
+        except Exception as exc:
+            from ..errors import LhdynError
+            what = exc.line() if isinstance(exc, LhdynError) else f"{type(exc).__name__}: {exc}"
+            child.send(("failed", f"the candidate process cannot load the model: {what}"))
+            code = 2
+            return code
+        with child.lock:
+            child.fc = fc
         child.send(("ready",))
         child.serve(pub, args.parent)
     except (EOFError, OSError):  # the node is gone
@@ -356,7 +455,7 @@ def main(argv=None) -> int:
             spinner.join(2.0)
         node.destroy_node()
         rclpy.shutdown(context=context)
-    return 0
+    return code
 
 
 def _spin(executor) -> None:

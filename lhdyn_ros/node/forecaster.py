@@ -13,9 +13,6 @@ Controls, everywhere (plans, candidates, held motor speeds): control j of a sequ
 """
 from __future__ import annotations
 
-import os
-import queue
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -86,12 +83,15 @@ CANDIDATE_MEMORY_PLANNED = 0.9
 
 
 def candidate_bytes(k: int, steps: int) -> int:
-    """Bytes a batch of ``k`` candidates of ``steps`` holds in the node besides the engine's buffers (measured
-    against the node's peak RSS by benchmarks/bench_candidates_load.py): 116 a (candidate, step). Controls,
-    64: the bytes of this request and of the next (refused meanwhile) in the shared segment's two request
-    slots (float32), and the float64 copy. Results, 52: the shared answer region the engine writes into. The
-    DDS and rclpy copies of requests and answers are the candidate process's (:mod:`.candidate_process`)."""
-    return k * steps * (2 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM)
+    """Bytes a batch of ``k`` candidates of ``steps`` adds to the candidate process (:mod:`.candidate_process`,
+    which takes, computes and answers it; the node holds none of it) besides the engine's buffers: 320 a
+    (candidate, step), checked against the peak RSS of the node and that process by
+    benchmarks/bench_candidates_load.py. Arrays, 116: the bytes of this request and of the next (refused
+    meanwhile) in the shared segment's two request slots (float32, 32), the float64 copy (32), the shared
+    answer region the engine writes into (52). Transport, 204: the request in DDS's reader history (depth 2,
+    32) and as rclpy takes it (16), the answer's serialized message (52), DDS's copy while publishing and its
+    writer's history (depth 1) of it (104)."""
+    return k * steps * ((2 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM) + (2 * 4 * 4 + 4 * 4 + 3 * 4 * state.STATE_DIM))
 
 
 def max_candidate_steps(p: dict) -> int:
@@ -103,6 +103,17 @@ def max_candidate_steps(p: dict) -> int:
 def candidate_budget(p: dict) -> int:
     """Bytes planned for one candidate batch (arrays and engine buffers) under ``candidate_memory_mb``."""
     return int(CANDIDATE_MEMORY_PLANNED * int(p["candidate_memory_mb"]) * 2**20)
+
+
+def release_large_blocks() -> None:
+    """glibc: serve every allocation of 1 MiB or more with its own mapping, returned to the system when freed.
+    Its default threshold rises to 32 MiB after the first large free, after which batch-sized arrays come
+    from the heap and fragment it, so a process's peak memory would drift above ``candidate_memory_mb``."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 def default_model_path() -> str:
@@ -157,7 +168,7 @@ class Forecaster:
         if self.engine is not None:
             self.info["engine"] = repr(self.engine)
         self.ring = SampleRing(int(p["ring_capacity"]), float(p["reset_backwards_s"]))
-        self.lock = threading.Lock()  # the ring and the motor state: odometry and candidates run in two threads
+        self.lock = threading.Lock()  # the ring and the motor state: odometry and candidate requests run in two threads
         self.u_last = None           # latest motor speeds (rad/s)
         self.u_arrival = None        # their arrival time
         self.plan = None             # (T, 4) rad/s
@@ -330,8 +341,8 @@ class Forecaster:
                         f"{self.p['max_candidates']}")
         if candidate_bytes(k, steps) + self.candidate_engine.buffer_bytes(1, steps) > candidate_budget(self.p):
             return Skip("candidates_too_large", f"dropped candidates: {k} x {steps} steps needs "
-                        f"{candidate_bytes(k, steps) / 2**20:.0f} MiB for its controls and results alone, "
-                        f"over candidate_memory_mb {self.p['candidate_memory_mb']} MiB")
+                        f"{candidate_bytes(k, steps) / 2**20:.0f} MiB for its controls and results (with their DDS "
+                        f"copies) alone, over candidate_memory_mb {self.p['candidate_memory_mb']} MiB")
         return k, steps
 
     def candidate_request(self, raw) -> object | Skip:
@@ -345,9 +356,17 @@ class Forecaster:
         layout = self.candidate_layout(msg)
         return layout if isinstance(layout, Skip) else msg
 
-    def candidates(self, msg, now: float, out=None) -> CandidateForecasts | Skip:
-        """The forecasts of a ``~/candidates`` message (K, T, 4) from the newest odometry (a message object
-        or a :class:`~.convert.RawMultiArray`); ``out``: a float32 (K, T, 13) array to write them into."""
+    def candidate_rows(self, now: float) -> np.ndarray | Skip:
+        """The history a candidate batch starts from: (H, 17) rows ending at the newest odometry, or why not."""
+        rows = self.history_rows(self.ring.newest_t, now)
+        if isinstance(rows, Skip):
+            return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)
+        return rows
+
+    def candidates(self, msg, now: float, out=None, rows=None) -> CandidateForecasts | Skip:
+        """The forecasts of a ``~/candidates`` message (K, T, 4) (a message object or a
+        :class:`~.convert.RawMultiArray`) from ``rows``, the history of :meth:`candidate_rows` (None: this
+        forecaster's, now); ``out``: a float32 (K, T, 13) array to write them into."""
         layout = self.candidate_layout(msg)
         if isinstance(layout, Skip):
             return layout
@@ -356,9 +375,10 @@ class Forecaster:
                                          max_lead=int(self.p["max_candidates"]))
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
-        rows = self.history_rows(self.ring.newest_t, now)
+        if rows is None:
+            rows = self.candidate_rows(now)
         if isinstance(rows, Skip):
-            return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)
+            return rows
         if out is None:
             out = np.empty((len(cand), layout[1], state.STATE_DIM), dtype=np.float32)
         engine = self.candidate_engine  # the rest of the budget for its buffers: computed in that many parts
@@ -385,38 +405,3 @@ class Trace:
             rows = list(self.rows)
             np.savez(self.path, stamp_ns=np.array([r[0] for r in rows], dtype=np.int64),
                      times=np.array([r[1:] for r in rows], dtype=float))
-
-
-class Worker:
-    """One job at a time in a thread of its own, at a lower CPU priority than its caller (Linux: nice is
-    per thread), so that on a busy CPU the caller's work goes first. :meth:`submit` refuses (False) while
-    a job runs: nothing queues up behind it."""
-
-    def __init__(self, job, name: str, nice: int = 10):
-        self.job, self.nice = job, nice
-        self._busy = threading.Lock()  # held from submit until the job has finished
-        self._jobs = queue.SimpleQueue()
-        threading.Thread(target=self._run, name=name, daemon=True).start()
-
-    def submit(self, item) -> bool:
-        if not self._busy.acquire(blocking=False):
-            return False
-        self._jobs.put(item)
-        return True
-
-    def stop(self) -> None:
-        self._jobs.put(None)
-
-    def _run(self) -> None:
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
-        except (AttributeError, OSError):
-            pass
-        while (item := self._jobs.get()) is not None:
-            try:
-                self.job(item)
-            except Exception as exc:  # a bug in one job must not end the thread
-                print(f"lhdyn_ros: {threading.current_thread().name}: {type(exc).__name__}: {exc}", file=sys.stderr)
-            finally:
-                item = None  # the job's input is freed before the next is accepted
-                self._busy.release()

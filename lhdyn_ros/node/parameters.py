@@ -72,11 +72,12 @@ PARAMETERS = (
     Param("ring_capacity", 1024, "odometry samples kept (bounded memory whatever the input rate)",
           range=(2, 1_000_000)),
     Param("max_candidates", 1024, "largest K accepted on ~/candidates", range=(1, 65536)),
-    Param("candidate_memory_mb", 384, "MiB a ~/candidates batch may add to the node's memory: its controls and "
-          "results (K x T x 116 bytes: the request and the next in shared memory, a float64 copy, the "
-          "shared answer; the DDS and rclpy copies are the candidate process's) and, in the rest of "
-          "90 % of it, the engine's buffers (the batch is computed in as many parts as that takes); a batch "
-          "whose controls and results alone do not fit is refused", range=(4, 65536)),
+    Param("candidate_memory_mb", 384, "MiB a ~/candidates batch may add to the memory of the node and its "
+          "candidate process together (the process takes, computes and answers it): its controls and results "
+          "with their DDS copies (K x T x 320 bytes: the request and the next in shared memory, a float64 "
+          "copy, the shared answer, the messages in rclpy and DDS) and, in the rest of 90 % of it, the "
+          "engine's buffers (the batch is computed in as many parts as that takes); a batch whose controls "
+          "and results alone do not fit is refused", range=(4, 65536)),
     Param("qos_depth", 10, "queue depth of the publishers and of the command subscriptions", range=(1, 10000)),
     Param("odom_qos_depth", 5, "queue depth of the odometry subscription: when forecasting falls behind, older "
           "messages are shed, so latency stays bounded", range=(1, 10000)),

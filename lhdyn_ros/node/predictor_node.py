@@ -10,9 +10,9 @@ and publishes:
   attitude; header stamp ``t`` (the odometry stamp) and frame the odometry frame (or ``frame_id``).
 - ``~/forecast_state`` ``std_msgs/msg/Float32MultiArray`` (horizon x 13): ``p, v, q, w`` per step
   (layout in :mod:`lhdyn_ros.node.convert`).
-- ``~/candidate_forecasts`` (K x T x 13) for each ``~/candidates`` (K x T x 4) message; both are taken and
-  published by a child process (:mod:`.candidate_process`) through shared memory, the forecasts computed
-  here.
+- ``~/candidate_forecasts`` (K x T x 13) for each ``~/candidates`` (K x T x 4) message: taken, computed and
+  published by a child process (:mod:`.candidate_process`); this node checks each request in shared memory
+  and hands the child the history to start from.
 - ``/diagnostics`` ``diagnostic_msgs/msg/DiagnosticArray`` once per ``diagnostics_period_s``.
 
 Service ``~/get_forecast`` (``nav_msgs/srv/GetPlan``; the request fields are ignored) returns the latest
@@ -20,9 +20,9 @@ forecast Path. Future controls: the last motor command held, or the latest ``~/p
 is younger than ``planned_controls_timeout_s``. Parameters: :mod:`.parameters` (read-only, declared with their
 ranges and choices; ``config/predictor.yaml`` is generated from them). The node is wiring only: parameters ->
 QoS -> callbacks -> publish; what it does with a message is :class:`.forecaster.Forecaster`'s. A candidate
-batch is received and answered by another process and computed in a thread of its own, so it never holds
-up the odometry forecasts. Bad input never crashes the node and never yields a NaN forecast: the message is
-dropped, a throttled warning names the cause, ``/diagnostics`` shows it, and forecasts resume with good data.
+batch is received, computed and answered by another process, so it never holds up the odometry forecasts.
+Bad input never crashes the node and never yields a NaN forecast: the message is dropped, a throttled
+warning names the cause, ``/diagnostics`` shows it, and forecasts resume with good data.
 """
 from __future__ import annotations
 
@@ -43,10 +43,10 @@ from .. import resources, state
 from ..errors import LhdynError
 from . import convert, forecaster, parameters
 from .candidate_process import CandidateProcess, request_qos
-from .forecaster import Skip, default_model_path
+from .forecaster import Skip, default_model_path, release_large_blocks
 from .health import ERROR, WARN, Health
 
-__all__ = ["PredictorNode", "default_model_path", "main"]
+__all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks"]
 
 
 def _qos(depth, reliable: bool = True) -> QoSProfile:
@@ -80,20 +80,19 @@ class PredictorNode(Node):
         self._path_serializer = convert.PathSerializer()  # the published Path, as CDR bytes
         self._trace = forecaster.Trace(p["trace_path"]) if p["trace_path"] else None
         self._callback_start = 0.0   # perf_counter at the start of the callback that forecasts
-        self._candidate_worker = forecaster.Worker(self._candidates_job, "candidates")
         reliable_in = p["input_reliability"] == "reliable"
         self.pub_path = self.create_publisher(Path, "~/forecast", _qos(p["qos_depth"]))
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", _qos(p["qos_depth"]))
-        # candidate requests and answers: taken and published by a child process through shared memory
+        # candidate requests: taken, computed and answered by a child process through shared memory
         self._candidate_process = None
-        self._candidate_process_reported = False
         self._refusing_sub = None  # ~/candidates in this node when there is no candidate process
         if self.fc.engine is not None:
             kt = forecaster.max_candidate_steps(p)
             self._candidate_process = CandidateProcess(
                 self.get_name(), self.get_namespace(), self.resolve_topic_name("~/candidates"),
-                self.resolve_topic_name("~/candidate_forecasts"), kt * state.STATE_DIM, kt * 4,
-                self._on_candidate_request, self._on_candidates_refused)
+                self.resolve_topic_name("~/candidate_forecasts"), kt * state.STATE_DIM, kt * 4, dict(p),
+                self._on_candidate_request, self._on_candidates_refused, self._on_candidates_done,
+                self._on_candidate_process_failed)
             self.health.values["candidate_buffer"] = f"/dev/shm/{self._candidate_process.segment}"
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
@@ -163,40 +162,45 @@ class PredictorNode(Node):
 
     def _on_candidate_request(self, seq: int, raw) -> None:
         """A ``~/candidates`` request taken by the candidate process (``raw``: its bytes in shared memory), read
-        in place and checked here (the process's reader thread), computed in the worker thread (torch releases
-        the GIL, so odometry forecasts go on); one arriving while a batch computes is refused at once."""
+        in place and checked here (the process's reader thread); an accepted one is computed by the process
+        from the history as it is now; one arriving while a batch computes is refused at once."""
+        cp = self._candidate_process
         msg = self.fc.candidate_request(raw)
+        raw = None
+        if not isinstance(msg, Skip) and cp.computing is not None:
+            msg = Skip("candidates_busy", "dropped candidates: the previous batch is still computing")
+        if not isinstance(msg, Skip):
+            msg = self.fc.candidate_rows(time.monotonic())
         if isinstance(msg, Skip):
             self.report(msg)
-            self._candidate_process.release(seq)
-        elif not self._candidate_worker.submit((seq, msg)):
-            self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
-            self._candidate_process.release(seq)
+            return cp.release(seq)
+        cp.compute(seq, msg)
 
     def _on_candidates_refused(self, what: str, nbytes: int) -> None:
         if what == "busy":
             self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
+        elif what == "starting":
+            self.report(Skip("candidates_not_ready", "dropped candidates: the candidate process is still loading "
+                             "the model"))
         else:
             self.report(Skip("candidates_bad", f"dropped candidates: a {nbytes}-byte message, larger than the "
                              f"largest valid request ({self._candidate_process.request_bytes} bytes)"))
 
-    def _candidates_job(self, item) -> None:
-        """Computed into the shared answer region, published by the candidate process (which acknowledges
-        before it takes the next request)."""
-        seq, msg = item
-        dims = msg.layout.dim
-        shape = (int(dims[0].size), int(dims[1].size), state.STATE_DIM)
-        out = self._candidate_process.array(shape)
-        r = (self.fc.candidates(msg, time.monotonic(), out=out) if out is not None else  # out: always, in bounds
-             Skip("candidates_too_large", f"dropped candidates: {shape} does not fit the answer region"))
-        out = msg = None
-        if isinstance(r, Skip):
-            self.report(r)
-            return self._candidate_process.release(seq)
-        error = self._candidate_process.publish(seq, shape, [r.label, "step", "state"])
-        if error is not None:
-            return self.report(Skip("candidates_unavailable", f"dropped candidates: {error}", error=True))
-        self.health.count("candidate_batches")
+    def _on_candidates_done(self, seq: int, error: str | None, refusal: tuple | None) -> None:
+        """The candidate process's end of a batch: published, refused by the forecaster, or failed."""
+        if refusal is not None:
+            self.report(Skip(*refusal))
+        elif error is not None:
+            self.report(Skip("candidates_unavailable", f"dropped candidates: {error}", error=True))
+        else:
+            self.health.count("candidate_batches")
+
+    def _on_candidate_process_failed(self, text: str, restarted: bool) -> None:
+        """The candidate process died or hung: one ERROR line each time."""
+        cp = self._candidate_process
+        then = (f"started again ({cp.restarts} of {cp.max_restarts})" if restarted else
+                "candidates are refused until the node is restarted")
+        self.health.problem("candidate_process_failed", f"{text}; {then}, odometry forecasts go on", ERROR)
 
     def _on_candidates_here(self, raw: bytes) -> None:
         """``~/candidates`` while there is no candidate process: refused, naming why."""
@@ -206,10 +210,12 @@ class PredictorNode(Node):
                          "are refused until the node is restarted", error=True))
 
     def _check_candidate_process(self) -> None:
-        """The candidate process's state on /diagnostics; its end reported once, as an ERROR, after which
-        this node takes ``~/candidates`` itself to refuse them."""
+        """The candidate process's state on /diagnostics (a hung one is ended here); once there is none for
+        good, this node takes ``~/candidates`` itself to refuse them."""
         cp = self._candidate_process
         values = self.health.values
+        if cp is not None:
+            cp.check()
         if cp is None or cp.failure is not None:
             if self._refusing_sub is None:
                 self._refusing_sub = self.create_subscription(Float32MultiArray, "~/candidates",
@@ -218,12 +224,10 @@ class PredictorNode(Node):
             values["candidate_process"] = "none (no model)"
         elif cp.failure is not None:
             values["candidate_process"] = f"failed: {cp.failure}"
-            if not self._candidate_process_reported:
-                self._candidate_process_reported = True
-                self.health.problem("candidate_process_failed", f"{cp.failure}; candidates are refused "
-                                    "until the node is restarted, odometry forecasts go on", ERROR)
         else:
             values["candidate_process"] = f"{'running' if cp.ready.is_set() else 'starting'}, pid {cp.pid}"
+        if cp is not None:
+            values["candidate_restarts"] = f"{cp.restarts} of {cp.max_restarts}"
 
     def publish(self, r) -> None:
         """A forecaster result: a :class:`~.forecaster.Forecast` published, a :class:`Skip` reported."""
@@ -261,7 +265,6 @@ class PredictorNode(Node):
         self.pub_diag.publish(self.health.diagnostics(self.get_clock().now().to_msg()))
 
     def destroy_node(self):
-        self._candidate_worker.stop()
         if self._candidate_process is not None:
             self._candidate_process.close()
         try:
@@ -279,17 +282,6 @@ def with_default_params(args: list) -> list:
     except FileNotFoundError:  # the code defaults equal the file's
         return list(args)
     return [args[0], "--ros-args", "--params-file", defaults] + list(args[1:])
-
-
-def release_large_blocks() -> None:
-    """glibc: serve every allocation of 1 MiB or more with its own mapping, returned to the system when freed.
-    Its default threshold rises to 32 MiB after the first large free, after which batch-sized arrays come
-    from the heap and fragment it, so the node's peak memory would drift above ``candidate_memory_mb``."""
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD
-    except (OSError, AttributeError):  # not glibc
-        pass
 
 
 def main(argv=None) -> int:
