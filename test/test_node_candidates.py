@@ -216,7 +216,8 @@ def test_hung_candidate_process_is_ended_and_after_the_last_restart_candidates_a
         os.kill(cp.pid, signal.SIGSTOP)
         cp.check(timeout=0.0)
         assert _wait(lambda: node.health.counts.get("candidate_process_failed") == 1, 10)
-        assert "did not answer a batch within 0 s: ended; started again (1 of 1)" in node.health.message
+        assert "did not answer a batch within 0 s: ended; started again (1 of 1), the batch it computed dropped" \
+            in node.health.message
         assert node.health.counts.get("candidates_unavailable") == 1 and "candidate_batches" not in node.health.counts
         assert _wait(lambda: cp.ready.is_set(), 60) and cp.pid != pids[0] and _gone(pids[0])
         pids.append(cp.pid)

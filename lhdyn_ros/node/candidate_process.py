@@ -109,8 +109,9 @@ class CandidateProcess:
     - ``on_done(seq, error, refusal)``: batch ``seq`` published (both None), not published (``error``: one
       line) or refused by the forecaster (``refusal``: the ``(key, text, error)`` of a
       :class:`~.forecaster.Skip`);
-    - ``on_failed(text, restarted)``: the process died or hung (``text``: one line) and was started again
-      (``restarted``), or was not and candidates are over (:attr:`failure` is set).
+    - ``on_failed(text, restarted, dropped)``: the process died or hung (``text``: one line) and was started
+      again (``restarted``), or was not and candidates are over (:attr:`failure` is set); ``dropped``: the
+      batch it was computing (its seq; None if none), neither answered nor reported otherwise.
 
     ``failure`` is None while a process serves or is being started, else one line saying why there is none
     (it could not start, could not load the model, or died or hung once too often); ``ready`` is set while
@@ -238,8 +239,6 @@ class CandidateProcess:
             return
         text = cause or self._hung or f"the candidate process (pid {proc.pid}) {_exit_text(code)}"
         busy, self.computing = self.computing, None
-        if busy is not None:
-            self.on_done(busy[0], text, None)
         restart = cause is None and self.restarts < self.max_restarts
         if restart:
             self.restarts += 1
@@ -248,7 +247,7 @@ class CandidateProcess:
                 text, restart = f"{text}; {error}", False
         if not restart:
             self.failure = text
-        self.on_failed(text, restart)
+        self.on_failed(text, restart, None if busy is None else busy[0])
 
     def close(self, timeout: float = 5.0) -> None:
         """End the process (asked first, killed after ``timeout`` s) and unlink the shared memory."""

@@ -195,12 +195,17 @@ class PredictorNode(Node):
         else:
             self.health.count("candidate_batches")
 
-    def _on_candidate_process_failed(self, text: str, restarted: bool) -> None:
-        """The candidate process died or hung: one ERROR line each time."""
+    def _on_candidate_process_failed(self, text: str, restarted: bool, dropped) -> None:
+        """The candidate process died or hung: one ERROR line each time (a batch it was computing is counted
+        refused, ``candidates_unavailable``)."""
         cp = self._candidate_process
         then = (f"started again ({cp.restarts} of {cp.max_restarts})" if restarted else
                 "candidates are refused until the node is restarted")
-        self.health.problem("candidate_process_failed", f"{text}; {then}, odometry forecasts go on", ERROR)
+        lost = ""
+        if dropped is not None:
+            self.health.count("candidates_unavailable")
+            lost = ", the batch it computed dropped"
+        self.health.problem("candidate_process_failed", f"{text}; {then}{lost}, odometry forecasts go on", ERROR)
 
     def _on_candidates_here(self, raw: bytes) -> None:
         """``~/candidates`` while there is no candidate process: refused, naming why."""
