@@ -262,9 +262,9 @@ def test_sigkill_of_the_node_leaves_no_process_or_shared_memory(tmp_path, node_m
         ([(k, _gone(k)) for k in children], segment.exists(), log.read_text()[-2000:])
 
 
-def test_candidate_process_refuses_while_loading_when_full_and_when_oversize():
-    """The process's own refusals, before the node sees a request: while its model loads (``starting``),
-    larger than a slot (``oversize``), both slots taken (``busy``); a slot is free again once released."""
+def test_candidate_process_refuses_when_full_and_when_oversize():
+    """The process's own refusals, before the node sees a request: larger than a slot (``oversize``), both
+    slots taken (``busy``); a slot is free again once released."""
     import mmap
     import socket
     from multiprocessing.connection import Connection
@@ -275,9 +275,6 @@ def test_candidate_process_refuses_while_loading_when_full_and_when_oversize():
     node_end, child_end = Connection(a.detach()), Connection(b.detach())
     buf = mmap.mmap(-1, 100 + 2 * 64)
     child = _Child(child_end, buf, 100, 64)
-    child.on_request(b"x" * 10)
-    assert node_end.recv() == ("starting",)
-    child.fc = object()  # loaded
     child.on_request(b"x" * 65)
     assert node_end.recv() == ("oversize", 65)
     child.on_request(b"a" * 10)

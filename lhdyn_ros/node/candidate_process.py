@@ -12,8 +12,8 @@ small messages over a socket:
 
 1. this process takes a request (serialized, raw), copies its bytes into a free slot and sends
    ``("request", seq, slot, nbytes)``; with both slots taken (a batch computing and a request the node has
-   not yet decided on) it refuses the request at once (``("busy",)``), one larger than a slot
-   (``("oversize", nbytes)``), and any while it is still loading the model (``("starting",)``);
+   not yet decided on) it refuses the request at once (``("busy",)``), and one larger than a slot
+   (``("oversize", nbytes)``);
 2. the node reads the request in place (:class:`.convert.RawMultiArray` over the slot) and checks it; a
    request it refuses (bad, not ready, or a batch already computing: ``candidates_busy``) it hands back with
    ``("release", seq)``; for an accepted one it sends ``("compute", seq, rows)``: the history the batch
@@ -25,9 +25,10 @@ small messages over a socket:
    :class:`~.forecaster.Skip` fields, counted on the node's /diagnostics); the slot and the region are free.
 
 The process (``python -m lhdyn_ros.node.candidate_process``, started by the node) has its own rclpy
-context and node, ``<node name>_candidates`` in the node's namespace, and subscribes to the node's fully
-resolved ``~/candidates`` and publishes on its ``~/candidate_forecasts`` with :func:`request_qos` and
-:func:`answer_qos` before it imports torch (so requests are counted from then on). It inherits the node's
+context and node, ``<node name>_candidates`` in the node's namespace, and once it has loaded the model
+subscribes to the node's fully resolved ``~/candidates`` and publishes on its ``~/candidate_forecasts`` with
+:func:`request_qos` and :func:`answer_qos` (so a subscriber on ``~/candidates`` means batches are served;
+before it, or while a restarted process loads, a request reaches no one). It inherits the node's
 environment (DDS domain and Fast DDS profile), runs at nice +10 relative to the node, ignores SIGINT (the
 node ends it) and exits when the node closes the socket or dies (end of file on the socket; the parent pid
 is checked every second too). A process that dies, or does not answer a batch within
@@ -105,7 +106,7 @@ class CandidateProcess:
 
     - ``on_request(seq, view)``: a request's serialized bytes, a memoryview of its slot; the node answers
       it with :meth:`compute` or :meth:`release`;
-    - ``on_refused(what, nbytes)``: a request the process refused (``"busy"``, ``"oversize"``, ``"starting"``);
+    - ``on_refused(what, nbytes)``: a request the process refused (``"busy"`` or ``"oversize"``);
     - ``on_done(seq, error, refusal)``: batch ``seq`` published (both None), not published (``error``: one
       line) or refused by the forecaster (``refusal``: the ``(key, text, error)`` of a
       :class:`~.forecaster.Skip`);
@@ -221,7 +222,7 @@ class CandidateProcess:
                 elif m[0] == "done":
                     self.computing = None
                     self.on_done(m[1], m[2], m[3])
-                elif m[0] in ("busy", "oversize", "starting"):
+                elif m[0] in ("busy", "oversize"):
                     self.on_refused(m[0], m[1] if len(m) > 1 else 0)
                 elif m[0] == "ready":
                     self.ready.set()
@@ -286,7 +287,7 @@ class _Child:
         self.lock = threading.Lock()  # the slots, and one sender at a time
         self.slots = [None, None]  # (seq, nbytes) of the request each slot holds, or None
         self.seq = 0
-        self.fc = None  # the forecaster, once the model is loaded
+        self.fc = None  # the forecaster
 
     def send(self, m) -> None:
         with self.lock:
@@ -306,9 +307,6 @@ class _Child:
     def on_request(self, raw: bytes) -> None:
         n = len(raw)
         with self.lock:
-            if self.fc is None:
-                self.conn.send(("starting",))
-                return
             if n > self.request_bytes:
                 self.conn.send(("oversize", n))
                 return
@@ -430,20 +428,18 @@ def main(argv=None) -> int:
     spinner = threading.Thread(target=_spin, args=(executor,), name="requests")
     code = 0
     try:
-        pub = node.create_publisher(Float32MultiArray, args.answer_topic, answer_qos())
-        node.create_subscription(Float32MultiArray, args.request_topic, child.on_request, request_qos(), raw=True)
-        executor.add_node(node)
-        spinner.start()  # requests are refused ("starting") until the model is loaded
         try:
-            fc = _load(json.loads(args.params))
+            child.fc = _load(json.loads(args.params))
         except Exception as exc:
             from ..errors import LhdynError
             what = exc.line() if isinstance(exc, LhdynError) else f"{type(exc).__name__}: {exc}"
             child.send(("failed", f"the candidate process cannot load the model: {what}"))
             code = 2
             return code
-        with child.lock:
-            child.fc = fc
+        pub = node.create_publisher(Float32MultiArray, args.answer_topic, answer_qos())
+        node.create_subscription(Float32MultiArray, args.request_topic, child.on_request, request_qos(), raw=True)
+        executor.add_node(node)
+        spinner.start()
         child.send(("ready",))
         child.serve(pub, args.parent)
     except (EOFError, OSError):  # the node is gone

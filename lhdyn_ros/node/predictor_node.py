@@ -179,9 +179,6 @@ class PredictorNode(Node):
     def _on_candidates_refused(self, what: str, nbytes: int) -> None:
         if what == "busy":
             self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
-        elif what == "starting":
-            self.report(Skip("candidates_not_ready", "dropped candidates: the candidate process is still loading "
-                             "the model"))
         else:
             self.report(Skip("candidates_bad", f"dropped candidates: a {nbytes}-byte message, larger than the "
                              f"largest valid request ({self._candidate_process.request_bytes} bytes)"))
