@@ -251,12 +251,16 @@ class CandidateProcess:
         self.on_failed(text, restart, None if busy is None else busy[0])
 
     def close(self, timeout: float = 5.0) -> None:
-        """End the process (asked first, killed after ``timeout`` s) and unlink the shared memory."""
+        """End the process (asked first, killed after ``timeout`` s; terminated at once while it still loads
+        the model, when it does not read the socket) and unlink the shared memory."""
         self._closing = True
         with self._lock:
             proc, conn = self.proc, self._conn
         if proc is not None:
-            self._send(("stop",))
+            if self.ready.is_set():
+                self._send(("stop",))
+            else:
+                proc.terminate()
             try:
                 proc.wait(timeout)
             except subprocess.TimeoutExpired:
