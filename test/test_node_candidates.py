@@ -288,3 +288,35 @@ def test_candidate_process_refuses_when_full_and_when_oversize():
     assert node_end.recv() == ("request", 3, 0, 5) and buf[100:105] == b"d" * 5
     node_end.close()
     child_end.close()
+
+
+def test_a_checkpoint_replaced_under_the_node_is_not_served_by_a_restarted_candidate_process(tmp_path, node_model):
+    """The candidate process loads the node's checkpoint itself: one started again after the file was replaced
+    refuses to serve (it would forecast with another model than the node's), says so, and is not restarted."""
+    import shutil
+
+    from rclpy.parameter import Parameter
+
+    from lhdyn_ros.node.predictor_node import PredictorNode
+
+    model = tmp_path / "model.pt"
+    shutil.copyfile(node_model, model)
+    node = PredictorNode(namespace="cand_replaced", parameter_overrides=[
+        Parameter("model_path", value=str(model)), Parameter("odom_topic", value="/odom_cand_replaced"),
+        Parameter("motor_topic", value="/motor_cand_replaced")])
+    cp = node._candidate_process
+    segment = Path(f"/dev/shm/{cp.segment}")
+    try:
+        assert cp.ready.wait(60), cp.failure
+        first = cp.pid
+        model.write_bytes(model.read_bytes() + b"\0")  # another file at the same path
+        os.kill(first, signal.SIGKILL)
+        assert _wait(lambda: cp.failure is not None, 60), node.health.counts
+        assert "the checkpoint was replaced since the node loaded it" in cp.failure and str(model) in cp.failure
+        assert cp.restarts == 1 and node.health.counts.get("candidate_process_failed") == 2
+        assert "candidates are refused until the node is restarted" in node.health.message
+        second = cp.pid
+        assert second != first and _wait(lambda: _gone(second), 10)
+    finally:
+        node.destroy_node()
+    assert not segment.exists()

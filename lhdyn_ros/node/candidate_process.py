@@ -101,7 +101,9 @@ class CandidateProcess:
     ``node_name``/``namespace``: the node's (the child is ``<node_name>_candidates``); ``request_topic``,
     ``answer_topic``: the fully resolved topic names; ``answer_values``: float32 values of the largest
     answer (K x T x 13), ``request_values`` those of the largest request's controls (K x T x 4); ``params``:
-    the node's parameter values (:mod:`.parameters`), from which the child loads the same model.
+    the node's parameter values (:mod:`.parameters`), from which the child loads the same model, and
+    ``model_sha256`` the digest of the checkpoint the node loaded (:func:`.forecaster.model_digest`): a child
+    that finds another file there (replaced since) does not serve, and is not started again.
     Callbacks, all called in this object's reader thread:
 
     - ``on_request(seq, view)``: a request's serialized bytes, a memoryview of its slot; the node answers
@@ -120,8 +122,8 @@ class CandidateProcess:
     """
 
     def __init__(self, node_name: str, namespace: str, request_topic: str, answer_topic: str,
-                 answer_values: int, request_values: int, params: dict, on_request, on_refused, on_done,
-                 on_failed, max_restarts: int = MAX_RESTARTS):
+                 answer_values: int, request_values: int, params: dict, model_sha256: str, on_request,
+                 on_refused, on_done, on_failed, max_restarts: int = MAX_RESTARTS):
         from multiprocessing import shared_memory
 
         self.failure: str | None = None
@@ -141,7 +143,8 @@ class CandidateProcess:
         self._argv = ["--segment", self.segment, "--answer-bytes", str(self.answer_bytes),
                       "--request-bytes", str(self.request_bytes), "--node-name", f"{node_name}_candidates",
                       "--namespace", namespace or "/", "--request-topic", request_topic,
-                      "--answer-topic", answer_topic, "--parent", str(os.getpid()), "--params", json.dumps(params)]
+                      "--answer-topic", answer_topic, "--parent", str(os.getpid()), "--params", json.dumps(params),
+                      "--model-sha256", model_sha256]
         try:
             self.shm = shared_memory.SharedMemory(name=self.segment, create=True,
                                                   size=self.answer_bytes + 2 * self.request_bytes)
@@ -378,12 +381,17 @@ class _Child:
             self._slot(seq, free=True)
 
 
-def _load(params: dict):
-    """The node's forecaster for candidate batches: the same model and engine mode, one torch thread."""
+def _load(params: dict, digest: str):
+    """The node's forecaster for candidate batches: the same model (the file of SHA-256 ``digest``) and engine
+    mode, one torch thread."""
     import torch
 
-    from .forecaster import Forecaster, load_engines, release_large_blocks
+    from ..errors import ModelError
+    from .forecaster import Forecaster, default_model_path, load_engines, model_digest, release_large_blocks
 
+    if not digest or model_digest(params) != digest:
+        raise ModelError("the checkpoint was replaced since the node loaded it", params["model_path"] or
+                         default_model_path(), hint="restart the node to serve the new one")
     release_large_blocks()
     torch.set_num_threads(1)
     fc = Forecaster(params, load_engines(params))
@@ -403,6 +411,7 @@ def main(argv=None) -> int:
     ap.add_argument("--answer-topic", required=True)
     ap.add_argument("--parent", type=int, required=True)
     ap.add_argument("--params", required=True, help="the node's parameter values, JSON")
+    ap.add_argument("--model-sha256", required=True, help="the digest of the checkpoint the node serves")
     args = ap.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the node ends this process (Ctrl-C reaches the whole group)
     try:  # below the node's odometry forecasts (every thread inherits it)
@@ -433,7 +442,7 @@ def main(argv=None) -> int:
     code = 0
     try:
         try:
-            child.fc = _load(json.loads(args.params))
+            child.fc = _load(json.loads(args.params), args.model_sha256)
         except Exception as exc:
             from ..errors import LhdynError
             what = exc.line() if isinstance(exc, LhdynError) else f"{type(exc).__name__}: {exc}"

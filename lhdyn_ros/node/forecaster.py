@@ -122,6 +122,17 @@ def default_model_path() -> str:
     return str(resources.bundled_model())
 
 
+def model_digest(p: dict) -> str:
+    """SHA-256 (hex) of the checkpoint file ``p["model_path"]`` (empty: the bundled model), "" if it cannot be
+    read: the candidate process serves batches only with the very file the node serves."""
+    import hashlib
+    try:
+        with open(p["model_path"] or default_model_path(), "rb") as f:
+            return hashlib.sha256(f.read()).hexdigest()
+    except OSError:
+        return ""
+
+
 def load_engines(p: dict):
     """``(engine for the odometry forecasts, engine for candidate batches)`` of the checkpoint
     ``p["model_path"]`` (empty: the bundled model); :class:`~lhdyn_ros.errors.ModelError` if the node cannot

@@ -91,8 +91,8 @@ class PredictorNode(Node):
             self._candidate_process = CandidateProcess(
                 self.get_name(), self.get_namespace(), self.resolve_topic_name("~/candidates"),
                 self.resolve_topic_name("~/candidate_forecasts"), kt * state.STATE_DIM, kt * 4, dict(p),
-                self._on_candidate_request, self._on_candidates_refused, self._on_candidates_done,
-                self._on_candidate_process_failed)
+                forecaster.model_digest(p), self._on_candidate_request, self._on_candidates_refused,
+                self._on_candidates_done, self._on_candidate_process_failed)
             self.health.values["candidate_buffer"] = f"/dev/shm/{self._candidate_process.segment}"
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
