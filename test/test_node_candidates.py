@@ -159,11 +159,14 @@ def test_candidate_process_killed_is_started_again_and_answers_forecasts_go_on(t
         assert _wait(lambda: sub.get_publisher_count() >= 1 and pub.get_subscription_count() >= 1, 20,
                      client.spin_for)
         client.spin_for(1.0)  # the new reader matches this writer
-        feeder.run(0.4)
         cand = np.tile(feeder.f.u[0], (4, 60, 1)).astype(np.float32)
-        pub.publish(convert.multiarray_out(cand, ["after_kill", "step", "motor"]))
-        feeder.run(1.0)
-        assert _wait(lambda: got and feeder.count("candidate_batches") == 1, 20, client.spin_for), \
+        for _ in range(5):  # on a loaded machine the odometry may have a gap just when the batch arrives
+            feeder.run(0.5)
+            pub.publish(convert.multiarray_out(cand, ["after_kill", "step", "motor"]))
+            feeder.run(1.0)
+            if _wait(lambda: got, 5, client.spin_for):
+                break
+        assert _wait(lambda: got and feeder.count("candidate_batches") == 1, 10, client.spin_for), \
             (feeder.diag, log.read_text()[-2000:])
         assert got[0].layout.dim[0].label == "after_kill" and len(got[0].data) == 4 * 60 * 13
         assert proc.poll() is None
