@@ -207,7 +207,8 @@ class PredictorNode(Node):
     def _on_candidates_here(self, raw: bytes) -> None:
         """``~/candidates`` while there is no candidate process: refused, naming why."""
         if self._candidate_process is None:
-            return self.report(Skip("no_model", "candidates ignored: no model loaded", error=True))
+            # its own key: the forecasts' "no_model" ERROR, logged every few seconds, must not throttle this line
+            return self.report(Skip("candidates_unavailable", "candidates ignored: no model loaded", error=True))
         self.report(Skip("candidates_unavailable", f"dropped candidates: {self._candidate_process.failure}; candidates "
                          "are refused until the node is restarted", error=True))
 
