@@ -110,12 +110,13 @@ def markdown(results: dict, fit: str, summary_only: bool = False) -> str:
                  "`benchmarks/regimes.py run`."]
     plain = [c["label"] for c in first["candidates"] if not c["model"] and c["label"] != OBSERVER_LABEL]
     worse_plain = count_worse(results, plain)
+    worse_plain_pos = count_worse(results, plain, FORECAST_METRICS)
     lines += ["", "| model | flights worse than the best baseline on any metric | ... than constant velocity "
-              "or nominal physics |", "|---|---|---|"]
+              "or nominal physics | ... than those two on δv, δq or δp@60 |", "|---|---|---|---|"]
     for c in first["candidates"]:
         if c["model"]:
             lines.append(f"| {c['label']} | {worse[c['label']]} of {n_flights} | "
-                         f"{worse_plain[c['label']]} of {n_flights} |")
+                         f"{worse_plain[c['label']]} of {n_flights} | {worse_plain_pos[c['label']]} of {n_flights} |")
     lines += ["", "Overall per regime (all windows):", "",
               "| regime | " + " | ".join(f"{l} δv / δq / δp@60" for l in labels) + " |",
               "|" + "---|" * (1 + len(labels))]
@@ -129,11 +130,13 @@ def markdown(results: dict, fit: str, summary_only: bool = False) -> str:
 
 
 OBSERVER_LABEL = "physics + observer"
+#: the metrics of a forecast's velocity, attitude and position (the verdict's less δω)
+FORECAST_METRICS = ("dv", "dq", "dp_final")
 
 
-def count_worse(results: dict, baseline_labels: list) -> dict:
+def count_worse(results: dict, baseline_labels: list, metrics=None) -> dict:
     """Per model label: the flights on which one of ``baseline_labels`` does better on a verdict metric
-    (:func:`lhdyn_ros.evaluate.worse_metrics`)."""
+    (:func:`lhdyn_ros.evaluate.worse_metrics`), or on one of ``metrics`` when given."""
     from lhdyn_ros.evaluate import worse_metrics
 
     out = {}
@@ -143,6 +146,7 @@ def count_worse(results: dict, baseline_labels: list) -> dict:
         for r in res["flights"]:
             for c, marks in zip(res["candidates"], worse_metrics(r["results"], learned, baseline)):
                 if marks is not None:
+                    marks = [m for m in marks if metrics is None or m in metrics]
                     out[c["label"]] = out.get(c["label"], 0) + bool(marks)
     return out
 

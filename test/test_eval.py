@@ -233,13 +233,18 @@ def test_regime_table_counts_each_baseline_set_and_pools_windows():
         {"flight": "a", "mean_speed": 1.0, "results": [m(0.1), m(0.5), m(0.3), m(0.2)],
          "worse_than_baseline": [[], None, None, None]},
         {"flight": "b", "mean_speed": 1.0, "results": [m(0.2), m(0.5), m(0.3), m(0.1)],
-         "worse_than_baseline": [["dv"], None, None, None]}],
+         "worse_than_baseline": [["dv"], None, None, None]},
+        # flight c: constant velocity beats it on δω only
+        {"flight": "c", "mean_speed": 1.0, "results": [dict(m(0.1), dw=2.0), m(0.5), m(0.3), m(0.2)],
+         "worse_than_baseline": [["dw"], None, None, None]}],
         "overall": [m(0.15, 10), m(0.5, 10), m(0.3, 10), m(0.15, 10)]},
         "gusty": {"candidates": cands, "flights": [], "overall": [m(1.0, 30), m(2.0, 30), m(1.5, 30), m(1.2, 30)]}}
-    assert regimes.count_worse(results, ["constant velocity", "nominal physics"]) == {"model": 0}
+    assert regimes.count_worse(results, ["constant velocity", "nominal physics"]) == {"model": 1}
+    assert regimes.count_worse(results, ["constant velocity", "nominal physics"], regimes.FORECAST_METRICS) == \
+        {"model": 0}
     assert regimes.count_worse(results, ["constant velocity", "nominal physics", regimes.OBSERVER_LABEL]) == \
-        {"model": 1}
+        {"model": 2}
     assert regimes.pool(results["calm"]["overall"][:1] + results["gusty"]["overall"][:1])["dv"] == \
         pytest.approx((0.15 * 10 + 1.0 * 30) / 40)
     text = regimes.markdown(results, "train-mixture", summary_only=True)
-    assert "| model | 1 of 2 | 0 of 2 |" in text and "| **all regimes** | 0.7875 /" in text
+    assert "| model | 2 of 3 | 1 of 3 | 0 of 3 |" in text and "| **all regimes** | 0.7875 /" in text
