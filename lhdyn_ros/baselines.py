@@ -22,6 +22,7 @@ Both are ``nn.Module`` s with the learned models' call signature (window rows ->
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,11 +101,15 @@ def _white_variance(x):
     return (d2 * d2).mean(1) / 6.0
 
 
+@functools.lru_cache(maxsize=16)
+def _quadratic_end_weights_np(H: int) -> np.ndarray:
+    t = np.arange(H, dtype=np.float64) - (H - 1)
+    return np.linalg.pinv(np.stack([np.ones(H), t, t * t], axis=1))[0]
+
+
 def _quadratic_end_weights(H: int, like) -> torch.Tensor:
     """Weights (H,) whose dot product with H samples is the least-squares parabola's value at the last one."""
-    t = np.arange(H, dtype=np.float64) - (H - 1)
-    design = np.stack([np.ones(H), t, t * t], axis=1)
-    return torch.tensor(np.linalg.pinv(design)[0], dtype=like.dtype, device=like.device)
+    return torch.tensor(_quadratic_end_weights_np(H), dtype=like.dtype, device=like.device)
 
 
 def window_estimate(rows, g, c_thrust, drag, mixer, gyro, bias, dt: float):

@@ -165,6 +165,15 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     qa = Sf.narrow(1, first * D + 6, 5)  # [q, 1] of column `first`
     A = torch.bmm(qa.unsqueeze(2), qa.unsqueeze(1)).view(B, 25).mm(Amap).view(B, 10, n2)
     h = bufs[n_levels - 1].select(2, first)
+    # the prior's terms known before the loop, for every step at once: the controls' u² @ Pmap[0:4] and the
+    # held disturbance; the loop adds the state's [Rᵀv, gyro(ω)] @ Pmap[4:10]
+    known = torch.zeros(B, steps, 6)
+    if prior:
+        u = S.narrow(1, first, steps).narrow(2, 11, 4)
+        known = torch.matmul(u * u, Pmap.narrow(0, 0, 4))
+    if observer:
+        known.narrow(2, 0, 3).add_(dist.view(B, 1, 3))
+    P_state = Pmap.narrow(0, 4, 6)
     for i in range(steps):
         c = first + i
         if i > 0:  # column c's state was written at the end of step i-1; compute all levels at column c
@@ -191,13 +200,11 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
         ef = e.transpose(0, 1).reshape(B, n2, 1)  # [e_vel, e_att] per sample
         sc = Sf.narrow(1, c * D, 10)  # [v, w, q] of column c
         if prior:
-            uc = Sf.narrow(1, c * D + 11, 4)
             wc = sc.narrow(1, 3, 3)
-            phi = torch.cat([uc * uc, Sf.narrow(1, c * D + 15, 3), wc.index_select(1, roll1) *
-                             wc.index_select(1, roll2)], 1)
-            ef.narrow(1, 0, 6).add_(phi.mm(Pmap).unsqueeze(2))
-        if observer:
-            ef.narrow(1, 0, 3).add_(dist)
+            phi = torch.cat([Sf.narrow(1, c * D + 15, 3), wc.index_select(1, roll1) * wc.index_select(1, roll2)], 1)
+            ef.narrow(1, 0, 6).add_(torch.addmm(known.select(1, i), phi, P_state).unsqueeze(2))
+        elif observer:
+            ef.narrow(1, 0, 6).add_(known.select(1, i).unsqueeze(2))
         if rate_prior > 0:
             dq_xyz = ef.narrow(1, n2 // 2 + 1, 3)
             dq_xyz.add_(sc.narrow(1, 3, 3).unsqueeze(2), alpha=0.5 * dt)
