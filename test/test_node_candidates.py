@@ -216,11 +216,16 @@ def test_hung_candidate_process_is_ended_and_after_the_last_restart_candidates_a
         pids.append(cp.pid)
         pub.publish(convert.multiarray_out(cand, ["hang", "step", "motor"]))
         assert _wait(lambda: cp.computing is not None, 20, ros_client.spin_for), node.health.counts
+        time.sleep(0.5)
+        cp.check(timeout=0.0)  # computing: its CPU time advances, so it is not hung
+        assert cp.computing is not None and node.health.counts.get("candidate_process_failed") is None
         os.kill(cp.pid, signal.SIGSTOP)
-        cp.check(timeout=0.0)
+        cp.check(timeout=0.0)  # the CPU time it used up to the stop
+        time.sleep(0.3)
+        cp.check(timeout=0.0)  # none since: hung
         assert _wait(lambda: node.health.counts.get("candidate_process_failed") == 1, 10)
-        assert "did not answer a batch within 0 s: ended; started again (1 of 1), the batch it computed dropped" \
-            in node.health.message
+        assert "made no progress on its batch for 0 s: ended; started again (1 of 1), the batch it computed " \
+               "dropped" in node.health.message
         assert node.health.counts.get("candidates_unavailable") == 1 and "candidate_batches" not in node.health.counts
         assert _wait(lambda: cp.ready.is_set(), 60) and cp.pid != pids[0] and _gone(pids[0])
         pids.append(cp.pid)

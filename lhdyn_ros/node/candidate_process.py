@@ -29,9 +29,10 @@ context and node, ``<node name>_candidates`` in the node's namespace, and once i
 subscribes to the node's fully resolved ``~/candidates`` and publishes on its ``~/candidate_forecasts`` with
 :func:`request_qos` and :func:`answer_qos` (so a subscriber on ``~/candidates`` means batches are served;
 before it, or while a restarted process loads, a request reaches no one). It inherits the node's
-environment (DDS domain and Fast DDS profile), runs at nice +10 relative to the node, ignores SIGINT (the
+environment (DDS domain and Fast DDS profile), runs under ``SCHED_IDLE`` (only on a core nothing else wants;
+nice +10 relative to the node where that policy is unavailable), ignores SIGINT (the
 node ends it) and exits when the node closes the socket or dies (end of file on the socket; the parent pid
-is checked every second too). A process that dies, or does not answer a batch within
+is checked every second too). A process that dies, or whose batch makes no progress for
 :data:`ANSWER_TIMEOUT_S` (then ended), is restarted up to :data:`MAX_RESTARTS` times in the node's life.
 
 Lifetime of the shared memory (``/dev/shm/lhdyn_candidates_<pid>_<n>``): created by the node, unlinked by
@@ -60,12 +61,23 @@ from pathlib import Path
 _F32 = 4
 #: room for a request's header (dims, labels) beyond its controls
 REQUEST_HEADER_BYTES = 4096
-#: seconds the node waits for a batch's answer (computed at nice +10: many seconds on a busy machine) before
-#: it takes the process as hung and ends it
+#: seconds a batch may go without its computing thread using any CPU time before the node takes the process
+#: as hung and ends it (the process runs only on a core nothing else wants: on a busy machine a batch is slow,
+#: not hung, as long as it computes)
 ANSWER_TIMEOUT_S = 120.0
 #: times a candidate process that died or hung is started again in one node's life
 MAX_RESTARTS = 3
 _SEGMENTS = itertools.count()
+
+
+def _thread_cpu_s(pid: int) -> float | None:
+    """CPU time (s) of process ``pid``'s main thread, the one that computes batches; None if unreadable."""
+    try:
+        with open(f"/proc/{pid}/task/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def request_qos():
@@ -134,6 +146,7 @@ class CandidateProcess:
         self.restarts, self.max_restarts = 0, int(max_restarts)
         self.computing: tuple | None = None  # (seq, monotonic time sent) of the batch being computed
         self._hung = None  # why the process was ended as hung
+        self._progress = (0.0, None)  # (when, CPU seconds) the computing thread was last seen to use CPU time
         self._conn = None
         self._closing = False
         self._lock = threading.Lock()  # the connection and the process, between the node's threads
@@ -196,17 +209,26 @@ class CandidateProcess:
         import numpy as np
 
         self.computing = (seq, time.monotonic())
+        self._progress = (self.computing[1], _thread_cpu_s(self.proc.pid) if self.proc is not None else None)
         if not self._send(("compute", seq, np.ascontiguousarray(rows, dtype=np.float64).tobytes())):
             self.computing = None
             self.on_done(seq, self.failure or "the candidate process is gone", None)
 
     def check(self, timeout: float = ANSWER_TIMEOUT_S) -> None:
-        """End a process that has not answered its batch within ``timeout`` s (it is then restarted, or not)."""
-        busy = self.computing
-        if busy is not None and time.monotonic() - busy[1] > timeout and self.proc is not None:
-            self._hung = (f"the candidate process (pid {self.proc.pid}) did not answer a batch within "
+        """End a process whose computing thread has used no CPU time for ``timeout`` s of its batch (it is then
+        restarted, or not)."""
+        busy, proc = self.computing, self.proc
+        if busy is None or proc is None:
+            return
+        now = time.monotonic()
+        at, last = self._progress
+        cpu = _thread_cpu_s(proc.pid)
+        if cpu is not None and cpu != last:
+            self._progress = at, last = now, cpu
+        if now - max(at, busy[1]) > timeout:
+            self._hung = (f"the candidate process (pid {proc.pid}) made no progress on its batch for "
                           f"{timeout:.0f} s: ended")
-            self.proc.kill()
+            proc.kill()
 
     def _read(self, proc, conn) -> None:
         """One process's messages (see the module docstring), until it closes the socket; then its end is
@@ -416,7 +438,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the node ends this process (Ctrl-C reaches the whole group)
     try:  # below the node's odometry forecasts (every thread inherits it)
         os.nice(10)
-    except OSError:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # runs only on a core nothing else wants
+    except (OSError, AttributeError):
         pass
     conn = Connection(args.fd)
     # mapped directly (not through SharedMemory, whose resource tracker would unlink the node's segment
