@@ -29,8 +29,8 @@ context and node, ``<node name>_candidates`` in the node's namespace, and once i
 subscribes to the node's fully resolved ``~/candidates`` and publishes on its ``~/candidate_forecasts`` with
 :func:`request_qos` and :func:`answer_qos` (so a subscriber on ``~/candidates`` means batches are served;
 before it, or while a restarted process loads, a request reaches no one). It inherits the node's
-environment (DDS domain and Fast DDS profile), runs under ``SCHED_IDLE`` (only on a core nothing else wants;
-nice +10 relative to the node where that policy is unavailable), ignores SIGINT (the
+environment (DDS domain and Fast DDS profile), runs at nice +10 relative to the node and computes under
+``SCHED_IDLE`` (the computing thread runs only on a core nothing else wants), ignores SIGINT (the
 node ends it) and exits when the node closes the socket or dies (end of file on the socket; the parent pid
 is checked every second too). A process that dies, or whose batch makes no progress for
 :data:`ANSWER_TIMEOUT_S` (then ended), is restarted up to :data:`MAX_RESTARTS` times in the node's life.
@@ -438,8 +438,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the node ends this process (Ctrl-C reaches the whole group)
     try:  # below the node's odometry forecasts (every thread inherits it)
         os.nice(10)
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # runs only on a core nothing else wants
-    except (OSError, AttributeError):
+    except OSError:
         pass
     conn = Connection(args.fd)
     # mapped directly (not through SharedMemory, whose resource tracker would unlink the node's segment
@@ -476,6 +475,11 @@ def main(argv=None) -> int:
         node.create_subscription(Float32MultiArray, args.request_topic, child.on_request, request_qos(), raw=True)
         executor.add_node(node)
         spinner.start()
+        try:  # this thread computes the batches: only on a core nothing else wants (the calling thread only;
+            # the request thread and DDS's stay at nice +10, so requests are taken and refused promptly)
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except (OSError, AttributeError):
+            pass
         child.send(("ready",))
         child.serve(pub, args.parent)
     except (EOFError, OSError):  # the node is gone
