@@ -63,14 +63,19 @@ def test_bad_input_leaves_node_alive_and_output_correct_or_silent(live, fault, k
     proc, feeder, log = live
     before = feeder.count(cause)
     n_paths = len(feeder.paths)
-    during = feeder.forecasts_during(0.6, **kwargs)
-    assert proc.poll() is None, log.read_text()[-3000:]
-    if silent:
-        # at most the forecasts still in flight when the fault started
-        assert during <= 6, fault
-    else:
-        assert during > 10, fault
-    feeder.settle(1.1)  # one diagnostics period, no input meanwhile: the status still names the fault
+    for attempt in range(2):
+        during = feeder.forecasts_during(0.6, **kwargs)
+        assert proc.poll() is None, log.read_text()[-3000:]
+        if silent:
+            # at most the forecasts still in flight when the fault started
+            assert during <= 6, fault
+        else:
+            assert during > 10, fault
+        feeder.settle(1.1)  # one diagnostics period, no input meanwhile: the status still names the fault
+        # a stall of this busy machine can lose a few odometry messages in DDS (an 'odometry gap' warning that
+        # is not the fault's): then the fault once more
+        if silent or not feeder.diag.get("message", "").startswith("no forecast: odometry gap"):
+            break
     assert feeder.count(cause) > before, (fault, feeder.diag)
     if silent:
         assert feeder.diag["level"] == DiagnosticStatus.WARN, (fault, feeder.diag)
