@@ -95,7 +95,7 @@ def test_clock_reset_restarts_history_and_bad_commands_are_dropped(live):
     assert feeder.forecasts_during(0.8) > 10
     pub_c = feeder.c.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
     pub_p = feeder.c.create_publisher(Float32MultiArray, "/predictor_node/planned_controls", 10)
-    feeder.c.wait_for({pub_c: 1, pub_p: 1}, 20)
+    assert feeder.c.wait_for({pub_c: 1, pub_p: 1}, 60)  # the candidate process subscribes once it is loaded
     pub_c.publish(Float32MultiArray(data=[1.0] * 10))                      # no layout
     pub_p.publish(Float32MultiArray(data=[1.0] * 7))                       # not a multiple of 4
     bad = convert.multiarray_out(np.full((2, 60, 4), np.nan, np.float32), ["candidate", "step", "motor"])

@@ -462,9 +462,6 @@ def main(argv=None) -> int:
     child = _Child(conn, buf, args.answer_bytes, args.request_bytes)
     spinner = threading.Thread(target=_spin, args=(executor,), name="requests")
     code = 0
-    # this thread loads the model and computes the batches: only on a core nothing else wants (DDS's threads,
-    # made above, and the request thread keep nice +10, so requests are taken and refused promptly)
-    _scheduling(os.SCHED_IDLE if hasattr(os, "SCHED_IDLE") else None)
     try:
         try:
             child.fc = _load(json.loads(args.params), args.model_sha256)
@@ -478,6 +475,9 @@ def main(argv=None) -> int:
         node.create_subscription(Float32MultiArray, args.request_topic, child.on_request, request_qos(), raw=True)
         executor.add_node(node)
         spinner.start()
+        # this thread computes the batches from now on: only on a core nothing else wants (DDS's threads and
+        # the request thread keep nice +10, so requests are taken and refused promptly)
+        _scheduling(getattr(os, "SCHED_IDLE", None))
         child.send(("ready",))
         child.serve(pub, args.parent)
     except (EOFError, OSError):  # the node is gone
@@ -502,7 +502,6 @@ def _scheduling(policy) -> None:
 
 
 def _spin(executor) -> None:
-    _scheduling(getattr(os, "SCHED_OTHER", None))  # not the idle class of the thread that started it
     try:
         executor.spin()
     except Exception:  # the context shut down, or the node is gone (a send failed): the main thread ends
