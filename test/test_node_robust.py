@@ -96,16 +96,23 @@ def test_clock_reset_restarts_history_and_bad_commands_are_dropped(live):
     pub_c = feeder.c.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
     pub_p = feeder.c.create_publisher(Float32MultiArray, "/predictor_node/planned_controls", 10)
     assert feeder.c.wait_for({pub_c: 1, pub_p: 1}, 60)  # the candidate process subscribes once it is loaded
-    pub_c.publish(Float32MultiArray(data=[1.0] * 10))                      # no layout
-    pub_p.publish(Float32MultiArray(data=[1.0] * 7))                       # not a multiple of 4
     bad = convert.multiarray_out(np.full((2, 60, 4), np.nan, np.float32), ["candidate", "step", "motor"])
-    pub_c.publish(bad)                                                     # NaN
+    bad_before = feeder.count("candidates_bad")
     n = len(feeder.paths)
-    assert feeder.forecasts_during(0.6) > 10
-    feeder.settle(1.1)
+    for attempt in range(2):
+        pub_c.publish(Float32MultiArray(data=[1.0] * 10))                      # no layout
+        pub_p.publish(Float32MultiArray(data=[1.0] * 7))                       # not a multiple of 4
+        pub_c.publish(bad)                                                     # NaN
+        assert feeder.forecasts_during(0.6) > 10
+        feeder.settle(1.1)
+        # the subscriber waited for can be the exiting candidate process of an earlier test's node (same
+        # topic and domain), so a first message may miss this node's: then both once more
+        if feeder.count("candidates_bad") >= bad_before + 2:
+            break
     assert proc.poll() is None
     assert feeder.count("odom_clock_reset") > before
-    assert feeder.count("candidates_bad") >= 2 and feeder.count("plan_bad") >= 1, feeder.diag
+    assert feeder.count("candidates_bad") >= bad_before + 2 and feeder.count("plan_bad") >= 1, \
+        {k: v for k, v in feeder.diag.items() if k.startswith("count.")}
     # a valid plan is used while fresh
     plan = convert.multiarray_out(np.full((60, 4), 600.0, np.float32), ["step", "motor"])
     before_plan = feeder.count("forecasts_with_plan")
