@@ -153,7 +153,8 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     layers (2, in, out), the last with ``_N_OUT`` outputs; Amap: :func:`_update_map`. ``rate_prior`` 1 / 2:
     ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``;
     ``prior``: the physics prior ``[u², Rᵀv, gyro(ω)] @ Pmap`` (:func:`_prior_map`) is added to [Δv, Δω],
-    with ``gyro(ω) = ω[roll1] * ω[roll2]``; ``observer``: the held disturbance ``dist`` (B, 3, 1) is added to Δv.
+    with ``gyro(ω) = ω[roll1] * ω[roll2]``; ``observer`` (with ``prior``): the held disturbance ``dist`` (B, 3, 1)
+    is added to Δv.
     Each operation is written to be one tensor op (narrow/select, not ``[:, ...]`` indexing, which costs a
     slice per dimension): the loop's time is the number of ops, the arithmetic is a small part of it.
     """
@@ -166,12 +167,10 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     A = torch.bmm(qa.unsqueeze(2), qa.unsqueeze(1)).view(B, 25).mm(Amap).view(B, 10, n2)
     h = bufs[n_levels - 1].select(2, first)
     # the prior's terms known before the loop, for every step at once: the controls' u² @ Pmap[0:4] and the
-    # held disturbance; the loop adds the state's [Rᵀv, gyro(ω)] @ Pmap[4:10]
-    known = torch.zeros(B, steps, 6)
-    if prior:
-        u = S.narrow(1, first, steps).narrow(2, 11, 4)
-        known = torch.matmul(u * u, Pmap.narrow(0, 0, 4))
-    if observer:
+    # held disturbance (an observer needs the prior); the loop adds the state's [Rᵀv, gyro(ω)] @ Pmap[4:10]
+    u = S.narrow(1, first, steps).narrow(2, 11, 4)
+    known = torch.matmul(u * u, Pmap.narrow(0, 0, 4)) if prior else Pmap.new_zeros(0)
+    if prior and observer:
         known.narrow(2, 0, 3).add_(dist.view(B, 1, 3))
     P_state = Pmap.narrow(0, 4, 6)
     for i in range(steps):
@@ -203,8 +202,6 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
             wc = sc.narrow(1, 3, 3)
             phi = torch.cat([Sf.narrow(1, c * D + 15, 3), wc.index_select(1, roll1) * wc.index_select(1, roll2)], 1)
             ef.narrow(1, 0, 6).add_(torch.addmm(known.select(1, i), phi, P_state).unsqueeze(2))
-        elif observer:
-            ef.narrow(1, 0, 6).add_(known.select(1, i).unsqueeze(2))
         if rate_prior > 0:
             dq_xyz = ef.narrow(1, n2 // 2 + 1, 3)
             dq_xyz.add_(sc.narrow(1, 3, 3).unsqueeze(2), alpha=0.5 * dt)
