@@ -225,7 +225,7 @@ class CandidateProcess:
         cpu = _thread_cpu_s(proc.pid)
         if cpu is not None and cpu != last:
             self._progress = at, last = now, cpu
-        if now - max(at, busy[1]) > timeout:
+        if now - at > timeout:  # `at` starts as the batch's start (compute)
             self._hung = (f"the candidate process (pid {proc.pid}) made no progress on its batch for "
                           f"{timeout:.0f} s: ended")
             proc.kill()
