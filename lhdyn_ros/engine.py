@@ -17,11 +17,14 @@ Modes:
   full pass over the history, each step computes just the newest column of every level from cached older
   columns. Batch norm is folded into the convolutions, both networks run in one batched matmul per layer
   (the first level shares its input, so its convolution, both networks' and the residuals, is one matmul),
-  the whole state update (velocity rotated by R(q) plus gravity, rates, quaternion product) is one batched
-  matmul with a matrix quadratic in q (:func:`_update_map`), positions are integrated once after the loop,
-  and all buffers are allocated once per batch size. The per-step loop is TorchScript, which removes the
-  Python interpreter from it; at batch 1 its time is the count of tensor ops (~1 µs each), so it is written
-  with as few as it takes. Agreement with ``exact`` is float32 rounding (tested).
+  the whole state update (velocity rotated by R(q) plus gravity, rates, quaternion product, the rate prior)
+  is one batched matmul with a matrix quadratic in ``[ω, q, 1]`` (:func:`_update_map`); the physics prior's
+  control part is computed for all steps before the loop and its state part (drag, gyroscopic) by one small
+  matmul per step that also gives the body velocity (:func:`_post_map`); the observer runs as a TorchScript
+  trace (:func:`_observer`); positions are integrated once after the loop, and all buffers are allocated
+  once per batch size. The per-step loop is TorchScript, which removes the Python interpreter from it; at
+  batch 1 its time is the count of tensor ops (~1 µs each), so it is written with as few as it takes.
+  Agreement with ``exact`` is float32 rounding (tested).
 
 Inputs may be NumPy arrays or torch tensors; the result has the same kind (NumPy float64 / torch float32).
 """
@@ -36,33 +39,32 @@ from torch import nn
 
 from . import quaternion as quat
 from . import rollout, state
-from .model import RATE_PRIORS
 
 MODES = ("fast", "exact")
 
-# Internal column order of the fast engine's state buffer: [v, w, q, 1, u * U_SCALE, v_body]. v, w and q
-# sit together so that the whole state update is one batched matmul (see :func:`_update_map`); the constant
-# 1 after q makes ``[q, 1]`` one view whose outer product gives that update's matrix; the first level's
-# weights are permuted to read this order instead of model.features' [v, q, w, u] (v_body = R(q)ᵀ v is what
-# a ``velocity_frame="body"`` model reads as its v input).
+# Internal column order of the fast engine's state buffer: [v, w, q, 1, u * U_SCALE, v_body, X]. v, w and q
+# sit together so that the whole state update is one batched matmul (see :func:`_update_map`); [w, q, 1]
+# is one view whose outer product gives that update's matrix (the constant 1 carries its linear and constant
+# terms); the first level's weights are permuted to read this order instead of model.features' [v, q, w, u]
+# (v_body = R(q)ᵀ v is what a ``velocity_frame="body"`` model reads as its v input). X (physics prior only):
+# the prior's increment dt [Δv_body, Δω] of the column, added to the velocity network's raw output.
 _S_V, _S_W, _S_Q, _S_ONE, _S_U, _S_VB = slice(0, 3), slice(3, 6), slice(6, 10), 10, slice(11, 15), slice(15, 18)
-_S_DIM = 18
+_S_DIM, _S_DIM_PRIOR = 18, 24
 _FEATURE_COLUMN = {"v": (0, 3), "q": (6, 10), "w": (3, 6), "u": (11, 15)}  # -> columns of the S buffer
 _BODY_V_COLUMN = (15, 18)
 _N_OUT = 7  # decoder outputs per network in the fast engine: velocity [Δv, Δω, 1], attitude [δq, 0, 0, 0]
+# z = [w, q, 1] (S columns 3:11), the vector whose outer product the per-step matrices are linear in
+_Z_Q, _Z_ONE = slice(3, 7), 7
 
 
-def _prior_map(model) -> torch.Tensor:
-    """(10, 6) map from ``[(u·U_SCALE)², Rᵀv, gyro(ω)]`` to the physics prior's ``dt [Δv_body, Δω]``
-    (:meth:`lhdyn_ros.model.DynamicsModel.prior_increment` as one matmul); its constant ``dt b`` is folded
-    into the velocity decoder's output bias instead (:class:`_StreamedDecoupledTCN`)."""
-    M = torch.zeros(10, 6)
-    if model.cfg.prior == "physics":
-        dt = float(model.cfg.dt)
-        M[0:4, 2] = model.prior_thrust * dt
-        M[0:4, 3:6] = model.prior_mixer.t() * dt
-        M[4:7, 0:3] = torch.diag(-model.prior_drag) * dt
-        M[7:10, 3:6] = torch.diag(model.prior_gyro) * dt
+def _control_map(model) -> torch.Tensor:
+    """(4, 6) map from ``(u·U_SCALE)²`` to the physics prior's control part of ``dt [Δv_body, Δω]`` (thrust
+    and mixer of :meth:`lhdyn_ros.model.DynamicsModel.prior_increment`); its state part is :func:`_post_map`,
+    its constant ``dt b`` is folded into the velocity decoder's output bias (:class:`_StreamedDecoupledTCN`)."""
+    M = torch.zeros(4, 6)
+    dt = float(model.cfg.dt)
+    M[:, 2] = model.prior_thrust * dt
+    M[:, 3:6] = model.prior_mixer.t() * dt
     return M
 
 
@@ -95,35 +97,59 @@ def _rotation_matrix_map() -> torch.Tensor:
     return M.reshape(16, 9)
 
 
-def _update_map(vel_body: bool, body_frame: bool, g_step: torch.Tensor) -> torch.Tensor:
-    """(25, 10 * 2·_N_OUT) map from ``[q, 1] ⊗ [q, 1]`` (flattened outer product) to the step matrix A(q).
+def _update_map(vel_body: bool, body_frame: bool, g_step: torch.Tensor, rate_prior: str,
+                dt: float) -> torch.Tensor:
+    """(8, 8, 10, 2·_N_OUT) map from ``z ⊗ z``, ``z = [ω, q, 1]``, to the step matrix A.
 
-    One step of the coupled model is ``[v, w, q]' = [v, w, q] + A(q) [e_vel, e_att]`` (then q normalised),
+    One step of the coupled model is ``[v, w, q]' = [v, w, q] + A [e_vel, e_att]`` (then q normalised),
     with the decoders' outputs ``e_vel = [Δv, Δω, 1]`` and ``e_att = [δq, 0, 0, 0]``:
 
     - v rows: ``R(q)`` on Δv and ``g dt`` on the 1 (``vel_body``), else the identity on Δv;
     - ω rows: the identity on Δω;
     - q rows: ``q ⊗ ·`` (``body_frame``) or ``· ⊗ q`` on δq, so that ``q + A δq = q ⊗ (1 + δq)`` (or
-      ``(1 + δq) ⊗ q``): the model's raw attitude output is the offset from the identity quaternion.
+      ``(1 + δq) ⊗ q``): the model's raw attitude output is the offset from the identity quaternion. The
+      rate prior's ``δq += (0, ω̄ dt / 2)`` is ``q ⊗ (0, ω dt / 2)`` on the 1 and, for ``midpoint``
+      (``ω̄ = ω + Δω / 2``), ``q ⊗ (0, Δω dt / 4)`` on Δω.
 
-    Every entry is a constant, linear or quadratic in q, so with the 1 appended all are quadratic forms in
-    ``[q, 1]`` (constants on ``1·1``, linear terms on ``q_a·1``, R(q) on ``q_a q_b`` for unit q).
+    Every entry is a constant, linear in ω or q, or quadratic in them, so all are quadratic forms in z
+    (constants on ``1·1``, linear terms on ``z_a·1``, R(q) on ``q_a q_b`` for unit q, the rates on ``ω_i q_a``).
     """
     n = _N_OUT
-    A = torch.zeros(5, 5, 10, 2 * n, dtype=torch.float64)
+    A = torch.zeros(8, 8, 10, 2 * n, dtype=torch.float64)
+    one, q0 = _Z_ONE, _Z_Q.start
     for j in range(3, 6):
-        A[4, 4, j, j] = 1.0
+        A[one, one, j, j] = 1.0
     if vel_body:
-        A[:4, :4, 0:3, 0:3] = _rotation_matrix_map().view(4, 4, 3, 3)
-        A[4, 4, 0:3, 6] = g_step.double()
+        A[_Z_Q, _Z_Q, 0:3, 0:3] = _rotation_matrix_map().view(4, 4, 3, 3)
+        A[one, one, 0:3, 6] = g_step.double()
     else:
         for j in range(3):
-            A[4, 4, j, j] = 1.0
+            A[one, one, j, j] = 1.0
     E = _quat_product_matrix().double().view(4, 4, 4)  # E[j, k] = e_j ⊗ e_k
     for a in range(4):
         for k in range(4):
-            A[a, 4, 6:10, n + k] = E[a, k] if body_frame else E[k, a]
-    return A.reshape(25, 10 * 2 * n).float()
+            A[q0 + a, one, 6:10, n + k] = E[a, k] if body_frame else E[k, a]
+    if rate_prior != "none":  # needs body_frame (ModelConfig)
+        for a in range(4):
+            for i in range(3):
+                A[i, q0 + a, 6:10, 6] += 0.5 * dt * E[a, 1 + i]
+                if rate_prior == "midpoint":
+                    A[q0 + a, one, 6:10, 3 + i] += 0.25 * dt * E[a, 1 + i]
+    return A.float()
+
+
+def _post_map(model) -> torch.Tensor:
+    """(8, 8, 6, 9) map from ``z ⊗ z`` to the matrix P with ``[v, ω] P = [Rᵀv, dt (-drag ⊙ Rᵀv),
+    dt (gyro ⊙ gyro(ω))]``: the body velocity the TCN reads and the physics prior's state part (drag and
+    gyroscopic terms of :meth:`lhdyn_ros.model.DynamicsModel.prior_increment`), ``gyro(ω)_i = ω_{i+1} ω_{i+2}``."""
+    dt = float(model.cfg.dt)
+    P = torch.zeros(8, 8, 6, 9, dtype=torch.float64)
+    R = _rotation_matrix_map().view(4, 4, 3, 3)
+    P[_Z_Q, _Z_Q, 0:3, 0:3] = R
+    P[_Z_Q, _Z_Q, 0:3, 3:6] = R * (-dt * model.prior_drag.double()).view(1, 1, 1, 3)
+    for i in range(3):  # ω_{i+1} (row) times ω_{i+2} (from z's ω·1 terms)
+        P[(i + 2) % 3, _Z_ONE, 3 + (i + 1) % 3, 6 + i] = dt * float(model.prior_gyro[i])
+    return P.float()
 
 
 def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d):
@@ -141,20 +167,20 @@ def _tap_matrix(w: torch.Tensor) -> torch.Tensor:
 
 def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: torch.Tensor,
             Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
-            Wd: List[torch.Tensor], bd: List[torch.Tensor], Amap: torch.Tensor, slope: float, first: int,
-            steps: int, kernel: int, vel_body: bool, rate_prior: int, dt: float, prior: bool,
-            Pmap: torch.Tensor, roll1: torch.Tensor, roll2: torch.Tensor, observer: bool,
-            dist: torch.Tensor) -> None:
+            Wd: List[torch.Tensor], bd: List[torch.Tensor], Zmap: torch.Tensor, z0: int, nz: int,
+            slope: float, first: int, steps: int, kernel: int, vel_body: bool, prior: bool,
+            Umap: torch.Tensor, observer: bool, dist: torch.Tensor) -> None:
     """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps``).
 
-    S: (B, L, 18) state buffer (columns ``_S_*``); bufs[l]: (2, B, L, C_l) outputs of TCN level l of both
-    networks; W0: (k*18, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs:
+    S: (B, L, D) state buffer (columns ``_S_*``); bufs[l]: (2, B, L, C_l) outputs of TCN level l of both
+    networks; W0: (k*D, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs:
     levels >= 1, (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder
-    layers (2, in, out), the last with ``_N_OUT`` outputs; Amap: :func:`_update_map`. ``rate_prior`` 1 / 2:
-    ``δq += (0, ω̄ dt / 2)``, ω̄ the last / midpoint rates; ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``;
-    ``prior``: the physics prior ``[u², Rᵀv, gyro(ω)] @ Pmap`` (:func:`_prior_map`) is added to [Δv, Δω],
-    with ``gyro(ω) = ω[roll1] * ω[roll2]``; ``observer`` (with ``prior``): the held disturbance ``dist`` (B, 3, 1)
-    is added to Δv.
+    layers (2, in, out), the last with ``_N_OUT`` outputs. Zmap: from the outer product of S columns
+    ``z0 .. z0+nz`` (z, or its ``[q, 1]`` part) to the step matrix A (:func:`_update_map`), and with ``prior``
+    also to the post-update matrix (:func:`_post_map`). ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``.
+    ``prior``: columns 18:24 carry the prior's increment, added to [Δv, Δω]; its control part
+    ``u² @ Umap`` (:func:`_control_map`) and, with ``observer``, the held disturbance ``dist`` (B, 3, 1) are
+    written for every step before the loop, its state part (drag, gyroscopic) after each update.
     Each operation is written to be one tensor op (narrow/select, not ``[:, ...]`` indexing, which costs a
     slice per dimension): the loop's time is the number of ops, the arithmetic is a small part of it.
     """
@@ -163,16 +189,21 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
     n_levels = len(Ws) + 1
     C0 = W0.shape[1] // 4
     n2 = Wd[len(Wd) - 1].shape[2] * 2
-    qa = Sf.narrow(1, first * D + 6, 5)  # [q, 1] of column `first`
-    A = torch.bmm(qa.unsqueeze(2), qa.unsqueeze(1)).view(B, 25).mm(Amap).view(B, 10, n2)
+    na = 10 * n2
+    z = Sf.narrow(1, first * D + z0, nz)
+    Z = torch.bmm(z.unsqueeze(2), z.unsqueeze(1)).view(B, nz * nz).mm(Zmap)
+    A = Z.narrow(1, 0, na).view(B, 10, n2)
     h = bufs[n_levels - 1].select(2, first)
-    # the prior's terms known before the loop, for every step at once: the controls' u² @ Pmap[0:4] and the
-    # held disturbance (an observer needs the prior); the loop adds the state's [Rᵀv, gyro(ω)] @ Pmap[4:10]
-    u = S.narrow(1, first, steps).narrow(2, 11, 4)
-    known = torch.matmul(u * u, Pmap.narrow(0, 0, 4)) if prior else Pmap.new_zeros(0)
-    if prior and observer:
-        known.narrow(2, 0, 3).add_(dist.view(B, 1, 3))
-    P_state = Pmap.narrow(0, 4, 6)
+    if prior:  # the increment's parts known before the loop; column `first`'s state part from its history
+        cols = S.narrow(1, first, steps)
+        u = cols.narrow(2, 11, 4)
+        cols.narrow(2, 18, 6).copy_(torch.matmul(u * u, Umap))
+        if observer:
+            cols.narrow(2, 18, 3).add_(dist.view(B, 1, 3))
+        S.narrow(1, first + 1, steps).narrow(2, 15, 3).zero_()  # v_body of the forecast: added to below
+        S.select(1, first + steps).narrow(1, 18, 6).zero_()
+        post = torch.bmm(Sf.narrow(1, first * D, 6).unsqueeze(1), Z.narrow(1, na, 6 * 9).view(B, 6, 9))
+        Sf.narrow(1, first * D + 18, 6).add_(post.view(B, 9).narrow(1, 3, 6))
     for i in range(steps):
         c = first + i
         if i > 0:  # column c's state was written at the end of step i-1; compute all levels at column c
@@ -197,25 +228,24 @@ def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: tor
             if j < len(Wd) - 1:
                 e = torch.nn.functional.leaky_relu(e, slope)
         ef = e.transpose(0, 1).reshape(B, n2, 1)  # [e_vel, e_att] per sample
-        sc = Sf.narrow(1, c * D, 10)  # [v, w, q] of column c
         if prior:
-            wc = sc.narrow(1, 3, 3)
-            phi = torch.cat([Sf.narrow(1, c * D + 15, 3), wc.index_select(1, roll1) * wc.index_select(1, roll2)], 1)
-            ef.narrow(1, 0, 6).add_(torch.addmm(known.select(1, i), phi, P_state).unsqueeze(2))
-        if rate_prior > 0:
-            dq_xyz = ef.narrow(1, n2 // 2 + 1, 3)
-            dq_xyz.add_(sc.narrow(1, 3, 3).unsqueeze(2), alpha=0.5 * dt)
-            if rate_prior == 2:  # ω̄ = ω + Δω / 2
-                dq_xyz.add_(ef.narrow(1, 3, 3), alpha=0.25 * dt)
+            ef.narrow(1, 0, 6).add_(Sf.narrow(1, c * D + 18, 6).unsqueeze(2))
+        sc = Sf.narrow(1, c * D, 10)  # [v, w, q] of column c
         sn = Sf.narrow(1, (c + 1) * D, D)
         sn.narrow(1, 0, 10).copy_(torch.baddbmm(sc.unsqueeze(2), A, ef).view(B, 10))
         qn = sn.narrow(1, 6, 4)
         qn.div_(torch.linalg.vector_norm(qn, dim=1, keepdim=True).clamp_min_(1e-12))
-        qa = sn.narrow(1, 6, 5)
-        A = torch.bmm(qa.unsqueeze(2), qa.unsqueeze(1)).view(B, 25).mm(Amap).view(B, 10, n2)
-        if vel_body:  # vᵀ A[0:3] = vᵀ [R, 0, g dt]: its first 3 entries are (Rᵀ v)ᵀ
-            vb = torch.bmm(sn.narrow(1, 0, 3).unsqueeze(1), A.narrow(1, 0, 3))
-            sn.narrow(1, 15, 3).copy_(vb.view(B, n2).narrow(1, 0, 3))
+        z = sn.narrow(1, z0, nz)
+        Z = torch.bmm(z.unsqueeze(2), z.unsqueeze(1)).view(B, nz * nz).mm(Zmap)
+        if prior:  # [Rᵀv, drag, gyro] of the new state, onto columns 15:24 (v_body 0, the increment's known part)
+            A = Z.narrow(1, 0, na).view(B, 10, n2)
+            post = torch.bmm(sn.narrow(1, 0, 6).unsqueeze(1), Z.narrow(1, na, 6 * 9).view(B, 6, 9))
+            sn.narrow(1, 15, 9).add_(post.view(B, 9))
+        else:
+            A = Z.view(B, 10, n2)
+            if vel_body:  # vᵀ A[0:3] = vᵀ [R, 0, g dt]: its first 3 entries are (Rᵀ v)ᵀ
+                vb = torch.bmm(sn.narrow(1, 0, 3).unsqueeze(1), A.narrow(1, 0, 3))
+                sn.narrow(1, 15, 3).copy_(vb.view(B, n2).narrow(1, 0, 3))
 
 
 try:  # TorchScript removes the interpreter from the per-step loop; plain Python is the fallback
@@ -232,6 +262,7 @@ class _StreamedDecoupledTCN:
     def __init__(self, model):
         cfg = model.cfg
         self.cfg = cfg
+        self.dim = _S_DIM_PRIOR if cfg.prior == "physics" else _S_DIM  # columns of the S buffer
         self.kernel = cfg.kernel_size
         self.dilations = list(cfg.dilations)
         self.slope = float(cfg.leaky_slope)
@@ -289,18 +320,23 @@ class _StreamedDecoupledTCN:
                     bb = torch.cat([bb, torch.zeros(_N_OUT - bb.shape[0])])
                 self.Wd.append(torch.stack([wa, wb]).contiguous())
                 self.bd.append(torch.stack([ba, bb])[:, None, :].contiguous())
-        self.Amap = _update_map(cfg.velocity_frame == "body", cfg.attitude_frame == "body",
-                                model.g_step().detach().clone())
         self.prior = cfg.prior == "physics"
-        self.Pmap = _prior_map(model)
-        self.roll1, self.roll2 = torch.tensor([1, 2, 0]), torch.tensor([2, 0, 1])
+        A = _update_map(cfg.velocity_frame == "body", cfg.attitude_frame == "body",
+                        model.g_step().detach().clone(), cfg.rate_prior, float(cfg.dt))
+        full_z = self.prior or cfg.rate_prior != "none"  # else A is quadratic in [q, 1] alone
+        zs = slice(0, 8) if full_z else slice(_Z_Q.start, 8)
+        self.z0, self.nz = (_S_W.start, 8) if full_z else (_S_Q.start, 5)
+        self.Zmap = A[zs, zs].reshape(self.nz ** 2, -1)
+        if self.prior:
+            self.Zmap = torch.cat([self.Zmap, _post_map(model).reshape(64, -1)], dim=1).contiguous()
+        self.Umap = _control_map(model) if self.prior else torch.zeros(4, 6)
         self.no_dist = torch.zeros(1, 3, 1)  # the disturbance argument of a model without an observer
         self.channels = list(cfg.encoder_sizes)
 
     def _permute_features(self, w: torch.Tensor) -> torch.Tensor:
         """Weight (C_out, F, k) over model.features' columns -> (k * 18, C_out) over the S buffer's columns."""
         c_out, _, k = w.shape
-        full = torch.zeros(c_out, _S_DIM, k)
+        full = torch.zeros(c_out, self.dim, k)
         offset = 0
         for comp in self.cfg.inputs:
             lo, hi = _FEATURE_COLUMN[comp]
@@ -318,7 +354,7 @@ class _StreamedDecoupledTCN:
         valid columns are ever read (history >= receptive field), so the others are left as they are.
         """
         B, k, slope = S.shape[0], self.kernel, self.slope
-        x = S[:, :history].unfold(1, k, 1)  # (B, n, 18, k)
+        x = S[:, :history].unfold(1, k, 1)  # (B, n, D, k)
         n = x.shape[1]
         o = torch.addmm(self.b0, x.permute(0, 1, 3, 2).reshape(B * n, -1), self.W0)
         c0 = self.W0.shape[1] // 4
@@ -340,6 +376,33 @@ class _StreamedDecoupledTCN:
                 h = torch.nn.functional.leaky_relu(o, slope) + prev[:, :, span:].reshape(2, B * m, -1)
             start += span
             bufs[li][:, :, start:history] = h.view(2, B, m, -1)
+
+
+def _observer(model, history: int):
+    """:func:`lhdyn_ros.rollout.observe` for ``model``: ``rows -> (rows, extra)``. An observer's
+    ``model.observe`` is ~160 small tensor ops, so it runs as a TorchScript trace of itself (the model's
+    buffers are read live), checked against the eager call on a probe window; eager where tracing fails."""
+    if not rollout.observes(model):
+        return lambda rows: (rows, {})
+    probe = torch.zeros(2, history, state.ROW_DIM)
+    probe[..., state.Q.start] = 1.0
+    probe[..., state.U] = 500.0
+    probe += 0.01 * torch.randn(probe.shape, generator=torch.Generator().manual_seed(0))
+    fn = model.observe
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # TracerWarnings: H and the end-point weights are constants
+            traced = torch.jit.trace_module(model, {"observe": (probe[:1],)}, check_trace=False)
+            got, ref = traced.observe(probe), model.observe(probe)
+        if all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(got, ref)):
+            fn = traced.observe
+    except Exception:  # pragma: no cover - depends on the torch build
+        pass
+
+    def observe(rows):
+        out, d = fn(rows)
+        return out, {"disturbance": d}
+    return observe
 
 
 class BufferLimit(ValueError):
@@ -387,6 +450,7 @@ class ForecastEngine:
                       and self.history >= self.cfg.receptive_field)  # a shorter window is zero-padded
         self.mode = "fast" if (mode == "fast" and streamable) else "exact"
         self._fast = _StreamedDecoupledTCN(model) if self.mode == "fast" else None
+        self._observe = _observer(model, self.history)
         self.max_buffer_bytes = None if max_buffer_bytes is None else int(max_buffer_bytes)
         self._buffers: dict = {}  # (batch, steps) -> tensors, least recently used first
 
@@ -398,10 +462,10 @@ class ForecastEngine:
     def buffer_bytes(self, batch: int, steps: int) -> int:
         """Bytes one forecast of ``batch`` x ``steps`` holds: its buffers (float32, kept) and the temporaries
         of the call (inputs as float32, the result in float32 and float64, the history pass's im2col)."""
-        columns = _S_DIM + 2 * sum(self._fast.channels) if self.mode == "fast" else state.ROW_DIM
+        columns = self._fast.dim + 2 * sum(self._fast.channels) if self.mode == "fast" else state.ROW_DIM
         kernel = self._fast.kernel if self.mode == "fast" else 1
         per_sample = (4 * (self.history + steps) * columns + steps * (4 * 4 + state.STATE_DIM * 12)
-                      + self.history * 4 * (state.ROW_DIM + 2 * kernel * max(columns, _S_DIM)))
+                      + self.history * 4 * (state.ROW_DIM + 2 * kernel * max(columns, _S_DIM_PRIOR)))
         return int(batch) * per_sample
 
     def buffered_bytes(self) -> int:
@@ -432,7 +496,7 @@ class ForecastEngine:
                 self.trim(need)
             length = self.history + steps
             if self.mode == "fast":
-                S = torch.zeros(batch, length, _S_DIM)
+                S = torch.zeros(batch, length, self._fast.dim)
                 S[:, :, _S_ONE] = 1.0  # constant; never written again
                 bufs = [torch.zeros(2, batch, length, c) for c in self._fast.channels]
                 buf = (S, bufs)
@@ -497,7 +561,7 @@ class ForecastEngine:
     def _exact_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         (R,) = self._get_buffers(hist.shape[0], fut.shape[1])
         H, T = self.history, fut.shape[1]
-        hist, extra = rollout.observe(self.model, hist)
+        hist, extra = self._observe(hist)
         R[:, :H] = hist
         R[:, H:, state.U] = fut
         dist = extra.get("disturbance")
@@ -509,7 +573,7 @@ class ForecastEngine:
     def _fast_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         S, bufs = self._get_buffers(hist.shape[0], fut.shape[1])
         H, T, f = self.history, fut.shape[1], self._fast
-        hist, extra = rollout.observe(self.model, hist)
+        hist, extra = self._observe(hist)
         S[:, :H, _S_V] = hist[:, :, state.V]
         S[:, :H, _S_W] = hist[:, :, state.W]
         S[:, :H, _S_Q] = hist[:, :, state.Q]
@@ -521,9 +585,8 @@ class ForecastEngine:
         f.init_levels(S, bufs, H)
         observer = "disturbance" in extra
         dist = extra["disturbance"].unsqueeze(2) if observer else f.no_dist
-        _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.Amap,
-                         f.slope, H - 1, T, f.kernel, vel_body, RATE_PRIORS.index(self.cfg.rate_prior),
-                         self.dt, f.prior, f.Pmap, f.roll1, f.roll2, observer, dist)
+        _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.Zmap, f.z0,
+                         f.nz, f.slope, H - 1, T, f.kernel, vel_body, f.prior, f.Umap, observer, dist)
         out = torch.empty(hist.shape[0], T, state.STATE_DIM)
         vs = S[:, H - 1:H + T, _S_V]
         steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])
