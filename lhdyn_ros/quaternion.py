@@ -63,20 +63,27 @@ def canonical(q):
     return q * sign
 
 
-def rotate(q, v):
-    """Rotate 3-vectors ``v`` by ``q`` (body -> world for attitude quaternions)."""
+def _rotate(q, v, inverse: bool):
+    # with t = 2 u × v: R(q) v = v + w t + u × t, and R(q)ᵀ v = v - w t + u × t (q* = (w, -u))
     w = q[..., :1]
     u = q[..., 1:]
     if _is_torch(q):
         t = 2.0 * torch.linalg.cross(u, v, dim=-1)
-        return v + w * t + torch.linalg.cross(u, t, dim=-1)
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+        c = torch.linalg.cross(u, t, dim=-1)
+    else:
+        t = 2.0 * np.cross(u, v)
+        c = np.cross(u, t)
+    return (v - w * t if inverse else v + w * t) + c
+
+
+def rotate(q, v):
+    """Rotate 3-vectors ``v`` by ``q`` (body -> world for attitude quaternions)."""
+    return _rotate(q, v, inverse=False)
 
 
 def rotate_inverse(q, v):
     """Rotate 3-vectors ``v`` by ``q*`` (world -> body for attitude quaternions)."""
-    return rotate(conjugate(q), v)
+    return _rotate(q, v, inverse=True)
 
 
 def error_angle(q_gt, q_pred):
