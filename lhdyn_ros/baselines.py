@@ -61,9 +61,8 @@ class ConstantVelocity(nn.Module):
 
 
 def _gyro(w):
-    if isinstance(w, torch.Tensor):
-        return torch.stack([w[..., 1] * w[..., 2], w[..., 2] * w[..., 0], w[..., 0] * w[..., 1]], dim=-1)
-    return np.stack([w[..., 1] * w[..., 2], w[..., 2] * w[..., 0], w[..., 0] * w[..., 1]], axis=-1)
+    """``[ω_y ω_z, ω_z ω_x, ω_x ω_y]`` of body rates ``(..., 3)`` (NumPy or torch)."""
+    return w[..., [1, 2, 0]] * w[..., [2, 0, 1]]
 
 
 def body_accelerations(last_rows, c_thrust, drag, mixer, gyro, bias):
@@ -71,8 +70,8 @@ def body_accelerations(last_rows, c_thrust, drag, mixer, gyro, bias):
     (B, 17); u enters as ``(u · U_SCALE)²``, the scale the coefficients use. Torch tensors."""
     q, w = last_rows[:, state.Q], last_rows[:, state.W]
     u2 = (last_rows[:, state.U] * state.U_SCALE) ** 2
-    f = -drag * quat.rotate_inverse(q, last_rows[:, state.V])
-    f = torch.cat([f[:, 0:2], f[:, 2:3] + c_thrust * u2.sum(1, keepdim=True)], dim=1)
+    thrust = nn.functional.pad(c_thrust * u2.sum(1, keepdim=True), (2, 0))  # (0, 0, c_T Σu²)
+    f = thrust - drag * quat.rotate_inverse(q, last_rows[:, state.V])
     return f, u2 @ mixer.T + gyro * _gyro(w) + bias
 
 
