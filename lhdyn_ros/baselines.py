@@ -121,7 +121,8 @@ def window_estimate(rows, g, c_thrust, drag, mixer, gyro, bias, dt: float):
     line in time by least squares. Its slope is the disturbance, shrunk by its own standard error
     (:data:`OBSERVER_SHRINK`): a slope within the noise of 20 noisy rows is no evidence of a force. A
     forecast holds it constant: a thrust-to-mass ratio unlike the fitted one, and slowly varying wind. The
-    line's value at the last row, plus the model's accelerations, estimates the last velocity (an end-point
+    line's value at the last row (its slope not shrunk: a shrunk one would bias the end point by the slope
+    times half the window), plus the model's accelerations, estimates the last velocity (an end-point
     variance 0.19 of one sample's at H = 20); it replaces the measurement in proportion to how much of the
     scatter about the line is white measurement noise (from second differences), so a window the line does
     not fit keeps its measurement. Body rates: the same residual ``ω_k - dt Σ_{j<k} ω̇_j`` fitted with a
@@ -136,9 +137,9 @@ def window_estimate(rows, g, c_thrust, drag, mixer, gyro, bias, dt: float):
 
     sum_a = before(a)
     slope, var, mean, k_last, scatter = _line_fit(rows[..., state.V] - dt * sum_a, dt)
+    v_fit = mean + slope * k_last + dt * sum_a[:, -1]  # the line's own slope: an unbiased end point
     keep = 1.0 - OBSERVER_SHRINK ** 2 * var.sum(1, keepdim=True) / (slope * slope).sum(1, keepdim=True).clamp_min(1e-12)
     slope = slope * keep.clamp_min(0.0)
-    v_fit = mean + slope * k_last + dt * sum_a[:, -1]
     trust = (_white_variance(rows[..., state.V]) / scatter.clamp_min(1e-12)).clamp(0.0, 1.0)
     v_last = rows[:, -1, state.V]
     v = v_last + trust * (v_fit - v_last)

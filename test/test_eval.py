@@ -212,6 +212,21 @@ def test_observer_shrinks_noise_and_starts_from_a_less_noisy_state():
         assert ratio < bound, ratio
 
 
+def test_observer_start_is_unbiased_under_a_disturbance_it_shrinks_away():
+    """A disturbance too small to stand out of 20 noisy rows is shrunk to zero, yet the start velocity stays
+    unbiased: the end point uses the line's own slope (a shrunk one would lag by the slope times 0.095 s)."""
+    true = dict(sf.PARAMS, g=list(np.add(sf.PARAMS["g"], [0.12, -0.09, 0.0])))  # 0.15 m/s² unmodelled
+    f = sf.make_flight("f", 2.0, 5, params=true)
+    clean = torch.tensor(np.stack([f.rows[i:i + 20] for i in range(0, len(f.rows) - 20, 3)]), dtype=torch.float32)
+    noisy = clean.clone()
+    noisy[..., state.V] += 0.02 * torch.randn(noisy[..., state.V].shape, generator=torch.Generator().manual_seed(1))
+    d, v, _ = _observer(noisy)
+    assert (d.norm(dim=1) == 0).float().mean() > 0.8  # shrunk away in most windows
+    bias = (v - clean[:, -1, state.V]).mean(0)[:2]  # along the disturbance (x, y), m/s
+    lag = 0.095 * torch.tensor([0.12, -0.09])  # what the shrunk slope's end point would be off by
+    assert (bias.abs() < 0.3 * lag.abs()).all(), (bias, lag)
+
+
 def test_regime_table_counts_each_baseline_set_and_pools_windows():
     """benchmarks/regimes.py: a flight is 'worse' when any verdict metric loses to the best baseline of the
     set; the 'all regimes' row weights each regime by its windows."""
