@@ -82,8 +82,14 @@ def test_bad_input_leaves_node_alive_and_output_correct_or_silent(live, fault, k
         assert feeder.diag["message"].split(":")[0] in ("/odom", "/motor_speeds", "no forecast"), feeder.diag
     else:
         assert feeder.diag["level"] == DiagnosticStatus.OK, (fault, feeder.diag)
-    # good data again: forecasts resume within the 0.19 s history refill
-    assert feeder.forecasts_during(0.8) > 10, (fault, log.read_text()[-2000:])
+    # good data again: forecasts resume within the 0.19 s history refill (measured once more when a machine
+    # stall lost odometry in DDS meanwhile: a new 'odometry gap' in the node's log)
+    for attempt in range(2):
+        gaps = log.read_text().count("odometry gap")
+        resumed = feeder.forecasts_during(0.8)
+        if resumed > 10 or log.read_text().count("odometry gap") == gaps:
+            break
+    assert resumed > 10, (fault, log.read_text()[-2000:])
     assert _all_finite(feeder.paths[n_paths:]), fault
     assert all(len(p.poses) == 60 for p in feeder.paths[n_paths:])
 
