@@ -334,7 +334,7 @@ class _StreamedDecoupledTCN:
         self.channels = list(cfg.encoder_sizes)
 
     def _permute_features(self, w: torch.Tensor) -> torch.Tensor:
-        """Weight (C_out, F, k) over model.features' columns -> (k * 18, C_out) over the S buffer's columns."""
+        """Weight (C_out, F, k) over model.features' columns -> (k * D, C_out) over the S buffer's columns."""
         c_out, _, k = w.shape
         full = torch.zeros(c_out, self.dim, k)
         offset = 0
@@ -380,7 +380,7 @@ class _StreamedDecoupledTCN:
 
 def _observer(model, history: int):
     """:func:`lhdyn_ros.rollout.observe` for ``model``: ``rows -> (rows, extra)``. An observer's
-    ``model.observe`` is ~160 small tensor ops, so it runs as a TorchScript trace of itself (the model's
+    ``model.observe`` is over a hundred small tensor ops, so it runs as a TorchScript trace of itself (the model's
     buffers are read live), checked against the eager call on a probe window; eager where tracing fails."""
     if not rollout.observes(model):
         return lambda rows: (rows, {})
