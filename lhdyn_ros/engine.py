@@ -379,30 +379,25 @@ class _StreamedDecoupledTCN:
 
 
 def _observer(model, history: int):
-    """:func:`lhdyn_ros.rollout.observe` for ``model``: ``rows -> (rows, extra)``. An observer's
-    ``model.observe`` is over a hundred small tensor ops, so it runs as a TorchScript trace of itself (the model's
-    buffers are read live), checked against the eager call on a probe window; eager where tracing fails."""
+    """``model.observe`` for :func:`lhdyn_ros.rollout.observe`, or None for a model without an observer. It is
+    over a hundred small tensor ops, so it runs as a TorchScript trace of itself (the model's buffers are
+    read live), checked against the eager call on a probe window; eager where tracing fails."""
     if not rollout.observes(model):
-        return lambda rows: (rows, {})
+        return None
     probe = torch.zeros(2, history, state.ROW_DIM)
     probe[..., state.Q.start] = 1.0
     probe[..., state.U] = 500.0
     probe += 0.01 * torch.randn(probe.shape, generator=torch.Generator().manual_seed(0))
-    fn = model.observe
     try:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # TracerWarnings: H and the end-point weights are constants
             traced = torch.jit.trace_module(model, {"observe": (probe[:1],)}, check_trace=False)
             got, ref = traced.observe(probe), model.observe(probe)
         if all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(got, ref)):
-            fn = traced.observe
+            return traced.observe
     except Exception:  # pragma: no cover - depends on the torch build
         pass
-
-    def observe(rows):
-        out, d = fn(rows)
-        return out, {"disturbance": d}
-    return observe
+    return model.observe
 
 
 class BufferLimit(ValueError):
@@ -561,7 +556,7 @@ class ForecastEngine:
     def _exact_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         (R,) = self._get_buffers(hist.shape[0], fut.shape[1])
         H, T = self.history, fut.shape[1]
-        hist, extra = self._observe(hist)
+        hist, extra = rollout.observe(self.model, hist, self._observe)
         R[:, :H] = hist
         R[:, H:, state.U] = fut
         dist = extra.get("disturbance")
@@ -573,7 +568,7 @@ class ForecastEngine:
     def _fast_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         S, bufs = self._get_buffers(hist.shape[0], fut.shape[1])
         H, T, f = self.history, fut.shape[1], self._fast
-        hist, extra = self._observe(hist)
+        hist, extra = rollout.observe(self.model, hist, self._observe)
         S[:, :H, _S_V] = hist[:, :, state.V]
         S[:, :H, _S_W] = hist[:, :, state.W]
         S[:, :H, _S_Q] = hist[:, :, state.Q]

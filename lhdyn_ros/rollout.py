@@ -46,12 +46,13 @@ def observes(model) -> bool:
     return bool(getattr(model.cfg, "observer", False))
 
 
-def observe(model, history_rows):
+def observe(model, history_rows, observe_fn=None):
     """``(rows, extra)`` a forecast starts from: for a model with an observer the history with its last row's
-    v, ω replaced by the estimate and ``{"disturbance": dt d}`` for every step; else the history and ``{}``."""
+    v, ω replaced by the estimate and ``{"disturbance": dt d}`` for every step; else the history and ``{}``.
+    ``observe_fn``: what computes the estimate, default ``model.observe`` (the engine passes a compiled one)."""
     if not observes(model):
         return history_rows, {}
-    rows, d = model.observe(history_rows)
+    rows, d = (model.observe if observe_fn is None else observe_fn)(history_rows)
     return rows, {"disturbance": d}
 
 
