@@ -1,97 +1,148 @@
-"""Forecast compute: ForecastEngine against the eager reference rollout, same model, same run.
+"""Forecast compute against this machine's floors, measured in the same run.
 
-60-step coupled forecast of the decoupled TCN, batch 1, one thread, for the compact and the paper
-presets (untrained weights: the cost does not depend on their values) and the bundled model (compact sizes,
-body-frame velocity), plus K candidate sequences per batch.
-Bar: fast >= 3x the reference for compact. ``--paced S``: instead, the bundled model's fast forecast
-paced at 100 Hz for S seconds, no ROS, as the node calls it: the spread of compute time on this machine.
+Floors, measured here and now (each engine figure is measured between two measurements of its floor, and
+divided by their mean, so a machine busy with other work moves both alike):
 
-    .venv/bin/python benchmarks/bench_forecast.py [--repeats 20] [--candidates 256] [--paced 30]
-    .venv/bin/python benchmarks/bench_forecast.py --compare OTHER.pt   # the bundled model against another
+- matmul: ``torch`` 512 x 512 float32 matmul, GFLOP/s (one thread, or two with ``--threads 2``);
+- memory: GB/s reading an array the size of the model's weights (where they live: L2, L3 or DRAM);
+- one small torch op from Python, µs.
+
+FLOP floor of a forecast: the streamed step's multiply-adds (every weight of the networks once per sample and
+step: TCN convolutions and residuals, decoder layers) x 2 x K x T / the matmul rate. Memory floor: the
+weights streamed once per step, T x weight bytes / the memory rate (what bounds a batch-1 forecast of a
+model too large for the caches). Printed: the engine's time, its floors, and the ratio to the larger floor.
+
+Models: the bundled one (compact sizes with the prior, observer and rate prior, the node's default), the
+paper preset (untrained: the cost does not depend on the weights). Batch 1 (the node) and K candidates x T
+steps (the planners). ``--paced S``: the bundled model's batch-1 forecast paced at 100 Hz for S seconds, no
+ROS, as the node calls it: the spread of compute time.
+
+    .venv/bin/python benchmarks/bench_forecast.py [--threads 1] [--batches 64x30,256x60,1024x600] [--paced 30]
 """
+from __future__ import annotations
+
 import argparse
 import time
 
+import numpy as np
 import torch
 
-from lhdyn_ros import checkpoint, model as M, resources
-from lhdyn_ros import rollout, state
+from lhdyn_ros import checkpoint, resources, rollout, state
+from lhdyn_ros import model as M
 from lhdyn_ros.engine import ForecastEngine
 
 
-def timeit(fn, repeats):
-    fn()
-    fn()
-    best = []
+def median_time(fn, repeats: int, warm: int = 1) -> float:
+    for _ in range(warm):
+        fn()
+    ts = []
     for _ in range(repeats):
         t = time.perf_counter()
         fn()
-        best.append(time.perf_counter() - t)
-    best.sort()
-    return best[len(best) // 2]  # median
+        ts.append(time.perf_counter() - t)
+    return sorted(ts)[len(ts) // 2]
 
 
-def inputs(batch, steps=60):
-    h = torch.zeros(batch, 20, state.ROW_DIM)
+def matmul_gflops(repeats: int = 15) -> float:
+    a, b = torch.randn(512, 512), torch.randn(512, 512)
+    return 2 * 512 ** 3 / median_time(lambda: a @ b, repeats, warm=3) / 1e9
+
+
+def read_gbps(nbytes: int, repeats: int = 15) -> float:
+    x = torch.randn(max(1024, nbytes // 4))
+    return x.numel() * 4 / median_time(lambda: x.sum(), repeats, warm=3) / 1e9
+
+
+def op_us(repeats: int = 200) -> float:
+    x = torch.randn(4)
+    return median_time(lambda: x.add(1.0), repeats, warm=20) * 1e6
+
+
+def step_macs(model) -> int:
+    """Multiply-adds per sample and step of the streamed forecast: every weight of the networks once."""
+    n = 0
+    for mod in model.modules():
+        if isinstance(mod, (torch.nn.Conv1d, torch.nn.Linear)):
+            n += mod.weight.numel()
+    return n
+
+
+def weight_bytes(model) -> int:
+    return 4 * step_macs(model)
+
+
+def inputs(batch: int, steps: int, history: int):
+    g = torch.Generator().manual_seed(0)
+    h = torch.zeros(batch, history, state.ROW_DIM)
     h[..., state.Q.start] = 1.0
-    h[..., state.V] = torch.randn(batch, 1, 3)
-    h[..., state.U] = 600.0
-    return h, torch.full((batch, steps, 4), 600.0)
+    h[..., state.V] = torch.randn(batch, 1, 3, generator=g)
+    h[..., state.U] = 600.0 + torch.randn(batch, history, 4, generator=g)
+    return h.numpy(), np.full((batch, steps, 4), 600.0, dtype=np.float32)
+
+
+def measured(fn, repeats: int, threads: int, wbytes: int):
+    """``(engine s, matmul GFLOP/s, read GB/s)``: the engine's median between two floor measurements."""
+    g0, b0 = matmul_gflops(), read_gbps(wbytes)
+    t = median_time(fn, repeats)
+    g1, b1 = matmul_gflops(), read_gbps(wbytes)
+    return t, 0.5 * (g0 + g1), 0.5 * (b0 + b1)
+
+
+def report(name: str, engine: ForecastEngine, batch: int, steps: int, repeats: int, threads: int) -> dict:
+    h, u = inputs(batch, steps, engine.history)
+    macs, wbytes = step_macs(engine.model), weight_bytes(engine.model)
+    t, gflops, gbps = measured(lambda: engine.forecast(h, u), repeats, threads, wbytes)
+    flop_floor = 2 * macs * batch * steps / (gflops * 1e9)
+    mem_floor = steps * wbytes / (gbps * 1e9)
+    floor = max(flop_floor, mem_floor)
+    print(f"{name:8s} {batch:5d} x {steps:4d}: {t * 1e3:9.2f} ms | FLOP floor {flop_floor * 1e3:8.3f} ms "
+          f"(matmul {gflops:5.1f} GFLOP/s) | memory floor {mem_floor * 1e3:7.3f} ms ({gbps:5.1f} GB/s over "
+          f"{wbytes / 2**20:.2f} MiB) | {t / floor:5.2f}x its floor | "
+          f"{batch * steps / t / 1e3:8.1f} k candidate-steps/s")
+    return {"model": name, "batch": batch, "steps": steps, "s": t, "flop_floor_s": flop_floor,
+            "mem_floor_s": mem_floor, "ratio": t / floor, "gflops": gflops, "gbps": gbps}
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--candidates", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for the floors, engine threads")
+    ap.add_argument("--batches", default="64x30,64x600,256x30,256x60,1024x30,1024x600",
+                    help="K x T pairs for the batched figures")
+    ap.add_argument("--models", default="bundled,paper")
+    ap.add_argument("--reference", action="store_true", help="also time the eager rollout.unroll (slow)")
     ap.add_argument("--paced", type=float, default=0.0, metavar="S")
-    ap.add_argument("--compare", metavar="OTHER.pt",
-                    help="instead: the bundled model's fast forecast against OTHER.pt's, interleaved, and the ratio")
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     if args.paced:
         return paced(args.paced)
-    if args.compare:
-        return compare(args.compare, args.repeats)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, 60 steps, coupled protocol")
-    bundled = checkpoint.load_model(resources.bundled_model())[0]  # what the node serves by default
-    for name, m in (("compact", M.build_model(M.preset("compact")).eval()), ("bundled", bundled),
-                    ("paper", M.build_model(M.preset("paper")).eval())):
-        h, u = inputs(1)
-        with torch.inference_mode():
-            ref = timeit(lambda: rollout.unroll(m, h, u), max(5, args.repeats // 4))
-        fast = ForecastEngine(m, mode="fast")
-        exact = ForecastEngine(m, mode="exact")
-        t_fast = timeit(lambda: fast.forecast(h, u), args.repeats)
-        t_exact = timeit(lambda: exact.forecast(h, u), max(5, args.repeats // 4))
-        print(f"{name:8s} batch 1: reference {ref * 1e3:8.2f} ms | exact {t_exact * 1e3:8.2f} ms "
-              f"({ref / t_exact:4.1f}x) | fast {t_fast * 1e3:7.2f} ms ({ref / t_fast:5.1f}x)")
-        hk, uk = inputs(args.candidates)
-        t_k = timeit(lambda: fast.forecast(hk, uk), max(3, args.repeats // 4))
-        with torch.inference_mode():
-            ref_k = timeit(lambda: rollout.unroll(m, hk, uk), 3)
-        print(f"{name:8s} K={args.candidates}: reference {ref_k * 1e3:8.2f} ms | fast {t_k * 1e3:8.2f} ms per batch "
-              f"({ref_k / t_k:4.1f}x, {t_k / args.candidates * 1e6:.0f} us per candidate)")
-
-
-def compare(other: str, repeats: int, rounds: int = 5) -> None:
-    """Batch-1 fast forecasts of the bundled model and ``other``, alternated ``rounds`` times (same machine
-    state for both); the median of each and their ratio."""
-    engines = {name: ForecastEngine(checkpoint.load_model(path)[0], mode="fast")
-               for name, path in (("bundled", resources.bundled_model()), ("other", other))}
-    h, u = inputs(1)
-    times = {name: [] for name in engines}
-    for _ in range(rounds):
-        for name, eng in engines.items():
-            times[name].append(timeit(lambda: eng.forecast(h, u), repeats))
-    med = {name: sorted(t)[len(t) // 2] for name, t in times.items()}
-    print(f"bundled {med['bundled'] * 1e3:.2f} ms, {other} {med['other'] * 1e3:.2f} ms (batch 1, fast, "
-          f"{rounds} alternating rounds of {repeats}): ratio {med['bundled'] / med['other']:.2f}")
+    models = {"bundled": lambda: checkpoint.load_model(resources.bundled_model())[0],
+              "paper": lambda: M.build_model(M.preset("paper")).eval(),
+              "compact": lambda: M.build_model(M.preset("compact")).eval()}
+    print(f"torch {torch.__version__}, {args.threads} thread(s); floors: matmul {matmul_gflops():.1f} GFLOP/s, "
+          f"one small torch op {op_us():.1f} us, read {read_gbps(64 << 20):.1f} GB/s (64 MiB), "
+          f"{read_gbps(256 << 10):.1f} GB/s (256 KiB)")
+    for name in args.models.split(","):
+        m = models[name]()
+        t0 = time.perf_counter()
+        engine = ForecastEngine(m, threads=args.threads)
+        print(f"{name}: {M.describe(m)}; {step_macs(m) / 1e3:.0f} k multiply-adds per step; engine "
+              f"{engine.status} (ready in {time.perf_counter() - t0:.1f} s)")
+        report(name, engine, 1, 60, args.repeats * 4, args.threads)
+        if args.reference:
+            h, u = (torch.from_numpy(x) for x in inputs(1, 60, engine.history))
+            with torch.inference_mode():
+                ref = median_time(lambda: rollout.unroll(m, h, u), 3)
+            print(f"{name:8s}     1 x   60: eager rollout.unroll {ref * 1e3:.1f} ms")
+        for pair in args.batches.split(","):
+            k, t = (int(x) for x in pair.split("x"))
+            report(name, engine, k, t, max(3, args.repeats // (1 + k * t // 20000)), args.threads)
 
 
 def paced(seconds: float, rate_hz: float = state.RATE_HZ) -> None:
     """The bundled model's batch-1 forecast every 1/rate s for ``seconds``: compute time percentiles."""
     engine = ForecastEngine(checkpoint.load_model(resources.bundled_model())[0], mode="fast")
-    h, u = inputs(1)
+    h, u = inputs(1, 60, engine.history)
     engine.warm_up()
     times, start = [], time.perf_counter()
     due = start
@@ -101,10 +152,10 @@ def paced(seconds: float, rate_hz: float = state.RATE_HZ) -> None:
         times.append(time.perf_counter() - t)
         due += 1.0 / rate_hz
         time.sleep(max(0.0, due - time.perf_counter()))
-    a = torch.tensor(times) * 1e3
-    q = torch.quantile(a, torch.tensor([0.5, 0.9, 0.99])).tolist()
-    print(f"bundled fast, batch 1, paced {rate_hz:.0f} Hz for {seconds:.0f} s ({len(a)} forecasts): "
-          f"p50 {q[0]:.2f} ms  p90 {q[1]:.2f} ms  p99 {q[2]:.2f} ms  max {a.max().item():.2f} ms")
+    a = np.array(times) * 1e3
+    q = np.percentile(a, [50, 90, 99])
+    print(f"bundled {engine.mode}, batch 1, paced {rate_hz:.0f} Hz for {seconds:.0f} s ({len(a)} forecasts): "
+          f"p50 {q[0]:.2f} ms  p90 {q[1]:.2f} ms  p99 {q[2]:.2f} ms  max {a.max():.2f} ms")
 
 
 if __name__ == "__main__":

@@ -12,392 +12,300 @@ Modes:
 - ``exact``: the model's own modules on a sliding view of one preallocated row buffer; the same arithmetic
   as the eager reference :func:`lhdyn_ros.rollout.unroll`, so it equals it to float rounding (tested to
   1e-5). Works for every encoder and predictor type.
-- ``fast`` (decoupled TCN, H >= RF only; other models fall back to ``exact``): the TCN is *streamed*. A TCN's last
-  output column depends only on the last ``RF <= H`` rows (see :mod:`lhdyn_ros.model`), so after one
-  full pass over the history, each step computes just the newest column of every level from cached older
-  columns. Batch norm is folded into the convolutions, both networks run in one batched matmul per layer
-  (the first level shares its input, so its convolution, both networks' and the residuals, is one matmul),
-  the whole state update (velocity rotated by R(q) plus gravity, rates, quaternion product, the rate prior)
-  is one batched matmul with a matrix quadratic in ``[ω, q, 1]`` (:func:`_update_map`); the physics prior's
-  control part is computed for all steps before the loop and its state part (drag, gyroscopic) by one small
-  matmul per step that also gives the body velocity (:func:`_post_map`); the observer runs as a TorchScript
-  trace (:func:`_observer`); positions are integrated once after the loop, and all buffers are allocated
-  once per batch size. The per-step loop is TorchScript, which removes the Python interpreter from it; at
-  batch 1 its time is the count of tensor ops (~1 µs each), so it is written with as few as it takes.
-  Agreement with ``exact`` is float32 rounding (tested).
+- ``fast`` (TCN encoders with H >= RF, any predictor type; other models fall back to ``exact``): the
+  *native form*. The forecast is written with the model's own methods in streamed form
+  (:meth:`lhdyn_ros.model.DynamicsModel.observe` once, :meth:`~lhdyn_ros.model.DynamicsModel.push` of the
+  window's last RF - 1 rows, then :func:`lhdyn_ros.rollout.stream_step` T times: each step computes the
+  newest column of every TCN level from cached older columns), traced to ATen graphs at batch 1 and
+  :data:`TILE` and lowered to C by :mod:`lhdyn_ros.lowering`, which a C compiler builds into a shared
+  library run through ``ctypes``: one call per forecast, no Python or torch dispatch per step. So the
+  engine holds no second copy of the prior, the observer, the TCN step or the state update: a change to
+  the model's code changes the native form too (tested). The library is built in the background and
+  cached (:func:`lhdyn_ros.lowering.cache_dir`; keyed by the C source, the compiler flags and the CPU),
+  the traced form too (keyed by the model's tensors and the source of the modules that define its math);
+  until it is ready the engine forecasts in ``exact`` mode and :attr:`ForecastEngine.status` says so.
+  Before use it is checked against :func:`lhdyn_ros.rollout.unroll` on a probe; on disagreement the
+  engine stays ``exact`` and its status says why.
 
 Inputs may be NumPy arrays or torch tensors; the result has the same kind (NumPy float64 / torch float32).
 """
 from __future__ import annotations
 
-import warnings
-from typing import List
+import os
+import subprocess
+import time
 
 import numpy as np
 import torch
-from torch import nn
 
 from . import quaternion as quat
 from . import rollout, state
 
 MODES = ("fast", "exact")
-
-# Internal column order of the fast engine's state buffer: [v, w, q, 1, u * U_SCALE, v_body, X]. v, w and q
-# sit together so that the whole state update is one batched matmul (see :func:`_update_map`); [w, q, 1]
-# is one view whose outer product gives that update's matrix (the constant 1 carries its linear and constant
-# terms); the first level's weights are permuted to read this order instead of model.features' [v, q, w, u]
-# (v_body = R(q)ᵀ v is what a ``velocity_frame="body"`` model reads as its v input). X (physics prior only):
-# the prior's increment dt [Δv_body, Δω] of the column, added to the velocity network's raw output.
-_S_V, _S_W, _S_Q, _S_ONE, _S_U, _S_VB = slice(0, 3), slice(3, 6), slice(6, 10), 10, slice(11, 15), slice(15, 18)
-_S_DIM, _S_DIM_PRIOR = 18, 24
-_FEATURE_COLUMN = {"v": (0, 3), "q": (6, 10), "w": (3, 6), "u": (11, 15)}  # -> columns of the S buffer
-_BODY_V_COLUMN = (15, 18)
-_N_OUT = 7  # decoder outputs per network in the fast engine: velocity [Δv, Δω, 1], attitude [δq, 0, 0, 0]
-# z = [w, q, 1] (S columns 3:11), the vector whose outer product the per-step matrices are linear in
-_Z_Q, _Z_ONE = slice(3, 7), 7
+#: samples per call of the batched native function; a remainder runs through the one-sample function
+TILE = 8
+#: the agreement the load-time check asks of the native form against :func:`lhdyn_ros.rollout.unroll`
+CHECK_ATOL, CHECK_RTOL = 1e-4, 1e-4
 
 
-def _control_map(model) -> torch.Tensor:
-    """(4, 6) map from ``(u·U_SCALE)²`` to the physics prior's control part of ``dt [Δv_body, Δω]`` (thrust
-    and mixer of :meth:`lhdyn_ros.model.DynamicsModel.prior_increment`); its state part is :func:`_post_map`,
-    its constant ``dt b`` is folded into the velocity decoder's output bias (:class:`_StreamedDecoupledTCN`)."""
-    M = torch.zeros(4, 6)
-    dt = float(model.cfg.dt)
-    M[:, 2] = model.prior_thrust * dt
-    M[:, 3:6] = model.prior_mixer.t() * dt
-    return M
+def streamable(cfg) -> bool:
+    """Whether a model streams (:func:`lhdyn_ros.rollout.stream_step`): TCN encoders and a history that
+    holds the receptive field (a shorter window is zero-padded, which a stream does not do)."""
+    return cfg.encoder == "tcn" and int(cfg.history) >= cfg.receptive_field
 
 
-def _quat_product_matrix() -> torch.Tensor:
-    """(16, 4) matrix E whose row ``4j + k`` is ``e_j ⊗ e_k`` of the basis quaternions (Hamilton), taken
-    from :func:`lhdyn_ros.quaternion.multiply`: ``a ⊗ b = Σ_jk a_j b_k E[4j + k]``."""
-    basis = torch.eye(4)
-    return quat.multiply(basis[:, None, :].expand(4, 4, 4), basis[None, :, :].expand(4, 4, 4)).reshape(16, 4)
+class _Graphs:
+    """The model's streamed forecast as three traced graphs at batch ``batch`` (see :mod:`.lowering`):
+    ``observe`` (history -> start rows, disturbance; observer models only), ``push`` (a history row into
+    the TCN caches) and ``step`` (:func:`lhdyn_ros.rollout.stream_step`)."""
+
+    def __init__(self, model, batch: int, suffix: str):
+        from . import lowering
+
+        cfg = model.cfg
+        H = int(cfg.history)
+        self.observer = rollout.observes(model)
+        g = torch.Generator().manual_seed(0)
+        hist = torch.randn(batch, H, state.ROW_DIM, generator=g)
+        hist[..., state.Q] = quat.normalize(hist[..., state.Q])
+        hist[..., state.U] = 500.0
+        caches = model.stream_state(batch)
+        self.caches = [tuple(c.shape[1:]) for c in caches]
+        n = len(caches)
+        row, u = hist[:, -1], hist[:, -1, state.U]
+
+        def push(row, *c):
+            return tuple(model.push(list(c), model.features(row))[2])
+
+        def step(row, u_next, *rest):
+            nxt, c = rollout.stream_step(model, row, u_next, list(rest[:n]), rest[n] if self.observer else None)
+            return (nxt, *c)
+
+        fns = []
+        if self.observer:
+            fns.append(lowering.CFunction(lowering.trace(lambda h: model.observe(h), hist), f"observe{suffix}"))
+        dist = [model.observe(hist)[1]] if self.observer else []
+        fns.append(lowering.CFunction(lowering.trace(push, row, *caches), f"push{suffix}"))
+        fns.append(lowering.CFunction(lowering.trace(step, row, u, *caches, *dist), f"step{suffix}"))
+        self.functions = fns
+        self.consts = [f.consts for f in fns]
+        self.ws = max(f.ws_floats for f in fns)
+
+    def driver(self, name: str, batch: int, history: int, rf: int, suffix: str) -> str:
+        """The exported C function: tiles of ``batch`` samples, each observed, its last ``rf - 1`` history rows
+        pushed and then stepped T times (writes ``out`` (tiles * batch, T, 13))."""
+        B, H, R, S = batch, history, state.ROW_DIM, state.STATE_DIM
+        cache_sizes = [B * a * b for a, b in self.caches]
+        offs, o = [], 0
+        for size in cache_sizes:
+            offs.append(o)
+            o += size
+        total = o
+        ca = ", ".join(f"ca + {x}" for x in offs)
+        cb = ", ".join(f"cb + {x}" for x in offs)
+        obs = (f"observe{suffix}(KO, gws, h, rows, dist);" if self.observer
+               else f"memcpy(rows, h, sizeof(float) * {B * H * R});")
+        dist_arg = ", dist" if self.observer else ""
+        tables = ("const float *const *KO, " if self.observer else "") + \
+            "const float *const *KP, const float *const *KS"
+        return f"""
+void {name}(long tiles, long T, const float *hist, const float *fut, float *out, {tables}, float *ws)
+{{
+    float *rows = ws, *dist = rows + {B * H * R}, *ca = dist + {B * 3}, *cb = ca + {total};
+    float *row = cb + {total}, *row2 = row + {B * R}, *u = row2 + {B * R}, *gws = u + {B * 4 + 16};
+    (void)dist;
+    for (long t = 0; t < tiles; t++) {{
+        const float *h = hist + t * {B * H * R};
+        const float *f = fut + t * {B} * T * 4;
+        float *o = out + t * {B} * T * {S};
+        {obs}
+        memset(ca, 0, sizeof(float) * {total});
+        for (long j = {H - rf}; j < {H - 1}; j++) {{
+            for (long b = 0; b < {B}; b++) memcpy(row + b * {R}, rows + (b * {H} + j) * {R}, sizeof(float) * {R});
+            push{suffix}(KP, gws, row, {ca}, {cb});
+            float *sw = ca; ca = cb; cb = sw;
+        }}
+        for (long b = 0; b < {B}; b++) memcpy(row + b * {R}, rows + (b * {H} + {H - 1}) * {R}, sizeof(float) * {R});
+        for (long i = 0; i < T; i++) {{
+            for (long b = 0; b < {B}; b++) memcpy(u + b * 4, f + (b * T + i) * 4, sizeof(float) * 4);
+            step{suffix}(KS, gws, row, u, {ca}{dist_arg}, row2, {cb});
+            float *sw = ca; ca = cb; cb = sw;
+            sw = row; row = row2; row2 = sw;
+            for (long b = 0; b < {B}; b++) memcpy(o + (b * T + i) * {S}, row + b * {R}, sizeof(float) * {S});
+        }}
+    }}
+}}
+
+long {name}_ws(void) {{ return {B * H * R + B * 3 + 2 * total + 3 * B * R + B * 4 + 16 + 16} + {self.ws}; }}
+"""
 
 
-def _rotation_matrix_map() -> torch.Tensor:
-    """(16, 9) matrix M with ``R(q).reshape(-1, 9) = (q[:, :, None] * q[:, None, :]).reshape(-1, 16) @ M``
-    for unit q (row-major R, body -> world), derived from :func:`lhdyn_ros.quaternion.rotate`.
-
-    Each entry of R is a quadratic form in q once the unit norm is written as ``|q|² = 1``: the form's
-    coefficients come from rotating the basis vectors by the basis quaternions and their pairwise sums.
-    """
-    eye = torch.eye(4, dtype=torch.float64)
-
-    def f(q):  # |q|² R(q / |q|), homogeneous of degree 2, as (9,) row-major
-        n2 = float(q.dot(q))
-        cols = quat.rotate((q / n2 ** 0.5).expand(3, 4), torch.eye(3, dtype=torch.float64))  # row j: R e_j
-        return n2 * cols.t().reshape(9)
-
-    M = torch.zeros(4, 4, 9, dtype=torch.float64)
-    for a in range(4):
-        M[a, a] = f(eye[a])
-        for b in range(a + 1, 4):
-            M[a, b] = M[b, a] = 0.5 * (f(eye[a] + eye[b]) - f(eye[a]) - f(eye[b]))
-    return M.reshape(16, 9)
-
-
-def _update_map(vel_body: bool, body_frame: bool, g_step: torch.Tensor, rate_prior: str,
-                dt: float) -> torch.Tensor:
-    """(8, 8, 10, 2·_N_OUT) map from ``z ⊗ z``, ``z = [ω, q, 1]``, to the step matrix A.
-
-    One step of the coupled model is ``[v, w, q]' = [v, w, q] + A [e_vel, e_att]`` (then q normalised),
-    with the decoders' outputs ``e_vel = [Δv, Δω, 1]`` and ``e_att = [δq, 0, 0, 0]``:
-
-    - v rows: ``R(q)`` on Δv and ``g dt`` on the 1 (``vel_body``), else the identity on Δv;
-    - ω rows: the identity on Δω;
-    - q rows: ``q ⊗ ·`` (``body_frame``) or ``· ⊗ q`` on δq, so that ``q + A δq = q ⊗ (1 + δq)`` (or
-      ``(1 + δq) ⊗ q``): the model's raw attitude output is the offset from the identity quaternion. The
-      rate prior's ``δq += (0, ω̄ dt / 2)`` is ``q ⊗ (0, ω dt / 2)`` on the 1 and, for ``midpoint``
-      (``ω̄ = ω + Δω / 2``), ``q ⊗ (0, Δω dt / 4)`` on Δω.
-
-    Every entry is a constant, linear in ω or q, or quadratic in them, so all are quadratic forms in z
-    (constants on ``1·1``, linear terms on ``z_a·1``, R(q) on ``q_a q_b`` for unit q, the rates on ``ω_i q_a``).
-    """
-    n = _N_OUT
-    A = torch.zeros(8, 8, 10, 2 * n, dtype=torch.float64)
-    one, q0 = _Z_ONE, _Z_Q.start
-    for j in range(3, 6):
-        A[one, one, j, j] = 1.0
-    if vel_body:
-        A[_Z_Q, _Z_Q, 0:3, 0:3] = _rotation_matrix_map().view(4, 4, 3, 3)
-        A[one, one, 0:3, 6] = g_step.double()
-    else:
-        for j in range(3):
-            A[one, one, j, j] = 1.0
-    E = _quat_product_matrix().double().view(4, 4, 4)  # E[j, k] = e_j ⊗ e_k
-    for a in range(4):
-        for k in range(4):
-            A[q0 + a, one, 6:10, n + k] = E[a, k] if body_frame else E[k, a]
-    if rate_prior != "none":  # needs body_frame (ModelConfig)
-        for a in range(4):
-            for i in range(3):
-                A[i, q0 + a, 6:10, 6] += 0.5 * dt * E[a, 1 + i]
-                if rate_prior == "midpoint":
-                    A[q0 + a, one, 6:10, 3 + i] += 0.25 * dt * E[a, 1 + i]
-    return A.float()
-
-
-def _post_map(model) -> torch.Tensor:
-    """(8, 8, 6, 9) map from ``z ⊗ z`` to the matrix P with ``[v, ω] P = [Rᵀv, dt (-drag ⊙ Rᵀv),
-    dt (gyro ⊙ gyro(ω))]``: the body velocity the TCN reads and the physics prior's state part (drag and
-    gyroscopic terms of :meth:`lhdyn_ros.model.DynamicsModel.prior_increment`), ``gyro(ω)_i = ω_{i+1} ω_{i+2}``."""
-    dt = float(model.cfg.dt)
-    P = torch.zeros(8, 8, 6, 9, dtype=torch.float64)
-    R = _rotation_matrix_map().view(4, 4, 3, 3)
-    P[_Z_Q, _Z_Q, 0:3, 0:3] = R
-    P[_Z_Q, _Z_Q, 0:3, 3:6] = R * (-dt * model.prior_drag.double()).view(1, 1, 1, 3)
-    for i in range(3):  # ω_{i+1} (row) times ω_{i+2} (from z's ω·1 terms)
-        P[(i + 2) % 3, _Z_ONE, 3 + (i + 1) % 3, 6 + i] = dt * float(model.prior_gyro[i])
-    return P.float()
-
-
-def _fold_bn(conv: nn.Conv1d, bn: nn.BatchNorm1d):
-    """Conv weight (C_out, C_in, k) and bias with the eval-mode batch norm folded in."""
-    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-    w = conv.weight * scale[:, None, None]
-    b = (conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)) - bn.running_mean
-    return w, b * scale + bn.bias
-
-
-def _tap_matrix(w: torch.Tensor) -> torch.Tensor:
-    """Conv weight (C_out, C_in, k) -> (k * C_in, C_out) for taps laid out ``[x[t-(k-1)d], ..., x[t]]``."""
-    return w.permute(2, 1, 0).reshape(-1, w.shape[0])
-
-
-def _stream(S: torch.Tensor, bufs: List[torch.Tensor], W0: torch.Tensor, b0: torch.Tensor,
-            Ws: List[torch.Tensor], bs: List[torch.Tensor], res_conv: List[bool], dil: List[int],
-            Wd: List[torch.Tensor], bd: List[torch.Tensor], Zmap: torch.Tensor, z0: int, nz: int,
-            slope: float, first: int, steps: int, kernel: int, vel_body: bool, prior: bool,
-            Umap: torch.Tensor, observer: bool, dist: torch.Tensor) -> None:
-    """The fast per-step loop (in place on ``S``, columns ``first+1 .. first+steps``).
-
-    S: (B, L, D) state buffer (columns ``_S_*``); bufs[l]: (2, B, L, C_l) outputs of TCN level l of both
-    networks; W0: (k*D, 4*C0) first level [conv vel | conv att | residual vel | residual att]; Ws/bs:
-    levels >= 1, (2, k*C, C' or 2*C') with the residual 1x1 conv appended when ``res_conv``; Wd/bd: decoder
-    layers (2, in, out), the last with ``_N_OUT`` outputs. Zmap: from the outer product of S columns
-    ``z0 .. z0+nz`` (z, or its ``[q, 1]`` part) to the step matrix A (:func:`_update_map`), and with ``prior``
-    also to the post-update matrix (:func:`_post_map`). ``vel_body``: columns 15:18 carry ``R(q)ᵀ v``.
-    ``prior``: columns 18:24 carry the prior's increment, added to [Δv, Δω]; its control part
-    ``u² @ Umap`` (:func:`_control_map`) and, with ``observer``, the held disturbance ``dist`` (B, 3, 1) are
-    written for every step before the loop, its state part (drag, gyroscopic) after each update.
-    Each operation is written to be one tensor op (narrow/select, not ``[:, ...]`` indexing, which costs a
-    slice per dimension): the loop's time is the number of ops, the arithmetic is a small part of it.
-    """
-    B, L, D = S.shape
-    Sf = S.view(B, L * D)
-    n_levels = len(Ws) + 1
-    C0 = W0.shape[1] // 4
-    n2 = Wd[len(Wd) - 1].shape[2] * 2
-    na = 10 * n2
-    z = Sf.narrow(1, first * D + z0, nz)
-    Z = torch.bmm(z.unsqueeze(2), z.unsqueeze(1)).view(B, nz * nz).mm(Zmap)
-    A = Z.narrow(1, 0, na).view(B, 10, n2)
-    h = bufs[n_levels - 1].select(2, first)
-    if prior:  # the increment's parts known before the loop; column `first`'s state part from its history
-        cols = S.narrow(1, first, steps)
-        u = cols.narrow(2, 11, 4)
-        cols.narrow(2, 18, 6).copy_(torch.matmul(u * u, Umap))
-        if observer:
-            cols.narrow(2, 18, 3).add_(dist.view(B, 1, 3))
-        S.narrow(1, first + 1, steps).narrow(2, 15, 3).zero_()  # v_body of the forecast: added to below
-        S.select(1, first + steps).narrow(1, 18, 6).zero_()
-        post = torch.bmm(Sf.narrow(1, first * D, 6).unsqueeze(1), Z.narrow(1, na, 6 * 9).view(B, 6, 9))
-        Sf.narrow(1, first * D + 18, 6).add_(post.view(B, 9).narrow(1, 3, 6))
-    for i in range(steps):
-        c = first + i
-        if i > 0:  # column c's state was written at the end of step i-1; compute all levels at column c
-            o = torch.addmm(b0, Sf.narrow(1, (c - kernel + 1) * D, kernel * D), W0)
-            h = torch.nn.functional.leaky_relu(o.narrow(1, 0, 2 * C0), slope) + o.narrow(1, 2 * C0, 2 * C0)
-            h = h.view(B, 2, C0).transpose(0, 1)
-            bufs[0].select(2, c).copy_(h)
-            for l in range(1, n_levels):
-                d = dil[l]
-                taps = torch.ops.aten.slice(bufs[l - 1], 2, c - (kernel - 1) * d, c + 1, d).reshape(2, B, -1)
-                o = torch.baddbmm(bs[l - 1], taps, Ws[l - 1])
-                if res_conv[l - 1]:
-                    C = o.shape[2] // 2
-                    h = torch.nn.functional.leaky_relu(o.narrow(2, 0, C), slope) + o.narrow(2, C, C)
-                else:  # identity residual: the previous level's newest column, which is h
-                    h = torch.nn.functional.leaky_relu(o, slope) + h
-                if l < n_levels - 1:  # the last level's columns are read by the decoder only, right here
-                    bufs[l].select(2, c).copy_(h)
-        e = h
-        for j in range(len(Wd)):
-            e = torch.baddbmm(bd[j], e, Wd[j])
-            if j < len(Wd) - 1:
-                e = torch.nn.functional.leaky_relu(e, slope)
-        ef = e.transpose(0, 1).reshape(B, n2, 1)  # [e_vel, e_att] per sample
-        if prior:
-            ef.narrow(1, 0, 6).add_(Sf.narrow(1, c * D + 18, 6).unsqueeze(2))
-        sc = Sf.narrow(1, c * D, 10)  # [v, w, q] of column c
-        sn = Sf.narrow(1, (c + 1) * D, D)
-        sn.narrow(1, 0, 10).copy_(torch.baddbmm(sc.unsqueeze(2), A, ef).view(B, 10))
-        qn = sn.narrow(1, 6, 4)
-        qn.div_(torch.linalg.vector_norm(qn, dim=1, keepdim=True).clamp_min_(1e-12))
-        z = sn.narrow(1, z0, nz)
-        Z = torch.bmm(z.unsqueeze(2), z.unsqueeze(1)).view(B, nz * nz).mm(Zmap)
-        if prior:  # [Rᵀv, drag, gyro] of the new state, onto columns 15:24 (v_body 0, the increment's known part)
-            A = Z.narrow(1, 0, na).view(B, 10, n2)
-            post = torch.bmm(sn.narrow(1, 0, 6).unsqueeze(1), Z.narrow(1, na, 6 * 9).view(B, 6, 9))
-            sn.narrow(1, 15, 9).add_(post.view(B, 9))
-        else:
-            A = Z.view(B, 10, n2)
-            if vel_body:  # vᵀ A[0:3] = vᵀ [R, 0, g dt]: its first 3 entries are (Rᵀ v)ᵀ
-                vb = torch.bmm(sn.narrow(1, 0, 3).unsqueeze(1), A.narrow(1, 0, 3))
-                sn.narrow(1, 15, 3).copy_(vb.view(B, n2).narrow(1, 0, 3))
-
-
-try:  # TorchScript removes the interpreter from the per-step loop; plain Python is the fallback
-    with warnings.catch_warnings():  # torch 2.13 marks jit.script deprecated; it is still the fastest here
-        warnings.simplefilter("ignore", DeprecationWarning)
-        _stream_compiled = torch.jit.script(_stream)
-except Exception:  # pragma: no cover - depends on the torch build
-    _stream_compiled = _stream
-
-
-class _StreamedDecoupledTCN:
-    """The weights of a decoupled TCN model rearranged for :func:`_stream` (see the module docstring)."""
+class _Native:
+    """The compiled form of a streamable model (see the module docstring): the C source of its traced
+    graphs at batch 1 and :data:`TILE`, built in the background (:func:`lowering.start_build`) and cached;
+    :meth:`poll` loads it once built; :meth:`forecast` runs it."""
 
     def __init__(self, model):
+        from . import lowering
+
         cfg = model.cfg
-        self.cfg = cfg
-        self.dim = _S_DIM_PRIOR if cfg.prior == "physics" else _S_DIM  # columns of the S buffer
-        self.kernel = cfg.kernel_size
-        self.dilations = list(cfg.dilations)
-        self.slope = float(cfg.leaky_slope)
-        nets = (model.velocity_net, model.attitude_net)
-        levels = [net.encoder.levels for net in nets]
-        k = self.kernel
-        with torch.no_grad():
-            # first level: shared input, both convolutions and both residuals in one (k*18, 4*C0) matrix
-            blocks_w, blocks_b, res_w, res_b = [], [], [], []
-            for lv in (levels[0][0], levels[1][0]):
-                w, b = _fold_bn(lv.conv, lv.bn)
-                blocks_w.append(self._permute_features(w))
-                blocks_b.append(b)
-                if isinstance(lv.residual, nn.Conv1d):
-                    r, rb = lv.residual.weight, lv.residual.bias
-                else:  # identity: a square selection matrix
-                    r, rb = torch.eye(w.shape[0], w.shape[1])[:, :, None], torch.zeros(w.shape[0])
-                r_full = torch.zeros(w.shape[0], r.shape[1], k)
-                r_full[:, :, k - 1] = r[:, :, 0]  # the residual reads the newest tap only
-                res_w.append(self._permute_features(r_full))
-                res_b.append(rb)
-            self.W0 = torch.cat(blocks_w + res_w, dim=1).contiguous()
-            self.b0 = torch.cat(blocks_b + res_b).contiguous()
-            self.Ws, self.bs, self.res_conv = [], [], []
-            for li in range(1, len(self.dilations)):
-                ws, bs = [], []
-                conv_res = isinstance(levels[0][li].residual, nn.Conv1d)
-                for lv in (levels[0][li], levels[1][li]):
-                    w, b = _fold_bn(lv.conv, lv.bn)
-                    wm = _tap_matrix(w)
-                    if conv_res:
-                        r = torch.zeros(w.shape[0], w.shape[1], k)
-                        r[:, :, k - 1] = lv.residual.weight[:, :, 0]
-                        wm = torch.cat([wm, _tap_matrix(r)], dim=1)
-                        b = torch.cat([b, lv.residual.bias])
-                    ws.append(wm)
-                    bs.append(b)
-                self.Ws.append(torch.stack(ws).contiguous())
-                self.bs.append(torch.stack(bs)[:, None, :].contiguous())
-                self.res_conv.append(conv_res)
-            # decoder: stacked (2, in, out) matrices; both output layers padded to _N_OUT outputs, the
-            # velocity one with a constant 1 (weight 0, bias 1) that carries g dt in the step matrix
-            dec = [list(net.decoder.hidden) + [net.decoder.out] for net in nets]
-            lin = [[m for m in layers if isinstance(m, nn.Linear)] for layers in dec]
-            self.Wd, self.bd = [], []
-            for li, (a, b) in enumerate(zip(*lin)):
-                wa, wb = a.weight.t(), b.weight.t()
-                ba, bb = a.bias, b.bias
-                if li == len(lin[0]) - 1:  # the output layers: (in, 6) and (in, 4) -> (in, 7)
-                    wa = torch.cat([wa, torch.zeros(wa.shape[0], _N_OUT - wa.shape[1])], dim=1)
-                    ba = torch.cat([ba, torch.ones(_N_OUT - ba.shape[0])])
-                    if cfg.prior == "physics":  # the prior's constant torque term, dt b, as a bias
-                        ba = ba + nn.functional.pad(model.prior_bias * float(cfg.dt), (3, _N_OUT - 6))
-                    wb = torch.cat([wb, torch.zeros(wb.shape[0], _N_OUT - wb.shape[1])], dim=1)
-                    bb = torch.cat([bb, torch.zeros(_N_OUT - bb.shape[0])])
-                self.Wd.append(torch.stack([wa, wb]).contiguous())
-                self.bd.append(torch.stack([ba, bb])[:, None, :].contiguous())
-        self.prior = cfg.prior == "physics"
-        A = _update_map(cfg.velocity_frame == "body", cfg.attitude_frame == "body",
-                        model.g_step().detach().clone(), cfg.rate_prior, float(cfg.dt))
-        full_z = self.prior or cfg.rate_prior != "none"  # else A is quadratic in [q, 1] alone
-        zs = slice(0, 8) if full_z else slice(_Z_Q.start, 8)
-        self.z0, self.nz = (_S_W.start, 8) if full_z else (_S_Q.start, 5)
-        self.Zmap = A[zs, zs].reshape(self.nz ** 2, -1)
-        if self.prior:
-            self.Zmap = torch.cat([self.Zmap, _post_map(model).reshape(64, -1)], dim=1).contiguous()
-        self.Umap = _control_map(model) if self.prior else torch.zeros(4, 6)
-        self.no_dist = torch.zeros(1, 3, 1)  # the disturbance argument of a model without an observer
-        self.channels = list(cfg.encoder_sizes)
+        H, rf = int(cfg.history), cfg.receptive_field
+        t0 = time.perf_counter()
+        traced = lowering.cache_dir() / f"trace_{_model_key(model)}.npz"
+        try:
+            with np.load(traced) as z:
+                src = str(z["source"])
+                consts = {key: [[z[f"{key}_{g}_{i}"] for i in range(int(n))] for g, n in enumerate(z[f"{key}_n"])]
+                          for key in ("1", "t")}
+        except (OSError, KeyError, ValueError):
+            one, tile = _Graphs(model, 1, "_1"), _Graphs(model, TILE, "_t")
+            src = lowering.module_source(one.functions + tile.functions,
+                                         one.driver("lhdyn_forecast_1", 1, H, rf, "_1")
+                                         + tile.driver("lhdyn_forecast_t", TILE, H, rf, "_t"))
+            consts = {"1": one.consts, "t": tile.consts}
+            arrays = {f"{key}_{g}_{i}": a for key, c in consts.items() for g, graph in enumerate(c)
+                      for i, a in enumerate(graph)}
+            arrays.update({f"{key}_n": np.array([len(graph) for graph in c]) for key, c in consts.items()})
+            traced.parent.mkdir(parents=True, exist_ok=True)
+            tmp = traced.with_suffix(f".{os.getpid()}.npz")
+            np.savez(tmp, source=np.array(src), **arrays)
+            os.replace(tmp, traced)
+        self.consts = consts
+        self.trace_s = time.perf_counter() - t0
+        self.source = src
+        self.path, self.proc = lowering.start_build(src)
+        self.started = time.perf_counter()
+        self.lib = None
+        self.error = None
 
-    def _permute_features(self, w: torch.Tensor) -> torch.Tensor:
-        """Weight (C_out, F, k) over model.features' columns -> (k * D, C_out) over the S buffer's columns."""
-        c_out, _, k = w.shape
-        full = torch.zeros(c_out, self.dim, k)
-        offset = 0
-        for comp in self.cfg.inputs:
-            lo, hi = _FEATURE_COLUMN[comp]
-            if comp == "v" and self.cfg.velocity_frame == "body":
-                lo, hi = _BODY_V_COLUMN
-            n = hi - lo
-            full[:, lo:hi, :] = w[:, offset:offset + n, :]
-            offset += n
-        return _tap_matrix(full)
+    def poll(self, wait: float | None = 0.0) -> bool:
+        """Whether the library is loaded (after waiting up to ``wait`` s for the compiler; None: no limit)."""
+        if self.lib is not None or self.error is not None:
+            return self.lib is not None
+        if self.proc is not None:
+            try:
+                self.proc.wait(timeout=wait)
+            except subprocess.TimeoutExpired:
+                return False
+            if self.proc.returncode != 0:
+                err = self.proc.stderr.read().decode(errors="replace").strip().splitlines()
+                self.error = f"compiler failed: {err[-1] if err else self.proc.returncode}"
+                return False
+        self._load()
+        return self.lib is not None
 
-    def init_levels(self, S: torch.Tensor, bufs: list, history: int) -> None:
-        """All valid columns of every level over the history (S columns 0..H-1), with the folded weights.
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
 
-        Column j of level l is valid (free of the zero padding) from j = (k-1)(d_0 + ... + d_l); only
-        valid columns are ever read (history >= receptive field), so the others are left as they are.
-        """
-        B, k, slope = S.shape[0], self.kernel, self.slope
-        x = S[:, :history].unfold(1, k, 1)  # (B, n, D, k)
-        n = x.shape[1]
-        o = torch.addmm(self.b0, x.permute(0, 1, 3, 2).reshape(B * n, -1), self.W0)
-        c0 = self.W0.shape[1] // 4
-        h = torch.nn.functional.leaky_relu(o[:, :2 * c0], slope) + o[:, 2 * c0:]
-        start = k - 1
-        bufs[0][:, :, start:history] = h.view(B, n, 2, c0).permute(2, 0, 1, 3)
-        for li in range(1, len(self.dilations)):
-            d = self.dilations[li]
-            span = (k - 1) * d
-            prev = bufs[li - 1][:, :, start:history]  # (2, B, m, C)
-            win = prev.unfold(2, span + 1, 1)[..., ::d]  # (2, B, m - span, C, k)
-            m = win.shape[2]
-            taps = win.permute(0, 1, 2, 4, 3).reshape(2, B * m, -1)
-            o = torch.baddbmm(self.bs[li - 1], taps, self.Ws[li - 1])
-            if self.res_conv[li - 1]:
-                c = o.shape[2] // 2
-                h = torch.nn.functional.leaky_relu(o[..., :c], slope) + o[..., c:]
+    def _load(self) -> None:
+        import ctypes
+
+        lib = ctypes.CDLL(str(self.path))
+        self.fns = {}
+        for key in ("1", "t"):
+            fn = getattr(lib, f"lhdyn_forecast_{key}")
+            fn.restype = None
+            size = getattr(lib, f"lhdyn_forecast_{key}_ws")
+            size.restype = ctypes.c_long
+            arrays = [[np.ascontiguousarray(a, dtype=np.float32) for a in consts] for consts in self.consts[key]]
+            tables = [(ctypes.c_void_p * max(1, len(a)))(*[x.ctypes.data for x in a]) for a in arrays]
+            fn.argtypes = [ctypes.c_long, ctypes.c_long] + [ctypes.c_void_p] * (3 + len(tables) + 1)
+            self.fns[key] = (fn, int(size()), arrays, tables)
+        self.lib = lib
+
+    def run(self, key: str, ws: np.ndarray, hist: np.ndarray, fut: np.ndarray, out: np.ndarray) -> None:
+        """``hist`` (n, H, 17), ``fut`` (n, T, 4), ``out`` (n, T, 13): contiguous float32, n a multiple of the
+        function's batch; ``ws`` its workspace (one per caller and thread)."""
+        fn, _, _, tables = self.fns[key]
+        tiles = hist.shape[0] // (1 if key == "1" else TILE)
+        fn(tiles, fut.shape[1], hist.ctypes.data, fut.ctypes.data, out.ctypes.data, *tables, ws.ctypes.data)
+
+    def forecast(self, hist: np.ndarray, fut: np.ndarray, threads: int = 1, spaces: dict | None = None) -> np.ndarray:
+        """(K, H, 17), (K, T, 4) contiguous float32 -> (K, T, 13) float32; ``threads`` 2 splits the tiles over
+        two threads (the library runs without the GIL); ``spaces``: the caller's workspaces, by function and
+        thread."""
+        spaces = {} if spaces is None else spaces
+
+        def run(key, thread, lo, hi):
+            ws = spaces.get((key, thread))
+            if ws is None:
+                ws = spaces[(key, thread)] = np.zeros(self.fns[key][1], dtype=np.float32)
+            self.run(key, ws, hist[lo:hi], fut[lo:hi], out[lo:hi])
+
+        k = hist.shape[0]
+        out = np.empty((k, fut.shape[1], state.STATE_DIM), dtype=np.float32)
+        full = k // TILE * TILE
+        parts = []
+        if full:
+            if threads > 1 and full >= 2 * TILE:
+                half = full // TILE // 2 * TILE
+                parts += [("t", 0, 0, half), ("t", 1, half, full)]
             else:
-                h = torch.nn.functional.leaky_relu(o, slope) + prev[:, :, span:].reshape(2, B * m, -1)
-            start += span
-            bufs[li][:, :, start:history] = h.view(2, B, m, -1)
+                parts.append(("t", 0, 0, full))
+        if k > full:
+            parts.append(("1", 0, full, k))
+        if len(parts) > 1 and threads > 1:
+            second = [p for p in parts if p[1] == 1]
+            with _pool() as pool:
+                pending = [pool.submit(run, *p) for p in second]
+                for p in parts:
+                    if p[1] == 0:
+                        run(*p)
+                for f in pending:
+                    f.result()
+        else:
+            for p in parts:
+                run(*p)
+        return out
 
 
-def _observer(model, history: int):
-    """``model.observe`` for :func:`lhdyn_ros.rollout.observe`, or None for a model without an observer. It is
-    over a hundred small tensor ops, so it runs as a TorchScript trace of itself (the model's buffers are
-    read live), checked against the eager call on a probe window; eager where tracing fails."""
-    if not rollout.observes(model):
-        return None
-    probe = torch.zeros(2, history, state.ROW_DIM)
-    probe[..., state.Q.start] = 1.0
-    probe[..., state.U] = 500.0
-    probe += 0.01 * torch.randn(probe.shape, generator=torch.Generator().manual_seed(0))
-    try:
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # TracerWarnings: H and the end-point weights are constants
-            traced = torch.jit.trace_module(model, {"observe": (probe[:1],)}, check_trace=False)
-            got, ref = traced.observe(probe), model.observe(probe)
-        if all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(got, ref)):
-            return traced.observe
-    except Exception:  # pragma: no cover - depends on the torch build
-        pass
-    return model.observe
+def _model_key(model) -> str:
+    """Digest of what the traced form depends on: the model's config and tensors, and the source of the
+    modules that define its math and its lowering (a change to any of them traces anew)."""
+    import hashlib
+    import json
+    from pathlib import Path
+
+    h = hashlib.sha256(json.dumps(model.cfg.to_dict(), sort_keys=True).encode())
+    h.update(torch.__version__.encode())
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().contiguous().cpu().numpy().tobytes())
+    here = Path(__file__).resolve().parent
+    for mod in ("model.py", "baselines.py", "rollout.py", "quaternion.py", "state.py", "lowering.py", "engine.py"):
+        h.update((here / mod).read_bytes())
+    return h.hexdigest()[:24]
+
+
+def _pool():
+    from concurrent.futures import ThreadPoolExecutor
+    return ThreadPoolExecutor(max_workers=2)
+
+
+def _probe(history: int, batch: int = TILE + 1, steps: int = 8):
+    """A history and controls for the load-time check: varied states, motor speeds about hover."""
+    g = torch.Generator().manual_seed(0)
+    hist = torch.zeros(batch, history, state.ROW_DIM)
+    hist[..., state.V] = torch.randn(batch, 1, 3, generator=g)
+    hist[..., state.W] = torch.randn(batch, 1, 3, generator=g)
+    hist[..., state.Q] = quat.normalize(torch.randn(batch, 1, 4, generator=g))
+    hist[..., state.U] = 500.0 + 20.0 * torch.randn(batch, history, 4, generator=g)
+    hist += 0.01 * torch.randn(hist.shape, generator=g)
+    fut = 500.0 + 20.0 * torch.randn(batch, steps, 4, generator=g)
+    return hist, fut
+
+
+class StatusText:
+    """``str()`` is the engine's :attr:`ForecastEngine.status` now (for a diagnostics value that follows it)."""
+
+    def __init__(self, engine):
+        self.engine = engine
+
+    def __str__(self) -> str:
+        return self.engine.status
+
+    __repr__ = __str__
 
 
 class BufferLimit(ValueError):
@@ -427,40 +335,113 @@ class ForecastEngine:
     """Coupled multi-step forecasts of one model; see the module docstring.
 
     The step dt (s) is the model's (``model.cfg.dt``, which :func:`lhdyn_ros.checkpoint.load_model` checks
-    against the checkpoint's preprocessing). ``max_buffer_bytes``: the bound on the buffers kept for all
-    batch shapes together (least recently used shapes are freed first); a forecast that alone needs more
-    raises :class:`BufferLimit` (None: unbounded). One engine is not for concurrent calls: give each thread
-    its own (they share the model's weights).
+    against the checkpoint's preprocessing). ``max_buffer_bytes``: the bound on the memory one call may
+    hold (a forecast that alone needs more raises :class:`BufferLimit`; None: unbounded), the exact mode's
+    kept buffers included (least recently used shapes are freed first). ``wait``: block until the native
+    form is built and checked (else forecasts run in ``exact`` mode until it is, see :attr:`status`).
+    ``threads``: how many threads a batch is split over (the native form only). One engine is not for
+    concurrent calls: give each thread its own (they share the model's weights).
     """
 
     def __init__(self, model, info: dict | None = None, mode: str = "fast",
-                 max_buffer_bytes: int | None = None):
+                 max_buffer_bytes: int | None = None, wait: bool = True, threads: int = 1,
+                 like: "ForecastEngine | None" = None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, not {mode!r}")
         self.model = model.eval()
         self.cfg = model.cfg
         self.dt = float(self.cfg.dt)
         self.history = int(self.cfg.history)
-        streamable = (self.cfg.encoder == "tcn" and self.cfg.predictor == "decoupled"
-                      and self.history >= self.cfg.receptive_field)  # a shorter window is zero-padded
-        self.mode = "fast" if (mode == "fast" and streamable) else "exact"
-        self._fast = _StreamedDecoupledTCN(model) if self.mode == "fast" else None
-        self._observe = _observer(model, self.history)
+        self.threads = int(threads)
+        self.requested = mode
         self.max_buffer_bytes = None if max_buffer_bytes is None else int(max_buffer_bytes)
-        self._buffers: dict = {}  # (batch, steps) -> tensors, least recently used first
+        self._buffers: dict = {}  # (batch, steps) -> tensors of the exact mode, least recently used first
+        self._native = None
+        self._status = "exact (asked for)" if mode == "exact" else \
+            f"exact ({self.cfg.encoder} encoder, H {self.history}: no streamed form)"
+        self.check: dict | None = None
+        self._spaces: dict = {}  # the native form's workspaces of this engine
+        if mode == "fast" and like is not None and like.model is model and like._native is not None:
+            self._native = like._native  # the same compiled form; this engine's own workspaces
+            self._status = "exact until the native form is built"
+        elif mode == "fast" and streamable(self.cfg):
+            try:
+                self._native = _Native(model)
+                self._status = "exact until the native form is built"
+            except Exception as exc:  # an op the lowering does not translate, a tracing failure
+                self._status = f"exact (no native form: {type(exc).__name__}: {exc})"
+        self._native_ok = False
+        if wait:
+            self.wait()
 
     def __repr__(self) -> str:
         return (f"ForecastEngine(mode={self.mode!r}, {self.cfg.predictor} {self.cfg.encoder}, "
-                f"H={self.history}, dt={self.dt})")
+                f"H={self.history}, dt={self.dt}: {self.status})")
+
+    # ------------------------------------------------------------------------------------------ status
+    @property
+    def mode(self) -> str:
+        """The mode forecasts run in now: ``fast`` (the native form, checked) or ``exact``."""
+        self._poll()
+        return "fast" if self._native_ok else "exact"
+
+    @property
+    def ready(self) -> bool:
+        """False while the native form is still being built (forecasts run in ``exact`` meanwhile)."""
+        self._poll()
+        return self._native is None or self._native_ok or self._native.error is not None
+
+    @property
+    def status(self) -> str:
+        """One line: the mode in use and why (built, being built, checked against the eager rollout)."""
+        self._poll()
+        return self._status
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the native form is built and checked (or failed); whether it is in use."""
+        self._poll(timeout)
+        return self._native_ok
+
+    def _poll(self, wait: float | None = 0.0) -> None:
+        nat = self._native
+        if nat is None or self._native_ok or nat.error is not None:
+            return
+        if not nat.poll(wait):
+            if nat.error is not None:
+                self._status = f"exact (native form: {nat.error})"
+            else:
+                self._status = f"exact until the native form is built ({time.perf_counter() - nat.started:.0f} s)"
+            return
+        self.check = self._check(nat)
+        if self.check["ok"]:
+            self._native_ok = True
+            self._status = (f"fast (native, checked against rollout.unroll: max diff {self.check['max_diff']:.1e}"
+                            f" over {self.check['shape']})")
+        else:
+            nat.error = "disagrees with rollout.unroll"
+            self._status = (f"exact (the native form disagrees with rollout.unroll: max diff "
+                            f"{self.check['max_diff']:.3g}; falling back)")
+
+    def _check(self, nat) -> dict:
+        """The native form against :func:`lhdyn_ros.rollout.unroll` on a probe (both of its functions)."""
+        hist, fut = _probe(self.history)
+        with torch.inference_mode():
+            ref = rollout.unroll(self.model, hist, fut, dt=self.dt).numpy()
+        try:
+            got = nat.forecast(hist.numpy(), fut.numpy(), 1)
+            diff = float(np.abs(got - ref).max()) if np.isfinite(got).all() else float("inf")
+            ok = bool(np.allclose(got, ref, rtol=CHECK_RTOL, atol=CHECK_ATOL))
+        except Exception as exc:  # pragma: no cover - a broken library
+            diff, ok = float("inf"), False
+            nat.error = f"{type(exc).__name__}: {exc}"
+        return {"ok": ok, "max_diff": diff, "shape": f"{hist.shape[0]}x{fut.shape[1]}"}
 
     # ------------------------------------------------------------------------------------------ buffers
     def buffer_bytes(self, batch: int, steps: int) -> int:
-        """Bytes one forecast of ``batch`` x ``steps`` holds: its buffers (float32, kept) and the temporaries
-        of the call (inputs as float32, the result in float32 and float64, the history pass's im2col)."""
-        columns = self._fast.dim + 2 * sum(self._fast.channels) if self.mode == "fast" else state.ROW_DIM
-        kernel = self._fast.kernel if self.mode == "fast" else 1
-        per_sample = (4 * (self.history + steps) * columns + steps * (4 * 4 + state.STATE_DIM * 12)
-                      + self.history * 4 * (state.ROW_DIM + 2 * kernel * max(columns, _S_DIM_PRIOR)))
+        """Bytes one forecast of ``batch`` x ``steps`` holds: its buffers and the temporaries of the call
+        (inputs and result as float32 and float64)."""
+        per_sample = (self.history * state.ROW_DIM * 12 + steps * (4 * 12 + state.STATE_DIM * 12)
+                      + 4 * (self.history + steps) * state.ROW_DIM)
         return int(batch) * per_sample
 
     def buffered_bytes(self) -> int:
@@ -479,30 +460,25 @@ class ForecastEngine:
             return 1 << 30
         return self.max_buffer_bytes // self.buffer_bytes(1, steps)
 
+    def _reserve(self, batch: int, steps: int) -> None:
+        need = self.buffer_bytes(batch, steps)
+        if self.max_buffer_bytes is not None:
+            if need > self.max_buffer_bytes:
+                raise BufferLimit(f"{batch} x {steps} steps needs {need / 2**20:.1f} MiB of engine buffers, "
+                                  f"over the bound of {self.max_buffer_bytes / 2**20:.1f} MiB")
+            self.trim(need)
+
     def _get_buffers(self, batch: int, steps: int):
         key = (batch, steps)
         buf = self._buffers.pop(key, None)
         if buf is None:
-            need = self.buffer_bytes(batch, steps)
-            if self.max_buffer_bytes is not None:
-                if need > self.max_buffer_bytes:
-                    raise BufferLimit(f"{batch} x {steps} steps needs {need / 2**20:.1f} MiB of engine buffers, "
-                                      f"over the bound of {self.max_buffer_bytes / 2**20:.1f} MiB")
-                self.trim(need)
-            length = self.history + steps
-            if self.mode == "fast":
-                S = torch.zeros(batch, length, self._fast.dim)
-                S[:, :, _S_ONE] = 1.0  # constant; never written again
-                bufs = [torch.zeros(2, batch, length, c) for c in self._fast.channels]
-                buf = (S, bufs)
-            else:
-                buf = (torch.zeros(batch, length, state.ROW_DIM),)
+            self._reserve(batch, steps)
+            buf = (torch.zeros(batch, self.history + steps, state.ROW_DIM),)
         self._buffers[key] = buf  # now the most recently used
         return buf
 
     def warm_up(self, steps: int = 60, batch: int = 1, calls: int = 3) -> None:
-        """A few forecasts of a hovering state, so the first real one is not slowed by TorchScript's
-        first-call work and buffer allocation."""
+        """A few forecasts of a hovering state, so the first real one is not slowed by first-call work."""
         hist = torch.zeros(batch, self.history, state.ROW_DIM)
         hist[..., state.Q.start] = 1.0
         hist[..., state.U] = 500.0
@@ -528,8 +504,15 @@ class ForecastEngine:
         if fut.shape[0] != hist.shape[0]:
             fut = fut.expand(hist.shape[0], -1, -1)
         hist = hist[:, -self.history:]
-        with torch.inference_mode():
-            out = self._fast_forecast(hist, fut) if self.mode == "fast" else self._exact_forecast(hist, fut)
+        if self.mode == "fast":
+            self.trim()
+            self._reserve(hist.shape[0], fut.shape[1])
+            out = torch.from_numpy(self._native.forecast(np.ascontiguousarray(hist.numpy()),
+                                                         np.ascontiguousarray(fut.numpy()), self.threads,
+                                                         self._spaces))
+        else:
+            with torch.inference_mode():
+                out = self._exact_forecast(hist, fut)
         if single:
             out = out[0]
         return out.double().numpy() if as_numpy else out
@@ -543,7 +526,7 @@ class ForecastEngine:
         self.trim()
         chunk = self.max_batch(steps)
         if chunk < 1:
-            self._get_buffers(1, steps)  # raises BufferLimit with the figures
+            self._reserve(1, steps)  # raises BufferLimit with the figures
         numpy = isinstance(controls, np.ndarray)
         if out is None:
             out = np.empty((k, steps, state.STATE_DIM)) if numpy else torch.empty(k, steps, state.STATE_DIM)
@@ -556,7 +539,7 @@ class ForecastEngine:
     def _exact_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         (R,) = self._get_buffers(hist.shape[0], fut.shape[1])
         H, T = self.history, fut.shape[1]
-        hist, extra = rollout.observe(self.model, hist, self._observe)
+        hist, extra = rollout.observe(self.model, hist)
         R[:, :H] = hist
         R[:, H:, state.U] = fut
         dist = extra.get("disturbance")
@@ -564,32 +547,6 @@ class ForecastEngine:
             window = R[:, i:i + H]
             R[:, H + i, :state.STATE_DIM] = rollout.step(self.model, window, self.dt, disturbance=dist)
         return R[:, H:, :state.STATE_DIM].clone()
-
-    def _fast_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
-        S, bufs = self._get_buffers(hist.shape[0], fut.shape[1])
-        H, T, f = self.history, fut.shape[1], self._fast
-        hist, extra = rollout.observe(self.model, hist, self._observe)
-        S[:, :H, _S_V] = hist[:, :, state.V]
-        S[:, :H, _S_W] = hist[:, :, state.W]
-        S[:, :H, _S_Q] = hist[:, :, state.Q]
-        S[:, :H, _S_U] = hist[:, :, state.U] * state.U_SCALE
-        S[:, H:, _S_U] = fut * state.U_SCALE
-        vel_body = self.cfg.velocity_frame == "body"
-        if vel_body:
-            S[:, :H, _S_VB] = quat.rotate_inverse(hist[:, :, state.Q], hist[:, :, state.V])
-        f.init_levels(S, bufs, H)
-        observer = "disturbance" in extra
-        dist = extra["disturbance"].unsqueeze(2) if observer else f.no_dist
-        _stream_compiled(S, bufs, f.W0, f.b0, f.Ws, f.bs, f.res_conv, f.dilations, f.Wd, f.bd, f.Zmap, f.z0,
-                         f.nz, f.slope, H - 1, T, f.kernel, vel_body, f.prior, f.Umap, observer, dist)
-        out = torch.empty(hist.shape[0], T, state.STATE_DIM)
-        vs = S[:, H - 1:H + T, _S_V]
-        steps = 0.5 * self.dt * (vs[:, 1:] + vs[:, :-1])
-        out[:, :, state.P] = hist[:, -1:, state.P] + torch.cumsum(steps, dim=1)
-        out[:, :, state.V] = S[:, H:, _S_V]
-        out[:, :, state.Q] = S[:, H:, _S_Q]
-        out[:, :, state.W] = S[:, H:, _S_W]
-        return out
 
 
 def check_weights(model, where: str) -> None:
@@ -603,10 +560,14 @@ def check_weights(model, where: str) -> None:
             raise ModelError(f"batch-norm {name} < 0", where, hint="the checkpoint is damaged; re-train")
 
 
-def load_engine(path, mode: str = "fast", max_buffer_bytes: int | None = None):
+def load_engine(path, mode: str = "fast", max_buffer_bytes: int | None = None, wait: bool = True,
+                threads: int = 1):
     """``(ForecastEngine, info)`` for a checkpoint file; :class:`ModelError` if it cannot serve forecasts
-    (unreadable, incompatible, or weights that are not finite: :func:`check_weights`)."""
+    (unreadable, incompatible, or weights that are not finite: :func:`check_weights`). ``info["engine"]``
+    is the engine's :attr:`ForecastEngine.status` at load (with ``wait``: after its load-time check)."""
     from .checkpoint import load_model
     model, info = load_model(path)
     check_weights(model, str(path))
-    return ForecastEngine(model, info, mode=mode, max_buffer_bytes=max_buffer_bytes), info
+    engine = ForecastEngine(model, info, mode=mode, max_buffer_bytes=max_buffer_bytes, wait=wait, threads=threads)
+    info["engine"] = engine.status
+    return engine, info

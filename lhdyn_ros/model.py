@@ -241,6 +241,17 @@ class TCNLevel(nn.Module):
         y = self.conv(nn.functional.pad(x, (self.pad, 0)))
         return self.drop(self.act(self.bn(y))) + self.residual(x)
 
+    def column(self, taps, newest):
+        """One output column from its inputs: ``taps`` (N, kernel * C_in) the input columns ``t - (k-1) d,
+        ..., t`` concatenated (channels last), ``newest`` (N, C_in) the column ``t`` -> (N, C_out). The same
+        arithmetic as :meth:`forward` at one column, written as a matmul (the TCN's step, used by
+        :meth:`TCNEncoder.forward` and :meth:`TCNEncoder.push`)."""
+        w = self.conv.weight.permute(0, 2, 1).reshape(self.conv.out_channels, -1)
+        y = self.drop(self.act(self.bn(nn.functional.linear(taps, w, self.conv.bias))))
+        if isinstance(self.residual, nn.Conv1d):
+            newest = nn.functional.linear(newest, self.residual.weight[:, :, 0], self.residual.bias)
+        return y + newest
+
 
 class TCNEncoder(nn.Module):
     """Causal temporal convolutions (kernel 3, dilations 1, 2, 4); the embedding is the last column.
@@ -278,16 +289,28 @@ class TCNEncoder(nn.Module):
         for i, level in enumerate(self.levels):
             gather, res = getattr(self, f"_gather{i}"), getattr(self, f"_res{i}")
             n_out = len(res)
-            # (B, n_out, kernel * C_in) @ (kernel * C_in, C_out): the dilated conv at the needed columns only
-            xg = h[:, gather].reshape(batch * n_out, -1)
-            w = level.conv.weight.permute(0, 2, 1).reshape(level.conv.out_channels, -1)
-            y = nn.functional.linear(xg, w, level.conv.bias)
-            y = level.drop(level.act(level.bn(y)))
-            r = h[:, res].reshape(batch * n_out, -1)
-            if isinstance(level.residual, nn.Conv1d):
-                r = nn.functional.linear(r, level.residual.weight[:, :, 0], level.residual.bias)
-            h = (y + r).reshape(batch, n_out, -1)
+            # the dilated conv at the needed columns only: each output's kernel taps gathered side by side
+            taps = h[:, gather].reshape(batch * n_out, -1)
+            h = level.column(taps, h[:, res].reshape(batch * n_out, -1)).reshape(batch, n_out, -1)
         return h[:, -1]
+
+    def stream_state(self, batch: int, like=None) -> list:
+        """Zero caches for :meth:`push`: per level (batch, (kernel-1) * dilation, C_in), the input columns
+        before the newest one that the level's next output reads."""
+        return [torch.zeros(batch, lv.pad, lv.conv.in_channels, dtype=None if like is None else like.dtype)
+                for lv in self.levels]
+
+    def push(self, caches: list, x):
+        """Streaming: the newest feature row ``x`` (B, F) and the caches of :meth:`stream_state` -> (the
+        embedding at this row (B, C), the caches moved on by one row). After the last ``receptive_field``
+        rows of a window were pushed (from zero caches), the embedding equals :meth:`forward` on that window
+        (the older columns it reads are then free of the zero start)."""
+        out, h = [], x
+        for level, cache in zip(self.levels, caches):
+            cols = torch.cat([cache, h.unsqueeze(1)], dim=1)  # (B, pad + 1, C_in), oldest first
+            h = level.column(cols[:, ::level.dilation].reshape(cols.shape[0], -1), h)
+            out.append(cols[:, 1:])
+        return h, out
 
     def forward_full(self, x):  # every column of every level, then the last one
         h = self.crop(x).transpose(1, 2)
@@ -449,6 +472,37 @@ class DynamicsModel(nn.Module):
             return self.velocity_head(e), self.attitude_head(e)
         out = self.net(feat_vel)
         return torch.cat([out[:, 0:3], out[:, 7:10]], dim=1), out[:, 3:7]
+
+    def stream_state(self, batch: int) -> list:
+        """Zero caches for :meth:`push` (TCN encoders only): :meth:`TCNEncoder.stream_state` of each encoder
+        of the model, velocity network's first for a decoupled one."""
+        encoders = self.encoders()
+        if not all(isinstance(e, TCNEncoder) for e in encoders):
+            raise ValueError(f"streaming needs TCN encoders, not {self.cfg.encoder}")
+        return [c for e in encoders for c in e.stream_state(batch)]
+
+    def encoders(self) -> list:
+        p = self.cfg.predictor
+        if p == "decoupled":
+            return [self.velocity_net.encoder, self.attitude_net.encoder]
+        return [self.encoder] if p == "multi_head" else [self.net.encoder]
+
+    def push(self, caches: list, feat):
+        """:meth:`raw_outputs` streamed: the newest feature row ``feat`` (B, F) and the caches of
+        :meth:`stream_state` -> ``(vel, att, caches moved on by one row)``; equal to :meth:`raw_outputs` on
+        a window once its last ``receptive_field`` rows were pushed (see :meth:`TCNEncoder.push`)."""
+        p = self.cfg.predictor
+        if p == "decoupled":
+            n = len(self.velocity_net.encoder.levels)
+            ev, cv = self.velocity_net.encoder.push(caches[:n], feat)
+            ea, ca = self.attitude_net.encoder.push(caches[n:], feat)
+            return self.velocity_net.decoder(ev), self.attitude_net.decoder(ea), cv + ca
+        if p == "multi_head":
+            e, c = self.encoder.push(caches, feat)
+            return self.velocity_head(e), self.attitude_head(e), c
+        e, c = self.net.encoder.push(caches, feat)
+        out = self.net.decoder(e)
+        return torch.cat([out[:, 0:3], out[:, 7:10]], dim=1), out[:, 3:7], c
 
     def compose(self, last_vel_rows, vel, att, last_att_rows=None, disturbance=None):
         """Next ``[v, q, w]`` from the window's last rows ``(B, 17)`` and the raw outputs.

@@ -65,6 +65,18 @@ def step(model, window_rows, dt: float | None = None, att_rows=None, disturbance
     return next_state(window_rows[:, -1], model(window_rows, att_rows, **extra), model.cfg.dt if dt is None else dt)
 
 
+def stream_step(model, row, u_next, caches, disturbance=None, dt: float | None = None):
+    """:func:`step` streamed, for a model with TCN encoders: the window's newest row ``row`` (B, 17), the
+    control of the next row ``u_next`` (B, 4) and the encoders' caches (``model.stream_state``, then this
+    function's own) -> (the next row ``[state at k, u_next]`` (B, 17), the caches moved on). Equal to
+    :func:`step` on the window once the window's last ``receptive_field`` rows were pushed
+    (``model.push``); the coupled protocol of :func:`unroll`."""
+    vel, att, caches = model.push(caches, model.features(row))
+    extra = {} if disturbance is None else {"disturbance": disturbance}
+    x = next_state(row, model.compose(row, vel, att, **extra), model.cfg.dt if dt is None else dt)
+    return torch.cat([x, u_next], dim=1), caches
+
+
 def _slide(window, new_state, u):
     row = torch.cat([new_state, u], dim=1).unsqueeze(1)
     return torch.cat([window[:, 1:], row], dim=1)

@@ -240,3 +240,104 @@ def test_tcn_any_history_matches_reference(history):
     assert eng.mode == ("fast" if history >= 15 else "exact")
     assert (ref[:, -1, state.V] - h[:, -1, state.V]).abs().max() > 0.05
     assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5
+
+
+SHAPES = [dict(kernel_size=2, encoder_sizes=(16,)), dict(kernel_size=5, encoder_sizes=(16, 12)),
+          dict(kernel_size=3, encoder_sizes=(8, 8, 8, 8), history=32),
+          dict(kernel_size=2, encoder_sizes=(24, 16, 16, 8), decoder_sizes=(16,))]
+PREDICTORS = [dict(predictor="multi_head", attitude_frame="body", velocity_frame="body"),
+              dict(predictor="full_state", velocity_frame="body", prior="physics", observer=True)]
+
+
+@pytest.mark.parametrize("options", SHAPES + PREDICTORS, ids=lambda o: "-".join(str(v) for v in o.values()))
+def test_native_engine_any_tcn_shape_and_predictor(options):
+    """Kernels 2, 3, 5, one to four levels, channels that change (1x1-conv residuals) and all three predictor
+    types, the prior and the observer: the native form equals the eager rollout, and runs (mode fast)."""
+    m = _perturbed(M.preset("compact", **options), seed=11)
+    if m.cfg.prior == "physics":
+        m.set_physics_prior(PHYSICS)
+    assert m.cfg.history >= m.cfg.receptive_field
+    h, u = _inputs(TILE_PLUS, history=m.cfg.history, steps=25, seed=12)
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u, protocol="coupled")
+    eng = ForecastEngine(m, None, mode="fast")
+    assert eng.mode == "fast", eng.status
+    assert "checked against rollout.unroll" in eng.status
+    assert (ref[:, -1, state.V] - h[:, -1, state.V]).abs().max() > 0.05
+    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5  # a tile of 8 and a remainder of 1
+    assert (eng.forecast(h[:1], u[:1]) - ref[:1]).abs().max().item() < 1e-5
+
+
+TILE_PLUS = 9  # one batched tile (engine.TILE) and one sample through the batch-1 function
+
+
+def test_native_engine_two_threads_equal_one():
+    m = _perturbed(M.preset("compact", attitude_frame="body", velocity_frame="body"), seed=13)
+    h, u = _inputs(40, steps=12, seed=14)
+    one = ForecastEngine(m, None, mode="fast").forecast(h, u)
+    two = ForecastEngine(m, None, mode="fast", threads=2).forecast(h, u)
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u)
+    assert (one - ref).abs().max().item() < 1e-5
+    assert torch.equal(one, two)
+
+
+def test_a_change_to_the_definition_changes_baselines_model_and_engine(monkeypatch, tmp_path):
+    """The prior's gyroscopic term is written once (baselines); patched there, the nominal-physics baseline,
+    the model's eager rollout and the engine's native form (traced anew) all follow it."""
+    from lhdyn_ros import baselines
+
+    monkeypatch.setenv("LHDYN_ENGINE_CACHE", str(tmp_path))  # the patch is not in the source files' digest
+    m = _zero_residual()
+    h, u = _inputs(2, steps=20, seed=15)
+    h[..., state.W] *= 4.0  # fast body rates: the gyroscopic term matters
+    phys = baselines.NominalPhysics(0.01, PHYSICS)
+    with torch.no_grad():
+        before = (rollout.unroll(phys, h[:, -1:], u), rollout.unroll(m, h, u),
+                  ForecastEngine(m, None, mode="fast").forecast(h, u))
+    original = baselines._gyro
+    monkeypatch.setattr(baselines, "_gyro", lambda w: 3.0 * original(w))
+    with torch.no_grad():
+        after = (rollout.unroll(phys, h[:, -1:], u), rollout.unroll(m, h, u))
+        eng = ForecastEngine(m, None, mode="fast")
+        assert eng.mode == "fast", eng.status
+        got = eng.forecast(h, u)
+    for b, a in zip(before, after):
+        assert (a - b)[..., state.W].abs().max() > 1e-2  # the baseline and the model changed
+    assert (got - after[1]).abs().max().item() < 1e-5  # the engine changed with them
+    assert (got - before[2]).abs().max() > 1e-2
+
+
+def test_engine_falls_back_to_exact_when_the_native_form_disagrees(monkeypatch):
+    """The load-time check: a native form that disagrees with rollout.unroll is not used, and says so."""
+    from lhdyn_ros import engine as E
+
+    m = _perturbed(M.preset("compact"), seed=16)
+    real = E._Native.forecast
+
+    def wrong(self, hist, fut, threads=1, spaces=None):
+        out = real(self, hist, fut, threads, spaces)
+        out[:, -1, 0] += 1e-2
+        return out
+
+    monkeypatch.setattr(E._Native, "forecast", wrong)
+    eng = ForecastEngine(m, None, mode="fast")
+    assert eng.mode == "exact"
+    assert "disagrees with rollout.unroll" in eng.status and eng.check["max_diff"] > 5e-3
+    h, u = _inputs(2, steps=10)
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u)
+    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5
+
+
+def test_engine_answers_in_exact_mode_while_the_native_form_builds(tmp_path, monkeypatch):
+    monkeypatch.setenv("LHDYN_ENGINE_CACHE", str(tmp_path))
+    m = _perturbed(M.preset("compact", encoder_sizes=(12, 12, 12)), seed=17)
+    eng = ForecastEngine(m, None, mode="fast", wait=False)
+    assert eng.mode == "exact" and not eng.ready and "until the native form is built" in eng.status
+    h, u = _inputs(1, steps=10)
+    with torch.inference_mode():
+        ref = rollout.unroll(m, h, u)
+    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5  # answered meanwhile, by the exact mode
+    assert eng.wait(600) and eng.ready and eng.mode == "fast"
+    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5

@@ -139,11 +139,12 @@ def load_engines(p: dict):
     from ..engine import ForecastEngine, load_engine
 
     path = p["model_path"] or default_model_path()
-    engine, info = load_engine(path, mode=p["engine_mode"])
+    engine, info = load_engine(path, mode=p["engine_mode"], wait=False)  # exact until the native form is built
     if engine.history > int(p["ring_capacity"]):
         raise ModelError(f"config history {engine.history} is longer than ring_capacity {p['ring_capacity']}",
                          path, hint="raise ring_capacity or use a model with a shorter history")
-    return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=candidate_budget(p))
+    return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=candidate_budget(p),
+                                  wait=False, like=engine)
 
 
 def build(p: dict) -> "Forecaster":
@@ -176,7 +177,8 @@ class Forecaster:
         self.horizon = int(p["horizon"])
         self.info = {"model": p["model_path"] or default_model_path()}  # for /diagnostics
         if self.engine is not None:
-            self.info["engine"] = repr(self.engine)
+            from ..engine import StatusText
+            self.info["engine"] = StatusText(self.engine)  # the mode in use and its load-time check, live
         self.ring = SampleRing(int(p["ring_capacity"]), float(p["reset_backwards_s"]))
         self.lock = threading.Lock()  # the ring and the motor state: odometry and candidate requests run in two threads
         self.u_last = None           # latest motor speeds (rad/s)
