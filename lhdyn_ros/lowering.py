@@ -544,6 +544,6 @@ def start_build(source: str):
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     cc = os.environ.get("CC", "gcc")
     cmd = f"{cc} {' '.join(CFLAGS)} -o {tmp} {c_file} -lm && mv -f {tmp} {path}; rc=$?; rm -f {c_file}; exit $rc"
-    proc = subprocess.Popen(["nice", "-n", "5", "sh", "-c", cmd], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(["sh", "-c", cmd], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     return path, proc

@@ -281,13 +281,15 @@ def test_without_a_model_every_forecast_is_an_error_naming_why():
 
 def test_a_model_that_diverges_later_is_reported_as_the_models_fault(live, engines):
     engine = engines[0]
-    w = engine._fast.Wd[-1] if engine._fast is not None else None
-    saved = w.clone()
+    # a weight the forecast reads: a constant of the native form's step, or the exact mode's module
+    w = engine._native.fns["1"][2][-1][-1] if engine.mode == "fast" else \
+        engine.model.velocity_net.decoder.out.weight.detach().numpy()
+    saved = w.copy()
     try:
-        w.fill_(float("nan"))
+        w[...] = float("nan")
         r = live.forecast()
     finally:
-        w.copy_(saved)
+        w[...] = saved
     assert r.key == "forecast_nonfinite" and r.error and "model" in r.text and "finite inputs" in r.text
 
 
