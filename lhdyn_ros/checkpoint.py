@@ -8,22 +8,22 @@ Contents (a dict)::
     preprocessing   rate_hz, dt, history, u_scale, inputs, row_columns, frames, units
     dataset         fingerprint, path, splits used
     metrics         validation metrics of these weights
-    train           optional: step, optimizer/scheduler state, rng state, train config (for --resume)
+    train           optional (for --resume): step, AdamW state, torch RNG state, train config, best
+                    validation loss, validation history, dataset fingerprint; no scheduler state: the
+                    learning rate is a function of the step (lhdyn_ros.train.learning_rate)
 
-Files are written atomically (a temporary file in the same directory, then ``os.replace``), so a kill at
-any moment leaves either the old or the new checkpoint, never a torn one.
+Files are written atomically (:func:`lhdyn_ros.files.write_atomic`), so a kill at any moment leaves either
+the old or the new checkpoint, never a torn one.
 """
 from __future__ import annotations
 
-import os
 import pickle
 import zipfile
 from pathlib import Path
 
 import torch
 
-from . import state
-from .data.flight import file_sha256  # noqa: F401  (ties an evaluation result to the exact weights)
+from . import files, state
 from .errors import ModelError
 from .model import DynamicsModel, ModelConfig, build_model
 
@@ -49,7 +49,6 @@ def save_checkpoint(path, model: DynamicsModel, rate_hz: float, dataset: dict | 
                     metrics: dict | None = None, train: dict | None = None) -> Path:
     """Write ``model`` (+ optional training state) to ``path`` atomically. Returns the path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     blob = {
         "format": FORMAT,
         "config": model.cfg.to_dict(),
@@ -60,52 +59,8 @@ def save_checkpoint(path, model: DynamicsModel, rate_hz: float, dataset: dict | 
     }
     if train is not None:
         blob["train"] = train
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        torch.save(blob, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    files.write_atomic(path, lambda tmp: torch.save(blob, tmp))
     return path
-
-
-def write_text_atomic(path, text: str) -> Path:
-    """Write ``text`` to ``path`` through ``.NAME.tmpPID`` and a rename: a kill leaves the old file or the
-    new one, never a torn one (the temporary file is removed by :func:`clean_stale`)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
-def clean_stale(directory) -> int:
-    """Remove temporary files of checkpoint writes whose process is gone (killed mid-write). Returns how
-    many were removed."""
-    removed = 0
-    for tmp in Path(directory).glob(".*.tmp*"):
-        pid = tmp.name.rsplit(".tmp", 1)[-1]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-            continue  # a live process is writing it
-        except ProcessLookupError:
-            pass
-        except PermissionError:
-            continue
-        try:
-            tmp.unlink()
-            removed += 1
-        except OSError:
-            pass
-    return removed
 
 
 def read_checkpoint(path, map_location="cpu") -> dict:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import checkpoint, metrics, quaternion as quat, rollout, state
+from . import checkpoint, files, metrics, quaternion as quat, rollout, state
 from .baselines import ConstantVelocity, NominalPhysics, fit_physics
 from .data.flight import Dataset
 from .data.windows import WindowSet
@@ -85,7 +85,7 @@ def load_candidates(model_paths, labels, protocols, baselines, ds: Dataset, use_
     for i, path in enumerate(model_paths):
         model, info = checkpoint.load_model(path)
         check_weights(model, str(path))
-        info["sha256"] = checkpoint.file_sha256(path)
+        info["sha256"] = files.file_sha256(path)
         rate = info["preprocessing"].get("rate_hz")
         if rate and abs(float(rate) - ds.rate_hz) > 1e-6:
             raise ModelError(f"model was trained at {rate} Hz, the dataset is {ds.rate_hz} Hz", str(path),
@@ -330,7 +330,7 @@ def _write_whole(path, text: str):
     """Write ``text`` to ``path`` through a temporary sibling and a rename: a kill leaves the old file or
     the new one, never a torn one."""
     try:
-        checkpoint.write_text_atomic(path, text)
+        files.write_text(path, text)
     except OSError as exc:
         raise DataError(f"cannot write: {exc.strerror or exc}", str(path), hint="choose a writable path") from None
 

@@ -22,14 +22,13 @@ eager step.
 """
 from __future__ import annotations
 
-import os
 import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from . import checkpoint, quaternion as quat, resources, rollout, state
+from . import checkpoint, files, quaternion as quat, resources, rollout, state
 from .errors import ModelError, UsageError
 
 INPUT = "window"
@@ -89,13 +88,14 @@ def export_onnx(model_path, out_path) -> dict:
     step = OneStep(model).eval()
     history = int(model.cfg.history)
     out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
     example = probe_window(history, batch=2)
-    try:
+    names = input_names(model)
+    diff = None
+
+    def write(tmp: Path) -> None:
+        nonlocal diff
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript-based exporter announces its deprecation
-            names = input_names(model)
             torch.onnx.export(step, (example,) * len(names), str(tmp), dynamo=False, input_names=names,
                               output_names=[OUTPUT], dynamic_axes={n: {0: "batch"} for n in names + [OUTPUT]},
                               opset_version=OPSET)
@@ -103,16 +103,14 @@ def export_onnx(model_path, out_path) -> dict:
         meta = {"dt": repr(float(model.cfg.dt)), "history": str(history),
                 "row_columns": ",".join(state.ROW_COLUMNS),
                 "state_columns": ",".join(state.ROW_COLUMNS[:state.STATE_DIM]),
-                "u_scale": repr(state.U_SCALE), "source_sha256": checkpoint.file_sha256(model_path),
+                "u_scale": repr(state.U_SCALE), "source_sha256": files.file_sha256(model_path),
                 "observer": str(int(rollout.observes(model)))}
         for key, value in meta.items():
             graph.metadata_props.add(key=key, value=value)
         onnx.save(graph, str(tmp))
-        diff = check_onnx(tmp, model)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+        diff = check_onnx(tmp, model)  # a graph that disagrees with the model is never moved into place
+
+    files.write_atomic(out, write)
     return {"path": str(out), "history": history, "dt": float(model.cfg.dt), "max_abs_diff": diff,
             "model": info["path"], "inputs": input_names(model)}
 

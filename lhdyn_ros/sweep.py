@@ -34,6 +34,7 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
+from . import files
 from .errors import DataError, LhdynError, UsageError
 
 TABLES = ("history_unroll", "predictors", "inputs")
@@ -160,13 +161,6 @@ def trial_key(parametrisation: str, opts: dict) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ trial
-def _atomic_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
 def _compact(result: dict) -> dict:
     """Metrics per protocol without the per-step curves (kept for the overall numbers only)."""
     return {k: v for k, v in result.items() if k != "per_step"}
@@ -222,7 +216,7 @@ def run_trial(spec: dict, ctx: dict, threads: int, log=None) -> dict:
         "threads": torch.get_num_threads(),
         "host": os.uname().nodename,
     }
-    _atomic_json(res_path, record)
+    files.write_json(res_path, record)
     failed = out / "failed" / f"{spec['key']}.json"
     if failed.exists():
         failed.unlink()
@@ -281,8 +275,8 @@ def _progress_callback(out: Path, total: int, log):
             key = trial.config["spec"]["key"]
             err = getattr(trial, "error_file", None)
             text = Path(err).read_text() if err and Path(err).is_file() else "see the Tune trial log"
-            _atomic_json(out / "failed" / f"{key}.json", {"key": key, "status": "failed",
-                                                           "error": _error_line(text), "log": err})
+            files.write_json(out / "failed" / f"{key}.json", {"key": key, "status": "failed",
+                                                               "error": _error_line(text), "log": err})
             log(f"lhdyn sweep: [failed] {key}: {_error_line(text)}")
 
     return Progress()
@@ -324,12 +318,11 @@ def _reap_stale_session(out: Path, log) -> None:
         return
     old = json.loads(info.read_text())
     try:
-        os.kill(int(old["driver_pid"]), 0)
+        driver = int(old["driver_pid"])
+    except (ValueError, KeyError, TypeError):
+        driver = None
+    if driver is not None and files.pid_alive(driver):
         return  # that driver still runs (or the pid was reused): leave everything alone
-    except (ProcessLookupError, ValueError, KeyError):
-        pass
-    except PermissionError:
-        return
     pids = processes_under(old.get("session_dir", "/nonexistent/"))
     for pid in pids:
         try:
@@ -378,7 +371,7 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
                          hint="pass --gpus-per-trial 1 (or 0.5 to share a GPU between two trials)")
     out.mkdir(parents=True, exist_ok=True)
     study.update(dataset=str(Path(dataset).resolve()), dataset_fingerprint=ds.fingerprint())
-    _atomic_json(saved, study)
+    files.write_json(saved, study)
     total = len(study["trials"])
     finished_before = {p.stem for p in (out / "results").glob("*.json")}
     ctx = {"dataset": str(Path(dataset).resolve()), "out": str(out), "study": study["name"],
@@ -408,7 +401,7 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
     if not address:
         session = getattr(getattr(ray._private.worker, "_global_node", None), "get_session_dir_path", None)
         if session:
-            _atomic_json(out / "ray_session.json", {"driver_pid": os.getpid(), "session_dir": session()})
+            files.write_json(out / "ray_session.json", {"driver_pid": os.getpid(), "session_dir": session()})
     try:
         trainable = tune.with_resources(_tune_trial, {"cpu": cpus_per_trial, "gpu": gpus_per_trial})
         callback = _progress_callback(out, total, log)
@@ -445,7 +438,7 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
     results = {p.stem for p in (out / "results").glob("*.json")}
     for key, line in errors.items():
         if key not in results and not (out / "failed" / f"{key}.json").exists():
-            _atomic_json(out / "failed" / f"{key}.json", {"key": key, "status": "failed", "error": line})
+            files.write_json(out / "failed" / f"{key}.json", {"key": key, "status": "failed", "error": line})
     failed = sorted(p.stem for p in (out / "failed").glob("*.json")) if (out / "failed").is_dir() else []
     ran = sorted(results - finished_before)
     records = [json.loads((out / "results" / f"{k}.json").read_text()) for k in ran]
@@ -455,7 +448,7 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
                "failed": failed, "errors": {k: json.loads((out / 'failed' / f'{k}.json').read_text())["error"]
                                             for k in failed},
                "seconds": time.time() - started}
-    _atomic_json(out / "summary.json", summary)
+    files.write_json(out / "summary.json", summary)
     log(f"lhdyn sweep: {summary['finished']}/{total} trials finished ({summary['finished_before']} before this run, "
         f"{summary['ran_now']} now, {summary['resumed_from_checkpoint']} of them from a training checkpoint), "
         f"{len(failed)} failed, {summary['seconds']:.0f} s")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import paper_results as P
+from . import files, paper_results as P
 from .errors import DataError
 
 ENC_NAME = {"mlp": "MLP", "lstm": "LSTM", "gru": "GRU", "tcn": "TCN"}
@@ -382,8 +382,7 @@ def run(args) -> int:
     text = report(sweeps)
     print(text, end="")
     if args.markdown:
-        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(text)
+        files.write_text(args.markdown, text)
     if args.plots:
         for path in plots(sweeps, args.plots):
             print(f"lhdyn sweep-report: wrote {path}", file=sys.stderr)

@@ -17,7 +17,6 @@ resumed run sees the same batches as an uninterrupted one.
 """
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -28,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import checkpoint, metrics, options, rollout
+from . import checkpoint, files, metrics, options, rollout
 from .data.flight import Dataset
 from .data.windows import WindowSet
 from .engine import check_weights
@@ -354,7 +353,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     out = Path(cfg.out)
     last_path, best_path = out / "last.pt", out / "model.pt"
     resumed = None
-    checkpoint.clean_stale(out)
+    files.clean_stale(out)
     if resume and last_path.is_file():
         blob = checkpoint.read_checkpoint(last_path)
         resumed = _resume_state(blob, last_path)
@@ -441,7 +440,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         checkpoint.save_checkpoint(last_path, model, ds.rate_hz, data_info, scores, train_state)
 
     out.mkdir(parents=True, exist_ok=True)
-    checkpoint.write_text_atomic(out / "train_config.json", json.dumps(asdict(cfg), indent=2) + "\n")
+    files.write_json(out / "train_config.json", asdict(cfg))
     try:
         if resumed is None:
             val = validate(model, valid_ws, valid_index, cfg.history, dt, device, loss=cfg.loss,
@@ -491,7 +490,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     summary = {"run": str(out), "model": str(best_path), "steps": step, "best_val_loss": best,
                "seconds": seconds, "samples_per_s": (step - done0) * cfg.batch / max(seconds, 1e-9),
                "history": history}
-    checkpoint.write_text_atomic(out / "history.json", json.dumps(summary, indent=2) + "\n")
+    files.write_json(out / "history.json", summary)
     return summary
 
 

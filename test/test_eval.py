@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from lhdyn_ros import checkpoint, cli, metrics, model as M, quaternion as quat, state
+from lhdyn_ros import checkpoint, cli, files, metrics, model as M, quaternion as quat, state
 from lhdyn_ros.baselines import fit_physics
 from lhdyn_ros.data.flight import Dataset, Flight, write_dataset
 
@@ -84,7 +84,7 @@ def test_evaluate_writes_table_json_and_plots(dataset, model_path, tmp_path, cap
     assert labels == ["TCN decoupled H20 [paper]", "TCN decoupled H20 [coupled]", "constant velocity",
                       "nominal physics", "physics + observer"]
     assert [f["flight"] for f in r["flights"]] == [e["name"] for e in Dataset.open(dataset).entries("test")]
-    assert r["candidates"][0]["sha256"] == checkpoint.file_sha256(model_path)  # ties the table to the weights
+    assert r["candidates"][0]["sha256"] == files.file_sha256(model_path)  # ties the table to the weights
     n = sum((len(f) - 20 - 30) // 3 + 1 for f in Dataset.open(dataset).flights("test"))
     assert all(o["windows"] == n for o in r["overall"])
     phys, const = r["overall"][3], r["overall"][2]

@@ -5,7 +5,7 @@ import onnxruntime
 import pytest
 import torch
 
-from lhdyn_ros import checkpoint, cli, model as M, resources, rollout, state
+from lhdyn_ros import checkpoint, cli, files, model as M, resources, rollout, state
 from lhdyn_ros.engine import ForecastEngine
 from lhdyn_ros.export import HISTORY_INPUT, INPUT, OUTPUT, input_names, probe_window
 
@@ -48,7 +48,7 @@ def test_onnx_step_matches_engine_and_rollout(name, tmp_path, capsys):
     graph = onnx.load(str(out))
     meta = {p.key: p.value for p in graph.metadata_props}
     assert float(meta["dt"]) == model.cfg.dt and int(meta["history"]) == model.cfg.history
-    assert meta["source_sha256"] == checkpoint.file_sha256(path)
+    assert meta["source_sha256"] == files.file_sha256(path)
     assert meta["observer"] == str(int(rollout.observes(model)))
 
     window = probe_window(model.cfg.history, batch=5, seed=7)

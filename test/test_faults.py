@@ -380,7 +380,7 @@ def test_resume_refuses_another_dataset_and_cleans_stale_temp_files(trained, tmp
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
     other = sf.make_dataset(tmp_path / "other", n_train=2, n_valid=1, n_test=0, seconds=3, seed=9)
-    stale = copy / ".last.pt.tmp999999999"
+    stale = copy / ".last.pt.tmp-999999999"
     stale.write_bytes(b"torn")
     assert_one_line(_train(other, copy, "--resume", "--iterations", 4), "not the dataset this run was trained on",
                     command="train")

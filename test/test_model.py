@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from lhdyn_ros import checkpoint, model as M, quaternion as quat, rollout, state
+from lhdyn_ros import checkpoint, files, model as M, quaternion as quat, rollout, state
 from lhdyn_ros.errors import ModelError
 
 torch.set_num_threads(1)
@@ -268,7 +268,7 @@ def test_bundled_model_loads_and_its_table_is_there():
     r = json.loads(resources.bundled_eval().read_text())
     assert r["horizon"] == 60 and r["candidates"][0]["protocol"] == "coupled"
     # the table scored these very weights: its first model's SHA-256 is the bundled file's
-    assert r["candidates"][0].get("sha256") == checkpoint.file_sha256(resources.bundled_model()), \
+    assert r["candidates"][0].get("sha256") == files.file_sha256(resources.bundled_model()), \
         "compact_tcn_eval.json was not computed from compact_tcn.pt; re-run scripts/build_pretrained.sh"
     rows = {cand["label"]: o for cand, o in zip(r["candidates"], r["overall"])}
     ours, const, phys = rows["TCN H20 U10 (bundled)"], rows["constant velocity"], rows["nominal physics"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from lhdyn_ros import checkpoint, cli
+from lhdyn_ros import checkpoint, cli, files
 from lhdyn_ros.data.flight import Dataset, write_dataset
 from lhdyn_ros.train import TrainConfig, learning_rate, train
 
@@ -229,9 +229,9 @@ def test_tensorboard_curves_are_the_history(dataset, tmp_path, capsys, monkeypat
 def test_clean_stale_removes_a_dead_writers_temporary_file_and_keeps_a_live_one(tmp_path):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    stale = tmp_path / f".last.pt.tmp{dead.pid}"
-    live = tmp_path / f".model.pt.tmp{os.getppid()}"
+    stale = tmp_path / f".last.pt.tmp-{dead.pid}"
+    live = tmp_path / f".model.pt.tmp-{os.getppid()}"
     for p in (stale, live):
         p.write_bytes(b"torn")
-    assert checkpoint.clean_stale(tmp_path) == 1
+    assert files.clean_stale(tmp_path) == 1
     assert not stale.exists() and live.exists()

@@ -29,7 +29,7 @@ import numpy as np
 from .. import quaternion as quat
 from ..errors import DataError, UsageError
 from ..state import MOTOR_UNITS, RPM_TO_RAD_S, TWIST_FRAMES
-from .flight import file_sha256
+from ..files import file_sha256
 
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 MOTOR_TYPES = ("std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/JointState")

@@ -17,8 +17,6 @@ rad/s. Arrays are opened memory-mapped, so windows over them cost no copies (:mo
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import hashlib
 import json
 import os
@@ -29,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import state
+from .. import files, state
 from ..errors import DataError, UsageError
 
 FORMAT = "lhdyn-dataset/1"
@@ -100,15 +98,6 @@ def _safe_name(name: str) -> str:
     return keep.strip("._") or "flight"
 
 
-def file_sha256(path) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _inside(a: Path, b: Path) -> bool:
     """``a`` is ``b`` or lies under it (both resolved)."""
     return a == b or b in a.parents
@@ -150,40 +139,6 @@ def check_output(out_dir, overwrite: bool = False, inputs=()) -> Path:
     return res
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _clean_stale(out: Path):
-    """Remove hidden siblings left by conversions that were killed (their process is gone)."""
-    for tag in (".tmp-", ".old-"):
-        for d in out.parent.glob(f".{out.name}{tag}*"):
-            pid = d.name.rsplit("-", 1)[-1]
-            if pid.isdigit() and not _pid_alive(int(pid)):
-                shutil.rmtree(d, ignore_errors=True)
-
-
-_RENAME_EXCHANGE = 2
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Swap two directories in one step (Linux renameat2); False where that is not available."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-        fn = libc.renameat2
-    except (OSError, AttributeError, TypeError):
-        return False
-    AT_FDCWD = -100
-    rc = fn(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
-    return rc == 0
-
-
 def write_dataset(out_dir, flights, rate_hz: float, extra: dict | None = None, overwrite: bool = False,
                   inputs=()) -> Path:
     """Write flights and the manifest as a new dataset at ``out_dir``. Returns the manifest path.
@@ -198,18 +153,14 @@ def write_dataset(out_dir, flights, rate_hz: float, extra: dict | None = None, o
         if f.split not in SPLITS:
             raise ValueError(f"flight {f.name}: split must be one of {SPLITS}, not {f.split!r}")
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        _clean_stale(out)
-        tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        (tmp / "flights").mkdir(parents=True)
+        tmp = files.temp_dir(out)
+        (tmp / "flights").mkdir()
     except OSError as exc:
         raise UsageError(f"cannot create the dataset directory: {exc.strerror or exc}", "-o " + str(out_dir),
                         hint="choose a directory you can write to") from exc
     try:
         _build(tmp, flights, rate_hz, extra)
-        _move_into_place(tmp, out)
+        files.replace_dir(tmp, out)
     except OSError as exc:
         raise DataError(f"cannot write the dataset: {exc.strerror or exc}", "-o " + str(out_dir),
                         hint="check free space and permissions") from exc
@@ -232,7 +183,7 @@ def _build(root: Path, flights, rate_hz, extra):
         rel = f"flights/{name}.npy"
         np.save(root / rel, np.ascontiguousarray(f.data, dtype=np.float64))
         entry = {"name": name, "file": rel, "split": f.split, **f.summary(),
-                 "bytes": (root / rel).stat().st_size, "sha256": file_sha256(root / rel)}
+                 "bytes": (root / rel).stat().st_size, "sha256": files.file_sha256(root / rel)}
         entry.update({k: v for k, v in f.meta.items() if k not in entry})
         entries.append(entry)
     manifest = {
@@ -246,19 +197,6 @@ def _build(root: Path, flights, rate_hz, extra):
     if extra:
         manifest.update(extra)
     (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-
-
-def _move_into_place(tmp: Path, out: Path):
-    """``tmp`` becomes ``out``; what was at ``out`` (a dataset or an empty directory) is removed."""
-    if not out.exists():
-        os.rename(tmp, out)
-        return
-    if _exchange(tmp, out):  # tmp now holds the old dataset (removed by the caller)
-        return
-    old = out.parent / f".{out.name}.old-{os.getpid()}"
-    os.rename(out, old)
-    os.rename(tmp, out)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 @dataclass
@@ -308,7 +246,8 @@ class Dataset:
                                 hint="the dataset is incomplete; re-create it with `lhdyn bag2dataset`")
             if "sha256" not in e:
                 continue
-            if f.stat().st_size != e.get("bytes", f.stat().st_size) or file_sha256(f) != e["sha256"]:
+            size = f.stat().st_size
+            if size != e.get("bytes", size) or files.file_sha256(f) != e["sha256"]:
                 raise DataError("flight file does not match dataset.json (changed since it was written)", f,
                                 hint="the dataset is damaged; re-create it with `lhdyn bag2dataset`")
 

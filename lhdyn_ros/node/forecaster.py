@@ -125,7 +125,7 @@ def default_model_path() -> str:
 def model_digest(p: dict) -> str:
     """SHA-256 (hex) of the checkpoint file ``p["model_path"]`` (empty: the bundled model), "" if it cannot be
     read: the candidate process serves batches only with the very file the node serves."""
-    from ..checkpoint import file_sha256
+    from ..files import file_sha256
     try:
         return file_sha256(p["model_path"] or default_model_path())
     except OSError:
