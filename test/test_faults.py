@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from lhdyn_ros import checkpoint, quaternion as quat
-from lhdyn_ros.data import bagio, resample, simulate
+from lhdyn_ros.data import bagio, limits, simulate
 from lhdyn_ros.data.flight import MANIFEST, Dataset, write_dataset
 from lhdyn_ros.evaluate import json_safe
 
@@ -68,7 +68,7 @@ def test_absurd_samples_are_dropped_and_counted(tmp_path, key):
     counted = {k: v for k, v in repairs_of(tmp_path / "ds").items() if label in k}
     assert list(counted.values()) == [3], repairs_of(tmp_path / "ds")
     f = Dataset.open(tmp_path / "ds").flights()[0]
-    resample.LIMITS.check_rows(f.rows, "ds")  # nothing absurd is left
+    limits.LIMITS.check_rows(f.rows, "ds")  # nothing absurd is left
     assert np.abs(f.p).max() < 10 and np.linalg.norm(f.v, axis=1).max() < 10
     assert np.linalg.norm(f.w, axis=1).max() < 10 and 500 < f.u.min() and f.u.max() < 1000
 
@@ -134,7 +134,7 @@ def test_limit_options_come_from_the_dataclass(tmp_path):
                            "--velocity-step", "1e4", "--position-step", "100")
     assert code == 0, err
     lim = Dataset.open(tmp_path / "ds").manifest["conversion"]["limits"]
-    assert lim["max_speed"] == 6000 and set(lim) == {f for f in resample.Limits.__dataclass_fields__}
+    assert lim["max_speed"] == 6000 and set(lim) == {f for f in limits.Limits.__dataclass_fields__}
     assert repairs_of(tmp_path / "ds") == {}
     assert_one_line(convert(path, "-o", tmp_path / "ds2", "--max-speed", "-1"), "--max-speed")
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from .. import files, state
 from ..errors import DataError, UsageError
+from .limits import Limits
 
 FORMAT = "lhdyn-dataset/1"
 MANIFEST = "dataset.json"
@@ -280,8 +281,6 @@ class Dataset:
     def checked_flights(self, split: str, hint: str) -> list[Flight]:
         """The flights of ``split``, each checked against the dataset's plausibility limits; an empty split
         is a :class:`DataError` with ``hint``."""
-        from .resample import Limits  # resample builds Flights: imported here, not at the top
-
         flights = self.flights(split)
         if not flights:
             raise DataError(f"the {split!r} split has no flights", self.root, hint=hint)
