@@ -287,7 +287,7 @@ def test_a_change_to_the_definition_changes_baselines_model_and_engine(monkeypat
     the model's eager rollout and the engine's native form (traced anew) all follow it."""
     from lhdyn_ros import baselines
 
-    monkeypatch.setenv("LHDYN_ENGINE_CACHE", str(tmp_path))  # the patch is not in the source files' digest
+    monkeypatch.setenv("LHDYN_ENGINE_CACHE", str(tmp_path / "before"))  # a patch is not in the sources' digest
     m = _zero_residual()
     h, u = _inputs(2, steps=20, seed=15)
     h[..., state.W] *= 4.0  # fast body rates: the gyroscopic term matters
@@ -297,6 +297,7 @@ def test_a_change_to_the_definition_changes_baselines_model_and_engine(monkeypat
                   ForecastEngine(m, None, mode="fast").forecast(h, u))
     original = baselines._gyro
     monkeypatch.setattr(baselines, "_gyro", lambda w: 3.0 * original(w))
+    monkeypatch.setenv("LHDYN_ENGINE_CACHE", str(tmp_path / "after"))
     with torch.no_grad():
         after = (rollout.unroll(phys, h[:, -1:], u), rollout.unroll(m, h, u))
         eng = ForecastEngine(m, None, mode="fast")
