@@ -22,6 +22,7 @@ COMMANDS = {
     "export": ("lhdyn_ros.export", "write a checkpoint's one-step model as ONNX (for C++ planners)"),
     "sweep": ("lhdyn_ros.sweep", "run a study (studies/*.yaml) of train + evaluate trials on Ray Tune, resumable"),
     "sweep-report": ("lhdyn_ros.sweep_report", "the paper's tables and orderings from a sweep's results"),
+    "fly": ("lhdyn_ros.planning.fly", "fly a reference in closed loop in RotorPy: SE(3) or the planner on a model"),
     "demo": ("lhdyn_ros.demo", "start predictor_node on the bundled model, replay a sample bag, report accuracy"),
 }
 

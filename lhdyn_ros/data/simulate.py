@@ -322,6 +322,29 @@ def make_wind(kind: str, rng, dt: float):
     raise LhdynError(f"unknown wind {kind!r}", "simulate", hint=f"use one of {', '.join(WINDS)}")
 
 
+def rk4_step(vehicle, s, cmd, t: float, dt: float):
+    """One fixed RK4 step of ``dt`` s of RotorPy's own dynamics (``vehicle._s_dot_fn``, its packed state
+    ``s``) with the rotor speed command ``cmd`` (4,) rad/s held; the quaternion renormalised."""
+    f = lambda y: vehicle._s_dot_fn(t, y, cmd)  # noqa: E731
+    k1 = f(s)
+    k2 = f(s + 0.5 * dt * k1)
+    k3 = f(s + 0.5 * dt * k2)
+    k4 = f(s + dt * k3)
+    s = s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    s[6:10] /= np.linalg.norm(s[6:10])
+    return s
+
+
+#: a packed state with |v| or |ω| above these (m/s, rad/s) has diverged
+DIVERGED_SPEED, DIVERGED_RATE = 40.0, 40.0
+
+
+def diverged(s) -> bool:
+    """Whether packed state ``s`` is non-finite or beyond :data:`DIVERGED_SPEED` / :data:`DIVERGED_RATE`."""
+    return (not np.all(np.isfinite(s)) or np.linalg.norm(s[3:6]) > DIVERGED_SPEED
+            or np.linalg.norm(s[10:13]) > DIVERGED_RATE)
+
+
 def simulate_flight(plan: Plan) -> dict:
     """Fly ``plan``; returns the noise-free record at RECORD_HZ (sim time t from 0) and stats."""
     from rotorpy.controllers.quadrotor_control import SE3Control
@@ -364,14 +387,8 @@ def simulate_flight(plan: Plan) -> dict:
             st["wind"] = s[13:16]
             cmd = controller.update(t, st, flat)["cmd_motor_speeds"]
             cmd = np.clip(cmd, vehicle.rotor_speed_min, vehicle.rotor_speed_max)
-            f = lambda y: vehicle._s_dot_fn(t, y, cmd)  # noqa: E731 - RK4 on RotorPy's own dynamics
-            k1 = f(s)
-            k2 = f(s + 0.5 * dt * k1)
-            k3 = f(s + 0.5 * dt * k2)
-            k4 = f(s + dt * k3)
-            s = s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-            s[6:10] /= np.linalg.norm(s[6:10])
-            if not np.all(np.isfinite(s)) or np.linalg.norm(s[3:6]) > 40 or np.linalg.norm(s[10:13]) > 40:
+            s = rk4_step(vehicle, s, cmd, t, dt)
+            if diverged(s):
                 ok = False
                 break
         if not ok:

@@ -1,0 +1,200 @@
+"""The planner's dynamics contract and its three models, all served by one forecast engine.
+
+A :class:`Dynamics` scores control sequences the way the planners' candidate call does
+(:meth:`lhdyn_ros.engine.ForecastEngine.forecast_candidates`): ``rollout(history_rows (H, 17), controls
+(K, T, 4)) -> (K, T, 13)``, control j (rad/s, the four rotor speeds) acting over ``[t + j·dt, t + (j+1)·dt)``
+and row j the state ``[p, v, q, ω]`` at ``t + (j+1)·dt`` (layout of :mod:`lhdyn_ros.state`; t is the time of
+the history's last row). The controls are rotor speeds as measured, the model's ``u`` input.
+
+Factories, the same structure with different contents, so that a comparison differs in the model only:
+
+- :func:`learned`: a trained checkpoint (the bundled one by default).
+- :func:`physics`: the same checkpoint's fitted physics prior, rate prior and disturbance observer, with
+  no network: a copy of the model whose two decoders' output layers are zero, so every raw network output is
+  exactly 0 and :meth:`lhdyn_ros.model.DynamicsModel.compose` leaves prior + observer + rate prior (the
+  semi-implicit rigid body of :class:`lhdyn_ros.baselines.NominalPhysics` with the observer, up to the
+  quaternion update's second-order term).
+- :func:`nominal`: that structure with the prior computed from the simulator vehicle's parameters
+  (:func:`nominal_prior`) and no observer.
+
+Motor limits ``u_min``/``u_max`` are the vehicle's (RotorPy's ``rotor_speed_min/max``); ``u_hover`` is the
+speed at which the model's own prior thrust balances its gravity, equal on the four rotors.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from .. import state
+
+
+class Dynamics(Protocol):
+    """What a planner needs of a model (see the module doc for the rollout convention)."""
+
+    name: str
+    dt: float          # s, one step
+    history: int       # rows H the rollout reads (the last H of what it is given)
+    u_hover: np.ndarray  # (4,) rad/s
+    u_min: np.ndarray    # (4,) rad/s
+    u_max: np.ndarray    # (4,) rad/s
+
+    def rollout(self, history_rows: np.ndarray, controls: np.ndarray) -> np.ndarray: ...
+
+
+class EngineDynamics:
+    """A :class:`Dynamics` served by a :class:`lhdyn_ros.engine.ForecastEngine` (fast mode)."""
+
+    def __init__(self, name: str, model, info: dict | None = None, vehicle: str = "hummingbird"):
+        from ..engine import ForecastEngine, check_weights
+
+        check_weights(model, name)
+        self.name = name
+        self.model = model.eval()
+        self.engine = ForecastEngine(self.model, info or {}, mode="fast")
+        self.dt = float(self.engine.dt)
+        self.history = int(self.engine.history)
+        lo, hi = motor_limits(vehicle)
+        self.u_min, self.u_max = np.full(4, lo), np.full(4, hi)
+        self.u_hover = np.full(4, hover_speed(model))
+        self.calls = 0
+        self.rollouts = 0
+
+    def rollout(self, history_rows, controls):
+        controls = np.asarray(controls, dtype=np.float64)
+        self.calls += 1
+        self.rollouts += len(controls)
+        return self.engine.forecast_candidates(np.asarray(history_rows, dtype=np.float64), controls)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, dt={self.dt}, H={self.history})"
+
+
+# -------------------------------------------------------------------------------------------- factories
+def learned(model_path=None, vehicle: str = "hummingbird") -> EngineDynamics:
+    """The trained model at ``model_path`` (None: the bundled one)."""
+    model, info = _load(model_path)
+    return EngineDynamics("learned", model, info, vehicle)
+
+
+def physics(model_path=None, vehicle: str = "hummingbird") -> EngineDynamics:
+    """The checkpoint's fitted physics prior + its disturbance observer (+ rate prior), no network."""
+    model, info = _load(model_path)
+    if model.cfg.prior != "physics":
+        raise ValueError(f"{info.get('path')}: the model has no physics prior (prior={model.cfg.prior!r}); "
+                         "the physics dynamics needs a checkpoint trained with --prior physics")
+    return EngineDynamics("physics", without_network(model), info, vehicle)
+
+
+def nominal(vehicle: str = "hummingbird", model_path=None) -> EngineDynamics:
+    """A rigid body with the simulator vehicle's nominal parameters (:func:`nominal_prior`), no observer,
+    in the structure of the checkpoint at ``model_path`` (None: the bundled one; only its layout is used)."""
+    model, info = _load(model_path)
+    cfg = copy.deepcopy(model.cfg)
+    cfg.observer = False
+    if cfg.prior != "physics":
+        cfg.prior, cfg.velocity_frame = "physics", "body"
+    from ..model import build_model
+
+    bare = build_model(cfg)
+    bare.load_state_dict(model.state_dict(), strict=False)
+    bare.set_physics_prior(nominal_prior(vehicle, cfg.dt))
+    return EngineDynamics("nominal", without_network(bare), info, vehicle)
+
+
+FACTORIES = {"learned": learned, "physics": physics, "nominal": nominal}
+
+
+def make(kind: str, model_path=None, vehicle: str = "hummingbird") -> EngineDynamics:
+    """``learned``, ``physics`` or ``nominal`` by name."""
+    if kind == "nominal":
+        return nominal(vehicle, model_path)
+    if kind not in FACTORIES:
+        raise ValueError(f"unknown dynamics {kind!r} (use one of {', '.join(FACTORIES)})")
+    return FACTORIES[kind](model_path, vehicle)
+
+
+# ----------------------------------------------------------------------------------------------- pieces
+def _load(model_path):
+    from .. import resources
+    from ..checkpoint import load_model
+
+    path = resources.bundled_model() if model_path is None else model_path
+    model, info = load_model(path)
+    return model, info
+
+
+def without_network(model):
+    """A copy of ``model`` whose decoders' output layers are zero (raw network outputs exactly 0)."""
+    bare = copy.deepcopy(model).eval()
+    outs = []
+    if bare.cfg.predictor == "decoupled":
+        outs = [bare.velocity_net.decoder.out, bare.attitude_net.decoder.out]
+    elif bare.cfg.predictor == "multi_head":
+        outs = [bare.velocity_head.out, bare.attitude_head.out]
+    else:
+        outs = [bare.net.decoder.out]
+    with torch.no_grad():
+        for layer in outs:
+            layer.weight.zero_()
+            layer.bias.zero_()
+    return bare
+
+
+def motor_limits(vehicle: str) -> tuple:
+    """``(rotor_speed_min, rotor_speed_max)`` of the simulator vehicle, rad/s."""
+    lo, hi, _ = _vehicle(vehicle)
+    return float(lo), float(hi)
+
+
+def _vehicle(name: str):
+    from ..data.simulate import vehicle_params
+
+    p = vehicle_params(name, 0.0, np.random.default_rng(0))
+    return p["rotor_speed_min"], p["rotor_speed_max"], p
+
+
+def nominal_prior(vehicle: str, dt: float = state.DT) -> dict:
+    """The physics prior's coefficients (keys of :func:`lhdyn_ros.baselines.fit_physics`) from RotorPy's
+    nominal parameters of ``vehicle`` (no randomisation), in the prior's scaling ``(u · U_SCALE)²``:
+
+    - thrust ``c_T = k_eta / m``; gravity (0, 0, -9.81);
+    - mixer ``A = J⁻¹ [moments of a unit (u · U_SCALE)² on each rotor]`` (RotorPy's own body wrench with no
+      airspeed or rates: thrust lever arms and the rotor drag torque ``k_m``);
+    - gyroscopic ``k = ((J_y - J_z)/J_x, (J_z - J_x)/J_y, (J_x - J_y)/J_z)`` (from ``-J⁻¹ ω × J ω``);
+    - drag: RotorPy's rotor drag ``k_d`` (x, y) and ``k_z`` (z) per rotor, linear in the rotor speed,
+      evaluated at four rotors at hover, over the mass; the quadratic frame drag (``c_D``) is left out;
+    - torque bias 0.
+    """
+    from rotorpy.vehicles.multirotor import Multirotor
+
+    params = _vehicle(vehicle)[2]
+    m = float(params["mass"])
+    J = np.array([params["Ixx"], params["Iyy"], params["Izz"]], dtype=np.float64)
+    rig = Multirotor(params, aero=False)
+    scale = 1.0 / state.U_SCALE  # u · U_SCALE = 1
+    mixer = np.zeros((3, 4))
+    for i in range(4):
+        speeds = np.zeros(4)
+        speeds[i] = scale
+        _, moment = rig.compute_body_wrench(np.zeros(3), speeds, np.zeros(3))
+        mixer[:, i] = moment / J
+    c_thrust = float(params["k_eta"]) * scale ** 2 / m
+    hover = math.sqrt(9.81 * m / (4.0 * float(params["k_eta"])))
+    drag = 4.0 * hover * np.array([params["k_d"], params["k_d"], params["k_z"]]) / m
+    gyro = np.array([(J[1] - J[2]) / J[0], (J[2] - J[0]) / J[1], (J[0] - J[1]) / J[2]])
+    return {"g": np.array(state.GRAVITY), "c_thrust": c_thrust, "drag": drag, "mixer": mixer, "gyro": gyro,
+            "bias": np.zeros(3)}
+
+
+def hover_speed(model) -> float:
+    """Rotor speed (rad/s, all four equal) at which ``model``'s prior thrust balances its gravity; 0 for a
+    model without a physics prior (the planner then starts from the measured speeds)."""
+    if getattr(model.cfg, "prior", "none") != "physics":
+        return 0.0
+    c = float(model.prior_thrust.reshape(-1)[0])
+    g = float(torch.linalg.vector_norm(model.prior_g))
+    return math.sqrt(g / (4.0 * c)) / state.U_SCALE if c > 0 else 0.0

@@ -1,0 +1,256 @@
+"""``lhdyn fly``: one closed-loop flight in RotorPy, lockstep (the simulator waits for the controller).
+
+The loop, per 10 ms tick (the odometry rate, 100 Hz, also the models' step):
+
+1. the plant (:class:`lhdyn_ros.planning.plant.Plant`, RK4 at 400 Hz) is measured: a noisy row in the
+   :mod:`lhdyn_ros.state` layout (odometry + measured rotor speeds), appended to the history of the last H;
+2. the controller acts: ``se3`` (RotorPy's geometric controller) computes a rotor speed command from that
+   measurement every tick; a planner (``nominal``, ``physics``, ``learned``: the same
+   :class:`lhdyn_ros.planning.mpc.Planner`, only the dynamics differ) re-plans every ``1 / rate`` s from the
+   history and in between the commands come from its plan;
+3. the plant runs 10 ms on those commands. A plan's control j is the rotor speed the model expects over
+   step j; the motors lag their command by the vehicle's time constant ``tau_m``, so each 2.5 ms physics
+   step commands the plan's speed ``tau_m`` ahead (the first-order lag's inverse to first order).
+
+Every flight starts on the reference (its position, velocity and flatness attitude) and flies the first
+``warmup`` s with the SE(3) controller to fill the history; the error counts from then on. It ends at
+``seconds``, or as crashed when the plant diverges (non-finite, |v| > 40 m/s, |ω| > 40 rad/s) or the
+position error exceeds ``max_error`` m. Planning time is wall-clock per plan (not part of the sim's time).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import options, state
+from ..errors import LhdynError
+from .mpc import Planner, PlannerConfig
+from .plant import Plant
+from .reference import Reference
+
+CONTROLLERS = ("se3", "nominal", "physics", "learned")
+TICK = 0.01  # s: odometry period and the models' step
+
+
+@dataclass
+class FlyOptions:
+    """``lhdyn fly`` (planner settings: :class:`lhdyn_ros.planning.mpc.PlannerConfig`)."""
+
+    reference: str = options.option(options.REQUIRED, "a CSV file (t,x,y,z[,vx,vy,vz,yaw]) or family[:speed]",
+                                    metavar="FILE.csv|FAMILY[:SPEED]")
+    controller: str = options.option("learned", "who flies: se3 alone, or the planner on a model",
+                                     choices=CONTROLLERS)
+    model: str | None = options.option(None, "checkpoint of the learned and physics models",
+                                       default_text="the bundled model")
+    regime: str | None = options.option(None, "take vehicle, wind and noise from this lhdyn simulate regime",
+                                        default_text="hummingbird, no wind, noise x1")
+    vehicle: str | None = options.option(None, "vehicle preset (overrides the regime's)",
+                                         default_text="the regime's or hummingbird")
+    wind: str | None = options.option(None, "wind: none, steady, gusty, strong (overrides the regime's)",
+                                      default_text="the regime's or none")
+    noise: float | None = options.option(None, "measurement noise scale (overrides the regime's)",
+                                         default_text="the regime's or 1")
+    seconds: float | None = options.option(None, "flight length, s", default_text="the reference's; 12 for a family")
+    seed: int = options.option(0, "seed of a built-in reference, the wind and the noise")
+    rate: float = options.option(50.0, "planning rate, Hz (at most 100)", minimum=1.0)
+    warmup: float = options.option(0.2, "seconds flown by SE(3) first to fill the history", minimum=0.0)
+    max_error: float = options.option(3.0, "position error that counts as a crash, m", minimum=0.1)
+    json: str | None = options.option(None, "write the result here (atomically)", metavar="OUT.json")
+    realtime: bool = options.option(False, "fly through ROS 2: predictor and planner nodes as processes")
+
+
+def setup(opts: FlyOptions) -> dict:
+    """The flight's vehicle, wind and noise from ``--regime`` and the overrides."""
+    from ..data.simulate import REGIMES, VEHICLES, WINDS
+
+    vehicle, wind, noise = "hummingbird", "none", 1.0
+    if opts.regime is not None:
+        if opts.regime not in REGIMES:
+            raise LhdynError(f"unknown regime {opts.regime!r}", "--regime", hint=f"use one of {', '.join(REGIMES)}")
+        r = REGIMES[opts.regime]
+        vehicle, wind, noise = r.vehicles[0], r.winds[0], float(r.noise[0])
+    vehicle = opts.vehicle or vehicle
+    wind = opts.wind or wind
+    noise = noise if opts.noise is None else float(opts.noise)
+    if vehicle not in VEHICLES:
+        raise LhdynError(f"unknown vehicle {vehicle!r}", "--vehicle", hint=f"use one of {', '.join(VEHICLES)}")
+    if wind not in WINDS:
+        raise LhdynError(f"unknown wind {wind!r}", "--wind", hint=f"use one of {', '.join(WINDS)}")
+    return {"vehicle": vehicle, "wind": wind, "noise": noise}
+
+
+def load_reference(spec: str, seed: int, seconds: float | None) -> Reference:
+    try:
+        return Reference.parse(spec, seed=seed, seconds=12.0 if seconds is None else seconds)
+    except ValueError as exc:
+        raise LhdynError(str(exc), "--reference") from exc
+
+
+def make_planner(controller: str, model=None, vehicle: str = "hummingbird", cfg: PlannerConfig | None = None):
+    """The planner of ``controller`` (``nominal``, ``physics``, ``learned``) on its dynamics."""
+    from . import dynamics
+
+    return Planner(dynamics.make(controller, model, vehicle), cfg or PlannerConfig())
+
+
+def fly(reference: Reference, controller: str = "learned", planner: Planner | None = None, vehicle="hummingbird",
+        wind="none", noise=1.0, seed=0, seconds: float | None = None, rate: float = 50.0, warmup: float = 0.2,
+        max_error: float = 3.0, model=None) -> dict:
+    """Fly ``reference`` once (module doc); returns the result dict (see :func:`summarize`)."""
+    from rotorpy.controllers.quadrotor_control import SE3Control
+
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {CONTROLLERS}, not {controller!r}")
+    if controller != "se3" and planner is None:
+        planner = make_planner(controller, model, vehicle)
+    seconds = reference.duration if seconds is None else float(seconds)
+    every = max(1, int(round(1.0 / (rate * TICK))))
+    plant = Plant(vehicle, wind, noise, seed, reference)
+    se3 = SE3Control(plant.params)
+    lead = float(plant.params["tau_m"])
+    sub = int(round(TICK / plant.dt))
+    history = deque(maxlen=planner.dynamics.history if planner else state.HISTORY)
+    n_ticks = int(round(seconds / TICK))
+    n_warm = int(round(warmup / TICK))
+    log = {k: [] for k in ("t", "p", "p_ref", "cmd", "wind")}
+    plan_ms, fallbacks, reasons = [], 0, {}
+    plan, plan_t = None, 0.0
+    crashed, why = False, ""
+    if planner is not None:
+        planner.reset()
+    for k in range(n_ticks + 1):
+        t = k * TICK
+        row = plant.measure()
+        history.append(row)
+        truth = plant.truth()
+        p_ref = reference.sample([t])[0][0]
+        log["t"].append(t)
+        log["p"].append(truth[state.P])
+        log["p_ref"].append(p_ref)
+        log["wind"].append(plant.wind_velocity())
+        err = float(np.linalg.norm(truth[state.P] - p_ref))
+        if plant.crashed or not math.isfinite(err):
+            crashed, why = True, "the plant diverged"
+            break
+        if k >= n_warm and err > max_error:
+            crashed, why = True, f"position error {err:.1f} m > {max_error:g} m"
+            break
+        if k == n_ticks:
+            break
+        use_se3 = controller == "se3" or k < n_warm or len(history) < history.maxlen
+        if use_se3:
+            cmd = se3.update(t, plant.rotorpy_state(row), reference.flat(t))["cmd_motor_speeds"]
+            cmds = [np.asarray(cmd, dtype=np.float64)] * sub
+        else:
+            if plan is None or (k - n_warm) % every == 0:
+                result = planner.plan(np.array(history), t, reference)
+                plan, plan_t = result.controls, t
+                plan_ms.append(result.ms)
+                if not result.ok:
+                    fallbacks += 1
+                    reasons[result.reason] = reasons.get(result.reason, 0) + 1
+            cmds = []
+            for i in range(sub):
+                j = int(math.floor((t + i * plant.dt + lead - plan_t) / TICK + 1e-9))
+                cmds.append(plan[min(max(j, 0), len(plan) - 1)])
+        for i, c in enumerate(cmds):
+            plant.step(c, plant.dt)
+        log["cmd"].append(np.mean(cmds, axis=0))
+    return summarize(log, n_warm, plant, plan_ms, fallbacks, reasons, crashed, why,
+                     {"controller": controller, "reference": reference.name, "vehicle": vehicle, "wind": wind,
+                      "noise": noise, "seed": seed, "seconds": seconds, "rate_hz": rate, "warmup_s": warmup,
+                      "reference_mean_speed": reference.mean_speed(),
+                      "planner": asdict(planner.cfg) if planner else None,
+                      "model": getattr(planner.dynamics, "name", None) if planner else None})
+
+
+def summarize(log, n_warm, plant, plan_ms, fallbacks, reasons, crashed, why, meta) -> dict:
+    """The result: ``rmse_m`` and ``max_error_m`` (true position against the reference, every 10 ms after the
+    warm-up, up to the crash if any), ``crashed`` and ``crash_reason``, ``plan_ms_p50/p99`` (wall clock),
+    ``effort_rad_s`` (RMS command deviation from the vehicle's hover speed), ``smoothness_rad_s`` (RMS command
+    change per tick), ``fallbacks``, the flown path (``t``, ``p``, ``p_ref``) and the settings."""
+    p, p_ref = np.array(log["p"]), np.array(log["p_ref"])
+    e = np.linalg.norm(p - p_ref, axis=1)[n_warm:]
+    cmd = np.array(log["cmd"])[n_warm:]
+    ms = np.array(plan_ms) if plan_ms else np.zeros(0)
+    pct = (lambda q: float(np.percentile(ms, q)) if len(ms) else 0.0)  # noqa: E731
+    out = dict(meta)
+    out.update({
+        "rmse_m": float(np.sqrt(np.mean(e * e))) if len(e) else float("nan"),
+        "max_error_m": float(e.max()) if len(e) else float("nan"),
+        "crashed": bool(crashed), "crash_reason": why,
+        "flown_s": float(log["t"][-1]) if log["t"] else 0.0,
+        "plan_ms_p50": pct(50), "plan_ms_p99": pct(99), "plan_ms_mean": float(ms.mean()) if len(ms) else 0.0,
+        "plans": int(len(ms)), "fallbacks": int(fallbacks), "fallback_reasons": reasons,
+        "effort_rad_s": float(np.sqrt(np.mean((cmd - plant.u_hover) ** 2))) if len(cmd) else 0.0,
+        "smoothness_rad_s": float(np.sqrt(np.mean(np.diff(cmd, axis=0) ** 2))) if len(cmd) > 1 else 0.0,
+        "wind_rms_m_s": float(np.sqrt(np.mean(np.sum(np.array(log["wind"]) ** 2, axis=1)))),
+        "t": [round(x, 4) for x in log["t"]],
+        "p": np.round(p, 4).tolist(), "p_ref": np.round(p_ref, 4).tolist(),
+    })
+    return out
+
+
+def write_json(path, result: dict) -> None:
+    """``result`` to ``path`` atomically (a temporary file beside it, then renamed)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(result) + "\n")
+    os.replace(tmp, path)
+
+
+def line(result: dict) -> str:
+    """One line of a result for the terminal."""
+    text = (f"{result['controller']:>8} on {result['reference']}: RMSE {result['rmse_m']:.3f} m, max "
+            f"{result['max_error_m']:.3f} m, effort {result['effort_rad_s']:.0f} rad/s")
+    if result["plans"]:
+        text += f", plan p50 {result['plan_ms_p50']:.1f} ms p99 {result['plan_ms_p99']:.1f} ms"
+    if result["fallbacks"]:
+        text += f", {result['fallbacks']} fallbacks"
+    if result["crashed"]:
+        text += f", CRASHED at {result['flown_s']:.2f} s ({result['crash_reason']})"
+    return text
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+def add_arguments(parser):
+    options.add_arguments(parser, FlyOptions)
+    group = parser.add_argument_group("planner")
+    options.add_arguments(group, PlannerConfig)
+
+
+def run(args) -> int:
+    import torch
+
+    torch.set_num_threads(1)
+    opts = options.from_args(FlyOptions, args)
+    cfg = options.from_args(PlannerConfig, args)
+    if opts.rate > 100.0:
+        raise LhdynError(f"{opts.rate:g} Hz is above the odometry rate", "--rate", hint="use at most 100")
+    if opts.realtime:
+        try:
+            from .realtime import run_realtime
+        except ImportError as exc:
+            raise LhdynError(f"the real-time mode is not available ({exc})", "--realtime",
+                             hint="fly lockstep (without --realtime)") from exc
+        return int(run_realtime(opts) or 0)
+    where = setup(opts)
+    reference = load_reference(opts.reference, opts.seed, opts.seconds)
+    planner = None if opts.controller == "se3" else make_planner(opts.controller, opts.model, where["vehicle"], cfg)
+    result = fly(reference, opts.controller, planner, where["vehicle"], where["wind"], where["noise"], opts.seed,
+                 opts.seconds, opts.rate, opts.warmup, opts.max_error)
+    print(line(result))
+    if opts.json:
+        write_json(opts.json, result)
+    return 0
+
+
+__all__ = ["FlyOptions", "fly", "make_planner", "summarize", "write_json", "line", "CONTROLLERS",
+           "add_arguments", "run"]
