@@ -1,0 +1,290 @@
+"""Closed-loop comparison in RotorPy (lockstep): SE(3) alone against the same planner on three models.
+
+    python benchmarks/closed_loop.py --out out/closed_loop --markdown docs/results/closed_loop.md \\
+        --plots docs/results/closed_loop                     # the held-out set (below), 4 controllers each
+    python benchmarks/closed_loop.py --set tuning --out out/tuning      # the set the planner was tuned on
+    python benchmarks/closed_loop.py --reference my.csv --wind gusty --out out/mine   # someone else's file
+
+Controllers: (a) ``se3``, RotorPy's geometric controller alone; (b) ``nominal``, (c) ``physics``, (d)
+``learned``: :class:`lhdyn_ros.planning.mpc.Planner` with the same settings and budget, only the dynamics
+differ (:mod:`lhdyn_ros.planning.dynamics`). Each flight is one ``lhdyn fly`` run
+(:func:`lhdyn_ros.planning.fly.fly`) whose result is written to ``OUT/NAME__CONTROLLER.json`` atomically; a
+flight whose file exists is not flown again, so a killed run resumes. The table: per reference and pooled
+(RMSE over all samples of all references, max error, crashes, control effort, planning time p50/p99).
+Plots: ``PREFIX_paths.png`` (top view of the flown paths per reference) and ``PREFIX_error.png``
+(position error over time).
+
+Nothing was tuned on :data:`HELDOUT`; the planner's settings were chosen on :data:`TUNING` only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+CONTROLLERS = ("se3", "nominal", "physics", "learned")
+LABELS = {"se3": "(a) SE(3) alone", "nominal": "(b) planner, nominal model",
+          "physics": "(c) planner, fitted physics + observer", "learned": "(d) planner, learned model"}
+
+
+@dataclass(frozen=True)
+class Case:
+    """One reference flight: ``reference`` as ``lhdyn fly --reference`` takes it, and its conditions."""
+
+    name: str
+    reference: str
+    seed: int
+    wind: str = "none"
+    noise: float = 1.0
+    vehicle: str = "hummingbird"
+    seconds: float = 10.0
+    model: str | None = None  # checkpoint for physics and learned (None: the bundled one)
+    kind: str = ""            # aggressive, windy, unseen shape, ... (for the bars)
+
+
+#: the set the planner's settings were chosen on (seeds and shapes unlike the held-out ones)
+TUNING = (
+    Case("tune-lemniscate-5-gusty", "lemniscate:5", 101, "gusty", kind="tuning"),
+    Case("tune-racetrack-5-steady", "racetrack:5", 102, "steady", kind="tuning"),
+    Case("tune-circle-3-strong", "circle:3", 103, "strong", kind="tuning"),
+    Case("tune-minsnap-3-calm", "minsnap:3", 104, "none", kind="tuning"),
+)
+
+#: the held-out set: nothing was tuned on it
+HELDOUT = (
+    Case("racetrack-6-calm", "racetrack:6", 201, "none", kind="aggressive"),
+    Case("racetrack-8-gusty", "racetrack:8", 202, "gusty", kind="aggressive, windy"),
+    Case("lemniscate-4-steady", "lemniscate:4", 203, "steady", kind="windy"),
+    Case("lemniscate-7-strong", "lemniscate:7", 204, "strong", kind="aggressive, windy"),
+    Case("spiral-3-gusty", "spiral:3", 205, "gusty", kind="unseen shape, windy"),
+    Case("circle-2-strong", "circle:2", 206, "strong", kind="windy"),
+    Case("oscillation-5-noisy", "oscillation:5", 207, "gusty", noise=3.0, kind="aggressive, noisy"),
+    Case("parabola-3-calm", "parabola:3", 208, "none", kind="calm"),
+)
+SETS = {"heldout": HELDOUT, "tuning": TUNING}
+
+
+def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict) -> dict:
+    """Fly ``case`` with ``controller`` unless its result file exists; returns the result."""
+    from lhdyn_ros.planning import fly as flymod
+    from lhdyn_ros.planning.mpc import PlannerConfig
+
+    path = out_dir / f"{case.name}__{controller}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    import torch
+
+    torch.set_num_threads(1)
+    reference = flymod.load_reference(case.reference, case.seed, case.seconds)
+    planner = None
+    if controller != "se3":
+        planner = flymod.make_planner(controller, case.model, case.vehicle, PlannerConfig(**planner_overrides))
+    start = time.perf_counter()
+    result = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise, case.seed,
+                        case.seconds)
+    result.update({"case": case.name, "kind": case.kind, "wall_s": time.perf_counter() - start,
+                   "reference_spec": case.reference})
+    flymod.write_json(path, result)
+    print(f"{case.name:<28} {flymod.line(result)} [{result['wall_s']:.0f} s]", flush=True)
+    return result
+
+
+def _fly_star(args):
+    return fly_case(*args)
+
+
+# ------------------------------------------------------------------------------------------------ table
+def pooled(results: list) -> dict:
+    """RMSE over every sample of every flight, the largest error, crashes, mean effort, planning times."""
+    sq, n = 0.0, 0
+    for r in results:
+        k = max(1, round((r["flown_s"] - r["warmup_s"]) / 0.01))
+        sq += r["rmse_m"] ** 2 * k
+        n += k
+    ms50 = [r["plan_ms_p50"] for r in results if r["plans"]]
+    ms99 = [r["plan_ms_p99"] for r in results if r["plans"]]
+    return {"rmse_m": float(np.sqrt(sq / max(n, 1))), "max_error_m": max(r["max_error_m"] for r in results),
+            "crashes": sum(r["crashed"] for r in results),
+            "effort_rad_s": float(np.mean([r["effort_rad_s"] for r in results])),
+            "plan_ms_p50": float(np.median(ms50)) if ms50 else 0.0, "plan_ms_p99": max(ms99) if ms99 else 0.0}
+
+
+def markdown(cases, table: dict, controllers, title: str) -> str:
+    """Per reference and pooled: RMSE / max error (m), crashes, effort (rad/s), plan ms p50 / p99."""
+    lines = [title, "",
+             "| reference | conditions | " + " | ".join(LABELS[c] for c in controllers) + " |",
+             "|---|---|" + "---|" * len(controllers)]
+    for case in cases:
+        cells = []
+        for c in controllers:
+            r = table.get((case.name, c))
+            if r is None:
+                cells.append("not flown")
+                continue
+            text = f"{r['rmse_m']:.3f} / {r['max_error_m']:.2f}"
+            if r["crashed"]:
+                text += f" **crashed at {r['flown_s']:.1f} s**"
+            cells.append(text)
+        cond = f"{case.wind} wind, noise x{case.noise:g}"
+        if case.vehicle != "hummingbird":
+            cond += f", {case.vehicle}"
+        lines.append(f"| {case.name} ({case.reference}) | {cond} | " + " | ".join(cells) + " |")
+    pools = {}
+    for c in controllers:
+        rs = [table[(case.name, c)] for case in cases if (case.name, c) in table]
+        if rs:
+            pools[c] = pooled(rs)
+    lines.append("| **pooled RMSE / max error** | | " + " | ".join(
+        f"**{pools[c]['rmse_m']:.3f}** / {pools[c]['max_error_m']:.2f}" if c in pools else ""
+        for c in controllers) + " |")
+    lines.append("| crashes | | " + " | ".join(str(pools[c]["crashes"]) if c in pools else ""
+                                              for c in controllers) + " |")
+    lines.append("| effort, RMS rad/s from hover | | " + " | ".join(
+        f"{pools[c]['effort_rad_s']:.0f}" if c in pools else "" for c in controllers) + " |")
+    lines.append("| plan ms p50 / p99 | | " + " | ".join(
+        (f"{pools[c]['plan_ms_p50']:.0f} / {pools[c]['plan_ms_p99']:.0f}" if pools[c]["plan_ms_p50"] else "–")
+        if c in pools else "" for c in controllers) + " |")
+    if "learned" in pools and "physics" in pools:
+        gain = 1.0 - pools["learned"]["rmse_m"] / pools["physics"]["rmse_m"]
+        worse = [case.name for case in cases if (case.name, "learned") in table and (case.name, "physics") in table
+                 and table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"]]
+        lines += ["", f"Learned against fitted physics + observer: pooled RMSE {100 * gain:+.0f} % lower"
+                  f" ({pools['learned']['rmse_m']:.3f} m against {pools['physics']['rmse_m']:.3f} m); "
+                  f"worse on {len(worse)} of {len(cases)} references"
+                  + (f" ({', '.join(worse)})" if worse else "") + "."]
+    return "\n".join(lines) + "\n"
+
+
+def plots(cases, table: dict, controllers, prefix: str) -> list:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {"se3": "tab:gray", "nominal": "tab:orange", "physics": "tab:blue", "learned": "tab:red"}
+    n = len(cases)
+    cols = min(4, n)
+    rows = int(np.ceil(n / cols))
+    written = []
+    for kind in ("paths", "error"):
+        fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows), squeeze=False)
+        for ax, case in zip(axes.flat, cases):
+            for c in controllers:
+                r = table.get((case.name, c))
+                if r is None:
+                    continue
+                p, pr, t = np.array(r["p"]), np.array(r["p_ref"]), np.array(r["t"])
+                if kind == "paths":
+                    if c == controllers[0]:
+                        ax.plot(pr[:, 0], pr[:, 1], "k--", lw=1.0, label="reference")
+                    ax.plot(p[:, 0], p[:, 1], color=colors[c], lw=0.9, label=c)
+                else:
+                    ax.plot(t, np.linalg.norm(p - pr, axis=1), color=colors[c], lw=0.9, label=c)
+            ax.set_title(case.name, fontsize=9)
+            if kind == "paths":
+                ax.set_aspect("equal", "datalim")
+                ax.set_xlabel("x [m]")
+                ax.set_ylabel("y [m]")
+            else:
+                ax.set_yscale("log")
+                ax.set_xlabel("t [s]")
+                ax.set_ylabel("position error [m]")
+        for ax in list(axes.flat)[n:]:
+            ax.axis("off")
+        axes.flat[0].legend(fontsize=7)
+        fig.suptitle("top view of the flown paths" if kind == "paths" else "position error over time")
+        fig.tight_layout()
+        path = f"{prefix}_{kind}.png"
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def _write_atomic(path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--set", choices=tuple(SETS), default="heldout", help="which references (default heldout)")
+    ap.add_argument("--reference", action="append",
+                    help="fly these instead (a CSV file or family[:speed]; repeat); conditions from the flags below")
+    ap.add_argument("--wind", default="none", help="wind of --reference flights (default none)")
+    ap.add_argument("--noise", type=float, default=1.0, help="noise scale of --reference flights (default 1)")
+    ap.add_argument("--vehicle", default="hummingbird", help="vehicle of --reference flights")
+    ap.add_argument("--seconds", type=float, default=None, help="flight length (default: each case's; a CSV's own)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of --reference flights (default 0)")
+    ap.add_argument("--model", default=None, help="checkpoint for physics and learned (default: the bundled one)")
+    ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list (default all four)")
+    ap.add_argument("--only", default=None, help="comma list of case names to fly")
+    ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a PlannerConfig override (repeat), e.g. horizon=60")
+    ap.add_argument("--out", required=True, help="directory of the per-flight JSON results (resumable)")
+    ap.add_argument("--markdown", default=None, help="write the table here")
+    ap.add_argument("--plots", default=None, metavar="PREFIX", help="write PREFIX_paths.png and PREFIX_error.png")
+    ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
+    args = ap.parse_args(argv)
+
+    from lhdyn_ros.planning.mpc import PlannerConfig
+
+    overrides = {}
+    fields = PlannerConfig.__dataclass_fields__
+    for item in args.planner:
+        key, _, value = item.partition("=")
+        if key not in fields:
+            ap.error(f"--planner {item}: no PlannerConfig field {key!r}")
+        kind = type(getattr(PlannerConfig(), key))
+        overrides[key] = kind(value)
+    if args.reference:
+        cases = tuple(Case(Path(r).stem.replace(":", "-") if r.endswith(".csv") else r.replace(":", "-"), r,
+                           args.seed, args.wind, args.noise, args.vehicle,
+                           args.seconds if args.seconds else (None if r.endswith(".csv") else 10.0), args.model,
+                           kind="given") for r in args.reference)
+    else:
+        cases = tuple(Case(**{**c.__dict__, "model": args.model or c.model,
+                              "seconds": args.seconds or c.seconds}) for c in SETS[args.set])
+    if args.only:
+        keep = set(args.only.split(","))
+        cases = tuple(c for c in cases if c.name in keep)
+    controllers = tuple(c for c in args.controllers.split(",") if c)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "planner.json").write_text(json.dumps({"overrides": overrides}, indent=1) + "\n")
+    jobs = [(case, c, out, overrides) for case in cases for c in controllers]
+    if args.jobs > 1:
+        with mp.get_context("fork").Pool(args.jobs) as pool:
+            results = pool.map(_fly_star, jobs, chunksize=1)
+    else:
+        results = [_fly_star(j) for j in jobs]
+    table = {(j[0].name, j[1]): r for j, r in zip(jobs, results)}
+    which = "given" if args.reference else ("held-out" if args.set == "heldout" else args.set)
+    title = (f"Closed loop in RotorPy, lockstep, {which} references. Each cell: position RMSE / max error, m "
+             "(after the 0.2 s warm-up).")
+    text = markdown(cases, table, controllers, title)
+    print(text)
+    if args.markdown:
+        _write_atomic(args.markdown, text)
+    if args.plots:
+        for p in plots(cases, table, controllers, args.plots):
+            print("wrote", p)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

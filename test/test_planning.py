@@ -1,0 +1,219 @@
+"""The planner room: references, the three dynamics, the cost, the planner's safety, lockstep flights."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lhdyn_ros import baselines, engine, rollout, state
+from lhdyn_ros.errors import DataError
+from lhdyn_ros.planning import dynamics
+from lhdyn_ros.planning.fly import fly
+from lhdyn_ros.planning.mpc import Planner, PlannerConfig, evaluate_action_sequences, interpolation_matrix
+from lhdyn_ros.planning.plant import Plant
+from lhdyn_ros.planning.reference import Reference
+
+ROOT = Path(__file__).resolve().parent.parent
+torch.set_num_threads(1)
+
+
+# ------------------------------------------------------------------------------------------- references
+def test_reference_csv_positions_only(tmp_path):
+    f = tmp_path / "line.csv"
+    f.write_text("t,x,y,z\n0,0,0,1\n1,1,0,1\n2,2,0,1.5\n")
+    ref = Reference.from_csv(f)
+    p, v, yaw = ref.sample(np.array([0.5, 1.0, 5.0]))
+    assert np.allclose(p[0], [0.5, 0, 1]) and np.allclose(p[2], [2, 0, 1.5])
+    assert np.allclose(v[1], [1.0, 0.0, 0.25])  # central difference at the middle sample
+    assert np.allclose(v[2], 0.0) and np.allclose(yaw, 0.0)  # after the end: held, at rest
+    assert ref.duration == 2.0
+
+
+def test_reference_csv_full_columns_any_order(tmp_path):
+    f = tmp_path / "r.csv"
+    f.write_text("yaw,t,z,y,x,vz,vy,vx,extra\n0.1,0,1,0,0,0,0,2,9\n0.2,1,1,0,2,0,0,2,9\n")
+    ref = Reference.from_csv(f)
+    p, v, yaw = ref.sample(np.array([0.5]))
+    assert np.allclose(p, [[1, 0, 1]]) and np.allclose(v, [[2, 0, 0]]) and np.isclose(yaw[0], 0.15)
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("", "empty"),
+    ("t,x,y\n0,0,0\n", "lacks column(s) z"),
+    ("t,x,y,z\n0,0,0,1\n0,1,0,1\n", "line 3: time 0 s does not increase"),
+    ("t,x,y,z\n0,0,0,1\n1,a,0,1\n", "line 3: not a number"),
+    ("t,x,y,z\n0,0,0,1\n1,nan,0,1\n", "line 3: non-finite"),
+    ("t,x,y,z\n0,0,0,1\n1,0\n", "line 3: 2 columns"),
+    ("t,x,y,z,vx\n0,0,0,1,0\n1,0,0,1,0\n", "all of vx,vy,vz or none"),
+    ("t,x,y,z\n0,0,0,1\n", "1 sample(s)"),
+])
+def test_reference_csv_bad_files_name_file_line_reason(tmp_path, text, needle):
+    f = tmp_path / "bad.csv"
+    f.write_text(text)
+    with pytest.raises(DataError) as exc:
+        Reference.from_csv(f)
+    assert needle in str(exc.value) and "bad.csv" in str(exc.value)
+
+
+def test_reference_builtin_and_poses_agree():
+    ref = Reference.builtin("circle", 2.0, seed=3, seconds=4.0)
+    assert ref.duration == pytest.approx(4.0) and 1.0 < ref.mean_speed() < 3.5
+    again = Reference.from_poses(ref.t, ref.p, ref.yaw)
+    t = np.linspace(0.1, 3.9, 7)
+    assert np.allclose(again.sample(t)[0], ref.sample(t)[0])
+    assert np.allclose(again.sample(t)[1], ref.sample(t)[1], atol=0.02)  # differences vs the exact velocity
+    with pytest.raises(ValueError, match="unknown reference family"):
+        Reference.builtin("zigzag")
+
+
+# -------------------------------------------------------------------------------------------- dynamics
+def _hover_history(u=470.0, z=1.5):
+    rows = np.zeros((state.HISTORY, state.ROW_DIM))
+    rows[:, 2] = z
+    rows[:, state.Q.start] = 1.0
+    rows[:, state.U] = u
+    return rows
+
+
+@pytest.fixture(scope="module")
+def dyn():
+    return {k: dynamics.make(k) for k in ("learned", "physics", "nominal")}
+
+
+def test_learned_dynamics_is_the_engine(dyn):
+    rng = np.random.default_rng(0)
+    hist = _hover_history() + rng.normal(0, 0.01, (state.HISTORY, state.ROW_DIM))
+    controls = 470.0 + rng.normal(0, 20.0, (3, 30, 4))
+    eng, _ = engine.load_engine(dynamics._load(None)[1]["path"])
+    assert np.allclose(dyn["learned"].rollout(hist, controls), eng.forecast_candidates(hist, controls), atol=1e-6)
+
+
+def test_physics_dynamics_is_the_fitted_baseline_with_observer(dyn):
+    """Zeroed decoder outputs leave exactly prior + observer + rate prior: NominalPhysics with the observer."""
+    model = dyn["physics"].model
+    params = {k: getattr(model, f"prior_{b}").double().numpy() for k, b in
+              [("g", "g"), ("c_thrust", "thrust"), ("drag", "drag"), ("mixer", "mixer"), ("gyro", "gyro"),
+               ("bias", "bias")]}
+    params["c_thrust"] = float(params["c_thrust"][0])
+    base = baselines.NominalPhysics(model.cfg.dt, params, observer_history=model.cfg.history)
+    rng = np.random.default_rng(1)
+    hist = _hover_history() + rng.normal(0, 0.01, (state.HISTORY, state.ROW_DIM))
+    hist[:, state.V] = [1.0, -0.5, 0.2]
+    controls = 480.0 + rng.normal(0, 15.0, (4, 30, 4))
+    got = dyn["physics"].rollout(hist, controls)
+    h, fut = engine.candidate_inputs(torch.tensor(hist, dtype=torch.float32),
+                                     torch.tensor(controls, dtype=torch.float32))
+    with torch.no_grad():
+        ref = rollout.unroll(base, h, fut).double().numpy()
+    assert np.abs(got[..., state.P] - ref[..., state.P]).max() < 2e-3
+    assert np.abs(got[..., state.V] - ref[..., state.V]).max() < 5e-3
+    # ... and the network matters: the learned model differs from it
+    assert np.abs(dyn["learned"].rollout(hist, controls)[..., state.V] - got[..., state.V]).max() > 1e-3
+
+
+def test_nominal_dynamics_hovers_at_the_vehicle_hover_speed(dyn):
+    nom = dyn["nominal"]
+    hover = math.sqrt(9.81 * 0.5 / (4 * 5.57e-6))
+    assert nom.u_hover == pytest.approx(hover, rel=1e-6)
+    out = nom.rollout(_hover_history(hover), np.full((1, 60, 4), hover))
+    assert np.abs(out[0, :, state.P] - [0, 0, 1.5]).max() < 1e-3  # no observer: nothing but the rigid body
+    up = nom.rollout(_hover_history(hover), np.full((1, 60, 4), hover * 1.05))
+    assert up[0, -1, 2] > 1.5 + 0.1
+
+
+# -------------------------------------------------------------------------------------------- the cost
+def test_evaluate_action_sequences_ranks_tracking_above_not(dyn):
+    ref = Reference.from_poses(np.array([0.0, 5.0]), np.array([[0, 0, 1.5], [0, 0, 1.5]]))
+    hover = dyn["nominal"].u_hover
+    good = np.full((30, 4), hover)
+    up = good * 1.08
+    tilt = good.copy()
+    tilt[:, [0, 3]] *= 1.03  # a roll torque
+    costs = evaluate_action_sequences(dyn["nominal"], _hover_history(hover), np.stack([up, good, tilt]), ref, 0.0)
+    assert np.argmin(costs) == 1 and costs.shape == (3,) and np.all(costs > 0)
+
+
+def test_interpolation_matrix_is_linear_between_knots():
+    B = interpolation_matrix(30, 6)
+    assert np.allclose(B.sum(1), 1.0) and np.allclose(B[0], np.eye(6)[0]) and np.allclose(B[-1], np.eye(6)[-1])
+    assert interpolation_matrix(5, 1).shape == (5, 1)
+
+
+# -------------------------------------------------------------------------------------- planner safety
+@pytest.mark.parametrize("method", ["gauss-newton", "mppi"])
+def test_planner_never_returns_non_finite_or_out_of_limit(dyn, method):
+    cfg = PlannerConfig(method=method, iterations=1, first_iterations=1, samples=16)
+    planner = Planner(dyn["learned"], cfg)
+    ref = Reference.builtin("circle", 2.0, seed=0, seconds=3.0)
+    hist = _hover_history()
+    ok = planner.plan(hist, 0.0, ref)
+    assert ok.ok and ok.controls.shape == (cfg.horizon, 4) and np.isfinite(ok.cost)
+    bad = hist.copy()
+    bad[5, 3] = np.nan
+    res = planner.plan(bad, 0.02, ref)
+    assert not res.ok and "non-finite history" in res.reason and "last good plan" in res.reason
+    impossible = Reference.from_poses(np.array([0.0, 0.1]), np.array([[0, 0, 1.5], [500.0, 0, 1.5]]))
+    far = planner.plan(hist, 0.0, impossible)
+    inf_hist = hist.copy()
+    inf_hist[:, state.U] = 1e9  # motor speeds far outside anything: forecasts blow up
+    planner.reset()
+    blown = planner.plan(inf_hist, 0.0, ref)
+    for r in (ok, res, far, blown):
+        assert np.all(np.isfinite(r.controls)) and r.controls.shape == (cfg.horizon, 4)
+        assert np.all(r.controls >= dyn["learned"].u_min) and np.all(r.controls <= dyn["learned"].u_max)
+    fresh = Planner(dyn["learned"], cfg)
+    first_bad = fresh.plan(bad, 0.0, ref)
+    assert not first_bad.ok and "hover" in first_bad.reason
+    assert np.allclose(first_bad.controls, dyn["learned"].u_hover)
+
+
+# --------------------------------------------------------------------------------------------- flights
+def test_plant_measures_like_the_recorded_flights():
+    ref = Reference.builtin("circle", 1.0, seed=0, seconds=2.0)
+    plant = Plant("hummingbird", "none", 1.0, seed=0, reference=ref)
+    truth = plant.truth()
+    assert np.allclose(truth[state.P], ref.sample([0.0])[0][0]) and np.isclose(np.linalg.norm(truth[state.Q]), 1.0)
+    m = np.array([plant.measure() for _ in range(400)])
+    assert np.std(m[:, 0]) == pytest.approx(0.002, rel=0.2) and np.std(m[:, 13]) == pytest.approx(2.0, rel=0.2)
+    plant.step(np.full(4, plant.u_hover), 0.1)
+    assert plant.t == pytest.approx(0.1) and not plant.crashed
+    with pytest.raises(ValueError, match="non-finite"):
+        plant.step(np.array([np.nan, 0, 0, 0]), 0.01)
+
+
+def test_short_lockstep_flights_track(dyn):
+    ref = Reference.builtin("circle", 1.0, seed=1, seconds=2.0)
+    se3 = fly(ref, "se3", seconds=2.0)
+    cfg = PlannerConfig(horizon=20, knots=4, iterations=1, first_iterations=3)
+    planned = fly(ref, "nominal", Planner(dyn["nominal"], cfg), seconds=2.0)
+    for r in (se3, planned):
+        assert not r["crashed"] and r["rmse_m"] < 0.15 and r["max_error_m"] < 0.3
+    assert planned["plans"] == 90 and planned["fallbacks"] == 0
+
+
+def test_lhdyn_fly_end_to_end_on_a_csv(tmp_path):
+    f = tmp_path / "mine.csv"
+    Reference.builtin("lemniscate", 1.0, seed=4, seconds=1.5).write_csv(f)
+    out = tmp_path / "out.json"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, "-m", "lhdyn_ros.cli", "fly", "--reference", str(f), "--controller",
+                           "nominal", "--iterations", "1", "--horizon", "20", "--knots", "4", "--json", str(out)],
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(out.read_text())
+    for key in ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "effort_rad_s", "p", "p_ref"):
+        assert key in r
+    assert r["reference"] == "mine" and not r["crashed"] and r["rmse_m"] < 0.2
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,x,y\n0,0,0\n")
+    proc = subprocess.run([sys.executable, "-m", "lhdyn_ros.cli", "fly", "--reference", str(bad)],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 2 and "bad.csv" in proc.stderr and "lacks column" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
