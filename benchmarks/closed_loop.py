@@ -74,7 +74,7 @@ HELDOUT = (
 SETS = {"heldout": HELDOUT, "tuning": TUNING}
 
 
-def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict) -> dict:
+def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict, rate: float = 50.0) -> dict:
     """Fly ``case`` with ``controller`` unless its result file exists; returns the result."""
     from lhdyn_ros.planning import fly as flymod
     from lhdyn_ros.planning.mpc import PlannerConfig
@@ -91,7 +91,7 @@ def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict
         planner = flymod.make_planner(controller, case.model, case.vehicle, PlannerConfig(**planner_overrides))
     start = time.perf_counter()
     result = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise, case.seed,
-                        case.seconds)
+                        case.seconds, rate=rate)
     result.update({"case": case.name, "kind": case.kind, "wall_s": time.perf_counter() - start,
                    "reference_spec": case.reference})
     flymod.write_json(path, result)
@@ -235,6 +235,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default=None, help="comma list of case names to fly")
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                     help="a PlannerConfig override (repeat), e.g. horizon=60")
+    ap.add_argument("--rate", type=float, default=50.0, help="planning rate, Hz (default 50)")
     ap.add_argument("--out", required=True, help="directory of the per-flight JSON results (resumable)")
     ap.add_argument("--markdown", default=None, help="write the table here")
     ap.add_argument("--plots", default=None, metavar="PREFIX", help="write PREFIX_paths.png and PREFIX_error.png")
@@ -266,7 +267,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "planner.json").write_text(json.dumps({"overrides": overrides}, indent=1) + "\n")
-    jobs = [(case, c, out, overrides) for case in cases for c in controllers]
+    jobs = [(case, c, out, overrides, args.rate) for case in cases for c in controllers]
     if args.jobs > 1:
         with mp.get_context("fork").Pool(args.jobs) as pool:
             results = pool.map(_fly_star, jobs, chunksize=1)

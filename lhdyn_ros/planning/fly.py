@@ -101,8 +101,9 @@ def make_planner(controller: str, model=None, vehicle: str = "hummingbird", cfg:
 
 def fly(reference: Reference, controller: str = "learned", planner: Planner | None = None, vehicle="hummingbird",
         wind="none", noise=1.0, seed=0, seconds: float | None = None, rate: float = 50.0, warmup: float = 0.2,
-        max_error: float = 3.0, model=None) -> dict:
-    """Fly ``reference`` once (module doc); returns the result dict (see :func:`summarize`)."""
+        max_error: float = 3.0, model=None, keep_rows: bool = False) -> dict:
+    """Fly ``reference`` once (module doc); returns the result dict (see :func:`summarize`); ``keep_rows``
+    adds the measured and true rows every tick (``rows_measured``, ``rows_true``, NumPy (N, 17))."""
     from rotorpy.controllers.quadrotor_control import SE3Control
 
     if controller not in CONTROLLERS:
@@ -118,7 +119,7 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
     history = deque(maxlen=planner.dynamics.history if planner else state.HISTORY)
     n_ticks = int(round(seconds / TICK))
     n_warm = int(round(warmup / TICK))
-    log = {k: [] for k in ("t", "p", "p_ref", "cmd", "wind")}
+    log = {k: [] for k in ("t", "p", "p_ref", "cmd", "wind", "measured", "true")}
     plan_ms, fallbacks, reasons = [], 0, {}
     plan, plan_t = None, 0.0
     crashed, why = False, ""
@@ -129,6 +130,9 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
         row = plant.measure()
         history.append(row)
         truth = plant.truth()
+        if keep_rows:
+            log["measured"].append(row)
+            log["true"].append(truth)
         p_ref = reference.sample([t])[0][0]
         log["t"].append(t)
         log["p"].append(truth[state.P])
@@ -162,7 +166,8 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
         for i, c in enumerate(cmds):
             plant.step(c, plant.dt)
         log["cmd"].append(np.mean(cmds, axis=0))
-    return summarize(log, n_warm, plant, plan_ms, fallbacks, reasons, crashed, why,
+    rows = {"rows_measured": np.array(log["measured"]), "rows_true": np.array(log["true"])} if keep_rows else {}
+    return rows | summarize(log, n_warm, plant, plan_ms, fallbacks, reasons, crashed, why,
                      {"controller": controller, "reference": reference.name, "vehicle": vehicle, "wind": wind,
                       "noise": noise, "seed": seed, "seconds": seconds, "rate_hz": rate, "warmup_s": warmup,
                       "reference_mean_speed": reference.mean_speed(),

@@ -56,14 +56,16 @@ class PlannerConfig:
     samples: int = option(64, "mppi: candidates per iteration", minimum=2)
     sigma: float = option(40.0, "mppi: knot noise standard deviation, rad/s", minimum=0.0)
     temperature: float = option(0.1, "mppi: temperature relative to the cost spread", minimum=1e-6)
-    w_pos: float = option(6.0, "position error weight, 1/m", minimum=0.0)
+    w_pos: float = option(40.0, "position error weight, 1/m", minimum=0.0)
     w_vel: float = option(1.0, "velocity error weight, s/m", minimum=0.0)
-    w_tilt: float = option(2.0, "thrust-axis error weight (against the flatness axis)", minimum=0.0)
+    w_tilt: float = option(0.5, "thrust-axis error weight (against the flatness axis)", minimum=0.0)
     w_yaw: float = option(1.0, "yaw error weight, 1/rad", minimum=0.0)
     w_rate: float = option(0.05, "body-rate weight, s/rad", minimum=0.0)
     w_effort: float = option(1e-3, "weight on the deviation from hover speed, 1/(rad/s)", minimum=0.0)
     w_smooth: float = option(1e-2, "weight on the control change per step, 1/(rad/s)", minimum=0.0)
     terminal: float = option(3.0, "weight multiple of the last step's position and velocity", minimum=0.0)
+    huber: float = option(0.25, "position error beyond which its cost grows linearly, m (0: quadratic)",
+                          minimum=0.0)
 
 
 @dataclass
@@ -110,7 +112,12 @@ def residuals(states, controls, ref: dict, u_prev, u_hover, cfg: PlannerConfig):
     K, T, _ = states.shape
     wt = np.ones((T, 1))
     wt[-1] = cfg.terminal
-    parts = [cfg.w_pos * wt * (states[..., state.P] - ref["p"]),
+    e = states[..., state.P] - ref["p"]
+    if cfg.huber > 0:  # Huber in residual form: |r|² = δ (2|e| - δ) beyond δ, so large errors pull, not jerk
+        n = np.linalg.norm(e, axis=-1, keepdims=True)
+        big = n > cfg.huber
+        e = np.where(big, e * np.sqrt(np.maximum(2.0 * n - cfg.huber, 0.0) * cfg.huber / np.maximum(n * n, 1e-12)), e)
+    parts = [cfg.w_pos * wt * e,
              cfg.w_vel * wt * (states[..., state.V] - ref["v"])]
     q = states[..., state.Q]
     parts.append(cfg.w_tilt * (_thrust_axis(q) - ref["b3"]))
