@@ -157,11 +157,11 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
     if "learned" in pools and "physics" in pools:
         gain = 1.0 - pools["learned"]["rmse_m"] / pools["physics"]["rmse_m"]
         worse = [case.name for case in cases if (case.name, "learned") in table and (case.name, "physics") in table
-                 and table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"]]
-        lines += ["", f"Learned against fitted physics + observer: pooled RMSE {100 * gain:+.0f} % lower"
-                  f" ({pools['learned']['rmse_m']:.3f} m against {pools['physics']['rmse_m']:.3f} m); "
-                  f"worse on {len(worse)} of {len(cases)} references"
-                  + (f" ({', '.join(worse)})" if worse else "") + "."]
+                 and table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"] + 1e-3]
+        lines += ["", f"Learned against fitted physics + observer: pooled RMSE {100 * abs(gain):.0f} % "
+                  f"{'lower' if gain >= 0 else 'higher'} ({pools['learned']['rmse_m']:.3f} m against "
+                  f"{pools['physics']['rmse_m']:.3f} m); worse by more than 1 mm on {len(worse)} of {len(cases)} "
+                  "references" + (f" ({', '.join(worse)})" if worse else "") + "."]
     return "\n".join(lines) + "\n"
 
 

@@ -73,6 +73,18 @@ def test_reference_builtin_and_poses_agree():
         Reference.builtin("zigzag")
 
 
+def test_reference_parse_family_speed_and_file(tmp_path):
+    ref = Reference.parse("lemniscate:3", seed=2, seconds=3.0)
+    assert ref.name == "lemniscate:3" and ref.duration == pytest.approx(3.0)
+    assert np.allclose(ref.flat(1.0)["x"], ref.sample([1.0])[0][0], atol=1e-9)  # the family's own flat outputs
+    with pytest.raises(ValueError, match="not a number"):
+        Reference.parse("circle:fast")
+    f = tmp_path / "r.csv"
+    ref.write_csv(f)
+    back = Reference.parse(str(f))
+    assert np.allclose(back.sample([1.234])[0], ref.sample([1.234])[0], atol=1e-5)
+
+
 # -------------------------------------------------------------------------------------------- dynamics
 def _hover_history(u=470.0, z=1.5):
     rows = np.zeros((state.HISTORY, state.ROW_DIM))
