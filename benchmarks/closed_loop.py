@@ -52,6 +52,10 @@ class Case:
     kind: str = ""            # aggressive, windy, unseen shape, ... (for the bars)
 
 
+#: a case's model that stands for ``--finetuned PATH`` (a model fine-tuned on the case's vehicle); such cases
+#: are left out without it
+FINETUNED = "finetuned"
+
 #: the set the planner's settings were chosen on (seeds and shapes unlike the held-out ones)
 TUNING = (
     Case("tune-lemniscate-5-gusty", "lemniscate:5", 101, "gusty", kind="tuning"),
@@ -70,6 +74,8 @@ HELDOUT = (
     Case("circle-2-strong", "circle:2", 206, "strong", kind="windy"),
     Case("oscillation-5-noisy", "oscillation:5", 207, "gusty", noise=3.0, kind="aggressive, noisy"),
     Case("parabola-3-calm", "parabola:3", 208, "none", kind="calm"),
+    Case("large-lemniscate-3-gusty", "lemniscate:3", 209, "gusty", vehicle="large", model=FINETUNED,
+         kind="unseen vehicle, fine-tuned model"),
 )
 SETS = {"heldout": HELDOUT, "tuning": TUNING}
 
@@ -231,6 +237,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=None, help="flight length (default: each case's; a CSV's own)")
     ap.add_argument("--seed", type=int, default=0, help="seed of --reference flights (default 0)")
     ap.add_argument("--model", default=None, help="checkpoint for physics and learned (default: the bundled one)")
+    ap.add_argument("--finetuned", default=None, metavar="MODEL.pt",
+                    help="the model fine-tuned on the unseen 'large' vehicle (its held-out case is left out without)")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list (default all four)")
     ap.add_argument("--only", default=None, help="comma list of case names to fly")
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
@@ -258,8 +266,16 @@ def main(argv=None) -> int:
                            args.seconds if args.seconds else (None if r.endswith(".csv") else 10.0), args.model,
                            kind="given") for r in args.reference)
     else:
-        cases = tuple(Case(**{**c.__dict__, "model": args.model or c.model,
-                              "seconds": args.seconds or c.seconds}) for c in SETS[args.set])
+        cases = []
+        for c in SETS[args.set]:
+            model = args.model or c.model
+            if model == FINETUNED:
+                if not args.finetuned:
+                    print(f"closed_loop: {c.name} left out (it needs --finetuned MODEL.pt)", file=sys.stderr)
+                    continue
+                model = args.finetuned
+            cases.append(Case(**{**c.__dict__, "model": model, "seconds": args.seconds or c.seconds}))
+        cases = tuple(cases)
     if args.only:
         keep = set(args.only.split(","))
         cases = tuple(c for c in cases if c.name in keep)

@@ -46,8 +46,8 @@ class PlannerConfig:
     """The planner's settings (CLI flags and ROS parameters derive from these fields)."""
 
     method: str = option("gauss-newton", "optimiser: gauss-newton or mppi", choices=METHODS)
-    horizon: int = option(30, "planning horizon T, model steps", minimum=2)
-    knots: int = option(6, "control knots over the horizon (linear between them)", minimum=1)
+    horizon: int = option(50, "planning horizon T, model steps", minimum=2)
+    knots: int = option(8, "control knots over the horizon (linear between them)", minimum=1)
     iterations: int = option(2, "solver iterations per plan", minimum=1)
     first_iterations: int = option(6, "solver iterations of the first plan after a reset", minimum=1)
     fd_step: float = option(10.0, "finite-difference step of the Gauss-Newton Jacobian, rad/s", minimum=1e-3)
