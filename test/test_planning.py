@@ -159,9 +159,10 @@ def test_interpolation_matrix_is_linear_between_knots():
 
 
 # -------------------------------------------------------------------------------------- planner safety
-@pytest.mark.parametrize("method", ["gauss-newton", "mppi"])
-def test_planner_never_returns_non_finite_or_out_of_limit(dyn, method):
-    cfg = PlannerConfig(method=method, iterations=1, first_iterations=1, samples=16)
+@pytest.mark.parametrize("kw", [{"method": "gauss-newton"}, {"method": "gauss-newton", "skip_line_search": True},
+                                {"method": "mppi"}])
+def test_planner_never_returns_non_finite_or_out_of_limit(dyn, kw):
+    cfg = PlannerConfig(iterations=1, first_iterations=1, samples=16, horizon=30, knots=6, **kw)
     planner = Planner(dyn["learned"], cfg)
     ref = Reference.builtin("circle", 2.0, seed=0, seconds=3.0)
     hist = _hover_history()

@@ -18,7 +18,9 @@ Method (``method``):
   ``fd_step`` rad/s (a finite-difference Jacobian of all residuals), solves the Levenberg-damped normal
   equations, clips the step to ``max_step`` and the motor limits, and tries the step at full, half and
   quarter length in one more batched call; the best one is kept if it lowers the cost (else the damping
-  grows). Warm started from the previous plan shifted by the time since it was made.
+  grows). With ``skip_line_search`` the step is taken as it is (one call per iteration; ``cost`` is then that
+  of the plan before the last step). Warm started from the previous plan shifted by the time since it was
+  made.
 - ``mppi``: model-predictive path integral control over the same knots, ``samples`` candidates per
   iteration (knot noise ``sigma`` rad/s, the previous plan and the hover plan among them), weights
   ``exp(-(cost - min) / (temperature · (median - min)))``.
@@ -53,6 +55,8 @@ class PlannerConfig:
     fd_step: float = option(10.0, "finite-difference step of the Gauss-Newton Jacobian, rad/s", minimum=1e-3)
     damping: float = option(1e-2, "initial Levenberg damping (relative to the Gauss-Newton diagonal)", minimum=0.0)
     max_step: float = option(150.0, "largest change of one knot per iteration, rad/s", minimum=1.0)
+    skip_line_search: bool = option(False, "gauss-newton: take each step without trying it at 1, 1/2, 1/4 "
+                                                  "(one batched call per iteration instead of two)")
     samples: int = option(64, "mppi: candidates per iteration", minimum=2)
     sigma: float = option(40.0, "mppi: knot noise standard deviation, rad/s", minimum=0.0)
     temperature: float = option(0.1, "mppi: temperature relative to the cost spread", minimum=1e-6)
@@ -286,6 +290,9 @@ class Planner:
             except np.linalg.LinAlgError:
                 step = -g / diag
             step = np.clip(step, -cfg.max_step, cfg.max_step)
+            if cfg.skip_line_search:  # real-time iteration: take the step; the next plan's rollout judges it
+                x = np.clip(x + step, lo, hi)
+                continue
             trial = np.stack([np.clip(x + a * step, lo, hi) for a in (1.0, 0.5, 0.25)])
             rt, st = self._evaluate(hist, trial.reshape(-1, cfg.knots, 4), ref, u_prev)
             rollouts += len(trial)
