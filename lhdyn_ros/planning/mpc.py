@@ -8,8 +8,9 @@ dynamics' candidate convention (control j acts over ``[t + j·dt, t + (j+1)·dt)
 The cost of a control sequence is a sum of squared residuals (:func:`residuals`), so Gauss-Newton can use it:
 per forecast step j, position and velocity error against the reference at ``t + (j+1)·dt`` (the last step
 weighted ``terminal`` times), the thrust axis against the reference's flatness thrust axis
-``normalize(a_ref + g)``, the yaw error, the body rates, and per control step the deviation from hover and
-the change from the previous control (the first one from the last measured speeds).
+``normalize(a_ref + g)`` and (``w_max_tilt`` > 0) a penalty on tilt beyond ``max_tilt``, the yaw error, the
+body rates, and per control step the deviation from hover and the change from the previous control (the
+first one from the last measured speeds). Position errors beyond ``huber`` m cost linearly.
 
 Method (``method``):
 
@@ -68,6 +69,8 @@ class PlannerConfig:
     w_effort: float = option(1e-3, "weight on the deviation from hover speed, 1/(rad/s)", minimum=0.0)
     w_smooth: float = option(1e-2, "weight on the control change per step, 1/(rad/s)", minimum=0.0)
     terminal: float = option(3.0, "weight multiple of the last step's position and velocity", minimum=0.0)
+    max_tilt: float = option(60.0, "tilt beyond which the cost rises steeply, deg", minimum=0.0)
+    w_max_tilt: float = option(0.0, "weight on cos(max_tilt) - cos(tilt) beyond max_tilt (0: off)", minimum=0.0)
     huber: float = option(0.25, "position error beyond which its cost grows linearly, m (0: quadratic)",
                           minimum=0.0)
 
@@ -124,7 +127,9 @@ def residuals(states, controls, ref: dict, u_prev, u_hover, cfg: PlannerConfig):
     parts = [cfg.w_pos * wt * e,
              cfg.w_vel * wt * (states[..., state.V] - ref["v"])]
     q = states[..., state.Q]
-    parts.append(cfg.w_tilt * (_thrust_axis(q) - ref["b3"]))
+    b3 = _thrust_axis(q)
+    parts.append(cfg.w_tilt * (b3 - ref["b3"]))
+    parts.append(cfg.w_max_tilt * np.maximum(np.cos(np.radians(cfg.max_tilt)) - b3[..., 2:3], 0.0))
     dyaw = np.angle(np.exp(1j * (_yaw(q) - ref["yaw"])))
     parts.append(cfg.w_yaw * dyaw[..., None])
     parts.append(cfg.w_rate * states[..., state.W])
