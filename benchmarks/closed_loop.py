@@ -145,12 +145,18 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
         if case.vehicle != "hummingbird":
             cond += f", {case.vehicle}"
         lines.append(f"| {case.name} ({case.reference}) | {cond} | " + " | ".join(cells) + " |")
+    # pooled over the references every controller flew to the end: a crash cuts a flight short, and its
+    # few samples would weigh less than a whole flight's
+    common = [case for case in cases if all((case.name, c) in table and not table[(case.name, c)]["crashed"]
+                                            for c in controllers)]
     pools = {}
     for c in controllers:
-        rs = [table[(case.name, c)] for case in cases if (case.name, c) in table]
+        rs = [table[(case.name, c)] for case in common]
         if rs:
             pools[c] = pooled(rs)
-    lines.append("| **pooled RMSE / max error** | | " + " | ".join(
+            pools[c]["crashes"] = sum(table[(case.name, c)]["crashed"] for case in cases if (case.name, c) in table)
+    lines.append(f"| **pooled RMSE / max error** ({len(common)} of {len(cases)} references: those no controller "
+                 "crashed on) | | " + " | ".join(
         f"**{pools[c]['rmse_m']:.3f}** / {pools[c]['max_error_m']:.2f}" if c in pools else ""
         for c in controllers) + " |")
     lines.append("| crashes | | " + " | ".join(str(pools[c]["crashes"]) if c in pools else ""
@@ -163,11 +169,13 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
     if "learned" in pools and "physics" in pools:
         gain = 1.0 - pools["learned"]["rmse_m"] / pools["physics"]["rmse_m"]
         worse = [case.name for case in cases if (case.name, "learned") in table and (case.name, "physics") in table
-                 and table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"] + 1e-3]
+                 and (table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"] + 1e-3
+                      or table[(case.name, "learned")]["crashed"] > table[(case.name, "physics")]["crashed"])]
         lines += ["", f"Learned against fitted physics + observer: pooled RMSE {100 * abs(gain):.0f} % "
                   f"{'lower' if gain >= 0 else 'higher'} ({pools['learned']['rmse_m']:.3f} m against "
-                  f"{pools['physics']['rmse_m']:.3f} m); worse by more than 1 mm on {len(worse)} of {len(cases)} "
-                  "references" + (f" ({', '.join(worse)})" if worse else "") + "."]
+                  f"{pools['physics']['rmse_m']:.3f} m, pooled as above); worse by more than 1 mm, or crashed where it "
+                  f"did not, on {len(worse)} of {len(cases)} references"
+                  + (f" ({', '.join(worse)})" if worse else "") + "."]
     return "\n".join(lines) + "\n"
 
 
