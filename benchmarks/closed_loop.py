@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -226,14 +225,6 @@ def plots(cases, table: dict, controllers, prefix: str) -> list:
     return written
 
 
-def _write_atomic(path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--set", choices=tuple(SETS), default="heldout", help="which references (default heldout)")
@@ -258,6 +249,7 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
     args = ap.parse_args(argv)
 
+    from lhdyn_ros import files
     from lhdyn_ros.planning.mpc import PlannerConfig
 
     overrides = {}
@@ -304,7 +296,7 @@ def main(argv=None) -> int:
     text = markdown(cases, table, controllers, title)
     print(text)
     if args.markdown:
-        _write_atomic(args.markdown, text)
+        files.write_text(args.markdown, text)
     if args.plots:
         for p in plots(cases, table, controllers, args.plots):
             print("wrote", p)

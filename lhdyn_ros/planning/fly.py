@@ -19,16 +19,13 @@ position error exceeds ``max_error`` m. Planning time is wall-clock per plan (no
 """
 from __future__ import annotations
 
-import json
 import math
-import os
 from collections import deque
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 
-from .. import options, state
+from .. import files, options, state
 from ..errors import LhdynError
 from .mpc import Planner, PlannerConfig
 from .plant import Plant
@@ -203,12 +200,8 @@ def summarize(log, n_warm, plant, plan_ms, fallbacks, reasons, crashed, why, met
 
 
 def write_json(path, result: dict) -> None:
-    """``result`` to ``path`` atomically (a temporary file beside it, then renamed)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(result) + "\n")
-    os.replace(tmp, path)
+    """``result`` to ``path`` atomically (:func:`lhdyn_ros.files.write_json`)."""
+    files.write_json(path, result, indent=None)
 
 
 def line(result: dict) -> str:
