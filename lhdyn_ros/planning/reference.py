@@ -29,6 +29,8 @@ from ..errors import DataError
 FAMILIES = ("circle", "lemniscate", "parabola", "minsnap", "racetrack", "oscillation", "hover", "spiral")
 #: sample rate of a built-in family's table, Hz
 TABLE_HZ = 200.0
+#: seconds a built-in family's table runs on past its duration
+MARGIN = 2.0
 _REQUIRED = ("t", "x", "y", "z")
 _VELOCITY = ("vx", "vy", "vz")
 
@@ -36,7 +38,8 @@ _VELOCITY = ("vx", "vy", "vz")
 class Reference:
     """Positions, velocities and yaw sampled at increasing times ``t`` (N,), s; see the module doc."""
 
-    def __init__(self, t, p, v=None, yaw=None, name: str = "reference", flat_source=None):
+    def __init__(self, t, p, v=None, yaw=None, name: str = "reference", flat_source=None,
+                 duration: float | None = None):
         t = np.asarray(t, dtype=np.float64).reshape(-1)
         p = np.asarray(p, dtype=np.float64).reshape(len(t), 3)
         if len(t) < 2:
@@ -50,12 +53,14 @@ class Reference:
         self.yaw = np.zeros(len(t)) if yaw is None else np.unwrap(np.asarray(yaw, dtype=np.float64).reshape(-1))
         self.a = _differentiate(t, self.v)
         self._flat_source = flat_source  # a RotorPy trajectory (``update(t) -> flat outputs``) or None
+        self._duration = duration  # the flight's length when the table runs on past it
 
     # ----------------------------------------------------------------------------------------- queries
     @property
     def duration(self) -> float:
-        """Seconds from the first to the last sample."""
-        return float(self.t[-1] - self.t[0])
+        """Seconds to fly: from the first to the last sample (a built-in family's table runs on
+        :data:`MARGIN` s past it, so that a planner's horizon never sees the reference stop)."""
+        return float(self.t[-1] - self.t[0]) if self._duration is None else float(self._duration)
 
     def sample(self, t):
         """``(p (N, 3) m world, v (N, 3) m/s world, yaw (N,) rad)`` at times ``t`` (N,) s."""
@@ -104,12 +109,12 @@ class Reference:
             raise ValueError(f"reference speed and seconds must be > 0, got {speed} and {seconds}")
         rng = np.random.default_rng([int(seed), 17])
         traj = make_trajectory(family, float(speed), rng, float(seconds))
-        t = np.arange(0.0, seconds + 1.0 / TABLE_HZ, 1.0 / TABLE_HZ)
+        t = np.arange(0.0, seconds + MARGIN + 1.0 / TABLE_HZ, 1.0 / TABLE_HZ)
         flats = [traj.update(float(x)) for x in t]
         p = np.array([f["x"] for f in flats])
         v = np.array([f["x_dot"] for f in flats])
         yaw = np.array([float(f["yaw"]) for f in flats])
-        return cls(t, p, v, yaw, name=f"{family}:{speed:g}", flat_source=traj)
+        return cls(t, p, v, yaw, name=f"{family}:{speed:g}", flat_source=traj, duration=float(seconds))
 
     @classmethod
     def from_csv(cls, path) -> Reference:
