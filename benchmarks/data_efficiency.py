@@ -57,8 +57,7 @@ def score(model_path, test, fit, baseline: str | None = None) -> dict:
                                      (baseline,) if model_path is None else (), ds,
                                      fit_dataset=Dataset.open(fit))
     # every kind on the same windows: those where the longest history of any kind (20 rows) fits
-    res = evaluate.evaluate(ds, cands, split="test", horizon=60, stride=2, progress=False,
-                            min_history=state.HISTORY)
+    res = evaluate.evaluate(ds, cands, evaluate.EvalConfig(stride=2), progress=False, min_history=state.HISTORY)
     return {k: res["overall"][0][k] for k in METRICS}
 
 
@@ -81,16 +80,15 @@ def main(argv=None) -> int:
 
     from lhdyn_ros import checkpoint
     from lhdyn_ros.model import ModelConfig
-    from lhdyn_ros.train import _MODEL_FIELDS as MODEL_FIELDS, TrainConfig, train
+    from lhdyn_ros.train import TrainConfig, train
 
     torch.set_num_threads(a.threads)
     data, out = Path(a.data), Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     test = data / "ds" / "unseen-vehicle"
-    # from scratch: every model option of --init (the fields lhdyn train --init takes from a checkpoint)
+    # from scratch: the model options of --init (what lhdyn train --init takes from a checkpoint)
     mcfg = ModelConfig.from_dict(checkpoint.read_checkpoint(a.init)["config"])
-    opts = {f: ",".join(mcfg.inputs) if f == "inputs" else getattr(mcfg, f) for f in MODEL_FIELDS}
-    opts.update(detach_attitude=True, out_lr_scale=0.03, loss=a.loss)
+    opts = dict(model=mcfg, detach_attitude=True, out_lr_scale=0.03, loss=a.loss)
     rows = []
     for minutes in a.minutes:
         ds = subset(data / "ds" / "train-large", out / f"ds_{minutes:g}min", minutes)

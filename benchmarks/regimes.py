@@ -71,7 +71,7 @@ def run(out: Path, models, labels, fit: str, stride: int, threads: int) -> dict:
     for name in TEST_SETS:
         ds = Dataset.open(out / "ds" / name)
         cands = evaluate.load_candidates(models, labels, ["coupled"], evaluate.BASELINES, ds, fit_dataset=fit_ds)
-        res = evaluate.evaluate(ds, cands, split="test", horizon=60, stride=stride, progress=False)
+        res = evaluate.evaluate(ds, cands, evaluate.EvalConfig(stride=stride), progress=False)
         results[name] = res
         counts = res["verdict"]["worse_flights"]
         print(f"{name}: " + "; ".join(f"{c['label']} worse than the best baseline on {n} of "

@@ -2,8 +2,8 @@
 
 Each subcommand module defines ``add_arguments(parser)`` and ``run(args) -> int``; only the chosen one is
 imported, so ``lhdyn simulate`` never loads torch, ``lhdyn train`` never loads rotorpy and only ``lhdyn sweep``
-loads Ray. A :class:`~lhdyn_ros.errors.LhdynError`, or a ``ValueError`` from a library check, becomes one line
-on stderr and exit code 2.
+loads Ray. A :class:`~lhdyn_ros.errors.LhdynError` (bad input: a usage, data, model or training error) becomes
+one line on stderr and exit code 2; any other exception is a bug and propagates with its traceback.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ COMMANDS = {
     "simulate": ("lhdyn_ros.data.simulate", "simulate RotorPy flights and write them as ROS 2 bags"),
     "bag2dataset": ("lhdyn_ros.data.bag2dataset", "convert bags (ROS 2 sqlite3/mcap, ROS 1) or CSV logs to a dataset"),
     "train": ("lhdyn_ros.train", "train a dynamics model with the multi-step loss"),
-    "evaluate": ("lhdyn_ros.evaluate", "60-step open-loop evaluation against baselines"),
+    "evaluate": ("lhdyn_ros.evaluate", "open-loop multi-step forecasts over unseen flights, scored against baselines"),
     "export": ("lhdyn_ros.export", "write a checkpoint's one-step model as ONNX (for C++ planners)"),
     "sweep": ("lhdyn_ros.sweep", "run a study (studies/*.yaml) of train + evaluate trials on Ray Tune, resumable"),
     "sweep-report": ("lhdyn_ros.sweep_report", "the paper's tables and orderings from a sweep's results"),
@@ -53,9 +53,6 @@ def main(argv=None) -> int:
     except LhdynError as exc:
         print(f"lhdyn {name}: error: {exc.line()}", file=sys.stderr)
         return exc.exit_code
-    except ValueError as exc:  # a library check on a value that reached it from the command line
-        print(f"lhdyn {name}: error: {exc} (check the options; `lhdyn {name} --help`)", file=sys.stderr)
-        return LhdynError.exit_code
     except KeyboardInterrupt:
         print(f"lhdyn {name}: interrupted", file=sys.stderr)
         return 130

@@ -1,7 +1,9 @@
 """Errors that reach the user as one line: what went wrong, where, and what to do.
 
 Command-line tools catch :class:`LhdynError` and print ``lhdyn: error: <where>: <what> (<hint>)`` with
-a non-zero exit code, never a traceback.
+exit code 2, never a traceback. The policy: input from the user (flags, files, bags, datasets, checkpoints)
+is checked where it is parsed and refused with a subclass below; any other exception (a ``ValueError`` of a
+NumPy shape, a ``KeyError``) is a bug and reaches the user with its traceback.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """``lhdyn evaluate``: open-loop multi-step forecasts over unseen flights, scored as in the paper (§V-C).
 
-Every window of every flight of the split (stride ``--stride``, default 1) is forecast ``--horizon`` steps
+Every window of every flight of the split (every ``--stride`` steps) is forecast ``--horizon`` steps
 from its history with the recorded controls, by the model under test and by the baselines
 (:mod:`lhdyn_ros.baselines`), all predicting the same steps. Metrics (:mod:`lhdyn_ros.metrics`): δv, δω
 (mean over the horizon of the squared error norm), δq (mean over the horizon of the half-angle
@@ -16,30 +16,61 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from . import checkpoint, files, metrics, quaternion as quat, rollout, state
+from . import checkpoint, files, metrics, options, quaternion as quat, rollout, state
 from .baselines import ConstantVelocity, NominalPhysics, fit_physics
 from .data.flight import Dataset
 from .data.windows import WindowSet
 from .engine import check_weights
 from .errors import DataError, ModelError, UsageError
+from .options import option
 
 #: constant velocity; nominal physics; physics + observer (started from the observer's state estimate, the
 #: disturbance held: :func:`lhdyn_ros.baselines.window_estimate` over :data:`OBSERVER_HISTORY` rows)
 BASELINES = ("constant", "physics", "observer")
 OBSERVER_HISTORY = state.HISTORY
+#: coupled: a decoupled model's modules read each other's predictions; paper: each reads the recorded state
+#: of the other (:func:`lhdyn_ros.rollout.unroll`); both: one table row group each
+PROTOCOLS = ("coupled", "paper", "both")
 #: metrics on which a learned model must be no worse than the best baseline, per flight
 VERDICT_METRICS = ("dv", "dw", "dq", "dp_final")
+
+
+@dataclass
+class EvalConfig:
+    """How forecasts are scored: ``lhdyn evaluate``'s flags, :func:`evaluate_models`' and the sweep's
+    settings."""
+
+    split: str = option("test", "split to evaluate", metavar="SPLIT")
+    horizon: int = option(60, "forecast steps", minimum=1, metavar="T")
+    stride: int = option(1, "step between window starts", minimum=1, metavar="N")
+    batch: int = option(1024, "windows per forecast batch", minimum=1, metavar="B")
+    protocol: str = option("coupled", "coupled: modules read each other's predictions; paper: each decoupled "
+                           "module reads the recorded state of the other; both", choices=PROTOCOLS)
+    baselines: tuple = option(BASELINES, f"comma list of {','.join(BASELINES)}, or none", metavar="LIST")
+    no_engine: bool = option(False, "use the eager rollout instead of the engine")
+
+    def __post_init__(self):
+        options.check(self)
+        if self.protocol not in PROTOCOLS:
+            raise UsageError(f"unknown protocol {self.protocol!r}", "--protocol", hint=f"one of {PROTOCOLS}")
+        names = options.parse_list(self.baselines) if isinstance(self.baselines, str) else tuple(self.baselines)
+        self.baselines = tuple(b for b in names if b != "none")
+        unknown = set(self.baselines) - set(BASELINES)
+        if unknown:
+            raise UsageError(f"unknown baseline(s) {sorted(unknown)}", "--baselines",
+                             hint=f"choose from {', '.join(BASELINES)} or none")
 
 
 class Candidate:
     """One row group of the table: a forecaster with a label, evaluated under one protocol."""
 
-    def __init__(self, label, model, protocol="coupled", engine=None, info=None):
+    def __init__(self, label, model, protocol=EvalConfig.protocol, engine=None, info=None):
         self.label, self.model, self.protocol, self.engine, self.info = label, model, protocol, engine, info
 
     @property
@@ -121,11 +152,13 @@ def _default_label(model, path) -> str:
     return f"{c.encoder.upper()} {c.predictor} H{c.history}"
 
 
-def evaluate(ds: Dataset, candidates, split="test", horizon=60, stride=1, batch=1024, progress=True,
-             min_history: int = 1) -> dict:
-    """Score every candidate on every window of ``split``. Returns the JSON-able result dict. Windows start
-    where the longest history of the candidates, and at least ``min_history`` rows, fit (so that scores of
-    separate calls can be compared window for window)."""
+def evaluate(ds: Dataset, candidates, cfg: EvalConfig | None = None, progress=True, min_history: int = 1) -> dict:
+    """Score every candidate on every window of ``cfg.split`` (``cfg.horizon`` steps, ``cfg.stride``,
+    ``cfg.batch``). Returns the JSON-able result dict. Windows start where the longest history of the
+    candidates, and at least ``min_history`` rows, fit (so that scores of separate calls can be compared
+    window for window)."""
+    cfg = cfg or EvalConfig()
+    split, horizon, stride, batch = cfg.split, cfg.horizon, cfg.stride, cfg.batch
     flights = ds.checked_flights(split, f"choose another --split or assign flights to {split!r} in dataset.json")
     h_max = max([int(min_history)] + [c.history for c in candidates])
     need = h_max + horizon
@@ -197,27 +230,19 @@ def worse_metrics(results, learned, baseline) -> list:
     return [[k for k in VERDICT_METRICS if r[k] > best[k]] if m else None for r, m in zip(results, learned)]
 
 
-def evaluate_models(dataset, model_paths, labels=None, protocol="coupled", baselines=BASELINES, split="test",
-                    horizon=60, stride=1, batch=1024, use_engine=True, fit_dataset=None, progress=True) -> dict:
+def evaluate_models(dataset, model_paths, labels=None, cfg: EvalConfig | None = None, fit_dataset=None,
+                    progress=True) -> dict:
     """What ``lhdyn evaluate`` computes, as a library call: open ``dataset`` (a directory or a
-    :class:`Dataset`), load the checkpoints (each under ``protocol`` ``paper``, ``coupled`` or ``both``) and
-    the ``baselines``, score them all (:func:`evaluate`) and return the result dict (``overall`` and
-    ``flights`` metrics per candidate)."""
-    for name, value in (("horizon", horizon), ("stride", stride), ("batch", batch)):
-        if value < 1:
-            raise UsageError(f"must be >= 1, got {value}", f"--{name}")
-    baselines = tuple(baselines)
-    unknown = set(baselines) - set(BASELINES)
-    if unknown:
-        raise UsageError(f"unknown baseline(s) {sorted(unknown)}", "--baselines",
-                         hint=f"choose from {', '.join(BASELINES)} or none")
+    :class:`Dataset`), load the checkpoints (each under ``cfg.protocol``) and ``cfg.baselines``, score them
+    all (:func:`evaluate`) and return the result dict (``overall`` and ``flights`` metrics per candidate)."""
+    cfg = cfg or EvalConfig()
     ds = dataset if isinstance(dataset, Dataset) else Dataset.open(dataset)
-    protocols = ("paper", "coupled") if protocol == "both" else (protocol,)
+    protocols = ("paper", "coupled") if cfg.protocol == "both" else (cfg.protocol,)
     if fit_dataset is not None and not isinstance(fit_dataset, Dataset):
         fit_dataset = Dataset.open(fit_dataset)
-    cands = load_candidates(model_paths, labels, protocols, baselines, ds, use_engine=use_engine,
+    cands = load_candidates(model_paths, labels, protocols, cfg.baselines, ds, use_engine=not cfg.no_engine,
                             fit_dataset=fit_dataset)
-    return evaluate(ds, cands, split, horizon, stride, batch, progress=progress)
+    return evaluate(ds, cands, cfg, progress=progress)
 
 
 def _example(f, candidates, h_max, horizon) -> dict:
@@ -335,43 +360,42 @@ def _write_whole(path, text: str):
         raise DataError(f"cannot write: {exc.strerror or exc}", str(path), hint="choose a writable path") from None
 
 
+@dataclass
+class RunOptions:
+    """What ``lhdyn evaluate`` reads and writes (beside ``--model`` and ``--label``)."""
+
+    dataset: str = option(help="dataset directory", metavar="DIR")
+    fit_dataset: str | None = option(None, "fit the physics baseline on this dataset's train split", metavar="DIR",
+                                     default_text="--dataset")
+    json: str | None = option(None, "write all results here", metavar="FILE", default_text="none")
+    markdown: str | None = option(None, "write the markdown table here", metavar="FILE", default_text="none")
+    plots: str | None = option(None, "write PNG plots into this directory", metavar="DIR", default_text="none")
+    threads: int = option(0, "torch CPU threads (0: torch's choice)", minimum=0, metavar="N")
+    quiet: bool = option(False, "no progress bar")
+
+
 def add_arguments(p):
-    p.add_argument("--model", action="append", required=True,
+    p.add_argument("--model", action="append", required=True, metavar="MODEL.pt",
                    help="model checkpoint (RUN/model.pt); repeat to compare several")
     p.add_argument("--label", action="append", help="table label per --model, in order")
-    p.add_argument("--dataset", required=True, help="dataset directory")
-    p.add_argument("--split", default="test", help="split to evaluate (default test)")
-    p.add_argument("--horizon", type=int, default=60, help="forecast steps (default 60)")
-    p.add_argument("--protocol", choices=("paper", "coupled", "both"), default="coupled",
-                   help="coupled: modules read each other's predictions (default); paper: each decoupled "
-                        "module reads the recorded state of the other")
-    p.add_argument("--baselines", default=",".join(BASELINES),
-                   help=f"comma list of {','.join(BASELINES)} or none (default all)")
-    p.add_argument("--fit-dataset", help="fit the physics baseline on this dataset's train split (default: --dataset)")
-    p.add_argument("--stride", type=int, default=1, help="step between window starts (default 1)")
-    p.add_argument("--batch", type=int, default=1024, help="windows per forecast batch")
-    p.add_argument("--no-engine", action="store_true", help="use the eager rollout instead of the engine")
-    p.add_argument("--json", help="write all results here")
-    p.add_argument("--markdown", help="write the markdown table here")
-    p.add_argument("--plots", help="write PNG plots into this directory")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads")
-    p.add_argument("--quiet", action="store_true")
+    options.add_arguments(p, RunOptions)
+    options.add_arguments(p, EvalConfig)
 
 
 def run(args) -> int:
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    baselines = tuple(b.strip() for b in args.baselines.split(",") if b.strip() and b.strip() != "none")
-    result = evaluate_models(args.dataset, args.model, args.label, args.protocol, baselines, args.split,
-                             args.horizon, args.stride, args.batch, use_engine=not args.no_engine,
-                             fit_dataset=args.fit_dataset, progress=not args.quiet)
+    opts = options.from_args(RunOptions, args)
+    cfg = options.from_args(EvalConfig, args)
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
+    result = evaluate_models(opts.dataset, args.model, args.label, cfg, fit_dataset=opts.fit_dataset,
+                             progress=not opts.quiet)
     table = markdown(result)
     print(table, end="")
-    if args.markdown:
-        _write_whole(args.markdown, table)
-    if args.json:
-        _write_whole(args.json, json.dumps(json_safe(result), indent=1, allow_nan=False) + "\n")
-    if args.plots:
-        for path in plots(result, args.plots):
+    if opts.markdown:
+        _write_whole(opts.markdown, table)
+    if opts.json:
+        _write_whole(opts.json, json.dumps(json_safe(result), indent=1, allow_nan=False) + "\n")
+    if opts.plots:
+        for path in plots(result, opts.plots):
             print(f"lhdyn evaluate: wrote {path}", file=sys.stderr)
     return 0

@@ -55,6 +55,7 @@ from torch import nn
 
 from . import quaternion as quat
 from . import state
+from .options import option
 from .baselines import body_accelerations, observed_start, window_estimate
 
 #: Order of the input components inside the feature vector (any subset keeps this order).
@@ -71,32 +72,41 @@ PRIORS = ("none", "physics")
 class ModelConfig:
     """Everything needed to rebuild a model (stored whole in every checkpoint).
 
+    The fields declared with :func:`~lhdyn_ros.options.option` are ``lhdyn train``'s model flags
+    (``--encoder`` ...); the layer sizes come from a :func:`preset`, ``dt`` from the dataset.
+
     ``encoder_sizes``: TCN channels per level / LSTM-GRU hidden size per layer / MLP layer widths.
     ``decoder_sizes``: hidden widths of the MLP decoder (a final linear layer maps to the outputs).
     """
 
-    encoder: str = "tcn"
-    predictor: str = "decoupled"
-    history: int = state.HISTORY
-    inputs: tuple = INPUT_ORDER
+    encoder: str = option("tcn", "encoder type", choices=ENCODERS)
+    predictor: str = option("decoupled", "predictor type", choices=PREDICTORS)
+    history: int = option(state.HISTORY, "history length H, steps", minimum=1, metavar="H")
+    inputs: tuple = option(INPUT_ORDER, "input components, a subset of v,q,w,u", metavar="LIST")
     encoder_sizes: tuple = (512, 256, 256)
     decoder_sizes: tuple = (512, 256, 256)
     kernel_size: int = 3
     dropout: float = 0.0
     leaky_slope: float = 0.01
     #: how δq composes with q_t (decoupled, multi-head): "world" q' = δq ⊗ q, "body" q' = q ⊗ δq
-    attitude_frame: str = "world"
+    attitude_frame: str = option("world", "δq composition: world q'=δq⊗q or body q'=q⊗δq (see docs/training.md)",
+                                 choices=FRAMES)
     #: frame of the velocity input and increment: "world" (the paper's) or "body" (see the module doc)
-    velocity_frame: str = "world"
+    velocity_frame: str = option("world", "velocity input and Δv: world (the paper's) or body with gravity "
+                                 "added (see docs/training.md)", choices=FRAMES)
     #: add the first-order increment of the body rates to δq, q' = q ⊗ (1 + (0, ω̄ dt / 2) + raw): "none",
     #: "last" (ω̄ = ω_t, the attitude window's last rates) or "midpoint" (ω̄ = (ω_t + ω̂_{t+1}) / 2)
-    rate_prior: str = "none"
+    rate_prior: str = option("none", "add the first-order body-rate increment (0, ω̄ dt/2) to δq: none, last or "
+                             "midpoint rates (needs --attitude-frame body)", choices=RATE_PRIORS)
     #: model step, s (the dataset's grid); used by ``velocity_frame="body"``, ``rate_prior`` and ``prior``
     dt: float = state.DT
     #: "physics": the velocity network learns the residual of the fitted nominal model (module doc)
-    prior: str = "none"
+    prior: str = option("none", "physics: the velocity network learns the residual of the nominal physics model "
+                        "fitted on the training flights (needs --velocity-frame body; see docs/training.md)",
+                        choices=PRIORS)
     #: the physics prior adds the disturbance estimated from the forecast's history window (module doc)
-    observer: bool = False
+    observer: bool = option(False, "the physics prior adds the disturbance estimated from each forecast's "
+                            "history window (needs --prior physics; see docs/training.md)")
 
     def __post_init__(self):
         self.inputs = tuple(c for c in INPUT_ORDER if c in tuple(self.inputs))

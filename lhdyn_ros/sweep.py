@@ -4,7 +4,8 @@ A study file (YAML, see ``studies/``) names the trials; each trial is one ``lhdy
 (:func:`lhdyn_ros.train.train`) followed by one ``lhdyn evaluate`` (:func:`lhdyn_ros.evaluate.evaluate_models`)
 of its best checkpoint on the study's split, horizon, stride and protocols, with torch using the trial's CPUs.
 
-Study keys (every option name is a :class:`lhdyn_ros.train.TrainConfig` field):
+Study keys (every option name is an ``lhdyn train`` flag without ``--``: an option of
+:class:`lhdyn_ros.train.TrainConfig`):
 
 - ``name``, ``table`` (the report layout: ``history_unroll``, ``predictors`` or ``inputs``), ``description``;
 - ``fixed``: options of every trial; ``grid``: option -> list, crossed; ``cases``: a list of option dicts,
@@ -31,23 +32,25 @@ import json
 import os
 import sys
 import time
-from dataclasses import fields
 from pathlib import Path
 
-from . import files
+from . import files, options
 from .errors import DataError, LhdynError, UsageError
 
 TABLES = ("history_unroll", "predictors", "inputs")
 _STUDY_KEYS = {"name", "table", "description", "fixed", "grid", "cases", "exclude", "parametrisations",
                "adjust", "budgets", "evaluation"}
-_EVAL_DEFAULTS = {"split": "test", "horizon": 60, "protocols": ["paper", "coupled"], "stride": 1, "batch": 1024}
+#: the ``evaluation`` keys of a study that are :class:`lhdyn_ros.evaluate.EvalConfig` options (their
+#: defaults are its); ``protocols`` lists the protocols each trial is scored under (default both)
+_EVAL_OPTIONS = ("split", "horizon", "stride", "batch")
+_PROTOCOLS = ("paper", "coupled")
 #: options a study may not set: they come from the command line
 _RESERVED = {"dataset", "out"}
 
 
 def _train_fields() -> set:
     from .train import TrainConfig
-    return {f.name for f in fields(TrainConfig)} - _RESERVED
+    return set(options.names(TrainConfig)) - _RESERVED
 
 
 # ------------------------------------------------------------------------------------------------ study
@@ -72,7 +75,7 @@ def load_study(path, budget: str = "cpu") -> dict:
         raise DataError(f"unknown study keys {sorted(unknown)}", path, hint=f"known: {sorted(_STUDY_KEYS)}")
     allowed = _train_fields()
 
-    def options(d, where):
+    def study_options(d, where):
         if d is None:
             return {}
         if not isinstance(d, dict):
@@ -80,7 +83,7 @@ def load_study(path, budget: str = "cpu") -> dict:
         bad = set(d) - allowed
         if bad:
             raise DataError(f"{where}: unknown option(s) {sorted(bad)}", path,
-                            hint="options are lhdyn train's (TrainConfig fields, e.g. encoder, history, unroll)")
+                            hint="options are lhdyn train's (its flags without --, e.g. encoder, history, unroll)")
         return dict(d)
 
     table = doc.get("table")
@@ -93,31 +96,39 @@ def load_study(path, budget: str = "cpu") -> dict:
     seeds = bud.pop("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
         raise DataError(f"budgets.{budget}.seeds must be a non-empty list of integers", path)
-    evaluation = dict(_EVAL_DEFAULTS)
+    from .evaluate import EvalConfig
+    from .train import TrainConfig
+
+    defaults = options.values(EvalConfig())
+    evaluation = {**{k: defaults[k] for k in _EVAL_OPTIONS}, "protocols": list(_PROTOCOLS)}
     evaluation.update(doc.get("evaluation") or {})
     evaluation.update(bud.pop("evaluation", None) or {})
-    bad = set(evaluation) - set(_EVAL_DEFAULTS)
-    if bad or not set(evaluation["protocols"]) <= {"paper", "coupled"} or not evaluation["protocols"]:
+    bad = set(evaluation) - {*_EVAL_OPTIONS, "protocols"}
+    if bad or not set(evaluation["protocols"]) <= set(_PROTOCOLS) or not evaluation["protocols"]:
         raise DataError(f"evaluation: unknown keys {sorted(bad)} or protocols {evaluation['protocols']}", path,
-                        hint=f"keys {sorted(_EVAL_DEFAULTS)}, protocols from [paper, coupled]")
-    bud = options(bud, f"budgets.{budget}")
-    fixed = options(doc.get("fixed"), "fixed")
-    grid = options(doc.get("grid"), "grid")
+                        hint=f"keys {sorted([*_EVAL_OPTIONS, 'protocols'])}, protocols from [paper, coupled]")
+    try:
+        _eval_config(evaluation)
+    except (UsageError, TypeError) as exc:
+        raise DataError(f"evaluation: {exc}", path) from None
+    bud = study_options(bud, f"budgets.{budget}")
+    fixed = study_options(doc.get("fixed"), "fixed")
+    grid = study_options(doc.get("grid"), "grid")
     for k, v in grid.items():
         if not isinstance(v, list) or not v:
             raise DataError(f"grid.{k} must be a non-empty list", path)
     cases = doc.get("cases") or [{}]
     if not isinstance(cases, list):
         raise DataError("cases must be a list of option mappings", path)
-    cases = [options(c, f"cases[{i}]") for i, c in enumerate(cases)]
-    excludes = [options(e, f"exclude[{i}]") for i, e in enumerate(doc.get("exclude") or [])]
+    cases = [study_options(c, f"cases[{i}]") for i, c in enumerate(cases)]
+    excludes = [study_options(e, f"exclude[{i}]") for i, e in enumerate(doc.get("exclude") or [])]
     params = doc.get("parametrisations") or {"default": {}}
-    params = {str(n): options(p, f"parametrisations.{n}") for n, p in params.items()}
+    params = {str(n): study_options(p, f"parametrisations.{n}") for n, p in params.items()}
     adjust = []
     for i, a in enumerate(doc.get("adjust") or []):
         if not isinstance(a, dict) or set(a) != {"when", "set"}:
             raise DataError(f"adjust[{i}] must have exactly 'when' and 'set'", path)
-        adjust.append((options(a["when"], f"adjust[{i}].when"), options(a["set"], f"adjust[{i}].set")))
+        adjust.append((study_options(a["when"], f"adjust[{i}].when"), study_options(a["set"], f"adjust[{i}].set")))
 
     def matches(opts, cond):
         return all(opts.get(k) in (v if isinstance(v, list) else [v]) for k, v in cond.items())
@@ -136,6 +147,10 @@ def load_study(path, budget: str = "cpu") -> dict:
                         if matches(opts, cond):
                             opts.update(extra)
                     key = trial_key(pname, opts)
+                    try:  # options that do not go together fail here, not hours into the sweep
+                        options.build(TrainConfig, {**opts, "dataset": "", "out": ""})
+                    except (UsageError, TypeError) as exc:
+                        raise DataError(f"trial {key}: {exc}", path, hint="fix the study's options") from None
                     if key in seen:
                         raise DataError(f"two trials have the same options ({key})", path,
                                         hint="remove the duplicate grid value or case")
@@ -153,14 +168,21 @@ def load_study(path, budget: str = "cpu") -> dict:
 def trial_key(parametrisation: str, opts: dict) -> str:
     """A readable unique name: ``paper-tcn-decoupled-H20-U10-vqwu-s0`` (+ a hash of any other options)."""
     from .train import TrainConfig
-    d = TrainConfig(dataset="", out="")
-    g = lambda k: opts.get(k, getattr(d, k))  # noqa: E731
-    inputs = "".join(c.strip() for c in str(g("inputs")).split(","))
-    key = f"{parametrisation}-{g('encoder')}-{g('predictor')}-H{g('history')}-U{g('unroll')}-{inputs}-s{g('seed')}"
-    return key
+    g = {**options.values(TrainConfig(dataset="", out="")), **opts}
+    inputs = options.shown(g["inputs"]).replace(",", "").replace(" ", "")
+    return f"{parametrisation}-{g['encoder']}-{g['predictor']}-H{g['history']}-U{g['unroll']}-{inputs}-s{g['seed']}"
 
 
 # ------------------------------------------------------------------------------------------------ trial
+def _eval_config(evaluation: dict):
+    """The :class:`lhdyn_ros.evaluate.EvalConfig` of a study's ``evaluation`` (no baselines)."""
+    from .evaluate import EvalConfig
+
+    protocols = evaluation["protocols"]
+    return EvalConfig(**{k: evaluation[k] for k in _EVAL_OPTIONS}, baselines=(),
+                      protocol="both" if len(set(protocols)) == 2 else protocols[0])
+
+
 def _compact(result: dict) -> dict:
     """Metrics per protocol without the per-step curves (kept for the overall numbers only)."""
     return {k: v for k, v in result.items() if k != "per_step"}
@@ -187,15 +209,13 @@ def run_trial(spec: dict, ctx: dict, threads: int, log=None) -> dict:
             logf.write(msg + "\n")
             logf.flush()
         t0 = time.time()
-        cfg = TrainConfig(dataset=ctx["dataset"], out=str(run_dir), **spec["train"])
+        cfg = options.build(TrainConfig, {**spec["train"], "dataset": ctx["dataset"], "out": str(run_dir)})
         summary = train(cfg, resume=resumed, quiet=True, log=tlog)
         t1 = time.time()
         ev = ctx["evaluation"]
         protocols = ev["protocols"]
         result = evaluate_models(ctx["dataset"], [str(run_dir / "model.pt")], labels=[spec["key"]],
-                                 protocol="both" if len(protocols) == 2 else protocols[0], baselines=(),
-                                 split=ev["split"], horizon=ev["horizon"], stride=ev["stride"], batch=ev["batch"],
-                                 progress=False)
+                                 cfg=_eval_config(ev), progress=False)
         t2 = time.time()
         tlog(f"evaluated in {t2 - t1:.1f} s")
     by_protocol = {}

@@ -8,13 +8,14 @@ Reads ``SWEEP/study.json``, ``SWEEP/results/*.json`` and ``SWEEP/failed/*.json``
 """
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from . import files, paper_results as P
+from . import files, options, paper_results as P
 from .errors import DataError
 
 ENC_NAME = {"mlp": "MLP", "lstm": "LSTM", "gru": "GRU", "tcn": "TCN"}
@@ -44,8 +45,15 @@ def load_sweep(path) -> dict:
     return {"dir": str(root), "study": study, "records": records, "failed": failed, "missing": missing}
 
 
-def _opt(record, name, default):
-    return record["train"].get(name, default)
+@functools.cache
+def _train_defaults() -> dict:
+    from .train import TrainConfig
+    return options.values(TrainConfig(dataset="", out=""))
+
+
+def _opt(record, name):
+    """A trial's ``lhdyn train`` option: the study's value, else the option's default."""
+    return record["train"].get(name, _train_defaults()[name])
 
 
 def _inputs_row(inputs: str) -> str:
@@ -153,10 +161,10 @@ def _header(sweep) -> list:
              f"Evaluation: {st['evaluation']['horizon']} steps on the `{st['evaluation']['split']}` flights, "
              f"windows every {st['evaluation']['stride']} steps."]
     if recs:
-        tr = recs[0]["train"]
+        first = recs[0]
         seeds = sorted({r["seed"] for r in recs})
-        lines[-1] += (f" Training: preset `{tr.get('preset', 'compact')}`, {tr.get('iterations')} iterations at batch "
-                      f"{tr.get('batch', 512)}, seeds {seeds} (mean ± std over seeds; no ± with one seed).")
+        lines[-1] += (f" Training: preset `{_opt(first, 'preset')}`, {first['train'].get('iterations')} iterations "
+                      f"at batch {_opt(first, 'batch')}, seeds {seeds} (mean ± std over seeds; no ± with one seed).")
     lines.append("")
     return lines
 
@@ -175,7 +183,7 @@ def section_history_unroll(sweep, orderings: list) -> list:
     lines = _header(sweep)
     lines.append("Cells: ours, mean ± std; in parentheses the paper's PI-TCN / NeuroBEM value. "
                  "δv [m²/s²], δq [rad].")
-    keyfn = lambda r: (_opt(r, "encoder", "tcn"), _opt(r, "history", 20), _opt(r, "unroll", 10))  # noqa: E731
+    keyfn = lambda r: (_opt(r, "encoder"), _opt(r, "history"), _opt(r, "unroll"))  # noqa: E731
     for param in _params(sweep):
         for prot in _protocols(sweep):
             stats = {m: _group(recs, param, prot, keyfn, m) for m in ("dv", "dq")}
@@ -218,7 +226,7 @@ def section_predictors(sweep, orderings: list) -> list:
     lines = _header(sweep)
     lines.append("Test flights ordered by mean speed; cells: ours, mean ± std over seeds. The paper's rows are "
                  "other trajectories (below). δv [m²/s²], δq [rad].")
-    keyfn = lambda r: _opt(r, "predictor", "decoupled")  # noqa: E731
+    keyfn = lambda r: _opt(r, "predictor")  # noqa: E731
     flights = _flights(recs)
     for param in _params(sweep):
         for prot in _protocols(sweep):
@@ -262,7 +270,7 @@ def section_inputs(sweep, orderings: list) -> list:
     lines.append("u is always an input. Cells: ours, mean ± std; in parentheses the paper's PI-TCN / NeuroBEM "
                  "value where it reports one (its table gives each predictor's error for the rows whose inputs "
                  "contain that quantity). δv [m²/s²], δω [rad²/s²], δq [rad].")
-    keyfn = lambda r: _inputs_row(_opt(r, "inputs", "v,q,w,u"))  # noqa: E731
+    keyfn = lambda r: _inputs_row(options.shown(_opt(r, "inputs")))  # noqa: E731
     mark = lambda row, c: "✓" if c in row else "✗"  # noqa: E731
     for param in _params(sweep):
         for prot in _protocols(sweep):
@@ -337,7 +345,7 @@ def plots(sweeps, out_dir) -> list:
     for sw in sweeps:
         if sw["study"]["table"] != "history_unroll" or not sw["records"]:
             continue
-        keyfn = lambda r: (_opt(r, "encoder", "tcn"), _opt(r, "history", 20), _opt(r, "unroll", 10))  # noqa: E731
+        keyfn = lambda r: (_opt(r, "encoder"), _opt(r, "history"), _opt(r, "unroll"))  # noqa: E731
         for param in _params(sw):
             for prot in _protocols(sw):
                 fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))

@@ -21,7 +21,7 @@ import math
 import sys
 import time
 import argparse
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +32,7 @@ from .data.flight import Dataset
 from .data.windows import WindowSet
 from .engine import check_weights
 from .errors import ModelError, TrainingError, UsageError
-from .model import (ENCODERS, FRAMES, PREDICTORS, PRESETS, PRIORS, RATE_PRIORS, ModelConfig, build_model, describe,
-                    preset)
+from .model import ENCODERS, PRESETS, ModelConfig, build_model, describe, preset
 from .options import flag, option
 from .state import Q, V, W
 
@@ -44,27 +43,17 @@ LOSSES = ("mse", "log")
 
 @dataclass
 class TrainConfig:
-    """The options of a training run (``lhdyn train``'s flags are generated from these fields)."""
+    """The options of a training run (``lhdyn train``'s flags are generated from these fields).
+
+    ``model`` holds the model options (``--encoder``, ``--history`` ...: the option fields of
+    :class:`~lhdyn_ros.model.ModelConfig`); the layer sizes come from ``preset``, the step from the dataset.
+    """
 
     dataset: str = option(help="dataset directory (from lhdyn bag2dataset)", metavar="DIR")
     out: str = option(help="run directory: model.pt (best), last.pt (for --resume)", metavar="RUN")
     preset: str = option("compact", "layer sizes", choices=PRESETS)
-    encoder: str = option(ModelConfig.encoder, "encoder type", choices=ENCODERS)
-    predictor: str = option(ModelConfig.predictor, "predictor type", choices=PREDICTORS)
-    history: int = option(ModelConfig.history, "history length H, steps", minimum=1, metavar="H")
+    model: ModelConfig = field(default_factory=ModelConfig)
     unroll: int = option(10, "multi-step loss horizon U, steps", minimum=1, metavar="U")
-    inputs: str = option(",".join(ModelConfig.inputs), "input components, a subset of v,q,w,u", metavar="LIST")
-    attitude_frame: str = option(ModelConfig.attitude_frame, "δq composition: world q'=δq⊗q or body q'=q⊗δq "
-                                 "(see docs/training.md)", choices=FRAMES)
-    velocity_frame: str = option(ModelConfig.velocity_frame, "velocity input and Δv: world (the paper's) or body "
-                                 "with gravity added (see docs/training.md)", choices=FRAMES)
-    rate_prior: str = option(ModelConfig.rate_prior, "add the first-order body-rate increment (0, ω̄ dt/2) to δq: "
-                             "none, last or midpoint rates (needs --attitude-frame body)", choices=RATE_PRIORS)
-    prior: str = option(ModelConfig.prior, "physics: the velocity network learns the residual of the nominal "
-                        "physics model fitted on the training flights (needs --velocity-frame body; see "
-                        "docs/training.md)", choices=PRIORS)
-    observer: bool = option(ModelConfig.observer, "the physics prior adds the disturbance estimated from each "
-                            "forecast's history window (needs --prior physics; see docs/training.md)")
     detach_attitude: bool = option(False, "velocity errors do not train the attitude network (q detached where "
                                    "the velocity network reads it)")
     init: str | None = option(None, "fine-tune from this checkpoint ('bundled': the bundled model); its model "
@@ -88,21 +77,24 @@ class TrainConfig:
     valid_windows: int = option(4096, "validation windows (evenly spaced over the valid flights)", minimum=1,
                                 metavar="N")
 
-    def model_config(self, dt: float):
-        return preset(self.preset, encoder=self.encoder, predictor=self.predictor, history=self.history,
-                      inputs=tuple(c.strip() for c in self.inputs.split(",") if c.strip()),
-                      attitude_frame=self.attitude_frame, velocity_frame=self.velocity_frame,
-                      rate_prior=self.rate_prior, prior=self.prior, observer=self.observer, dt=dt)
+    def model_config(self, dt: float) -> ModelConfig:
+        """The model this run builds: the preset's layer sizes with the options of ``model``, step ``dt``."""
+        return preset(self.preset, **options.values(self.model), dt=dt)
 
+    def to_dict(self) -> dict:
+        """Plain containers (train_config.json, the training state of last.pt)."""
+        return {**asdict(self), "model": self.model.to_dict()}
 
-#: TrainConfig fields that define the model: with ``init`` they come from the checkpoint
-_MODEL_FIELDS = ("encoder", "predictor", "history", "inputs", "attitude_frame", "velocity_frame", "rate_prior",
-                 "prior", "observer")
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        """Inverse of :meth:`to_dict`; TypeError, KeyError or ValueError for a record of another version."""
+        return cls(**{**d, "model": ModelConfig.from_dict(dict(d["model"]))})
 
 
 def _init_from(cfg: TrainConfig, dt: float):
-    """``(model config, state_dict, path)`` of the ``init`` checkpoint; options given that disagree with it,
-    or a different step ``dt``, are refused."""
+    """``(model config, state_dict, path)`` of the ``init`` checkpoint; model options given that disagree
+    with it (the records differ where ``cfg.model`` is not the default), or a different step ``dt``, are
+    refused."""
     from . import resources
 
     path = resources.bundled_model() if cfg.init == "bundled" else Path(cfg.init)
@@ -111,23 +103,15 @@ def _init_from(cfg: TrainConfig, dt: float):
         mcfg = ModelConfig.from_dict(blob["config"])
     except (KeyError, TypeError, ValueError) as exc:
         raise TrainingError(f"its model config is unusable ({exc})", str(path), hint="use another --init") from exc
-    defaults = TrainConfig(dataset="", out="")
-    for field in _MODEL_FIELDS:
-        given, saved = getattr(cfg, field), getattr(mcfg, field)
-        if field == "inputs":
-            given, saved = tuple(c.strip() for c in given.split(",") if c.strip()), tuple(saved)
-            default = tuple(defaults.inputs.split(","))
-        else:
-            default = getattr(defaults, field)
-        if given != default and given != saved:
-            raise UsageError(f"{flag(field)} {getattr(cfg, field)} disagrees with the checkpoint's {saved}",
-                             str(path), hint="drop the option: --init takes the model from the checkpoint")
+    given, saved, default = (options.values(c) for c in (cfg.model, mcfg, ModelConfig()))
+    for name, value in given.items():
+        if value != default[name] and value != saved[name]:
+            raise UsageError(f"{flag(name)} {options.shown(value)} disagrees with the checkpoint's "
+                             f"{options.shown(saved[name])}", str(path),
+                             hint="drop the option: --init takes the model from the checkpoint")
     if abs(mcfg.dt - dt) > 1e-9:
         raise TrainingError(f"the checkpoint's step is {mcfg.dt} s, the dataset's {dt} s", str(path),
                             hint="convert the dataset with `lhdyn bag2dataset --rate` to the checkpoint's rate")
-    for field in _MODEL_FIELDS:  # the run records the model it trains
-        value = getattr(mcfg, field)
-        setattr(cfg, field, ",".join(value) if field == "inputs" else value)
     return mcfg, blob["state_dict"], path
 
 
@@ -231,8 +215,8 @@ def _resume_state(blob, path: Path) -> dict:
     if rng.dtype != torch.uint8 or rng.dim() != 1:
         raise bad(f"'torch_rng' is a {rng.dtype} tensor of shape {tuple(rng.shape)}, not a byte state")
     try:
-        TrainConfig(**state["config"])
-    except TypeError as exc:
+        TrainConfig.from_dict(state["config"])
+    except (TypeError, KeyError, ValueError) as exc:
         raise bad(f"'config' does not fit this version ({exc})") from None
     return state
 
@@ -357,7 +341,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     if resume and last_path.is_file():
         blob = checkpoint.read_checkpoint(last_path)
         resumed = _resume_state(blob, last_path)
-        saved = TrainConfig(**resumed["config"])
+        saved = TrainConfig.from_dict(resumed["config"])
         if cfg.iterations is not None:  # --iterations extends (or shortens) the saved run
             saved.iterations = cfg.iterations
         saved.dataset, saved.out = cfg.dataset, cfg.out  # the given dataset must be the run's (checked below)
@@ -388,11 +372,12 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
             raise TrainingError(f"last.pt is damaged: its model config does not load ({exc})", str(last_path),
                                 hint="restore a good copy, or delete it to start the run over") from exc
         raise UsageError(str(exc), "model options") from exc
-    if cfg.detach_attitude and cfg.predictor != "decoupled":
+    cfg.model = mcfg  # the run records the model it trains
+    if cfg.detach_attitude and mcfg.predictor != "decoupled":
         raise UsageError("--detach-attitude separates the two networks of a decoupled predictor",
-                         f"--predictor {cfg.predictor}", hint="use --predictor decoupled or drop it")
-    train_ws = _windows(ds, "train", cfg.history, cfg.unroll)
-    valid_ws = _windows(ds, "valid", cfg.history, cfg.unroll)
+                         f"--predictor {mcfg.predictor}", hint="use --predictor decoupled or drop it")
+    train_ws = _windows(ds, "train", mcfg.history, cfg.unroll)
+    valid_ws = _windows(ds, "valid", mcfg.history, cfg.unroll)
     valid_index = np.unique(np.linspace(0, len(valid_ws) - 1, min(cfg.valid_windows, len(valid_ws))).astype(int))
     dt = mcfg.dt  # the model's step (the dataset's grid)
 
@@ -434,16 +419,16 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
         if val["loss"] < best:
             best = val["loss"]
             checkpoint.save_checkpoint(best_path, model, ds.rate_hz, data_info, scores)
-        train_state = {"step": step, "optimizer": opt.state_dict(), "config": asdict(cfg), "best": best,
+        train_state = {"step": step, "optimizer": opt.state_dict(), "config": cfg.to_dict(), "best": best,
                        "history": history, "torch_rng": torch.get_rng_state(),
                        "fingerprint": data_info["fingerprint"]}
         checkpoint.save_checkpoint(last_path, model, ds.rate_hz, data_info, scores, train_state)
 
     out.mkdir(parents=True, exist_ok=True)
-    files.write_json(out / "train_config.json", asdict(cfg))
+    files.write_json(out / "train_config.json", cfg.to_dict())
     try:
         if resumed is None:
-            val = validate(model, valid_ws, valid_index, cfg.history, dt, device, loss=cfg.loss,
+            val = validate(model, valid_ws, valid_index, mcfg.history, dt, device, loss=cfg.loss,
                            w_weight=cfg.w_weight)
             history.append({"step": 0, "train_loss": None, **val})
             save(val)
@@ -457,7 +442,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
             for g in opt.param_groups:
                 g["lr"] = lr * g["lr_scale"]
             rng = np.random.default_rng([cfg.seed, step])
-            value = train_step(model, opt, _to_torch(train_ws.sample(cfg.batch, rng), device), cfg.history, dt,
+            value = train_step(model, opt, _to_torch(train_ws.sample(cfg.batch, rng), device), mcfg.history, dt,
                                cfg.clip, cfg.loss, cfg.w_weight)
             if not math.isfinite(value):
                 if bar:
@@ -471,7 +456,7 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
             if step % 10 == 0:
                 curves.train(step, running, lr)
             if step % cfg.eval_every == 0 or step == cfg.iterations:
-                val = validate(model, valid_ws, valid_index, cfg.history, dt, device, loss=cfg.loss,
+                val = validate(model, valid_ws, valid_index, mcfg.history, dt, device, loss=cfg.loss,
                            w_weight=cfg.w_weight)
                 history.append({"step": step, "train_loss": running, **val})
                 save(val)

@@ -263,3 +263,29 @@ def test_regime_table_counts_each_baseline_set_and_pools_windows():
         pytest.approx((0.15 * 10 + 1.0 * 30) / 40)
     text = regimes.markdown(results, "train-mixture", summary_only=True)
     assert "| model | 2 of 3 | 1 of 3 | 0 of 3 |" in text and "| **all regimes** | 0.7875 /" in text
+
+
+def test_evaluate_flags_come_from_eval_config_and_the_library_takes_the_same_record(dataset, model_path):
+    """lhdyn evaluate's scoring flags are EvalConfig's options (each listed once, with its default), and
+    evaluate_models(cfg=EvalConfig(...)) scores what the command does."""
+    import argparse
+
+    from lhdyn_ros import evaluate as E, options
+    p = argparse.ArgumentParser()
+    E.add_arguments(p)
+    args = p.parse_args(["--model", "m.pt", "--dataset", "D"])
+    assert options.from_args(E.EvalConfig, args) == E.EvalConfig()
+    assert sorted(a.dest for a in p._actions if a.dest in options.values(E.EvalConfig())) == \
+        sorted(options.values(E.EvalConfig()))
+    text = " ".join(p.format_help().split())
+    assert "forecast steps (default 60)" in text and "windows per forecast batch (default 1024)" in text
+    cfg = options.from_args(E.EvalConfig, p.parse_args(["--model", "m", "--dataset", "D", "--baselines", "none"]))
+    assert cfg.baselines == ()
+    with pytest.raises(E.UsageError, match="unknown baseline"):
+        E.EvalConfig(baselines=("constant", "oracle"))
+    with pytest.raises(E.UsageError, match="--horizon"):
+        E.EvalConfig(horizon=0)
+    r = E.evaluate_models(dataset, [model_path], cfg=E.EvalConfig(horizon=10, stride=7, baselines="constant"),
+                          progress=False)
+    assert r["horizon"] == 10 and r["stride"] == 7 and [c["label"] for c in r["candidates"]][1:] == \
+        ["constant velocity"]

@@ -200,18 +200,18 @@ def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_env):
 
 
 def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
-    """A trial whose options lhdyn train refuses fails; the others finish; the report lists it."""
+    """A trial that lhdyn train refuses (windows longer than every flight) fails; the report lists it."""
     bad = STUDY.replace("exclude: [{history: 1, encoder: tcn}, {history: 20, encoder: mlp}]",
-                        "exclude: [{history: 20}]").replace("fixed: {predictor: decoupled,",
-                                                           "fixed: {predictor: decoupled, rate_prior: last,")
+                        "exclude: [{history: 20}]").replace("cases: [{history: 1, unroll: 1}",
+                                                           "cases: [{history: 1, unroll: 100000}")
     out = tmp_path / "sweep"
     r = _lhdyn(ray_env, "sweep", _study(tmp_path, bad), "--dataset", dataset, "--out", out, "--num-cpus", 2)
     assert r.returncode == 1, r.stderr[-3000:]
-    assert "[failed] paper-mlp-decoupled-H1-U1-vqwu-s0" in r.stderr and "rate_prior needs" in r.stderr
+    assert "[failed] paper-mlp-decoupled-H1-U100000-vqwu-s0" in r.stderr and "long enough" in r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["failed"]) == 2 and summary["finished"] == 0
     r = _lhdyn(ray_env, "sweep-report", out)
-    assert "Failed trials of `tiny_history`" in r.stdout and "rate_prior needs" in r.stdout
+    assert "Failed trials of `tiny_history`" in r.stdout and "long enough" in r.stdout
 
 
 @pytest.mark.parametrize("text, message", [
@@ -219,6 +219,8 @@ def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
     ("name: x\ntable: inputs\ngrid: {colour: [1]}\nbudgets: {cpu: {}}\n", "unknown option(s) ['colour']"),
     ("name: x\ntable: inputs\nbudgets: {paper: {}}\n", "no budget 'cpu'"),
     ("name: x\ntable: inputs\n: : :\n", "not valid YAML"),
+    ("name: x\ntable: inputs\nfixed: {rate_prior: last}\nbudgets: {cpu: {}}\n", "rate_prior needs attitude_frame"),
+    ("name: x\ntable: inputs\nevaluation: {horizon: 0}\nbudgets: {cpu: {}}\n", "--horizon: must be >= 1"),
 ])
 def test_bad_study_file_gives_one_line(dataset, tmp_path, text, message):
     from lhdyn_ros import cli

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from lhdyn_ros import checkpoint, cli, files
+from lhdyn_ros import checkpoint, cli, files, options
 from lhdyn_ros.data.flight import Dataset, write_dataset
 from lhdyn_ros.train import TrainConfig, learning_rate, train
 
@@ -25,7 +25,7 @@ def dataset(tmp_path_factory):
 
 
 def quiet_train(**kw):
-    return train(TrainConfig(**kw), quiet=True, log=lambda m: None)
+    return train(options.build(TrainConfig, kw), quiet=True, log=lambda m: None)
 
 
 def test_a_few_hundred_steps_lower_the_validation_loss(dataset, tmp_path):
@@ -185,19 +185,25 @@ def test_physics_prior_is_fitted_and_init_fine_tunes(dataset, tmp_path, capsys):
 
 
 def test_flags_come_from_the_config_fields(dataset, tmp_path, capsys):
-    """Every TrainConfig field is a flag with the dataclass default; --model (an evaluate flag) is refused."""
+    """Every TrainConfig option (the model's included) is a flag with the dataclass default, listed once;
+    --model (an evaluate flag) is refused."""
     import argparse
-    import dataclasses
 
     from lhdyn_ros import train as T
     p = argparse.ArgumentParser()
     T.add_arguments(p)
     args = p.parse_args(["--dataset", "D", "--out", "R"])
     cfg = T.TrainConfig(dataset="D", out="R")
-    assert all(getattr(args, f.name) == getattr(cfg, f.name) for f in dataclasses.fields(T.TrainConfig))
+    values = options.values(cfg)
+    assert {"encoder", "history", "inputs", "observer", "unroll", "lr"} <= set(values)
+    assert all(getattr(args, name) == value for name, value in values.items())
+    assert options.from_args(T.TrainConfig, args) == cfg
+    built = options.from_args(T.TrainConfig, p.parse_args(["--dataset", "D", "--out", "R", "--inputs", "u, v"]))
+    assert built.model.inputs == ("v", "u") and built.model == T.ModelConfig(inputs=("v", "u"))
     assert p.parse_args(["--dataset", "D", "--out", "R", "--encoder", "gru", "--history", "7"]).encoder == "gru"
     text = " ".join(p.format_help().split())
     assert "history length H, steps (default 20)" in text and "-1: 10% of the run (default -1)" in text
+    assert sorted(a.dest for a in p._actions if a.dest in values) == sorted(values)  # each listed once
     assert "--model" not in text and "(default 3000, or the saved run's on --resume)" in text
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path), "--model", "tcn"])
     assert "--model" in line and "--encoder" in line
