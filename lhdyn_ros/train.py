@@ -18,9 +18,10 @@ resumed run sees the same batches as an uninterrupted one.
 from __future__ import annotations
 
 import math
+import argparse
 import sys
 import time
-import argparse
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -328,69 +329,123 @@ class Curves:
             self.writer.close()
 
 
-def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print,
-          tensorboard: str | None = None) -> dict:
-    """Run (or resume) training; returns a summary dict. Raises LhdynError subclasses on bad input.
+# ------------------------------------------------------------------------------------------- the run
+# train() calls the steps in order: setup (start or resume), open_data, build (model and optimizer), loop
+# (evaluate and save every eval_every steps), and writes the summary. The steps share a Run.
 
-    ``tensorboard``: a directory for the curves (:class:`Curves`)."""
-    curves = Curves(tensorboard)  # first: a missing tensorboard package is reported before any work
+@dataclass
+class Run:
+    """One training run's state, shared by the steps of :func:`train`."""
+
+    cfg: TrainConfig
+    out: Path
+    log: Callable[[str], object]
+    resumed: dict | None = None  #: the checked last.pt being continued (its ``train`` entry checked)
+    init_state: dict | None = None  #: ``--init``'s weights
+    init_path: Path | None = None
+    ds: Dataset | None = None
+    train_ws: WindowSet | None = None
+    valid_ws: WindowSet | None = None
+    valid_index: np.ndarray | None = None
+    model: torch.nn.Module | None = None
+    opt: torch.optim.Optimizer | None = None
+    step: int = 0
+    best: float = math.inf
+    history: list = field(default_factory=list)
+
+    @property
+    def last_path(self) -> Path:
+        return self.out / "last.pt"
+
+    @property
+    def best_path(self) -> Path:
+        return self.out / "model.pt"
+
+    @property
+    def dt(self) -> float:
+        return self.cfg.model.dt
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device(self.cfg.device)
+
+    def data_info(self) -> dict:
+        """The dataset entry of the checkpoints."""
+        return {"fingerprint": self.ds.fingerprint(), "path": str(Path(self.cfg.dataset).resolve()),
+                "train_flights": list(self.train_ws.names), "valid_flights": list(self.valid_ws.names)}
+
+    def stopped(self, what: str, kept: int) -> TrainingError:
+        return TrainingError(f"{what}; stopped, the last good checkpoint (step {kept}) is kept in "
+                             f"{self.last_path} and {self.best_path}", str(self.out),
+                             hint="lower --lr or check the dataset, then --resume")
+
+
+def setup(cfg: TrainConfig, resume: bool, log) -> Run:
+    """A new run of ``cfg``, or, with ``resume`` and a ``RUN/last.pt``, that run continued: its saved
+    options win except ``--iterations`` (and the dataset path, checked against the run's fingerprint)."""
     out = Path(cfg.out)
-    last_path, best_path = out / "last.pt", out / "model.pt"
-    resumed = None
     files.clean_stale(out)
-    if resume and last_path.is_file():
-        blob = checkpoint.read_checkpoint(last_path)
-        resumed = _resume_state(blob, last_path)
-        saved = TrainConfig.from_dict(resumed["config"])
+    run = Run(cfg, out, log)
+    if resume and run.last_path.is_file():
+        blob = checkpoint.read_checkpoint(run.last_path)
+        state = _resume_state(blob, run.last_path)
+        saved = TrainConfig.from_dict(state["config"])
         if cfg.iterations is not None:  # --iterations extends (or shortens) the saved run
             saved.iterations = cfg.iterations
-        saved.dataset, saved.out = cfg.dataset, cfg.out  # the given dataset must be the run's (checked below)
-        cfg = saved
+        saved.dataset, saved.out = cfg.dataset, cfg.out
+        run.cfg, run.resumed = saved, blob
     elif resume:
-        log(f"lhdyn train: no {last_path} to resume from, starting a new run")
-    if cfg.iterations is None:
-        cfg.iterations = DEFAULT_ITERATIONS
-
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        log(f"lhdyn train: no {run.last_path} to resume from, starting a new run")
+    if run.cfg.iterations is None:
+        run.cfg.iterations = DEFAULT_ITERATIONS
+    if run.cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise UsageError("CUDA requested but not available", "--device", hint="use --device cpu")
-    device = torch.device(cfg.device)
-    ds = Dataset.open(cfg.dataset)
-    if resumed is not None and resumed.get("fingerprint") != ds.fingerprint():
+    return run
+
+
+def open_data(run: Run) -> None:
+    """The dataset (the run's own when resuming) and the model config it trains: the resumed run's, the
+    ``--init`` checkpoint's or the options' at the dataset's step; then the training and validation windows."""
+    cfg = run.cfg
+    run.ds = ds = Dataset.open(cfg.dataset)
+    if run.resumed is not None and run.resumed["train"].get("fingerprint") != ds.fingerprint():
         raise TrainingError("not the dataset this run was trained on, or it changed since (fingerprint "
-                            f"{ds.fingerprint()}, the run's {resumed.get('fingerprint')})", cfg.dataset,
-                            hint="resume with the run's dataset or start a new --out")
-    init_state = None
+                            f"{ds.fingerprint()}, the run's {run.resumed['train'].get('fingerprint')})",
+                            cfg.dataset, hint="resume with the run's dataset or start a new --out")
     try:
-        if resumed is not None:  # the run's own model, whole (also when it was started with --init)
-            mcfg = ModelConfig.from_dict(blob["config"])
-        elif cfg.init:
-            mcfg, init_state, init_path = _init_from(cfg, ds.dt)
-        else:
-            mcfg = cfg.model_config(ds.dt)
+        if run.resumed is not None:  # the run's own model, whole (also when it was started with --init)
+            cfg.model = ModelConfig.from_dict(run.resumed["config"])
+        elif not cfg.init:
+            cfg.model = cfg.model_config(ds.dt)
     except (ValueError, TypeError, KeyError) as exc:
-        if resumed is not None:
-            raise TrainingError(f"last.pt is damaged: its model config does not load ({exc})", str(last_path),
+        if run.resumed is not None:
+            raise TrainingError(f"last.pt is damaged: its model config does not load ({exc})", str(run.last_path),
                                 hint="restore a good copy, or delete it to start the run over") from exc
         raise UsageError(str(exc), "model options") from exc
-    cfg.model = mcfg  # the run records the model it trains
-    if cfg.detach_attitude and mcfg.predictor != "decoupled":
+    if cfg.init and run.resumed is None:
+        cfg.model, run.init_state, run.init_path = _init_from(cfg, ds.dt)
+    if cfg.detach_attitude and cfg.model.predictor != "decoupled":
         raise UsageError("--detach-attitude separates the two networks of a decoupled predictor",
-                         f"--predictor {mcfg.predictor}", hint="use --predictor decoupled or drop it")
-    train_ws = _windows(ds, "train", mcfg.history, cfg.unroll)
-    valid_ws = _windows(ds, "valid", mcfg.history, cfg.unroll)
-    valid_index = np.unique(np.linspace(0, len(valid_ws) - 1, min(cfg.valid_windows, len(valid_ws))).astype(int))
-    dt = mcfg.dt  # the model's step (the dataset's grid)
+                         f"--predictor {cfg.model.predictor}", hint="use --predictor decoupled or drop it")
+    run.train_ws = _windows(ds, "train", cfg.model.history, cfg.unroll)
+    run.valid_ws = _windows(ds, "valid", cfg.model.history, cfg.unroll)
+    n = len(run.valid_ws)
+    run.valid_index = np.unique(np.linspace(0, n - 1, min(cfg.valid_windows, n)).astype(int))
 
+
+def build(run: Run) -> None:
+    """The model and its optimizer: fresh (seeded), from ``--init``'s weights, with the physics prior fitted
+    on the training flights, or restored from the resumed ``last.pt`` (weights, optimizer, RNG, progress)."""
+    cfg, ds, log = run.cfg, run.ds, run.log
     torch.manual_seed(cfg.seed)
-    model = build_model(mcfg).to(device)
+    run.model = model = build_model(cfg.model).to(run.device)
     model.detach_attitude = bool(cfg.detach_attitude)
-    opt = torch.optim.AdamW(param_groups(model, cfg.out_lr_scale), lr=cfg.lr, betas=(0.9, 0.999),
-                            weight_decay=cfg.weight_decay)
-    step, best, history = 0, math.inf, []
-    if init_state is not None:
-        model.load_state_dict(init_state)
-        log(f"lhdyn train: fine-tuning from {init_path}")
-    if mcfg.prior == "physics" and resumed is None:
+    run.opt = torch.optim.AdamW(param_groups(model, cfg.out_lr_scale), lr=cfg.lr, betas=(0.9, 0.999),
+                                weight_decay=cfg.weight_decay)
+    if run.init_state is not None:
+        model.load_state_dict(run.init_state)
+        log(f"lhdyn train: fine-tuning from {run.init_path}")
+    if cfg.model.prior == "physics" and run.resumed is None:
         from .baselines import fit_physics
         try:
             params = fit_physics(ds.flights("train"), ds.dt)
@@ -398,84 +453,101 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
             raise TrainingError(f"cannot fit the physics prior: {exc}", cfg.dataset) from exc
         model.set_physics_prior(params)
         log(f"lhdyn train: physics prior fitted on {len(ds.flights('train'))} training flights")
-    if resumed is not None:
-        _restore(model, opt, blob, resumed, last_path)
-        step, best, history = int(resumed["step"]), float(resumed["best"]), list(resumed["history"])
-        log(f"lhdyn train: resuming {out} at step {step}/{cfg.iterations}")
+    if run.resumed is not None:
+        state = run.resumed["train"]
+        _restore(model, run.opt, run.resumed, state, run.last_path)
+        run.step, run.best, run.history = int(state["step"]), float(state["best"]), list(state["history"])
+        log(f"lhdyn train: resuming {run.out} at step {run.step}/{cfg.iterations}")
     log(f"lhdyn train: {describe(model)}")
-    log(f"lhdyn train: {len(train_ws)} training windows from {len(train_ws.names)} flights, "
-        f"{len(valid_index)} validation windows from {len(valid_ws.names)} flights, dt {dt:g} s")
-    data_info = {"fingerprint": ds.fingerprint(), "path": str(Path(cfg.dataset).resolve()),
-                 "train_flights": list(train_ws.names), "valid_flights": list(valid_ws.names)}
+    log(f"lhdyn train: {len(run.train_ws)} training windows from {len(run.train_ws.names)} flights, "
+        f"{len(run.valid_index)} validation windows from {len(run.valid_ws.names)} flights, dt {run.dt:g} s")
 
-    def save(val: dict):
-        nonlocal best
-        if not (math.isfinite(val["loss"]) and weights_finite(model)):
-            kept = history[-2]["step"] if len(history) > 1 else 0
-            raise TrainingError(f"weights or validation loss became non-finite by step {step}; stopped, the "
-                                f"last good checkpoint (step {kept}) is kept in {last_path} and {best_path}",
-                                str(out), hint="lower --lr or check the dataset, then --resume")
-        scores = {"step": step, **val}
-        if val["loss"] < best:
-            best = val["loss"]
-            checkpoint.save_checkpoint(best_path, model, ds.rate_hz, data_info, scores)
-        train_state = {"step": step, "optimizer": opt.state_dict(), "config": cfg.to_dict(), "best": best,
-                       "history": history, "torch_rng": torch.get_rng_state(),
-                       "fingerprint": data_info["fingerprint"]}
-        checkpoint.save_checkpoint(last_path, model, ds.rate_hz, data_info, scores, train_state)
 
-    out.mkdir(parents=True, exist_ok=True)
-    files.write_json(out / "train_config.json", cfg.to_dict())
+def evaluate(run: Run, train_loss: float | None) -> dict:
+    """Validate the current weights, append them to the run's history and checkpoint them (:func:`save`)."""
+    cfg = run.cfg
+    val = validate(run.model, run.valid_ws, run.valid_index, cfg.model.history, run.dt, run.device,
+                   loss=cfg.loss, w_weight=cfg.w_weight)
+    run.history.append({"step": run.step, "train_loss": train_loss, **val})
+    save(run, val)
+    return val
+
+
+def save(run: Run, val: dict) -> None:
+    """``RUN/last.pt`` (weights, optimizer and RNG state, progress) and, when ``val`` is the best so far,
+    ``RUN/model.pt``; a non-finite validation loss or weight stops the run and keeps the last good files."""
+    if not (math.isfinite(val["loss"]) and weights_finite(run.model)):
+        kept = run.history[-2]["step"] if len(run.history) > 1 else 0
+        raise run.stopped(f"weights or validation loss became non-finite by step {run.step}", kept)
+    scores, info, rate = {"step": run.step, **val}, run.data_info(), run.ds.rate_hz
+    if val["loss"] < run.best:
+        run.best = val["loss"]
+        checkpoint.save_checkpoint(run.best_path, run.model, rate, info, scores)
+    state = {"step": run.step, "optimizer": run.opt.state_dict(), "config": run.cfg.to_dict(), "best": run.best,
+             "history": run.history, "torch_rng": torch.get_rng_state(), "fingerprint": info["fingerprint"]}
+    checkpoint.save_checkpoint(run.last_path, run.model, rate, info, scores, state)
+
+
+def loop(run: Run, curves: Curves, quiet: bool) -> float:
+    """Iterate from the run's step to ``cfg.iterations``: learning rate, one :func:`train_step` on
+    ``default_rng([seed, step])``'s batch, validation and checkpoints every ``eval_every`` steps and at the
+    end. Returns the seconds it took."""
+    cfg, model, opt = run.cfg, run.model, run.opt
+    bar = _progress(cfg.iterations, run.step, quiet)
+    model.train()
+    t0, running = time.time(), None
     try:
-        if resumed is None:
-            val = validate(model, valid_ws, valid_index, mcfg.history, dt, device, loss=cfg.loss,
-                           w_weight=cfg.w_weight)
-            history.append({"step": 0, "train_loss": None, **val})
-            save(val)
-            curves.valid(0, val)
-
-        bar = _progress(cfg.iterations, step, quiet)
-        model.train()
-        t0, done0, running = time.time(), step, None
-        while step < cfg.iterations:
-            lr = learning_rate(step, cfg)
+        while run.step < cfg.iterations:
+            lr = learning_rate(run.step, cfg)
             for g in opt.param_groups:
                 g["lr"] = lr * g["lr_scale"]
-            rng = np.random.default_rng([cfg.seed, step])
-            value = train_step(model, opt, _to_torch(train_ws.sample(cfg.batch, rng), device), mcfg.history, dt,
-                               cfg.clip, cfg.loss, cfg.w_weight)
+            rng = np.random.default_rng([cfg.seed, run.step])
+            batch = _to_torch(run.train_ws.sample(cfg.batch, rng), run.device)
+            value = train_step(model, opt, batch, cfg.model.history, run.dt, cfg.clip, cfg.loss, cfg.w_weight)
             if not math.isfinite(value):
-                if bar:
-                    bar.close()
-                kept = history[-1]["step"] if history else 0
-                raise TrainingError(f"loss became {value} at step {step}; stopped, the last good checkpoint "
-                                    f"(step {kept}) is kept in {last_path} and {best_path}", str(out),
-                                    hint="lower --lr or check the dataset, then --resume")
-            step += 1
+                raise run.stopped(f"loss became {value} at step {run.step}",
+                                  run.history[-1]["step"] if run.history else 0)
+            run.step += 1
             running = value if running is None else 0.95 * running + 0.05 * value
-            if step % 10 == 0:
-                curves.train(step, running, lr)
-            if step % cfg.eval_every == 0 or step == cfg.iterations:
-                val = validate(model, valid_ws, valid_index, mcfg.history, dt, device, loss=cfg.loss,
-                           w_weight=cfg.w_weight)
-                history.append({"step": step, "train_loss": running, **val})
-                save(val)
-                curves.valid(step, val)
+            if run.step % 10 == 0:
+                curves.train(run.step, running, lr)
+            if run.step % cfg.eval_every == 0 or run.step == cfg.iterations:
+                val = evaluate(run, running)
+                curves.valid(run.step, val)
                 if bar:
-                    bar.set_postfix(loss=f"{running:.4g}", val=f"{val['loss']:.4g}", best=f"{best:.4g}", lr=f"{lr:.2g}")
-            elif bar and step % 10 == 0:
-                bar.set_postfix(loss=f"{running:.4g}", best=f"{best:.4g}", lr=f"{lr:.2g}")
+                    bar.set_postfix(loss=f"{running:.4g}", val=f"{val['loss']:.4g}", best=f"{run.best:.4g}",
+                                    lr=f"{lr:.2g}")
+            elif bar and run.step % 10 == 0:
+                bar.set_postfix(loss=f"{running:.4g}", best=f"{run.best:.4g}", lr=f"{lr:.2g}")
             if bar:
                 bar.update(1)
+    finally:
         if bar:
             bar.close()
+    return time.time() - t0
+
+
+def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print,
+          tensorboard: str | None = None) -> dict:
+    """Run (or resume) training; returns a summary dict. Raises LhdynError subclasses on bad input.
+
+    ``tensorboard``: a directory for the curves (:class:`Curves`)."""
+    curves = Curves(tensorboard)  # first: a missing tensorboard package is reported before any work
+    run = setup(cfg, resume, log)
+    open_data(run)
+    build(run)
+    files.write_json(run.out / "train_config.json", run.cfg.to_dict())
+    first = run.step
+    try:
+        if run.resumed is None:
+            curves.valid(0, evaluate(run, None))
+        seconds = loop(run, curves, quiet)
     finally:
         curves.close()
-    seconds = time.time() - t0
-    summary = {"run": str(out), "model": str(best_path), "steps": step, "best_val_loss": best,
-               "seconds": seconds, "samples_per_s": (step - done0) * cfg.batch / max(seconds, 1e-9),
-               "history": history}
-    files.write_json(out / "history.json", summary)
+    summary = {"run": str(run.out), "model": str(run.best_path), "steps": run.step, "best_val_loss": run.best,
+               "seconds": seconds, "samples_per_s": (run.step - first) * run.cfg.batch / max(seconds, 1e-9),
+               "history": run.history}
+    files.write_json(run.out / "history.json", summary)
     return summary
 
 
