@@ -155,7 +155,7 @@ def _ratio(get, m):
 def _header(sweep) -> list:
     st = sweep["study"]
     recs = sweep["records"]
-    lines = [f"## {st.get('description') or st['name']}", "",
+    lines = [f"### {st.get('description') or st['name']}", "",
              f"Study `{st['name']}` (`{st.get('file')}`), budget `{st['budget']}`: {len(st['trials'])} trials, "
              f"{len(recs)} finished, {len(sweep['failed'])} failed, {len(sweep['missing'])} not run. "
              f"Evaluation: {st['evaluation']['horizon']} steps on the `{st['evaluation']['split']}` flights, "
@@ -187,7 +187,7 @@ def section_history_unroll(sweep, orderings: list) -> list:
     for param in _params(sweep):
         for prot in _protocols(sweep):
             stats = {m: _group(recs, param, prot, keyfn, m) for m in ("dv", "dq")}
-            lines += ["", f"### Table I, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
+            lines += ["", f"#### Table I, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
                       "| H | U | " + " | ".join(f"{ENC_NAME[e]} δv | {ENC_NAME[e]} δq" for e in P.ENCODERS) + " |",
                       "|---|---|" + "---|" * 8]
             for h, u in P.TABLE1_ROWS:
@@ -230,7 +230,7 @@ def section_predictors(sweep, orderings: list) -> list:
     flights = _flights(recs)
     for param in _params(sweep):
         for prot in _protocols(sweep):
-            lines += ["", f"### Table II, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
+            lines += ["", f"#### Table II, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
                       "| Flight | v_mean [m/s] | v_max [m/s] | " +
                       " | ".join(f"{PRED_NAME[p]} δv | {PRED_NAME[p]} δq" for p in P.PREDICTORS) + " |",
                       "|---|---|---|" + "---|" * 6]
@@ -275,7 +275,7 @@ def section_inputs(sweep, orderings: list) -> list:
     for param in _params(sweep):
         for prot in _protocols(sweep):
             stats = {m: _group(recs, param, prot, keyfn, m) for m in ("dv", "dw", "dq")}
-            lines += ["", f"### Table III, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
+            lines += ["", f"#### Table III, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
                       "| v | ω | q | δv | δω | δq |", "|---|---|---|---|---|---|"]
             for row in P.TABLE3_ROWS:
                 cells = [_fmt(stats[m].get(row), [P.TABLE3[row][m][ds] for ds in P.DATASETS])
@@ -315,12 +315,13 @@ def _problems(sweep) -> list:
 
 
 def report(sweeps) -> str:
-    """The markdown report of one or more sweeps."""
+    """The markdown report of one or more sweeps: a fragment without a title, one ``###`` section per study
+    (``####`` per table) and ``### The paper's orderings`` (it sits under a document's ``##`` heading, as
+    the ``## Results`` of docs/reproduction.md)."""
     orderings, body = [], []
     for sw in sweeps:
         body += SECTIONS[sw["study"]["table"]](sw, orderings) + _problems(sw) + [""]
-    lines = ["# Reproduction of the paper's Tables I-III", ""] + body
-    lines += ["## The paper's orderings", "",
+    lines = body + ["### The paper's orderings", "",
               "Each ordering is checked case by case on the means over seeds (strictly lower error); \"held\" "
               "means every case, for δv and δq (and δω for the inputs), with the count of cases that held. "
               "The same "

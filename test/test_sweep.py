@@ -311,6 +311,8 @@ def test_report_layouts_and_orderings(tmp_path):
               (("t1", "table1_history_unroll.yaml", t1), ("t2", "table2_predictors.yaml", t2),
                ("t3", "table3_inputs.yaml", t3))]
     text = R.report(sweeps)
+    levels = {line.split(" ")[0] for line in text.splitlines() if line.startswith("#")}
+    assert levels == {"###", "####"}  # a fragment for a document's "## Results" section, no title of its own
     row = "| table1_history_unroll | {} | {} | coupled | {} |"
     assert row.format("TCN best in every (H, U) row", "paper", "not held (dv 8/9, dq 8/9)") in text
     assert row.format("U↑: a longer multi-step loss lowers the error (each encoder and H over U 1→5→10)", "bundled",
