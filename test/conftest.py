@@ -17,6 +17,13 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
+def pytest_collection_modifyitems(items):
+    """Every ``ros`` test is an ``integration`` test (the tiers: pytest.ini)."""
+    for item in items:
+        if item.get_closest_marker("ros") and not item.get_closest_marker("integration"):
+            item.add_marker(pytest.mark.integration)
+
+
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO

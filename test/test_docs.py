@@ -22,3 +22,20 @@ def test_a_stale_table_is_found(tmp_path):
     out = u.splice(text)
     assert "| typed |" not in out and (ROOT / "lhdyn_ros/pretrained/compact_tcn_eval.md").read_text().strip() in out
     assert u.splice(out) == out
+
+
+def test_the_architecture_diagram_is_drawn_by_its_script(tmp_path):
+    """docs/architecture.png is what scripts/architecture_diagram.py draws (same size), and the picture
+    names every node of the package."""
+    import matplotlib.image
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import architecture_diagram as a
+    finally:
+        sys.path.pop(0)
+    out = a.draw(tmp_path / "architecture.png")
+    assert matplotlib.image.imread(out).shape == matplotlib.image.imread(ROOT / "docs" / "architecture.png").shape
+    nodes = {p.stem for p in (ROOT / "lhdyn_ros" / "node").glob("*_node.py")}
+    drawn = " ".join(text for _, _, text, _ in a.PROCESSES.values())
+    assert nodes <= set(drawn.replace("\n", " ").split()), nodes

@@ -4,8 +4,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import subprocess
-import sys
+from pathlib import Path
 
 import pytest
 
@@ -13,9 +12,8 @@ from lhdyn_ros import files
 
 
 def _dead_pid() -> int:
-    proc = subprocess.Popen([sys.executable, "-c", "pass"])
-    proc.wait()
-    return proc.pid
+    """A pid no process has: above the kernel's largest (``os.kill`` answers ESRCH)."""
+    return int(Path("/proc/sys/kernel/pid_max").read_text()) + 1
 
 
 def test_a_failing_writer_leaves_the_old_file_and_no_temporary_file(tmp_path):

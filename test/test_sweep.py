@@ -116,6 +116,7 @@ def _check_results(out: Path, tcn_steps=6):
     return [json.loads(p.read_text()) for p in results]
 
 
+@pytest.mark.integration
 @pytest.mark.slow
 def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env):
     """kill -9 of the driver while the second trial trains; --resume runs only what was unfinished, the
@@ -178,6 +179,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.integration
 @pytest.mark.slow
 def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_env):
     port = _free_port()
@@ -199,6 +201,7 @@ def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_env):
     assert r.returncode == 0 and "Table I, parametrisation `paper`" in r.stdout
 
 
+@pytest.mark.integration
 def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
     """A trial that lhdyn train refuses (windows longer than every flight) fails; the report lists it."""
     bad = STUDY.replace("exclude: [{history: 1, encoder: tcn}, {history: 20, encoder: mlp}]",
@@ -214,6 +217,7 @@ def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
     assert "Failed trials of `tiny_history`" in r.stdout and "long enough" in r.stdout
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("text, message", [
     ("name: x\ntable: nope\nbudgets: {cpu: {}}\n", "table must be one of"),
     ("name: x\ntable: inputs\ngrid: {colour: [1]}\nbudgets: {cpu: {}}\n", "unknown option(s) ['colour']"),
@@ -231,6 +235,7 @@ def test_bad_study_file_gives_one_line(dataset, tmp_path, text, message):
     assert cli.COMMANDS["sweep"][0] == "lhdyn_ros.sweep"
 
 
+@pytest.mark.integration
 def test_resume_refuses_another_study_or_dataset(dataset, tmp_path):
     from lhdyn_ros.sweep import load_study
     study = _study(tmp_path)
@@ -264,6 +269,7 @@ def test_studies_expand_as_the_paper_tables():
     assert len(t3["trials"]) == 14 and all(t["train"]["inputs"].endswith("u") for t in t3["trials"])
 
 
+@pytest.mark.integration
 def test_other_commands_never_import_ray():
     code = ("import sys, lhdyn_ros.cli, lhdyn_ros.train, lhdyn_ros.evaluate, lhdyn_ros.engine, "
             "lhdyn_ros.sweep, lhdyn_ros.sweep_report, lhdyn_ros.node.predictor_node; "

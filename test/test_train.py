@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from lhdyn_ros import checkpoint, cli, files, options
+from lhdyn_ros import checkpoint, cli, options
 from lhdyn_ros.data.flight import Dataset, write_dataset
 from lhdyn_ros.train import TrainConfig, learning_rate, train
 
@@ -61,6 +61,7 @@ def _cmd(*args):
     return [sys.executable, "-m", "lhdyn_ros.cli", "train", *map(str, args)]
 
 
+@pytest.mark.integration
 def test_resume_after_kill_continues_from_the_saved_step(dataset, tmp_path):
     run = tmp_path / "run"
     args = ["--dataset", dataset, "--out", run, "--iterations", 3000, "--batch", 16, "--eval-every", 10,
@@ -72,11 +73,8 @@ def test_resume_after_kill_continues_from_the_saved_step(dataset, tmp_path):
     step = 0
     while time.time() < deadline:
         time.sleep(0.5)
-        if last.is_file():
-            try:
-                step = checkpoint.read_checkpoint(last)["train"]["step"]
-            except Exception:  # pragma: no cover - never torn (atomic); retry anyway
-                continue
+        if last.is_file():  # written atomically: never torn, so every read must succeed
+            step = checkpoint.read_checkpoint(last)["train"]["step"]
             if step >= 30:
                 break
     proc.send_signal(signal.SIGKILL)
@@ -230,14 +228,3 @@ def test_tensorboard_curves_are_the_history(dataset, tmp_path, capsys, monkeypat
     line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "nowhere"), "--out", str(run),
                                     "--tensorboard", str(tb)])
     assert "--tensorboard" in line and "tensorboard package" in line
-
-
-def test_clean_stale_removes_a_dead_writers_temporary_file_and_keeps_a_live_one(tmp_path):
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
-    stale = tmp_path / f".last.pt.tmp-{dead.pid}"
-    live = tmp_path / f".model.pt.tmp-{os.getppid()}"
-    for p in (stale, live):
-        p.write_bytes(b"torn")
-    assert files.clean_stale(tmp_path) == 1
-    assert not stale.exists() and live.exists()
