@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     import torch
 
-    from lhdyn_ros import checkpoint
+    from lhdyn_ros import checkpoint, files
     from lhdyn_ros.model import ModelConfig
     from lhdyn_ros.train import TrainConfig, train
 
@@ -113,15 +113,13 @@ def main(argv=None) -> int:
                 model = run / "model.pt"
             row = {"minutes": minutes, "kind": kind,
                    **score(model, test, ds, kind if kind in BASELINE_KINDS else None)}
-            tmp = res_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(row) + "\n")
-            tmp.replace(res_path)
+            files.write_json(res_path, row, indent=None)
             rows.append(row)
             print(f"{minutes:g} min {kind}: " + ", ".join(f"{k} {row[k]:.4f}" for k in METRICS), flush=True)
     text = table(rows, a)
     print(text)
     if a.markdown:
-        Path(a.markdown).write_text(text)
+        files.write_text(a.markdown, text)
     if a.plot:
         plot(rows, a.plot)
     return 0

@@ -192,22 +192,18 @@ def main(argv=None) -> int:
         results = run(Path(a.out), a.model, a.label, a.fit, a.stride, a.threads)
     text = markdown(results, a.fit)
     print(text)
+    from lhdyn_ros import files
+
     if a.markdown:
-        tmp = Path(a.markdown + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(a.markdown)
+        files.write_text(a.markdown, text)
     if a.summary:
-        tmp = Path(a.summary + ".tmp")
-        tmp.write_text(markdown(results, a.fit, summary_only=True))
-        tmp.replace(a.summary)
+        files.write_text(a.summary, markdown(results, a.fit, summary_only=True))
     if a.json:
         slim = {k: {kk: vv for kk, vv in v.items() if kk != "example"} for k, v in results.items()}
         for v in slim.values():  # per-step curves stay out: the table's numbers are what is kept
             for x in v["overall"] + [r for f in v["flights"] for r in f["results"]]:
                 x.pop("per_step", None)
-        tmp = Path(a.json + ".tmp")
-        tmp.write_text(json.dumps(slim, indent=1, allow_nan=False) + "\n")
-        tmp.replace(a.json)
+        files.write_json(a.json, slim, indent=1, allow_nan=False)
     return 0
 
 
