@@ -42,6 +42,8 @@ def test_plans_cover_families_speeds_and_splits():
     assert plans != simulate.plan_flights(minutes=24, seed=2, flight_seconds=60)
 
 
+@pytest.mark.integration
+@pytest.mark.slow
 def test_manifest_and_files(sim_dir):
     m = json.loads((sim_dir / "manifest.json").read_text())
     assert m["format"] == simulate.FORMAT and m["seed"] == 3 and len(m["flights"]) == 3
@@ -55,6 +57,8 @@ def test_manifest_and_files(sim_dir):
         assert np.all(np.isfinite(gt["p"]))
 
 
+@pytest.mark.integration
+@pytest.mark.slow
 def test_bag_conventions(sim_dir):
     m = json.loads((sim_dir / "manifest.json").read_text())
     e = m["flights"][0]
@@ -76,6 +80,8 @@ def test_bag_conventions(sim_dir):
     assert np.linalg.norm(lin - gt["v"][600]) > 0.15 or np.linalg.norm(gt["v"][600]) < 0.5
 
 
+@pytest.mark.integration
+@pytest.mark.slow
 def test_same_seed_same_bags(sim_dir, tmp_path):
     out = tmp_path / "b"
     assert cli.main(["simulate", "-o", str(out), "--minutes", str(3 * 6 / 60), "--flight-seconds", "6",
@@ -114,6 +120,7 @@ def test_minsnap_references_stay_below_v_max(family, speed):
         assert simulate.reference_peak_speed(traj, 20.0) <= simulate.v_max(speed)
 
 
+@pytest.mark.integration
 def test_calm_hover_flight_has_no_wind_and_crawls():
     plan = simulate.Plan(0, "x", "hover", 0.2, 4.0, 5, "test", "mcap", wind="none", vehicle="light")
     gt = simulate.simulate_flight(plan)
@@ -122,6 +129,7 @@ def test_calm_hover_flight_has_no_wind_and_crawls():
     assert gt["vehicle_params"]["mass"] == pytest.approx(0.35)
 
 
+@pytest.mark.integration
 def test_flight_tracks_its_trajectory_with_drag_and_wind():
     plan = simulate.Plan(0, "x", "circle", 5.0, 4.0, 11, "train", "mcap")
     gt = simulate.simulate_flight(plan)
@@ -133,6 +141,8 @@ def test_flight_tracks_its_trajectory_with_drag_and_wind():
     assert gt["retries"] == [] and gt["speed_flown"] == 5.0 and gt["tracking_m"] < 0.5
 
 
+@pytest.mark.integration
+@pytest.mark.slow
 def test_a_flight_not_flown_as_planned_is_flown_again_slower(monkeypatch):
     # the large vehicle loses this 6.4 m/s min-snap plan in gusts (mean 20.9 m/s, 34 m from the reference)
     plan = simulate.Plan(56, "x", "minsnap", 6.401, 30.0, 2132154065, "train", "mcap", wind="gusty",
@@ -152,6 +162,8 @@ def test_bad_arguments(capsys, tmp_path):
     assert "unknown storage" in capsys.readouterr().err
 
 
+@pytest.mark.integration
+@pytest.mark.slow
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1"])
 def test_fresh_simulation_to_dataset_matches_ground_truth(sim_dir, tmp_path, storage):
     from lhdyn_ros.data.flight import Dataset

@@ -202,6 +202,7 @@ def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_env):
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
     """A trial that lhdyn train refuses (windows longer than every flight) fails; the report lists it."""
     bad = STUDY.replace("exclude: [{history: 1, encoder: tcn}, {history: 20, encoder: mlp}]",

@@ -62,6 +62,7 @@ def _cmd(*args):
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_resume_after_kill_continues_from_the_saved_step(dataset, tmp_path):
     run = tmp_path / "run"
     args = ["--dataset", dataset, "--out", run, "--iterations", 3000, "--batch", 16, "--eval-every", 10,
