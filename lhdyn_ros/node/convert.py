@@ -29,7 +29,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 from .. import quaternion as quat
 from .cdr import multiarray_header  # noqa: F401  (the header of multiarray_out's bytes; torch-free module)
 from .. import state
-from ..state import RPM_TO_RAD_S
+from ..data.bagio import RPM_TO_RAD_S
 
 
 class BadInput(ValueError):
