@@ -17,6 +17,7 @@ from .errors import LhdynError
 COMMANDS = {
     "simulate": ("lhdyn_ros.data.simulate", "simulate RotorPy flights and write them as ROS 2 bags"),
     "bag2dataset": ("lhdyn_ros.data.bag2dataset", "convert bags (ROS 2 sqlite3/mcap, ROS 1) or CSV logs to a dataset"),
+    "split": ("lhdyn_ros.data.splits", "change a dataset's train / valid / test splits without converting again"),
     "train": ("lhdyn_ros.train", "train a dynamics model with the multi-step loss"),
     "evaluate": ("lhdyn_ros.evaluate", "60-step open-loop evaluation against baselines"),
     "export": ("lhdyn_ros.export", "write a checkpoint's one-step model as ONNX (for C++ planners)"),

@@ -273,8 +273,8 @@ def _restore(model, opt, blob, state, path: Path):
 
 
 def _windows(ds: Dataset, split: str, history: int, future: int) -> WindowSet:
-    flights = ds.checked_flights(split, f"assign some flights to {split!r} in dataset.json (lhdyn bag2dataset "
-                                        "does this)")
+    how = f"--{split} PATTERN" if split in ("valid", "test") else "--auto"
+    flights = ds.checked_flights(split, f"assign flights to it with `lhdyn split {ds.root} {how}`")
     return WindowSet.from_flights(flights, history, future, where=f"{ds.root} [{split} split]")
 
 

@@ -3,8 +3,9 @@
 Every input is read (:mod:`.bagio` / :mod:`.importers`), resampled onto one grid and split at gaps
 (:mod:`.resample`), and written with :func:`~lhdyn_ros.data.flight.write_dataset`. Splits: ``--split auto``
 takes each flight's split from an ``lhdyn simulate`` manifest.json beside the bag (whole recordings stay in
-one split), else ``train``. Any unusable input stops the run with one line naming file, topic and reason
-(exit code 2) before anything is written; repairs (implausible samples against
+one split), else chooses them by :mod:`.splits` (whole recordings ~70/15/15, time blocks of one or two
+recordings, ``--valid`` / ``--test`` patterns). Any unusable input stops the run with one line naming
+file, topic and reason (exit code 2) before anything is written; repairs (implausible samples against
 :class:`~lhdyn_ros.data.resample.Limits` among them) are counted and printed in the summary. The dataset
 appears whole or not at all (:func:`~lhdyn_ros.data.flight.write_dataset`); an existing one is replaced
 only with ``--overwrite``.
@@ -19,7 +20,7 @@ from pathlib import Path
 
 from ..errors import DataError, UsageError
 from ..state import MOTOR_UNITS, RATE_HZ, TWIST_FRAMES
-from . import bagio, importers, resample
+from . import bagio, importers, resample, splits
 from .flight import SPLITS, check_output, write_dataset
 
 
@@ -37,7 +38,8 @@ def add_arguments(parser):
                         help="motor speed units (default %(default)s)")
     parser.add_argument("--rate", type=float, default=RATE_HZ, help="output grid rate in Hz (default %(default)g)")
     parser.add_argument("--split", choices=("auto",) + SPLITS, default="auto",
-                        help="split of every flight (default auto: from a simulate manifest, else train)")
+                        help="split of every flight (default auto: from a simulate manifest, else whole "
+                             "recordings ~70/15/15, or time blocks of fewer than 3 recordings; see --valid/--test)")
     parser.add_argument("--max-gap", type=float, default=None,
                         help="split recordings at gaps longer than this many s "
                              "(default 5 x median spacing, within 0.05..0.2 s)")
@@ -46,6 +48,7 @@ def add_arguments(parser):
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing dataset at -o whole (default: refuse)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    splits.SplitOptions.add_arguments(parser)
     resample.Limits.add_arguments(parser)
 
 
@@ -82,10 +85,15 @@ def expand_inputs(inputs):
 
 def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAMES[0],
             motor_units=MOTOR_UNITS[0], rate_hz=RATE_HZ, split="auto", max_gap=None, min_seconds=1.0,
-            csv_format="auto", progress=True, limits: resample.Limits = resample.LIMITS, overwrite=False):
+            csv_format="auto", progress=True, limits: resample.Limits = resample.LIMITS, overwrite=False,
+            split_options: splits.SplitOptions | None = None):
     """Convert ``inputs`` into a dataset at ``out``; returns ``(flights, repairs_by_source)``."""
     from tqdm import tqdm
 
+    split_options = split_options or splits.SplitOptions()
+    if split != "auto" and (split_options.valid is not None or split_options.test is not None):
+        raise UsageError(f"--split {split} puts every flight in one split; --valid/--test choose them",
+                         "--split", hint="drop --split, or drop --valid/--test")
     if not rate_hz > 0:
         raise UsageError(f"rate must be > 0 Hz, not {rate_hz}", "--rate")
     limits.check()
@@ -100,7 +108,7 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
         bar.set_postfix(msgs=str(msgs[0]), refresh=False)
         bar.refresh()
 
-    flights, repairs_by_source, sources = [], {}, []
+    flights, repairs_by_source, sources, fixed = [], {}, [], set()
     try:
         for path, sim_split, entry in items:
             bar.set_description(f"bag2dataset {path.name}")
@@ -109,13 +117,18 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
             else:
                 streams = bagio.read_streams(path, odom_topic, motor_topic, twist_frame, motor_units, progress=tick)
             this_split = split if split != "auto" else (sim_split or "train")
-            meta = {"storage": streams.storage, "odom_type": streams.odom_type, "motor_type": streams.motor_type}
+            name = path.name[:-len(path.suffix)] if path.suffix else path.name
+            meta = {"storage": streams.storage, "odom_type": streams.odom_type, "motor_type": streams.motor_type,
+                    "recording": name}
+            if split != "auto" or sim_split:
+                meta["split_from"] = "option" if split != "auto" else "manifest"
             if entry:
                 meta.update({k: entry[k] for k in ("family", "speed", "seed") if k in entry})
-            name = path.name[:-len(path.suffix)] if path.suffix else path.name
             fl, rep = resample.to_flights(streams, rate_hz=rate_hz, name=name, split=this_split, max_gap=max_gap,
                                           min_seconds=min_seconds, meta=meta, limits=limits)
             flights.extend(fl)
+            if "split_from" in meta:
+                fixed.update(f.name for f in fl)
             repairs_by_source[str(path)] = dict(rep)
             sources.append({"path": str(path), "storage": streams.storage, "odom_topic": streams.odom_topic,
                             "motor_topic": streams.motor_topic, "frame_id": streams.frame_id,
@@ -126,16 +139,23 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
         bar.close()
         raise
     bar.close()
+    flights, split_record = splits.assign(flights, split_options, frozenset(fixed)) if split == "auto" else \
+        (flights, {"rule": f"--split {split}"})
+    for src in sources:
+        names = {f.name for f in flights if f.meta.get("source") == src["path"]}
+        src["split"] = "/".join(s for s in SPLITS if any(f.split == s for f in flights if f.name in names)) \
+            or src["split"]
     extra = {"sources": sources, "repairs": repairs_by_source,
              "topics": sorted({s["odom_topic"] for s in sources} | {s["motor_topic"] for s in sources}),
              "conversion": {"twist_frame": twist_frame, "motor_units": motor_units,
                             "interpolation": "linear (p, v, w, u), slerp (q)", "max_gap_s": max_gap,
-                            "min_seconds": min_seconds, "limits": dataclasses.asdict(limits)}}
+                            "min_seconds": min_seconds, "limits": dataclasses.asdict(limits)},
+             "splits": split_record}
     write_dataset(out, flights, rate_hz, extra, overwrite=overwrite, inputs=[p for p, _, _ in items] + list(inputs))
     return flights, repairs_by_source
 
 
-def summary_lines(flights, repairs_by_source):
+def summary_lines(flights, repairs_by_source, split_record=None):
     lines = [f"{'flight':<36} {'split':<6} {'duration':>9} {'samples':>8} {'mean v':>7} {'max v':>7}"]
     for f in flights:
         s = f.summary()
@@ -144,6 +164,10 @@ def summary_lines(flights, repairs_by_source):
     total = Counter()
     for rep in repairs_by_source.values():
         total.update(rep)
+    if split_record:
+        counts = ", ".join(f"{s} {sum(f.split == s for f in flights)}" for s in SPLITS)
+        lines.append(f"splits ({split_record['rule']}): {counts}" +
+                     (f"; {split_record['note']}" if split_record.get("note") else ""))
     if total:
         lines.append("repairs: " + "; ".join(f"{k}: {v}" for k, v in sorted(total.items())))
     else:
@@ -155,9 +179,10 @@ def run(args) -> int:
     flights, reps = convert(args.inputs, args.out, args.odom_topic, args.motor_topic, args.twist_frame,
                             args.motor_units, args.rate, args.split, args.max_gap, args.min_seconds,
                             args.csv_format, progress=not args.quiet, limits=resample.Limits.from_args(args),
-                            overwrite=args.overwrite)
+                            overwrite=args.overwrite, split_options=splits.SplitOptions.from_args(args))
     if not args.quiet:
-        for line in summary_lines(flights, reps):
+        record = json.loads((Path(args.out) / "dataset.json").read_text()).get("splits")
+        for line in summary_lines(flights, reps, record):
             print(line)
         print(f"wrote {len(flights)} flights -> {Path(args.out) / 'dataset.json'}")
     return 0
