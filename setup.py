@@ -26,6 +26,7 @@ setup(
         "torch>=2.1",
         "numpy>=1.24",
         "rosbags>=0.10",
+        "pyulog>=1.1",
         "tqdm>=4.60",
         "matplotlib>=3.6",
     ],

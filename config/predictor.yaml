@@ -16,7 +16,8 @@
     motor_topic: "/motor_speeds"
     # std_msgs/msg/Float32MultiArray (data, 4 values) or sensor_msgs/msg/JointState (velocity)
     motor_type: "std_msgs/msg/Float32MultiArray"
-    # units of motor speeds (and of planned controls / candidates): rad_s or rpm
+    # units of motor inputs (and of planned controls / candidates): speeds rad_s or rpm, or commands
+    # normalized (0..1), normalized_signed (-1..1) or pwm_us; a model trained on other units is refused
     motor_units: "rad_s"
     # frame of the odometry twist: body (REP 105 child frame) or world
     twist_frame: "body"

@@ -6,7 +6,8 @@ A *row* is one time step: ``[p(3), v(3), q(4), w(3), u(4)]`` = 17 floats.
 - ``v``: linear velocity, m/s, world frame.
 - ``q``: attitude, unit quaternion ``(w, x, y, z)`` rotating body vectors into the world frame.
 - ``w``: angular velocity (body rates), rad/s, body frame.
-- ``u``: the four motor speeds, rad/s (models see ``u * U_SCALE``).
+- ``u``: the four motor speeds, rad/s (models see ``u * U_SCALE``); for a vehicle that logs motor commands
+  instead, their thrust-equivalent speed (:mod:`lhdyn_ros.data.motors`).
 
 The first 13 entries are the *state* ``x = [p, v, q, w]``. Flight files on disk add a leading time column
 (``t`` in s), see :mod:`lhdyn_ros.data.flight`.
@@ -59,7 +60,9 @@ ROW_UNITS = {"t": "s", "p": "m", "v": "m/s", "q": "1", "w": "rad/s", "u": "rad/s
 #: Frames a recorder may express the odometry twist in: ``body`` (the child frame, REP 105; the default)
 #: or ``world``.
 TWIST_FRAMES = ("body", "world")
-#: Units motor speeds may arrive in (``rad_s``, the default, or ``rpm``); rows always hold rad/s.
-MOTOR_UNITS = ("rad_s", "rpm")
+#: Units motor inputs may arrive in: speeds (``rad_s``, the default, or ``rpm``; rows hold rad/s) or commands
+#: (``normalized`` 0..1, ``normalized_signed`` -1..1, ``pwm_us``; rows hold their thrust-equivalent speed,
+#: :mod:`lhdyn_ros.data.motors`).
+MOTOR_UNITS = ("rad_s", "rpm", "normalized", "normalized_signed", "pwm_us")
 #: rev/min -> rad/s.
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0

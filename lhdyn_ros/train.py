@@ -422,7 +422,8 @@ def train(cfg: TrainConfig, resume: bool = False, quiet: bool = False, log=print
     log(f"lhdyn train: {len(train_ws)} training windows from {len(train_ws.names)} flights, "
         f"{len(valid_index)} validation windows from {len(valid_ws.names)} flights, dt {dt:g} s")
     data_info = {"fingerprint": ds.fingerprint(), "path": str(Path(cfg.dataset).resolve()),
-                 "train_flights": list(train_ws.names), "valid_flights": list(valid_ws.names)}
+                 "train_flights": list(train_ws.names), "valid_flights": list(valid_ws.names),
+                 "motors": ds.manifest.get("motors") or {"units": "rad_s"}}  # the node turns inputs into rows so
 
     def save(val: dict):
         nonlocal best

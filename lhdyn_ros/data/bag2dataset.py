@@ -14,20 +14,40 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from dataclasses import dataclass
 import sys
 from collections import Counter
 from pathlib import Path
 
+from .. import options
 from ..errors import DataError, UsageError
 from ..state import MOTOR_UNITS, RATE_HZ, TWIST_FRAMES
-from . import bagio, importers, resample, splits
+from ..options import option
+from . import bagio, importers, resample, splits, ulog
 from .flight import SPLITS, check_output, write_dataset
+from .motors import MotorInput, fit_thrust_curve
+
+
+@dataclass
+class SourceOptions:
+    """Options of the PX4 sources (ULog files) and of motor commands."""
+
+    motor_source: str = option("auto", "ULog motor topic (auto: esc_status rpm, else actuator_motors, else "
+                                       "actuator_outputs)", choices=ulog.MOTOR_SOURCES)
+    min_log_rate: float | None = option(None, "refuse a ULog topic logged slower than this, Hz",
+                                        metavar="HZ", default_text="half of --rate")
+    pwm_min: float = option(1000.0, "PWM of command 0 (--motor-units pwm_us), µs", metavar="US")
+    pwm_max: float = option(2000.0, "PWM of command 1 (--motor-units pwm_us), µs", metavar="US")
+
+    @classmethod
+    def add_arguments(cls, parser):
+        options.add_arguments(parser.add_argument_group("PX4 logs and motor commands"), cls)
 
 
 def add_arguments(parser):
     parser.add_argument("inputs", nargs="+", metavar="BAG",
-                        help="ROS 2 bag directories, ROS 1 .bag files, NeuroBEM/PI-TCN .csv files, or an "
-                             "`lhdyn simulate` output directory (all its bags, with their splits)")
+                        help="ROS 2 bag directories, ROS 1 .bag files, PX4 .ulg logs, NeuroBEM/PI-TCN .csv "
+                             "files, or an `lhdyn simulate` output directory (all its bags, with their splits)")
     parser.add_argument("-o", "--out", required=True, help="dataset directory to write")
     parser.add_argument("--odom-topic", default=None, help="nav_msgs/msg/Odometry topic (default: found by type)")
     parser.add_argument("--motor-topic", default=None,
@@ -35,7 +55,9 @@ def add_arguments(parser):
     parser.add_argument("--twist-frame", choices=TWIST_FRAMES, default=TWIST_FRAMES[0],
                         help="frame of the odometry twist (default %(default)s: body = child frame, REP 105)")
     parser.add_argument("--motor-units", choices=MOTOR_UNITS, default=MOTOR_UNITS[0],
-                        help="motor speed units (default %(default)s)")
+                        help="motor speed units or command kind: rad_s, rpm; normalized (0..1), "
+                             "normalized_signed (-1..1), pwm_us (see --pwm-min/--pwm-max) (default %(default)s; "
+                             "a ULog says its own)")
     parser.add_argument("--rate", type=float, default=RATE_HZ, help="output grid rate in Hz (default %(default)g)")
     parser.add_argument("--split", choices=("auto",) + SPLITS, default="auto",
                         help="split of every flight (default auto: from a simulate manifest, else whole "
@@ -49,6 +71,7 @@ def add_arguments(parser):
                         help="replace an existing dataset at -o whole (default: refuse)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     splits.SplitOptions.add_arguments(parser)
+    SourceOptions.add_arguments(parser)
     resample.Limits.add_arguments(parser)
 
 
@@ -86,11 +109,14 @@ def expand_inputs(inputs):
 def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAMES[0],
             motor_units=MOTOR_UNITS[0], rate_hz=RATE_HZ, split="auto", max_gap=None, min_seconds=1.0,
             csv_format="auto", progress=True, limits: resample.Limits = resample.LIMITS, overwrite=False,
-            split_options: splits.SplitOptions | None = None):
+            split_options: splits.SplitOptions | None = None, source_options: SourceOptions | None = None):
     """Convert ``inputs`` into a dataset at ``out``; returns ``(flights, repairs_by_source)``."""
     from tqdm import tqdm
 
     split_options = split_options or splits.SplitOptions()
+    src_opts = source_options or SourceOptions()
+    requested = MotorInput(motor_units, src_opts.pwm_min, src_opts.pwm_max)  # checks units and the PWM range
+    min_log_rate = src_opts.min_log_rate if src_opts.min_log_rate is not None else 0.5 * rate_hz
     if split != "auto" and (split_options.valid is not None or split_options.test is not None):
         raise UsageError(f"--split {split} puts every flight in one split; --valid/--test choose them",
                          "--split", hint="drop --split, or drop --valid/--test")
@@ -108,14 +134,22 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
         bar.set_postfix(msgs=str(msgs[0]), refresh=False)
         bar.refresh()
 
-    flights, repairs_by_source, sources, fixed = [], {}, [], set()
+    flights, repairs_by_source, sources, fixed, units_seen = [], {}, [], set(), []
     try:
         for path, sim_split, entry in items:
             bar.set_description(f"bag2dataset {path.name}")
             if path.suffix.lower() == ".csv":
                 streams = importers.read_csv(path, csv_format, motor_units=motor_units)  # CSV velocities: world
+            elif path.suffix.lower() == ".ulg":
+                streams = ulog.read_ulog(path, src_opts.motor_source, requested, min_log_rate)
             else:
-                streams = bagio.read_streams(path, odom_topic, motor_topic, twist_frame, motor_units, progress=tick)
+                streams = bagio.read_streams(path, odom_topic, motor_topic, twist_frame, motor_units, progress=tick,
+                                             pwm_range=(src_opts.pwm_min, src_opts.pwm_max))
+            if units_seen and streams.motor_units != units_seen[0][1]:
+                raise DataError(f"motors in {streams.motor_units}, but {units_seen[0][0]} holds "
+                                f"{units_seen[0][1]}: one dataset has one kind of motor input", path,
+                                streams.motor_topic, hint="convert them into separate datasets")
+            units_seen.append((path, streams.motor_units))
             this_split = split if split != "auto" else (sim_split or "train")
             name = path.name[:-len(path.suffix)] if path.suffix else path.name
             meta = {"storage": streams.storage, "odom_type": streams.odom_type, "motor_type": streams.motor_type,
@@ -139,6 +173,16 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
         bar.close()
         raise
     bar.close()
+    units = units_seen[0][1] if units_seen else motor_units
+    motor_input = MotorInput(units, src_opts.pwm_min, src_opts.pwm_max)
+    if motor_input.is_command:  # commands: the thrust curve fitted on these flights, applied to every row
+        curve, r2 = fit_thrust_curve(flights, 1.0 / rate_hz)
+        motor_input = dataclasses.replace(motor_input, curve=curve)
+        for f in flights:
+            f.data[:, 1 + 13:] = motor_input.curved(f.data[:, 1 + 13:])
+        fit_record = {"thrust_curve_r2": r2}
+    else:
+        fit_record = {}
     flights, split_record = splits.assign(flights, split_options, frozenset(fixed)) if split == "auto" else \
         (flights, {"rule": f"--split {split}"})
     for src in sources:
@@ -147,7 +191,8 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
             or src["split"]
     extra = {"sources": sources, "repairs": repairs_by_source,
              "topics": sorted({s["odom_topic"] for s in sources} | {s["motor_topic"] for s in sources}),
-             "conversion": {"twist_frame": twist_frame, "motor_units": motor_units,
+             "motors": {**motor_input.to_dict(), **fit_record},
+             "conversion": {"twist_frame": twist_frame, "motor_units": units,
                             "interpolation": "linear (p, v, w, u), slerp (q)", "max_gap_s": max_gap,
                             "min_seconds": min_seconds, "limits": dataclasses.asdict(limits)},
              "splits": split_record}
@@ -179,7 +224,8 @@ def run(args) -> int:
     flights, reps = convert(args.inputs, args.out, args.odom_topic, args.motor_topic, args.twist_frame,
                             args.motor_units, args.rate, args.split, args.max_gap, args.min_seconds,
                             args.csv_format, progress=not args.quiet, limits=resample.Limits.from_args(args),
-                            overwrite=args.overwrite, split_options=splits.SplitOptions.from_args(args))
+                            overwrite=args.overwrite, split_options=splits.SplitOptions.from_args(args),
+                            source_options=options.from_args(SourceOptions, args))
     if not args.quiet:
         record = json.loads((Path(args.out) / "dataset.json").read_text()).get("splits")
         for line in summary_lines(flights, reps, record):

@@ -28,8 +28,9 @@ import numpy as np
 
 from .. import quaternion as quat
 from ..errors import DataError, UsageError
-from ..state import MOTOR_UNITS, RPM_TO_RAD_S, TWIST_FRAMES
+from ..state import MOTOR_UNITS, TWIST_FRAMES
 from .flight import file_sha256
+from .motors import MotorInput, outside_range
 
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 MOTOR_TYPES = ("std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/JointState")
@@ -321,7 +322,7 @@ def _pick_topic(path, connections, wanted, types, default, what, flag):
 
 
 def read_streams(path, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAMES[0], motor_units=MOTOR_UNITS[0],
-                 progress=None) -> Streams:
+                 progress=None, pwm_range=(1000.0, 2000.0)) -> Streams:
     """Read odometry and motor speeds of one bag into raw arrays.
 
     ``twist_frame`` says how the recorder expressed the odometry twist: ``body`` (REP 105, child frame) or
@@ -419,8 +420,11 @@ def read_streams(path, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAM
     else:
         v_world, w_body = lin, quat.rotate_inverse(qn, ang)
     u = np.asarray(motor_u, dtype=np.float64).reshape(-1, N_MOTORS)
-    if motor_units == "rpm":
-        u = u * RPM_TO_RAD_S
+    mi = MotorInput(motor_units, *pwm_range)
+    clipped = outside_range(mi, u[np.isfinite(u).all(1)])
+    if clipped:
+        repairs["motor commands outside 0..1 clipped"] += clipped
+    u = mi.linear(u)
     return Streams(path=path, odom_topic=otopic, motor_topic=mtopic, odom_type=otype, motor_type=mtype,
                    odom=OdomStream(t=t, p=p, q=q, v_world=v_world, w_body=w_body),
                    motors=MotorStream(t=(np.asarray(motor_t, dtype=np.int64) - t0_ns) * 1e-9, u=u),

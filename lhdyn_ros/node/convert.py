@@ -29,7 +29,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 from .. import quaternion as quat
 from .cdr import multiarray_header  # noqa: F401  (the header of multiarray_out's bytes; torch-free module)
 from .. import state
-from ..data.bagio import RPM_TO_RAD_S
+from ..data.motors import MotorInput
 
 
 class BadInput(ValueError):
@@ -75,24 +75,32 @@ def odometry_in(msg, twist_frame: str = "body", notes: list | None = None):
     return t, row
 
 
-def _motor_values(values, units: str, n: int, what: str) -> np.ndarray:
+def _rows(u, units: str | MotorInput) -> np.ndarray:
+    """Motor values in ``units`` (a name, or the model's :class:`MotorInput` with its thrust curve) -> the
+    row's ``u`` (rad/s, or a command's thrust-equivalent speed)."""
+    mi = units if isinstance(units, MotorInput) else MotorInput(units)
+    return mi.to_rows(u)
+
+
+def _motor_values(values, units: str | MotorInput, n: int, what: str) -> np.ndarray:
     u = np.asarray(values, dtype=np.float64)
     if u.shape != (n,):
         raise BadInput(f"{what} has {u.size} values, expected {n}")
     if not np.all(np.isfinite(u)):
         raise BadInput(f"non-finite value in {what}")
-    return u * RPM_TO_RAD_S if units == "rpm" else u
+    return _rows(u, units)
 
 
-def motors_in(msg, units: str = "rad_s", n: int = 4) -> np.ndarray:
-    """Motor speeds (rad/s, shape (4,)) from ``Float32MultiArray`` (data) or ``JointState`` (velocity)."""
+def motors_in(msg, units: str | MotorInput = "rad_s", n: int = 4) -> np.ndarray:
+    """Motor inputs as the row's ``u`` (shape (4,)) from ``Float32MultiArray`` (data) or ``JointState``
+    (velocity); ``units``: the node's ``motor_units`` or the model's :class:`MotorInput`."""
     if hasattr(msg, "velocity"):
         return _motor_values(msg.velocity, units, n, "JointState.velocity")
     return _motor_values(msg.data, units, n, "Float32MultiArray.data")
 
 
-def multiarray_in(msg, trailing: tuple, units: str, what: str, max_lead: int = 4096) -> np.ndarray:
-    """A ``Float32MultiArray`` as an array of shape ``(lead..., *trailing)``, motor units -> rad/s.
+def multiarray_in(msg, trailing: tuple, units: str | MotorInput, what: str, max_lead: int = 4096) -> np.ndarray:
+    """A ``Float32MultiArray`` as an array of shape ``(lead..., *trailing)``, motor units -> the row's ``u``.
 
     The dims must multiply to ``len(data)`` when given; without dims the data length decides the leading
     size. Raises :class:`BadInput` on wrong lengths or non-finite values.
@@ -113,9 +121,7 @@ def multiarray_in(msg, trailing: tuple, units: str, what: str, max_lead: int = 4
         raise BadInput(f"{what}: {lead} entries exceed the limit of {max_lead}")
     if not np.all(np.isfinite(data)):
         raise BadInput(f"{what}: non-finite value")
-    if units == "rpm":
-        data = data * RPM_TO_RAD_S
-    return data.reshape((lead,) + tuple(trailing))
+    return _rows(data, units).reshape((lead,) + tuple(trailing))
 
 
 def multiarray_out(arr: np.ndarray, labels: list[str]) -> Float32MultiArray:

@@ -21,6 +21,7 @@ import numpy as np
 
 from .. import state
 from ..rollout import DEFAULT_DT
+from ..data.motors import SPEED_UNITS, MotorInput
 from ..errors import LhdynError, ModelError
 from . import convert
 from .history import NotReady, SampleRing
@@ -140,10 +141,19 @@ def load_engines(p: dict):
 
     path = p["model_path"] or default_model_path()
     engine, info = load_engine(path, mode=p["engine_mode"])
+    motor_input = MotorInput.from_dict((info.get("dataset") or {}).get("motors"))
+    speeds = {motor_input.units, p["motor_units"]} <= set(SPEED_UNITS)  # rpm is converted to the rad/s rows
+    if motor_input.units != p["motor_units"] and not speeds:
+        raise ModelError(f"the model takes motor inputs in {motor_input.units}, the node's motor_units is "
+                         f"{p['motor_units']}", path, hint=f"set motor_units:={motor_input.units}, or serve a "
+                                                           f"model trained on {p['motor_units']}")
     if engine.history > int(p["ring_capacity"]):
         raise ModelError(f"config history {engine.history} is longer than ring_capacity {p['ring_capacity']}",
                          path, hint="raise ring_capacity or use a model with a shorter history")
-    return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=candidate_budget(p))
+    candidates = ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=candidate_budget(p))
+    if motor_input.is_command:  # the model's thrust curve turns incoming commands into its rows
+        engine.motor_input = candidates.motor_input = motor_input
+    return engine, candidates
 
 
 def build(p: dict) -> "Forecaster":
@@ -178,6 +188,8 @@ class Forecaster:
         if self.engine is not None:
             self.info["engine"] = repr(self.engine)
         self.ring = SampleRing(int(p["ring_capacity"]), float(p["reset_backwards_s"]))
+        #: motor values -> rows: the node's units, or a command model's thrust curve (set by load_engines)
+        self.motor_units = getattr(self.engine, "motor_input", None) or p["motor_units"]
         self.lock = threading.Lock()  # the ring and the motor state: odometry and candidate requests run in two threads
         self.u_last = None           # latest motor speeds (rad/s)
         self.u_arrival = None        # their arrival time
@@ -193,7 +205,7 @@ class Forecaster:
     # ---------------------------------------------------------------------------------------- inputs
     def motors(self, msg, now: float) -> Skip | None:
         try:
-            u = convert.motors_in(msg, self.p["motor_units"])
+            u = convert.motors_in(msg, self.motor_units)
         except convert.BadInput as exc:
             return Skip("motor_bad", f"{self.p['motor_topic']}: dropped motor message: {exc}")
         with self.lock:
@@ -202,7 +214,7 @@ class Forecaster:
 
     def planned_controls(self, msg, now: float) -> Skip | None:
         try:
-            plan = convert.multiarray_in(msg, (4,), self.p["motor_units"], "~/planned_controls",
+            plan = convert.multiarray_in(msg, (4,), self.motor_units, "~/planned_controls",
                                          max_lead=10 * self.horizon)
         except convert.BadInput as exc:
             return Skip("plan_bad", f"dropped planned controls: {exc}")
@@ -381,7 +393,7 @@ class Forecaster:
         if isinstance(layout, Skip):
             return layout
         try:
-            cand = convert.multiarray_in(msg, (layout[1], 4), self.p["motor_units"], "~/candidates",
+            cand = convert.multiarray_in(msg, (layout[1], 4), self.motor_units, "~/candidates",
                                          max_lead=int(self.p["max_candidates"]))
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")

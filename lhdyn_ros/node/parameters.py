@@ -11,6 +11,7 @@ import textwrap
 from dataclasses import dataclass
 
 from ..errors import LhdynError
+from ..state import MOTOR_UNITS
 
 
 @dataclass(frozen=True)
@@ -42,8 +43,9 @@ PARAMETERS = (
     Param("motor_topic", "/motor_speeds", "motor speeds input"),
     Param("motor_type", MOTOR_TYPES[0], "std_msgs/msg/Float32MultiArray (data, 4 values) or "
           "sensor_msgs/msg/JointState (velocity)", MOTOR_TYPES),
-    Param("motor_units", "rad_s", "units of motor speeds (and of planned controls / candidates): rad_s or rpm",
-          ("rad_s", "rpm")),
+    Param("motor_units", "rad_s", "units of motor inputs (and of planned controls / candidates): speeds rad_s or "
+          "rpm, or commands normalized (0..1), normalized_signed (-1..1) or pwm_us; a model trained on other units "
+          "is refused", MOTOR_UNITS),
     Param("twist_frame", "body", "frame of the odometry twist: body (REP 105 child frame) or world",
           ("body", "world")),
     Param("horizon", 60, "forecast steps of the model's dt", range=(1, 1000)),

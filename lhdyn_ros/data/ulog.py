@@ -1,0 +1,285 @@
+"""PX4 ULog files (``.ulg``) as raw :class:`~lhdyn_ros.data.bagio.Streams`, read through ``pyulog``.
+
+State, in this order of preference:
+
+- ``vehicle_odometry`` (PX4 v1.14 and later layout: ``position``, ``q``, ``velocity``,
+  ``angular_velocity``, ``pose_frame``, ``velocity_frame``) when it is logged at the needed rate;
+- else ``vehicle_local_position`` (``x y z``, ``vx vy vz``, NED, with their ``*_valid`` flags) +
+  ``vehicle_attitude`` (``q``, FRD -> NED) + ``vehicle_angular_velocity`` (``xyz``, FRD; in logs before it
+  existed, ``vehicle_attitude``'s ``rollspeed pitchspeed yawspeed``), put onto the attitude's stamps by
+  linear interpolation (a stamp inside a gap of another topic gets no sample, so the recording splits there).
+
+Motors (``--motor-source``; ``auto`` takes the first one logged, in this order):
+
+- ``esc_status``: ``esc[i].esc_rpm`` (ESC telemetry, rpm -> rad/s), ordered by ``actuator_function``;
+- ``actuator_motors``: ``control[0..3]``, normalised thrust commands 0…1 (``normalized``); NaN is "disarmed";
+- ``actuator_outputs``: ``output[0..3]``, PWM µs (``pwm_us``) of the instance whose first four outputs vary
+  most; values below ``pwm_min`` − 50 µs are the disarmed value.
+
+Disarmed samples are dropped and counted (the recording is split there). Frames are converted here, once
+(:mod:`.frames`): NED -> ENU world, FRD -> FLU body, the attitude on both sides; nothing after this module
+sees NED, FRD or PWM.
+
+**Clock.** All uORB stamps are PX4 boot time in µs, one clock for every topic of the log. State topics are
+stamped by ``timestamp_sample`` where the message has it (when the sensor data was sampled: the estimator
+publishes later by a varying delay), else ``timestamp``; motor topics by ``timestamp`` (when the command
+was sent to the ESCs, or the telemetry received). ``t0_ns`` is boot time, not wall time (a ULog's wall
+clock comes only from GPS, which many indoor logs lack).
+
+**Rates.** Every topic used must be logged at ``min_rate`` Hz or more (default half the grid's rate): the
+default logging profile writes ``vehicle_local_position`` and ``actuator_outputs`` at about 10 Hz, too sparse
+for a 100 Hz grid. Such a log is refused in one line naming the topic, its rate and the profile to log with.
+A topic logged in several instances uses instance 0 (for ``actuator_outputs``: the varying one); counted.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataError, UsageError
+from . import frames
+from .bagio import N_MOTORS, MotorStream, OdomStream, Streams
+from .motors import MotorInput, outside_range
+
+MOTOR_SOURCES = ("auto", "esc_status", "actuator_motors", "actuator_outputs")
+#: the recorded units of each motor topic
+SOURCE_UNITS = {"esc_status": "rpm", "actuator_motors": "normalized", "actuator_outputs": "pwm_us"}
+STATE_TOPICS = ("vehicle_odometry", "vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity")
+PROFILE_HINT = ("log with SDLOG_PROFILE bits 3 (system identification, 8) and 4 (high rate, 16) set, e.g. "
+                "SDLOG_PROFILE=25, or lower --rate / --min-log-rate")
+_FRAME_NED, _FRAME_FRD, _VEL_BODY_FRD = 1, 2, 3
+
+
+def _load(path: Path):
+    from pyulog import ULog
+
+    if not path.is_file():
+        raise DataError("no such file", path, hint="check the path")
+    try:
+        return ULog(str(path), list(STATE_TOPICS) + [s for s in MOTOR_SOURCES if s != "auto"])
+    except Exception as exc:  # pyulog raises bare exceptions (struct.error, IndexError, ...) on a damaged file
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise DataError(f"cannot read ULog: {text}", path, hint="the file is not a ULog, or is truncated") from exc
+
+
+def _instances(ulog, name):
+    return sorted((d for d in ulog.data_list if d.name == name), key=lambda d: d.multi_id)
+
+
+def _rate(t_us) -> float:
+    """Typical rate, Hz: 1 / the median spacing of the stamps."""
+    if len(t_us) < 2:
+        return 0.0
+    dt = np.median(np.diff(np.asarray(t_us, dtype=np.float64)))
+    return float(1e6 / dt) if dt > 0 else 0.0
+
+
+def _stamps(d, motor: bool = False) -> np.ndarray:
+    key = "timestamp" if motor or "timestamp_sample" not in d.data else "timestamp_sample"
+    return np.asarray(d.data[key], dtype=np.int64)
+
+
+def _cols(d, names) -> np.ndarray:
+    return np.column_stack([np.asarray(d.data[n], dtype=np.float64) for n in names])
+
+
+def _onto(t_src, x_src, t_base, max_gap_us):
+    """Interpolate samples ``x_src`` (at ``t_src``) onto ``t_base``; NaN outside or inside a gap."""
+    order = np.argsort(t_src, kind="stable")
+    ts, xs = t_src[order].astype(np.float64), x_src[order]
+    i = np.clip(np.searchsorted(ts, t_base, side="right") - 1, 0, len(ts) - 2)
+    span = ts[i + 1] - ts[i]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.clip((t_base - ts[i]) / span, 0.0, 1.0)
+    out = xs[i] + (xs[i + 1] - xs[i]) * s[:, None]
+    bad = (t_base < ts[0]) | (t_base > ts[-1]) | (span > max_gap_us) | (span <= 0)
+    out[bad] = np.nan
+    return out
+
+
+class _Reader:
+    def __init__(self, path: Path, min_rate: float, repairs: Counter):
+        self.path, self.min_rate, self.repairs = path, min_rate, repairs
+        self.ulog = _load(path)
+        self.logged = {d.name for d in self.ulog.data_list}
+
+    def profile(self) -> str:
+        p = self.ulog.initial_parameters.get("SDLOG_PROFILE")
+        return f"SDLOG_PROFILE={int(p)}" if p is not None else "SDLOG_PROFILE not in the log"
+
+    def topic(self, name, pick=None):
+        inst = _instances(self.ulog, name)
+        if not inst:
+            return None
+        if len(inst) > 1:
+            self.repairs[f"{name}: {len(inst)} instances, one used"] += 1
+        return pick(inst) if pick else inst[0]
+
+    def check_rate(self, d, t_us):
+        rate = _rate(t_us)
+        if rate < self.min_rate:
+            raise DataError(f"logged at {rate:.1f} Hz, below the {self.min_rate:g} Hz this conversion needs "
+                            f"({self.profile()})", self.path, d.name, hint=PROFILE_HINT)
+
+    def missing(self, what: str, names) -> DataError:
+        listing = ", ".join(sorted(self.logged & set(STATE_TOPICS + MOTOR_SOURCES))) or "none of them"
+        return DataError(f"no {what} topic ({' or '.join(names)}); logged: {listing}", self.path,
+                         hint="log it (it is in PX4's default logging profile) or use another log")
+
+
+def _odometry(r: _Reader):
+    """``(t_us, p, q, v_world, w_body, topic)`` in PX4's frames (NED world / FRD body) or None."""
+    d = r.topic("vehicle_odometry")
+    if d is None or "position[0]" not in d.data:  # absent, or the layout before PX4 v1.14
+        return None
+    t = _stamps(d)
+    if _rate(t) < r.min_rate:
+        return None  # fall back to the separate topics, which the default profile logs faster
+    p = _cols(d, [f"position[{i}]" for i in range(3)])
+    q = _cols(d, [f"q[{i}]" for i in range(4)])
+    v = _cols(d, [f"velocity[{i}]" for i in range(3)])
+    w = _cols(d, [f"angular_velocity[{i}]" for i in range(3)])
+    pose_frame = np.asarray(d.data["pose_frame"])
+    vel_frame = np.asarray(d.data["velocity_frame"])
+    unknown = ~np.isin(pose_frame, (_FRAME_NED, _FRAME_FRD)) | ~np.isin(vel_frame, (_FRAME_NED, _FRAME_FRD,
+                                                                                   _VEL_BODY_FRD))
+    if unknown.any():
+        r.repairs["vehicle_odometry: samples of unknown pose or velocity frame dropped"] += int(unknown.sum())
+        p[unknown] = np.nan
+    body = vel_frame == _VEL_BODY_FRD
+    if body.any():  # body FRD velocity -> NED world with the sample's attitude
+        from .. import quaternion as quat
+
+        with np.errstate(invalid="ignore"):
+            qn = q / np.linalg.norm(q, axis=1, keepdims=True)
+        v[body] = quat.rotate(qn[body], v[body])
+    return t, p, q, v, w, "vehicle_odometry"
+
+
+def _separate(r: _Reader):
+    att = r.topic("vehicle_attitude")
+    lpos = r.topic("vehicle_local_position")
+    if lpos is None:
+        raise r.missing("position", ("vehicle_odometry", "vehicle_local_position"))
+    if att is None:
+        raise r.missing("attitude", ("vehicle_odometry", "vehicle_attitude"))
+    angv = r.topic("vehicle_angular_velocity")
+    ta, tl = _stamps(att), _stamps(lpos)
+    r.check_rate(lpos, tl)
+    r.check_rate(att, ta)
+    q = _cols(att, [f"q[{i}]" for i in range(4)])
+    if angv is not None:
+        tw = _stamps(angv)
+        r.check_rate(angv, tw)
+        w_src, tw_src = _cols(angv, [f"xyz[{i}]" for i in range(3)]), tw
+    elif "rollspeed" in att.data:
+        r.repairs["body rates from vehicle_attitude (no vehicle_angular_velocity)"] += 1
+        w_src, tw_src = _cols(att, ["rollspeed", "pitchspeed", "yawspeed"]), ta
+    else:
+        raise r.missing("body rate", ("vehicle_angular_velocity",))
+    pv = _cols(lpos, ["x", "y", "z", "vx", "vy", "vz"])
+    valid = np.ones(len(tl), dtype=bool)
+    never = []
+    for flag in ("xy_valid", "z_valid", "v_xy_valid", "v_z_valid"):
+        if flag in lpos.data:
+            ok = np.asarray(lpos.data[flag]).astype(bool)
+            valid &= ok
+            if not ok.any():
+                never.append(flag)
+    if (~valid).any():
+        r.repairs["vehicle_local_position: samples flagged invalid dropped"] += int((~valid).sum())
+    tl, pv = tl[valid], pv[valid]
+    if len(tl) < 2:
+        why = f"{', '.join(never)} false in all {len(valid)} samples" if never else \
+            f"fewer than 2 of {len(valid)} samples valid"
+        raise DataError(f"no usable position: {why}", r.path, "vehicle_local_position",
+                        hint="the estimator had no position fix in this log (no GPS, vision or flow?)")
+
+    def gap(t):  # a stamp farther than 3 typical spacings from its neighbours is in a gap
+        return 3.0 * float(np.median(np.diff(t))) if len(t) > 1 else np.inf
+
+    pv_a = _onto(tl, pv, ta.astype(np.float64), gap(tl))
+    w_a = _onto(tw_src, w_src, ta.astype(np.float64), gap(tw_src))
+    return ta, pv_a[:, :3], q, pv_a[:, 3:], w_a, "vehicle_local_position+vehicle_attitude+" + (
+        "vehicle_angular_velocity" if angv is not None else "vehicle_attitude rates")
+
+
+def _varying_outputs(inst):
+    return max(inst, key=lambda d: float(np.nanstd(_cols(d, [f"output[{i}]" for i in range(N_MOTORS)]))))
+
+
+def _motors(r: _Reader, source: str, mi: MotorInput):
+    """``(t_us, u as recorded, topic, units)``."""
+    order = [s for s in MOTOR_SOURCES[1:] if s in r.logged] if source == "auto" else [source]
+    if source == "auto" and not order:
+        raise r.missing("motor", MOTOR_SOURCES[1:])
+    name = order[0]
+    if name == "esc_status" and source == "auto":  # ESC telemetry without rpm (0 everywhere) is no use
+        d = r.topic("esc_status")
+        if not np.any(_cols(d, [f"esc[{i}].esc_rpm" for i in range(N_MOTORS)])) and len(order) > 1:
+            r.repairs["esc_status holds no rpm: next motor source used"] += 1
+            name = order[1]
+    d = r.topic(name, _varying_outputs if name == "actuator_outputs" else None)
+    if d is None:
+        logged = ", ".join(s for s in MOTOR_SOURCES[1:] if s in r.logged) or "none logged"
+        raise DataError("motor topic not in the log", r.path, name, hint=f"pick another --motor-source ({logged})")
+    t = _stamps(d, motor=True)
+    r.check_rate(d, t)
+    if name == "esc_status":
+        u = _cols(d, [f"esc[{i}].esc_rpm" for i in range(N_MOTORS)])
+        fn = [f"esc[{i}].actuator_function" for i in range(N_MOTORS)]
+        if all(f in d.data for f in fn):
+            funcs = _cols(d, fn)[0]
+            if sorted(funcs) == [101.0, 102.0, 103.0, 104.0]:
+                u = u[:, np.argsort(funcs)]
+        off = (u == 0).all(1)
+    elif name == "actuator_motors":
+        u = _cols(d, [f"control[{i}]" for i in range(N_MOTORS)])
+        off = np.isnan(u).any(1)
+        u[off] = np.nan
+    else:
+        u = _cols(d, [f"output[{i}]" for i in range(N_MOTORS)])
+        off = (u < mi.pwm_min - 50.0).any(1)
+    if off.any():
+        r.repairs[f"{name}: disarmed samples dropped"] += int(off.sum())
+        u = u.copy()
+        u[off] = np.nan
+    return t, u, name, SOURCE_UNITS[name]
+
+
+def read_ulog(path, motor_source: str = "auto", motor_input: MotorInput | None = None,
+              min_rate: float = 50.0) -> Streams:
+    """Read one ULog into raw streams in the project's frames (see the module doc).
+
+    ``motor_input`` gives ``pwm_min`` / ``pwm_max``; its ``units`` must be the source's (or ``rad_s``, the
+    default, which means "the source's"). Motors come back linear (:meth:`MotorInput.linear`: rad/s, or
+    ``COMMAND_SCALE`` × the command in 0…1) with ``motor_units`` set to the source's units.
+    """
+    if motor_source not in MOTOR_SOURCES:
+        raise UsageError(f"unknown motor source {motor_source!r}", "--motor-source",
+                         hint=f"use one of {', '.join(MOTOR_SOURCES)}")
+    path = Path(path)
+    repairs = Counter()
+    r = _Reader(path, float(min_rate), repairs)
+    mi = motor_input or MotorInput()
+    odo = _odometry(r) or _separate(r)
+    t_us, p, q, v, w, otopic = odo
+    mt_us, u, mtopic, units = _motors(r, motor_source, mi)
+    if mi.units not in ("rad_s", units):
+        raise UsageError(f"{mtopic} holds {units}, not {mi.units}", "--motor-units",
+                         hint="drop --motor-units (the ULog says its units) or pick another --motor-source")
+    mi = MotorInput(units=units, pwm_min=mi.pwm_min, pwm_max=mi.pwm_max)
+    clipped = outside_range(mi, u[np.isfinite(u).all(1)])
+    if clipped:
+        repairs[f"{mtopic}: commands outside 0..1 clipped"] += clipped
+    u = mi.linear(u)
+    t0_us = int(t_us[0])
+    return Streams(path=path, odom_topic=otopic, motor_topic=mtopic, odom_type="px4 ulog", motor_type="px4 ulog",
+                   odom=OdomStream(t=(t_us - t0_us) * 1e-6, p=frames.ned_to_enu(p),
+                                   q=frames.q_frd_ned_to_flu_enu(q), v_world=frames.ned_to_enu(v),
+                                   w_body=frames.frd_to_flu(w)),
+                   motors=MotorStream(t=(mt_us - t0_us) * 1e-6, u=u), frame_id="px4 NED -> ENU",
+                   child_frame_id="px4 FRD -> FLU", twist_frame="world", motor_units=units, storage="ulog",
+                   repairs=repairs, t0_ns=t0_us * 1000)
