@@ -14,7 +14,8 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={PACKAGE: ["pretrained/*.pt", "pretrained/*.json", "pretrained/*.md"]},
+    package_data={PACKAGE: ["pretrained/*.pt", "pretrained/*.json", "pretrained/*.md", "data/msgs/README.md",
+                           "data/msgs/*/msg/*.msg", "data/msgs/*/LICENSE*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

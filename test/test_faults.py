@@ -3,7 +3,6 @@ checkpoints. Each fault ends in exactly the clean result or one error line with 
 import json
 import re
 import shutil
-import struct
 import zlib
 
 import numpy as np
@@ -120,7 +119,7 @@ def test_aggressive_flights_with_three_times_the_noise_pass_untouched(tmp_path):
                            w=3 * simulate.NOISE.w, u=3 * simulate.NOISE.u)
     path = tmp_path / "aggressive"
     simulate.write_flight_bag(path, "mcap", gt, 1_700_000_000 * 10 ** 9, np.random.default_rng(0), noise)
-    code, err, _ = convert(path, "-o", tmp_path / "ds")
+    code, err, _ = convert(path, "-o", tmp_path / "ds", "--split", "train")  # one flight, not cut into blocks
     assert code == 0, err
     assert repairs_of(tmp_path / "ds") == {}
     f = Dataset.open(tmp_path / "ds").flights()[0]
@@ -141,9 +140,16 @@ def test_limit_options_come_from_the_dataclass(tmp_path):
 
 # --------------------------------------------------------------------------------------- bag integrity
 def _chunks(path):
-    buf = path.read_bytes()
-    data_end, _, _ = bagio._mcap_layout(buf)
-    return [(body, n) for op, _, body, n in bagio._mcap_records(buf, 8, data_end) if op == bagio._OP_CHUNK], buf
+    """``(chunk record, its start offset and length)`` of an mcap file, read with the mcap library."""
+    from mcap.reader import make_reader
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as fh:
+        index = make_reader(fh).get_summary().chunk_indexes
+    with open(path, "rb") as fh:
+        chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
+    return list(zip(chunks, [(c.chunk_start_offset, c.chunk_length) for c in index]))
 
 
 def test_mcap_bags_carry_crcs_and_a_mismatch_names_the_file(tmp_path):
@@ -151,15 +157,14 @@ def test_mcap_bags_carry_crcs_and_a_mismatch_names_the_file(tmp_path):
     path = tmp_path / "sim"
     simulate.write_flight_bag(path, "mcap", gt, 1_700_000_000 * 10 ** 9, np.random.default_rng(0))
     mcap = next(path.glob("*.mcap"))
-    chunks, buf = _chunks(mcap)
+    chunks = _chunks(mcap)
     assert chunks
-    for body, n in chunks:
-        crc_at, (a, b) = bagio._chunk_crc_offset(buf, body, n)
-        assert struct.unpack_from("<I", buf, crc_at)[0] == zlib.crc32(buf[a:b]) != 0
+    for chunk, _ in chunks:
+        assert chunk.compression == "" and chunk.uncompressed_crc == zlib.crc32(chunk.data) != 0
     bagio.check_mcap(mcap)
-    data = bytearray(buf)
-    body, n = chunks[0]
-    data[body + n // 2] ^= 0x10
+    data = bytearray(mcap.read_bytes())
+    _, (start, length) = chunks[0]
+    data[start + length // 2] ^= 0x10
     mcap.write_bytes(bytes(data))
     assert_one_line(convert(path, "-o", tmp_path / "ds"), str(mcap), "CRC mismatch in the chunk")
 

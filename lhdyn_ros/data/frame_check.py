@@ -23,6 +23,12 @@ def _rel(a, b) -> float:
     return float(np.median(np.linalg.norm(a - b, axis=1)) / max(np.median(np.linalg.norm(b, axis=1)), 1e-9))
 
 
+def _corr(a, b) -> list[float]:
+    """Per-axis correlation of a and b (a sign flip or swapped axes shows as a negative or small value)."""
+    return [float(np.corrcoef(a[:, i], b[:, i])[0, 1]) if a[:, i].std() > 0 and b[:, i].std() > 0 else 0.0
+            for i in range(a.shape[1])]
+
+
 def check(flight, dt: float) -> dict:
     """Agreement figures of one flight (t on a uniform grid of step ``dt``), see the module doc."""
     r = np.asarray(flight.rows, dtype=np.float64)
@@ -38,7 +44,9 @@ def check(flight, dt: float) -> dict:
     angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     return {
         "v_vs_dp_dt": _rel(v[1:-1], dp),
+        "v_vs_dp_dt_corr": _corr(v[1:-1], dp),
         "w_vs_dq_dt": _rel(w[1:-1], w_q),
+        "w_vs_dq_dt_corr": _corr(w[1:-1], w_q),
         "thrust_axis_deg_median": float(np.median(angle)),
         "thrust_axis_deg_p90": float(np.percentile(angle, 90)),
         "samples": int(len(angle)),
@@ -52,9 +60,11 @@ def main(argv=None) -> int:
     ds = Dataset.open(argv[0])
     for f in ds.flights():
         c = check(f, ds.dt)
-        print(f"{f.name}: |v - dp/dt| / |v| {c['v_vs_dp_dt']:.3f}, |w - w(dq/dt)| / |w| {c['w_vs_dq_dt']:.3f}, "
-              f"angle(dv/dt - g, body z) median {c['thrust_axis_deg_median']:.1f} deg, "
-              f"p90 {c['thrust_axis_deg_p90']:.1f} deg over {c['samples']} samples")
+        vc = " ".join(f"{x:.2f}" for x in c["v_vs_dp_dt_corr"])
+        wc = " ".join(f"{x:.2f}" for x in c["w_vs_dq_dt_corr"])
+        print(f"{f.name}: |v - dp/dt| / |v| {c['v_vs_dp_dt']:.3f} (corr x y z {vc}); |w - w(dq/dt)| / |w| "
+              f"{c['w_vs_dq_dt']:.3f} (corr {wc}); angle(dv/dt - g, body z) median "
+              f"{c['thrust_axis_deg_median']:.1f} deg, p90 {c['thrust_axis_deg_p90']:.1f} deg; {c['samples']} samples")
     return 0
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..state import MOTOR_UNITS, RPM_TO_RAD_S
-from .bagio import MotorStream, OdomStream, Streams
+from .bag_read import MotorStream, OdomStream, Streams
 
 FORMATS = {
     "neurobem": {

@@ -40,7 +40,7 @@ import numpy as np
 
 from ..errors import DataError, UsageError
 from . import frames
-from .bagio import N_MOTORS, MotorStream, OdomStream, Streams
+from .bag_read import N_MOTORS, MotorStream, OdomStream, Streams
 from .motors import MotorInput, outside_range
 
 MOTOR_SOURCES = ("auto", "esc_status", "actuator_motors", "actuator_outputs")
