@@ -115,6 +115,20 @@ def test_motor_and_multiarray_checks():
         convert.multiarray_in(Float32MultiArray(data=[1.0] * 7), (4,), "rad_s", "x")
 
 
+def test_motor_commands_become_the_models_rows():
+    """PWM and normalised commands through a model's thrust curve, the same map the dataset used."""
+    from lhdyn_ros.data.motors import MotorInput
+
+    mi = MotorInput("pwm_us", 1000.0, 2000.0, curve=0.5)
+    m = Float32MultiArray(data=[1000.0, 1500.0, 2000.0, 2100.0])
+    c = np.array([0.0, 0.5, 1.0, 1.0])  # 2100 µs is clipped to full command
+    np.testing.assert_allclose(convert.motors_in(m, mi), 1000 * np.sqrt(0.5 * c + 0.5 * c * c))
+    plan = Float32MultiArray(data=[0.0, -1.0, 1.0, 0.0] * 3)
+    signed = convert.multiarray_in(plan, (4,), MotorInput("normalized_signed", curve=0.0), "x")
+    np.testing.assert_allclose(signed[0], 1000 * np.sqrt([0.5, 0.0, 1.0, 0.5]))
+    assert convert.motors_in(Float32MultiArray(data=[0.25] * 4), "normalized")[0] == pytest.approx(500.0)
+
+
 def test_path_builder_stamps_and_reuse():
     states = np.zeros((60, 13))
     states[:, state.P.start] = np.arange(60)
