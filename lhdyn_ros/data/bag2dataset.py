@@ -6,7 +6,7 @@ takes each flight's split from an ``lhdyn simulate`` manifest.json beside the ba
 one split), else chooses them by :mod:`.splits` (whole recordings ~70/15/15, time blocks of one or two
 recordings, ``--valid`` / ``--test`` patterns). Any unusable input stops the run with one line naming
 file, topic and reason (exit code 2) before anything is written; repairs (implausible samples against
-:class:`~lhdyn_ros.data.resample.Limits` among them) are counted and printed in the summary. The dataset
+:class:`~lhdyn_ros.data.limits.Limits` among them) are counted and printed in the summary. The dataset
 appears whole or not at all (:func:`~lhdyn_ros.data.flight.write_dataset`); an existing one is replaced
 only with ``--overwrite``.
 """
@@ -25,6 +25,7 @@ from ..state import MOTOR_UNITS, RATE_HZ, TWIST_FRAMES
 from ..options import option
 from . import bagio, importers, resample, splits, ulog
 from .flight import SPLITS, check_output, write_dataset
+from .limits import LIMITS, Limits
 from .motors import MotorInput, fit_thrust_curve
 
 
@@ -72,7 +73,7 @@ def add_arguments(parser):
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     splits.SplitOptions.add_arguments(parser)
     SourceOptions.add_arguments(parser)
-    resample.Limits.add_arguments(parser)
+    Limits.add_arguments(parser)
 
 
 def _sim_manifest(directory: Path) -> dict | None:
@@ -108,7 +109,7 @@ def expand_inputs(inputs):
 
 def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FRAMES[0],
             motor_units=MOTOR_UNITS[0], rate_hz=RATE_HZ, split="auto", max_gap=None, min_seconds=1.0,
-            csv_format="auto", progress=True, limits: resample.Limits = resample.LIMITS, overwrite=False,
+            csv_format="auto", progress=True, limits: Limits = LIMITS, overwrite=False,
             split_options: splits.SplitOptions | None = None, source_options: SourceOptions | None = None):
     """Convert ``inputs`` into a dataset at ``out``; returns ``(flights, repairs_by_source)``."""
     from tqdm import tqdm
@@ -223,7 +224,7 @@ def summary_lines(flights, repairs_by_source, split_record=None):
 def run(args) -> int:
     flights, reps = convert(args.inputs, args.out, args.odom_topic, args.motor_topic, args.twist_frame,
                             args.motor_units, args.rate, args.split, args.max_gap, args.min_seconds,
-                            args.csv_format, progress=not args.quiet, limits=resample.Limits.from_args(args),
+                            args.csv_format, progress=not args.quiet, limits=Limits.from_args(args),
                             overwrite=args.overwrite, split_options=splits.SplitOptions.from_args(args),
                             source_options=options.from_args(SourceOptions, args))
     if not args.quiet:

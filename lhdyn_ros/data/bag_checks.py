@@ -16,13 +16,12 @@
 """
 from __future__ import annotations
 
-import os
 import struct
 import zlib
 from pathlib import Path
 
 from ..errors import DataError
-from .flight import file_sha256
+from ..files import file_sha256, write_atomic, write_text
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 DIGEST_SUFFIX = ".sha256"
@@ -41,16 +40,17 @@ def storage_files(path: Path) -> list[Path]:
 
 def seal_mcap(path) -> None:
     """Rewrite an mcap file through the ``mcap`` library with every CRC-32 filled in (chunks, data
-    section, summary), records and their order unchanged; the file is replaced in one rename."""
+    section, summary), records and their order unchanged; the file is replaced atomically
+    (:func:`lhdyn_ros.files.write_atomic`)."""
     from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType, Writer
 
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    schemas: dict[int, int] = {0: 0}
-    channels: dict[int, int] = {}
-    try:
+
+    def rewrite(tmp: Path) -> None:
+        schemas: dict[int, int] = {0: 0}
+        channels: dict[int, int] = {}
         with open(path, "rb") as src, open(tmp, "wb") as dst:
             out = Writer(dst, compression=CompressionType.NONE, enable_crcs=True, enable_data_crcs=True)
             for rec in StreamReader(src).records:
@@ -69,10 +69,8 @@ def seal_mcap(path) -> None:
                 elif isinstance(rec, Attachment):
                     out.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
             out.finish()
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+
+    write_atomic(path, rewrite)
 
 
 def _summary_crc(fh, size: int, path) -> None:
@@ -126,9 +124,7 @@ def check_mcap(path) -> None:
 def write_digest(path) -> Path:
     """Write ``PATH.sha256`` (sha256sum format) for a storage file; returns the digest file."""
     path = Path(path)
-    out = path.with_name(path.name + DIGEST_SUFFIX)
-    out.write_text(f"{file_sha256(path)}  {path.name}\n")
-    return out
+    return write_text(path.with_name(path.name + DIGEST_SUFFIX), f"{file_sha256(path)}  {path.name}\n")
 
 
 def check_digest(path) -> None:
