@@ -5,7 +5,7 @@ Contents (a dict)::
     format          "lhdyn-model/1"
     config          ModelConfig.to_dict()            (the whole model config)
     state_dict      the weights
-    preprocessing   rate_hz, dt, history, u_scale, inputs, row_columns, frames, units
+    preprocessing   rate_hz, dt, history, u_scale, inputs, row_columns, frames, units, motors
     dataset         fingerprint, path, splits used
     metrics         validation metrics of these weights
     train           optional (for --resume): step, AdamW state, torch RNG state, train config, best
@@ -30,9 +30,11 @@ from .model import DynamicsModel, ModelConfig, build_model
 FORMAT = "lhdyn-model/1"
 
 
-def preprocessing(cfg: ModelConfig, rate_hz: float) -> dict:
-    """The input conventions a model was trained with (checked again by the node and evaluation)."""
+def preprocessing(cfg: ModelConfig, rate_hz: float, motors: dict | None = None) -> dict:
+    """The input conventions a model was trained with (checked again by the node and evaluation); ``motors``:
+    the dataset's motor input record (units, thrust curve; :class:`lhdyn_ros.data.motors.MotorInput`)."""
     return {
+        "motors": dict(motors or {"units": "rad_s"}),
         "rate_hz": float(rate_hz),
         "dt": 1.0 / float(rate_hz),
         "history": int(cfg.history),
@@ -53,7 +55,7 @@ def save_checkpoint(path, model: DynamicsModel, rate_hz: float, dataset: dict | 
         "format": FORMAT,
         "config": model.cfg.to_dict(),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "preprocessing": preprocessing(model.cfg, rate_hz),
+        "preprocessing": preprocessing(model.cfg, rate_hz, (dataset or {}).get("motors")),
         "dataset": dict(dataset or {}),
         "metrics": dict(metrics or {}),
     }

@@ -70,7 +70,7 @@ def test_readme_commands_on_generated_ulogs(tmp_path):
 
     model = tmp_path / "runs" / "mine" / "model.pt"
     _, info = checkpoint.load_model(model)
-    assert info["dataset"]["motors"]["units"] == "normalized"
+    assert info["preprocessing"]["motors"]["units"] == "normalized"
     p = dict(parameters.defaults(), model_path=str(model))  # motor_units rad_s
     with pytest.raises(ModelError, match="the model takes motor inputs in normalized, the node's motor_units is"
                                          " rad_s"):

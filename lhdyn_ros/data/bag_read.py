@@ -36,9 +36,11 @@ mavros_msgs definitions shipped in ``lhdyn_ros/data/msgs`` (:func:`shipped_types
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -48,6 +50,10 @@ from ..state import MOTOR_UNITS, TWIST_FRAMES
 from . import frames
 from .bag_checks import check_integrity
 from .motors import MotorInput, outside_range
+
+if TYPE_CHECKING:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys.store import Typestore
 
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 PX4_ODOM_TYPE = "px4_msgs/msg/VehicleOdometry"
@@ -146,7 +152,7 @@ def _shipped_types() -> dict:
     return types
 
 
-def shipped_typestore():
+def shipped_typestore() -> Typestore:
     """Jazzy's standard types plus the px4_msgs / mavros_msgs definitions in ``lhdyn_ros/data/msgs``."""
     from rosbags.typesys import Stores, get_typestore
 
@@ -175,7 +181,7 @@ def _damaged(what: str, exc: BaseException, path, topic: str | None = None) -> D
                      hint="the bag is truncated or corrupt; re-record or re-copy it")
 
 
-def _open_reader(path):
+def _open_reader(path) -> AnyReader:
     from rosbags.highlevel import AnyReader
 
     bag_kind(path)
@@ -215,21 +221,21 @@ def _pick_topic(path, connections, wanted, types, defaults, what, flag) -> tuple
     return found[0], by_topic[found[0]]
 
 
-def _ns(stamp) -> int:
+def _ns(stamp: object) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
-def _nav_row(msg) -> tuple:
+def _nav_row(msg: object) -> tuple:
     po, tw = msg.pose.pose, msg.twist.twist
     pp, oo, ll, aa = po.position, po.orientation, tw.linear, tw.angular
     return (pp.x, pp.y, pp.z, oo.w, oo.x, oo.y, oo.z, ll.x, ll.y, ll.z, aa.x, aa.y, aa.z, 0, 0)
 
 
-def _px4_row(msg) -> tuple:
+def _px4_row(msg: object) -> tuple:
     return (*msg.position, *msg.q, *msg.velocity, *msg.angular_velocity, msg.pose_frame, msg.velocity_frame)
 
 
-def _motor_values(msg, mtype: str) -> tuple[int | None, list]:
+def _motor_values(msg: object, mtype: str) -> tuple[int | None, list]:
     """``(own stamp in ns or None, values)`` of one motor message."""
     if mtype == JOINT_STATE:
         return _ns(msg.header.stamp), list(msg.velocity)
@@ -392,7 +398,7 @@ def _storage_of(path: Path) -> str:
     return "mcap" if ".mcap" in files else "sqlite3" if ".db3" in files else "ros2"
 
 
-def read_raw(path, topics=None):
+def read_raw(path, topics: Iterable[str] | None = None) -> Iterator[tuple[str, str, int, object]]:
     """Yield ``(topic, msgtype, log_time_ns, message)`` of every message (for replay tools and tests)."""
     reader = _open_reader(path)
     try:

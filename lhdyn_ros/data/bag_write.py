@@ -8,16 +8,20 @@ them in any of the three formats, then seals them (:mod:`.bag_checks`: CRC-32s i
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .bag_checks import seal_mcap, storage_files, write_digest
 from .bag_read import JOINT_STATE, ODOM_TYPE, shipped_typestore
 
+if TYPE_CHECKING:
+    from rosbags.typesys.store import Typestore
+
 STORAGES = ("mcap", "sqlite3", "ros1")
 
 
-def typestore_for(storage: str):
+def typestore_for(storage: str) -> Typestore:
     """The rosbags type store a bag of this storage is written with (ROS 2: Jazzy's types plus the
     px4_msgs / mavros_msgs definitions the project ships)."""
     from rosbags.typesys import Stores, get_typestore
@@ -25,7 +29,7 @@ def typestore_for(storage: str):
     return get_typestore(Stores.ROS1_NOETIC) if storage == "ros1" else shipped_typestore()
 
 
-def header(ts, stamp_ns: int, frame_id: str):
+def header(ts: Typestore, stamp_ns: int, frame_id: str) -> object:
     """A ``std_msgs/msg/Header`` of this type store (ROS 1's has a ``seq``)."""
     Time = ts.types["builtin_interfaces/msg/Time"]
     Header = ts.types["std_msgs/msg/Header"]
@@ -38,7 +42,8 @@ def header(ts, stamp_ns: int, frame_id: str):
 _ZERO36 = np.zeros(36, dtype=np.float64)
 
 
-def odometry(ts, stamp_ns: int, p, q_wxyz, v_body, w_body, frame_id="world", child_frame_id="base_link"):
+def odometry(ts: Typestore, stamp_ns: int, p, q_wxyz, v_body, w_body, frame_id: str = "world",
+             child_frame_id: str = "base_link") -> object:
     """A ``nav_msgs/msg/Odometry``: pose (p m, q (w,x,y,z)) in ``frame_id``, twist in the child frame."""
     T = ts.types
     pose = T["geometry_msgs/msg/Pose"](
@@ -54,14 +59,14 @@ def odometry(ts, stamp_ns: int, p, q_wxyz, v_body, w_body, frame_id="world", chi
         twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=_ZERO36))
 
 
-def motor_array(ts, u):
+def motor_array(ts: Typestore, u) -> object:
     """A ``std_msgs/msg/Float32MultiArray`` of motor speeds (rad/s)."""
     T = ts.types
     layout = T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
     return T["std_msgs/msg/Float32MultiArray"](layout=layout, data=np.asarray(u, dtype=np.float32))
 
 
-def joint_state(ts, stamp_ns: int, u, names=("m0", "m1", "m2", "m3")):
+def joint_state(ts: Typestore, stamp_ns: int, u, names: tuple[str, ...] = ("m0", "m1", "m2", "m3")) -> object:
     """A ``sensor_msgs/msg/JointState`` with the motor speeds in ``velocity``."""
     u = np.asarray(u, dtype=np.float64)
     return ts.types[JOINT_STATE](header=header(ts, stamp_ns, ""), name=list(names)[:len(u)],
@@ -113,6 +118,6 @@ class BagWriter:
     def add_topic(self, topic: str, msgtype: str) -> None:
         self._conns[topic] = (self._w.add_connection(topic, msgtype, typestore=self.ts), msgtype)
 
-    def write(self, topic: str, log_time_ns: int, msg) -> None:
+    def write(self, topic: str, log_time_ns: int, msg: object) -> None:
         conn, msgtype = self._conns[topic]
         self._w.write(conn, int(log_time_ns), self._ser(msg, msgtype))

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import quaternion as quat
 from ..errors import DataError, UsageError
 from . import frames
 from .bag_read import N_MOTORS, MotorStream, OdomStream, Streams
@@ -150,8 +151,6 @@ def _odometry(r: _Reader):
         p[unknown] = np.nan
     body = vel_frame == _VEL_BODY_FRD
     if body.any():  # body FRD velocity -> NED world with the sample's attitude
-        from .. import quaternion as quat
-
         with np.errstate(invalid="ignore"):
             qn = q / np.linalg.norm(q, axis=1, keepdims=True)
         v[body] = quat.rotate(qn[body], v[body])

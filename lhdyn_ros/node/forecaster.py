@@ -141,7 +141,7 @@ def load_engines(p: dict):
 
     path = p["model_path"] or default_model_path()
     engine, info = load_engine(path, mode=p["engine_mode"])
-    motor_input = MotorInput.from_dict((info.get("dataset") or {}).get("motors"))
+    motor_input = MotorInput.from_dict((info.get("preprocessing") or {}).get("motors"))
     speeds = {motor_input.units, p["motor_units"]} <= set(SPEED_UNITS)  # rpm is converted to the rad/s rows
     if motor_input.units != p["motor_units"] and not speeds:
         raise ModelError(f"the model takes motor inputs in {motor_input.units}, the node's motor_units is "
