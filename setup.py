@@ -28,6 +28,7 @@ setup(
         "numpy>=1.24",
         "rosbags>=0.10",
         "pyulog>=1.1",
+        "mcap>=1.1",
         "tqdm>=4.60",
         "matplotlib>=3.6",
     ],

@@ -105,29 +105,35 @@ def outside_range(mi: MotorInput, u) -> int:
     return int(((c < -1e-6) | (c > 1 + 1e-6)).any(1).sum())
 
 
-def fit_thrust_curve(flights, dt: float) -> tuple[float, float]:
+def fit_thrust_curve(flights, dt: float, half_window: int = 3) -> tuple[float, float]:
     """The thrust-curve factor m of :class:`MotorInput` that best explains the flights' specific force
-    along the body z axis (``(dv/dt − g) · R e_z ≈ k Σ f_m(c) + b``, least squares per m on
-    :data:`CURVE_GRID`). Rows' ``u`` must still be linear (``COMMAND_SCALE · c``). Returns ``(m, R²)``."""
-    fz, cs = [], []
+    along the body z axis: ``(dv/dt − g) · R e_z ≈ k Σ f_m(c) − d v_z,body + b``, least squares per m on
+    :data:`CURVE_GRID` (the drag term matters: rotors lose thrust in climbs). ``dv/dt`` is the difference
+    over ``± half_window`` steps and ``c`` its window mean, which keeps the noise of 100 Hz velocities out
+    of the fit. Rows' ``u`` must still be linear (``COMMAND_SCALE · c``). Returns ``(m, R²)``."""
+    k = int(half_window)
+    fz, cs, vz = [], [], []
     for f in flights:
         r = np.asarray(f.rows, dtype=np.float64)
-        if len(r) < 3:
+        if len(r) <= 2 * k + 1:
             continue
-        a = (r[2:, state.V] - r[:-2, state.V]) / (2 * dt) - np.asarray(state.GRAVITY)
-        zb = quat.rotate(r[1:-1, state.Q], np.broadcast_to([0.0, 0.0, 1.0], (len(r) - 2, 3)))
+        a = (r[2 * k:, state.V] - r[:-2 * k, state.V]) / (2 * k * dt) - np.asarray(state.GRAVITY)
+        q = r[k:-k, state.Q]
+        zb = quat.rotate(q, np.broadcast_to([0.0, 0.0, 1.0], (len(q), 3)))
         fz.append(np.einsum("ij,ij->i", a, zb))
-        cs.append(np.clip(r[1:-1, state.U] / COMMAND_SCALE, 0.0, 1.0))
+        vz.append(quat.rotate_inverse(q, r[k:-k, state.V])[:, 2])
+        c = np.clip(r[:, state.U] / COMMAND_SCALE, 0.0, 1.0)
+        cum = np.vstack([np.zeros((1, c.shape[1])), np.cumsum(c, axis=0)])
+        cs.append((cum[2 * k + 1:] - cum[:-2 * k - 1]) / (2 * k + 1))
     if not fz:
         return 0.0, 0.0
-    y, c = np.concatenate(fz), np.concatenate(cs)
-    best = (np.inf, 0.0, 0.0)
+    y, c, v = np.concatenate(fz), np.concatenate(cs), np.concatenate(vz)
+    best = (np.inf, 0.0)
     for m in CURVE_GRID:
-        s = ((1 - m) * c + m * c * c).sum(1)
-        design = np.column_stack([s, np.ones_like(s)])
+        design = np.column_stack([((1 - m) * c + m * c * c).sum(1), v, np.ones_like(v)])
         sol, *_ = np.linalg.lstsq(design, y, rcond=None)
         res = float(((design @ sol - y) ** 2).sum())
         if res < best[0]:
-            best = (res, float(m), 0.0)
+            best = (res, float(m))
     tot = float(((y - y.mean()) ** 2).sum()) or 1.0
     return best[1], 1.0 - best[0] / tot
