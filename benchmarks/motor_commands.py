@@ -47,7 +47,8 @@ def to_ulogs(speeds: Path, out: Path, m: float) -> None:
 
 
 def overall(text: str) -> list[str]:
-    return [ln for ln in text.splitlines() if ln.startswith("| ") and "coupled" in ln]
+    return [ln for ln in text.splitlines() if ln.startswith("| ") and ln.count("|") > 3
+            and ln.split("|")[2].strip() == "coupled"]
 
 
 def main(argv=None) -> int:
