@@ -257,8 +257,8 @@ def _restore(model, opt, blob, state, path: Path):
 
 
 def _windows(ds: Dataset, split: str, history: int, future: int) -> WindowSet:
-    flights = ds.checked_flights(split, f"assign some flights to {split!r} in dataset.json (lhdyn bag2dataset "
-                                        "does this)")
+    how = f"--{split} PATTERN" if split in ("valid", "test") else "--auto"
+    flights = ds.checked_flights(split, f"assign flights to it with `lhdyn split {ds.root} {how}`")
     return WindowSet.from_flights(flights, history, future, where=f"{ds.root} [{split} split]")
 
 
@@ -372,7 +372,9 @@ class Run:
     def data_info(self) -> dict:
         """The dataset entry of the checkpoints."""
         return {"fingerprint": self.ds.fingerprint(), "path": str(Path(self.cfg.dataset).resolve()),
-                "train_flights": list(self.train_ws.names), "valid_flights": list(self.valid_ws.names)}
+                "train_flights": list(self.train_ws.names), "valid_flights": list(self.valid_ws.names),
+                # the node turns its inputs into rows with the same motor record
+                "motors": self.ds.manifest.get("motors") or {"units": "rad_s"}}
 
     def stopped(self, what: str, kept: int) -> TrainingError:
         return TrainingError(f"{what}; stopped, the last good checkpoint (step {kept}) is kept in "
