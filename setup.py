@@ -1,8 +1,8 @@
 """ament_python package definition for lhdyn_ros.
 
-`pip install -e .` gives the `lhdyn` command and the `predictor_node` script; a colcon-style install
-(`setup.cfg` puts scripts in `lib/lhdyn_ros`) additionally registers the package in the ament index so that
-`ros2 run lhdyn_ros predictor_node` finds it.
+`pip install -e .` gives the `lhdyn` command and the `predictor_node` and `candidate_node` scripts; a
+colcon-style install (`setup.cfg` puts scripts in `lib/lhdyn_ros`) additionally registers the package in the
+ament index so that `ros2 run lhdyn_ros predictor_node` (and `candidate_node`) finds it.
 """
 from glob import glob
 
@@ -45,6 +45,7 @@ setup(
         "console_scripts": [
             "lhdyn = lhdyn_ros.cli:main",
             "predictor_node = lhdyn_ros.node.predictor_node:main",
+            "candidate_node = lhdyn_ros.node.candidate_node:main",
         ],
     },
 )

@@ -1,5 +1,6 @@
-# predictor_node parameters and their defaults (the node loads this file first; override with
-# `--ros-args -p name:=value` or your own --params-file). Generated from
+# predictor_node and candidate_node parameters and their defaults (each node loads this file first and
+# takes the parameters it declares; [predictor_node] or [candidate_node]: only that node's; override
+# with `--ros-args -p name:=value` or your own --params-file). Generated from
 # lhdyn_ros/node/parameters.py (python -m lhdyn_ros.node.parameters > config/predictor.yaml).
 /**:
   ros__parameters:
@@ -8,7 +9,7 @@
     model_path: ""
     # fast (streamed TCN) or exact (the reference computation)
     engine_mode: "fast"
-    # torch intra-op threads (1 is fastest for one forecast at a time) (from 1 to 64)
+    # [predictor_node] torch intra-op threads (1 is fastest for one forecast at a time) (from 1 to 64)
     torch_threads: 1
     # nav_msgs/msg/Odometry input
     odom_topic: "/odom"
@@ -22,25 +23,26 @@
     twist_frame: "body"
     # forecast steps of the model's dt (from 1 to 1000)
     horizon: 60
-    # every_odometry: forecast on each odometry message (at most max_forecast_rate_hz); rate: on a timer
-    # at publish_rate_hz
+    # [predictor_node] every_odometry: forecast on each odometry message (at most max_forecast_rate_hz);
+    # rate: on a timer at publish_rate_hz
     publish_mode: "every_odometry"
-    # forecast rate in publish_mode 'rate' (from 0.1 to 1000.0)
+    # [predictor_node] forecast rate in publish_mode 'rate' (from 0.1 to 1000.0)
     publish_rate_hz: 50.0
-    # every_odometry: odometry messages already waiting behind the current one all enter the history,
-    # but only the newest is forecast (when forecasting falls behind, a stale message's forecast is
-    # wasted work and delays the rest)
+    # [predictor_node] every_odometry: odometry messages already waiting behind the current one all
+    # enter the history, but only the newest is forecast (when forecasting falls behind, a stale
+    # message's forecast is wasted work and delays the rest)
     forecast_newest_only: true
-    # every_odometry: skip a message less than 0.8/this after the last forecast, in odometry time (1 kHz
-    # bursts) (from 0.1 to 10000.0)
+    # [predictor_node] every_odometry: skip a message less than 0.8/this after the last forecast, in
+    # odometry time (1 kHz bursts) (from 0.1 to 10000.0)
     max_forecast_rate_hz: 200.0
-    # a ~/planned_controls message is used for this long after arrival (from 0.0 to 3600.0)
+    # [predictor_node] a ~/planned_controls message is used for this long after arrival (from 0.0 to
+    # 3600.0)
     planned_controls_timeout_s: 0.2
     # motor speeds older than this (arrival time) at an odometry message are stale (from 0.001 to
     # 1000000.0)
     motor_stale_s: 0.1
-    # publish_mode 'rate': no forecast when the newest odometry arrived longer ago (from 0.001 to
-    # 3600.0)
+    # [predictor_node] publish_mode 'rate': no forecast when the newest odometry arrived longer ago
+    # (from 0.001 to 3600.0)
     odom_stale_s: 0.25
     # largest odometry gap interpolated over inside the history window (from 0.001 to 10.0)
     max_gap_s: 0.05
@@ -51,26 +53,51 @@
     # since it arrived is dropped as future; 10 such in a row that follow each other are taken as a
     # clock jump (from 0.001 to 1000000000.0)
     future_stamp_s: 0.2
-    # frame of the published Path; empty: the odometry header frame_id
+    # [predictor_node] frame of the published Path; empty: the odometry header frame_id
     frame_id: ""
     # odometry samples kept (bounded memory whatever the input rate) (from 2 to 1000000)
     ring_capacity: 1024
     # largest K accepted on ~/candidates (from 1 to 65536)
     max_candidates: 1024
-    # MiB a ~/candidates batch may add to the memory of the node and its candidate process together (the
-    # process takes, computes and answers it): its controls and results with their DDS copies (K x T x
-    # 320 bytes: the request and the next in shared memory, a float64 copy, the shared answer, the
-    # messages in rclpy and DDS) and, in the rest of 90 % of it, the engine's buffers (the batch is
-    # computed in as many parts as that takes); a batch whose controls and results alone do not fit is
-    # refused (from 4 to 65536)
+    # MiB a ~/candidates batch may add to candidate_node's memory: its controls and results with their
+    # copies (K x T x 320 bytes: the request in DDS and as rclpy takes it, the float64 controls of it
+    # and of a pending one, the results, the answer's bytes in rclpy and DDS) and, in the rest of 90 %
+    # of it, the engine's buffers (the batch is computed in as many parts as that takes); a batch whose
+    # controls and results alone do not fit is refused (from 4 to 65536)
     candidate_memory_mb: 384
+    # [predictor_node] spawn: predictor_node starts candidate_node (the node that answers ~/candidates)
+    # as its child process and starts it again when it ends (3 times at most); none: it is started on
+    # its own, or not at all
+    candidate_node: "spawn"
+    # [candidate_node] the candidate requests it answers (predictor_node passes its own ~/candidates,
+    # fully resolved)
+    candidates_topic: "/predictor_node/candidates"
+    # [candidate_node] where the answers go (predictor_node passes its own ~/candidate_forecasts)
+    candidate_forecasts_topic: "/predictor_node/candidate_forecasts"
+    # candidate_node's torch intra-op threads for a batch (from 1 to 64)
+    candidate_torch_threads: 1
+    # candidate_node's nice value, all its threads (0: a normal process's priority; higher: its batches
+    # yield the CPU to everything else) (from -20 to 19)
+    candidate_nice: 0
+    # candidate_node's Linux scheduling policy, all its threads: other (normal), batch (CPU-bound, fewer
+    # preemptions) or idle (runs only on a core nothing else wants)
+    candidate_sched_policy: "other"
+    # candidate_node: a request arriving while a batch computes waits (one at most; a newer one replaces
+    # it, counted candidates_superseded) instead of being refused at once (candidates_busy)
+    candidate_pending: true
+    # candidate_node: a batch whose thread uses no CPU time for this long ends the node (exit code 3;
+    # predictor_node starts it again) (from 0.1 to 1000000.0)
+    candidate_hang_s: 120.0
+    # [candidate_node] SHA-256 the checkpoint file must have (predictor_node passes that of the file it
+    # loaded, so candidate_node never serves another model); empty: any
+    model_sha256: ""
     # queue depth of the publishers and of the command subscriptions (from 1 to 10000)
     qos_depth: 10
     # queue depth of the odometry subscription: when forecasting falls behind, older messages are shed,
     # so latency stays bounded (from 1 to 10000)
     odom_qos_depth: 5
-    # queue depth of ~/get_forecast requests and responses: calls in flight at once beyond it are lost
-    # by DDS (from 1 to 100000)
+    # [predictor_node] queue depth of ~/get_forecast requests and responses: calls in flight at once
+    # beyond it are lost by DDS (from 1 to 100000)
     service_qos_depth: 4096
     # QoS reliability of the odometry and motor subscriptions: best_effort (accepts any publisher) or
     # reliable
@@ -79,7 +106,7 @@
     warn_throttle_s: 2.0
     # period of the /diagnostics status (from 0.01 to 3600.0)
     diagnostics_period_s: 1.0
-    # benchmarks: at shutdown, write each forecast's timing (odometry stamp; callback start, compute
-    # start and end, published, as time.perf_counter s) to this .npz (the last 100 000 forecasts);
-    # empty: off
+    # [predictor_node] benchmarks: at shutdown, write each forecast's timing (odometry stamp; callback
+    # start, compute start and end, published, as time.perf_counter s) to this .npz (the last 100 000
+    # forecasts); empty: off
     trace_path: ""

@@ -208,21 +208,21 @@ def test_a_candidate_is_forecast_as_the_same_plan_would_be(live):
 
 
 def test_serialized_candidates_in_forecasts_written_into_a_given_array(live):
-    """The node's path: the request read in place from its CDR bytes, the forecasts written into the array
-    it passes (the candidate publisher process's shared buffer, float32)."""
+    """candidate_node's path: the request read in place from its CDR bytes and checked with the history it
+    starts from, then its forecasts written into a given float32 array."""
     from rclpy.serialization import serialize_message
 
     cand = np.tile(U, (5, 60, 1)).astype(np.float32)
     raw = serialize_message(convert.multiarray_out(cand, ["plan#3", "step", "motor"]))
-    req = live.fc.candidate_request(raw)
-    assert not isinstance(req, Skip)
+    req = live.fc.candidate_request(raw, live.now)
+    assert not isinstance(req, Skip) and req.controls.shape == (5, 60, 4) and req.rows.shape == (20, 17)
     out = np.full((5, 60, 13), np.nan, dtype="<f4")
-    r = live.fc.candidates(req, live.now, out=out)
+    r = live.fc.compute_candidates(req, out=out)
     assert r.label == "plan#3" and r.states is out
     np.testing.assert_allclose(out[4], live.forecast().states, atol=2e-4)
-    assert live.fc.candidate_request(raw[:30]).key == "candidates_bad"
+    assert live.fc.candidate_request(raw[:30], live.now).key == "candidates_bad"
     two_dims = serialize_message(convert.multiarray_out(cand[0], ["step", "motor"]))
-    assert "2 dims" in live.fc.candidate_request(two_dims).text
+    assert "2 dims" in live.fc.candidate_request(two_dims, live.now).text
 
 
 def test_candidate_batch_over_the_memory_bound_is_refused_naming_it(engines):

@@ -27,9 +27,15 @@ from nav_msgs.msg import Path
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from .. import quaternion as quat
-from .cdr import multiarray_header  # noqa: F401  (the header of multiarray_out's bytes; torch-free module)
 from .. import state
 from ..data.bagio import RPM_TO_RAD_S
+
+
+def qos(depth: int, reliable: bool = True):
+    """The nodes' QoS: keep the last ``depth``, volatile, reliable or best effort."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), durability=DurabilityPolicy.VOLATILE,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT)
 
 
 class BadInput(ValueError):
@@ -132,10 +138,28 @@ def multiarray_out(arr: np.ndarray, labels: list[str]) -> Float32MultiArray:
     return msg
 
 
+def multiarray_header(shape: tuple, labels: list[str]) -> bytes:
+    """The serialized ``std_msgs/msg/Float32MultiArray`` (XCDR1 little endian, the layout
+    :class:`RawMultiArray` reads) of an array of ``shape`` with one labelled dim per axis, up to its
+    data: this header followed by the array's float32 bytes (row-major) is the message
+    :func:`multiarray_out` gives, byte for byte (alignment padding zero)."""
+    head = bytearray(b"\x00\x01\x00\x00")
+    head += len(shape).to_bytes(4, "little")
+    stride = count = math.prod(int(s) for s in shape)
+    for label, size in zip(labels, shape):
+        text = label.encode() + b"\x00"
+        head += len(text).to_bytes(4, "little") + text
+        head += b"\x00" * (-(len(head) - 4) % 4)
+        head += int(size).to_bytes(4, "little") + int(stride).to_bytes(4, "little")
+        stride //= max(int(size), 1)
+    head += (0).to_bytes(4, "little") + count.to_bytes(4, "little")
+    return bytes(head)
+
+
 class RawMultiArray:
     """A serialized ``Float32MultiArray`` (XCDR1 little endian, as rmw_fastrtps delivers it) read in place:
     ``layout.dim`` (label, size, stride) and ``data``, a float32 view into the bytes (``bytes`` or any
-    buffer: a ``memoryview`` of shared memory). Taking a large array this way skips rclpy's conversion to a
+    buffer). Taking a large array this way skips rclpy's conversion to a
     Python message, which holds the GIL (~10 ms for 2.4 M values)."""
 
     class _Layout:

@@ -71,6 +71,16 @@ class Forecast:
 
 
 @dataclass(frozen=True)
+class CandidateRequest:
+    """A checked ``~/candidates`` message: ``controls`` (K, T, 4) rad/s float64, ``rows`` (H, 17) the history
+    it starts from, ``label`` its first dim's label (echoed in the answer)."""
+
+    controls: np.ndarray
+    rows: np.ndarray
+    label: str
+
+
+@dataclass(frozen=True)
 class CandidateForecasts:
     """``states`` (K, T, 13) float32 for a ``~/candidates`` message whose first dim label is ``label``."""
 
@@ -83,20 +93,19 @@ CANDIDATE_MEMORY_PLANNED = 0.9
 
 
 def candidate_bytes(k: int, steps: int) -> int:
-    """Bytes a batch of ``k`` candidates of ``steps`` adds to the candidate process (:mod:`.candidate_process`,
-    which takes, computes and answers it; the node holds none of it) besides the engine's buffers: 320 a
-    (candidate, step), checked against the peak RSS of the node and that process by
-    benchmarks/bench_candidates_load.py. Arrays, 116: the bytes of this request and of the next (refused
-    meanwhile) in the shared segment's two request slots (float32, 32), the float64 copy (32), the shared
-    answer region the engine writes into (52). Transport, 204: the request in DDS's reader history (depth 2,
-    32) and as rclpy takes it (16), the answer's serialized message (52), DDS's copy while publishing and its
-    writer's history (depth 1) of it (104)."""
-    return k * steps * ((2 * 4 * 4 + 4 * 8 + 4 * state.STATE_DIM) + (2 * 4 * 4 + 4 * 4 + 3 * 4 * state.STATE_DIM))
+    """Bytes a batch of ``k`` candidates of ``steps`` adds to candidate_node besides the engine's buffers:
+    320 a (candidate, step), checked against the node's peak RSS by benchmarks/bench_candidates_load.py.
+    The request (4 float32 controls, 16 bytes) in DDS's reader history (depth 2, 32) and as rclpy takes it
+    (16); the float64 controls of the batch computing and of the one waiting (``candidate_pending``, 64);
+    the float32 results (13 values, 52), the answer's bytes (52), rclpy's serialized message and DDS's
+    writer history (depth 1) of it (104)."""
+    request, answer = 4 * 4, 4 * state.STATE_DIM
+    return k * steps * (2 * request + request + 2 * 2 * request + answer + answer + 2 * answer)
 
 
 def max_candidate_steps(p: dict) -> int:
-    """The largest K x T the node accepts (K <= ``max_candidates``, T <= 10 x ``horizon``, its arrays within
-    :func:`candidate_budget`): what the shared segment is sized for."""
+    """The largest K x T accepted (K <= ``max_candidates``, T <= 10 x ``horizon``, its arrays within
+    :func:`candidate_budget`)."""
     return min(int(p["max_candidates"]) * 10 * int(p["horizon"]), candidate_budget(p) // candidate_bytes(1, 1))
 
 
@@ -124,7 +133,7 @@ def default_model_path() -> str:
 
 def model_digest(p: dict) -> str:
     """SHA-256 (hex) of the checkpoint file ``p["model_path"]`` (empty: the bundled model), "" if it cannot be
-    read: the candidate process serves batches only with the very file the node serves."""
+    read: candidate_node serves batches only with the very file predictor_node serves."""
     from ..checkpoint import file_sha256
     try:
         return file_sha256(p["model_path"] or default_model_path())
@@ -146,15 +155,20 @@ def load_engines(p: dict):
     return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=candidate_budget(p))
 
 
-def build(p: dict) -> "Forecaster":
-    """The forecaster of the parameters ``p``, its engines loaded and warmed up; a model that cannot be
+def build(p: dict, candidates: bool = False) -> Forecaster:
+    """The forecaster of the parameters ``p``, its engines loaded and warmed up (``candidates``: the engine for
+    candidate batches, with ``candidate_torch_threads`` and the checkpoint's digest checked against
+    ``model_sha256``; else the one for the odometry forecasts, with ``torch_threads``); a model that cannot be
     served gives one without a model whose ``fatal`` says why (the node stays up and reports it)."""
     import torch
-    torch.set_num_threads(int(p["torch_threads"]))
+    torch.set_num_threads(int(p["candidate_torch_threads" if candidates else "torch_threads"]))
     path = p["model_path"] or default_model_path()
     try:
+        if candidates and p["model_sha256"] and model_digest(p) != p["model_sha256"]:
+            raise ModelError("the checkpoint was replaced since predictor_node loaded it", path,
+                             hint="restart predictor_node to serve the new one")
         engines = load_engines(p)
-        engines[0].warm_up(int(p["horizon"]))
+        engines[1 if candidates else 0].warm_up(int(p["horizon"]), batch=16 if candidates else 1)
     except LhdynError as exc:
         return Forecaster(p, None, f"model: {exc.line()}; no forecasts until restarted with a valid model_path")
     except Exception as exc:  # anything torch raises on a damaged file
@@ -178,7 +192,7 @@ class Forecaster:
         if self.engine is not None:
             self.info["engine"] = repr(self.engine)
         self.ring = SampleRing(int(p["ring_capacity"]), float(p["reset_backwards_s"]))
-        self.lock = threading.Lock()  # the ring and the motor state: odometry and candidate requests run in two threads
+        self.lock = threading.Lock()  # the ring and the motor state, between a node's threads
         self.u_last = None           # latest motor speeds (rad/s)
         self.u_arrival = None        # their arrival time
         self.plan = None             # (T, 4) rad/s
@@ -339,7 +353,7 @@ class Forecaster:
     def candidate_layout(self, msg) -> tuple | Skip:
         """``(K, T)`` of a ``~/candidates`` message from its layout alone (cheap: no data read), or why not."""
         if self.engine is None:
-            return Skip("no_model", "candidates ignored: no model loaded", error=True)
+            return Skip("no_model", f"candidates ignored: {self.fatal}", error=True)
         dims = [int(d.size) for d in msg.layout.dim]
         if len(dims) != 3:
             return Skip("candidates_bad", f"dropped candidates: layout has {len(dims)} dims, expected 3 (K, T, 4)")
@@ -355,48 +369,44 @@ class Forecaster:
                         f"copies) alone, over candidate_memory_mb {self.p['candidate_memory_mb']} MiB")
         return k, steps
 
-    def candidate_request(self, raw) -> object | Skip:
-        """A serialized ``~/candidates`` message (bytes or a memoryview) read in place
-        (:class:`~.convert.RawMultiArray`; rclpy's conversion of a large message holds the GIL for ~10 ms)
-        with its layout checked, or why not."""
+    def candidate_request(self, msg, now: float) -> CandidateRequest | Skip:
+        """A ``~/candidates`` message checked (layout, values) with the history it starts from: the newest
+        odometry's, now. ``msg``: a message object or its serialized bytes, read in place
+        (:class:`~.convert.RawMultiArray`; rclpy's conversion of a large message holds the GIL for ~10 ms)."""
         try:
-            msg = convert.RawMultiArray(raw) if isinstance(raw, (bytes, bytearray, memoryview)) else raw
+            msg = convert.RawMultiArray(msg) if isinstance(msg, (bytes, bytearray, memoryview)) else msg
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
-        layout = self.candidate_layout(msg)
-        return layout if isinstance(layout, Skip) else msg
-
-    def candidate_rows(self, now: float) -> np.ndarray | Skip:
-        """The history a candidate batch starts from: (H, 17) rows ending at the newest odometry, or why not."""
-        rows = self.history_rows(self.ring.newest_t, now)
-        if isinstance(rows, Skip):
-            return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)
-        return rows
-
-    def candidates(self, msg, now: float, out=None, rows=None) -> CandidateForecasts | Skip:
-        """The forecasts of a ``~/candidates`` message (K, T, 4) (a message object or a
-        :class:`~.convert.RawMultiArray`) from ``rows``, the history of :meth:`candidate_rows` (None: this
-        forecaster's, now); ``out``: a float32 (K, T, 13) array to write them into."""
         layout = self.candidate_layout(msg)
         if isinstance(layout, Skip):
             return layout
         try:
-            cand = convert.multiarray_in(msg, (layout[1], 4), self.p["motor_units"], "~/candidates",
-                                         max_lead=int(self.p["max_candidates"]))
+            controls = convert.multiarray_in(msg, (layout[1], 4), self.p["motor_units"], "~/candidates",
+                                             max_lead=int(self.p["max_candidates"]))
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
-        if rows is None:
-            rows = self.candidate_rows(now)
+        rows = self.history_rows(self.ring.newest_t, now)
         if isinstance(rows, Skip):
-            return rows
+            return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)
+        return CandidateRequest(controls, rows, msg.layout.dim[0].label or "candidate")
+
+    def compute_candidates(self, req: CandidateRequest, out: np.ndarray | None = None) -> CandidateForecasts | Skip:
+        """The forecasts of a checked request (:meth:`candidate_request`); ``out``: a float32 (K, T, 13) array
+        to write them into. Results that are not all finite are refused (ERROR, ``forecast_nonfinite``)."""
+        k, steps = req.controls.shape[:2]
         if out is None:
-            out = np.empty((len(cand), layout[1], state.STATE_DIM), dtype=np.float32)
+            out = np.empty((k, steps, state.STATE_DIM), dtype=np.float32)
         engine = self.candidate_engine  # the rest of the budget for its buffers: computed in that many parts
-        engine.max_buffer_bytes = candidate_budget(self.p) - candidate_bytes(*layout)
-        engine.forecast_candidates(rows, cand, out=out)
+        engine.max_buffer_bytes = candidate_budget(self.p) - candidate_bytes(k, steps)
+        engine.forecast_candidates(req.rows, req.controls, out=out)
         if not np.all(np.isfinite(out)):
             return self._model_fault("candidate forecasts")
-        return CandidateForecasts(out, msg.layout.dim[0].label or "candidate")
+        return CandidateForecasts(out, req.label)
+
+    def candidates(self, msg, now: float, out: np.ndarray | None = None) -> CandidateForecasts | Skip:
+        """:meth:`candidate_request` then :meth:`compute_candidates`: a message's forecasts, or why not."""
+        req = self.candidate_request(msg, now)
+        return req if isinstance(req, Skip) else self.compute_candidates(req, out)
 
 
 class Trace:

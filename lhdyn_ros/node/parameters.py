@@ -1,17 +1,21 @@
-"""predictor_node's parameters: one record each (name, default, description, choices or range).
+"""The parameters of predictor_node and candidate_node: one record each (name, default, description, choices
+or range, and which of the two nodes declare it).
 
 The records are the one definition: :func:`descriptor` makes the ``rcl_interfaces`` descriptor each is
-declared with (read-only: the node reads its parameters once at start-up, so a runtime set is refused;
+declared with (read-only: a node reads its parameters once at start-up, so a runtime set is refused;
 ``additional_constraints`` lists the choices; integer / floating-point ranges), :func:`check` is the start-up
-check, and :func:`yaml_text` is ``config/predictor.yaml`` (the test compares them).
+check, and :func:`yaml_text` is ``config/predictor.yaml`` (the test compares them), one file for both nodes
+(``/**:``: each node takes the records it declares).
 """
 from __future__ import annotations
 
+import json
 import textwrap
 from dataclasses import dataclass
 
 from ..errors import LhdynError
 
+PREDICTOR, CANDIDATE = "predictor_node", "candidate_node"
 
 @dataclass(frozen=True)
 class Param:
@@ -22,6 +26,7 @@ class Param:
     description: str
     choices: tuple = ()
     range: tuple | None = None
+    nodes: tuple = (PREDICTOR, CANDIDATE)  # the nodes that declare it (predictor_node passes candidate_node's on)
 
     def constraint(self) -> str:
         if self.choices:
@@ -32,12 +37,14 @@ class Param:
 
 
 MOTOR_TYPES = ("std_msgs/msg/Float32MultiArray", "sensor_msgs/msg/JointState")
+SCHED_POLICIES = ("other", "batch", "idle")
 
 PARAMETERS = (
     Param("model_path", "", "checkpoint file (.pt from `lhdyn train`); empty: the bundled model "
           "lhdyn_ros/pretrained/compact_tcn.pt"),
     Param("engine_mode", "fast", "fast (streamed TCN) or exact (the reference computation)", ("fast", "exact")),
-    Param("torch_threads", 1, "torch intra-op threads (1 is fastest for one forecast at a time)", range=(1, 64)),
+    Param("torch_threads", 1, "torch intra-op threads (1 is fastest for one forecast at a time)", range=(1, 64),
+          nodes=(PREDICTOR,)),
     Param("odom_topic", "/odom", "nav_msgs/msg/Odometry input"),
     Param("motor_topic", "/motor_speeds", "motor speeds input"),
     Param("motor_type", MOTOR_TYPES[0], "std_msgs/msg/Float32MultiArray (data, 4 values) or "
@@ -48,19 +55,19 @@ PARAMETERS = (
           ("body", "world")),
     Param("horizon", 60, "forecast steps of the model's dt", range=(1, 1000)),
     Param("publish_mode", "every_odometry", "every_odometry: forecast on each odometry message (at most "
-          "max_forecast_rate_hz); rate: on a timer at publish_rate_hz", ("every_odometry", "rate")),
-    Param("publish_rate_hz", 50.0, "forecast rate in publish_mode 'rate'", range=(0.1, 1000.0)),
+          "max_forecast_rate_hz); rate: on a timer at publish_rate_hz", ("every_odometry", "rate"), nodes=(PREDICTOR,)),
+    Param("publish_rate_hz", 50.0, "forecast rate in publish_mode 'rate'", range=(0.1, 1000.0), nodes=(PREDICTOR,)),
     Param("forecast_newest_only", True, "every_odometry: odometry messages already waiting behind the current "
           "one all enter the history, but only the newest is forecast (when forecasting falls behind, a stale "
-          "message's forecast is wasted work and delays the rest)"),
+          "message's forecast is wasted work and delays the rest)", nodes=(PREDICTOR,)),
     Param("max_forecast_rate_hz", 200.0, "every_odometry: skip a message less than 0.8/this after the last "
-          "forecast, in odometry time (1 kHz bursts)", range=(0.1, 10000.0)),
+          "forecast, in odometry time (1 kHz bursts)", range=(0.1, 10000.0), nodes=(PREDICTOR,)),
     Param("planned_controls_timeout_s", 0.2, "a ~/planned_controls message is used for this long after "
-          "arrival", range=(0.0, 3600.0)),
+          "arrival", range=(0.0, 3600.0), nodes=(PREDICTOR,)),
     Param("motor_stale_s", 0.1, "motor speeds older than this (arrival time) at an odometry message are stale",
           range=(0.001, 1e6)),
     Param("odom_stale_s", 0.25, "publish_mode 'rate': no forecast when the newest odometry arrived longer ago",
-          range=(0.001, 3600.0)),
+          range=(0.001, 3600.0), nodes=(PREDICTOR,)),
     Param("max_gap_s", 0.05, "largest odometry gap interpolated over inside the history window",
           range=(0.001, 10.0)),
     Param("reset_backwards_s", 1.0, "odometry stamps this far backwards restart the history (clock reset); "
@@ -68,21 +75,41 @@ PARAMETERS = (
     Param("future_stamp_s", 0.2, "an odometry stamp more than this ahead of both the node clock and the "
           "previous stamp plus the time since it arrived is dropped as future; 10 such in a row that follow "
           "each other are taken as a clock jump", range=(0.001, 1e9)),
-    Param("frame_id", "", "frame of the published Path; empty: the odometry header frame_id"),
+    Param("frame_id", "", "frame of the published Path; empty: the odometry header frame_id", nodes=(PREDICTOR,)),
     Param("ring_capacity", 1024, "odometry samples kept (bounded memory whatever the input rate)",
           range=(2, 1_000_000)),
     Param("max_candidates", 1024, "largest K accepted on ~/candidates", range=(1, 65536)),
-    Param("candidate_memory_mb", 384, "MiB a ~/candidates batch may add to the memory of the node and its "
-          "candidate process together (the process takes, computes and answers it): its controls and results "
-          "with their DDS copies (K x T x 320 bytes: the request and the next in shared memory, a float64 "
-          "copy, the shared answer, the messages in rclpy and DDS) and, in the rest of 90 % of it, the "
-          "engine's buffers (the batch is computed in as many parts as that takes); a batch whose controls "
-          "and results alone do not fit is refused", range=(4, 65536)),
+    Param("candidate_memory_mb", 384, "MiB a ~/candidates batch may add to candidate_node's memory: its "
+          "controls and results with their copies (K x T x 320 bytes: the request in DDS and as rclpy takes "
+          "it, the float64 controls of it and of a pending one, the results, the answer's bytes in rclpy and "
+          "DDS) and, in the rest of 90 % of it, the engine's buffers (the batch is computed in as many parts "
+          "as that takes); a batch whose controls and results alone do not fit is refused", range=(4, 65536)),
+    Param("candidate_node", "spawn", "spawn: predictor_node starts candidate_node (the node that answers "
+          "~/candidates) as its child process and starts it again when it ends (3 times at most); none: it is "
+          "started on its own, or not at all", ("spawn", "none"), nodes=(PREDICTOR,)),
+    Param("candidates_topic", "/predictor_node/candidates", "the candidate requests it answers "
+          "(predictor_node passes its own ~/candidates, fully resolved)", nodes=(CANDIDATE,)),
+    Param("candidate_forecasts_topic", "/predictor_node/candidate_forecasts", "where the "
+          "answers go (predictor_node passes its own ~/candidate_forecasts)", nodes=(CANDIDATE,)),
+    Param("candidate_torch_threads", 1, "candidate_node's torch intra-op threads for a batch", range=(1, 64)),
+    Param("candidate_nice", 0, "candidate_node's nice value, all its threads (0: a normal "
+          "process's priority; higher: its batches yield the CPU to everything else)", range=(-20, 19)),
+    Param("candidate_sched_policy", "other", "candidate_node's Linux scheduling policy, all its threads: other "
+          "(normal), batch (CPU-bound, fewer preemptions) or idle (runs only on a core nothing else wants)",
+          SCHED_POLICIES),
+    Param("candidate_pending", True, "candidate_node: a request arriving while a batch computes "
+          "waits (one at most; a newer one replaces it, counted candidates_superseded) instead of being refused "
+          "at once (candidates_busy)"),
+    Param("candidate_hang_s", 120.0, "candidate_node: a batch whose thread uses no CPU time for "
+          "this long ends the node (exit code 3; predictor_node starts it again)", range=(0.1, 1e6)),
+    Param("model_sha256", "", "SHA-256 the checkpoint file must have (predictor_node passes "
+          "that of the file it loaded, so candidate_node never serves another model); empty: any",
+          nodes=(CANDIDATE,)),
     Param("qos_depth", 10, "queue depth of the publishers and of the command subscriptions", range=(1, 10000)),
     Param("odom_qos_depth", 5, "queue depth of the odometry subscription: when forecasting falls behind, older "
           "messages are shed, so latency stays bounded", range=(1, 10000)),
     Param("service_qos_depth", 4096, "queue depth of ~/get_forecast requests and responses: calls in flight at "
-          "once beyond it are lost by DDS", range=(1, 100000)),
+          "once beyond it are lost by DDS", range=(1, 100000), nodes=(PREDICTOR,)),
     Param("input_reliability", "best_effort", "QoS reliability of the odometry and motor subscriptions: "
           "best_effort (accepts any publisher) or reliable", ("best_effort", "reliable")),
     Param("warn_throttle_s", 2.0, "a warning with the same cause is logged at most this often",
@@ -90,19 +117,28 @@ PARAMETERS = (
     Param("diagnostics_period_s", 1.0, "period of the /diagnostics status", range=(0.01, 3600.0)),
     Param("trace_path", "", "benchmarks: at shutdown, write each forecast's timing (odometry stamp; callback "
           "start, compute start and end, published, as time.perf_counter s) to this .npz (the last 100 000 "
-          "forecasts); empty: off"),
+          "forecasts); empty: off", nodes=(PREDICTOR,)),
 )
 
 BY_NAME = {p.name: p for p in PARAMETERS}
 
 
-def defaults() -> dict:
-    return {p.name: p.default for p in PARAMETERS}
+def records(node: str = PREDICTOR) -> tuple:
+    """The records ``node`` (:data:`PREDICTOR` or :data:`CANDIDATE`) declares."""
+    return tuple(p for p in PARAMETERS if node in p.nodes)
+
+
+def defaults(node: str | None = None) -> dict:
+    """name -> default of every record (``node``: of those it declares)."""
+    return {p.name: p.default for p in (PARAMETERS if node is None else records(node))}
 
 
 def check(values: dict) -> dict:
-    """``values`` (name -> value) checked against the records; :class:`LhdynError` naming the first bad one."""
+    """``values`` (name -> value) checked against the records they name; :class:`LhdynError` naming the first
+    bad one."""
     for p in PARAMETERS:
+        if p.name not in values:
+            continue
         v = values[p.name]
         if type(v) is not type(p.default):
             raise LhdynError(f"{v!r} is a {type(v).__name__}, expected a {type(p.default).__name__}",
@@ -128,12 +164,13 @@ def descriptor(p: Param):
     return d
 
 
-def declare(node) -> dict:
-    """Declare every parameter on the rclpy ``node`` (read-only, with its descriptor) and return the checked
-    values; :class:`LhdynError` naming the first bad one (wrong type, out of range, not a choice)."""
+def declare(node, which: str = PREDICTOR) -> dict:
+    """Declare the parameters of ``which`` node on the rclpy ``node`` (read-only, with their descriptors) and
+    return the checked values; :class:`LhdynError` naming the first bad one (wrong type, out of range, not a
+    choice)."""
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
-    for p in PARAMETERS:
+    for p in records(which):
         try:
             node.declare_parameter(p.name, p.default, descriptor(p))
         except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
@@ -142,21 +179,35 @@ def declare(node) -> dict:
             what = "wrong type" if isinstance(exc, InvalidParameterTypeException) else "out of range"
             raise LhdynError(f"{what}: must be {kind} {p.constraint()}".rstrip(), f"parameter {p.name}",
                              hint="fix config/predictor.yaml or the --ros-args -p value") from None
-    return check({p.name: node.get_parameter(p.name).value for p in PARAMETERS})
+    return check({p.name: node.get_parameter(p.name).value for p in records(which)})
+
+
+def yaml_value(v) -> str:
+    """``v`` as a YAML scalar (the file's, and a ``-p name:=value`` argument's)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float) and "." not in repr(v) and "e" in repr(v):
+        return repr(v).replace("e", ".0e")  # 1e-05 would be a string in YAML 1.1
+    return json.dumps(v) if isinstance(v, str) else repr(v)
+
+
+def ros_args(values: dict, node: str) -> list:
+    """``-p name:=value`` arguments for the parameters of ``node`` taken from ``values``."""
+    return [a for p in records(node) for a in ("-p", f"{p.name}:={yaml_value(values[p.name])}")]
 
 
 def yaml_text() -> str:
     """``config/predictor.yaml``: every parameter with its default, its description as a comment."""
-    lines = ["# predictor_node parameters and their defaults (the node loads this file first; override with",
-             "# `--ros-args -p name:=value` or your own --params-file). Generated from",
+    lines = ["# predictor_node and candidate_node parameters and their defaults (each node loads this file first and",
+             "# takes the parameters it declares; [predictor_node] or [candidate_node]: only that node's; override",
+             "# with `--ros-args -p name:=value` or your own --params-file). Generated from",
              "# lhdyn_ros/node/parameters.py (python -m lhdyn_ros.node.parameters > config/predictor.yaml).",
              "/**:", "  ros__parameters:"]
     for p in PARAMETERS:
         text = p.description + (f" ({p.constraint()})" if p.range else "")
+        text = f"[{p.nodes[0]}] {text}" if len(p.nodes) == 1 else text
         lines += textwrap.wrap(text, 104, initial_indent="    # ", subsequent_indent="    # ")
-        v = p.default
-        value = ("true" if v else "false") if isinstance(v, bool) else (f'"{v}"' if isinstance(v, str) else repr(v))
-        lines.append(f"    {p.name}: {value}")
+        lines.append(f"    {p.name}: {yaml_value(p.default)}")
     return "\n".join(lines) + "\n"
 
 

@@ -10,17 +10,17 @@ and publishes:
   attitude; header stamp ``t`` (the odometry stamp) and frame the odometry frame (or ``frame_id``).
 - ``~/forecast_state`` ``std_msgs/msg/Float32MultiArray`` (horizon x 13): ``p, v, q, w`` per step
   (layout in :mod:`lhdyn_ros.node.convert`).
-- ``~/candidate_forecasts`` (K x T x 13) for each ``~/candidates`` (K x T x 4) message: taken, computed and
-  published by a child process (:mod:`.candidate_process`); this node checks each request in shared memory
-  and hands the child the history to start from.
+- ``~/candidate_forecasts`` (K x T x 13) for each ``~/candidates`` (K x T x 4) message: answered by
+  candidate_node (:mod:`.candidate_node`), which this node starts as its child process
+  (``candidate_node: spawn``) and starts again when it ends.
 - ``/diagnostics`` ``diagnostic_msgs/msg/DiagnosticArray`` once per ``diagnostics_period_s``.
 
 Service ``~/get_forecast`` (``nav_msgs/srv/GetPlan``; the request fields are ignored) returns the latest
 forecast Path. Future controls: the last motor command held, or the latest ``~/planned_controls`` while it
 is younger than ``planned_controls_timeout_s``. Parameters: :mod:`.parameters` (read-only, declared with their
 ranges and choices; ``config/predictor.yaml`` is generated from them). The node is wiring only: parameters ->
-QoS -> callbacks -> publish; what it does with a message is :class:`.forecaster.Forecaster`'s. A candidate
-batch is received, computed and answered by another process, so it never holds up the odometry forecasts.
+QoS -> callbacks -> publish; what it does with a message is :class:`.forecaster.Forecaster`'s. Candidate
+batches are another process's, so they never hold up the odometry forecasts here.
 Bad input never crashes the node and never yields a NaN forecast: the message is dropped, a throttled
 warning names the cause, ``/diagnostics`` shows it, and forecasts resume with good data.
 """
@@ -31,27 +31,22 @@ import time
 
 import rclpy
 import rclpy.executors
-from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, DurabilityPolicy
+from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from nav_msgs.srv import GetPlan
+from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
-from diagnostic_msgs.msg import DiagnosticArray
 
-from .. import resources, state
+from .. import resources
 from ..errors import LhdynError
 from . import convert, forecaster, parameters
-from .candidate_process import CandidateProcess, request_qos
+from .candidate_node import Spawner, spawn_argv
+from .convert import qos as _qos
 from .forecaster import Skip, default_model_path, release_large_blocks
 from .health import ERROR, WARN, Health
 
 __all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks"]
-
-
-def _qos(depth, reliable: bool = True) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), durability=DurabilityPolicy.VOLATILE,
-                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT)
 
 
 def _take_waiting(sub):
@@ -83,17 +78,6 @@ class PredictorNode(Node):
         reliable_in = p["input_reliability"] == "reliable"
         self.pub_path = self.create_publisher(Path, "~/forecast", _qos(p["qos_depth"]))
         self.pub_state = self.create_publisher(Float32MultiArray, "~/forecast_state", _qos(p["qos_depth"]))
-        # candidate requests: taken, computed and answered by a child process through shared memory
-        self._candidate_process = None
-        self._refusing_sub = None  # ~/candidates in this node when there is no candidate process
-        if self.fc.engine is not None:
-            kt = forecaster.max_candidate_steps(p)
-            self._candidate_process = CandidateProcess(
-                self.get_name(), self.get_namespace(), self.resolve_topic_name("~/candidates"),
-                self.resolve_topic_name("~/candidate_forecasts"), kt * state.STATE_DIM, kt * 4, dict(p),
-                forecaster.model_digest(p), self._on_candidate_request, self._on_candidates_refused,
-                self._on_candidates_done, self._on_candidate_process_failed)
-            self.health.values["candidate_buffer"] = f"/dev/shm/{self._candidate_process.segment}"
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         # before odometry: the executor serves ready subscriptions in creation order, so motor speeds stay fresh
@@ -102,7 +86,9 @@ class PredictorNode(Node):
                                                   _qos(p["odom_qos_depth"], reliable_in))
         self._drain_limit = 4 * int(p["odom_qos_depth"]) if p["forecast_newest_only"] else 0
         self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, _qos(p["qos_depth"]))
-        self._check_candidate_process()
+        # candidate batches: answered by candidate_node, this node's child process (or started on its own)
+        self.candidates = Spawner(spawn_argv(self, p)) if p["candidate_node"] == "spawn" else None
+        self._check_candidates()
         self.create_service(GetPlan, "~/get_forecast", self.on_get_forecast, qos_profile=_qos(p["service_qos_depth"]))
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         if p["publish_mode"] == "rate":
@@ -160,77 +146,16 @@ class PredictorNode(Node):
         self._callback_start = time.perf_counter()
         self.publish(self.fc.timer_forecast(time.monotonic()))
 
-    def _on_candidate_request(self, seq: int, raw) -> None:
-        """A ``~/candidates`` request taken by the candidate process (``raw``: its bytes in shared memory), read
-        in place and checked here (the process's reader thread); an accepted one is computed by the process
-        from the history as it is now; one arriving while a batch computes is refused at once."""
-        cp = self._candidate_process
-        msg = self.fc.candidate_request(raw)
-        raw = None
-        if not isinstance(msg, Skip) and cp.computing is not None:
-            msg = Skip("candidates_busy", "dropped candidates: the previous batch is still computing")
-        if not isinstance(msg, Skip):
-            msg = self.fc.candidate_rows(time.monotonic())
-        if isinstance(msg, Skip):
-            self.report(msg)
-            return cp.release(seq)
-        cp.compute(seq, msg)
-
-    def _on_candidates_refused(self, what: str, nbytes: int) -> None:
-        if what == "busy":
-            self.report(Skip("candidates_busy", "dropped candidates: the previous batch is still computing"))
-        else:
-            self.report(Skip("candidates_bad", f"dropped candidates: a {nbytes}-byte message, larger than the "
-                             f"largest valid request ({self._candidate_process.request_bytes} bytes)"))
-
-    def _on_candidates_done(self, seq: int, error: str | None, refusal: tuple | None) -> None:
-        """The candidate process's end of a batch: published, refused by the forecaster, or failed."""
-        if refusal is not None:
-            self.report(Skip(*refusal))
-        elif error is not None:
-            self.report(Skip("candidates_unavailable", f"dropped candidates: {error}", error=True))
-        else:
-            self.health.count("candidate_batches")
-
-    def _on_candidate_process_failed(self, text: str, restarted: bool, dropped) -> None:
-        """The candidate process died or hung: one ERROR line each time (a batch it was computing is counted
-        refused, ``candidates_unavailable``)."""
-        cp = self._candidate_process
-        then = (f"started again ({cp.restarts} of {cp.max_restarts})" if restarted else
-                "candidates are refused until the node is restarted")
-        lost = ""
-        if dropped is not None:
-            self.health.count("candidates_unavailable")
-            lost = ", the batch it computed dropped"
-        self.health.problem("candidate_process_failed", f"{text}; {then}{lost}, odometry forecasts go on", ERROR)
-
-    def _on_candidates_here(self, raw: bytes) -> None:
-        """``~/candidates`` while there is no candidate process: refused, naming why."""
-        if self._candidate_process is None:
-            # its own key: the forecasts' "no_model" ERROR, logged every few seconds, must not throttle this line
-            return self.report(Skip("candidates_unavailable", "candidates ignored: no model loaded", error=True))
-        self.report(Skip("candidates_unavailable", f"dropped candidates: {self._candidate_process.failure}; candidates "
-                         "are refused until the node is restarted", error=True))
-
-    def _check_candidate_process(self) -> None:
-        """The candidate process's state on /diagnostics (a hung one is ended here); once there is none for
-        good, this node takes ``~/candidates`` itself to refuse them."""
-        cp = self._candidate_process
-        values = self.health.values
-        if cp is not None:
-            cp.check()
-        if cp is None or cp.failure is not None:
-            if self._refusing_sub is None:
-                self._refusing_sub = self.create_subscription(Float32MultiArray, "~/candidates",
-                                                              self._on_candidates_here, request_qos(), raw=True)
-        if cp is None:
-            values["candidate_process"] = "none (no model)"
-        elif cp.failure is not None:
-            values["candidate_process"] = f"failed: {cp.failure}"
-        else:
-            values["candidate_process"] = f"{'running' if cp.ready.is_set() else 'starting'}, pid {cp.pid}"
-        if cp is not None:
-            values["candidate_restarts"] = f"{cp.restarts} of {cp.max_restarts}"
+    def _check_candidates(self) -> None:
+        """candidate_node's state on /diagnostics; one that ended is started again (or not), one ERROR line."""
+        if self.candidates is None:
+            self.health.values["candidate_node"] = "not started here (candidate_node: none)"
+            return
+        ended = self.candidates.check()
+        if ended is not None:
+            self.health.problem("candidate_node_failed", f"{ended}; odometry forecasts go on", ERROR)
+        self.health.values["candidate_node"] = self.candidates.status()
+        self.health.values["candidate_restarts"] = f"{self.candidates.restarts} of {self.candidates.max_restarts}"
 
     def publish(self, r) -> None:
         """A forecaster result: a :class:`~.forecaster.Forecast` published, a :class:`Skip` reported."""
@@ -264,12 +189,12 @@ class PredictorNode(Node):
         return response
 
     def publish_diagnostics(self) -> None:
-        self._check_candidate_process()
+        self._check_candidates()
         self.pub_diag.publish(self.health.diagnostics(self.get_clock().now().to_msg()))
 
     def destroy_node(self):
-        if self._candidate_process is not None:
-            self._candidate_process.close()
+        if self.candidates is not None:
+            self.candidates.close()
         try:
             if self._trace is not None:
                 self._trace.write()

@@ -1,0 +1,346 @@
+"""candidate_node: answers a sampling planner's ``~/candidates`` batches with their forecasts.
+
+A planner publishes K control sequences of T steps (``Float32MultiArray`` K x T x 4, motor speeds) on
+``candidates_topic`` (default ``/predictor_node/candidates``); this node forecasts each from the newest
+odometry and publishes the K x T x 13 states on ``candidate_forecasts_topic``
+(``/predictor_node/candidate_forecasts``), the request's first-dim label echoed. It keeps its own history:
+a :class:`~.forecaster.Forecaster` (predictor_node's code) fed by the odometry and motor topics, so it needs
+nothing from predictor_node. Bad requests are refused with one line and counted on its own ``/diagnostics``
+status, ``lhdyn_ros: candidate_node``.
+
+One batch computes at a time, in a thread of its own, while the executor thread keeps the history current
+and takes requests. A request arriving meanwhile waits (``candidate_pending``: one at most, a newer one
+replaces it, ``candidates_superseded``) or is refused at once (``candidates_busy``). Its history is taken
+when it arrives. Its scheduling priority is a parameter (``candidate_nice``, ``candidate_sched_policy``,
+all threads of the process; default: a normal process's).
+
+predictor_node starts it as a child process (``candidate_node: spawn``, :class:`Spawner`) and starts it again
+when it ends; it can also be started on its own (``candidate_node`` console script, ``ros2 run lhdyn_ros
+candidate_node``). A batch whose thread uses no CPU time for ``candidate_hang_s`` (:class:`Watchdog`) ends the
+node with exit code :data:`EXIT_HUNG`, one ERROR line first, so whoever started it starts it again.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import rclpy
+import rclpy.executors
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray
+
+from ..errors import LhdynError
+from . import convert, forecaster, parameters
+from .forecaster import Skip, release_large_blocks
+from .health import ERROR, WARN, Health
+
+#: times predictor_node starts candidate_node again after it ended, in one predictor_node's life
+MAX_RESTARTS = 3
+#: candidate_node's exit code when a batch hung (:class:`Watchdog`)
+EXIT_HUNG = 3
+_POLICIES = {"other": "SCHED_OTHER", "batch": "SCHED_BATCH", "idle": "SCHED_IDLE"}
+
+
+def thread_cpu_s(ident: int | None) -> float | None:
+    """CPU time (s) of the thread ``ident`` (``threading.Thread.ident``) of this process; None if unreadable."""
+    try:
+        return time.clock_gettime(time.pthread_getcpuclockid(ident))
+    except (OSError, TypeError, AttributeError):
+        return None
+
+
+class Watchdog:
+    """Whether a batch hung: while it computes (:meth:`begin` .. :meth:`end`), its thread's CPU time
+    (``cpu_time()``, s; None: unknown) has not advanced for ``timeout_s`` of ``clock()`` (s). A batch that is
+    only slow (starved of CPU on a busy machine) still uses CPU time, so it is not hung."""
+
+    def __init__(self, timeout_s: float, cpu_time: Callable[[], float | None], clock=time.monotonic):
+        self.timeout_s, self.cpu_time, self.clock = float(timeout_s), cpu_time, clock
+        self.busy = False
+        self._since, self._cpu = 0.0, None  # when the CPU time last advanced, and to what
+
+    def begin(self) -> None:
+        self._since, self._cpu, self.busy = self.clock(), self.cpu_time(), True
+
+    def end(self) -> None:
+        self.busy = False
+
+    def hung(self) -> bool:
+        if not self.busy:
+            return False
+        cpu, now = self.cpu_time(), self.clock()
+        if cpu is not None and cpu != self._cpu:
+            self._since, self._cpu = now, cpu
+        return now - self._since > self.timeout_s
+
+
+def set_priority(nice: int, policy: str) -> str:
+    """Every thread of this process (the threads they start inherit it) at scheduling ``policy`` (a key of
+    ``candidate_sched_policy``) and ``nice``; what was set, or why not (one line)."""
+    name = _POLICIES[policy]
+    try:
+        for tid in (int(t) for t in os.listdir("/proc/self/task")):
+            os.sched_setscheduler(tid, getattr(os, name), os.sched_param(0))
+            os.setpriority(os.PRIO_PROCESS, tid, int(nice))
+    except (OSError, AttributeError) as exc:  # a lower nice needs CAP_SYS_NICE; not Linux
+        return f"{name}, nice {os.getpriority(os.PRIO_PROCESS, 0)} (not set: {exc})"
+    return f"{name}, nice {nice}"
+
+
+def _request_qos():
+    """``candidates_topic``: reliable, depth 2 (the request being taken and the next), volatile."""
+    return convert.qos(2)
+
+
+def _answer_qos():
+    """``candidate_forecasts_topic``: reliable, depth 1 (DDS keeps the last answer), volatile."""
+    return convert.qos(1)
+
+
+class CandidateNode(Node):
+    """Odometry + motor speeds + candidate requests in, their forecasts out (see the module docstring).
+    ``on_hung``: what a hung batch does (default: log and exit with :data:`EXIT_HUNG`)."""
+
+    def __init__(self, on_hung: Callable[[], None] | None = None, **kwargs):
+        super().__init__("candidate_node", **kwargs)
+        self.p = p = parameters.declare(self, parameters.CANDIDATE)
+        self.health = Health(self.get_logger(), "lhdyn_ros: candidate_node", p["warn_throttle_s"])
+        self.fc = forecaster.build(p, candidates=True)
+        self.health.values.update(self.fc.info)
+        if self.fc.fatal:
+            self.health.set_fatal(self.fc.fatal)
+        else:
+            self.health.message = "waiting for candidates"
+        self.on_hung = on_hung or self._exit_hung
+        self._cv = threading.Condition()
+        self._next = None      # the CandidateRequest waiting for the batch thread
+        self._busy = False     # a batch computes
+        self._closing = False
+        self._worker = threading.Thread(target=self._work, name="candidate_batches", daemon=True)
+        self._worker.start()
+        self.watchdog = Watchdog(p["candidate_hang_s"], lambda: thread_cpu_s(self._worker.ident))
+        reliable_in = p["input_reliability"] == "reliable"
+        self.pub = self.create_publisher(Float32MultiArray, p["candidate_forecasts_topic"], _answer_qos())
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", convert.qos(p["qos_depth"]))
+        motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
+        self.create_subscription(motor_cls, p["motor_topic"], self.on_motors,
+                                 convert.qos(p["qos_depth"], reliable_in))
+        self.create_subscription(Odometry, p["odom_topic"], self.on_odometry,
+                                 convert.qos(p["odom_qos_depth"], reliable_in))
+        # last: a subscriber on the requests means the history is being kept
+        self.create_subscription(Float32MultiArray, p["candidates_topic"], self.on_candidates, _request_qos(),
+                                 raw=True)
+        self.create_timer(float(p["diagnostics_period_s"]), self.on_timer)
+        self.get_logger().info(f"answering {p['candidates_topic']} on {p['candidate_forecasts_topic']} from "
+                               f"{p['odom_topic']} + {p['motor_topic']}; engine {self.fc.candidate_engine!r}")
+
+    def report(self, r) -> None:
+        """A refusal (:class:`Skip`) to the log and /diagnostics."""
+        self.health.problem(r.key, r.text, ERROR if r.error else WARN)
+
+    def on_motors(self, msg) -> None:
+        r = self.fc.motors(msg, time.monotonic())
+        if r is not None:
+            self.health.count(r.key)  # predictor_node logs bad input; here it is counted
+
+    def on_odometry(self, msg) -> None:
+        r = self.fc.odometry(msg, time.monotonic(), self.get_clock().now().nanoseconds)
+        for note in ((r,) if isinstance(r, Skip) else r.notes):
+            self.health.count(note.key)
+        if not isinstance(r, Skip):
+            self.health.count("odometry")
+
+    def on_candidates(self, raw: bytes) -> None:
+        """A request checked with its history (now), handed to the batch thread, or refused."""
+        req = self.fc.candidate_request(raw, time.monotonic())
+        raw = None
+        self.health.count("candidate_requests")
+        if isinstance(req, Skip):
+            return self.report(req)
+        refused = None
+        with self._cv:
+            if (self._busy or self._next is not None) and not self.p["candidate_pending"]:
+                refused = Skip("candidates_busy", f"dropped candidates {req.label}: the previous batch "
+                               "is still computing")
+            else:
+                if self._next is not None:
+                    refused = Skip("candidates_superseded", f"dropped candidates {self._next.label}: "
+                                   f"{req.label} arrived while it waited")
+                self._next = req
+                self._cv.notify()
+        if refused is not None:
+            self.report(refused)
+
+    def _work(self) -> None:
+        """The batch thread: each request computed and its answer published."""
+        while True:
+            with self._cv:
+                while self._next is None and not self._closing:
+                    self._cv.wait()
+                if self._closing:
+                    return
+                req, self._next, self._busy = self._next, None, True
+            try:
+                self._answer(req)
+            except Exception as exc:  # a bug must not end the thread: the batch is refused, the node goes on
+                self.report(Skip("candidates_failed", f"dropped candidates {req.label}: "
+                                 f"{type(exc).__name__}: {exc}", error=True))
+            finally:
+                with self._cv:
+                    self._busy = False
+
+    def _answer(self, req) -> None:
+        self.watchdog.begin()
+        try:
+            t0 = time.perf_counter()
+            r = self.fc.compute_candidates(req)
+            self.health.compute_ms.append((time.perf_counter() - t0) * 1e3)
+        finally:
+            self.watchdog.end()
+        if isinstance(r, Skip):
+            return self.report(r)
+        head = convert.multiarray_header(r.states.shape, [r.label, "step", "state"])
+        self.pub.publish(b"".join((head, memoryview(r.states).cast("B"))))
+        self.health.count("candidate_batches")
+        self.health.good("answering candidates")
+
+    def on_timer(self) -> None:
+        """/diagnostics, and a hung batch ended (:class:`Watchdog`)."""
+        if self.watchdog.hung():
+            self.on_hung()
+        with self._cv:
+            self.health.values["batch"] = "computing" if self._busy else "idle"
+            self.health.values["pending"] = "1" if self._next is not None else "0"
+        self.pub_diag.publish(self.health.diagnostics(self.get_clock().now().to_msg()))
+
+    def _exit_hung(self) -> None:
+        self.get_logger().error(f"a batch made no progress for {self.p['candidate_hang_s']:g} s (its thread "
+                                f"used no CPU time): candidate_node ends (exit code {EXIT_HUNG})")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(EXIT_HUNG)
+
+    def destroy_node(self):
+        with self._cv:
+            self._closing = True
+            self._cv.notify()
+        super().destroy_node()
+
+
+
+def _exit_text(code: int) -> str:
+    if code == EXIT_HUNG:
+        return f"ended itself: a batch made no progress (exit code {EXIT_HUNG})"
+    if code < 0:
+        try:
+            return f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the thread that started it ends (Linux PR_SET_PDEATHSIG)."""
+    try:
+        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+class Spawner:
+    """predictor_node's side: candidate_node as a child process (``argv``), started again when it has ended, at
+    most ``max_restarts`` times; ``popen``: how a process is started (:class:`subprocess.Popen`)."""
+
+    def __init__(self, argv: list, max_restarts: int = MAX_RESTARTS, popen=subprocess.Popen):
+        self.argv, self.max_restarts, self.popen = list(argv), int(max_restarts), popen
+        self.restarts, self.failure, self.proc = 0, None, None
+        self._start()
+
+    def _start(self) -> None:
+        env = dict(os.environ)  # the child imports this same package, wherever this process found it
+        root = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        try:
+            self.proc = self.popen(self.argv, env=env, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
+        except OSError as exc:
+            self.proc, self.failure = None, f"cannot start candidate_node ({exc})"
+
+    def check(self) -> str | None:
+        """One line if the child ended since the last call: it is then started again, or not (:attr:`failure`)."""
+        proc = self.proc
+        if proc is None or proc.poll() is None:
+            return None
+        text = f"candidate_node (pid {proc.pid}) {_exit_text(proc.returncode)}"
+        if self.restarts >= self.max_restarts:
+            self.proc, self.failure = None, f"{text}; not started again ({self.restarts} restarts)"
+            return self.failure
+        self.restarts += 1
+        self._start()
+        return self.failure or f"{text}; started again ({self.restarts} of {self.max_restarts})"
+
+    def status(self) -> str:
+        return f"failed: {self.failure}" if self.failure else f"running, pid {self.proc.pid}"
+
+    def close(self, timeout: float = 5.0) -> None:
+        """SIGINT, then SIGKILL after ``timeout`` s."""
+        proc, self.proc = self.proc, None
+        if proc is None or proc.poll() is not None:
+            return
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def spawn_argv(node, p: dict) -> list:
+    """The command line of predictor_node ``node``'s candidate_node: in its namespace, its parameters ``p``,
+    its own ``~/candidates`` and ``~/candidate_forecasts``, its input topics as remapped, and the digest of
+    the checkpoint it loaded."""
+    values = dict(p, candidates_topic=node.resolve_topic_name("~/candidates"),
+                  candidate_forecasts_topic=node.resolve_topic_name("~/candidate_forecasts"),
+                  odom_topic=node.resolve_topic_name(p["odom_topic"]),
+                  motor_topic=node.resolve_topic_name(p["motor_topic"]), model_sha256=forecaster.model_digest(p))
+    return [sys.executable, "-m", __name__, "--ros-args", "-r", f"__ns:={node.get_namespace()}",
+            *parameters.ros_args(values, parameters.CANDIDATE)]
+
+
+def main(argv=None) -> int:
+    from .predictor_node import with_default_params
+
+    release_large_blocks()
+    rclpy.init(args=with_default_params(sys.argv if argv is None else argv))
+    node = None
+    code = 0
+    try:
+        node = CandidateNode()
+        node.health.values["priority"] = set_priority(node.p["candidate_nice"], node.p["candidate_sched_policy"])
+        node.get_logger().info(f"priority {node.health.values['priority']}, "
+                               f"{node.p['candidate_torch_threads']} torch threads")
+        rclpy.spin(node)
+    except LhdynError as exc:
+        print(f"candidate_node: error: {exc.line()}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
