@@ -1,60 +1,143 @@
-"""Candidate batches taken, computed and answered by the candidate process (lhdyn_ros/node/candidate_process.py):
-the bytes it publishes are the in-process answer's, one batch at a time; its death or hang ends it and starts
-another (a bounded number of times, then candidates are refused); the node's stop and the node's SIGKILL leave
-no process and no shared memory behind, while odometry forecasts go on."""
+"""candidate_node (lhdyn_ros/node/candidate_node.py): its answer is the in-process
+``ForecastEngine.forecast_candidates`` result for the same history, requests that arrive while a batch computes
+wait (the newest) or are refused, bad requests are refused naming the cause, a hung batch is detected from
+its thread's CPU time, and predictor_node starts it again when it dies (a bounded number of times)."""
+from __future__ import annotations
+
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import rclpy
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.serialization import serialize_message
 from std_msgs.msg import Float32MultiArray
 
-from lhdyn_ros.node import convert
-from lhdyn_ros.tools.replay import ReplayClient, launch, load_flights, stop
+from lhdyn_ros.node import convert, parameters
+from lhdyn_ros.node.candidate_node import EXIT_HUNG, Spawner, Watchdog
+from lhdyn_ros.tools.replay import ReplayClient, launch, load_flights, motor_msg, odometry_msg, stop
 
-pytestmark = pytest.mark.ros
 BAG = Path(__file__).resolve().parents[1] / "bags" / "flight_000_lemniscate"  # conftest.SAMPLE_BAG
 
 
-def _gone(pid: int) -> bool:
-    """Whether process ``pid`` has ended (a zombie waiting for a parent that does not reap counts as ended)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (FileNotFoundError, ProcessLookupError):
-        return True
-    return fields[0] in ("Z", "X")
+# ----------------------------------------------------------------------------------- without processes
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
 
 
-def _children(pid: int) -> list[int]:
-    kids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                ppid = int(d.joinpath("stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (FileNotFoundError, ProcessLookupError, IndexError):
-                continue
-            if ppid == pid:
-                kids.append(int(d.name))
-    return kids
+def test_watchdog_takes_a_batch_without_cpu_progress_as_hung_and_a_slow_one_not():
+    clock, cpu = FakeClock(), [5.0]
+    w = Watchdog(120.0, lambda: cpu[0], clock)
+    clock.t = 1000.0
+    assert not w.hung()  # no batch: never hung
+    w.begin()
+    for _ in range(10):  # a slow batch: little CPU time, but some, every 100 s
+        clock.t += 100.0
+        cpu[0] += 0.01
+        assert not w.hung()
+    clock.t += 120.0  # no CPU time for 120 s: not yet over
+    assert not w.hung()
+    clock.t += 0.5
+    assert w.hung()
+    w.end()
+    assert not w.hung()
+    w.begin()  # a new batch starts its own count
+    clock.t += 60.0
+    assert not w.hung()
 
 
-def _wait(cond, timeout: float, spin=None) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        if spin is not None:
-            spin(0.1)
-        else:
-            time.sleep(0.05)
-    return cond()
+def test_watchdog_with_an_unreadable_cpu_time_counts_from_the_batch_start():
+    clock = FakeClock()
+    w = Watchdog(10.0, lambda: None, clock)
+    w.begin()
+    clock.t = 9.0
+    assert not w.hung()
+    clock.t = 10.5
+    assert w.hung()
 
 
+class FakeProcess:
+    """What :class:`Spawner` uses of a Popen: ``pid``, ``poll()``, ``returncode``, ``send_signal``, ``wait``."""
+
+    def __init__(self, pid: int):
+        self.pid, self.returncode, self.signals = pid, None, []
+
+    def poll(self):
+        return self.returncode
+
+    def send_signal(self, sig):
+        self.signals.append(sig)
+        self.returncode = 0
+
+    def wait(self, timeout=None):
+        return self.returncode
+
+
+def test_spawner_starts_a_child_that_ended_again_at_most_max_restarts_times():
+    started = []
+
+    def popen(argv, **kw):
+        started.append((argv, kw["env"]["PYTHONPATH"]))
+        return FakeProcess(100 + len(started))
+    s = Spawner(["candidate_node", "--ros-args"], max_restarts=2, popen=popen)
+    assert s.status() == "running, pid 101" and s.check() is None
+    repo = str(Path(__file__).resolve().parents[1])
+    assert started[0][1].split(os.pathsep)[0] == repo  # the child imports this package
+    s.proc.returncode = -signal.SIGKILL
+    assert s.check() == "candidate_node (pid 101) was killed by SIGKILL; started again (1 of 2)"
+    assert s.status() == "running, pid 102" and s.check() is None
+    s.proc.returncode = EXIT_HUNG
+    assert s.check() == ("candidate_node (pid 102) ended itself: a batch made no progress (exit code 3); "
+                         "started again (2 of 2)")
+    s.proc.returncode = 1
+    assert s.check() == "candidate_node (pid 103) exited with code 1; not started again (2 restarts)"
+    assert s.status().startswith("failed: candidate_node (pid 103) exited with code 1") and len(started) == 3
+    assert s.check() is None  # nothing more to say
+    s.close()
+
+
+def test_spawner_stops_its_child_with_sigint():
+    s = Spawner(["x"], popen=lambda argv, **kw: FakeProcess(7))
+    proc = s.proc
+    s.close()
+    assert proc.signals == [signal.SIGINT] and s.proc is None
+
+
+def test_parameters_passed_on_the_command_line_keep_their_type():
+    """predictor_node passes candidate_node's parameters as ``-p name:=value``: YAML scalars of their type."""
+    assert parameters.yaml_value(1e-05) == "1.0e-05" and parameters.yaml_value(0.05) == "0.05"
+    assert parameters.yaml_value("") == '""' and parameters.yaml_value(True) == "true"
+    args = parameters.ros_args(parameters.defaults(), parameters.CANDIDATE)
+    names = [a.split(":=")[0] for a in args[1::2]]
+    assert set(names) == {p.name for p in parameters.records(parameters.CANDIDATE)}
+    assert "publish_mode" not in names and "candidates_topic" in names
+    assert "candidates_topic" not in parameters.defaults(parameters.PREDICTOR)
+
+
+class _NaNEngine:
+    """A candidate engine whose results are not finite (a model that diverges)."""
+
+    def __init__(self, engine):
+        self.engine, self.max_buffer_bytes = engine, None
+
+    def __getattr__(self, name):
+        return getattr(self.engine, name)
+
+    def forecast_candidates(self, rows, controls, out=None):
+        out[:] = np.nan
+        return out
+
+
+# ------------------------------------------------------------------------------ a node in this process
 @pytest.fixture(scope="module", autouse=True)
 def own_domain():
     """This module's nodes on a DDS domain of their own: a SIGKILLed participant stays in the others'
@@ -74,257 +157,315 @@ def ros_client(own_domain):
     rclpy.shutdown()
 
 
-def test_published_answer_is_the_in_process_answer_byte_for_byte(ros_client, node_model):
-    """A node in this process, its history filled by direct calls, requests published over DDS: the candidate
-    process publishes exactly the bytes of the Forecaster's in-process answer; a batch arriving while one is
-    in flight is refused as busy; the node's stop ends the process and unlinks the shared memory."""
+@pytest.fixture(scope="module")
+def cand(ros_client, node_model):
+    """A CandidateNode in this process (its history filled by direct calls, requests over DDS), spun with the
+    client by one executor."""
     from rclpy.parameter import Parameter
 
-    from lhdyn_ros.node.predictor_node import PredictorNode
-    from lhdyn_ros.tools.replay import motor_msg, odometry_msg
+    from lhdyn_ros.node.candidate_node import CandidateNode
 
-    node = PredictorNode(namespace="cand_test", parameter_overrides=[
+    node = CandidateNode(namespace="cand_test", parameter_overrides=[
         Parameter("model_path", value=node_model), Parameter("odom_topic", value="/odom_cand_test"),
         Parameter("motor_topic", value="/motor_cand_test"), Parameter("motor_stale_s", value=1e3),
+        Parameter("candidates_topic", value="/cand_test/candidates"),
+        Parameter("candidate_forecasts_topic", value="/cand_test/candidate_forecasts"),
         Parameter("max_candidates", value=64)])
-    answers = node._candidate_process
-    segment = Path(f"/dev/shm/{answers.segment}")
-    topic = node.resolve_topic_name("~/candidate_forecasts")
-    assert topic == "/cand_test/predictor_node/candidate_forecasts"
-    got = []
-    sub = ros_client.create_subscription(Float32MultiArray, topic, got.append, 10, raw=True)
-    pub = ros_client.create_publisher(Float32MultiArray, "/cand_test/predictor_node/candidates", 10)
-    try:
-        assert segment.exists() and answers.ready.wait(60), answers.failure
-        assert _wait(lambda: sub.get_publisher_count() >= 1 and pub.get_subscription_count() >= 1, 20,
-                     ros_client.spin_for)
-        flight = load_flights([BAG], seconds=1.0)[0]
-        node.on_motors(motor_msg(flight.u[0]))
-        for i in range(30):
-            node.on_odometry(odometry_msg(flight, i, 10**18 + i * 10_000_000))
-        rng = np.random.default_rng(3)
-        cand = (flight.u[0] * rng.uniform(0.9, 1.1, size=(64, 600, 4))).astype(np.float32)
-        raw = serialize_message(convert.multiarray_out(cand, ["batch#5", "step", "motor"]))
-        pub.publish(raw)
-        pub.publish(raw)  # the first is still computing (or being published): refused at once
-        assert _wait(lambda: got, 60, ros_client.spin_for), (answers.failure, node.health.counts)
-        assert _wait(lambda: node.health.counts.get("candidate_batches") == 1, 10)
-        assert node.health.counts.get("candidates_busy") == 1, node.health.counts
-        # larger than the largest valid request (K 65 > max_candidates 64, and a label): refused by the process
-        big = np.concatenate([cand, cand[:1]])
-        pub.publish(serialize_message(convert.multiarray_out(big, ["x" * 4096, "step", "motor"])))
-        assert _wait(lambda: node.health.counts.get("candidates_bad") == 1, 20, ros_client.spin_for)
-        assert "larger than the largest valid request" in node.health.message
-        want = node.fc.candidates(convert.RawMultiArray(raw), time.monotonic())
-        assert want.states.shape == (64, 600, 13)
-        labels = ["batch#5", "step", "state"]
-        # the bytes the in-process path published (header written by the node, data straight from the engine)
-        assert got[0] == convert.multiarray_header(want.states.shape, labels) + want.states.tobytes()
-        assert deserialize_message(got[0], Float32MultiArray) == convert.multiarray_out(want.states, labels)
-        pid = answers.pid
-    finally:
-        ros_client.destroy_subscription(sub)
-        ros_client.destroy_publisher(pub)
-        node.destroy_node()
-    assert _gone(pid) and answers.proc.returncode == 0 and not segment.exists()
-
-
-def test_candidate_process_killed_is_started_again_and_answers_forecasts_go_on(tmp_path, node_model, make_feeder,
-                                                                              ros_client):
-    """SIGKILL of the candidate process: the node logs and shows it (ERROR once, /diagnostics), starts another
-    one, which answers the next batch, and its odometry forecasts go on meanwhile; at the node's stop nothing
-    is left (no child process, no shared memory)."""
-    log = tmp_path / "node.log"
-    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
-                   "-p", f"model_path:={node_model}", "-p", "diagnostics_period_s:=0.3"], log)
-    client = ros_client
-    got = []
-    sub = client.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts", got.append, 10)
-    pub = client.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
-    try:
-        assert client.wait_for({client.pub_odom: 1, client.pub_motor: 1}, 60), log.read_text()
-        feeder = make_feeder(client)
-        running = lambda: feeder.diag.get("candidate_process", "").startswith("running")  # noqa: E731
-        assert _wait(running, 60, client.spin_for), (feeder.diag, log.read_text()[-2000:])
-        child = int(feeder.diag["candidate_process"].rsplit(" ", 1)[1])
-        segment = Path(feeder.diag["candidate_buffer"])
-        assert segment.exists() and child in _children(proc.pid)
-        os.kill(child, signal.SIGKILL)
-        assert feeder.forecasts_during(1.0) > 40, log.read_text()[-2000:]
-        assert _wait(lambda: feeder.diag.get("candidate_restarts") == "1 of 3", 10, client.spin_for), feeder.diag
-        assert _wait(lambda: running() and not feeder.diag["candidate_process"].endswith(f" {child}"), 60,
-                     client.spin_for), (feeder.diag, log.read_text()[-2000:])
-        again = int(feeder.diag["candidate_process"].rsplit(" ", 1)[1])
-        assert again in _children(proc.pid) and _gone(child)
-        assert _wait(lambda: sub.get_publisher_count() >= 1 and pub.get_subscription_count() >= 1, 20,
-                     client.spin_for)
-        client.spin_for(1.0)  # the new reader matches this writer
-        cand = np.tile(feeder.f.u[0], (4, 60, 1)).astype(np.float32)
-        for _ in range(5):  # on a loaded machine the odometry may have a gap just when the batch arrives
-            feeder.run(0.5)
-            pub.publish(convert.multiarray_out(cand, ["after_kill", "step", "motor"]))
-            feeder.run(1.0)
-            if _wait(lambda: got, 5, client.spin_for):
-                break
-        assert _wait(lambda: got and feeder.count("candidate_batches") == 1, 10, client.spin_for), \
-            (feeder.diag, log.read_text()[-2000:])
-        assert got[0].layout.dim[0].label == "after_kill" and len(got[0].data) == 4 * 60 * 13
-        assert proc.poll() is None
-        assert feeder.count("candidate_process_failed") == 1
-        assert log.read_text().count("was killed by SIGKILL; started again (1 of 3)") == 1
-        kids = _children(proc.pid)
-    finally:
-        client.destroy_subscription(sub)
-        client.destroy_publisher(pub)
-        code = stop(proc)
-    assert code == 0, log.read_text()[-2000:]
-    assert not segment.exists()
-    # the resource tracker ends when it sees the node's end of its pipe close
-    assert _wait(lambda: all(_gone(k) for k in kids), 10), (kids, log.read_text()[-2000:])
-
-
-def test_hung_candidate_process_is_ended_and_after_the_last_restart_candidates_are_refused(ros_client, node_model):
-    """A candidate process that does not answer its batch is ended (its batch refused, counted), and started
-    again within the restarts allowed; when none is left the node itself takes ``~/candidates`` and refuses
-    each batch naming the cause (one ERROR per failure), and stops with nothing left behind."""
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
-
-    from lhdyn_ros.node.predictor_node import PredictorNode
-    from lhdyn_ros.tools.replay import motor_msg, odometry_msg
-
-    node = PredictorNode(namespace="cand_hang", parameter_overrides=[
-        Parameter("model_path", value=node_model), Parameter("odom_topic", value="/odom_cand_hang"),
-        Parameter("motor_topic", value="/motor_cand_hang"), Parameter("motor_stale_s", value=1e3),
-        Parameter("max_candidates", value=512)])
-    cp = node._candidate_process
-    cp.max_restarts = 1
-    segment = Path(f"/dev/shm/{cp.segment}")
-    pub = ros_client.create_publisher(Float32MultiArray, "/cand_hang/predictor_node/candidates", 10)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    pids = []
-    try:
-        assert cp.ready.wait(60), cp.failure
-        assert _wait(lambda: pub.get_subscription_count() >= 1, 20, ros_client.spin_for)
-        ros_client.spin_for(1.0)
-        flight = load_flights([BAG], seconds=1.0)[0]
-        node.on_motors(motor_msg(flight.u[0]))
-        for i in range(30):
-            node.on_odometry(odometry_msg(flight, i, 10**18 + i * 10_000_000))
-        cand = np.tile(flight.u[0], (512, 600, 1)).astype(np.float32)  # seconds of compute
-        pids.append(cp.pid)
-        pub.publish(convert.multiarray_out(cand, ["hang", "step", "motor"]))
-        assert _wait(lambda: cp.computing is not None, 20, ros_client.spin_for), node.health.counts
-        time.sleep(0.5)
-        cp.check(timeout=0.0)  # computing: its CPU time advances, so it is not hung
-        assert cp.computing is not None and node.health.counts.get("candidate_process_failed") is None
-        os.kill(cp.pid, signal.SIGSTOP)
-        cp.check(timeout=0.0)  # the CPU time it used up to the stop
-        time.sleep(0.3)
-        cp.check(timeout=0.0)  # none since: hung
-        assert _wait(lambda: node.health.counts.get("candidate_process_failed") == 1, 10)
-        assert "made no progress on its batch for 0 s: ended; started again (1 of 1), the batch it computed " \
-               "dropped" in node.health.message
-        assert node.health.counts.get("candidates_unavailable") == 1 and "candidate_batches" not in node.health.counts
-        assert _wait(lambda: cp.ready.is_set(), 60) and cp.pid != pids[0] and _gone(pids[0])
-        pids.append(cp.pid)
-        os.kill(cp.pid, signal.SIGKILL)  # the last restart is spent: candidates are over
-        assert _wait(lambda: cp.failure is not None, 10)
-        assert "was killed by SIGKILL" in cp.failure and node.health.counts.get("candidate_process_failed") == 2
-        assert "candidates are refused until the node is restarted" in node.health.message
-        node.publish_diagnostics()  # takes ~/candidates itself
-        assert _wait(lambda: pub.get_subscription_count() >= 1, 20, lambda t: executor.spin_once(t))
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
+    executor.add_node(ros_client)
+    got = []
+    ros_client.create_subscription(Float32MultiArray, "/cand_test/candidate_forecasts", got.append, 10, raw=True)
+    pub = ros_client.create_publisher(Float32MultiArray, "/cand_test/candidates", 10)
+
+    def spin_until(cond, timeout=30.0):
+        end = time.monotonic() + timeout
+        while not cond() and time.monotonic() < end:
             executor.spin_once(0.05)
-        pub.publish(convert.multiarray_out(cand[:4, :60], ["late", "step", "motor"]))
-        assert _wait(lambda: node.health.counts.get("candidates_unavailable") == 2, 20,
-                     lambda t: executor.spin_once(t)), node.health.counts
-        assert "was killed by SIGKILL; candidates are refused" in node.health.message
-        assert node.health.values["candidate_process"].startswith("failed: ")
-    finally:
-        ros_client.destroy_publisher(pub)
-        executor.remove_node(node)
-        node.destroy_node()
-    assert all(_gone(k) for k in pids) and not segment.exists()
+        return cond()
+    assert spin_until(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() >= 1)
+    spin_until(lambda: False, 1.0)  # the readers match the writers a little after the reverse
+    yield node, pub, got, spin_until
+    executor.remove_node(ros_client)
+    executor.remove_node(node)
+    node.destroy_node()
 
 
-def test_sigkill_of_the_node_leaves_no_process_or_shared_memory(tmp_path, node_model):
-    """The node killed by SIGKILL: the candidate process sees its socket close and exits, and the resource
-    tracker unlinks the shared memory."""
-    log = tmp_path / "node.log"
-    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
-                   "-p", f"model_path:={node_model}"], log)
+def _feed(node, n=30):
+    flight = load_flights([BAG], seconds=1.0)[0]
+    node.on_motors(motor_msg(flight.u[0]))
+    base = node.fc.ring.newest_t
+    base = 10**18 if base is None else int(round(base * 1e9)) + 10_000_000
+    for i in range(n):
+        node.on_odometry(odometry_msg(flight, i, base + i * 10_000_000))
+    return flight
+
+
+def _request(controls, label):
+    return serialize_message(convert.multiarray_out(controls, [label, "step", "motor"]))
+
+
+@pytest.mark.ros
+def test_answer_is_the_in_process_forecast_candidates_result_for_the_same_history(cand, node_model):
+    from lhdyn_ros.engine import load_engine
+
+    node, pub, got, spin_until = cand
+    before = node.health.counts.get("candidates_not_ready", 0)
+    pub.publish(_request(np.full((2, 60, 4), 800.0, np.float32), "early"))  # no odometry yet
+    assert spin_until(lambda: node.health.counts.get("candidates_not_ready", 0) == before + 1)
+    assert not got
+    flight = _feed(node)
+    rng = np.random.default_rng(3)
+    controls = (flight.u[0] * rng.uniform(0.9, 1.1, size=(64, 60, 4))).astype(np.float32)
+    n = len(got)
+    pub.publish(_request(controls, "batch#5"))
+    assert spin_until(lambda: len(got) == n + 1), node.health.counts
+    rows = node.fc.history_rows(node.fc.ring.newest_t, time.monotonic())  # no odometry since: the same history
+    engine, _ = load_engine(node_model)
+    want = engine.forecast_candidates(rows, controls.astype(np.float64))
+    head = convert.multiarray_header((64, 60, 13), ["batch#5", "step", "state"])
+    assert got[n][:len(head)] == head and len(got[n]) == len(head) + 64 * 60 * 13 * 4
+    answer = np.frombuffer(got[n][len(head):], dtype="<f4").reshape(64, 60, 13)
+    np.testing.assert_allclose(answer, want, rtol=1e-5, atol=1e-5)
+    # and byte for byte what the node's own forecaster computes in process
+    req = node.fc.candidate_request(_request(controls, "batch#5"), time.monotonic())
+    assert answer.tobytes() == node.fc.compute_candidates(req).states.tobytes()
+    assert node.health.counts["candidate_batches"] >= 1 and node.health.message == "answering candidates"
+
+
+@pytest.mark.ros
+def test_requests_while_a_batch_computes_wait_the_newest_or_are_refused(cand):
+    """With ``candidate_pending`` the newest request waits (an older waiting one is replaced and counted);
+    without, it is refused at once. A gate holds the batch thread so the order is the test's, not the
+    scheduler's."""
+    node, pub, got, spin_until = cand
+    flight = _feed(node)
+    controls = np.tile(flight.u[0], (4, 60, 1)).astype(np.float32)
+    gate, compute = threading.Event(), node.fc.compute_candidates
+    node.fc.compute_candidates = lambda req, out=None: (gate.wait(30), compute(req, out))[1]
+    counts = node.health.counts
+    n, superseded, busy = len(got), counts.get("candidates_superseded", 0), counts.get("candidates_busy", 0)
     try:
-        segments = lambda: [p for p in Path("/dev/shm").glob(f"lhdyn_candidates_{proc.pid}_*")]  # noqa: E731
-        kids = lambda: [k for k in _children(proc.pid) if not _gone(k)]  # noqa: E731
-        # the candidate process and the resource tracker
-        assert _wait(lambda: segments() and len(kids()) >= 2, 60), log.read_text()[-2000:]
-        children, segment = kids(), segments()[0]
-        time.sleep(1.0)
+        pub.publish(_request(controls, "first"))
+        assert spin_until(lambda: node._busy)
+        requests = counts["candidate_requests"]
+        pub.publish(_request(controls, "second"))
+        pub.publish(_request(controls, "third"))
+        assert spin_until(lambda: counts["candidate_requests"] == requests + 2)
+        assert counts.get("candidates_superseded", 0) == superseded + 1
+        assert "dropped candidates second: third arrived while it waited" in node.health.message
+        node.p["candidate_pending"] = False
+        pub.publish(_request(controls, "fourth"))  # "third" waits, "first" computes: refused
+        assert spin_until(lambda: counts.get("candidates_busy", 0) == busy + 1)
+        gate.set()
+        assert spin_until(lambda: len(got) == n + 2 and not node._busy and node._next is None)
     finally:
-        proc.kill()
-        proc.wait(10)
-    assert _wait(lambda: all(_gone(k) for k in children) and not segment.exists(), 15), \
-        ([(k, _gone(k)) for k in children], segment.exists(), log.read_text()[-2000:])
+        gate.set()
+        node.fc.compute_candidates = compute
+        node.p["candidate_pending"] = True
+    labels = [convert.RawMultiArray(m).layout.dim[0].label for m in got[n:]]
+    assert labels == ["first", "third"]
 
 
-def test_candidate_process_refuses_when_full_and_when_oversize():
-    """The process's own refusals, before the node sees a request: larger than a slot (``oversize``), both
-    slots taken (``busy``); a slot is free again once released."""
-    import mmap
-    import socket
-    from multiprocessing.connection import Connection
-
-    from lhdyn_ros.node.candidate_process import _Child
-
-    a, b = socket.socketpair()
-    node_end, child_end = Connection(a.detach()), Connection(b.detach())
-    buf = mmap.mmap(-1, 100 + 2 * 64)
-    child = _Child(child_end, buf, 100, 64)
-    child.on_request(b"x" * 65)
-    assert node_end.recv() == ("oversize", 65)
-    child.on_request(b"a" * 10)
-    child.on_request(b"b" * 20)
-    assert node_end.recv() == ("request", 1, 0, 10) and node_end.recv() == ("request", 2, 1, 20)
-    assert buf[100:110] == b"a" * 10 and buf[164:184] == b"b" * 20
-    child.on_request(b"c" * 5)
-    assert node_end.recv() == ("busy",)
-    assert child._slot(1, free=True) == (100, 10)
-    child.on_request(b"d" * 5)
-    assert node_end.recv() == ("request", 3, 0, 5) and buf[100:105] == b"d" * 5
-    node_end.close()
-    child_end.close()
+@pytest.mark.ros
+@pytest.mark.parametrize("shape, label, key, text", [
+    ((65, 60, 4), "many", "candidates_bad", "max_candidates 64"),    # the largest valid request is K 64
+    ((2, 601, 4), "long", "candidates_bad", "601 steps"),
+    ((2, 60, 4), "nan", "candidates_bad", "non-finite"),
+    ((240,), "flat", "candidates_bad", "1 dims"),
+])
+def test_bad_requests_are_refused_naming_the_cause(cand, shape, label, key, text):
+    node, pub, got, spin_until = cand
+    _feed(node)
+    controls = np.full(shape, np.nan if label == "nan" else 800.0, np.float32)
+    labels = [label, "step", "motor"][:len(shape)]
+    n, before = len(got), node.health.counts.get(key, 0)
+    pub.publish(serialize_message(convert.multiarray_out(controls, labels)))
+    assert spin_until(lambda: node.health.counts.get(key, 0) == before + 1), node.health.counts
+    assert text in node.health.message, node.health.message
+    assert len(got) == n
 
 
-def test_a_checkpoint_replaced_under_the_node_is_not_served_by_a_restarted_candidate_process(tmp_path, node_model):
-    """The candidate process loads the node's checkpoint itself: one started again after the file was replaced
-    refuses to serve (it would forecast with another model than the node's), says so, and is not restarted."""
+@pytest.mark.ros
+def test_candidates_over_the_memory_bound_are_refused_naming_it(cand):
+    node, pub, got, spin_until = cand
+    _feed(node)
+    p = node.p
+    before = node.health.counts.get("candidates_too_large", 0)
+    saved = p["candidate_memory_mb"]
+    p["candidate_memory_mb"] = 4
+    try:
+        pub.publish(_request(np.full((64, 600, 4), 800.0, np.float32), "big"))
+        assert spin_until(lambda: node.health.counts.get("candidates_too_large", 0) == before + 1)
+    finally:
+        p["candidate_memory_mb"] = saved
+    assert "over candidate_memory_mb 4 MiB" in node.health.message
+
+
+@pytest.mark.ros
+def test_non_finite_results_are_refused_as_the_models_fault(cand):
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    node, pub, got, spin_until = cand
+    flight = _feed(node)
+    engine = node.fc.candidate_engine
+    node.fc.candidate_engine = _NaNEngine(engine)
+    n, before = len(got), node.health.counts.get("forecast_nonfinite", 0)
+    try:
+        pub.publish(_request(np.tile(flight.u[0], (3, 60, 1)).astype(np.float32), "diverges"))
+        assert spin_until(lambda: node.health.counts.get("forecast_nonfinite", 0) == before + 1)
+    finally:
+        node.fc.candidate_engine = engine
+    assert node.health.level == DiagnosticStatus.ERROR and "not finite from finite inputs" in node.health.message
+    assert len(got) == n
+
+
+@pytest.mark.ros
+def test_a_hung_batch_is_seen_from_its_threads_cpu_time_and_ends_the_node(cand):
+    """The node's timer asks its watchdog (here with a fake CPU-time reader and clock) and ends a hung node."""
+    node, pub, got, spin_until = cand
+    clock, cpu, ended = FakeClock(), [1.0], []
+    saved = node.watchdog, node.on_hung
+    node.watchdog, node.on_hung = Watchdog(120.0, lambda: cpu[0], clock), lambda: ended.append(clock.t)
+    try:
+        node.watchdog.begin()
+        clock.t, cpu[0] = 100.0, 1.5
+        node.on_timer()
+        clock.t = 219.0
+        node.on_timer()
+        assert not ended
+        clock.t = 221.0
+        node.on_timer()
+        assert ended == [221.0]
+    finally:
+        node.watchdog, node.on_hung = saved
+
+
+@pytest.mark.ros
+def test_the_real_cpu_time_reader_sees_the_batch_thread_work(cand):
+    from lhdyn_ros.node.candidate_node import thread_cpu_s
+
+    node = cand[0]
+    assert thread_cpu_s(node._worker.ident) is not None
+    t0 = thread_cpu_s(threading.get_ident())
+    sum(i * i for i in range(300_000))
+    assert thread_cpu_s(threading.get_ident()) > t0
+
+
+@pytest.mark.ros
+def test_a_checkpoint_other_than_the_predictors_is_not_served(tmp_path, node_model, ros_client):
+    """candidate_node loads the checkpoint itself: with another file than the one predictor_node loaded
+    (``model_sha256``) it serves nothing, says why (ERROR) and refuses every request naming it."""
     import shutil
 
     from rclpy.parameter import Parameter
 
-    from lhdyn_ros.node.predictor_node import PredictorNode
+    from lhdyn_ros.node.candidate_node import CandidateNode
+    from lhdyn_ros.node.forecaster import model_digest
 
     model = tmp_path / "model.pt"
     shutil.copyfile(node_model, model)
-    node = PredictorNode(namespace="cand_replaced", parameter_overrides=[
-        Parameter("model_path", value=str(model)), Parameter("odom_topic", value="/odom_cand_replaced"),
-        Parameter("motor_topic", value="/motor_cand_replaced")])
-    cp = node._candidate_process
-    segment = Path(f"/dev/shm/{cp.segment}")
+    digest = model_digest({"model_path": str(model)})
+    model.write_bytes(model.read_bytes() + b"\0")  # replaced after predictor_node loaded it
+    node = CandidateNode(namespace="cand_replaced", parameter_overrides=[
+        Parameter("model_path", value=str(model)), Parameter("model_sha256", value=digest)])
     try:
-        assert cp.ready.wait(60), cp.failure
-        first = cp.pid
-        model.write_bytes(model.read_bytes() + b"\0")  # another file at the same path
-        os.kill(first, signal.SIGKILL)
-        assert _wait(lambda: cp.failure is not None, 60), node.health.counts
-        assert "the checkpoint was replaced since the node loaded it" in cp.failure and str(model) in cp.failure
-        assert cp.restarts == 1 and node.health.counts.get("candidate_process_failed") == 2
-        assert "candidates are refused until the node is restarted" in node.health.message
-        second = cp.pid
-        assert second != first and _wait(lambda: _gone(second), 10)
+        assert "the checkpoint was replaced since predictor_node loaded it" in node.health.message
+        assert str(model) in node.health.message and node.health.fatal
+        r = node.fc.candidate_request(_request(np.full((2, 60, 4), 800.0, np.float32), "x"), time.monotonic())
+        assert r.key == "no_model" and "was replaced" in r.text and r.error
     finally:
         node.destroy_node()
-    assert not segment.exists()
+
+
+# ------------------------------------------------------------------------------------- real processes
+def _children(pid: int) -> list[int]:
+    kids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = d.joinpath("stat").read_text().rsplit(")", 1)[1].split()
+            except (FileNotFoundError, ProcessLookupError, IndexError):
+                continue
+            if int(fields[1]) == pid and fields[0] not in ("Z", "X"):
+                kids.append(int(d.name))
+    return kids
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+
+
+def _wait(cond, timeout: float, spin=None) -> bool:
+    end = time.monotonic() + timeout
+    while not cond() and time.monotonic() < end:
+        spin(0.1) if spin is not None else time.sleep(0.05)
+    return cond()
+
+
+@pytest.mark.ros
+def test_killed_candidate_node_is_started_again_and_answers_while_forecasts_go_on(tmp_path, node_model,
+                                                                                 make_feeder, ros_client):
+    """SIGKILL of predictor_node's candidate_node: one ERROR line, /diagnostics shows it, another one starts
+    and answers the next batch from its own history; odometry forecasts go on meanwhile; predictor_node's stop
+    leaves no process behind."""
+    log = tmp_path / "node.log"
+    # max_gap_s: a stall of this shared machine must not leave the one batch without a history
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p",
+                   f"model_path:={node_model}", "-p", "diagnostics_period_s:=0.3", "-p", "max_gap_s:=0.5"], log)
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    client = ros_client
+    got, status = [], {}
+    sub = client.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts", got.append, 10)
+    diag = client.create_subscription(DiagnosticArray, "/diagnostics", lambda m: status.update(
+        {s.name: {kv.key: kv.value for kv in s.values} for s in m.status}), 10)
+    pub = client.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
+    try:
+        assert client.wait_for({client.pub_odom: 2, client.pub_motor: 2, pub: 1}, 90), log.read_text()
+        feeder = make_feeder(client)
+        assert _wait(lambda: feeder.diag.get("candidate_node", "").startswith("running"), 30, client.spin_for)
+        child = int(feeder.diag["candidate_node"].rsplit(" ", 1)[1])
+        assert child in _children(proc.pid)
+        os.kill(child, signal.SIGKILL)
+        n = len(feeder.paths)
+        feeder.run(1.0)
+        assert _wait(lambda: feeder.diag.get("candidate_restarts") == "1 of 3", 10, client.spin_for), feeder.diag
+        assert len(feeder.paths) > n  # forecasts while no candidate_node ran
+        again = int(feeder.diag["candidate_node"].rsplit(" ", 1)[1])
+        assert again != child and again in _children(proc.pid) and _gone(child)
+        # the new one reports once its model is loaded and it subscribed; its history fills from the odometry
+        status.clear()
+        fed = lambda: int(status.get("lhdyn_ros: candidate_node", {}).get("count.odometry", 0)) > 50  # noqa: E731
+        assert _wait(fed, 60, feeder.run), log.read_text()[-2000:]
+        pub.publish(convert.multiarray_out(np.tile(feeder.f.u[0], (4, 60, 1)).astype(np.float32),
+                                           ["after_kill", "step", "motor"]))
+        assert _wait(lambda: got, 30, feeder.run), log.read_text()[-2000:]
+        assert got[0].layout.dim[0].label == "after_kill" and len(got[0].data) == 4 * 60 * 13
+        assert np.all(np.isfinite(got[0].data))
+        assert feeder.count("candidate_node_failed") == 1 and proc.poll() is None
+        assert log.read_text().count(f"candidate_node (pid {child}) was killed by SIGKILL; started again (1 of 3)") == 1
+    finally:
+        client.destroy_subscription(sub)
+        client.destroy_subscription(diag)
+        client.destroy_publisher(pub)
+        code = stop(proc)
+    assert code == 0, log.read_text()[-2000:]
+    assert _gone(again), log.read_text()[-2000:]
+
+
+@pytest.mark.ros
+def test_sigkill_of_predictor_node_ends_its_candidate_node(tmp_path, node_model):
+    log = tmp_path / "node.log"
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
+                   "-p", f"model_path:={node_model}"], log)
+    try:
+        assert _wait(lambda: _children(proc.pid), 60), log.read_text()
+        children = _children(proc.pid)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    assert _wait(lambda: all(_gone(k) for k in children), 15), log.read_text()[-2000:]
