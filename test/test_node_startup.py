@@ -39,17 +39,18 @@ def test_bad_model_keeps_node_up_and_reports_it(tmp_path, kind, make_feeder):
         rclpy.spin_until_future_complete(client, fut, timeout_sec=10.0)
         assert fut.result() is not None and len(fut.result().plan.poses) == 0
         assert reason in log.read_text()
-        # candidates: no candidate process without a model; the node takes them and refuses them
+        # candidates: candidate_node runs without a model too, and refuses each batch naming the cause
         from std_msgs.msg import Float32MultiArray
 
         from lhdyn_ros.node import convert
         pub = client.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
-        assert client.wait_for({pub: 1}, 20)
+        assert client.wait_for({pub: 1}, 60), log.read_text()
         client.spin_for(0.5)
         pub.publish(convert.multiarray_out(np.full((2, 60, 4), 800.0, np.float32), ["c", "step", "motor"]))
         feeder.settle(0.8)
-        assert feeder.diag["candidate_process"] == "none (no model)"
-        assert "candidates ignored: no model loaded" in log.read_text()
+        assert feeder.diag["candidate_node"].startswith("running, pid ")
+        refusals = [line for line in log.read_text().splitlines() if "candidates ignored: model:" in line]
+        assert len(refusals) == 1 and "[candidate_node]" in refusals[0] and reason in refusals[0], log.read_text()
     finally:
         stop(proc)
         if rclpy.ok():

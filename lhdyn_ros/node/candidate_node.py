@@ -116,7 +116,7 @@ class CandidateNode(Node):
         self.p = p = parameters.declare(self, parameters.CANDIDATE)
         self.health = Health(self.get_logger(), "lhdyn_ros: candidate_node", p["warn_throttle_s"])
         self.fc = forecaster.build(p, candidates=True)
-        self.health.values.update(self.fc.info)
+        self.health.values.update(self.fc.info, pid=str(os.getpid()))
         if self.fc.fatal:
             self.health.set_fatal(self.fc.fatal)
         else:
