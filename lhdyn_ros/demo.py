@@ -1,7 +1,13 @@
-"""``lhdyn demo``: start predictor_node on the bundled model, replay a sample bag into it in real time,
-print forecast accuracy, and write a PNG of forecasts against the real path.
+"""``lhdyn demo``: start predictor_node on the bundled model, replay a sample bag into it in real time with
+each odometry message's recorded future motor speeds as ``~/planned_controls`` (what a planner sends: its
+plan), print forecast accuracy beside the constant-velocity and hold-position guesses, and write a PNG of
+the forecasts against the real path and of the three errors over the same time axis.
 
-    lhdyn demo [--bag bags/flight_001_parabola] [--model PATH] [--seconds 15] [--out out/demo]
+    lhdyn demo [--bag bags/flight_001_parabola] [--model PATH] [--seconds 15] [--controls planned|held]
+               [--out out/demo]
+
+The figure is a row of panels, each a function ``(ax, flight, rx, acc)`` in :data:`PANELS` (the closed-loop
+flight can be one more).
 """
 from __future__ import annotations
 
@@ -20,6 +26,9 @@ def add_arguments(p) -> None:
     p.add_argument("--bag", default=None, help="bag to replay (default: the test flight of bags/manifest.json)")
     p.add_argument("--model", default=None, help="checkpoint (default: the bundled lhdyn_ros/pretrained model)")
     p.add_argument("--seconds", type=float, default=None, help="replay only the first S seconds")
+    p.add_argument("--controls", choices=("planned", "held"), default="planned",
+                   help="future motor speeds of each forecast: planned (the recorded ones, sent as "
+                   "~/planned_controls, as a planner sends its plan) or held (the node holds the last command)")
     p.add_argument("--out", default="out/demo", help="directory for forecast_vs_real.png and demo.json")
 
 
@@ -32,15 +41,11 @@ def _default_bag() -> Path:
     return REPO / "bags" / test[0]["bag"]
 
 
-def _plot(flight, rx, acc, png: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 5.5))
+def _paths_panel(ax, flight, rx, acc) -> None:
+    """Top view: the real path and every few 60-step forecasts."""
     ax.plot(flight.p[:, 0], flight.p[:, 1], color="0.3", lw=1.5, label="real path (odometry)")
-    keys = sorted(rx.paths)
+    # those whose horizon the recording covers (the ones compared): beyond its end the plan is held
+    keys = sorted(k for k in rx.paths if k in rx.flight_time and rx.flight_time[k][1] + 0.6 <= flight.t[-1])
     every = max(1, len(keys) // 30)
     for n, key in enumerate(keys[::every]):
         pos = rx.paths[key]
@@ -51,13 +56,34 @@ def _plot(flight, rx, acc, png: Path) -> None:
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best")
     ax.set_title(f"{flight.name}: forecasts from predictor_node (every {every * 10} ms shown)")
-    steps = np.arange(1, len(acc["per_step_mean_m"]) + 1) * 10
-    ax2.plot(steps, acc["per_step_mean_m"], color="tab:red", label="forecast")
-    ax2.axhline(acc["hold_avg_mean_m"], color="0.5", ls="--", label="hold position (mean over horizon)")
-    ax2.set_xlabel("forecast time ahead [ms]")
-    ax2.set_ylabel("mean position error [m]")
-    ax2.set_title(f"position error over {acc['compared']} forecasts")
-    ax2.legend()
+
+
+def _error_panel(ax, flight, rx, acc) -> None:
+    """Mean position error against time ahead: the forecast and the two guesses, same axis."""
+    import numpy as np
+
+    steps = np.arange(1, acc["horizon_steps"] + 1) * 10
+    ax.plot(steps, acc["per_step_mean_m"], color="tab:red", label="forecast (learned model)")
+    ax.plot(steps, acc["cv_per_step_mean_m"], color="tab:blue", ls="--", label="constant velocity")
+    ax.plot(steps, acc["hold_per_step_mean_m"], color="0.5", ls=":", label="hold position")
+    ax.set_xlabel("time ahead [ms]")
+    ax.set_ylabel("mean position error [m]")
+    ax.set_title(f"position error over {acc['compared']} forecasts")
+    ax.legend()
+
+
+#: the figure's panels, left to right
+PANELS = [_paths_panel, _error_panel]
+
+
+def _plot(flight, rx, acc, png: Path, panels=PANELS) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 5.5), squeeze=False)
+    for panel, ax in zip(panels, axes[0]):
+        panel(ax, flight, rx, acc)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
@@ -81,17 +107,20 @@ def run(args) -> int:
     flight = flights[0]
     log = out / "predictor_node.log"
     print(f"starting predictor_node on {model} (log: {log})", flush=True)
+    # no candidate batches in the demo: no candidate_node
     node = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p",
-                   f"model_path:={model}"], log)
+                   f"model_path:={model}", "-p", "candidate_node:=none"], log)
     try:
         rclpy.init()
         client = ReplayClient()
         if not client.wait_for({client.pub_odom: 1, client.pub_motor: 1}, 60) or node.poll() is not None:
             raise LhdynError("predictor_node did not start", str(log), hint="read the log")
         client.spin_for(1.0)
-        print(f"replaying {bag.name}: {flight.t[-1]:.1f} s at {state.RATE_HZ:g} Hz odometry, in real time ...",
-              flush=True)
-        client.replay(flights, rate_hz=state.RATE_HZ)
+        planned = args.controls == "planned"
+        print(f"replaying {bag.name}: {flight.t[-1]:.1f} s at {state.RATE_HZ:g} Hz odometry, in real time, "
+              + ("each with its recorded future motor speeds as ~/planned_controls" if planned else
+                 "the last motor speeds held over the horizon") + " ...", flush=True)
+        client.replay(flights, rate_hz=state.RATE_HZ, plan_steps=60 if planned else 0)
         client.spin_for(1.0)
         lat = latency_summary(client.rx)
         acc = accuracy(flights, client.rx)
@@ -104,17 +133,17 @@ def run(args) -> int:
     print(f"\nforecasts: {lat['forecast']['n']} for {lat['odometry_sent']} odometry messages, "
           f"latency p50 {lat['forecast']['p50_ms']:.1f} ms, p99 {lat['forecast']['p99_ms']:.1f} ms, "
           f"non-finite {lat['nonfinite_paths']}")
-    per = acc["per_step_mean_m"]
     print(f"position error over {acc['compared']} forecasts (mean):")
-    print(f"  {'ahead':>8} {'forecast':>10}")
+    print(f"  {'ahead':>8} {'forecast':>10} {'const. vel.':>12} {'hold pos.':>10}")
     for k in (10, 30, 60):
-        if k <= len(per):
-            print(f"  {k * 10:>6} ms {per[k - 1]:>8.3f} m")
-    print(f"  over the horizon: {acc['avg_mean_m']:.3f} m (holding the current position: "
-          f"{acc['hold_avg_mean_m']:.3f} m)")
+        if k <= acc["horizon_steps"]:
+            e, c, h = (acc[f"{x}per_step_mean_m"][k - 1] for x in ("", "cv_", "hold_"))
+            print(f"  {k * 10:>6} ms {e:>8.3f} m {c:>10.3f} m {h:>8.3f} m")
+    print(f"  {'mean':>9} {acc['avg_mean_m']:>8.3f} m {acc['cv_avg_mean_m']:>10.3f} m {acc['hold_avg_mean_m']:>8.3f} m"
+          "  (over the horizon)")
     png = out / "forecast_vs_real.png"
     _plot(flight, client.rx, acc, png)
-    (out / "demo.json").write_text(json.dumps({"bag": str(bag), "model": str(model), "latency": lat,
-                                               "accuracy": acc}, indent=2))
+    (out / "demo.json").write_text(json.dumps({"bag": str(bag), "model": str(model), "controls": args.controls,
+                                               "latency": lat, "accuracy": acc}, indent=2))
     print(f"wrote {png} and {out / 'demo.json'}")
     return 0

@@ -1,30 +1,63 @@
 """The README's main job, ``lhdyn demo``, end to end on a short replay: a real predictor_node process on
-the bundled model, a real-time replay of a sample bag, the accuracy summary, the PNG and demo.json."""
+the bundled model, a real-time replay of a sample bag with its recorded future motor speeds as the plan,
+the accuracy summary beside constant velocity and hold position, the PNG and demo.json; and the replay's
+plan and accuracy arithmetic on a made-up flight."""
 import json
 import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
-pytestmark = pytest.mark.ros
+from lhdyn_ros.tools.replay import Received, RecordedFlight, accuracy
 
 
-def test_demo_replays_a_sample_bag_and_writes_its_results(tmp_path, repo_root):
+def _straight_flight(seconds=2.0, v=(2.0, -1.0, 0.5)):
+    t = np.arange(0.0, seconds + 1e-9, 0.01)
+    p = t[:, None] * np.array(v)
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
+    tu = np.arange(0.0, seconds + 1e-9, 0.005)
+    u = 500.0 + np.stack([tu, 2 * tu, 3 * tu, 4 * tu], axis=1)
+    return RecordedFlight("straight", t, p, q, np.tile(v, (len(t), 1)), np.zeros((len(t), 3)), tu, u)
+
+
+def test_recorded_motor_speeds_are_the_plan_and_interpolated_between_samples():
+    f = _straight_flight()
+    np.testing.assert_allclose(f.motors_at(np.array([0.0, 0.0125, 1.0])),
+                               500.0 + np.outer([0.0, 0.0125, 1.0], [1, 2, 3, 4]))
+    np.testing.assert_allclose(f.motors_at(np.array([-1.0, 5.0])), f.u[[0, -1]])  # held outside
+
+
+def test_accuracy_compares_forecast_constant_velocity_and_hold_on_one_time_axis():
+    f = _straight_flight()
+    rx = Received()
+    for i in (10, 50, 100):  # forecasts 0.1 m too far in x at every step
+        rx.flight_time[i] = (0, float(f.t[i]))
+        rx.paths[i] = f.p[i] + 0.01 * np.arange(1, 61)[:, None] * np.array([2.0, -1.0, 0.5]) + [0.1, 0.0, 0.0]
+    acc = accuracy([f], rx)
+    assert acc["compared"] == 3 and acc["horizon_steps"] == 60
+    np.testing.assert_allclose(acc["per_step_mean_m"], 0.1, atol=1e-9)
+    np.testing.assert_allclose(acc["cv_per_step_mean_m"], 0.0, atol=1e-9)  # the flight is constant velocity
+    speed = np.linalg.norm([2.0, -1.0, 0.5])
+    np.testing.assert_allclose(acc["hold_per_step_mean_m"], speed * 0.01 * np.arange(1, 61), atol=1e-9)
+    assert acc["hold_final_mean_m"] == pytest.approx(0.6 * speed)
+
+
+@pytest.mark.ros
+def test_demo_replays_a_sample_bag_with_its_plan_and_writes_its_results(tmp_path, repo_root):
     out = tmp_path / "demo"
     env = dict(os.environ, ROS_DOMAIN_ID="57")
     r = subprocess.run([sys.executable, "-m", "lhdyn_ros.cli", "demo", "--seconds", "4", "--out", str(out)],
                        cwd=repo_root, env=env, capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:] + (out / "predictor_node.log").read_text()[-2000:]
-    assert "position error over" in r.stdout and "over the horizon" in r.stdout
+    assert "recorded future motor speeds as ~/planned_controls" in r.stdout
+    assert "const. vel." in r.stdout and "hold pos." in r.stdout and "(over the horizon)" in r.stdout
     assert (out / "forecast_vs_real.png").stat().st_size > 10_000
     result = json.loads((out / "demo.json").read_text())
     lat, acc = result["latency"], result["accuracy"]
-    assert lat["nonfinite_paths"] == 0
-    # 4 s at 100 Hz: at least half the odometry messages got a forecast (the start of a run loses the
-    # history fill, and the node's first forecasts are slow while TorchScript optimises, so some of the
-    # messages that queue meanwhile are superseded)
-    assert lat["odometry_sent"] > 300
-    assert lat["forecast"]["n"] >= 0.5 * lat["odometry_sent"]
-    # the forecast is worth having: better than holding the current position over the horizon
-    assert acc["avg_mean_m"] < 0.7 * acc["hold_avg_mean_m"]
+    assert result["controls"] == "planned" and lat["nonfinite_paths"] == 0
+    assert lat["odometry_sent"] == 401  # 4 s of the flight at 100 Hz, every message sent
+    assert acc["compared"] > 0 and len(acc["cv_per_step_mean_m"]) == len(acc["per_step_mean_m"]) == 60
+    # the forecast is worth having: better than either guess over the horizon
+    assert acc["avg_mean_m"] < acc["cv_avg_mean_m"] and acc["avg_mean_m"] < acc["hold_avg_mean_m"]

@@ -49,12 +49,18 @@ from .health import ERROR, WARN, Health
 __all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks"]
 
 
-def _take_waiting(sub):
-    """The next message already queued on ``sub`` (the executor's own take), or None; raises if rclpy's
-    internals changed."""
-    with sub.handle:
-        taken = sub.handle.take_message(sub.msg_type, sub.raw)
-    return None if taken is None else taken[0]
+def _queued(sub, limit: int):
+    """The messages already queued on ``sub``, at most ``limit`` (the executor's own take; none if rclpy's
+    internals changed or the subscription is being destroyed)."""
+    for _ in range(limit):
+        try:
+            with sub.handle:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        except Exception:
+            return
+        if taken is None:
+            return
+        yield taken[0]
 
 
 class PredictorNode(Node):
@@ -85,7 +91,8 @@ class PredictorNode(Node):
         self._odom_sub = self.create_subscription(Odometry, p["odom_topic"], self.on_odometry,
                                                   _qos(p["odom_qos_depth"], reliable_in))
         self._drain_limit = 4 * int(p["odom_qos_depth"]) if p["forecast_newest_only"] else 0
-        self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan, _qos(p["qos_depth"]))
+        self._plan_sub = self.create_subscription(Float32MultiArray, "~/planned_controls", self.on_plan,
+                                                  _qos(p["qos_depth"]))
         # candidate batches: answered by candidate_node, this node's child process (or started on its own)
         self.candidates = Spawner(spawn_argv(self, p)) if p["candidate_node"] == "spawn" else None
         self._check_candidates()
@@ -117,18 +124,14 @@ class PredictorNode(Node):
             return
         # messages that arrived while this one waited (or while the last forecast ran) all enter the
         # history; the forecast is made for the newest accepted only
-        for _ in range(self._drain_limit):
-            try:
-                waiting = _take_waiting(self._odom_sub)
-            except Exception:  # rclpy internals changed or the subscription is being destroyed: no draining
-                self._drain_limit, waiting = 0, None
-            if waiting is None:
-                break
+        for waiting in _queued(self._odom_sub, self._drain_limit):
             t_new = self._ingest(waiting)
             if t_new is not None:
                 if t is not None:
                     self.health.count("odometry_superseded")
                 t = t_new
+        for plan in _queued(self._plan_sub, self._drain_limit):  # and the newest plan that arrived meanwhile is used
+            self.on_plan(plan)
         if t is not None and self.fc.rate_limited(t):
             self.health.count("odometry_rate_limited")
         elif t is not None:

@@ -3,9 +3,11 @@
 Used by the tests, the latency benchmark and ``lhdyn demo``. :func:`load_flights` reads bags through
 :func:`lhdyn_ros.data.bagio.read_streams`; :class:`ReplayClient` publishes their odometry (twist in the
 body frame, re-stamped onto the current ROS time so the flight looks live) and motor speeds at the
-recorded pace, subscribes to the node's ``~/forecast`` (and optionally to an echo of the odometry, see
-:class:`EchoNode`), and records receive latencies and every forecast. :func:`accuracy` compares the
-forecasts with the flight's recorded future.
+recorded pace, optionally each odometry message's recorded future motor speeds as the node's
+``~/planned_controls`` (as a planner sends its plan), subscribes to the node's ``~/forecast`` (and
+optionally to an echo of the odometry, see :class:`EchoNode`), and records receive latencies and every
+forecast. :func:`accuracy` compares the forecasts, and the constant-velocity and hold-position guesses,
+with the flight's recorded future.
 
 ``python -m lhdyn_ros.tools.replay echo`` runs the bare echo node (odometry in, the same message out on
 ``/odom_echo``): the latency floor of rclpy + DDS on this machine, the baseline of the latency bar.
@@ -54,6 +56,13 @@ class RecordedFlight:
         """Recorded position (m, world) interpolated at times ``t`` (s); NaN outside the recording."""
         i, s, inside = bracket(self.t, np.asarray(t, dtype=float))
         return np.where(inside[:, None], lerp(self.p, i, s), np.nan)
+
+    def motors_at(self, t: np.ndarray) -> np.ndarray:
+        """Recorded motor speeds (rad/s) interpolated at times ``t`` (s), the first / last held outside."""
+        t = np.clip(np.asarray(t, dtype=float), self.tu[0], self.tu[-1])
+        i, s, _ = bracket(self.tu, t)
+        i = np.minimum(i, len(self.tu) - 2)
+        return lerp(self.u, i, np.where(t >= self.tu[-1], 1.0, s))
 
 
 def load_flights(paths, seconds: float | None = None) -> list:
@@ -127,6 +136,7 @@ class ReplayClient(Node):
         super().__init__("lhdyn_replay_client")
         self.pub_odom = self.create_publisher(Odometry, odom_topic, QOS)
         self.pub_motor = self.create_publisher(Float32MultiArray, motor_topic, QOS)
+        self.pub_plan = self.create_publisher(Float32MultiArray, f"/{node_name}/planned_controls", QOS)
         self.receive_raw = receive_raw
         self.create_subscription(Path, f"/{node_name}/forecast", self._on_path, QOS, raw=receive_raw)
         if echo_topic:
@@ -178,9 +188,13 @@ class ReplayClient(Node):
         while time.monotonic() < end:
             rclpy.spin_once(self, timeout_sec=min(0.02, max(0.0, end - time.monotonic())))
 
-    def replay(self, flights, rate_hz: float | None = 100.0, gap_s: float = 0.5, speed: float = 1.0) -> None:
+    def replay(self, flights, rate_hz: float | None = 100.0, gap_s: float = 0.5, speed: float = 1.0,
+               plan_steps: int = 0, dt: float = 0.01) -> None:
         """Publish the flights one after the other (``gap_s`` of silence between them) at ``speed`` x real
-        time; odometry decimated to ``rate_hz`` (None: as recorded). Stamps: now + time in flight."""
+        time; odometry decimated to ``rate_hz`` (None: as recorded). Stamps: now + time in flight.
+        ``plan_steps``: before each odometry message at flight time t, the recorded motor speeds at
+        ``t + k·dt``, k = 0..plan_steps-1, on ``~/planned_controls`` (step k is commanded over
+        ``[t + k·dt, t + (k+1)·dt)``: the future the flight really flew)."""
         base_ns = self.get_clock().now().nanoseconds
         start = time.perf_counter()
         offset = 0.0
@@ -205,6 +219,9 @@ class ReplayClient(Node):
                 if kind < 0:
                     self.pub_motor.publish(motor_msg(f.u[i]))
                 else:
+                    if plan_steps:
+                        plan = f.motors_at(t + dt * np.arange(plan_steps))
+                        self.pub_plan.publish(convert.multiarray_out(plan, ["step", "motor"]))
                     stamp = base_ns + int(round((offset + t) * 1e9))
                     msg = odometry_msg(f, i, stamp)
                     self.rx.sent[stamp] = time.perf_counter()
@@ -214,34 +231,36 @@ class ReplayClient(Node):
 
 
 def accuracy(flights, rx: Received, dt: float = 0.01) -> dict:
-    """Position error of the received forecasts against each flight's recorded future.
+    """Position error (m) of the received forecasts against each flight's recorded future, and of two
+    guesses from the same odometry: constant velocity (``cv``: p + v·τ) and hold position (``hold``: p).
 
-    Returns mean and 95th percentile of the error at the horizon and averaged over it (m), the same for
-    the "stays where it is" guess (current position held), and how many forecasts were compared.
+    Returns, for each of ``forecast`` (unprefixed keys), ``cv_`` and ``hold_``: the mean error at the
+    horizon and averaged over it and the mean per step (``per_step_mean_m``, step k at ``(k+1)·dt``); for
+    the forecast also the 95th percentiles; and how many forecasts were compared.
     """
-    errs, hold = [], []
+    errs, cv, hold = [], [], []
     for key, pos in rx.paths.items():
         if key not in rx.flight_time:
             continue
         fi, t = rx.flight_time[key]
         f = flights[fi]
-        times = t + dt * np.arange(1, len(pos) + 1)
-        truth = f.position_at(times)
+        ahead = dt * np.arange(1, len(pos) + 1)
+        truth = f.position_at(t + ahead)
         if not np.all(np.isfinite(truth)):
             continue  # horizon beyond the end of the flight
+        i = int(np.argmin(np.abs(f.t - t)))  # the odometry message the forecast was made from
         errs.append(np.linalg.norm(pos - truth, axis=1))
-        hold.append(np.linalg.norm(f.position_at(np.array([t]))[0] - truth, axis=1))
+        cv.append(np.linalg.norm(f.p[i] + ahead[:, None] * f.v_world[i] - truth, axis=1))
+        hold.append(np.linalg.norm(f.p[i] - truth, axis=1))
     if not errs:
         return {"compared": 0}
-    e, h = np.array(errs), np.array(hold)
-    return {
-        "compared": int(len(e)),
-        "horizon_steps": int(e.shape[1]),
-        "final_mean_m": float(e[:, -1].mean()), "final_p95_m": float(np.percentile(e[:, -1], 95)),
-        "avg_mean_m": float(e.mean()), "avg_p95_m": float(np.percentile(e.mean(1), 95)),
-        "hold_final_mean_m": float(h[:, -1].mean()), "hold_avg_mean_m": float(h.mean()),
-        "per_step_mean_m": e.mean(0).tolist(),
-    }
+    e, c, h = np.array(errs), np.array(cv), np.array(hold)
+    out = {"compared": int(len(e)), "horizon_steps": int(e.shape[1]),
+           "final_p95_m": float(np.percentile(e[:, -1], 95)), "avg_p95_m": float(np.percentile(e.mean(1), 95))}
+    for prefix, a in (("", e), ("cv_", c), ("hold_", h)):
+        out.update({f"{prefix}final_mean_m": float(a[:, -1].mean()), f"{prefix}avg_mean_m": float(a.mean()),
+                    f"{prefix}per_step_mean_m": a.mean(0).tolist()})
+    return out
 
 
 def latency_summary(rx: Received) -> dict:
