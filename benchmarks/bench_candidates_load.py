@@ -1,93 +1,109 @@
-"""predictor_node under load: large candidate batches beside 100 Hz odometry, then a burst of service calls.
+"""A planner's candidate batches through the nodes, beside 100 Hz odometry: how many are answered.
 
-1. Each sample flight (15 s; ``--seconds``, default 30, of them) is replayed twice at 100 Hz odometry into
-   one node: first alone, then while a second process publishes K x T candidate batches (default 1024 x 600,
-   the largest valid request) on ``~/candidates`` at ``--rate`` Hz (alternating, so that both halves see
-   the machine's load alike; the publisher waits for the node's verdict on its last batch, so no batch
-   computes during the next run alone). Reported: odometry -> Path latency p50/p99 of both runs (bar: p99
-   with candidates <= 1.5 x p99 without), the peak RSS of the node and of its candidate process before and
-   after the candidate runs (bar: their growth together stays under ``candidate_memory_mb``), and what
-   became of every batch sent (answered on ``~/candidate_forecasts`` or refused, counted on /diagnostics;
-   bar: sent = answered + refused).
-2. ``--calls`` (default 1000) ``~/get_forecast`` calls made at once from ``--clients`` (default 50) clients
-   (each with a response queue as deep as all the calls in flight: on Fast DDS every client's reader
-   receives the responses to all clients of the service); bar: every call answered.
+One predictor_node (which spawns its candidate_node, started with ``--node-args``) gets a sample flight's
+odometry and motor speeds at 100 Hz in real time, ``--seconds`` per phase. First a phase without candidates
+(the odometry -> Path latency floor), then one phase per ``--sizes`` entry K x T: a planner process publishes
+K x T batches on ``/predictor_node/candidates`` at ``--rate`` Hz and takes the answers on
+``/predictor_node/candidate_forecasts``. Reported per size: batches asked and answered (their ratio is the
+figure; the bar: all answered, none refused busy), how many reached candidate_node and how the others were
+refused (its /diagnostics counts: ``candidates_busy``, ``candidates_superseded``, ...), the answer's latency
+(send -> receipt) p50/p99, and the odometry -> Path p99 against the phase without candidates. On a shared
+machine the rate is the machine's as much as the node's, so two load-independent figures go with it: the
+CPU time candidate_node used per answered batch against the CPU time of one batch in this process on one
+torch thread (``ForecastEngine.forecast_candidates``, measured just before the phase): the node's overhead;
+and the cores candidate_node got during the phase (its CPU time / the phase's wall time). Where a core is
+free for it, the node answers ``min(rate, 1 / CPU per batch)`` a second. Then candidate_node's peak RSS
+growth against ``candidate_memory_mb``, and ``--calls`` ``~/get_forecast`` calls at once from ``--clients``
+clients.
 
-    .venv/bin/python benchmarks/bench_candidates_load.py [--seconds 30] [--k 1024] [--steps 600] [--rate 2]
-        [--calls 1000] [--clients 50]
+    .venv/bin/python benchmarks/bench_candidates_load.py [--sizes 256x60,512x60] [--rate 10] [--seconds 10]
+        [--node-args "-p candidate_torch_threads:=2"] [--calls 1000] [--clients 50] [--markdown FILE]
+
+``--markdown FILE`` appends the run's table (and its command and machine) to FILE
+(docs/results/node_benchmarks.md).
 """
+from __future__ import annotations
+
 import argparse
 import json
+import os
+import platform
+import shlex
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
-from nav_msgs.srv import GetPlan
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float32MultiArray
-
-from lhdyn_ros.node import convert
-from lhdyn_ros.node.forecaster import default_model_path
-from lhdyn_ros.node.parameters import BY_NAME
-from lhdyn_ros.tools.replay import ReplayClient, Received, latency_summary, launch, load_flights, stop
 
 REPO = Path(__file__).resolve().parents[1]
-REFUSALS = ("candidates_busy", "candidates_too_large", "candidates_bad", "candidates_not_ready",
-            "candidates_unavailable", "no_model")
+REFUSALS = ("candidates_busy", "candidates_superseded", "candidates_too_large", "candidates_bad",
+            "candidates_not_ready", "candidates_failed", "forecast_nonfinite", "no_model")
 
 
-def publisher(args) -> None:
-    """The candidate source (its own process): K x T batches at ``rate`` Hz for ``seconds``, answers counted."""
+def planner(args) -> None:
+    """The candidate source (its own process): K x T batches at ``rate`` Hz for ``seconds``; writes what came
+    back and candidate_node's counts to ``--out``."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float32MultiArray
+
+    from lhdyn_ros.node import convert
+
     rclpy.init()
-    node = rclpy.create_node("bench_candidates")
+    node = rclpy.create_node("bench_planner")
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     pub = node.create_publisher(Float32MultiArray, "/predictor_node/candidates", qos)
-    answers, counts = [], {}
-    node.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts",
-                             lambda m: answers.append(m.layout.dim[0].label), qos)
+    sent, answered, counts = {}, {}, {}
+
+    def on_answer(raw):
+        answered[convert.RawMultiArray(raw).layout.dim[0].label] = time.perf_counter()
 
     def on_diag(msg):
         for s in msg.status:
-            if s.name == "lhdyn_ros: predictor_node":
-                counts.update({kv.key: int(kv.value) for kv in s.values if kv.key.startswith("count.")})
+            if s.name == "lhdyn_ros: candidate_node":
+                counts.update({kv.key[6:]: int(kv.value) for kv in s.values if kv.key.startswith("count.")})
+    node.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts", on_answer, qos, raw=True)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
-
-    def decided() -> int:  # batches the node has answered or refused so far
-        return sum(counts.get(f"count.{k}", 0) for k in ("candidate_batches",) + REFUSALS)
     rng = np.random.default_rng(0)
-    cand = (800.0 + rng.uniform(-50, 50, size=(args.k, args.steps, 4))).astype(np.float32)
-    end = time.monotonic() + 30
-    while pub.get_subscription_count() < 1 and time.monotonic() < end:
+    k, steps = args.size
+    cand = (800.0 + rng.uniform(-50, 50, size=(k, steps, 4))).astype(np.float32)
+    end = time.monotonic() + 60
+    while (pub.get_subscription_count() < 1 or not counts) and time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
     end = time.monotonic() + 1.5  # the node's reader matches this writer a little after the reverse
-    while time.monotonic() < end or (not counts and time.monotonic() < end + 10):  # and a diagnostics message
+    while time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
-    before, answered_before = decided(), counts.get("count.candidate_batches", 0)
-    sent, start = 0, time.monotonic()
+    before = dict(counts)
+    start = time.monotonic()
+    n = 0
     while time.monotonic() - start < args.seconds:
-        msg = convert.multiarray_out(cand, [f"batch#{sent}", "step", "motor"])
+        label = f"b#{n}"
+        msg = convert.multiarray_out(cand, [label, "step", "motor"])
+        sent[label] = time.perf_counter()
         pub.publish(msg)
-        sent += 1
-        due = start + sent / args.rate
+        n += 1
+        due = start + n / args.rate
         while time.monotonic() < due:
             rclpy.spin_once(node, timeout_sec=max(0.0, due - time.monotonic()))
-    # the batch still computing (at nice +10: many seconds on a busy machine), and the counts after it
-    end = time.monotonic() + 150
-    while time.monotonic() < end and (decided() - before < sent or
-                                      len(answers) < counts.get("count.candidate_batches", 0) - answered_before):
+    # the batch computing and the one waiting, then two diagnostics periods for the counts
+    end = time.monotonic() + 30
+    decided = lambda: sum(counts.get(key, 0) - before.get(key, 0)  # noqa: E731
+                          for key in ("candidate_batches",) + REFUSALS)
+    reached = lambda: counts.get("candidate_requests", 0) - before.get("candidate_requests", 0)  # noqa: E731
+    computed = lambda: counts.get("candidate_batches", 0) - before.get("candidate_batches", 0)  # noqa: E731
+    while time.monotonic() < end and (decided() < reached() or reached() == 0 or len(answered) < computed()):
         rclpy.spin_once(node, timeout_sec=0.1)
-    Path(args.out).write_text(json.dumps({"sent": sent, "answered": len(answers)}))
+    end = time.monotonic() + 2.2
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    lat = [(answered[label] - sent[label]) * 1e3 for label in answered if label in sent]
+    Path(args.out).write_text(json.dumps({
+        "sent": n, "answered": len(lat), "latency_ms": lat,
+        "reached": counts.get("candidate_requests", 0) - before.get("candidate_requests", 0),
+        "counts": {key: counts.get(key, 0) - before.get(key, 0) for key in ("candidate_batches",) + REFUSALS}}))
     node.destroy_node()
     rclpy.shutdown()
-
-
-def merge(into: Received, rx: Received) -> None:
-    into.sent.update(rx.sent)
-    into.path_latency.update(rx.path_latency)
-    into.nonfinite += rx.nonfinite
 
 
 def peak_rss_mb(pid: int) -> float:
@@ -97,128 +113,166 @@ def peak_rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def candidate_process_pid(node_pid: int) -> int | None:
-    """The node's candidate process (lhdyn_ros/node/candidate_process.py), None in versions without one."""
+def child_pid(pid: int, name: str) -> int | None:
+    """The child of ``pid`` whose command line names ``name``."""
     for d in Path("/proc").iterdir():
         try:
-            if d.name.isdigit() and int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == node_pid and \
-                    b"candidate_process" in (d / "cmdline").read_bytes():
+            if d.name.isdigit() and int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid and \
+                    name.encode() in (d / "cmdline").read_bytes():
                 return int(d.name)
         except (FileNotFoundError, ProcessLookupError, IndexError):
             continue
     return None
 
 
-def peak_rss(pids) -> list:
-    return [peak_rss_mb(p) if p is not None else 0.0 for p in pids]
+def cpu_s(pid: int) -> float:
+    """CPU time (s, user + system, all threads) of process ``pid``."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def main():
+def in_process_batch_cpu_ms(engine, k: int, steps: int, repeats: int = 3) -> float:
+    """Median CPU time (ms) of one K x T ``forecast_candidates`` on one torch thread in this process."""
+    rows = np.zeros((engine.history, 17))
+    rows[:, 6], rows[:, 13:] = 1.0, 800.0
+    controls = np.full((k, steps, 4), 800.0)
+    engine.forecast_candidates(rows, controls)
+    times = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        engine.forecast_candidates(rows, controls)
+        times.append((time.process_time() - t0) * 1e3)
+    return float(np.median(times))
+
+
+def pct(values, q):
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--k", type=int, default=1024)
-    ap.add_argument("--steps", type=int, default=600)
-    ap.add_argument("--rate", type=float, default=2.0)
+    ap.add_argument("--sizes", default="256x60", help="comma-separated K x T sizes, one phase each")
+    ap.add_argument("--rate", type=float, default=10.0, help="batches a second the planner asks for")
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of each phase (s)")
+    ap.add_argument("--node-args", default="", help="more --ros-args for predictor_node (and so its "
+                    "candidate_node), e.g. '-p candidate_torch_threads:=2 -p candidate_pending:=false'")
     ap.add_argument("--calls", type=int, default=1000)
     ap.add_argument("--clients", type=int, default=50)
-    ap.add_argument("--role", choices=("main", "publisher"), default="main")
+    ap.add_argument("--markdown", default=None, help="append the results table to this file")
+    ap.add_argument("--role", choices=("main", "planner"), default="main")
+    ap.add_argument("--size", default=None)
     ap.add_argument("--out", default="/tmp/lhdyn_bench_candidates.json")
     args = ap.parse_args()
-    if args.role == "publisher":
-        return publisher(args)
+    if args.role == "planner":
+        args.size = tuple(int(x) for x in args.size.split("x"))
+        return planner(args)
 
-    manifest = json.loads((REPO / "bags" / "manifest.json").read_text())
-    flights, total = [], 0.0
-    for f in load_flights([REPO / "bags" / m["bag"] for m in manifest["flights"]]):
-        if total < args.seconds:
-            flights.append(f)
-            total += float(f.t[-1])
+    from lhdyn_ros import resources
+    os.environ.update(resources.loopback_env())
+    import rclpy
+    from nav_msgs.srv import GetPlan
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from lhdyn_ros.node.parameters import BY_NAME
+    from lhdyn_ros.tools.replay import ReplayClient, Received, launch, load_flights, stop
+
+    import torch
+
+    from lhdyn_ros.engine import load_engine
+    from lhdyn_ros.node.forecaster import default_model_path
+
+    torch.set_num_threads(1)
+    engine, _ = load_engine(default_model_path())
+    sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
+    flight = load_flights([REPO / "bags" / "flight_000_lemniscate"], seconds=args.seconds)[0]
     node_log = "/tmp/lhdyn_bench_candidates_node.log"
     proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
-                   "-p", f"model_path:={default_model_path()}"], node_log)
+                   *shlex.split(args.node_args)], node_log)
     rclpy.init()
     c = ReplayClient(receive_raw=True, keep_paths=False)
-    diag = {}
-
-    def on_diag(msg):
-        for s in msg.status:
-            if s.name == "lhdyn_ros: predictor_node":
-                diag.update({kv.key: kv.value for kv in s.values})
-    c.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
-    pub_proc = None
+    rows, planner_proc = [], None
     try:
-        if not c.wait_for({c.pub_odom: 1, c.pub_motor: 1}, 60):
-            sys.exit(f"predictor_node did not come up; see {node_log}")
+        if not c.wait_for({c.pub_odom: 2, c.pub_motor: 2}, 90):  # predictor_node and candidate_node
+            sys.exit(f"the nodes did not come up; see {node_log}")
         c.spin_for(1.0)
+        cand_pid = child_pid(proc.pid, "candidate_node")
 
-        def run(flight):
+        def phase():
             c.rx = Received()
             c.replay([flight], rate_hz=100.0)
-            c.spin_for(1.5)
-            return c.rx
-        # one flight at a time, without then with candidates, so both see the machine's load alike
-        rx_alone, rx_loaded, rss_alone, sent, answered_batches = Received(), Received(), None, 0, 0
-        pids = (proc.pid, candidate_process_pid(proc.pid))
-        for flight in flights:
-            merge(rx_alone, run(flight))
-            rss_alone = rss_alone or peak_rss(pids)
+            c.spin_for(1.0)
+            return [v * 1e3 for v in c.rx.path_latency.values()]
+        alone = phase()
+        rss_alone = peak_rss_mb(cand_pid)
+        for size in sizes:
             Path(args.out).unlink(missing_ok=True)
-            pub_proc = launch([sys.executable, __file__, "--role", "publisher", "--seconds", str(flight.t[-1]),
-                               "--k", str(args.k), "--steps", str(args.steps), "--rate", str(args.rate),
-                               "--out", args.out], "/tmp/lhdyn_bench_candidates_pub.log")
-            c.spin_for(2.0)
-            merge(rx_loaded, run(flight))
-            pub_proc.wait(200)
-            batches = json.loads(Path(args.out).read_text())
-            sent, answered_batches = sent + batches["sent"], answered_batches + batches["answered"]
-        alone, loaded = latency_summary(rx_alone), latency_summary(rx_loaded)
-        c.spin_for(2.5)  # two diagnostics periods
-        rss_loaded = peak_rss(pids)
-        batches = {"sent": sent, "answered": answered_batches}
+            planner_proc = launch([sys.executable, __file__, "--role", "planner", "--size", f"{size[0]}x{size[1]}",
+                                   "--rate", str(args.rate), "--seconds", str(args.seconds), "--out", args.out],
+                                  "/tmp/lhdyn_bench_candidates_planner.log")
+            batch_ms = in_process_batch_cpu_ms(engine, *size)  # meanwhile the planner starts and waits
+            c.spin_for(1.0)
+            cpu0, t0 = cpu_s(cand_pid), time.monotonic()
+            loaded = phase()
+            planner_proc.wait(120)
+            cpu, wall = cpu_s(cand_pid) - cpu0, time.monotonic() - t0
+            planner_proc = None
+            r = json.loads(Path(args.out).read_text())
+            rows.append((size, r, loaded, batch_ms, cpu, wall))
+        rss_loaded = peak_rss_mb(cand_pid)
 
-        # the service burst
-        # every client's response reader sees the responses to all clients: as deep as all calls in flight
-        qos = QoSProfile(depth=args.calls + 10, reliability=ReliabilityPolicy.RELIABLE)
-        clients = [c.create_client(GetPlan, "/predictor_node/get_forecast", qos_profile=qos)
-                   for _ in range(args.clients)]
-        for cli in clients:
-            cli.wait_for_service(timeout_sec=10.0)
-        c.spin_for(3.0)  # the service's response writer discovers each client's reader after the request side
-        t0 = time.perf_counter()
-        futures = [clients[i % args.clients].call_async(GetPlan.Request()) for i in range(args.calls)]
-        end = time.monotonic() + 60
-        while not all(f.done() for f in futures) and time.monotonic() < end:
-            rclpy.spin_once(c, timeout_sec=0.05)
-        took = time.perf_counter() - t0
-        answered = sum(1 for f in futures if f.done() and len(f.result().plan.poses) > 0)
+        answered_calls, took = 0, 0.0
+        if args.calls:
+            # every client's response reader sees the responses to all clients: as deep as all calls in flight
+            qos = QoSProfile(depth=args.calls + 10, reliability=ReliabilityPolicy.RELIABLE)
+            clients = [c.create_client(GetPlan, "/predictor_node/get_forecast", qos_profile=qos)
+                       for _ in range(args.clients)]
+            for cli in clients:
+                cli.wait_for_service(timeout_sec=10.0)
+            c.spin_for(3.0)
+            t0 = time.perf_counter()
+            futures = [clients[i % args.clients].call_async(GetPlan.Request()) for i in range(args.calls)]
+            end = time.monotonic() + 60
+            while not all(f.done() for f in futures) and time.monotonic() < end:
+                rclpy.spin_once(c, timeout_sec=0.05)
+            took = time.perf_counter() - t0
+            answered_calls = sum(1 for f in futures if f.done() and len(f.result().plan.poses) > 0)
     finally:
-        if pub_proc is not None:
-            stop(pub_proc)
+        if planner_proc is not None:
+            stop(planner_proc)
         stop(proc)
         c.destroy_node()
         rclpy.shutdown()
-    a, b = alone["forecast"], loaded["forecast"]
-    refused = {k: int(diag.get(f"count.{k}", 0)) for k in REFUSALS if int(diag.get(f"count.{k}", 0))}
-    done = int(diag.get("count.candidate_batches", 0))
+
+    load = os.getloadavg()[0]
+    lines = [f"`bench_candidates_load.py --sizes {args.sizes} --rate {args.rate:g} --seconds {args.seconds:g}"
+             + (f" --node-args '{args.node_args}'" if args.node_args else "") + "`: "
+             f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average {load:.1f} "
+             f"at the end; odometry -> Path p99 without candidates {pct(alone, 99):.1f} ms",
+             "",
+             "| K x T | asked | reached the node | answered | answered / asked | refused | batch CPU in-process, "
+             "1 thread | node CPU per answered batch / in-process | cores the node got | answer p50 / p99 | "
+             "odometry -> Path p99 / without |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for (k, steps), r, loaded, batch_ms, cpu, wall in rows:
+        counts = r["counts"]
+        refused = ", ".join(f"{key} {n}" for key, n in counts.items() if n and key != "candidate_batches")
+        per = cpu * 1e3 / max(r["answered"], 1) / batch_ms
+        lines.append(f"| {k} x {steps} | {r['sent']} | {r['reached']} | {r['answered']} | "
+                     f"{r['answered'] / max(r['sent'], 1):.2f} | {refused or 'none'} | {batch_ms:.0f} ms | {per:.2f} | "
+                     f"{cpu / wall:.2f} | {pct(r['latency_ms'], 50):.0f} / {pct(r['latency_ms'], 99):.0f} ms | "
+                     f"{pct(loaded, 99) / pct(alone, 99):.2f} |")
     bound = BY_NAME["candidate_memory_mb"].default
-    print(f"replayed {len(flights)} flights, {total:.1f} s at 100 Hz odometry, each twice; candidates {args.k} x "
-          f"{args.steps} at {args.rate} Hz in every second run")
-    print(f"odometry -> Path without candidates: p50 {a['p50_ms']:.2f} ms  p99 {a['p99_ms']:.2f} ms  "
-          f"(n {a['n']} of {alone['odometry_sent']})")
-    print(f"odometry -> Path with candidates   : p50 {b['p50_ms']:.2f} ms  p99 {b['p99_ms']:.2f} ms  "
-          f"(n {b['n']} of {loaded['odometry_sent']})")
-    ok = b["p99_ms"] <= 1.5 * a["p99_ms"]
-    print(f"bar: p99 ratio {b['p99_ms'] / a['p99_ms']:.2f} <= 1.5: {'PASS' if ok else 'FAIL'}")
-    growth = sum(rss_loaded) - sum(rss_alone)
-    print(f"peak RSS, node + candidate process: {rss_alone[0]:.0f} + {rss_alone[1]:.0f} MiB without candidates, "
-          f"{rss_loaded[0]:.0f} + {rss_loaded[1]:.0f} MiB after; growth {growth:.0f} MiB <= candidate_memory_mb "
-          f"{bound}: {'PASS' if growth <= bound else 'FAIL'}")
-    total_refused = sum(refused.values())
-    print(f"candidate batches: sent {batches['sent']}, answered {batches['answered']} (node: computed {done}), "
-          f"refused {refused} (node: {done + total_refused} received); bar every batch answered or refused: "
-          f"{'PASS' if batches['answered'] == done and done + total_refused >= batches['sent'] else 'FAIL'}")
-    print(f"service: {answered} of {args.calls} calls from {args.clients} clients answered with a forecast in "
-          f"{took:.2f} s: {'PASS' if answered == args.calls else 'FAIL'}")
+    growth = rss_loaded - rss_alone
+    lines += ["", f"candidate_node peak RSS {rss_alone:.0f} MiB before the batches, {rss_loaded:.0f} MiB after: "
+              f"growth {growth:.0f} MiB <= candidate_memory_mb {bound}: {'PASS' if growth <= bound else 'FAIL'}"]
+    if args.calls:
+        lines.append(f"service: {answered_calls} of {args.calls} calls from {args.clients} clients answered with a "
+                     f"forecast in {took:.2f} s: {'PASS' if answered_calls == args.calls else 'FAIL'}")
+    text = "\n".join(lines)
+    print(text)
+    if args.markdown:
+        with open(args.markdown, "a") as f:
+            f.write(text + "\n\n")
 
 
 if __name__ == "__main__":
