@@ -8,16 +8,18 @@ K x T batches on ``/predictor_node/candidates`` at ``--rate`` Hz and takes the a
 figure; the bar: all answered, none refused busy), how many reached candidate_node and how the others were
 refused (its /diagnostics counts: ``candidates_busy``, ``candidates_superseded``, ...), the answer's latency
 (send -> receipt) p50/p99, and the odometry -> Path p99 against the phase without candidates. On a shared
-machine the rate is the machine's as much as the node's, so two load-independent figures go with it: the
-CPU time candidate_node used per answered batch against the CPU time of one batch in this process on one
-torch thread (``ForecastEngine.forecast_candidates``, measured just before the phase): the node's overhead;
-and the cores candidate_node got during the phase (its CPU time / the phase's wall time). Where a core is
-free for it, the node answers ``min(rate, 1 / CPU per batch)`` a second. Then candidate_node's peak RSS
-growth against ``candidate_memory_mb``, and ``--calls`` ``~/get_forecast`` calls at once from ``--clients``
-clients.
+machine the rate is the machine's as much as the node's, so two figures go with it: the CPU time
+candidate_node used per answered batch, beyond what keeping its history costs (its CPU time in the
+phase without candidates), against the CPU time of one batch in this process on one torch thread
+(``ForecastEngine.forecast_candidates``, measured just before the phase): the node's overhead, which the
+load does not change much; and the cores candidate_node got during the phase (its CPU time / the phase's wall
+time): the machine's share. ``--node-args`` given several times: the settings take turns, ``--rounds``
+times, each with a node started afresh, so that all see the machine's load alike. Where a core is free for
+it, the node answers ``min(rate, 1 / CPU per batch)`` a second. Then candidate_node's peak RSS growth against
+``candidate_memory_mb``, and ``--calls`` ``~/get_forecast`` calls at once from ``--clients`` clients.
 
     .venv/bin/python benchmarks/bench_candidates_load.py [--sizes 256x60,512x60] [--rate 10] [--seconds 10]
-        [--node-args "-p candidate_torch_threads:=2"] [--calls 1000] [--clients 50] [--markdown FILE]
+        [--node-args "-p candidate_torch_threads:=2" ...] [--rounds 1] [--calls 1000] [--clients 50] [--markdown FILE]
 
 ``--markdown FILE`` appends the run's table (and its command and machine) to FILE
 (docs/results/node_benchmarks.md).
@@ -149,13 +151,81 @@ def pct(values, q):
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
+def run(c, engine, flight, sizes, node_args: str, args) -> dict:
+    """One predictor_node (and its candidate_node) with ``node_args``: the phase without candidates, then one
+    phase per size; then the service burst if ``args.calls``."""
+    import rclpy
+    from nav_msgs.srv import GetPlan
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from lhdyn_ros.tools.replay import Received, launch, stop
+
+    node_log = "/tmp/lhdyn_bench_candidates_node.log"
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", *shlex.split(node_args)],
+                  node_log)
+    out = {"node_args": node_args, "rows": [], "calls": None}
+    planner_proc = None
+    try:
+        if not c.wait_for({c.pub_odom: 2, c.pub_motor: 2}, 90):  # predictor_node and candidate_node
+            sys.exit(f"the nodes did not come up; see {node_log}")
+        c.spin_for(1.0)
+        cand_pid = child_pid(proc.pid, "candidate_node")
+
+        def phase():
+            c.rx = Received()
+            cpu0, t0 = cpu_s(cand_pid), time.monotonic()
+            c.replay([flight], rate_hz=100.0)
+            c.spin_for(1.0)
+            return [v * 1e3 for v in c.rx.path_latency.values()], cpu_s(cand_pid) - cpu0, time.monotonic() - t0
+        out["alone"], cpu, wall = phase()
+        out["idle_cores"] = cpu / wall  # candidate_node keeping its history, no batches
+        out["rss_alone"] = peak_rss_mb(cand_pid)
+        for size in sizes:
+            Path(args.out).unlink(missing_ok=True)
+            planner_proc = launch([sys.executable, __file__, "--role", "planner", "--size", f"{size[0]}x{size[1]}",
+                                   "--rate", str(args.rate), "--seconds", str(args.seconds), "--out", args.out],
+                                  "/tmp/lhdyn_bench_candidates_planner.log")
+            batch_ms = in_process_batch_cpu_ms(engine, *size)  # meanwhile the planner starts and waits
+            c.spin_for(1.0)
+            loaded, cpu, wall = phase()
+            planner_proc.wait(120)
+            planner_proc = None
+            out["rows"].append((size, json.loads(Path(args.out).read_text()), loaded, batch_ms, cpu, wall))
+        out["rss_loaded"] = peak_rss_mb(cand_pid)
+        if args.calls:
+            # every client's response reader sees the responses to all clients: as deep as all calls in flight
+            qos = QoSProfile(depth=args.calls + 10, reliability=ReliabilityPolicy.RELIABLE)
+            clients = [c.create_client(GetPlan, "/predictor_node/get_forecast", qos_profile=qos)
+                       for _ in range(args.clients)]
+            for cli in clients:
+                cli.wait_for_service(timeout_sec=10.0)
+            c.spin_for(3.0)
+            t0 = time.perf_counter()
+            futures = [clients[i % args.clients].call_async(GetPlan.Request()) for i in range(args.calls)]
+            end = time.monotonic() + 60
+            while not all(f.done() for f in futures) and time.monotonic() < end:
+                rclpy.spin_once(c, timeout_sec=0.05)
+            out["calls"] = (sum(1 for f in futures if f.done() and len(f.result().plan.poses) > 0),
+                            time.perf_counter() - t0)
+            for cli in clients:
+                c.destroy_client(cli)
+    finally:
+        if planner_proc is not None:
+            stop(planner_proc)
+        stop(proc)
+    c.spin_for(2.0)  # the nodes' endpoints leave discovery
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="256x60", help="comma-separated K x T sizes, one phase each")
     ap.add_argument("--rate", type=float, default=10.0, help="batches a second the planner asks for")
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each phase (s)")
-    ap.add_argument("--node-args", default="", help="more --ros-args for predictor_node (and so its "
-                    "candidate_node), e.g. '-p candidate_torch_threads:=2 -p candidate_pending:=false'")
+    ap.add_argument("--node-args", action="append", default=None, help="more --ros-args for predictor_node (and "
+                    "so its candidate_node), e.g. '-p candidate_torch_threads:=2'; given several times: the "
+                    "settings take turns, --rounds times, so that all see the machine's load alike")
+    ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--calls", type=int, default=1000)
     ap.add_argument("--clients", type=int, default=50)
     ap.add_argument("--markdown", default=None, help="append the results table to this file")
@@ -170,104 +240,59 @@ def main() -> None:
     from lhdyn_ros import resources
     os.environ.update(resources.loopback_env())
     import rclpy
-    from nav_msgs.srv import GetPlan
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-    from lhdyn_ros.node.parameters import BY_NAME
-    from lhdyn_ros.tools.replay import ReplayClient, Received, launch, load_flights, stop
-
     import torch
 
     from lhdyn_ros.engine import load_engine
     from lhdyn_ros.node.forecaster import default_model_path
+    from lhdyn_ros.node.parameters import BY_NAME
+    from lhdyn_ros.tools.replay import ReplayClient, load_flights
 
     torch.set_num_threads(1)
     engine, _ = load_engine(default_model_path())
     sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
     flight = load_flights([REPO / "bags" / "flight_000_lemniscate"], seconds=args.seconds)[0]
-    node_log = "/tmp/lhdyn_bench_candidates_node.log"
-    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args",
-                   *shlex.split(args.node_args)], node_log)
+    configs = args.node_args or [""]
     rclpy.init()
     c = ReplayClient(receive_raw=True, keep_paths=False)
-    rows, planner_proc = [], None
     try:
-        if not c.wait_for({c.pub_odom: 2, c.pub_motor: 2}, 90):  # predictor_node and candidate_node
-            sys.exit(f"the nodes did not come up; see {node_log}")
-        c.spin_for(1.0)
-        cand_pid = child_pid(proc.pid, "candidate_node")
-
-        def phase():
-            c.rx = Received()
-            c.replay([flight], rate_hz=100.0)
-            c.spin_for(1.0)
-            return [v * 1e3 for v in c.rx.path_latency.values()]
-        alone = phase()
-        rss_alone = peak_rss_mb(cand_pid)
-        for size in sizes:
-            Path(args.out).unlink(missing_ok=True)
-            planner_proc = launch([sys.executable, __file__, "--role", "planner", "--size", f"{size[0]}x{size[1]}",
-                                   "--rate", str(args.rate), "--seconds", str(args.seconds), "--out", args.out],
-                                  "/tmp/lhdyn_bench_candidates_planner.log")
-            batch_ms = in_process_batch_cpu_ms(engine, *size)  # meanwhile the planner starts and waits
-            c.spin_for(1.0)
-            cpu0, t0 = cpu_s(cand_pid), time.monotonic()
-            loaded = phase()
-            planner_proc.wait(120)
-            cpu, wall = cpu_s(cand_pid) - cpu0, time.monotonic() - t0
-            planner_proc = None
-            r = json.loads(Path(args.out).read_text())
-            rows.append((size, r, loaded, batch_ms, cpu, wall))
-        rss_loaded = peak_rss_mb(cand_pid)
-
-        answered_calls, took = 0, 0.0
-        if args.calls:
-            # every client's response reader sees the responses to all clients: as deep as all calls in flight
-            qos = QoSProfile(depth=args.calls + 10, reliability=ReliabilityPolicy.RELIABLE)
-            clients = [c.create_client(GetPlan, "/predictor_node/get_forecast", qos_profile=qos)
-                       for _ in range(args.clients)]
-            for cli in clients:
-                cli.wait_for_service(timeout_sec=10.0)
-            c.spin_for(3.0)
-            t0 = time.perf_counter()
-            futures = [clients[i % args.clients].call_async(GetPlan.Request()) for i in range(args.calls)]
-            end = time.monotonic() + 60
-            while not all(f.done() for f in futures) and time.monotonic() < end:
-                rclpy.spin_once(c, timeout_sec=0.05)
-            took = time.perf_counter() - t0
-            answered_calls = sum(1 for f in futures if f.done() and len(f.result().plan.poses) > 0)
+        runs = [run(c, engine, flight, sizes, node_args, args) for _ in range(args.rounds) for node_args in configs]
     finally:
-        if planner_proc is not None:
-            stop(planner_proc)
-        stop(proc)
         c.destroy_node()
         rclpy.shutdown()
 
     load = os.getloadavg()[0]
-    lines = [f"`bench_candidates_load.py --sizes {args.sizes} --rate {args.rate:g} --seconds {args.seconds:g}"
-             + (f" --node-args '{args.node_args}'" if args.node_args else "") + "`: "
-             f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average {load:.1f} "
-             f"at the end; odometry -> Path p99 without candidates {pct(alone, 99):.1f} ms",
+    command = (f"bench_candidates_load.py --sizes {args.sizes} --rate {args.rate:g} --seconds {args.seconds:g}"
+               + "".join(f" --node-args '{a}'" for a in args.node_args or []) +
+               (f" --rounds {args.rounds}" if args.rounds > 1 else ""))
+    lines = [f"`{command}`: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
+             f"{load:.1f} at the end",
              "",
-             "| K x T | asked | reached the node | answered | answered / asked | refused | batch CPU in-process, "
-             "1 thread | node CPU per answered batch / in-process | cores the node got | answer p50 / p99 | "
-             "odometry -> Path p99 / without |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for (k, steps), r, loaded, batch_ms, cpu, wall in rows:
-        counts = r["counts"]
-        refused = ", ".join(f"{key} {n}" for key, n in counts.items() if n and key != "candidate_batches")
-        per = cpu * 1e3 / max(r["answered"], 1) / batch_ms
-        lines.append(f"| {k} x {steps} | {r['sent']} | {r['reached']} | {r['answered']} | "
-                     f"{r['answered'] / max(r['sent'], 1):.2f} | {refused or 'none'} | {batch_ms:.0f} ms | {per:.2f} | "
-                     f"{cpu / wall:.2f} | {pct(r['latency_ms'], 50):.0f} / {pct(r['latency_ms'], 99):.0f} ms | "
-                     f"{pct(loaded, 99) / pct(alone, 99):.2f} |")
+             "| node args | K x T | asked | reached the node | answered | answered / asked | refused | batch CPU "
+             "in-process, 1 thread | node CPU per answered batch (beyond keeping the history) / in-process | "
+             "cores the node got | answer p50 / p99 | odometry -> Path p99 / without |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        for (k, steps), got, loaded, batch_ms, cpu, wall in r["rows"]:
+            counts = got["counts"]
+            refused = ", ".join(f"{key} {n}" for key, n in counts.items() if n and key != "candidate_batches")
+            cores = cpu / wall
+            per = (cpu - r["idle_cores"] * wall) * 1e3 / max(got["answered"], 1) / batch_ms
+            lines.append(f"| {r['node_args'] or 'defaults'} | {k} x {steps} | {got['sent']} | {got['reached']} | "
+                         f"{got['answered']} | {got['answered'] / max(got['sent'], 1):.2f} | {refused or 'none'} | "
+                         f"{batch_ms:.0f} ms | {per:.2f} | {cores:.2f} | {pct(got['latency_ms'], 50):.0f} / "
+                         f"{pct(got['latency_ms'], 99):.0f} ms | {pct(loaded, 99) / pct(r['alone'], 99):.2f} |")
     bound = BY_NAME["candidate_memory_mb"].default
-    growth = rss_loaded - rss_alone
-    lines += ["", f"candidate_node peak RSS {rss_alone:.0f} MiB before the batches, {rss_loaded:.0f} MiB after: "
-              f"growth {growth:.0f} MiB <= candidate_memory_mb {bound}: {'PASS' if growth <= bound else 'FAIL'}"]
-    if args.calls:
-        lines.append(f"service: {answered_calls} of {args.calls} calls from {args.clients} clients answered with a "
-                     f"forecast in {took:.2f} s: {'PASS' if answered_calls == args.calls else 'FAIL'}")
+    lines.append("")
+    for r in runs:
+        growth = r["rss_loaded"] - r["rss_alone"]
+        lines.append(f"- {r['node_args'] or 'defaults'}: odometry -> Path p99 without candidates "
+                     f"{pct(r['alone'], 99):.1f} ms; candidate_node keeping its history {r['idle_cores']:.2f} cores; "
+                     f"its peak RSS {r['rss_alone']:.0f} MiB before the batches, {r['rss_loaded']:.0f} MiB after: "
+                     f"growth {growth:.0f} MiB <= candidate_memory_mb {bound}: {'PASS' if growth <= bound else 'FAIL'}")
+        if r["calls"] is not None:
+            n, took = r["calls"]
+            lines.append(f"  service: {n} of {args.calls} calls from {args.clients} clients answered with a forecast "
+                         f"in {took:.2f} s: {'PASS' if n == args.calls else 'FAIL'}")
     text = "\n".join(lines)
     print(text)
     if args.markdown:

@@ -134,7 +134,11 @@ def test_queued_odometry_all_enter_history_and_only_the_newest_is_forecast(ros_c
             node.on_odometry(odometry_msg(flight, i, base + i * dt_ns))
         before = dict(node.health.counts)
         assert before["forecasts"] >= 10 and before.get("odometry_superseded", 0) == 0
-        assert ros_client.wait_for({pub: 1}, 20)
+        plan_pub = ros_client.create_publisher(Float32MultiArray, "/queue_test/predictor_node/planned_controls", QOS)
+        assert ros_client.wait_for({pub: 1, plan_pub: 1}, 20)
+        time.sleep(0.5)  # the node's readers match the writers
+        for value in (600.0, 700.0):  # two plans queue up too: the newest is used
+            plan_pub.publish(convert.multiarray_out(np.full((60, 4), value), ["step", "motor"]))
         for i in range(30, 35):  # five messages queue up while the node is not spinning
             pub.publish(odometry_msg(flight, i, base + i * dt_ns))
         time.sleep(0.5)
@@ -144,8 +148,9 @@ def test_queued_odometry_all_enter_history_and_only_the_newest_is_forecast(ros_c
         end = time.monotonic() + 10
         while delta("odometry") == 0 and time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.2)
-        if newest_only:  # one callback: all five in the ring, one forecast, for the newest stamp
+        if newest_only:  # one callback: all five in the ring, one forecast, for the newest stamp, with the newest plan
             assert delta("odometry") == 5 and delta("forecasts") == 1 and delta("odometry_superseded") == 4
+            assert delta("forecasts_with_plan") == 1 and np.all(node.fc.plan == 700.0)
         else:
             assert delta("odometry") == 1 and delta("forecasts") == 1
             while delta("odometry") < 5 and time.monotonic() < end:
@@ -157,6 +162,7 @@ def test_queued_odometry_all_enter_history_and_only_the_newest_is_forecast(ros_c
         assert np.all(np.isfinite(convert.path_positions(node.latest_path())))
     finally:
         ros_client.destroy_publisher(pub)
+        ros_client.destroy_publisher(plan_pub)
         forecasts = node.health.counts.get("forecasts", 0)
         node.destroy_node()
     # trace_path: one row per published forecast, times in order (callback <= compute <= published)
