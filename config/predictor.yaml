@@ -76,8 +76,9 @@
     candidate_forecasts_topic: "/predictor_node/candidate_forecasts"
     # candidate_node's torch intra-op threads for a batch (from 1 to 64)
     candidate_torch_threads: 1
-    # candidate_node's nice value, all its threads (0: a normal process's priority; higher: its batches
-    # yield the CPU to everything else) (from -20 to 19)
+    # candidate_node's nice value, all its threads, relative to the process that started it (0: the
+    # priority of predictor_node, or of your shell; higher: its batches yield the CPU to everything
+    # else; lower needs CAP_SYS_NICE) (from -20 to 19)
     candidate_nice: 0
     # candidate_node's Linux scheduling policy, all its threads: other (normal), batch (CPU-bound, fewer
     # preemptions) or idle (runs only on a core nothing else wants)

@@ -12,7 +12,7 @@ One batch computes at a time, in a thread of its own, while the executor thread 
 and takes requests. A request arriving meanwhile waits (``candidate_pending``: one at most, a newer one
 replaces it, ``candidates_superseded``) or is refused at once (``candidates_busy``). Its history is taken
 when it arrives. Its scheduling priority is a parameter (``candidate_nice``, ``candidate_sched_policy``,
-all threads of the process; default: a normal process's).
+all threads of the process; default: the same as the process that started it, predictor_node's).
 
 predictor_node starts it as a child process (``candidate_node: spawn``, :class:`Spawner`) and starts it again
 when it ends; it can also be started on its own (``candidate_node`` console script, ``ros2 run lhdyn_ros
@@ -84,14 +84,16 @@ class Watchdog:
         return now - self._since > self.timeout_s
 
 
-def set_priority(nice: int, policy: str) -> str:
+def set_priority(nice_increment: int, policy: str) -> str:
     """Every thread of this process (the threads they start inherit it) at scheduling ``policy`` (a key of
-    ``candidate_sched_policy``) and ``nice``; what was set, or why not (one line)."""
+    ``candidate_sched_policy``) and the nice value it was started with plus ``nice_increment`` (0: the same
+    priority as the process that started it); what was set, or why not (one line)."""
     name = _POLICIES[policy]
+    nice = min(19, max(-20, os.getpriority(os.PRIO_PROCESS, 0) + int(nice_increment)))
     try:
         for tid in (int(t) for t in os.listdir("/proc/self/task")):
             os.sched_setscheduler(tid, getattr(os, name), os.sched_param(0))
-            os.setpriority(os.PRIO_PROCESS, tid, int(nice))
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
     except (OSError, AttributeError) as exc:  # a lower nice needs CAP_SYS_NICE; not Linux
         return f"{name}, nice {os.getpriority(os.PRIO_PROCESS, 0)} (not set: {exc})"
     return f"{name}, nice {nice}"

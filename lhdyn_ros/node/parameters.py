@@ -92,8 +92,9 @@ PARAMETERS = (
     Param("candidate_forecasts_topic", "/predictor_node/candidate_forecasts", "where the "
           "answers go (predictor_node passes its own ~/candidate_forecasts)", nodes=(CANDIDATE,)),
     Param("candidate_torch_threads", 1, "candidate_node's torch intra-op threads for a batch", range=(1, 64)),
-    Param("candidate_nice", 0, "candidate_node's nice value, all its threads (0: a normal "
-          "process's priority; higher: its batches yield the CPU to everything else)", range=(-20, 19)),
+    Param("candidate_nice", 0, "candidate_node's nice value, all its threads, relative to the process that started "
+          "it (0: the priority of predictor_node, or of your shell; higher: its batches yield the CPU to "
+          "everything else; lower needs CAP_SYS_NICE)", range=(-20, 19)),
     Param("candidate_sched_policy", "other", "candidate_node's Linux scheduling policy, all its threads: other "
           "(normal), batch (CPU-bound, fewer preemptions) or idle (runs only on a core nothing else wants)",
           SCHED_POLICIES),
