@@ -163,11 +163,12 @@ def run(c, engine, flight, sizes, node_args: str, args) -> dict:
     node_log = "/tmp/lhdyn_bench_candidates_node.log"
     proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", *shlex.split(node_args)],
                   node_log)
-    out = {"node_args": node_args, "rows": [], "calls": None}
+    out = {"node_args": node_args, "rows": [], "calls": None}  # what run() returns (None: the nodes did not start)
     planner_proc = None
     try:
-        if not c.wait_for({c.pub_odom: 2, c.pub_motor: 2}, 90):  # predictor_node and candidate_node
-            sys.exit(f"the nodes did not come up; see {node_log}")
+        if not c.wait_for({c.pub_odom: 2, c.pub_motor: 2}, 240):  # predictor_node and candidate_node
+            print(f"{node_args!r}: the nodes did not come up in 240 s; see {node_log}", file=sys.stderr)
+            return None
         c.spin_for(1.0)
         cand_pid = child_pid(proc.pid, "candidate_node")
 
@@ -256,6 +257,7 @@ def main() -> None:
     c = ReplayClient(receive_raw=True, keep_paths=False)
     try:
         runs = [run(c, engine, flight, sizes, node_args, args) for _ in range(args.rounds) for node_args in configs]
+        runs = [r for r in runs if r is not None]
     finally:
         c.destroy_node()
         rclpy.shutdown()

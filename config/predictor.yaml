@@ -60,7 +60,7 @@
     # largest K accepted on ~/candidates (from 1 to 65536)
     max_candidates: 1024
     # MiB a ~/candidates batch may add to candidate_node's memory: its controls and results with their
-    # copies (K x T x 320 bytes: the request in DDS and as rclpy takes it, the float64 controls of it
+    # copies (K x T x 352 bytes: the request in DDS and as rclpy takes it, the float64 controls of it
     # and of a pending one, the results, the answer's bytes in rclpy and DDS) and, in the rest of 90 %
     # of it, the engine's buffers (the batch is computed in as many parts as that takes); a batch whose
     # controls and results alone do not fit is refused (from 4 to 65536)

@@ -100,8 +100,8 @@ def set_priority(nice_increment: int, policy: str) -> str:
 
 
 def _request_qos():
-    """``candidates_topic``: reliable, depth 2 (the request being taken and the next), volatile."""
-    return convert.qos(2)
+    """``candidates_topic``: reliable, depth 4 (requests waiting while the executor takes odometry), volatile."""
+    return convert.qos(4)
 
 
 def _answer_qos():
@@ -319,10 +319,8 @@ def spawn_argv(node, p: dict) -> list:
 
 
 def main(argv=None) -> int:
-    from .predictor_node import with_default_params
-
     release_large_blocks()
-    rclpy.init(args=with_default_params(sys.argv if argv is None else argv))
+    rclpy.init(args=parameters.with_default_params(sys.argv if argv is None else argv))
     node = None
     code = 0
     try:

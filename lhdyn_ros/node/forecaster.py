@@ -94,13 +94,13 @@ CANDIDATE_MEMORY_PLANNED = 0.9
 
 def candidate_bytes(k: int, steps: int) -> int:
     """Bytes a batch of ``k`` candidates of ``steps`` adds to candidate_node besides the engine's buffers:
-    320 a (candidate, step), checked against the node's peak RSS by benchmarks/bench_candidates_load.py.
-    The request (4 float32 controls, 16 bytes) in DDS's reader history (depth 2, 32) and as rclpy takes it
+    352 a (candidate, step), checked against the node's peak RSS by benchmarks/bench_candidates_load.py.
+    The request (4 float32 controls, 16 bytes) in DDS's reader history (depth 4, 64) and as rclpy takes it
     (16); the float64 controls of the batch computing and of the one waiting (``candidate_pending``, 64);
     the float32 results (13 values, 52), the answer's bytes (52), rclpy's serialized message and DDS's
     writer history (depth 1) of it (104)."""
     request, answer = 4 * 4, 4 * state.STATE_DIM
-    return k * steps * (2 * request + request + 2 * 2 * request + answer + answer + 2 * answer)
+    return k * steps * (4 * request + request + 2 * 2 * request + answer + answer + 2 * answer)
 
 
 def max_candidate_steps(p: dict) -> int:

@@ -80,7 +80,7 @@ PARAMETERS = (
           range=(2, 1_000_000)),
     Param("max_candidates", 1024, "largest K accepted on ~/candidates", range=(1, 65536)),
     Param("candidate_memory_mb", 384, "MiB a ~/candidates batch may add to candidate_node's memory: its "
-          "controls and results with their copies (K x T x 320 bytes: the request in DDS and as rclpy takes "
+          "controls and results with their copies (K x T x 352 bytes: the request in DDS and as rclpy takes "
           "it, the float64 controls of it and of a pending one, the results, the answer's bytes in rclpy and "
           "DDS) and, in the rest of 90 % of it, the engine's buffers (the batch is computed in as many parts "
           "as that takes); a batch whose controls and results alone do not fit is refused", range=(4, 65536)),
@@ -181,6 +181,17 @@ def declare(node, which: str = PREDICTOR) -> dict:
             raise LhdynError(f"{what}: must be {kind} {p.constraint()}".rstrip(), f"parameter {p.name}",
                              hint="fix config/predictor.yaml or the --ros-args -p value") from None
     return check({p.name: node.get_parameter(p.name).value for p in records(which)})
+
+
+def with_default_params(args: list) -> list:
+    """``args`` (a node's argv) with config/predictor.yaml loaded first, so later ``--params-file`` / ``-p``
+    override it."""
+    from .. import resources
+    try:
+        defaults = str(resources.config_file("predictor.yaml"))
+    except FileNotFoundError:  # the code defaults equal the file's
+        return list(args)
+    return [args[0], "--ros-args", "--params-file", defaults] + list(args[1:])
 
 
 def yaml_value(v) -> str:

@@ -38,15 +38,15 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 
-from .. import resources
 from ..errors import LhdynError
 from . import convert, forecaster, parameters
 from .candidate_node import Spawner, spawn_argv
 from .convert import qos as _qos
 from .forecaster import Skip, default_model_path, release_large_blocks
 from .health import ERROR, WARN, Health
+from .parameters import with_default_params
 
-__all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks"]
+__all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks", "with_default_params"]
 
 
 def _queued(sub, limit: int):
@@ -204,15 +204,6 @@ class PredictorNode(Node):
         except OSError as exc:
             print(f"predictor_node: error: trace_path {self.p['trace_path']}: {exc}", file=sys.stderr)
         super().destroy_node()
-
-
-def with_default_params(args: list) -> list:
-    """``args`` with config/predictor.yaml loaded first, so later ``--params-file`` / ``-p`` override it."""
-    try:
-        defaults = str(resources.config_file("predictor.yaml"))
-    except FileNotFoundError:  # the code defaults equal the file's
-        return list(args)
-    return [args[0], "--ros-args", "--params-file", defaults] + list(args[1:])
 
 
 def main(argv=None) -> int:
