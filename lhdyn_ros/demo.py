@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from . import resources, state
+from . import files, resources, state
 from .errors import DataError, LhdynError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -86,7 +86,7 @@ def _plot(flight, rx, acc, png: Path, panels=PANELS) -> None:
         panel(ax, flight, rx, acc)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=110)
+    files.write_atomic(png, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
 
 
@@ -143,7 +143,7 @@ def run(args) -> int:
           "  (over the horizon)")
     png = out / "forecast_vs_real.png"
     _plot(flight, client.rx, acc, png)
-    (out / "demo.json").write_text(json.dumps({"bag": str(bag), "model": str(model), "controls": args.controls,
-                                               "latency": lat, "accuracy": acc}, indent=2))
+    files.write_json(out / "demo.json", {"bag": str(bag), "model": str(model), "controls": args.controls,
+                                         "latency": lat, "accuracy": acc})
     print(f"wrote {png} and {out / 'demo.json'}")
     return 0
