@@ -186,8 +186,11 @@ def run(c, engine, flight, sizes, node_args: str, args) -> dict:
             planner_proc = launch([sys.executable, __file__, "--role", "planner", "--size", f"{size[0]}x{size[1]}",
                                    "--rate", str(args.rate), "--seconds", str(args.seconds), "--out", args.out],
                                   "/tmp/lhdyn_bench_candidates_planner.log")
-            batch_ms = in_process_batch_cpu_ms(engine, *size)  # meanwhile the planner starts and waits
-            c.spin_for(1.0)
+            batch_ms = in_process_batch_cpu_ms(engine, *size)  # meanwhile the planner starts
+            end = time.monotonic() + 120
+            while c.count_publishers("/predictor_node/candidates") < 1 and time.monotonic() < end:
+                c.spin_for(0.1)
+            c.spin_for(1.0)  # it waits 1.5 s before its first batch: the odometry flows by then
             loaded, cpu, wall = phase()
             planner_proc.wait(120)
             planner_proc = None
@@ -251,7 +254,8 @@ def main() -> None:
     torch.set_num_threads(1)
     engine, _ = load_engine(default_model_path())
     sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
-    flight = load_flights([REPO / "bags" / "flight_000_lemniscate"], seconds=args.seconds)[0]
+    # the replay outlasts the planner's batches by 2 s (it starts 1 s before them)
+    flight = load_flights([REPO / "bags" / "flight_000_lemniscate"], seconds=args.seconds + 2.0)[0]
     configs = args.node_args or [""]
     rclpy.init()
     c = ReplayClient(receive_raw=True, keep_paths=False)

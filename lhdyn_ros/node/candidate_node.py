@@ -301,7 +301,7 @@ class Spawner:
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(timeout)
-        except subprocess.TimeoutExpired:
+        except (subprocess.TimeoutExpired, KeyboardInterrupt):  # a second Ctrl-C: do not leave it behind
             proc.kill()
             proc.wait()
 
