@@ -1,8 +1,8 @@
 """ament_python package definition for lhdyn_ros.
 
-`pip install -e .` gives the `lhdyn` command and the `predictor_node` script; a colcon-style install
-(`setup.cfg` puts scripts in `lib/lhdyn_ros`) additionally registers the package in the ament index so that
-`ros2 run lhdyn_ros predictor_node` finds it.
+`pip install -e .` gives the `lhdyn` command and the `predictor_node` and `candidate_node` scripts; a
+colcon-style install (`setup.cfg` puts scripts in `lib/lhdyn_ros`) additionally registers the package in the
+ament index so that `ros2 run lhdyn_ros predictor_node` (and `candidate_node`) finds it.
 """
 from glob import glob
 
@@ -14,7 +14,8 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={PACKAGE: ["pretrained/*.pt", "pretrained/*.json", "pretrained/*.md"]},
+    package_data={PACKAGE: ["pretrained/*.pt", "pretrained/*.json", "pretrained/*.md", "data/msgs/README.md",
+                           "data/msgs/*/msg/*.msg", "data/msgs/*/LICENSE*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -26,6 +27,8 @@ setup(
         "torch>=2.1",
         "numpy>=1.24",
         "rosbags>=0.10",
+        "pyulog>=1.1",
+        "mcap>=1.1",
         "tqdm>=4.60",
         "matplotlib>=3.6",
     ],
@@ -45,6 +48,7 @@ setup(
         "console_scripts": [
             "lhdyn = lhdyn_ros.cli:main",
             "predictor_node = lhdyn_ros.node.predictor_node:main",
+            "candidate_node = lhdyn_ros.node.candidate_node:main",
         ],
     },
 )

@@ -57,8 +57,7 @@ def score(model_path, test, fit, baseline: str | None = None) -> dict:
                                      (baseline,) if model_path is None else (), ds,
                                      fit_dataset=Dataset.open(fit))
     # every kind on the same windows: those where the longest history of any kind (20 rows) fits
-    res = evaluate.evaluate(ds, cands, split="test", horizon=60, stride=2, progress=False,
-                            min_history=state.HISTORY)
+    res = evaluate.evaluate(ds, cands, evaluate.EvalConfig(stride=2), progress=False, min_history=state.HISTORY)
     return {k: res["overall"][0][k] for k in METRICS}
 
 
@@ -79,18 +78,17 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     import torch
 
-    from lhdyn_ros import checkpoint
+    from lhdyn_ros import checkpoint, files
     from lhdyn_ros.model import ModelConfig
-    from lhdyn_ros.train import _MODEL_FIELDS as MODEL_FIELDS, TrainConfig, train
+    from lhdyn_ros.train import TrainConfig, train
 
     torch.set_num_threads(a.threads)
     data, out = Path(a.data), Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     test = data / "ds" / "unseen-vehicle"
-    # from scratch: every model option of --init (the fields lhdyn train --init takes from a checkpoint)
+    # from scratch: the model options of --init (what lhdyn train --init takes from a checkpoint)
     mcfg = ModelConfig.from_dict(checkpoint.read_checkpoint(a.init)["config"])
-    opts = {f: ",".join(mcfg.inputs) if f == "inputs" else getattr(mcfg, f) for f in MODEL_FIELDS}
-    opts.update(detach_attitude=True, out_lr_scale=0.03, loss=a.loss)
+    opts = dict(model=mcfg, detach_attitude=True, out_lr_scale=0.03, loss=a.loss)
     rows = []
     for minutes in a.minutes:
         ds = subset(data / "ds" / "train-large", out / f"ds_{minutes:g}min", minutes)
@@ -115,15 +113,13 @@ def main(argv=None) -> int:
                 model = run / "model.pt"
             row = {"minutes": minutes, "kind": kind,
                    **score(model, test, ds, kind if kind in BASELINE_KINDS else None)}
-            tmp = res_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(row) + "\n")
-            tmp.replace(res_path)
+            files.write_json(res_path, row, indent=None)
             rows.append(row)
             print(f"{minutes:g} min {kind}: " + ", ".join(f"{k} {row[k]:.4f}" for k in METRICS), flush=True)
     text = table(rows, a)
     print(text)
     if a.markdown:
-        Path(a.markdown).write_text(text)
+        files.write_text(a.markdown, text)
     if a.plot:
         plot(rows, a.plot)
     return 0
