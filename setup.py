@@ -45,6 +45,8 @@ setup(
         "console_scripts": [
             "lhdyn = lhdyn_ros.cli:main",
             "predictor_node = lhdyn_ros.node.predictor_node:main",
+            "planner_node = lhdyn_ros.node.planner_node:main",
+            "sim_node = lhdyn_ros.node.sim_node:main",
         ],
     },
 )

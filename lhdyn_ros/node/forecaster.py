@@ -165,14 +165,17 @@ def build(p: dict) -> "Forecaster":
 class Forecaster:
     """See the module docstring. ``p``: the node's parameter values (:mod:`.parameters`); ``engines``: the
     pair of :func:`load_engines`, or None when there is no model (``fatal`` says why): every forecast is
-    then a :class:`Skip`."""
+    then a :class:`Skip`. ``grid`` ``(H, dt)``: no engines, only the inputs and :meth:`history_rows` of that
+    grid (a planner with its own dynamics)."""
 
-    def __init__(self, p: dict, engines=None, fatal: str | None = None):
+    def __init__(self, p: dict, engines=None, fatal: str | None = None, grid: tuple | None = None):
         self.p = p
         self.engine, self.candidate_engine = engines if engines is not None else (None, None)
-        self.fatal = fatal or (None if engines is not None else "no model")
+        self.fatal = fatal or (None if engines is not None or grid is not None else "no model")
         self.dt = self.engine.dt if self.engine is not None else DEFAULT_DT  # without a model: only logged
         self.history = self.engine.history if self.engine is not None else 1
+        if grid is not None:  # inputs only (planner_node): history rows of H = grid[0] rows dt = grid[1] s apart
+            self.history, self.dt = int(grid[0]), float(grid[1])
         self.horizon = int(p["horizon"])
         self.info = {"model": p["model_path"] or default_model_path()}  # for /diagnostics
         if self.engine is not None:
@@ -283,7 +286,7 @@ class Forecaster:
 
     def history_rows(self, t_end, now: float) -> np.ndarray | Skip:
         """(H, 17) rows ending at ``t_end`` (a new array) or why not."""
-        if self.engine is None:
+        if self.fatal is not None:
             return Skip("no_model", self.fatal, error=True)
         if t_end is None:
             return Skip("no_odom", f"{self.p['odom_topic']}: no odometry received yet")

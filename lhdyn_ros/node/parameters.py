@@ -100,16 +100,17 @@ def defaults() -> dict:
     return {p.name: p.default for p in PARAMETERS}
 
 
-def check(values: dict) -> dict:
-    """``values`` (name -> value) checked against the records; :class:`LhdynError` naming the first bad one."""
-    for p in PARAMETERS:
+def check(values: dict, records: tuple = PARAMETERS, config: str = "config/predictor.yaml") -> dict:
+    """``values`` (name -> value) checked against ``records`` (default: predictor_node's; ``config``: the file
+    the hint names); :class:`LhdynError` naming the first bad one."""
+    for p in records:
         v = values[p.name]
         if type(v) is not type(p.default):
             raise LhdynError(f"{v!r} is a {type(v).__name__}, expected a {type(p.default).__name__}",
-                             f"parameter {p.name}", hint="fix config/predictor.yaml or the --ros-args -p value")
+                             f"parameter {p.name}", hint=f"fix {config} or the --ros-args -p value")
         if (p.choices and v not in p.choices) or (p.range and not p.range[0] <= v <= p.range[1]):
             raise LhdynError(f"{v!r} is not {p.constraint()}", f"parameter {p.name}",
-                             hint="fix config/predictor.yaml or the --ros-args -p value")
+                             hint=f"fix {config} or the --ros-args -p value")
     return dict(values)
 
 
@@ -128,12 +129,13 @@ def descriptor(p: Param):
     return d
 
 
-def declare(node) -> dict:
-    """Declare every parameter on the rclpy ``node`` (read-only, with its descriptor) and return the checked
-    values; :class:`LhdynError` naming the first bad one (wrong type, out of range, not a choice)."""
+def declare(node, records: tuple = PARAMETERS, config: str = "config/predictor.yaml") -> dict:
+    """Declare every parameter of ``records`` (default: predictor_node's) on the rclpy ``node`` (read-only,
+    with its descriptor) and return the checked values; :class:`LhdynError` naming the first bad one (wrong
+    type, out of range, not a choice)."""
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
-    for p in PARAMETERS:
+    for p in records:
         try:
             node.declare_parameter(p.name, p.default, descriptor(p))
         except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
@@ -141,17 +143,30 @@ def declare(node) -> dict:
                     str: "a string"}[type(p.default)]
             what = "wrong type" if isinstance(exc, InvalidParameterTypeException) else "out of range"
             raise LhdynError(f"{what}: must be {kind} {p.constraint()}".rstrip(), f"parameter {p.name}",
-                             hint="fix config/predictor.yaml or the --ros-args -p value") from None
-    return check({p.name: node.get_parameter(p.name).value for p in PARAMETERS})
+                             hint=f"fix {config} or the --ros-args -p value") from None
+    return check({p.name: node.get_parameter(p.name).value for p in records}, records, config)
 
 
-def yaml_text() -> str:
-    """``config/predictor.yaml``: every parameter with its default, its description as a comment."""
-    lines = ["# predictor_node parameters and their defaults (the node loads this file first; override with",
+def with_params_file(args: list, name: str) -> list:
+    """``args`` (``sys.argv``-like) with ``config/<name>`` loaded first, so later ``--params-file`` / ``-p``
+    override it; unchanged when the file is not installed (the code defaults equal the file's)."""
+    from .. import resources
+    try:
+        defaults = str(resources.config_file(name))
+    except FileNotFoundError:
+        return list(args)
+    return [args[0], "--ros-args", "--params-file", defaults] + list(args[1:])
+
+
+def yaml_text(records: tuple = PARAMETERS, node: str = "predictor_node",
+              module: str = "lhdyn_ros.node.parameters", config: str = "config/predictor.yaml") -> str:
+    """``config`` (default ``config/predictor.yaml``): every parameter of ``records`` with its default, its
+    description as a comment."""
+    lines = [f"# {node} parameters and their defaults (the node loads this file first; override with",
              "# `--ros-args -p name:=value` or your own --params-file). Generated from",
-             "# lhdyn_ros/node/parameters.py (python -m lhdyn_ros.node.parameters > config/predictor.yaml).",
+             f"# {module.replace('.', '/')}.py (python -m {module} > {config}).",
              "/**:", "  ros__parameters:"]
-    for p in PARAMETERS:
+    for p in records:
         text = p.description + (f" ({p.constraint()})" if p.range else "")
         lines += textwrap.wrap(text, 104, initial_indent="    # ", subsequent_indent="    # ")
         v = p.default

@@ -1,0 +1,248 @@
+"""planner_node: model-predictive control on the learned (or physics, or nominal) dynamics, over ROS 2.
+
+Subscribes ``nav_msgs/msg/Odometry`` and the measured motor speeds (the same topics, checks and history
+window as predictor_node: :mod:`.forecaster`), and a reference: ``reference_file`` (CSV, header
+``t,x,y,z[,vx,vy,vz,yaw]``) or ``~/reference`` ``nav_msgs/msg/Path`` (pose times from their header stamps,
+yaw from their orientations). ``control_rate_hz`` (50) times a second it plans from the newest odometry
+with :class:`lhdyn_ros.planning.mpc.Planner` in this process (the dynamics' forecasts in-process, no
+round trip), and ``command_rate_hz`` (100) times a second it publishes:
+
+- ``/motor_commands`` ``std_msgs/msg/Float32MultiArray``: 4 motor speeds, rad/s: the newest good plan's
+  control for the current time, or the safe command (:mod:`.controller`: the last good plan while it is at
+  most ``plan_hold_s`` old, then the hover motor speeds of the dynamics' vehicle). Every command is checked
+  finite before it is published. Commands start with the first odometry message.
+- ``/diagnostics`` (``lhdyn_ros: planner_node``): the status, plan time p50/p99 (``compute_ms_*``), and
+  counts: plans, commands by source (``command.plan``, ``command.held_plan``, ``command.hover``) and each
+  cause of a plan not made or not used (``odom_bad``, ``odom_stale``, ``plan_timeout``, ``reference_bad``,
+  ... see :mod:`.controller`).
+
+Parameters: :mod:`.planner_parameters` (read-only; the planner's own options are ``mpc_<field>`` of
+:class:`~lhdyn_ros.planning.mpc.PlannerConfig`; ``config/planner.yaml`` is generated from them and loaded
+first). The node is wiring only; what it does with a message is :class:`.controller.Controller`'s.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+import rclpy
+import rclpy.executors
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry, Path
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray
+
+from .. import state
+from ..errors import LhdynError
+from . import parameters, planner_parameters
+from .controller import Controller
+from .forecaster import Skip
+from .health import ERROR, WARN, Health
+
+CONFIG = "config/planner.yaml"
+
+
+def _qos(depth, reliable: bool = True) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), durability=DurabilityPolicy.VOLATILE,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT)
+
+
+def _take_waiting(sub):
+    """The next message already queued on ``sub`` (the executor's own take), or None."""
+    with sub.handle:
+        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+    return None if taken is None else taken[0]
+
+
+def build_dynamics(p: dict):
+    """The :class:`~lhdyn_ros.planning.dynamics.Dynamics` of the ``controller`` parameter;
+    :class:`LhdynError` when the checkpoint cannot serve it."""
+    from ..planning import dynamics
+    try:
+        return dynamics.make(p["controller"], p["model_path"] or None, p["vehicle"])
+    except LhdynError:
+        raise
+    except (ValueError, OSError, KeyError) as exc:
+        raise LhdynError(str(exc), f"controller {p['controller']}",
+                         hint="check model_path (a checkpoint of lhdyn train) and vehicle") from None
+
+
+def command_lead(p: dict) -> float:
+    """``command_lead_s``, its -1 resolved to the vehicle's motor time constant (s)."""
+    if p["command_lead_s"] >= 0:
+        return float(p["command_lead_s"])
+    from ..data.simulate import vehicle_params
+    return float(vehicle_params(p["vehicle"], 0.0, np.random.default_rng(0))["tau_m"])
+
+
+def warm_up(planner, dyn, n: int = 3) -> None:
+    """A few plans from a hover at the origin, so the first real plan is not the slow one; then reset."""
+    from ..planning.reference import Reference
+    rows = np.zeros((dyn.history, state.ROW_DIM))
+    rows[:, state.Q.start] = 1.0
+    rows[:, state.U] = dyn.u_hover
+    ref = Reference.from_poses(np.array([0.0, 1.0]), np.zeros((2, 3)), np.zeros(2))
+    for _ in range(n):
+        planner.plan(rows, 0.0, ref)
+    planner.reset()
+
+
+class PlannerNode(Node):
+    """Odometry + motor speeds + a reference in, motor-speed commands out (see the module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__("planner_node", **kwargs)
+        from ..planning.mpc import Planner
+        from ..planning.reference import Reference
+
+        self.p = p = parameters.declare(self, planner_parameters.planner_records(), CONFIG)
+        import torch
+        torch.set_num_threads(int(p["torch_threads"]))
+        self.health = Health(self.get_logger(), "lhdyn_ros: planner_node", p["warn_throttle_s"])
+        self.cfg = planner_parameters.planner_config(p)
+        self.dynamics = dyn = build_dynamics(p)
+        planner = Planner(dyn, self.cfg)
+        warm_up(planner, dyn)
+        self.ctl = Controller(dict(p, command_lead_s=command_lead(p)), dyn, planner, self.cfg)
+        if not np.all(np.isfinite(self.ctl.u_hover)):
+            raise LhdynError("the dynamics' hover motor speeds are not finite", f"controller {p['controller']}")
+        if p["reference_file"]:
+            self.ctl.set_reference_file(Reference.from_csv(p["reference_file"]))
+        self.health.values.update({"controller": p["controller"], "dynamics": getattr(dyn, "name", "?"),
+                                   "reference": p["reference_file"] or self.resolve_topic_name(p["reference_topic"])})
+        self.per_plan = max(1, int(round(p["command_rate_hz"] / p["control_rate_hz"])))
+        self._tick = 0
+        self._sources: dict[str, int] = {}
+        self.nonfinite_commands = 0
+        self.pub_cmd = self.create_publisher(Float32MultiArray, p["command_topic"], _qos(p["qos_depth"]))
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
+        reliable_in = p["input_reliability"] == "reliable"
+        motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
+        # before odometry: the executor serves ready subscriptions in creation order, so motor speeds stay fresh
+        self._motor_sub = self.create_subscription(motor_cls, p["motor_topic"], self.on_motors,
+                                                   _qos(p["qos_depth"], reliable_in))
+        self._odom_sub = self.create_subscription(Odometry, p["odom_topic"], self.on_odometry,
+                                                  _qos(p["odom_qos_depth"], reliable_in))
+        self.create_subscription(Path, p["reference_topic"], self.on_reference, _qos(p["qos_depth"]))
+        self.create_timer(1.0 / float(p["command_rate_hz"]), self.on_tick)
+        self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
+        self.get_logger().info(f"planning at {p['command_rate_hz'] / self.per_plan:g} Hz with {p['controller']} "
+                               f"dynamics ({getattr(dyn, 'name', '?')}), commands at {p['command_rate_hz']:g} Hz "
+                               f"on {p['command_topic']}")
+
+    def report(self, r) -> None:
+        """A :class:`Skip` or :class:`~.forecaster.Note` to the log and /diagnostics (None: nothing)."""
+        if isinstance(r, Skip) or (r is not None and getattr(r, "status", False)):
+            self.health.problem(r.key, r.text, ERROR if getattr(r, "error", False) else WARN)
+        elif r is not None:
+            self.health.note(r.key, r.text)
+
+    def on_motors(self, msg) -> None:
+        self.report(self.ctl.motors(msg, time.monotonic()))
+
+    def on_odometry(self, msg: Odometry) -> None:
+        self.health.count("odometry")
+        r = self.ctl.odometry(msg, time.monotonic(), self.get_clock().now().nanoseconds)
+        for note in ((r,) if isinstance(r, Skip) else r.notes):
+            self.report(note)
+
+    def on_reference(self, msg: Path) -> None:
+        r = self.ctl.reference_msg(msg)
+        self.report(r)
+        if r is None:
+            self.health.count("references")
+
+    def _drain(self) -> None:
+        """Messages already waiting (motor speeds first) into the history, so a plan starts from the newest."""
+        for sub, callback in ((self._motor_sub, self.on_motors), (self._odom_sub, self.on_odometry)):
+            for _ in range(16):
+                try:
+                    msg = _take_waiting(sub)
+                except Exception:  # rclpy internals changed: the executor delivers them instead
+                    return
+                if msg is None:
+                    break
+                callback(msg)
+
+    def on_tick(self) -> None:
+        if self._tick % self.per_plan == 0 and self.ctl.inputs.odom_arrival is not None:
+            self._drain()
+            r = self.ctl.replan(time.monotonic(), self.get_clock().now().nanoseconds * 1e-9)
+            if isinstance(r, Skip):
+                self.report(r)
+            else:
+                self.health.count("plans")
+                self.health.compute_ms.append(float(r.ms))
+                self.health.good("planning")
+        self._tick += 1
+        if self.ctl.inputs.odom_arrival is not None:  # commands start with the first odometry
+            self.publish_command()
+
+    def publish_command(self) -> None:
+        c = self.ctl.command(self.get_clock().now().nanoseconds * 1e-9)
+        u = np.asarray(c.u, dtype=np.float64)
+        if u.shape != (4,) or not np.all(np.isfinite(u)):  # never reached by construction; never published
+            self.nonfinite_commands += 1
+            self.health.problem("command_nonfinite", "a non-finite command was replaced by hover", ERROR)
+            u, c = self.ctl.u_hover, c.__class__(self.ctl.u_hover, "hover")
+        self.pub_cmd.publish(Float32MultiArray(data=u.astype(np.float32).tolist()))
+        self.health.count(f"command.{c.source}")
+        self._sources[c.source] = self._sources.get(c.source, 0) + 1
+
+    def publish_diagnostics(self) -> None:
+        self.pub_diag.publish(self.health.diagnostics(self.get_clock().now().to_msg()))
+
+    def result(self) -> dict:
+        """Plan times, command counts and fallbacks of the run (``result_path``)."""
+        ms = np.asarray(self.ctl.plan_ms, dtype=float)
+
+        def pct(q):
+            return float(np.percentile(ms, q)) if len(ms) else None
+        fallbacks = {k: v for k, v in self.health.counts.items()
+                     if k not in ("odometry", "plans", "references") and not k.startswith("command.")}
+        return {"controller": self.p["controller"], "plan_ms_p50": pct(50), "plan_ms_p99": pct(99),
+                "plan_ms_max": float(ms.max()) if len(ms) else None, "plans": int(len(ms)),
+                "plans_good": self.health.counts.get("plans", 0), "commands": dict(self._sources),
+                "fallback_commands": self._sources.get("held_plan", 0) + self._sources.get("hover", 0),
+                "fallbacks": fallbacks, "nonfinite_commands": self.nonfinite_commands,
+                "control_rate_hz": self.p["command_rate_hz"] / self.per_plan,
+                "command_rate_hz": self.p["command_rate_hz"],
+                "config": {k: v for k, v in self.p.items() if k.startswith(planner_parameters.MPC_PREFIX)},
+                "plan_ms": ms.round(3).tolist()}
+
+    def destroy_node(self):
+        if self.p.get("result_path"):
+            from ..checkpoint import write_text_atomic
+            try:
+                write_text_atomic(self.p["result_path"], json.dumps(self.result()))
+            except OSError as exc:
+                print(f"planner_node: error: result_path {self.p['result_path']}: {exc}", file=sys.stderr)
+        super().destroy_node()
+
+
+def main(argv=None) -> int:
+    rclpy.init(args=parameters.with_params_file(sys.argv if argv is None else argv, "planner.yaml"))
+    node = None
+    code = 0
+    try:
+        node = PlannerNode()
+        rclpy.spin(node)
+    except LhdynError as exc:
+        print(f"planner_node: error: {exc.line()}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,266 @@
+"""sim_node: the RotorPy plant (:class:`lhdyn_ros.planning.plant.Plant`) as a ROS 2 node, in real time.
+
+The plant integrates at 400 Hz (RK4, drag, motor lag, wind) and is advanced to the wall clock: on every
+odometry tick and before every new command, in whole 2.5 ms steps, with the command held over each. It
+publishes, ``odom_rate_hz`` (100) times a second, the noisy measurement of :meth:`Plant.measure`:
+
+- ``/motor_speeds`` ``std_msgs/msg/Float32MultiArray``: the 4 measured rotor speeds, rad/s (first, so a
+  subscriber that holds the motor speeds at each odometry message has this tick's);
+- ``/odom`` ``nav_msgs/msg/Odometry``: header stamp = the plant time (``t0`` + plant t, ROS time of the
+  start), frame ``world`` -> ``base_link``, pose in the world frame, twist in the body frame (REP 105), as
+  the simulated bags have it.
+
+It subscribes ``/motor_commands`` (4 motor speeds, rad/s): a command with a non-finite value or the wrong
+size is refused and counted (the previous one is held); before the first command the plant gets its
+vehicle's hover speeds. For the first ``warmup_s`` RotorPy's SE(3) controller flies it from the
+measurements instead (as lockstep ``lhdyn fly`` does, to fill the planner's history); commands arriving
+meanwhile are held for afterwards. At ``seconds`` of plant time, when the plant diverges or the position
+error passes ``max_error_m`` (or on SIGINT) it writes ``result_path`` (JSON, atomically: the keys of
+lockstep ``lhdyn fly``, :meth:`SimNode.result`) and exits. ``wait_subscribers``: the clock starts once the
+odometry has that many subscribers and the command topic a publisher, so the nodes that fly it see the
+flight from t = 0.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+import rclpy
+import rclpy.executors
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float32MultiArray
+
+from .. import quaternion as quat
+from .. import state
+from ..errors import LhdynError
+from . import convert, parameters
+from .planner_parameters import SIM_PARAMETERS
+
+#: the plant's integration step, s (400 Hz)
+PHYSICS_DT = 1.0 / 400.0
+
+
+def _qos(depth: int) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), durability=DurabilityPolicy.VOLATILE,
+                      reliability=ReliabilityPolicy.RELIABLE)
+
+
+def odometry_of_row(row: np.ndarray, stamp_ns: int, frame_id: str, child_frame_id: str,
+                    msg: Odometry | None = None) -> Odometry:
+    """``nav_msgs/msg/Odometry`` of a state row (p world, v world, q (w,x,y,z) body->world, ω body): the twist
+    in the body frame (REP 105)."""
+    m = Odometry() if msg is None else msg
+    m.header.stamp = convert.ns_to_stamp(stamp_ns)
+    m.header.frame_id, m.child_frame_id = frame_id, child_frame_id
+    q = row[state.Q]
+    v_body = quat.rotate_inverse(q, row[state.V])
+    pp, oo = m.pose.pose.position, m.pose.pose.orientation
+    pp.x, pp.y, pp.z = (float(x) for x in row[state.P])
+    oo.w, oo.x, oo.y, oo.z = (float(x) for x in q)
+    tl, ta = m.twist.twist.linear, m.twist.twist.angular
+    tl.x, tl.y, tl.z = (float(x) for x in v_body)
+    ta.x, ta.y, ta.z = (float(x) for x in row[state.W])
+    return m
+
+
+class SimNode(Node):
+    """The plant in real time (see the module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__("sim_node", **kwargs)
+        from rotorpy.controllers.quadrotor_control import SE3Control
+
+        from ..planning.plant import Plant
+        from ..planning.reference import Reference
+
+        self.p = p = parameters.declare(self, SIM_PARAMETERS, "the sim_node parameters")
+        try:
+            self.reference = (Reference.parse(p["reference"], seed=p["reference_seed"], seconds=p["seconds"])
+                              if p["reference"] else None)
+        except ValueError as exc:
+            raise LhdynError(str(exc), "parameter reference") from None
+        self.plant = Plant(vehicle=p["vehicle"], wind=p["wind"], noise_scale=p["noise_scale"], seed=p["seed"],
+                           reference=self.reference)
+        self.se3 = SE3Control(self.plant.params)
+        self.hover = np.full(4, float(self.plant.u_hover))
+        self.cmd = self.hover.copy()     # the command held now
+        self.topic_cmd = None            # the newest accepted command from the topic
+        self.cmd_arrival = None          # wall time (perf_counter) of the last accepted command
+        self.p_start = self.plant.truth()[state.P].copy()
+        self.counts = {"commands": 0, "commands_bad": 0, "command_stale_steps": 0, "late_ticks": 0}
+        self.max_command_gap_s = 0.0
+        self.max_lag_s = 0.0
+        self.log = {k: [] for k in ("t", "p", "p_ref", "cmd", "wind")}  # per tick (lhdyn_ros.planning.fly's)
+        self.n_warm = 0                  # ticks in the warm-up
+        self.sent = []                   # (stamp_ns, perf_counter at publish) of every odometry message
+        self.t0_ns = None                # ROS time of plant t = 0
+        self.wall0 = None                # perf_counter of plant t = 0
+        self.steps = 0                   # physics steps done
+        self.done = False
+        self.crash_reason = ""
+        self._odom = Odometry()
+        self.pub_motor = self.create_publisher(Float32MultiArray, p["motor_topic"], _qos(p["qos_depth"]))
+        self.pub_odom = self.create_publisher(Odometry, p["odom_topic"], _qos(p["qos_depth"]))
+        self.create_subscription(Float32MultiArray, p["command_topic"], self.on_command, _qos(p["qos_depth"]))
+        self._wait_start = time.monotonic()
+        self.timer = self.create_timer(1.0 / p["odom_rate_hz"], self.on_tick)
+        self.get_logger().info(f"plant {p['vehicle']} wind {p['wind']} noise x{p['noise_scale']}, reference "
+                               f"{p['reference'] or 'hover'}, "
+                               f"{p['seconds']} s; odometry {p['odom_rate_hz']:g} Hz on {p['odom_topic']}, "
+                               f"commands from {p['command_topic']}")
+
+    def _started(self) -> bool:
+        if self.wall0 is not None:
+            return True
+        need = int(self.p["wait_subscribers"])
+        if need and (self.pub_odom.get_subscription_count() < need or
+                     self.count_publishers(self.p["command_topic"]) < 1):
+            if time.monotonic() - self._wait_start > self.p["start_timeout_s"]:
+                raise LhdynError(f"{self.pub_odom.get_subscription_count()} odometry subscribers and "
+                                 f"{self.count_publishers(self.p['command_topic'])} command publishers after "
+                                 f"{self.p['start_timeout_s']} s", "sim_node",
+                                 hint="start the nodes that fly it, or lower wait_subscribers")
+            return False
+        self.wall0 = time.perf_counter()
+        self.t0_ns = self.get_clock().now().nanoseconds
+        self.get_logger().info("flight started")
+        return True
+
+    def advance(self) -> None:
+        """Integrate the plant to the wall clock, in whole physics steps, with the held command."""
+        target = int((time.perf_counter() - self.wall0) / PHYSICS_DT)
+        target = min(target, int(round(self.p["seconds"] / PHYSICS_DT)))
+        n = target - self.steps
+        if n <= 0:
+            return
+        if self.cmd_arrival is not None and time.perf_counter() - self.cmd_arrival > self.p["command_timeout_s"]:
+            self.counts["command_stale_steps"] += n
+        self.plant.step(self.cmd, n * PHYSICS_DT)
+        self.steps = target
+
+    def on_command(self, msg: Float32MultiArray) -> None:
+        try:
+            u = convert.motors_in(msg)
+        except convert.BadInput as exc:
+            self.counts["commands_bad"] += 1
+            self.get_logger().warning(f"{self.p['command_topic']}: refused command: {exc}",
+                                      throttle_duration_sec=2.0)
+            return
+        now = time.perf_counter()
+        if self.wall0 is not None and not self.done:
+            self.advance()  # the previous command up to now
+        if self.cmd_arrival is not None:
+            self.max_command_gap_s = max(self.max_command_gap_s, now - self.cmd_arrival)
+        self.topic_cmd, self.cmd_arrival = u, now
+        if not self._warming_up():
+            self.cmd = u
+        self.counts["commands"] += 1
+
+    def _warming_up(self) -> bool:
+        return self.steps * PHYSICS_DT < self.p["warmup_s"] - 1e-9
+
+    def on_tick(self) -> None:
+        if self.done or not self._started():
+            return
+        lag = time.perf_counter() - self.wall0 - self.steps * PHYSICS_DT
+        self.advance()
+        self.max_lag_s = max(self.max_lag_s, lag)
+        if lag > 2.0 / self.p["odom_rate_hz"]:
+            self.counts["late_ticks"] += 1
+        t = self.steps * PHYSICS_DT
+        row = self.plant.measure()
+        if self._warming_up():  # SE(3) on this measurement until the next tick
+            flat = self.reference.flat(t) if self.reference is not None else self._hold
+            self.cmd = np.asarray(self.se3.update(t, self.plant.rotorpy_state(row), flat)["cmd_motor_speeds"],
+                                  dtype=np.float64)
+        elif self.topic_cmd is not None:
+            self.cmd = self.topic_cmd
+        stamp_ns = self.t0_ns + int(round(t * 1e9))
+        self.pub_motor.publish(convert.multiarray_out(row[state.U], ["motor"]))
+        self.pub_odom.publish(odometry_of_row(row, stamp_ns, self.p["frame_id"], self.p["child_frame_id"],
+                                              self._odom))
+        self.sent.append((stamp_ns, time.perf_counter()))
+        truth, log = self.plant.truth(), self.log
+        log["t"].append(t)
+        log["p"].append(truth[state.P].copy())
+        log["p_ref"].append(self._reference_at(t))
+        log["cmd"].append(self.cmd.copy())
+        log["wind"].append(self.plant.wind_velocity())
+        self.n_warm += self._warming_up()
+        err = float(np.linalg.norm(log["p"][-1] - log["p_ref"][-1]))
+        if not self._warming_up() and not err <= self.p["max_error_m"]:
+            self.crash_reason = f"position error {err:.1f} m > {self.p['max_error_m']:g} m"
+        elif self.plant.crashed:
+            self.crash_reason = "the plant diverged"
+        if self.crash_reason or t >= self.p["seconds"] - 1e-9:
+            self.done = True
+            self.get_logger().info(f"flight ended at {t:.2f} s" + (f" ({self.crash_reason})" if self.crash_reason
+                                                                   else ""))
+
+    @property
+    def _hold(self) -> dict:
+        """Flat outputs of hovering at the start (no reference)."""
+        z = np.zeros(3)
+        return {"x": self.p_start, "x_dot": z, "x_ddot": z, "x_dddot": z, "x_ddddot": z, "yaw": 0.0, "yaw_dot": 0.0,
+                "yaw_ddot": 0.0}
+
+    def _reference_at(self, t: float) -> np.ndarray:
+        if self.reference is None:
+            return self.p_start
+        return self.reference.sample(np.array([t]))[0][0]
+
+    def result(self) -> dict:
+        """:func:`lhdyn_ros.planning.fly.summarize` of the ticks (errors, effort, the flown path; the plan
+        times are the planner's) plus the real-time counts and every odometry message's send time."""
+        from ..planning.fly import summarize
+
+        p = self.p
+        sent = np.array(self.sent, dtype=float).reshape(-1, 2)
+        meta = {"reference": p["reference"] or "hover", "vehicle": p["vehicle"], "wind": p["wind"],
+                "noise": p["noise_scale"], "seed": p["seed"], "seconds": p["seconds"], "warmup_s": p["warmup_s"]}
+        out = summarize(self.log, self.n_warm, self.plant, [], 0, {}, bool(self.crash_reason), self.crash_reason,
+                        meta)
+        out.update({"sim_seconds": self.steps * PHYSICS_DT, "t0_ns": self.t0_ns, "counts": dict(self.counts),
+                    "commands_bad": self.counts["commands_bad"], "max_command_gap_s": self.max_command_gap_s,
+                    "max_lag_s": self.max_lag_s, "hover_speed_rad_s": float(self.hover[0]),
+                    "odom_sent_stamp_ns": [s for s, _ in self.sent], "odom_sent_perf_s": sent[:, 1].tolist()})
+        return out
+
+    def write_result(self) -> None:
+        if self.p["result_path"]:
+            from ..checkpoint import write_text_atomic
+            write_text_atomic(self.p["result_path"], json.dumps(self.result()))
+
+
+def main(argv=None) -> int:
+    rclpy.init(args=sys.argv if argv is None else argv)
+    node = None
+    code = 0
+    try:
+        node = SimNode()
+        while rclpy.ok() and not node.done:
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except LhdynError as exc:
+        print(f"sim_node: error: {exc.line()}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            try:
+                node.write_result()
+            except OSError as exc:
+                print(f"sim_node: error: result_path {node.p['result_path']}: {exc}", file=sys.stderr)
+                code = 2
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

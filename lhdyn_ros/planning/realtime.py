@@ -1,0 +1,253 @@
+"""``lhdyn fly --realtime``: one closed-loop flight through ROS 2, in real time (wall clock).
+
+Three processes on the loopback-only DDS profile (:func:`lhdyn_ros.resources.loopback_env`), in a DDS domain
+of their own (``ROS_DOMAIN_ID`` 150 + pid % 80, or ``LHDYN_FLY_DOMAIN_ID``), so no other ROS graph on the
+machine sees the commands:
+
+- ``predictor_node`` (:mod:`lhdyn_ros.node.predictor_node`): 60-step forecasts of every odometry message,
+  as any user of the flight would have them; its odometry -> Path latency is measured here;
+- ``planner_node`` (:mod:`lhdyn_ros.node.planner_node`): the same :class:`~lhdyn_ros.planning.mpc.Planner`
+  as lockstep on the ``controller``'s dynamics, in its own process, the reference from a CSV written here;
+  not started for ``--controller se3``;
+- ``sim_node`` (:mod:`lhdyn_ros.node.sim_node`): the plant in real time, flown by RotorPy's SE(3)
+  controller for the warm-up (the whole flight for ``se3``) and then by the planner's commands. It starts
+  its clock once the other two subscribe to its odometry and the planner publishes commands.
+
+This process receives the forecasts (serialized, the receive time noted before any conversion) and
+matches them with the odometry send times the simulator records. Returned (and written to ``--json``): the
+lockstep keys (:func:`lhdyn_ros.planning.fly.summarize`: ``rmse_m``, ``max_error_m``, ``crashed``,
+``plan_ms_p50`` / ``plan_ms_p99`` (the planner node's, per plan), ``effort_rad_s``, ...) plus
+``nonfinite_commands`` (commands the simulator refused as non-finite or malformed, and any the planner
+replaced), ``fallbacks`` (plans not made or not used: :mod:`lhdyn_ros.node.controller`) with
+``fallback_reasons`` and ``fallback_commands``, and ``predictor_latency_ms`` (odometry -> Path p50 / p99).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import LhdynError
+
+#: seconds a node may take to start (load its model, discover the others) before the flight is abandoned
+START_TIMEOUT_S = 120.0
+
+
+def _domain_id() -> str:
+    return os.environ.get("LHDYN_FLY_DOMAIN_ID", str(150 + os.getpid() % 80))
+
+
+def _ros_args(params: dict) -> list:
+    out = ["--ros-args"]
+    for k, v in params.items():
+        text = ("true" if v else "false") if isinstance(v, bool) else str(v)
+        out += ["-p", f"{k}:={text}"]
+    return out
+
+
+def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, seconds: float) -> dict:
+    """``{name: argv}`` of the processes of a flight (module doc); ``cfg`` the planner's
+    :class:`~lhdyn_ros.planning.mpc.PlannerConfig`."""
+    from ..node.planner_parameters import MPC_PREFIX
+
+    py = [sys.executable, "-m"]
+    model = {"model_path": str(opts.model)} if opts.model else {}
+    cmds = {"predictor_node": py + ["lhdyn_ros.node.predictor_node"] + _ros_args(
+        {**model, "torch_threads": 1, "trace_path": str(run_dir / "predictor_trace.npz")})}
+    planner = opts.controller != "se3"
+    if planner:
+        params = {**model, "controller": opts.controller, "vehicle": where["vehicle"], "torch_threads": 1,
+                  "reference_file": str(reference_csv), "control_rate_hz": float(opts.rate),
+                  "result_path": str(run_dir / "planner.json")}
+        params.update({MPC_PREFIX + k: v for k, v in asdict(cfg).items()})
+        cmds["planner_node"] = py + ["lhdyn_ros.node.planner_node"] + _ros_args(params)
+    cmds["sim_node"] = py + ["lhdyn_ros.node.sim_node"] + _ros_args({
+        "vehicle": where["vehicle"], "wind": where["wind"], "noise_scale": float(where["noise"]),
+        "seed": int(opts.seed), "reference": str(opts.reference), "reference_seed": int(opts.seed),
+        "seconds": float(seconds), "warmup_s": float(seconds if not planner else opts.warmup),
+        "max_error_m": float(opts.max_error), "wait_subscribers": 2 if planner else 1,
+        "start_timeout_s": START_TIMEOUT_S, "result_path": str(run_dir / "sim.json")})
+    return cmds
+
+
+class _ForecastReceiver:
+    """An rclpy node in this process: the receive time (perf_counter, system-wide monotonic) of every
+    forecast Path, by its header stamp (ns), taken as serialized bytes."""
+
+    def __init__(self, domain_id: int):
+        import rclpy
+        from nav_msgs.msg import Path as PathMsg
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        # a context of its own: the caller may have rclpy initialised already (a test, a benchmark)
+        self.context = rclpy.Context()
+        rclpy.init(args=["lhdyn_fly_realtime"], context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node("lhdyn_fly_receiver", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.received: dict[int, float] = {}
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(PathMsg, "/predictor_node/forecast", self._on_path, qos, raw=True)
+
+    def _on_path(self, raw: bytes) -> None:
+        now = time.perf_counter()
+        # header.stamp is the first field: int32 sec, uint32 nanosec after the 4-byte encapsulation
+        sec, nsec = int.from_bytes(raw[4:8], "little", signed=True), int.from_bytes(raw[8:12], "little")
+        self.received.setdefault(sec * 1_000_000_000 + nsec, now)
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=min(0.05, max(0.0, end - time.monotonic())))
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        if self.context.ok():
+            self.context.shutdown()
+
+
+def latency(sent_stamps, sent_perf, received: dict) -> dict:
+    """Odometry -> Path latency (ms) of every odometry message that got a forecast: p50, p99, max, n, and
+    how many got none."""
+    lat = [received[s] - p for s, p in zip(sent_stamps, sent_perf) if s in received]
+    a = np.asarray(lat, dtype=float) * 1e3
+    if not len(a):
+        return {"n": 0, "without_forecast": len(sent_stamps)}
+    return {"n": int(len(a)), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "without_forecast": int(len(sent_stamps) - len(a))}
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
+    """SIGINT (the nodes write their results on the way out), then SIGKILL after ``timeout``."""
+    import signal
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
+
+
+def fly_realtime(opts, cfg=None, run_dir=None, env: dict | None = None) -> dict:
+    """Fly once in real time (module doc); ``run_dir`` keeps the nodes' logs and results (default: a
+    temporary directory, removed afterwards)."""
+    from .. import resources
+    from .fly import load_reference, setup
+    from .mpc import PlannerConfig
+
+    cfg = cfg or PlannerConfig()
+    if opts.rate > 100.0:
+        raise LhdynError(f"{opts.rate:g} Hz is above the odometry rate", "--rate", hint="use at most 100")
+    where = setup(opts)
+    reference = load_reference(opts.reference, opts.seed, opts.seconds)
+    seconds = reference.duration if opts.seconds is None else float(opts.seconds)
+    tmp = None
+    if run_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="lhdyn_fly_realtime_")
+        run_dir = tmp.name
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    reference_csv = run_dir / "reference.csv"
+    reference.write_csv(reference_csv)
+    env = resources.loopback_env(env)
+    env.setdefault("ROS_DOMAIN_ID", _domain_id())
+    env["OMP_NUM_THREADS"] = "1"
+    # this process's receiver on the same loopback profile (read when its DDS participant is made)
+    os.environ.update({k: env[k] for k in ("FASTRTPS_DEFAULT_PROFILES_FILE", "ROS_AUTOMATIC_DISCOVERY_RANGE",
+                                           "RMW_IMPLEMENTATION")})
+    cmds = node_commands(opts, cfg, where, run_dir, reference_csv, seconds)
+    procs, logs = {}, {}
+    receiver = _ForecastReceiver(int(env["ROS_DOMAIN_ID"]))
+    try:
+        for name, argv in cmds.items():
+            logs[name] = open(run_dir / f"{name}.log", "wb")
+            procs[name] = subprocess.Popen(argv, env=env, stdout=logs[name], stderr=subprocess.STDOUT)
+        sim = procs["sim_node"]
+        deadline = time.monotonic() + START_TIMEOUT_S + seconds + 30.0
+        while sim.poll() is None and time.monotonic() < deadline:
+            receiver.spin_for(0.2)
+            dead = [n for n, p in procs.items() if n != "sim_node" and p.poll() is not None]
+            if dead:
+                raise LhdynError(f"{dead[0]} exited with code {procs[dead[0]].returncode}: "
+                                 f"{_tail(run_dir / f'{dead[0]}.log')}", "--realtime")
+        receiver.spin_for(0.3)  # the last forecasts
+        if sim.poll() is None:
+            raise LhdynError(f"the flight did not end within {deadline:.0f} s: {_tail(run_dir / 'sim_node.log')}",
+                             "--realtime")
+        if sim.returncode != 0:
+            raise LhdynError(f"sim_node exited with code {sim.returncode}: {_tail(run_dir / 'sim_node.log')}",
+                             "--realtime")
+    finally:
+        for name, proc in procs.items():
+            _stop(proc)
+        for f in logs.values():
+            f.close()
+        receiver.close()
+    result = _combine(run_dir, opts, cfg, where, reference, seconds, receiver.received)
+    if tmp is not None:
+        tmp.cleanup()
+    return result
+
+
+def _tail(path: Path, lines: int = 3) -> str:
+    try:
+        return " | ".join(path.read_text(errors="replace").strip().splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def _read_json(path: Path, what: str) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise LhdynError(f"no result from {what} ({exc})", str(path)) from None
+
+
+def _combine(run_dir: Path, opts, cfg, where, reference, seconds, received) -> dict:
+    """The flight's result: the simulator's summary, the planner's plan times and fallbacks, the latency."""
+    sim = _read_json(run_dir / "sim.json", "sim_node")
+    out = {"controller": opts.controller, "mode": "realtime", "reference": reference.name, **where,
+           "seed": opts.seed, "seconds": seconds, "rate_hz": float(opts.rate), "warmup_s": float(opts.warmup),
+           "reference_mean_speed": reference.mean_speed(), "model": opts.model}
+    out.update({k: v for k, v in sim.items() if k not in ("odom_sent_stamp_ns", "odom_sent_perf_s", "controller",
+                                                        "reference", "seconds", "warmup_s")})
+    planner = _read_json(run_dir / "planner.json", "planner_node") if opts.controller != "se3" else None
+    out["planner"] = asdict(cfg) if planner else None
+    out["plans"] = planner["plans"] if planner else 0
+    for k in ("plan_ms_p50", "plan_ms_p99", "plan_ms_max"):
+        out[k] = planner[k] if planner and planner[k] is not None else 0.0
+    out["plan_ms_mean"] = float(np.mean(planner["plan_ms"])) if planner and planner["plan_ms"] else 0.0
+    out["fallback_reasons"] = planner["fallbacks"] if planner else {}
+    out["fallbacks"] = int(sum(out["fallback_reasons"].values()))
+    out["fallback_commands"] = planner["fallback_commands"] if planner else 0
+    out["commands_by_source"] = planner["commands"] if planner else {}
+    out["nonfinite_commands"] = int(sim["commands_bad"]) + (planner["nonfinite_commands"] if planner else 0)
+    out["predictor_latency_ms"] = latency(sim["odom_sent_stamp_ns"], sim["odom_sent_perf_s"], received)
+    return out
+
+
+def run_realtime(opts, cfg=None) -> dict:
+    """``lhdyn fly --realtime``: :func:`fly_realtime` with ``opts`` (:class:`~lhdyn_ros.planning.fly.FlyOptions`)
+    and the planner settings ``cfg``; prints the result line and writes ``--json`` (atomically)."""
+    from .fly import line, write_json
+
+    result = fly_realtime(opts, cfg)
+    lat = result["predictor_latency_ms"]
+    text = line(result) + f", {result['nonfinite_commands']} non-finite commands"
+    if lat.get("n"):
+        text += f", predictor odometry->Path p99 {lat['p99']:.1f} ms"
+    print(text)
+    if opts.json:
+        write_json(opts.json, result)
+    return result
