@@ -1,0 +1,337 @@
+"""planner_node and sim_node: the parameter records, the ROS-free controller (inputs, plans, the safe
+command), and the real nodes in their own processes over loopback DDS: the closed loop around the simulator
+and the faults that must give the safe command, a /diagnostics count and never a non-finite command.
+
+The planner flies the nominal dynamics with a small budget (GN, 3 knots, 1 iteration) so that a plan is
+cheap on a loaded 2-core machine; time limits are generous (a slow plan is held, not discarded), so these
+tests check behaviour, not speed (speed: benchmarks/bench_closed_loop_realtime.py).
+"""
+import dataclasses
+import json
+import math
+import sys
+import time
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry, Path
+from std_msgs.msg import Float32MultiArray
+
+from lhdyn_ros import resources
+from lhdyn_ros.node import convert, parameters, planner_parameters
+from lhdyn_ros.node.controller import Controller, path_reference_in
+from lhdyn_ros.node.forecaster import Skip
+from lhdyn_ros.planning.mpc import PlannerConfig
+
+DT_NS = 10_000_000
+T0_NS = 1_700_000_000 * 10**9
+#: the light planner of these tests, as ROS parameters
+LIGHT = {"mpc_knots": 3, "mpc_iterations": 1, "mpc_first_iterations": 2}
+
+
+# ------------------------------------------------------------------------------------------ parameters
+def test_planner_yaml_is_generated_from_the_records():
+    assert resources.config_file("planner.yaml").read_text() == planner_parameters.yaml_text()
+
+
+def test_every_planner_config_field_is_a_ros_parameter_with_its_default_and_limits():
+    records = {p.name: p for p in planner_parameters.planner_records()}
+    for f in dataclasses.fields(PlannerConfig):
+        p = records[planner_parameters.MPC_PREFIX + f.name]
+        assert p.default == f.default and type(p.default) is type(f.default)
+        if f.metadata.get("minimum") is not None:
+            assert p.range[0] == f.metadata["minimum"]
+        if f.metadata.get("choices"):
+            assert p.choices == tuple(f.metadata["choices"])
+    values = parameters.check(dict({p: r.default for p, r in records.items()}, mpc_knots=4),
+                              planner_parameters.planner_records())
+    assert planner_parameters.planner_config(values) == PlannerConfig(knots=4)
+    with pytest.raises(Exception, match="mpc_horizon"):
+        parameters.check(dict({p: r.default for p, r in records.items()}, mpc_horizon=1),
+                         planner_parameters.planner_records())
+    # shared input records are the predictor's own, not copies
+    assert records["max_gap_s"] is parameters.BY_NAME["max_gap_s"]
+
+
+# ------------------------------------------------------------------------------------ the controller
+def hover_odom(stamp_ns, z=1.0):
+    m = Odometry()
+    m.header.stamp = convert.ns_to_stamp(stamp_ns)
+    m.header.frame_id = "world"
+    m.pose.pose.position.z = z
+    m.pose.pose.orientation.w = 1.0
+    return m
+
+
+def path_msg(times_s, positions):
+    msg = Path()
+    msg.header.frame_id = "world"
+    for t, p in zip(times_s, positions):
+        ps = PoseStamped()
+        ps.header.stamp = convert.ns_to_stamp(int(round(t * 1e9)))
+        ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = (float(x) for x in p)
+        ps.pose.orientation.w = 1.0
+        msg.poses.append(ps)
+    return msg
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    import torch
+
+    from lhdyn_ros.planning import dynamics
+    torch.set_num_threads(1)
+    return dynamics.nominal()
+
+
+def make_controller(dyn, **over):
+    from lhdyn_ros.planning.mpc import Planner
+
+    records = planner_parameters.planner_records()
+    p = parameters.check(dict({r.name: r.default for r in records}, **{**LIGHT, **over}), records)
+    cfg = planner_parameters.planner_config(p)
+    return Controller(dict(p, command_lead_s=0.0), dyn, Planner(dyn, cfg), cfg)
+
+
+def feed(ctl, dyn, k0, n, now0=100.0):
+    """n hover samples (motor speeds first) from sample k0; returns the monotonic time after the last."""
+    for k in range(k0, k0 + n):
+        now = now0 + 0.01 * k
+        assert ctl.motors(Float32MultiArray(data=[float(x) for x in dyn.u_hover]), now) is None
+        r = ctl.odometry(hover_odom(T0_NS + k * DT_NS), now, T0_NS + k * DT_NS + 1_000_000)
+        assert not isinstance(r, Skip), r
+    return now
+
+
+def test_controller_plans_from_the_history_and_commands_the_plan_for_the_time(nominal):
+    ctl = make_controller(nominal, plan_timeout_s=10.0)  # no time limit here: the first plan builds buffers
+    now = feed(ctl, nominal, 0, 5)
+    t_now = (T0_NS + 4 * DT_NS) * 1e-9
+    assert ctl.replan(now, t_now).key == "no_reference"
+    assert ctl.command(t_now).source == "hover"
+    assert ctl.reference_msg(path_msg([0.0, 1.0], [[0, 0, 1.0], [0, 0, 1.0]])) is None
+    assert ctl.replan(now, t_now).key == "not_ready"  # 5 samples, H = 20 rows needed
+    now = feed(ctl, nominal, 5, 25)
+    t = (T0_NS + 29 * DT_NS) * 1e-9
+    res = ctl.replan(now, t)
+    assert not isinstance(res, Skip), res
+    assert res.ok and res.controls.shape == (30, 4)
+    assert np.all(res.controls >= nominal.u_min - 1e-9) and np.all(res.controls <= nominal.u_max + 1e-9)
+    c = ctl.command(t + 0.025)  # control 2 of the plan made at t
+    assert c.source == "plan" and np.array_equal(c.u, res.controls[2])
+    assert np.all(np.abs(res.controls - nominal.u_hover) < 50.0)  # hovering on the reference: near hover speed
+    # older than plan_hold_s (0.1 s): the hover speeds
+    assert ctl.command(t + 0.2).source == "hover"
+    assert np.array_equal(ctl.command(t + 0.2).u, nominal.u_hover)
+
+
+def test_bad_inputs_and_a_slow_plan_give_the_safe_command(nominal):
+    ctl = make_controller(nominal, plan_timeout_s=1e-6)
+    ctl.reference_msg(path_msg([0.0, 1.0], [[0, 0, 1.0], [0, 0, 1.0]]))
+    now = feed(ctl, nominal, 0, 30)
+    t = (T0_NS + 29 * DT_NS) * 1e-9
+    r = ctl.replan(now, t)
+    assert isinstance(r, Skip) and r.key == "plan_timeout"
+    assert ctl.command(t).source == "hover"
+    # a NaN odometry message is refused and leaves the history as it was
+    bad = hover_odom(T0_NS + 30 * DT_NS)
+    bad.pose.pose.position.x = math.nan
+    assert ctl.odometry(bad, now + 0.01, T0_NS + 30 * DT_NS).key == "odom_bad"
+    assert ctl.inputs.ring.count == 30
+    # no odometry for longer than odom_stale_s
+    assert ctl.replan(now + 0.5, t + 0.5).key == "odom_stale"
+    # a reference with a NaN pose is refused, the one there is kept
+    ref = ctl.reference
+    assert ctl.reference_msg(path_msg([0.0, 1.0], [[0, 0, 1.0], [math.nan, 0, 1.0]])).key == "reference_bad"
+    assert ctl.reference is ref
+
+
+def test_path_reference_checks():
+    times, pos, yaw = path_reference_in(path_msg([5.0, 5.5, 6.0], [[0, 0, 1], [1, 0, 1], [2, 0, 1]]))
+    assert np.allclose(times, [5.0, 5.5, 6.0]) and np.allclose(pos[:, 0], [0, 1, 2]) and np.allclose(yaw, 0)
+    with pytest.raises(convert.BadInput, match="pose 1: stamp"):
+        path_reference_in(path_msg([5.0, 5.0], [[0, 0, 1], [1, 0, 1]]))
+    with pytest.raises(convert.BadInput, match="pose 1: non-finite position"):
+        path_reference_in(path_msg([5.0, 6.0], [[0, 0, 1], [math.inf, 0, 1]]))
+    with pytest.raises(convert.BadInput, match="no poses"):
+        path_reference_in(Path())
+    msg = path_msg([5.0, 6.0], [[0, 0, 1], [1, 0, 1]])
+    msg.poses[0].pose.orientation.w = 0.0
+    with pytest.raises(convert.BadInput, match="pose 0: orientation"):
+        path_reference_in(msg)
+
+
+# ------------------------------------------------------------------------------------- ROS processes
+ros = pytest.mark.ros
+
+
+class Watcher:
+    """The test's rclpy node: records every command (checked finite) and the planner's /diagnostics."""
+
+    def __init__(self, name="lhdyn_planner_test"):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from lhdyn_ros.tools.replay import QOS
+        self.rclpy = rclpy
+        rclpy.init()
+        self.node = rclpy.create_node(name)
+        self.commands, self.nonfinite, self.diag = [], 0, {}
+        self.node.create_subscription(Float32MultiArray, "/motor_commands", self._on_cmd, QOS)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        self.pub_odom = self.node.create_publisher(Odometry, "/odom", QOS)
+        self.pub_motor = self.node.create_publisher(Float32MultiArray, "/motor_speeds", QOS)
+        self.pub_ref = self.node.create_publisher(Path, "/planner_node/reference", QOS)
+
+    def _on_cmd(self, msg):
+        u = np.asarray(msg.data, dtype=float)
+        if u.shape != (4,) or not np.all(np.isfinite(u)):
+            self.nonfinite += 1
+        self.commands.append(u)
+
+    def _on_diag(self, msg):
+        for s in msg.status:
+            if s.name == "lhdyn_ros: planner_node":
+                self.diag = {"level": s.level, "message": s.message, **{kv.key: kv.value for kv in s.values}}
+
+    def count(self, key):
+        return int(self.diag.get(f"count.{key}", 0))
+
+    def spin_for(self, seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.rclpy.spin_once(self.node, timeout_sec=min(0.01, max(0.0, end - time.monotonic())))
+
+    def wait_until(self, cond, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and not cond():
+            self.spin_for(0.05)
+        return cond()
+
+    def close(self):
+        self.node.destroy_node()
+        self.rclpy.shutdown()
+
+
+@pytest.fixture
+def watcher():
+    w = Watcher()
+    yield w
+    w.close()
+
+
+def planner_args(**params):
+    params = {"controller": "nominal", **LIGHT, "diagnostics_period_s": 0.2, **params}
+    args = [sys.executable, "-m", "lhdyn_ros.node.planner_node", "--ros-args"]
+    for k, v in params.items():
+        args += ["-p", f"{k}:={v}"]
+    return args
+
+
+@ros
+def test_planner_node_flies_the_simulator_in_closed_loop(tmp_path, watcher):
+    from lhdyn_ros.tools.replay import launch, stop
+
+    ref = tmp_path / "ref.csv"
+    ref.write_text("t,x,y,z\n0,0,0,1\n1.5,0.3,0,1.1\n3,0.3,0,1.1\n")
+    # generous limits: on a loaded machine a slow plan is held (and counted), the loop still closes
+    planner = launch(planner_args(reference_file=ref, result_path=tmp_path / "planner.json", plan_timeout_s=0.5,
+                                  plan_hold_s=0.3, odom_stale_s=0.3, max_gap_s=0.2), tmp_path / "planner.log")
+    sim = launch([sys.executable, "-m", "lhdyn_ros.node.sim_node", "--ros-args", "-p", f"reference:={ref}",
+                  "-p", "seconds:=3.0", "-p", "warmup_s:=0.2", "-p", "wait_subscribers:=1", "-p", "max_error_m:=1.0",
+                  "-p", f"result_path:={tmp_path / 'sim.json'}"], tmp_path / "sim.log")
+    try:
+        end = time.monotonic() + 180
+        while sim.poll() is None and time.monotonic() < end:
+            watcher.spin_for(0.1)
+        assert sim.poll() == 0, (tmp_path / "sim.log").read_text()
+    finally:
+        stop(sim)
+        assert stop(planner) == 0, (tmp_path / "planner.log").read_text()
+    res = json.loads((tmp_path / "sim.json").read_text())
+    plan = json.loads((tmp_path / "planner.json").read_text())
+    log = (tmp_path / "planner.log").read_text()
+    assert not res["crashed"], (res["crash_reason"], plan["fallbacks"], log[-2000:])
+    assert res["flown_s"] >= 3.0 - 1e-6
+    assert res["max_error_m"] < 0.5, (res["max_error_m"], plan["fallbacks"])
+    assert plan["plans_good"] > 0 and plan["commands"].get("plan", 0) > 0, plan
+    assert res["commands_bad"] == 0 and plan["nonfinite_commands"] == 0
+    assert watcher.nonfinite == 0 and len(watcher.commands) > 50
+
+
+class HoverFeed:
+    """Publishes a hovering vehicle's odometry and motor speeds at 100 Hz through the watcher."""
+
+    def __init__(self, w: Watcher, u_hover: float = 470.0):
+        self.w, self.u = w, u_hover
+
+    def run(self, seconds, mutate=None):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.w.pub_motor.publish(Float32MultiArray(data=[self.u] * 4))
+            msg = hover_odom(self.w.node.get_clock().now().nanoseconds)
+            if mutate is not None:
+                mutate(msg)
+            self.w.pub_odom.publish(msg)
+            self.w.spin_for(0.01)
+
+
+@ros
+def test_planner_node_faults_give_the_safe_command_and_a_diagnostics_count(tmp_path, watcher):
+    from lhdyn_ros.tools.replay import launch, stop
+
+    planner = launch(planner_args(plan_timeout_s=0.5, result_path=tmp_path / "planner.json"), tmp_path / "p.log")
+    feed = HoverFeed(watcher)
+    try:
+        assert watcher.wait_until(lambda: watcher.pub_odom.get_subscription_count() >= 1
+                                  and watcher.pub_ref.get_subscription_count() >= 1, 120), \
+            (tmp_path / "p.log").read_text()
+        # no reference yet: hover commands, counted
+        feed.run(0.6)
+        assert watcher.wait_until(lambda: watcher.count("no_reference") > 0, 5), watcher.diag
+        assert watcher.count("command.hover") > 0 and watcher.count("command.plan") == 0, watcher.diag
+        # a reference with a NaN pose: refused and counted, still hover
+        stamp = watcher.node.get_clock().now().nanoseconds * 1e-9
+        watcher.pub_ref.publish(path_msg([stamp, stamp + 2], [[0, 0, 1], [math.nan, 0, 1]]))
+        feed.run(0.5)
+        assert watcher.wait_until(lambda: watcher.count("reference_bad") == 1, 5), watcher.diag
+        assert watcher.count("command.plan") == 0, watcher.diag
+        # a good reference: plans
+        watcher.pub_ref.publish(path_msg([stamp, stamp + 20], [[0, 0, 1], [0, 0, 1]]))
+        feed.run(1.0)
+        assert watcher.wait_until(lambda: watcher.count("command.plan") > 0, 5), watcher.diag
+        # a NaN odometry message: refused and counted
+        feed.run(0.05, mutate=lambda m: setattr(m.pose.pose.position, "y", math.nan))
+        feed.run(0.3)
+        assert watcher.wait_until(lambda: watcher.count("odom_bad") >= 1, 5), watcher.diag
+        # odometry stops: the held plan, then hover, counted as odom_stale
+        hover_before = watcher.count("command.hover")
+        watcher.spin_for(1.0)
+        assert watcher.wait_until(lambda: watcher.count("odom_stale") > 0
+                                  and watcher.count("command.hover") > hover_before + 20, 5), watcher.diag
+    finally:
+        assert stop(planner) == 0, (tmp_path / "p.log").read_text()
+    assert watcher.nonfinite == 0 and len(watcher.commands) > 100
+    result = json.loads((tmp_path / "planner.json").read_text())
+    assert result["nonfinite_commands"] == 0 and result["fallbacks"]["reference_bad"] == 1
+
+
+@ros
+def test_planner_node_forced_timeout_only_ever_sends_the_hover_command(tmp_path, watcher, nominal):
+    from lhdyn_ros.tools.replay import launch, stop
+
+    planner = launch(planner_args(plan_timeout_s=1e-6), tmp_path / "p.log")
+    feed = HoverFeed(watcher, float(nominal.u_hover[0]))
+    try:
+        assert watcher.wait_until(lambda: watcher.pub_ref.get_subscription_count() >= 1, 120), \
+            (tmp_path / "p.log").read_text()
+        stamp = watcher.node.get_clock().now().nanoseconds * 1e-9
+        watcher.pub_ref.publish(path_msg([stamp, stamp + 20], [[0, 0, 1], [0, 0, 1]]))
+        feed.run(1.5)
+        assert watcher.wait_until(lambda: watcher.count("plan_timeout") >= 5, 5), watcher.diag
+    finally:
+        assert stop(planner) == 0, (tmp_path / "p.log").read_text()
+    assert watcher.count("command.plan") == 0 and watcher.count("command.held_plan") == 0, watcher.diag
+    assert watcher.nonfinite == 0 and len(watcher.commands) > 50
+    assert np.allclose(np.array(watcher.commands), np.float32(nominal.u_hover[0]))
