@@ -106,10 +106,11 @@ def feed(ctl, dyn, k0, n, now0=100.0):
 
 def test_controller_plans_from_the_history_and_commands_the_plan_for_the_time(nominal):
     ctl = make_controller(nominal, plan_timeout_s=10.0)  # no time limit here: the first plan builds buffers
+    assert ctl.command(100.0).source == "hover"  # before any odometry
     now = feed(ctl, nominal, 0, 5)
     t_now = (T0_NS + 4 * DT_NS) * 1e-9
     assert ctl.replan(now, t_now).key == "no_reference"
-    assert ctl.command(t_now).source == "hover"
+    assert ctl.command(now).source == "hover"
     assert ctl.reference_msg(path_msg([0.0, 1.0], [[0, 0, 1.0], [0, 0, 1.0]])) is None
     assert ctl.replan(now, t_now).key == "not_ready"  # 5 samples, H = 20 rows needed
     now = feed(ctl, nominal, 5, 25)
@@ -118,12 +119,13 @@ def test_controller_plans_from_the_history_and_commands_the_plan_for_the_time(no
     assert not isinstance(res, Skip), res
     assert res.ok and res.controls.shape == (30, 4)
     assert np.all(res.controls >= nominal.u_min - 1e-9) and np.all(res.controls <= nominal.u_max + 1e-9)
-    c = ctl.command(t + 0.025)  # control 2 of the plan made at t
+    # commands on the odometry's clock (newest stamp t + time since its arrival): control 2 of the plan
+    c = ctl.command(now + 0.025)
     assert c.source == "plan" and np.array_equal(c.u, res.controls[2])
     assert np.all(np.abs(res.controls - nominal.u_hover) < 50.0)  # hovering on the reference: near hover speed
     # older than plan_hold_s (0.1 s): the hover speeds
-    assert ctl.command(t + 0.2).source == "hover"
-    assert np.array_equal(ctl.command(t + 0.2).u, nominal.u_hover)
+    assert ctl.command(now + 0.2).source == "hover"
+    assert np.array_equal(ctl.command(now + 0.2).u, nominal.u_hover)
 
 
 def test_bad_inputs_and_a_slow_plan_give_the_safe_command(nominal):
@@ -133,7 +135,7 @@ def test_bad_inputs_and_a_slow_plan_give_the_safe_command(nominal):
     t = (T0_NS + 29 * DT_NS) * 1e-9
     r = ctl.replan(now, t)
     assert isinstance(r, Skip) and r.key == "plan_timeout"
-    assert ctl.command(t).source == "hover"
+    assert ctl.command(now).source == "hover"
     # a NaN odometry message is refused and leaves the history as it was
     bad = hover_odom(T0_NS + 30 * DT_NS)
     bad.pose.pose.position.x = math.nan

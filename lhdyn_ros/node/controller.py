@@ -15,7 +15,8 @@ the motor limits, and it took at most ``plan_timeout_s``. Each plan not made or 
 (the cause key is the ``count.`` key on /diagnostics): ``no_odom``, ``odom_stale``, ``not_ready``,
 ``motor_stale``, ``no_reference``, ``reference_stale``, ``plan_failed``, ``plan_nonfinite``,
 ``plan_timeout``. Every command is checked finite once more (:meth:`command`); times: ``now`` monotonic
-arrival time (s), ``t_now`` the node clock in s (the odometry stamps' clock).
+arrival time (s), ``t_now`` the node clock in s (for topic references, stamped on it), odometry stamps on
+the odometry's clock (:meth:`Controller.odometry_time`).
 """
 from __future__ import annotations
 
@@ -166,9 +167,18 @@ class Controller:
         self.plan = (t, u)
         return res
 
-    def command(self, t_now: float) -> Command:
-        """The command for node-clock time ``t_now`` (s): see the module docstring. Always finite."""
-        if self.plan is not None:
+    def odometry_time(self, now: float) -> float | None:
+        """The time now on the odometry's clock (s): the newest accepted stamp plus the (monotonic) time since
+        it arrived; None before the first. Commands are indexed on it, so an odometry source whose clock is
+        not the node's (or a simulator that pauses) gets the plan's controls for its own time."""
+        fc = self.inputs
+        return None if fc.odom_arrival is None else fc.ring.newest_t + (now - fc.odom_arrival)
+
+    def command(self, now: float) -> Command:
+        """The command for monotonic time ``now`` (s) (:meth:`odometry_time`): see the module docstring.
+        Always finite."""
+        t_now = self.odometry_time(now)
+        if self.plan is not None and t_now is not None:
             t, u = self.plan
             # the control the motors should reach command_lead_s from now (< 0: odometry ahead of the node clock)
             j = max(0, int(math.floor((t_now + self.lead - t) / self.dt + 1e-9)))

@@ -183,7 +183,7 @@ class PlannerNode(Node):
             self.publish_command()
 
     def publish_command(self) -> None:
-        c = self.ctl.command(self.get_clock().now().nanoseconds * 1e-9)
+        c = self.ctl.command(time.monotonic())
         u = np.asarray(c.u, dtype=np.float64)
         if u.shape != (4,) or not np.all(np.isfinite(u)):  # never reached by construction; never published
             self.nonfinite_commands += 1

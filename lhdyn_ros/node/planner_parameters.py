@@ -122,11 +122,13 @@ SIM_PARAMETERS = (
     Param("odom_topic", "/odom", "nav_msgs/msg/Odometry output (pose world, twist body: REP 105)"),
     Param("motor_topic", "/motor_speeds", "std_msgs/msg/Float32MultiArray output: measured motor speeds, rad/s"),
     Param("command_topic", "/motor_commands", "std_msgs/msg/Float32MultiArray input: 4 motor speeds, rad/s"),
+    Param("max_catchup_s", 0.05, "the most plant time integrated at once to catch up with the wall clock; "
+          "further behind, the plant pauses (counted)", range=(0.0025, 10.0)),
     Param("odom_rate_hz", 100.0, "odometry and motor-speed messages per second", range=(1.0, 1000.0)),
     Param("frame_id", "world", "odometry header frame"),
     Param("child_frame_id", "base_link", "odometry child frame"),
     Param("wait_subscribers", 0, "the clock starts once the odometry topic has this many subscribers and the "
-          "command topic a publisher (0: at once)", range=(0, 100)),
+          "command topic a publisher (none needed when SE(3) flies it all; 0: at once)", range=(0, 100)),
     Param("start_timeout_s", 120.0, "waiting longer than this for them ends the node with an error",
           range=(0.1, 1e6)),
     Param("command_timeout_s", 0.1, "a command older than this is still held, and each such step counted "

@@ -1,7 +1,10 @@
 """sim_node: the RotorPy plant (:class:`lhdyn_ros.planning.plant.Plant`) as a ROS 2 node, in real time.
 
 The plant integrates at 400 Hz (RK4, drag, motor lag, wind) and is advanced to the wall clock: on every
-odometry tick and before every new command, in whole 2.5 ms steps, with the command held over each. It
+odometry tick and before every new command, in whole 2.5 ms steps, with the command held over each. When
+the process is starved of CPU and falls more than ``max_catchup_s`` behind, the plant pauses instead of
+integrating the lost time in one go on a stale command (counted: ``pauses``, ``paused_s``; its stamps then
+lag the ROS clock by that much, which the planner's odometry-clock commands allow for). It
 publishes, ``odom_rate_hz`` (100) times a second, the noisy measurement of :meth:`Plant.measure`:
 
 - ``/motor_speeds`` ``std_msgs/msg/Float32MultiArray``: the 4 measured rotor speeds, rad/s (first, so a
@@ -91,7 +94,8 @@ class SimNode(Node):
         self.topic_cmd = None            # the newest accepted command from the topic
         self.cmd_arrival = None          # wall time (perf_counter) of the last accepted command
         self.p_start = self.plant.truth()[state.P].copy()
-        self.counts = {"commands": 0, "commands_bad": 0, "command_stale_steps": 0, "late_ticks": 0}
+        self.counts = {"commands": 0, "commands_bad": 0, "command_stale_steps": 0, "late_ticks": 0, "pauses": 0}
+        self.paused_s = 0.0              # wall time the plant stood still because the process was starved
         self.max_command_gap_s = 0.0
         self.max_lag_s = 0.0
         self.log = {k: [] for k in ("t", "p", "p_ref", "cmd", "wind")}  # per tick (lhdyn_ros.planning.fly's)
@@ -117,8 +121,9 @@ class SimNode(Node):
         if self.wall0 is not None:
             return True
         need = int(self.p["wait_subscribers"])
+        commanded = self.p["warmup_s"] < self.p["seconds"]  # else SE(3) flies it all: no commander to wait for
         if need and (self.pub_odom.get_subscription_count() < need or
-                     self.count_publishers(self.p["command_topic"]) < 1):
+                     (commanded and self.count_publishers(self.p["command_topic"]) < 1)):
             if time.monotonic() - self._wait_start > self.p["start_timeout_s"]:
                 raise LhdynError(f"{self.pub_odom.get_subscription_count()} odometry subscribers and "
                                  f"{self.count_publishers(self.p['command_topic'])} command publishers after "
@@ -133,6 +138,12 @@ class SimNode(Node):
     def advance(self) -> None:
         """Integrate the plant to the wall clock, in whole physics steps, with the held command."""
         target = int((time.perf_counter() - self.wall0) / PHYSICS_DT)
+        behind = target - self.steps - int(round(self.p["max_catchup_s"] / PHYSICS_DT))
+        if behind > 0:  # starved of CPU: the world pauses rather than leaps (counted)
+            self.wall0 += behind * PHYSICS_DT
+            self.paused_s += behind * PHYSICS_DT
+            self.counts["pauses"] += 1
+            target -= behind
         target = min(target, int(round(self.p["seconds"] / PHYSICS_DT)))
         n = target - self.steps
         if n <= 0:
@@ -225,13 +236,14 @@ class SimNode(Node):
         out = summarize(self.log, self.n_warm, self.plant, [], 0, {}, bool(self.crash_reason), self.crash_reason,
                         meta)
         out.update({"sim_seconds": self.steps * PHYSICS_DT, "t0_ns": self.t0_ns, "counts": dict(self.counts),
+                    "paused_s": self.paused_s,
                     "commands_bad": self.counts["commands_bad"], "max_command_gap_s": self.max_command_gap_s,
                     "max_lag_s": self.max_lag_s, "hover_speed_rad_s": float(self.hover[0]),
                     "odom_sent_stamp_ns": [s for s, _ in self.sent], "odom_sent_perf_s": sent[:, 1].tolist()})
         return out
 
     def write_result(self) -> None:
-        if self.p["result_path"]:
+        if self.p["result_path"] and self.log["t"]:  # nothing flown (it never started): no result
             from ..checkpoint import write_text_atomic
             write_text_atomic(self.p["result_path"], json.dumps(self.result()))
 

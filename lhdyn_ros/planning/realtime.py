@@ -52,9 +52,10 @@ def _ros_args(params: dict) -> list:
     return out
 
 
-def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, seconds: float) -> dict:
+def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, seconds: float,
+                  planner_params: dict | None = None) -> dict:
     """``{name: argv}`` of the processes of a flight (module doc); ``cfg`` the planner's
-    :class:`~lhdyn_ros.planning.mpc.PlannerConfig`."""
+    :class:`~lhdyn_ros.planning.mpc.PlannerConfig`; ``planner_params``: more planner_node parameters."""
     from ..node.planner_parameters import MPC_PREFIX
 
     py = [sys.executable, "-m"]
@@ -67,6 +68,7 @@ def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, se
                   "reference_file": str(reference_csv), "control_rate_hz": float(opts.rate),
                   "result_path": str(run_dir / "planner.json")}
         params.update({MPC_PREFIX + k: v for k, v in asdict(cfg).items()})
+        params.update(planner_params or {})
         cmds["planner_node"] = py + ["lhdyn_ros.node.planner_node"] + _ros_args(params)
     cmds["sim_node"] = py + ["lhdyn_ros.node.sim_node"] + _ros_args({
         "vehicle": where["vehicle"], "wind": where["wind"], "noise_scale": float(where["noise"]),
@@ -139,9 +141,10 @@ def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
     return proc.returncode
 
 
-def fly_realtime(opts, cfg=None, run_dir=None, env: dict | None = None) -> dict:
+def fly_realtime(opts, cfg=None, run_dir=None, env: dict | None = None, planner_params: dict | None = None) -> dict:
     """Fly once in real time (module doc); ``run_dir`` keeps the nodes' logs and results (default: a
-    temporary directory, removed afterwards)."""
+    temporary directory, removed afterwards); ``planner_params``: more planner_node parameters
+    (``command_rate_hz``, ``plan_timeout_s``, ...)."""
     from .. import resources
     from .fly import load_reference, setup
     from .mpc import PlannerConfig
@@ -166,7 +169,7 @@ def fly_realtime(opts, cfg=None, run_dir=None, env: dict | None = None) -> dict:
     # this process's receiver on the same loopback profile (read when its DDS participant is made)
     os.environ.update({k: env[k] for k in ("FASTRTPS_DEFAULT_PROFILES_FILE", "ROS_AUTOMATIC_DISCOVERY_RANGE",
                                            "RMW_IMPLEMENTATION")})
-    cmds = node_commands(opts, cfg, where, run_dir, reference_csv, seconds)
+    cmds = node_commands(opts, cfg, where, run_dir, reference_csv, seconds, planner_params)
     procs, logs = {}, {}
     receiver = _ForecastReceiver(int(env["ROS_DOMAIN_ID"]))
     try:

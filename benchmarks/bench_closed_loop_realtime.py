@@ -1,0 +1,216 @@
+"""Real-time closed loop through ROS 2: planning time, the predictor's latency with and without the planner,
+non-finite commands, and where the planner's forecasts should come from.
+
+One run, every phase on the same machine in the same minutes (report ratios):
+
+1. ``baseline``: sim_node flown by RotorPy's SE(3) controller + predictor_node (no planner): the predictor's
+   odometry -> Path p50/p99 without the planner (``lhdyn fly --realtime --controller se3``);
+2. one flight per planner budget (``--budgets HxKxI,...``: horizon T x knots x iterations; GN), the planner
+   node on ``--controller``'s dynamics in its own process beside the predictor: plan p50/p99 against the
+   control period, the predictor's p99 as a ratio to phase 1, non-finite commands, fallbacks, RMSE;
+3. ``--command-rates``: the first budget again with the commands between plans taken from the plan at
+   each rate (100 Hz: every odometry period; 50 Hz: one command per plan);
+4. ``--round-trip`` (default on): the same planner on the same history planned in this process, alternately
+   with its rollouts computed in-process (:class:`lhdyn_ros.planning.dynamics.EngineDynamics`) and sent as
+   ``/predictor_node/candidates`` batches to the running predictor's candidate server (the answers' states
+   are the predictor's, from its own newest odometry), while the SE(3) flight feeds it odometry at 100 Hz.
+
+    .venv/bin/python benchmarks/bench_closed_loop_realtime.py [--reference lemniscate:1] [--seconds 8]
+        [--controller learned] [--budgets 30x6x2,30x3x1,20x3x1] [--command-rates 100,50] [--json OUT]
+
+Machine: say which (cores, load); every figure of a run is measured in that run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lhdyn_ros.planning.fly import FlyOptions
+from lhdyn_ros.planning.mpc import PlannerConfig
+from lhdyn_ros.planning.realtime import fly_realtime
+
+KEYS = ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "plans", "fallbacks", "fallback_commands",
+        "nonfinite_commands", "effort_rad_s")
+
+
+def budget(spec: str) -> PlannerConfig:
+    h, k, i = (int(x) for x in spec.lower().split("x"))
+    return PlannerConfig(horizon=h, knots=k, iterations=i, first_iterations=max(i, 2))
+
+
+def summary(r: dict) -> dict:
+    out = {k: r.get(k) for k in KEYS}
+    out["fallback_reasons"] = r.get("fallback_reasons")
+    out["predictor_latency_ms"] = r["predictor_latency_ms"]
+    out["sim_late_ticks"] = r["counts"]["late_ticks"]
+    out["sim_max_lag_s"] = r["max_lag_s"]
+    return out
+
+
+class CandidateDynamics:
+    """A Dynamics whose rollout is a round trip through ``/predictor_node/candidates``: the controls published
+    as one batch, the answer (K, T, 13) awaited (float64). The predictor forecasts from its own history."""
+
+    def __init__(self, like, node, timeout_s: float = 2.0):
+        from std_msgs.msg import Float32MultiArray
+
+        from lhdyn_ros.tools.replay import QOS
+        self.name, self.dt, self.history = "candidates", like.dt, like.history
+        self.u_hover, self.u_min, self.u_max = like.u_hover, like.u_min, like.u_max
+        self.node, self.timeout_s = node, timeout_s
+        self.pub = node.create_publisher(Float32MultiArray, "/predictor_node/candidates", QOS)
+        node.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts", self._on_answer, QOS)
+        self.seq, self.answers, self.lost = 0, {}, 0
+        self.cond = threading.Condition()
+
+    def _on_answer(self, msg) -> None:
+        label = msg.layout.dim[0].label
+        dims = [d.size for d in msg.layout.dim]
+        with self.cond:
+            self.answers[label] = np.asarray(msg.data, dtype=np.float64).reshape(dims)
+            self.cond.notify_all()
+
+    def rollout(self, history_rows, controls):
+        from lhdyn_ros.node import convert
+        self.seq += 1
+        label = f"candidate#{self.seq}"
+        msg = convert.multiarray_out(np.asarray(controls, dtype=np.float32), [label, "step", "motor"])
+        self.pub.publish(msg)
+        end = time.monotonic() + self.timeout_s
+        with self.cond:
+            while label not in self.answers and time.monotonic() < end:
+                self.cond.wait(0.005)
+            out = self.answers.pop(label, None)
+        if out is None:
+            self.lost += 1
+            return np.full(controls.shape[:2] + (13,), np.nan)
+        return out
+
+
+def round_trip(opts, cfg, n_plans: int, run_dir: Path) -> dict:
+    """Phase 4 (module doc): in-process against candidates round-trip plan times, alternately, during an SE(3)
+    real-time flight that feeds the predictor."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from lhdyn_ros import state
+    from lhdyn_ros.planning import dynamics
+    from lhdyn_ros.planning.mpc import Planner
+    from lhdyn_ros.planning.reference import Reference
+
+    local = dynamics.make(opts.controller, opts.model)
+    rclpy.init()
+    node = rclpy.create_node("lhdyn_bench_round_trip")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    remote = CandidateDynamics(local, node)
+    rows = np.zeros((local.history, state.ROW_DIM))
+    rows[:, state.Q.start], rows[:, state.P.start + 2], rows[:, state.U] = 1.0, 1.0, local.u_hover
+    ref = Reference.from_poses(np.array([0.0, 60.0]), np.array([[0, 0, 1.0], [3, 0, 1.0]]), np.zeros(2))
+    plans = {"in_process": Planner(local, cfg), "round_trip": Planner(remote, cfg)}
+    times = {k: [] for k in plans}
+    result = {}
+
+    def flight():
+        result["flight"] = fly_realtime(FlyOptions(reference=opts.reference, controller="se3",
+                                                   seconds=opts.seconds + 30.0, model=opts.model), cfg,
+                                        run_dir=run_dir)
+    th = threading.Thread(target=flight, daemon=True)
+    th.start()
+    time.sleep(25.0)  # the predictor loaded and forecasting
+    for p in plans.values():
+        p.plan(rows, 0.0, ref)  # buffers built
+    for i in range(n_plans):
+        for name, p in plans.items():
+            r = p.plan(rows, 0.02 * (i + 1), ref)
+            times[name].append(r.ms)
+        time.sleep(0.02)
+    th.join()
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.shutdown()
+    out = {name: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "n": len(v)}
+           for name, v in times.items()}
+    out["round_trip_lost_batches"] = remote.lost
+    out["predictor_latency_ms"] = result.get("flight", {}).get("predictor_latency_ms")
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--reference", default="lemniscate:1")
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--controller", default="learned", choices=("learned", "physics", "nominal"))
+    ap.add_argument("--model", default=None)
+    ap.add_argument("--rate", type=float, default=50.0, help="planning rate, Hz")
+    ap.add_argument("--budgets", default="30x6x2,30x3x1,20x3x1", help="horizon x knots x iterations, ...")
+    ap.add_argument("--command-rates", default="100,50")
+    ap.add_argument("--round-trip", type=int, default=100, help="plans of each kind in phase 4 (0: skip)")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--keep", default="/tmp/lhdyn_bench_closed_loop_realtime", help="the nodes' logs and results")
+    args = ap.parse_args()
+    from lhdyn_ros import resources
+    os.environ.update(resources.loopback_env())
+    os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 80))  # this process and every node's
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    keep = Path(args.keep)
+    period_ms = 1e3 / args.rate
+    report = {"machine": f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f} at start",
+              "reference": args.reference, "seconds": args.seconds, "controller": args.controller,
+              "rate_hz": args.rate, "period_ms": period_ms}
+    base_opts = dict(reference=args.reference, seconds=args.seconds, model=args.model, rate=args.rate)
+
+    t0 = time.time()
+    base = fly_realtime(FlyOptions(controller="se3", **base_opts), run_dir=keep / "baseline")
+    report["baseline"] = summary(base)
+    p99_base = base["predictor_latency_ms"].get("p99")
+    print(f"baseline (SE(3), no planner): predictor odometry->Path p50 {base['predictor_latency_ms'].get('p50', 0):.1f}"
+          f" p99 {p99_base or 0:.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
+
+    def one(name, cfg, params=None):
+        r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), cfg, run_dir=keep / name,
+                         planner_params=params)
+        s = summary(r)
+        lat = r["predictor_latency_ms"]
+        s["predictor_p99_ratio"] = lat["p99"] / p99_base if lat.get("n") and p99_base else None
+        s["plan_p99_within_period"] = bool(r["plans"] and r["plan_ms_p99"] <= period_ms)
+        print(f"{name}: plan p50 {r['plan_ms_p50']:.1f} p99 {r['plan_ms_p99']:.1f} ms (period {period_ms:.0f} ms), "
+              f"predictor p99 {lat.get('p99', float('nan')):.1f} ms = {s['predictor_p99_ratio'] or float('nan'):.2f}x "
+              f"baseline, non-finite commands {r['nonfinite_commands']}, fallbacks {r['fallbacks']} "
+              f"{r['fallback_reasons']}, RMSE {r['rmse_m']:.3f} m, crashed {r['crashed']}", flush=True)
+        return s
+
+    report["budgets"] = {}
+    budgets = [b for b in args.budgets.split(",") if b]
+    for spec in budgets:
+        report["budgets"][spec] = one(f"budget_{spec}", budget(spec))
+    report["command_rates"] = {}
+    for rate in [float(x) for x in args.command_rates.split(",") if x]:
+        report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{budgets[0]}", budget(budgets[0]),
+                                                   {"command_rate_hz": rate})
+    if args.round_trip:
+        rt = round_trip(argparse.Namespace(**base_opts, controller=args.controller), budget(budgets[0]),
+                        args.round_trip, keep / "round_trip")
+        report["round_trip"] = rt
+        print(f"plan {budgets[0]} in-process p50 {rt['in_process']['p50']:.1f} p99 {rt['in_process']['p99']:.1f} ms; "
+              f"through /predictor_node/candidates p50 {rt['round_trip']['p50']:.1f} p99 {rt['round_trip']['p99']:.1f}"
+              f" ms ({rt['round_trip_lost_batches']} batches unanswered)", flush=True)
+    report["wall_s"] = time.time() - t0
+    report["load_at_end"] = os.getloadavg()[0]
+    if args.json:
+        from lhdyn_ros.checkpoint import write_text_atomic
+        write_text_atomic(args.json, json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
