@@ -16,7 +16,8 @@ One run, every phase on the same machine in the same minutes (report ratios):
    are the predictor's, from its own newest odometry), while the SE(3) flight feeds it odometry at 100 Hz.
 
     .venv/bin/python benchmarks/bench_closed_loop_realtime.py [--reference lemniscate:1] [--seconds 8]
-        [--controller learned] [--budgets 30x6x2,30x3x1,20x3x1] [--command-rates 100,50] [--json OUT]
+        [--controller learned] [--budgets 30x6x2,30x3x1,20x3x1] [--command-rates 50] [--json OUT]
+        [--markdown docs/results/closed_loop_realtime.md]
 
 Machine: say which (cores, load); every figure of a run is measured in that run.
 """
@@ -145,6 +146,40 @@ def round_trip(opts, cfg, n_plans: int, run_dir: Path) -> dict:
     return out
 
 
+def markdown(report: dict) -> str:
+    """The run as a markdown table (docs/planner_node.md splices it in: scripts/update_docs_tables.py)."""
+    base = report["baseline"]["predictor_latency_ms"]
+    rows = [("SE(3) alone, no planner (baseline)", "-", "-", "-", f"{base.get('p50', float('nan')):.1f}",
+             f"{base.get('p99', float('nan')):.1f}", "1.00", "-", "-", f"{report['baseline']['rmse_m']:.3f}")]
+
+    def row(name, s):
+        lat = s["predictor_latency_ms"]
+        ratio = s["predictor_p99_ratio"]
+        return (name, f"{s['plan_ms_p50']:.1f}", f"{s['plan_ms_p99']:.1f}",
+                "yes" if s["plan_p99_within_period"] else "no", f"{lat.get('p50', float('nan')):.1f}",
+                f"{lat.get('p99', float('nan')):.1f}", "-" if ratio is None else f"{ratio:.2f}",
+                str(s["nonfinite_commands"]), str(s["fallback_commands"]),
+                f"{s['rmse_m']:.3f}" + (" (crashed)" if s["crashed"] else ""))
+    for spec, s in report["budgets"].items():
+        rows.append(row(f"planner T x knots x iterations {spec}, commands 100 Hz", s))
+    for rate, s in report["command_rates"].items():
+        rows.append(row(f"planner {next(iter(report['budgets']))}, commands {rate} Hz", s))
+    head = ("run", "plan p50 ms", "plan p99 ms", f"p99 within {report['period_ms']:.0f} ms", "predictor p50 ms",
+            "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands", "RMSE m")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    rt = report.get("round_trip")
+    if rt:
+        lines += ["", f"Plan {next(iter(report['budgets']))}, same planner and history, alternately: in-process "
+                  f"p50 {rt['in_process']['p50']:.1f} / p99 {rt['in_process']['p99']:.1f} ms; through "
+                  f"`/predictor_node/candidates` p50 {rt['round_trip']['p50']:.1f} / p99 "
+                  f"{rt['round_trip']['p99']:.1f} ms ({rt['round_trip_lost_batches']} batches unanswered in 2 s)."]
+    lines += ["", f"{report['controller']} dynamics, reference {report['reference']}, {report['seconds']:g} s per "
+              f"flight, planning at {report['rate_hz']:g} Hz; machine: {report['machine']}, load "
+              f"{report['load_at_end']:.1f} at the end."]
+    return "\n".join(lines) + "\n"
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--reference", default="lemniscate:1")
@@ -153,9 +188,10 @@ def main():
     ap.add_argument("--model", default=None)
     ap.add_argument("--rate", type=float, default=50.0, help="planning rate, Hz")
     ap.add_argument("--budgets", default="30x6x2,30x3x1,20x3x1", help="horizon x knots x iterations, ...")
-    ap.add_argument("--command-rates", default="100,50")
+    ap.add_argument("--command-rates", default="50", help="command rates to fly the first budget with besides 100 Hz")
     ap.add_argument("--round-trip", type=int, default=100, help="plans of each kind in phase 4 (0: skip)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--markdown", default=None, help="write the table here (docs/results/closed_loop_realtime.md)")
     ap.add_argument("--keep", default="/tmp/lhdyn_bench_closed_loop_realtime", help="the nodes' logs and results")
     args = ap.parse_args()
     from lhdyn_ros import resources
@@ -206,9 +242,12 @@ def main():
               f" ms ({rt['round_trip_lost_batches']} batches unanswered)", flush=True)
     report["wall_s"] = time.time() - t0
     report["load_at_end"] = os.getloadavg()[0]
+    from lhdyn_ros.checkpoint import write_text_atomic
     if args.json:
-        from lhdyn_ros.checkpoint import write_text_atomic
         write_text_atomic(args.json, json.dumps(report, indent=1))
+    if args.markdown:
+        write_text_atomic(args.markdown, markdown(report))
+    print(markdown(report))
     return 0
 
 

@@ -43,6 +43,9 @@ def test_colcon_install_registers_package_and_runs_predictor_node(tmp_path):
     assert Path(found_prefix) == prefix
     assert Path(module).is_relative_to(site)  # the installed copy, not the venv's editable one
     assert os.access(exe, os.X_OK)
+    for other in ("planner_node", "sim_node"):  # the planner's nodes beside it
+        assert os.access(Path(exe).with_name(other), os.X_OK)
+    assert (Path(share) / "config" / "planner.yaml").is_file()
     assert (Path(share) / "config" / "predictor.yaml").is_file()
     # the installed executable starts; an untrained checkpoint stands in for the bundled model if absent
     from lhdyn_ros import checkpoint, model
