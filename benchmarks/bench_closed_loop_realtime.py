@@ -24,7 +24,6 @@ Machine: say which (cores, load); every figure of a run is measured in that run.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import threading
@@ -33,9 +32,14 @@ from pathlib import Path
 
 import numpy as np
 
-from lhdyn_ros.planning.fly import FlyOptions
+from lhdyn_ros.planning.fly import FlyOptions, load_reference, setup
 from lhdyn_ros.planning.mpc import PlannerConfig
-from lhdyn_ros.planning.realtime import fly_realtime
+from lhdyn_ros.planning.realtime import run_realtime
+
+def fly_realtime(opts, cfg=None, **kw) -> dict:
+    """One real-time flight of ``opts`` (a FlyOptions), as ``lhdyn fly --realtime`` flies it."""
+    return run_realtime(opts, cfg, setup(opts), load_reference(opts.reference, opts.seed, opts.seconds), **kw)
+
 
 KEYS = ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "plans", "fallbacks", "fallback_commands",
         "nonfinite_commands", "effort_rad_s")
@@ -242,11 +246,11 @@ def main():
               f" ms ({rt['round_trip_lost_batches']} batches unanswered)", flush=True)
     report["wall_s"] = time.time() - t0
     report["load_at_end"] = os.getloadavg()[0]
-    from lhdyn_ros.checkpoint import write_text_atomic
+    from lhdyn_ros import files
     if args.json:
-        write_text_atomic(args.json, json.dumps(report, indent=1))
+        files.write_json(args.json, report, indent=1)
     if args.markdown:
-        write_text_atomic(args.markdown, markdown(report))
+        files.write_text(args.markdown, markdown(report))
     print(markdown(report))
     return 0
 

@@ -22,7 +22,6 @@ first). The node is wiring only; what it does with a message is :class:`.control
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 
@@ -216,9 +215,9 @@ class PlannerNode(Node):
 
     def destroy_node(self):
         if self.p.get("result_path"):
-            from ..checkpoint import write_text_atomic
+            from .. import files
             try:
-                write_text_atomic(self.p["result_path"], json.dumps(self.result()))
+                files.write_json(self.p["result_path"], self.result(), indent=None)
             except OSError as exc:
                 print(f"planner_node: error: result_path {self.p['result_path']}: {exc}", file=sys.stderr)
         super().destroy_node()

@@ -25,7 +25,6 @@ flight from t = 0.
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 
@@ -244,8 +243,8 @@ class SimNode(Node):
 
     def write_result(self) -> None:
         if self.p["result_path"] and self.log["t"]:  # nothing flown (it never started): no result
-            from ..checkpoint import write_text_atomic
-            write_text_atomic(self.p["result_path"], json.dumps(self.result()))
+            from .. import files
+            files.write_json(self.p["result_path"], self.result(), indent=None)
 
 
 def main(argv=None) -> int:

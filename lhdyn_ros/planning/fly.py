@@ -234,18 +234,20 @@ def run(args) -> int:
     cfg = options.from_args(PlannerConfig, args)
     if opts.rate > 100.0:
         raise LhdynError(f"{opts.rate:g} Hz is above the odometry rate", "--rate", hint="use at most 100")
+    where = setup(opts)
+    reference = load_reference(opts.reference, opts.seed, opts.seconds)
     if opts.realtime:
         try:
             from .realtime import run_realtime
         except ImportError as exc:
             raise LhdynError(f"the real-time mode is not available ({exc})", "--realtime",
                              hint="fly lockstep (without --realtime)") from exc
-        return int(run_realtime(opts) or 0)
-    where = setup(opts)
-    reference = load_reference(opts.reference, opts.seed, opts.seconds)
-    planner = None if opts.controller == "se3" else make_planner(opts.controller, opts.model, where["vehicle"], cfg)
-    result = fly(reference, opts.controller, planner, where["vehicle"], where["wind"], where["noise"], opts.seed,
-                 opts.seconds, opts.rate, opts.warmup, opts.max_error)
+        result = run_realtime(opts, cfg, where, reference)
+    else:
+        planner = None if opts.controller == "se3" else make_planner(opts.controller, opts.model, where["vehicle"],
+                                                                     cfg)
+        result = fly(reference, opts.controller, planner, where["vehicle"], where["wind"], where["noise"],
+                     opts.seed, opts.seconds, opts.rate, opts.warmup, opts.max_error)
     print(line(result))
     if opts.json:
         write_json(opts.json, result)

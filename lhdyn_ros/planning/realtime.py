@@ -14,7 +14,8 @@ machine sees the commands:
   its clock once the other two subscribe to its odometry and the planner publishes commands.
 
 This process receives the forecasts (serialized, the receive time noted before any conversion) and
-matches them with the odometry send times the simulator records. Returned (and written to ``--json``): the
+matches them with the odometry send times the simulator records. Returned (``lhdyn fly`` prints its line
+and writes it to ``--json``): the
 lockstep keys (:func:`lhdyn_ros.planning.fly.summarize`: ``rmse_m``, ``max_error_m``, ``crashed``,
 ``plan_ms_p50`` / ``plan_ms_p99`` (the planner node's, per plan), ``effort_rad_s``, ...) plus
 ``nonfinite_commands`` (commands the simulator refused as non-finite or malformed, and any the planner
@@ -141,19 +142,20 @@ def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
     return proc.returncode
 
 
-def fly_realtime(opts, cfg=None, run_dir=None, env: dict | None = None, planner_params: dict | None = None) -> dict:
-    """Fly once in real time (module doc); ``run_dir`` keeps the nodes' logs and results (default: a
-    temporary directory, removed afterwards); ``planner_params``: more planner_node parameters
-    (``command_rate_hz``, ``plan_timeout_s``, ...)."""
+def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | None = None,
+                 planner_params: dict | None = None) -> dict:
+    """Fly once in real time (module doc): ``opts`` :class:`~lhdyn_ros.planning.fly.FlyOptions`, ``cfg`` the
+    planner's :class:`~lhdyn_ros.planning.mpc.PlannerConfig` (None: the defaults), ``where`` the vehicle, wind
+    and noise (:func:`lhdyn_ros.planning.fly.setup`), ``reference`` the
+    :class:`~lhdyn_ros.planning.reference.Reference` of ``opts.reference``; ``run_dir`` keeps the nodes' logs
+    and results (default: a temporary directory, removed afterwards); ``planner_params``: more planner_node
+    parameters (``command_rate_hz``, ``plan_timeout_s``, ...)."""
     from .. import resources
-    from .fly import load_reference, setup
     from .mpc import PlannerConfig
 
     cfg = cfg or PlannerConfig()
     if opts.rate > 100.0:
         raise LhdynError(f"{opts.rate:g} Hz is above the odometry rate", "--rate", hint="use at most 100")
-    where = setup(opts)
-    reference = load_reference(opts.reference, opts.seed, opts.seconds)
     seconds = reference.duration if opts.seconds is None else float(opts.seconds)
     tmp = None
     if run_dir is None:
@@ -238,19 +240,3 @@ def _combine(run_dir: Path, opts, cfg, where, reference, seconds, received) -> d
     out["nonfinite_commands"] = int(sim["commands_bad"]) + (planner["nonfinite_commands"] if planner else 0)
     out["predictor_latency_ms"] = latency(sim["odom_sent_stamp_ns"], sim["odom_sent_perf_s"], received)
     return out
-
-
-def run_realtime(opts, cfg=None) -> dict:
-    """``lhdyn fly --realtime``: :func:`fly_realtime` with ``opts`` (:class:`~lhdyn_ros.planning.fly.FlyOptions`)
-    and the planner settings ``cfg``; prints the result line and writes ``--json`` (atomically)."""
-    from .fly import line, write_json
-
-    result = fly_realtime(opts, cfg)
-    lat = result["predictor_latency_ms"]
-    text = line(result) + f", {result['nonfinite_commands']} non-finite commands"
-    if lat.get("n"):
-        text += f", predictor odometry->Path p99 {lat['p99']:.1f} ms"
-    print(text)
-    if opts.json:
-        write_json(opts.json, result)
-    return result
