@@ -13,7 +13,8 @@ One run, every phase on the same machine in the same minutes (report ratios):
 4. ``--round-trip`` (default on): the same planner on the same history planned in this process, alternately
    with its rollouts computed in-process (:class:`lhdyn_ros.planning.dynamics.EngineDynamics`) and sent as
    ``/predictor_node/candidates`` batches to the running predictor's candidate server (the answers' states
-   are the predictor's, from its own newest odometry), while the SE(3) flight feeds it odometry at 100 Hz.
+   are the predictor's, from its own newest odometry), while an SE(3) hover flight feeds it odometry at
+   100 Hz.
 
     .venv/bin/python benchmarks/bench_closed_loop_realtime.py [--reference lemniscate:1] [--seconds 8]
         [--controller learned] [--budgets 30x6x2,30x3x1,20x3x1] [--command-rates 50] [--json OUT]
@@ -125,13 +126,15 @@ def round_trip(opts, cfg, n_plans: int, run_dir: Path) -> dict:
     times = {k: [] for k in plans}
     result = {}
 
-    def flight():
-        result["flight"] = fly_realtime(FlyOptions(reference=opts.reference, controller="se3",
-                                                   seconds=opts.seconds + 30.0, model=opts.model), cfg,
-                                        run_dir=run_dir)
+    def flight():  # long enough for the start-up and the plans; the SE(3) flight feeds the predictor meanwhile
+        result["flight"] = fly_realtime(FlyOptions(reference="hover:0.3", controller="se3",
+                                                   seconds=60.0 + 0.2 * n_plans, model=opts.model), cfg,
+                                        run_dir=run_dir, predictor_params={"candidate_node": "spawn"})
     th = threading.Thread(target=flight, daemon=True)
     th.start()
-    time.sleep(25.0)  # the predictor loaded and forecasting
+    end = time.monotonic() + 180.0  # until the candidate server answers (its model loaded, odometry flowing)
+    while time.monotonic() < end and not np.all(np.isfinite(remote.rollout(rows, rows[None, -1:, state.U]))):
+        time.sleep(0.5)
     for p in plans.values():
         p.plan(rows, 0.0, ref)  # buffers built
     for i in range(n_plans):

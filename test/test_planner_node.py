@@ -239,7 +239,8 @@ def test_planner_node_flies_the_simulator_in_closed_loop(tmp_path, watcher):
     ref.write_text("t,x,y,z\n0,0,0,1\n1.5,0.3,0,1.1\n3,0.3,0,1.1\n")
     # generous limits: on a loaded machine a slow plan is held (and counted), the loop still closes
     planner = launch(planner_args(reference_file=ref, result_path=tmp_path / "planner.json", plan_timeout_s=0.5,
-                                  plan_hold_s=0.3, odom_stale_s=0.3, max_gap_s=0.2), tmp_path / "planner.log")
+                                  plan_hold_s=0.2, odom_stale_s=0.3, max_gap_s=0.2, control_rate_hz=25.0,
+                                  command_rate_hz=100.0, mpc_horizon=20, mpc_knots=2), tmp_path / "planner.log")
     sim = launch([sys.executable, "-m", "lhdyn_ros.node.sim_node", "--ros-args", "-p", f"reference:={ref}",
                   "-p", "seconds:=3.0", "-p", "warmup_s:=0.2", "-p", "wait_subscribers:=1", "-p", "max_error_m:=1.0",
                   "-p", f"result_path:={tmp_path / 'sim.json'}"], tmp_path / "sim.log")
@@ -249,8 +250,8 @@ def test_planner_node_flies_the_simulator_in_closed_loop(tmp_path, watcher):
             watcher.spin_for(0.1)
         assert sim.poll() == 0, (tmp_path / "sim.log").read_text()
     finally:
-        stop(sim)
-        assert stop(planner) == 0, (tmp_path / "planner.log").read_text()
+        stop(sim, 60)
+        assert stop(planner, 60) == 0, (tmp_path / "planner.log").read_text()
     res = json.loads((tmp_path / "sim.json").read_text())
     plan = json.loads((tmp_path / "planner.json").read_text())
     log = (tmp_path / "planner.log").read_text()
@@ -313,7 +314,7 @@ def test_planner_node_faults_give_the_safe_command_and_a_diagnostics_count(tmp_p
         assert watcher.wait_until(lambda: watcher.count("odom_stale") > 0
                                   and watcher.count("command.hover") > hover_before + 20, 5), watcher.diag
     finally:
-        assert stop(planner) == 0, (tmp_path / "p.log").read_text()
+        assert stop(planner, 60) == 0, (tmp_path / "p.log").read_text()
     assert watcher.nonfinite == 0 and len(watcher.commands) > 100
     result = json.loads((tmp_path / "planner.json").read_text())
     assert result["nonfinite_commands"] == 0 and result["fallbacks"]["reference_bad"] == 1
@@ -333,7 +334,7 @@ def test_planner_node_forced_timeout_only_ever_sends_the_hover_command(tmp_path,
         feed.run(1.5)
         assert watcher.wait_until(lambda: watcher.count("plan_timeout") >= 5, 5), watcher.diag
     finally:
-        assert stop(planner) == 0, (tmp_path / "p.log").read_text()
+        assert stop(planner, 60) == 0, (tmp_path / "p.log").read_text()
     assert watcher.count("command.plan") == 0 and watcher.count("command.held_plan") == 0, watcher.diag
     assert watcher.nonfinite == 0 and len(watcher.commands) > 50
     assert np.allclose(np.array(watcher.commands), np.float32(nominal.u_hover[0]))

@@ -53,16 +53,21 @@ def _ros_args(params: dict) -> list:
     return out
 
 
+#: predictor_node's parameters in a flight besides the model: no candidate server (nobody asks it here)
+PREDICTOR_PARAMS = {"torch_threads": 1, "candidate_node": "none"}
+
+
 def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, seconds: float,
-                  planner_params: dict | None = None) -> dict:
+                  planner_params: dict | None = None, predictor_params: dict | None = None) -> dict:
     """``{name: argv}`` of the processes of a flight (module doc); ``cfg`` the planner's
-    :class:`~lhdyn_ros.planning.mpc.PlannerConfig`; ``planner_params``: more planner_node parameters."""
+    :class:`~lhdyn_ros.planning.mpc.PlannerConfig`; ``planner_params`` / ``predictor_params``: more (or other)
+    parameters of those nodes."""
     from ..node.planner_parameters import MPC_PREFIX
 
     py = [sys.executable, "-m"]
     model = {"model_path": str(opts.model)} if opts.model else {}
     cmds = {"predictor_node": py + ["lhdyn_ros.node.predictor_node"] + _ros_args(
-        {**model, "torch_threads": 1, "trace_path": str(run_dir / "predictor_trace.npz")})}
+        {**model, **PREDICTOR_PARAMS, **(predictor_params or {})})}
     planner = opts.controller != "se3"
     if planner:
         params = {**model, "controller": opts.controller, "vehicle": where["vehicle"], "torch_threads": 1,
@@ -129,7 +134,7 @@ def latency(sent_stamps, sent_perf, received: dict) -> dict:
             "max": float(a.max()), "without_forecast": int(len(sent_stamps) - len(a))}
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
+def _stop(proc: subprocess.Popen, timeout: float = 60.0) -> int | None:
     """SIGINT (the nodes write their results on the way out), then SIGKILL after ``timeout``."""
     import signal
     if proc.poll() is None:
@@ -143,13 +148,13 @@ def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
 
 
 def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | None = None,
-                 planner_params: dict | None = None) -> dict:
+                 planner_params: dict | None = None, predictor_params: dict | None = None) -> dict:
     """Fly once in real time (module doc): ``opts`` :class:`~lhdyn_ros.planning.fly.FlyOptions`, ``cfg`` the
     planner's :class:`~lhdyn_ros.planning.mpc.PlannerConfig` (None: the defaults), ``where`` the vehicle, wind
     and noise (:func:`lhdyn_ros.planning.fly.setup`), ``reference`` the
     :class:`~lhdyn_ros.planning.reference.Reference` of ``opts.reference``; ``run_dir`` keeps the nodes' logs
-    and results (default: a temporary directory, removed afterwards); ``planner_params``: more planner_node
-    parameters (``command_rate_hz``, ``plan_timeout_s``, ...)."""
+    and results (default: a temporary directory, removed afterwards); ``planner_params`` /
+    ``predictor_params``: more planner_node / predictor_node parameters (``command_rate_hz``, ...)."""
     from .. import resources
     from .mpc import PlannerConfig
 
@@ -171,7 +176,7 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     # this process's receiver on the same loopback profile (read when its DDS participant is made)
     os.environ.update({k: env[k] for k in ("FASTRTPS_DEFAULT_PROFILES_FILE", "ROS_AUTOMATIC_DISCOVERY_RANGE",
                                            "RMW_IMPLEMENTATION")})
-    cmds = node_commands(opts, cfg, where, run_dir, reference_csv, seconds, planner_params)
+    cmds = node_commands(opts, cfg, where, run_dir, reference_csv, seconds, planner_params, predictor_params)
     procs, logs = {}, {}
     receiver = _ForecastReceiver(int(env["ROS_DOMAIN_ID"]))
     try:
