@@ -237,12 +237,13 @@ def test_planner_node_flies_the_simulator_in_closed_loop(tmp_path, watcher):
 
     ref = tmp_path / "ref.csv"
     ref.write_text("t,x,y,z\n0,0,0,1\n1.5,0.3,0,1.1\n3,0.3,0,1.1\n")
-    # generous limits: on a loaded machine a slow plan is held (and counted), the loop still closes
-    planner = launch(planner_args(reference_file=ref, result_path=tmp_path / "planner.json", plan_timeout_s=0.5,
-                                  plan_hold_s=0.2, odom_stale_s=0.3, max_gap_s=0.2, control_rate_hz=25.0,
-                                  command_rate_hz=100.0, mpc_horizon=20, mpc_knots=2), tmp_path / "planner.log")
+    # the plant in lockstep with the planner (its /clock, the planner on it): the flight does not depend on
+    # the machine's load (real time: benchmarks/bench_closed_loop_realtime.py)
+    planner = launch(planner_args(reference_file=ref, result_path=tmp_path / "planner.json", use_sim_time="true",
+                                  plan_timeout_s=10.0), tmp_path / "planner.log")
     sim = launch([sys.executable, "-m", "lhdyn_ros.node.sim_node", "--ros-args", "-p", f"reference:={ref}",
                   "-p", "seconds:=3.0", "-p", "warmup_s:=0.2", "-p", "wait_subscribers:=1", "-p", "max_error_m:=1.0",
+                  "-p", "clock:=lockstep", "-p", "wait_command_s:=5.0",
                   "-p", f"result_path:={tmp_path / 'sim.json'}"], tmp_path / "sim.log")
     try:
         end = time.monotonic() + 180
@@ -260,6 +261,7 @@ def test_planner_node_flies_the_simulator_in_closed_loop(tmp_path, watcher):
     assert res["max_error_m"] < 0.5, (res["max_error_m"], plan["fallbacks"])
     assert plan["plans_good"] > 0 and plan["commands"].get("plan", 0) > 0, plan
     assert res["commands_bad"] == 0 and plan["nonfinite_commands"] == 0
+    assert res["counts"]["command_waits_timed_out"] == 0, res["counts"]  # every step had its command
     assert watcher.nonfinite == 0 and len(watcher.commands) > 50
 
 

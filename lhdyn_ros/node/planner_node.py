@@ -99,6 +99,7 @@ class PlannerNode(Node):
         from ..planning.reference import Reference
 
         self.p = p = parameters.declare(self, planner_parameters.planner_records(), CONFIG)
+        self.sim_time = bool(self.get_parameter("use_sim_time").value)  # rclpy's own parameter
         import torch
         torch.set_num_threads(int(p["torch_threads"]))
         self.health = Health(self.get_logger(), "lhdyn_ros: planner_node", p["warn_throttle_s"])
@@ -133,6 +134,11 @@ class PlannerNode(Node):
                                f"dynamics ({getattr(dyn, 'name', '?')}), commands at {p['command_rate_hz']:g} Hz "
                                f"on {p['command_topic']}")
 
+    def _now(self) -> float:
+        """Arrival and staleness time, s: monotonic, or the node's ROS clock under ``use_sim_time`` (a
+        simulator's /clock, which pauses with it)."""
+        return self.get_clock().now().nanoseconds * 1e-9 if self.sim_time else time.monotonic()
+
     def report(self, r) -> None:
         """A :class:`Skip` or :class:`~.forecaster.Note` to the log and /diagnostics (None: nothing)."""
         if isinstance(r, Skip) or (r is not None and getattr(r, "status", False)):
@@ -141,11 +147,11 @@ class PlannerNode(Node):
             self.health.note(r.key, r.text)
 
     def on_motors(self, msg) -> None:
-        self.report(self.ctl.motors(msg, time.monotonic()))
+        self.report(self.ctl.motors(msg, self._now()))
 
     def on_odometry(self, msg: Odometry) -> None:
         self.health.count("odometry")
-        r = self.ctl.odometry(msg, time.monotonic(), self.get_clock().now().nanoseconds)
+        r = self.ctl.odometry(msg, self._now(), self.get_clock().now().nanoseconds)
         for note in ((r,) if isinstance(r, Skip) else r.notes):
             self.report(note)
 
@@ -170,7 +176,7 @@ class PlannerNode(Node):
     def on_tick(self) -> None:
         if self._tick % self.per_plan == 0 and self.ctl.inputs.odom_arrival is not None:
             self._drain()
-            r = self.ctl.replan(time.monotonic(), self.get_clock().now().nanoseconds * 1e-9)
+            r = self.ctl.replan(self._now(), self.get_clock().now().nanoseconds * 1e-9)
             if isinstance(r, Skip):
                 self.report(r)
             else:
@@ -182,7 +188,7 @@ class PlannerNode(Node):
             self.publish_command()
 
     def publish_command(self) -> None:
-        c = self.ctl.command(time.monotonic())
+        c = self.ctl.command(self._now())
         u = np.asarray(c.u, dtype=np.float64)
         if u.shape != (4,) or not np.all(np.isfinite(u)):  # never reached by construction; never published
             self.nonfinite_commands += 1

@@ -122,6 +122,11 @@ SIM_PARAMETERS = (
     Param("odom_topic", "/odom", "nav_msgs/msg/Odometry output (pose world, twist body: REP 105)"),
     Param("motor_topic", "/motor_speeds", "std_msgs/msg/Float32MultiArray output: measured motor speeds, rad/s"),
     Param("command_topic", "/motor_commands", "std_msgs/msg/Float32MultiArray input: 4 motor speeds, rad/s"),
+    Param("clock", "wall", "wall: the plant runs in real time; lockstep: one odometry period per command "
+          "(waiting wait_command_s at most), plant time on /clock for nodes with use_sim_time",
+          ("wall", "lockstep")),
+    Param("wait_command_s", 0.5, "lockstep: the longest wait for a command before the plant steps anyway "
+          "(counted)", range=(0.0, 3600.0)),
     Param("max_catchup_s", 0.05, "the most plant time integrated at once to catch up with the wall clock; "
           "further behind, the plant pauses (counted)", range=(0.0025, 10.0)),
     Param("odom_rate_hz", 100.0, "odometry and motor-speed messages per second", range=(1.0, 1000.0)),

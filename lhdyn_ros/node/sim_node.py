@@ -22,6 +22,11 @@ error passes ``max_error_m`` (or on SIGINT) it writes ``result_path`` (JSON, ato
 lockstep ``lhdyn fly``, :meth:`SimNode.result`) and exits. ``wait_subscribers``: the clock starts once the
 odometry has that many subscribers and the command topic a publisher, so the nodes that fly it see the
 flight from t = 0.
+
+``clock: lockstep`` (tests): the plant advances one odometry period per tick once a command has arrived
+since the last odometry message (at most ``wait_command_s`` of waiting; at most real-time speed), and
+``/clock`` (``rosgraph_msgs/msg/Clock``) is the plant time, so a planner with ``use_sim_time`` waits for
+the plant and the plant for the planner: the flight does not depend on the machine's load.
 """
 from __future__ import annotations
 
@@ -34,6 +39,7 @@ import rclpy.executors
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float32MultiArray
 
 from .. import quaternion as quat
@@ -93,7 +99,8 @@ class SimNode(Node):
         self.topic_cmd = None            # the newest accepted command from the topic
         self.cmd_arrival = None          # wall time (perf_counter) of the last accepted command
         self.p_start = self.plant.truth()[state.P].copy()
-        self.counts = {"commands": 0, "commands_bad": 0, "command_stale_steps": 0, "late_ticks": 0, "pauses": 0}
+        self.counts = {"commands": 0, "commands_bad": 0, "command_stale_steps": 0, "late_ticks": 0, "pauses": 0,
+                       "command_waits_timed_out": 0}
         self.paused_s = 0.0              # wall time the plant stood still because the process was starved
         self.max_command_gap_s = 0.0
         self.max_lag_s = 0.0
@@ -108,6 +115,9 @@ class SimNode(Node):
         self._odom = Odometry()
         self.pub_motor = self.create_publisher(Float32MultiArray, p["motor_topic"], _qos(p["qos_depth"]))
         self.pub_odom = self.create_publisher(Odometry, p["odom_topic"], _qos(p["qos_depth"]))
+        self.lockstep = p["clock"] == "lockstep"
+        self.pub_clock = self.create_publisher(Clock, "/clock", _qos(1)) if self.lockstep else None
+        self._fresh_command = False      # a command arrived since the last odometry message
         self.create_subscription(Float32MultiArray, p["command_topic"], self.on_command, _qos(p["qos_depth"]))
         self._wait_start = time.monotonic()
         self.timer = self.create_timer(1.0 / p["odom_rate_hz"], self.on_tick)
@@ -161,8 +171,9 @@ class SimNode(Node):
                                       throttle_duration_sec=2.0)
             return
         now = time.perf_counter()
-        if self.wall0 is not None and not self.done:
+        if self.wall0 is not None and not self.done and not self.lockstep:
             self.advance()  # the previous command up to now
+        self._fresh_command = True
         if self.cmd_arrival is not None:
             self.max_command_gap_s = max(self.max_command_gap_s, now - self.cmd_arrival)
         self.topic_cmd, self.cmd_arrival = u, now
@@ -170,17 +181,36 @@ class SimNode(Node):
             self.cmd = u
         self.counts["commands"] += 1
 
+    def _step_lockstep(self) -> bool:
+        """``clock: lockstep``: one odometry period of plant time once a command arrived after the last
+        odometry message (or ``wait_command_s`` passed; during the warm-up at once); whether it stepped."""
+        waited = time.perf_counter() - (self.sent[-1][1] if self.sent else self.wall0)
+        if self.sent and not self._warming_up() and not self._fresh_command:
+            if waited < self.p["wait_command_s"]:
+                return False
+            self.counts["command_waits_timed_out"] += 1
+        n = int(round(1.0 / (self.p["odom_rate_hz"] * PHYSICS_DT)))
+        n = min(n, int(round(self.p["seconds"] / PHYSICS_DT)) - self.steps)
+        if n > 0:
+            self.plant.step(self.cmd, n * PHYSICS_DT)
+            self.steps += n
+        return True
+
     def _warming_up(self) -> bool:
         return self.steps * PHYSICS_DT < self.p["warmup_s"] - 1e-9
 
     def on_tick(self) -> None:
         if self.done or not self._started():
             return
-        lag = time.perf_counter() - self.wall0 - self.steps * PHYSICS_DT
-        self.advance()
-        self.max_lag_s = max(self.max_lag_s, lag)
-        if lag > 2.0 / self.p["odom_rate_hz"]:
-            self.counts["late_ticks"] += 1
+        if self.lockstep:
+            if not self._step_lockstep():
+                return
+        else:
+            lag = time.perf_counter() - self.wall0 - self.steps * PHYSICS_DT
+            self.advance()
+            self.max_lag_s = max(self.max_lag_s, lag)
+            if lag > 2.0 / self.p["odom_rate_hz"]:
+                self.counts["late_ticks"] += 1
         t = self.steps * PHYSICS_DT
         row = self.plant.measure()
         if self._warming_up():  # SE(3) on this measurement until the next tick
@@ -194,6 +224,9 @@ class SimNode(Node):
         self.pub_odom.publish(odometry_of_row(row, stamp_ns, self.p["frame_id"], self.p["child_frame_id"],
                                               self._odom))
         self.sent.append((stamp_ns, time.perf_counter()))
+        if self.pub_clock is not None:  # last: a node on this clock acts once this tick's messages are in
+            self.pub_clock.publish(Clock(clock=convert.ns_to_stamp(stamp_ns)))
+        self._fresh_command = False
         truth, log = self.plant.truth(), self.log
         log["t"].append(t)
         log["p"].append(truth[state.P].copy())
