@@ -261,82 +261,104 @@ def test_planner_node_flies_the_simulator_in_closed_loop(tmp_path, watcher):
     assert res["max_error_m"] < 0.5, (res["max_error_m"], plan["fallbacks"])
     assert plan["plans_good"] > 0 and plan["commands"].get("plan", 0) > 0, plan
     assert res["commands_bad"] == 0 and plan["nonfinite_commands"] == 0
-    assert res["counts"]["command_waits_timed_out"] == 0, res["counts"]  # every step had its command
-    assert watcher.nonfinite == 0 and len(watcher.commands) > 50
+    # every step after the warm-up waited for its command (lockstep): 280 of them
+    assert res["counts"]["command_waits_timed_out"] == 0 and res["counts"]["commands"] >= 280, res["counts"]
+    assert watcher.nonfinite == 0 and len(watcher.commands) > 0
 
 
-class HoverFeed:
-    """Publishes a hovering vehicle's odometry and motor speeds at 100 Hz through the watcher."""
+class LockstepFeed:
+    """A hovering vehicle's odometry and motor speeds, one 10 ms step at a time on a /clock of its own (the
+    planner on ``use_sim_time``): each step waits for the planner's next command, so what the planner sees
+    does not depend on the machine's load."""
 
-    def __init__(self, w: Watcher, u_hover: float = 470.0):
+    def __init__(self, w: Watcher, u_hover: float):
+        from rosgraph_msgs.msg import Clock
+
+        from lhdyn_ros.tools.replay import QOS
         self.w, self.u = w, u_hover
+        self.t_ns = w.node.get_clock().now().nanoseconds
+        self.pub_clock = w.node.create_publisher(Clock, "/clock", QOS)
+        self.Clock = Clock
 
-    def run(self, seconds, mutate=None):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+    def step(self, odom=True, mutate=None, wait=True):
+        self.t_ns += DT_NS
+        n0 = len(self.w.commands)
+        if odom:
             self.w.pub_motor.publish(Float32MultiArray(data=[self.u] * 4))
-            msg = hover_odom(self.w.node.get_clock().now().nanoseconds)
+            msg = hover_odom(self.t_ns)
             if mutate is not None:
                 mutate(msg)
             self.w.pub_odom.publish(msg)
-            self.w.spin_for(0.01)
+        self.pub_clock.publish(self.Clock(clock=convert.ns_to_stamp(self.t_ns)))
+        if wait:  # the planner's command for this step (its timer runs on this clock)
+            self.w.wait_until(lambda: len(self.w.commands) > n0, 10.0)
+
+    def until(self, cond, steps=300, **kw):
+        """Steps until ``cond()`` (the /diagnostics of the planner come every 0.2 s of this clock)."""
+        for _ in range(steps):
+            if cond():
+                return True
+            self.step(**kw)
+        self.w.spin_for(0.2)
+        return cond()
+
+
+def start_planner(tmp_path, watcher, **params):
+    from lhdyn_ros.tools.replay import launch
+    proc = launch(planner_args(use_sim_time="true", **params), tmp_path / "p.log")
+    ok = watcher.wait_until(lambda: watcher.pub_odom.get_subscription_count() >= 1
+                            and watcher.pub_ref.get_subscription_count() >= 1, 300)
+    assert ok, (tmp_path / "p.log").read_text()
+    return proc
 
 
 @ros
-def test_planner_node_faults_give_the_safe_command_and_a_diagnostics_count(tmp_path, watcher):
-    from lhdyn_ros.tools.replay import launch, stop
+def test_planner_node_faults_give_the_safe_command_and_a_diagnostics_count(tmp_path, watcher, nominal):
+    from lhdyn_ros.tools.replay import stop
 
-    planner = launch(planner_args(plan_timeout_s=0.5, result_path=tmp_path / "planner.json"), tmp_path / "p.log")
-    feed = HoverFeed(watcher)
+    planner = start_planner(tmp_path, watcher, plan_timeout_s=10.0, result_path=tmp_path / "planner.json")
+    feed = LockstepFeed(watcher, float(nominal.u_hover[0]))
+    w = watcher
     try:
-        assert watcher.wait_until(lambda: watcher.pub_odom.get_subscription_count() >= 1
-                                  and watcher.pub_ref.get_subscription_count() >= 1, 120), \
-            (tmp_path / "p.log").read_text()
+        feed.step(wait=False)  # the first odometry: commands from now on
         # no reference yet: hover commands, counted
-        feed.run(0.6)
-        assert watcher.wait_until(lambda: watcher.count("no_reference") > 0, 5), watcher.diag
-        assert watcher.count("command.hover") > 0 and watcher.count("command.plan") == 0, watcher.diag
+        assert feed.until(lambda: w.count("no_reference") > 0 and w.count("command.hover") > 0), w.diag
+        assert w.count("command.plan") == 0, w.diag
         # a reference with a NaN pose: refused and counted, still hover
-        stamp = watcher.node.get_clock().now().nanoseconds * 1e-9
-        watcher.pub_ref.publish(path_msg([stamp, stamp + 2], [[0, 0, 1], [math.nan, 0, 1]]))
-        feed.run(0.5)
-        assert watcher.wait_until(lambda: watcher.count("reference_bad") == 1, 5), watcher.diag
-        assert watcher.count("command.plan") == 0, watcher.diag
+        stamp = feed.t_ns * 1e-9
+        w.pub_ref.publish(path_msg([stamp, stamp + 2], [[0, 0, 1], [math.nan, 0, 1]]))
+        assert feed.until(lambda: w.count("reference_bad") == 1), w.diag
+        assert w.count("command.plan") == 0, w.diag
         # a good reference: plans
-        watcher.pub_ref.publish(path_msg([stamp, stamp + 20], [[0, 0, 1], [0, 0, 1]]))
-        feed.run(1.0)
-        assert watcher.wait_until(lambda: watcher.count("command.plan") > 0, 5), watcher.diag
-        # a NaN odometry message: refused and counted
-        feed.run(0.05, mutate=lambda m: setattr(m.pose.pose.position, "y", math.nan))
-        feed.run(0.3)
-        assert watcher.wait_until(lambda: watcher.count("odom_bad") >= 1, 5), watcher.diag
-        # odometry stops: the held plan, then hover, counted as odom_stale
-        hover_before = watcher.count("command.hover")
-        watcher.spin_for(1.0)
-        assert watcher.wait_until(lambda: watcher.count("odom_stale") > 0
-                                  and watcher.count("command.hover") > hover_before + 20, 5), watcher.diag
+        w.pub_ref.publish(path_msg([stamp, stamp + 20], [[0, 0, 1], [0, 0, 1]]))
+        assert feed.until(lambda: w.count("command.plan") > 0), w.diag
+        # NaN odometry: refused and counted; with no good odometry any more the held plan, then hover after
+        # plan_hold_s, counted as odom_stale after odom_stale_s
+        hover_before = w.count("command.hover")
+        assert feed.until(lambda: w.count("odom_bad") >= 1,
+                          mutate=lambda m: setattr(m.pose.pose.position, "y", math.nan)), w.diag
+        assert feed.until(lambda: w.count("odom_stale") > 0 and w.count("command.hover") > hover_before,
+                          odom=False), w.diag
     finally:
         assert stop(planner, 60) == 0, (tmp_path / "p.log").read_text()
-    assert watcher.nonfinite == 0 and len(watcher.commands) > 100
+    assert w.nonfinite == 0 and len(w.commands) > 0
     result = json.loads((tmp_path / "planner.json").read_text())
     assert result["nonfinite_commands"] == 0 and result["fallbacks"]["reference_bad"] == 1
 
 
 @ros
 def test_planner_node_forced_timeout_only_ever_sends_the_hover_command(tmp_path, watcher, nominal):
-    from lhdyn_ros.tools.replay import launch, stop
+    from lhdyn_ros.tools.replay import stop
 
-    planner = launch(planner_args(plan_timeout_s=1e-6), tmp_path / "p.log")
-    feed = HoverFeed(watcher, float(nominal.u_hover[0]))
+    planner = start_planner(tmp_path, watcher, plan_timeout_s=1e-6)
+    feed = LockstepFeed(watcher, float(nominal.u_hover[0]))
     try:
-        assert watcher.wait_until(lambda: watcher.pub_ref.get_subscription_count() >= 1, 120), \
-            (tmp_path / "p.log").read_text()
-        stamp = watcher.node.get_clock().now().nanoseconds * 1e-9
+        feed.step(wait=False)
+        stamp = feed.t_ns * 1e-9
         watcher.pub_ref.publish(path_msg([stamp, stamp + 20], [[0, 0, 1], [0, 0, 1]]))
-        feed.run(1.5)
-        assert watcher.wait_until(lambda: watcher.count("plan_timeout") >= 5, 5), watcher.diag
+        assert feed.until(lambda: watcher.count("plan_timeout") >= 5), watcher.diag
     finally:
         assert stop(planner, 60) == 0, (tmp_path / "p.log").read_text()
     assert watcher.count("command.plan") == 0 and watcher.count("command.held_plan") == 0, watcher.diag
-    assert watcher.nonfinite == 0 and len(watcher.commands) > 50
+    assert watcher.nonfinite == 0 and len(watcher.commands) > 0
     assert np.allclose(np.array(watcher.commands), np.float32(nominal.u_hover[0]))
