@@ -52,6 +52,10 @@ class Case:
     kind: str = ""            # aggressive, windy, unseen shape, ... (for the bars)
 
 
+#: a case's model that stands for ``--finetuned PATH`` (a model fine-tuned on the case's vehicle); such cases
+#: are left out without it
+FINETUNED = "finetuned"
+
 #: the set the planner's settings were chosen on (seeds and shapes unlike the held-out ones)
 TUNING = (
     Case("tune-lemniscate-5-gusty", "lemniscate:5", 101, "gusty", kind="tuning"),
@@ -70,11 +74,13 @@ HELDOUT = (
     Case("circle-2-strong", "circle:2", 206, "strong", kind="windy"),
     Case("oscillation-5-noisy", "oscillation:5", 207, "gusty", noise=3.0, kind="aggressive, noisy"),
     Case("parabola-3-calm", "parabola:3", 208, "none", kind="calm"),
+    Case("large-lemniscate-3-gusty", "lemniscate:3", 209, "gusty", vehicle="large", model=FINETUNED,
+         kind="unseen vehicle, fine-tuned model"),
 )
 SETS = {"heldout": HELDOUT, "tuning": TUNING}
 
 
-def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict) -> dict:
+def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict, rate: float = 50.0) -> dict:
     """Fly ``case`` with ``controller`` unless its result file exists; returns the result."""
     from lhdyn_ros.planning import fly as flymod
     from lhdyn_ros.planning.mpc import PlannerConfig
@@ -91,7 +97,7 @@ def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict
         planner = flymod.make_planner(controller, case.model, case.vehicle, PlannerConfig(**planner_overrides))
     start = time.perf_counter()
     result = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise, case.seed,
-                        case.seconds)
+                        case.seconds, rate=rate)
     result.update({"case": case.name, "kind": case.kind, "wall_s": time.perf_counter() - start,
                    "reference_spec": case.reference})
     flymod.write_json(path, result)
@@ -157,11 +163,11 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
     if "learned" in pools and "physics" in pools:
         gain = 1.0 - pools["learned"]["rmse_m"] / pools["physics"]["rmse_m"]
         worse = [case.name for case in cases if (case.name, "learned") in table and (case.name, "physics") in table
-                 and table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"]]
-        lines += ["", f"Learned against fitted physics + observer: pooled RMSE {100 * gain:+.0f} % lower"
-                  f" ({pools['learned']['rmse_m']:.3f} m against {pools['physics']['rmse_m']:.3f} m); "
-                  f"worse on {len(worse)} of {len(cases)} references"
-                  + (f" ({', '.join(worse)})" if worse else "") + "."]
+                 and table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"] + 1e-3]
+        lines += ["", f"Learned against fitted physics + observer: pooled RMSE {100 * abs(gain):.0f} % "
+                  f"{'lower' if gain >= 0 else 'higher'} ({pools['learned']['rmse_m']:.3f} m against "
+                  f"{pools['physics']['rmse_m']:.3f} m); worse by more than 1 mm on {len(worse)} of {len(cases)} "
+                  "references" + (f" ({', '.join(worse)})" if worse else "") + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -231,10 +237,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=None, help="flight length (default: each case's; a CSV's own)")
     ap.add_argument("--seed", type=int, default=0, help="seed of --reference flights (default 0)")
     ap.add_argument("--model", default=None, help="checkpoint for physics and learned (default: the bundled one)")
+    ap.add_argument("--finetuned", default=None, metavar="MODEL.pt",
+                    help="the model fine-tuned on the unseen 'large' vehicle (its held-out case is left out without)")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list (default all four)")
     ap.add_argument("--only", default=None, help="comma list of case names to fly")
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                     help="a PlannerConfig override (repeat), e.g. horizon=60")
+    ap.add_argument("--rate", type=float, default=50.0, help="planning rate, Hz (default 50)")
     ap.add_argument("--out", required=True, help="directory of the per-flight JSON results (resumable)")
     ap.add_argument("--markdown", default=None, help="write the table here")
     ap.add_argument("--plots", default=None, metavar="PREFIX", help="write PREFIX_paths.png and PREFIX_error.png")
@@ -257,8 +266,16 @@ def main(argv=None) -> int:
                            args.seconds if args.seconds else (None if r.endswith(".csv") else 10.0), args.model,
                            kind="given") for r in args.reference)
     else:
-        cases = tuple(Case(**{**c.__dict__, "model": args.model or c.model,
-                              "seconds": args.seconds or c.seconds}) for c in SETS[args.set])
+        cases = []
+        for c in SETS[args.set]:
+            model = args.model or c.model
+            if model == FINETUNED:
+                if not args.finetuned:
+                    print(f"closed_loop: {c.name} left out (it needs --finetuned MODEL.pt)", file=sys.stderr)
+                    continue
+                model = args.finetuned
+            cases.append(Case(**{**c.__dict__, "model": model, "seconds": args.seconds or c.seconds}))
+        cases = tuple(cases)
     if args.only:
         keep = set(args.only.split(","))
         cases = tuple(c for c in cases if c.name in keep)
@@ -266,7 +283,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "planner.json").write_text(json.dumps({"overrides": overrides}, indent=1) + "\n")
-    jobs = [(case, c, out, overrides) for case in cases for c in controllers]
+    jobs = [(case, c, out, overrides, args.rate) for case in cases for c in controllers]
     if args.jobs > 1:
         with mp.get_context("fork").Pool(args.jobs) as pool:
             results = pool.map(_fly_star, jobs, chunksize=1)

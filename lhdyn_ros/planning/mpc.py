@@ -8,8 +8,9 @@ dynamics' candidate convention (control j acts over ``[t + j·dt, t + (j+1)·dt)
 The cost of a control sequence is a sum of squared residuals (:func:`residuals`), so Gauss-Newton can use it:
 per forecast step j, position and velocity error against the reference at ``t + (j+1)·dt`` (the last step
 weighted ``terminal`` times), the thrust axis against the reference's flatness thrust axis
-``normalize(a_ref + g)``, the yaw error, the body rates, and per control step the deviation from hover and
-the change from the previous control (the first one from the last measured speeds).
+``normalize(a_ref + g)`` and (``w_max_tilt`` > 0) a penalty on tilt beyond ``max_tilt``, the yaw error, the
+body rates, and per control step the deviation from hover and the change from the previous control (the
+first one from the last measured speeds). Position errors beyond ``huber`` m cost linearly.
 
 Method (``method``):
 
@@ -18,7 +19,9 @@ Method (``method``):
   ``fd_step`` rad/s (a finite-difference Jacobian of all residuals), solves the Levenberg-damped normal
   equations, clips the step to ``max_step`` and the motor limits, and tries the step at full, half and
   quarter length in one more batched call; the best one is kept if it lowers the cost (else the damping
-  grows). Warm started from the previous plan shifted by the time since it was made.
+  grows). With ``skip_line_search`` the step is taken as it is (one call per iteration; ``cost`` is then that
+  of the plan before the last step). Warm started from the previous plan shifted by the time since it was
+  made.
 - ``mppi``: model-predictive path integral control over the same knots, ``samples`` candidates per
   iteration (knot noise ``sigma`` rad/s, the previous plan and the hover plan among them), weights
   ``exp(-(cost - min) / (temperature · (median - min)))``.
@@ -46,24 +49,30 @@ class PlannerConfig:
     """The planner's settings (CLI flags and ROS parameters derive from these fields)."""
 
     method: str = option("gauss-newton", "optimiser: gauss-newton or mppi", choices=METHODS)
-    horizon: int = option(30, "planning horizon T, model steps", minimum=2)
-    knots: int = option(6, "control knots over the horizon (linear between them)", minimum=1)
+    horizon: int = option(50, "planning horizon T, model steps", minimum=2)
+    knots: int = option(8, "control knots over the horizon (linear between them)", minimum=1)
     iterations: int = option(2, "solver iterations per plan", minimum=1)
     first_iterations: int = option(6, "solver iterations of the first plan after a reset", minimum=1)
     fd_step: float = option(10.0, "finite-difference step of the Gauss-Newton Jacobian, rad/s", minimum=1e-3)
     damping: float = option(1e-2, "initial Levenberg damping (relative to the Gauss-Newton diagonal)", minimum=0.0)
     max_step: float = option(150.0, "largest change of one knot per iteration, rad/s", minimum=1.0)
+    skip_line_search: bool = option(False, "gauss-newton: take each step without trying it at 1, 1/2, 1/4 "
+                                                  "(one batched call per iteration instead of two)")
     samples: int = option(64, "mppi: candidates per iteration", minimum=2)
     sigma: float = option(40.0, "mppi: knot noise standard deviation, rad/s", minimum=0.0)
     temperature: float = option(0.1, "mppi: temperature relative to the cost spread", minimum=1e-6)
-    w_pos: float = option(6.0, "position error weight, 1/m", minimum=0.0)
+    w_pos: float = option(40.0, "position error weight, 1/m", minimum=0.0)
     w_vel: float = option(1.0, "velocity error weight, s/m", minimum=0.0)
-    w_tilt: float = option(2.0, "thrust-axis error weight (against the flatness axis)", minimum=0.0)
+    w_tilt: float = option(0.5, "thrust-axis error weight (against the flatness axis)", minimum=0.0)
     w_yaw: float = option(1.0, "yaw error weight, 1/rad", minimum=0.0)
     w_rate: float = option(0.05, "body-rate weight, s/rad", minimum=0.0)
     w_effort: float = option(1e-3, "weight on the deviation from hover speed, 1/(rad/s)", minimum=0.0)
     w_smooth: float = option(1e-2, "weight on the control change per step, 1/(rad/s)", minimum=0.0)
     terminal: float = option(3.0, "weight multiple of the last step's position and velocity", minimum=0.0)
+    max_tilt: float = option(60.0, "tilt beyond which the cost rises steeply, deg", minimum=0.0)
+    w_max_tilt: float = option(0.0, "weight on cos(max_tilt) - cos(tilt) beyond max_tilt (0: off)", minimum=0.0)
+    huber: float = option(0.25, "position error beyond which its cost grows linearly, m (0: quadratic)",
+                          minimum=0.0)
 
 
 @dataclass
@@ -110,10 +119,17 @@ def residuals(states, controls, ref: dict, u_prev, u_hover, cfg: PlannerConfig):
     K, T, _ = states.shape
     wt = np.ones((T, 1))
     wt[-1] = cfg.terminal
-    parts = [cfg.w_pos * wt * (states[..., state.P] - ref["p"]),
+    e = states[..., state.P] - ref["p"]
+    if cfg.huber > 0:  # Huber in residual form: |r|² = δ (2|e| - δ) beyond δ, so large errors pull, not jerk
+        n = np.linalg.norm(e, axis=-1, keepdims=True)
+        big = n > cfg.huber
+        e = np.where(big, e * np.sqrt(np.maximum(2.0 * n - cfg.huber, 0.0) * cfg.huber / np.maximum(n * n, 1e-12)), e)
+    parts = [cfg.w_pos * wt * e,
              cfg.w_vel * wt * (states[..., state.V] - ref["v"])]
     q = states[..., state.Q]
-    parts.append(cfg.w_tilt * (_thrust_axis(q) - ref["b3"]))
+    b3 = _thrust_axis(q)
+    parts.append(cfg.w_tilt * (b3 - ref["b3"]))
+    parts.append(cfg.w_max_tilt * np.maximum(np.cos(np.radians(cfg.max_tilt)) - b3[..., 2:3], 0.0))
     dyaw = np.angle(np.exp(1j * (_yaw(q) - ref["yaw"])))
     parts.append(cfg.w_yaw * dyaw[..., None])
     parts.append(cfg.w_rate * states[..., state.W])
@@ -279,6 +295,9 @@ class Planner:
             except np.linalg.LinAlgError:
                 step = -g / diag
             step = np.clip(step, -cfg.max_step, cfg.max_step)
+            if cfg.skip_line_search:  # real-time iteration: take the step; the next plan's rollout judges it
+                x = np.clip(x + step, lo, hi)
+                continue
             trial = np.stack([np.clip(x + a * step, lo, hi) for a in (1.0, 0.5, 0.25)])
             rt, st = self._evaluate(hist, trial.reshape(-1, cfg.knots, 4), ref, u_prev)
             rollouts += len(trial)
