@@ -86,9 +86,9 @@
     # optimiser: gauss-newton or mppi
     mpc_method: "gauss-newton"
     # planning horizon T, model steps (from 2 to 2147483647)
-    mpc_horizon: 30
+    mpc_horizon: 50
     # control knots over the horizon (linear between them) (from 1 to 2147483647)
-    mpc_knots: 6
+    mpc_knots: 8
     # solver iterations per plan (from 1 to 2147483647)
     mpc_iterations: 2
     # solver iterations of the first plan after a reset (from 1 to 2147483647)
@@ -99,6 +99,9 @@
     mpc_damping: 0.01
     # largest change of one knot per iteration, rad/s (from 1.0 to 1000000000.0)
     mpc_max_step: 150.0
+    # gauss-newton: take each step without trying it at 1, 1/2, 1/4 (one batched call per iteration
+    # instead of two)
+    mpc_skip_line_search: false
     # mppi: candidates per iteration (from 2 to 2147483647)
     mpc_samples: 64
     # mppi: knot noise standard deviation, rad/s (from 0.0 to 1000000000.0)
@@ -106,11 +109,11 @@
     # mppi: temperature relative to the cost spread (from 1e-06 to 1000000000.0)
     mpc_temperature: 0.1
     # position error weight, 1/m (from 0.0 to 1000000000.0)
-    mpc_w_pos: 6.0
+    mpc_w_pos: 40.0
     # velocity error weight, s/m (from 0.0 to 1000000000.0)
     mpc_w_vel: 1.0
     # thrust-axis error weight (against the flatness axis) (from 0.0 to 1000000000.0)
-    mpc_w_tilt: 2.0
+    mpc_w_tilt: 0.5
     # yaw error weight, 1/rad (from 0.0 to 1000000000.0)
     mpc_w_yaw: 1.0
     # body-rate weight, s/rad (from 0.0 to 1000000000.0)
@@ -121,3 +124,9 @@
     mpc_w_smooth: 0.01
     # weight multiple of the last step's position and velocity (from 0.0 to 1000000000.0)
     mpc_terminal: 3.0
+    # tilt beyond which the cost rises steeply, deg (from 0.0 to 1000000000.0)
+    mpc_max_tilt: 60.0
+    # weight on cos(max_tilt) - cos(tilt) beyond max_tilt (0: off) (from 0.0 to 1000000000.0)
+    mpc_w_max_tilt: 0.0
+    # position error beyond which its cost grows linearly, m (0: quadratic) (from 0.0 to 1000000000.0)
+    mpc_huber: 0.25

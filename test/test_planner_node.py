@@ -2,7 +2,7 @@
 command), and the real nodes in their own processes over loopback DDS: the closed loop around the simulator
 and the faults that must give the safe command, a /diagnostics count and never a non-finite command.
 
-The planner flies the nominal dynamics with a small budget (GN, 3 knots, 1 iteration) so that a plan is
+The planner flies the nominal dynamics with a small budget (GN, T = 30, 3 knots, 1 iteration) so that a plan is
 cheap on a loaded 2-core machine; time limits are generous (a slow plan is held, not discarded), so these
 tests check behaviour, not speed (speed: benchmarks/bench_closed_loop_realtime.py).
 """
@@ -27,7 +27,7 @@ from lhdyn_ros.planning.mpc import PlannerConfig
 DT_NS = 10_000_000
 T0_NS = 1_700_000_000 * 10**9
 #: the light planner of these tests, as ROS parameters
-LIGHT = {"mpc_knots": 3, "mpc_iterations": 1, "mpc_first_iterations": 2}
+LIGHT = {"mpc_horizon": 30, "mpc_knots": 3, "mpc_iterations": 1, "mpc_first_iterations": 2}
 
 
 # ------------------------------------------------------------------------------------------ parameters
