@@ -5,19 +5,20 @@ One run, every phase on the same machine in the same minutes (report ratios):
 
 1. ``baseline``: sim_node flown by RotorPy's SE(3) controller + predictor_node (no planner): the predictor's
    odometry -> Path p50/p99 without the planner (``lhdyn fly --realtime --controller se3``);
-2. one flight per planner budget (``--budgets HxKxI,...``: horizon T x knots x iterations; GN), the planner
+2. one flight per planner budget (``--budgets HxKxI[s],...``: horizon T x knots x iterations, s: no line
+   search; GN), the planner
    node on ``--controller``'s dynamics in its own process beside the predictor: plan p50/p99 against the
    control period, the predictor's p99 as a ratio to phase 1, non-finite commands, fallbacks, RMSE;
-3. ``--command-rates``: the first budget again with the commands between plans taken from the plan at
-   each rate (100 Hz: every odometry period; 50 Hz: one command per plan);
-4. ``--round-trip`` (default on): the same planner on the same history planned in this process, alternately
+3. ``--command-rates``: the ``--compare`` budget again with the commands taken from the plan at each rate
+   instead of 100 Hz (50 Hz: one command per plan);
+4. ``--round-trip`` (default on): the ``--compare`` planner on one history planned in this process, alternately
    with its rollouts computed in-process (:class:`lhdyn_ros.planning.dynamics.EngineDynamics`) and sent as
    ``/predictor_node/candidates`` batches to the running predictor's candidate server (the answers' states
    are the predictor's, from its own newest odometry), while an SE(3) hover flight feeds it odometry at
    100 Hz.
 
     .venv/bin/python benchmarks/bench_closed_loop_realtime.py [--reference lemniscate:1] [--seconds 8]
-        [--controller learned] [--budgets 30x6x2,30x3x1,20x3x1] [--command-rates 50] [--json OUT]
+        [--controller learned] [--budgets 50x8x2,30x3x1s,20x3x1s] [--command-rates 50] [--json OUT]
         [--markdown docs/results/closed_loop_realtime.md]
 
 Machine: say which (cores, load); every figure of a run is measured in that run.
@@ -47,8 +48,11 @@ KEYS = ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "plans
 
 
 def budget(spec: str) -> PlannerConfig:
-    h, k, i = (int(x) for x in spec.lower().split("x"))
-    return PlannerConfig(horizon=h, knots=k, iterations=i, first_iterations=max(i, 2))
+    """``HxKxI`` (horizon T x knots x Gauss-Newton iterations), ``s`` at the end: skip_line_search (one
+    batched call of 4·K + 1 rollouts per iteration); the rest A's defaults."""
+    skip = spec.endswith("s")
+    h, k, i = (int(x) for x in spec.lower().rstrip("s").split("x"))
+    return PlannerConfig(horizon=h, knots=k, iterations=i, first_iterations=max(i, 2), skip_line_search=skip)
 
 
 def summary(r: dict) -> dict:
@@ -170,14 +174,14 @@ def markdown(report: dict) -> str:
     for spec, s in report["budgets"].items():
         rows.append(row(f"planner T x knots x iterations {spec}, commands 100 Hz", s))
     for rate, s in report["command_rates"].items():
-        rows.append(row(f"planner {next(iter(report['budgets']))}, commands {rate} Hz", s))
+        rows.append(row(f"planner {report['compare']}, commands {rate} Hz", s))
     head = ("run", "plan p50 ms", "plan p99 ms", f"p99 within {report['period_ms']:.0f} ms", "predictor p50 ms",
             "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands", "RMSE m")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     rt = report.get("round_trip")
     if rt:
-        lines += ["", f"Plan {next(iter(report['budgets']))}, same planner and history, alternately: in-process "
+        lines += ["", f"Plan {report['compare']}, same planner and history, alternately: in-process "
                   f"p50 {rt['in_process']['p50']:.1f} / p99 {rt['in_process']['p99']:.1f} ms; through "
                   f"`/predictor_node/candidates` p50 {rt['round_trip']['p50']:.1f} / p99 "
                   f"{rt['round_trip']['p99']:.1f} ms ({rt['round_trip_lost_batches']} batches unanswered in 2 s)."]
@@ -194,7 +198,10 @@ def main():
     ap.add_argument("--controller", default="learned", choices=("learned", "physics", "nominal"))
     ap.add_argument("--model", default=None)
     ap.add_argument("--rate", type=float, default=50.0, help="planning rate, Hz")
-    ap.add_argument("--budgets", default="30x6x2,30x3x1,20x3x1", help="horizon x knots x iterations, ...")
+    ap.add_argument("--budgets", default="50x8x2,30x3x1s,20x3x1s",
+                    help="horizon x knots x iterations[s], ... (s: skip_line_search; 50x8x2: the planner's defaults)")
+    ap.add_argument("--compare", default="30x3x1s", help="the budget flown at the other command rates and "
+                    "planned in-process against the candidates round trip")
     ap.add_argument("--command-rates", default="50", help="command rates to fly the first budget with besides 100 Hz")
     ap.add_argument("--round-trip", type=int, default=100, help="plans of each kind in phase 4 (0: skip)")
     ap.add_argument("--json", default=None)
@@ -209,7 +216,7 @@ def main():
     period_ms = 1e3 / args.rate
     report = {"machine": f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f} at start",
               "reference": args.reference, "seconds": args.seconds, "controller": args.controller,
-              "rate_hz": args.rate, "period_ms": period_ms}
+              "rate_hz": args.rate, "period_ms": period_ms, "compare": args.compare}
     base_opts = dict(reference=args.reference, seconds=args.seconds, model=args.model, rate=args.rate)
 
     t0 = time.time()
@@ -238,13 +245,13 @@ def main():
         report["budgets"][spec] = one(f"budget_{spec}", budget(spec))
     report["command_rates"] = {}
     for rate in [float(x) for x in args.command_rates.split(",") if x]:
-        report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{budgets[0]}", budget(budgets[0]),
+        report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{args.compare}", budget(args.compare),
                                                    {"command_rate_hz": rate})
     if args.round_trip:
-        rt = round_trip(argparse.Namespace(**base_opts, controller=args.controller), budget(budgets[0]),
+        rt = round_trip(argparse.Namespace(**base_opts, controller=args.controller), budget(args.compare),
                         args.round_trip, keep / "round_trip")
         report["round_trip"] = rt
-        print(f"plan {budgets[0]} in-process p50 {rt['in_process']['p50']:.1f} p99 {rt['in_process']['p99']:.1f} ms; "
+        print(f"plan {args.compare} in-process p50 {rt['in_process']['p50']:.1f} p99 {rt['in_process']['p99']:.1f} ms; "
               f"through /predictor_node/candidates p50 {rt['round_trip']['p50']:.1f} p99 {rt['round_trip']['p99']:.1f}"
               f" ms ({rt['round_trip_lost_batches']} batches unanswered)", flush=True)
     report["wall_s"] = time.time() - t0
