@@ -18,7 +18,9 @@ round trip), and ``command_rate_hz`` (100) times a second it publishes:
 
 Parameters: :mod:`.planner_parameters` (read-only; the planner's own options are ``mpc_<field>`` of
 :class:`~lhdyn_ros.planning.mpc.PlannerConfig`; ``config/planner.yaml`` is generated from them and loaded
-first). The node is wiring only; what it does with a message is :class:`.controller.Controller`'s.
+first). With ``use_sim_time`` every time it keeps (arrivals, staleness, timers) is the ``/clock`` (sim_node's
+``clock: lockstep``). The node is wiring only; what it does with a message is
+:class:`.controller.Controller`'s.
 """
 from __future__ import annotations
 
