@@ -362,3 +362,22 @@ def test_planner_node_forced_timeout_only_ever_sends_the_hover_command(tmp_path,
     assert watcher.count("command.plan") == 0 and watcher.count("command.held_plan") == 0, watcher.diag
     assert watcher.nonfinite == 0 and len(watcher.commands) > 0
     assert np.allclose(np.array(watcher.commands), np.float32(nominal.u_hover[0]))
+
+
+@ros
+def test_lhdyn_fly_realtime_runs_predictor_planner_and_simulator_and_writes_the_result(tmp_path):
+    import subprocess
+
+    out = tmp_path / "out.json"
+    proc = subprocess.run([sys.executable, "-m", "lhdyn_ros.cli", "fly", "--realtime", "--reference", "hover:0.2",
+                           "--controller", "nominal", "--seconds", "2", "--horizon", "30", "--knots", "3",
+                           "--iterations", "1", "--json", str(out)], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    r = json.loads(out.read_text())
+    for key in ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "nonfinite_commands", "fallbacks",
+                "predictor_latency_ms", "effort_rad_s", "t", "p", "p_ref"):
+        assert key in r, key
+    assert r["mode"] == "realtime" and r["controller"] == "nominal" and r["planner"]["knots"] == 3
+    assert r["nonfinite_commands"] == 0 and r["plans"] > 0
+    assert r["predictor_latency_ms"]["n"] > 0  # the predictor forecast the flight's odometry, as received here
+    assert "nominal on hover:0.2" in proc.stdout

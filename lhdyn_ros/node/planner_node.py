@@ -119,6 +119,7 @@ class PlannerNode(Node):
         self.per_plan = max(1, int(round(p["command_rate_hz"] / p["control_rate_hz"])))
         self._tick = 0
         self._sources: dict[str, int] = {}
+        self._at_odometry = ({}, {})     # (counts, command sources) when the newest odometry was accepted
         self.nonfinite_commands = 0
         self.pub_cmd = self.create_publisher(Float32MultiArray, p["command_topic"], _qos(p["qos_depth"]))
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
@@ -156,6 +157,8 @@ class PlannerNode(Node):
         r = self.ctl.odometry(msg, self._now(), self.get_clock().now().nanoseconds)
         for note in ((r,) if isinstance(r, Skip) else r.notes):
             self.report(note)
+        if not isinstance(r, Skip):  # the counts as of the newest odometry: the result's, not the silence after
+            self._at_odometry = (dict(self.health.counts), dict(self._sources))
 
     def on_reference(self, msg: Path) -> None:
         r = self.ctl.reference_msg(msg)
@@ -204,18 +207,23 @@ class PlannerNode(Node):
         self.pub_diag.publish(self.health.diagnostics(self.get_clock().now().to_msg()))
 
     def result(self) -> dict:
-        """Plan times, command counts and fallbacks of the run (``result_path``)."""
+        """Plan times, command counts and fallbacks of the run (``result_path``): counts as of the newest
+        odometry message (``after_last_odometry``: all of them, the time after it included)."""
         ms = np.asarray(self.ctl.plan_ms, dtype=float)
 
         def pct(q):
             return float(np.percentile(ms, q)) if len(ms) else None
-        fallbacks = {k: v for k, v in self.health.counts.items()
-                     if k not in ("odometry", "plans", "references") and not k.startswith("command.")}
+        counts, sources = self._at_odometry  # up to the newest odometry: not the silence after a flight ended
+
+        def causes(c):
+            return {k: v for k, v in c.items()
+                    if k not in ("odometry", "plans", "references") and not k.startswith("command.")}
         return {"controller": self.p["controller"], "plan_ms_p50": pct(50), "plan_ms_p99": pct(99),
                 "plan_ms_max": float(ms.max()) if len(ms) else None, "plans": int(len(ms)),
-                "plans_good": self.health.counts.get("plans", 0), "commands": dict(self._sources),
-                "fallback_commands": self._sources.get("held_plan", 0) + self._sources.get("hover", 0),
-                "fallbacks": fallbacks, "nonfinite_commands": self.nonfinite_commands,
+                "plans_good": counts.get("plans", 0), "commands": sources,
+                "fallback_commands": sources.get("held_plan", 0) + sources.get("hover", 0),
+                "fallbacks": causes(counts), "nonfinite_commands": self.nonfinite_commands,
+                "after_last_odometry": {"fallbacks": causes(self.health.counts), "commands": dict(self._sources)},
                 "control_rate_hz": self.p["command_rate_hz"] / self.per_plan,
                 "command_rate_hz": self.p["command_rate_hz"],
                 "config": {k: v for k, v in self.p.items() if k.startswith(planner_parameters.MPC_PREFIX)},

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -58,7 +59,8 @@ PREDICTOR_PARAMS = {"torch_threads": 1, "candidate_node": "none"}
 
 
 def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, seconds: float,
-                  planner_params: dict | None = None, predictor_params: dict | None = None) -> dict:
+                  planner_params: dict | None = None, predictor_params: dict | None = None,
+                  sim_params: dict | None = None) -> dict:
     """``{name: argv}`` of the processes of a flight (module doc); ``cfg`` the planner's
     :class:`~lhdyn_ros.planning.mpc.PlannerConfig`; ``planner_params`` / ``predictor_params``: more (or other)
     parameters of those nodes."""
@@ -81,7 +83,7 @@ def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, se
         "seed": int(opts.seed), "reference": str(opts.reference), "reference_seed": int(opts.seed),
         "seconds": float(seconds), "warmup_s": float(seconds if not planner else opts.warmup),
         "max_error_m": float(opts.max_error), "wait_subscribers": 2 if planner else 1,
-        "start_timeout_s": START_TIMEOUT_S, "result_path": str(run_dir / "sim.json")})
+        "start_timeout_s": START_TIMEOUT_S, "result_path": str(run_dir / "sim.json"), **(sim_params or {})})
     return cmds
 
 
@@ -134,11 +136,12 @@ def latency(sent_stamps, sent_perf, received: dict) -> dict:
             "max": float(a.max()), "without_forecast": int(len(sent_stamps) - len(a))}
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 60.0) -> int | None:
-    """SIGINT (the nodes write their results on the way out), then SIGKILL after ``timeout``."""
-    import signal
+def _stop(proc: subprocess.Popen, timeout: float = 60.0, signalled: bool = False) -> int | None:
+    """SIGINT (unless ``signalled`` already: a second one could cut short the result the node writes on the
+    way out), then SIGKILL after ``timeout``."""
     if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
+        if not signalled:
+            proc.send_signal(signal.SIGINT)
         try:
             proc.wait(timeout)
         except subprocess.TimeoutExpired:
@@ -148,13 +151,16 @@ def _stop(proc: subprocess.Popen, timeout: float = 60.0) -> int | None:
 
 
 def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | None = None,
-                 planner_params: dict | None = None, predictor_params: dict | None = None) -> dict:
+                 planner_params: dict | None = None, predictor_params: dict | None = None,
+                 sim_params: dict | None = None) -> dict:
     """Fly once in real time (module doc): ``opts`` :class:`~lhdyn_ros.planning.fly.FlyOptions`, ``cfg`` the
     planner's :class:`~lhdyn_ros.planning.mpc.PlannerConfig` (None: the defaults), ``where`` the vehicle, wind
     and noise (:func:`lhdyn_ros.planning.fly.setup`), ``reference`` the
     :class:`~lhdyn_ros.planning.reference.Reference` of ``opts.reference``; ``run_dir`` keeps the nodes' logs
     and results (default: a temporary directory, removed afterwards); ``planner_params`` /
-    ``predictor_params``: more planner_node / predictor_node parameters (``command_rate_hz``, ...)."""
+    ``predictor_params`` / ``sim_params``: more parameters of those nodes (``command_rate_hz``, ...;
+    ``sim_params={"clock": "lockstep"}`` with ``planner_params={"use_sim_time": True}``: the same nodes
+    in lockstep, independent of the machine's load)."""
     from .. import resources
     from .mpc import PlannerConfig
 
@@ -176,8 +182,9 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     # this process's receiver on the same loopback profile (read when its DDS participant is made)
     os.environ.update({k: env[k] for k in ("FASTRTPS_DEFAULT_PROFILES_FILE", "ROS_AUTOMATIC_DISCOVERY_RANGE",
                                            "RMW_IMPLEMENTATION")})
-    cmds = node_commands(opts, cfg, where, run_dir, reference_csv, seconds, planner_params, predictor_params)
-    procs, logs = {}, {}
+    cmds = node_commands(opts, cfg, where, run_dir, reference_csv, seconds, planner_params, predictor_params,
+                         sim_params)
+    procs, logs, signalled = {}, {}, set()
     receiver = _ForecastReceiver(int(env["ROS_DOMAIN_ID"]))
     try:
         for name, argv in cmds.items():
@@ -191,6 +198,9 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
             if dead:
                 raise LhdynError(f"{dead[0]} exited with code {procs[dead[0]].returncode}: "
                                  f"{_tail(run_dir / f'{dead[0]}.log')}", "--realtime")
+        if "planner_node" in procs:  # at once: its counts stop with the odometry
+            procs["planner_node"].send_signal(signal.SIGINT)
+            signalled.add("planner_node")
         receiver.spin_for(0.3)  # the last forecasts
         if sim.poll() is None:
             raise LhdynError(f"the flight did not end within {deadline:.0f} s: {_tail(run_dir / 'sim_node.log')}",
@@ -200,7 +210,7 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
                              "--realtime")
     finally:
         for name, proc in procs.items():
-            _stop(proc)
+            _stop(proc, signalled=name in signalled)
         for f in logs.values():
             f.close()
         receiver.close()
