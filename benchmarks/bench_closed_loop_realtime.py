@@ -11,7 +11,9 @@ One run, every phase on the same machine in the same minutes (report ratios):
    control period, the predictor's p99 as a ratio to phase 1, non-finite commands, fallbacks, RMSE;
 3. ``--command-rates``: the ``--compare`` budget again with the commands taken from the plan at each rate
    instead of 100 Hz (50 Hz: one command per plan);
-4. ``--round-trip`` (default on): the ``--compare`` planner on one history planned in this process, alternately
+4. ``--lockstep`` (default on): the ``--compare`` budget through the same three nodes with the plant in
+   lockstep with the planner (what they fly when the CPU is not what limits them);
+5. ``--round-trip`` (default on): the ``--compare`` planner on one history planned in this process, alternately
    with its rollouts computed in-process (:class:`lhdyn_ros.planning.dynamics.EngineDynamics`) and sent as
    ``/predictor_node/candidates`` batches to the running predictor's candidate server (the answers' states
    are the predictor's, from its own newest odometry), while an SE(3) hover flight feeds it odometry at
@@ -179,6 +181,12 @@ def markdown(report: dict) -> str:
             "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands", "RMSE m")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
+    ls = report.get("lockstep")
+    if ls:
+        lines += ["", "The same nodes in lockstep (the plant waits for each command; sim_node `clock: lockstep`, "
+                  f"the planner on its /clock), planner {report['compare']}: RMSE {ls['rmse_m']:.4f} m, max "
+                  f"{ls['max_error_m']:.3f} m, crashed {ls['crashed']}, non-finite commands {ls['nonfinite_commands']}, "
+                  f"plan p50 {ls['plan_ms_p50']:.1f} / p99 {ls['plan_ms_p99']:.1f} ms of wall time."]
     rt = report.get("round_trip")
     if rt:
         lines += ["", f"Plan {report['compare']}, same planner and history, alternately: in-process "
@@ -204,6 +212,8 @@ def main():
                     "planned in-process against the candidates round trip")
     ap.add_argument("--command-rates", default="50", help="command rates to fly the first budget with besides 100 Hz")
     ap.add_argument("--round-trip", type=int, default=100, help="plans of each kind in phase 4 (0: skip)")
+    ap.add_argument("--lockstep", type=int, default=1, help="fly the --compare budget through the same nodes in "
+                    "lockstep too (sim_node clock: lockstep, planner on use_sim_time; 0: skip)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None, help="write the table here (docs/results/closed_loop_realtime.md)")
     ap.add_argument("--keep", default="/tmp/lhdyn_bench_closed_loop_realtime", help="the nodes' logs and results")
@@ -247,6 +257,14 @@ def main():
     for rate in [float(x) for x in args.command_rates.split(",") if x]:
         report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{args.compare}", budget(args.compare),
                                                    {"command_rate_hz": rate})
+    if args.lockstep:  # the same nodes, the plant waiting for each command: what they fly given the CPU
+        r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), budget(args.compare),
+                         run_dir=keep / "lockstep", sim_params={"clock": "lockstep", "wait_command_s": 5.0},
+                         planner_params={"use_sim_time": True, "plan_timeout_s": 10.0})
+        report["lockstep"] = {k: r[k] for k in KEYS} | {
+            "fallback_reasons": r["fallback_reasons"], "command_waits_timed_out": r["counts"]["command_waits_timed_out"]}
+        print(f"lockstep {args.compare} through the same nodes: RMSE {r['rmse_m']:.4f} m, max "
+              f"{r['max_error_m']:.3f} m, crashed {r['crashed']}, non-finite commands {r['nonfinite_commands']}", flush=True)
     if args.round_trip:
         rt = round_trip(argparse.Namespace(**base_opts, controller=args.controller), budget(args.compare),
                         args.round_trip, keep / "round_trip")
