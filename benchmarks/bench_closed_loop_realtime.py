@@ -185,8 +185,8 @@ def markdown(report: dict) -> str:
     if ls:
         lines += ["", "The same nodes in lockstep (the plant waits for each command; sim_node `clock: lockstep`, "
                   f"the planner on its /clock), planner {report['compare']}: RMSE {ls['rmse_m']:.4f} m, max "
-                  f"{ls['max_error_m']:.3f} m, crashed {ls['crashed']}, non-finite commands {ls['nonfinite_commands']}, "
-                  f"plan p50 {ls['plan_ms_p50']:.1f} / p99 {ls['plan_ms_p99']:.1f} ms of wall time."]
+                  f"{ls['max_error_m']:.3f} m, crashed {ls['crashed']}, non-finite commands "
+                  f"{ls['nonfinite_commands']}, plan p50 {ls['plan_ms_p50']:.1f} / p99 {ls['plan_ms_p99']:.1f} ms of wall time."]
     rt = report.get("round_trip")
     if rt:
         lines += ["", f"Plan {report['compare']}, same planner and history, alternately: in-process "
@@ -262,9 +262,11 @@ def main():
                          run_dir=keep / "lockstep", sim_params={"clock": "lockstep", "wait_command_s": 5.0},
                          planner_params={"use_sim_time": True, "plan_timeout_s": 10.0})
         report["lockstep"] = {k: r[k] for k in KEYS} | {
-            "fallback_reasons": r["fallback_reasons"], "command_waits_timed_out": r["counts"]["command_waits_timed_out"]}
+            "fallback_reasons": r["fallback_reasons"],
+            "command_waits_timed_out": r["counts"]["command_waits_timed_out"]}
         print(f"lockstep {args.compare} through the same nodes: RMSE {r['rmse_m']:.4f} m, max "
-              f"{r['max_error_m']:.3f} m, crashed {r['crashed']}, non-finite commands {r['nonfinite_commands']}", flush=True)
+              f"{r['max_error_m']:.3f} m, crashed {r['crashed']}, non-finite commands {r['nonfinite_commands']}",
+              flush=True)
     if args.round_trip:
         rt = round_trip(argparse.Namespace(**base_opts, controller=args.controller), budget(args.compare),
                         args.round_trip, keep / "round_trip")
