@@ -186,7 +186,8 @@ def markdown(report: dict) -> str:
         lines += ["", "The same nodes in lockstep (the plant waits for each command; sim_node `clock: lockstep`, "
                   f"the planner on its /clock), planner {report['compare']}: RMSE {ls['rmse_m']:.4f} m, max "
                   f"{ls['max_error_m']:.3f} m, crashed {ls['crashed']}, non-finite commands "
-                  f"{ls['nonfinite_commands']}, plan p50 {ls['plan_ms_p50']:.1f} / p99 {ls['plan_ms_p99']:.1f} ms of wall time."]
+                  f"{ls['nonfinite_commands']}, plan p50 {ls['plan_ms_p50']:.1f} / p99 {ls['plan_ms_p99']:.1f} ms "
+                  "of wall time."]
     rt = report.get("round_trip")
     if rt:
         lines += ["", f"Plan {report['compare']}, same planner and history, alternately: in-process "
