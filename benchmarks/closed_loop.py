@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -145,12 +144,18 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
         if case.vehicle != "hummingbird":
             cond += f", {case.vehicle}"
         lines.append(f"| {case.name} ({case.reference}) | {cond} | " + " | ".join(cells) + " |")
+    # pooled over the references every controller flew to the end: a crash cuts a flight short, and its
+    # few samples would weigh less than a whole flight's
+    common = [case for case in cases if all((case.name, c) in table and not table[(case.name, c)]["crashed"]
+                                            for c in controllers)]
     pools = {}
     for c in controllers:
-        rs = [table[(case.name, c)] for case in cases if (case.name, c) in table]
+        rs = [table[(case.name, c)] for case in common]
         if rs:
             pools[c] = pooled(rs)
-    lines.append("| **pooled RMSE / max error** | | " + " | ".join(
+            pools[c]["crashes"] = sum(table[(case.name, c)]["crashed"] for case in cases if (case.name, c) in table)
+    lines.append(f"| **pooled RMSE / max error** ({len(common)} of {len(cases)} references: those no controller "
+                 "crashed on) | | " + " | ".join(
         f"**{pools[c]['rmse_m']:.3f}** / {pools[c]['max_error_m']:.2f}" if c in pools else ""
         for c in controllers) + " |")
     lines.append("| crashes | | " + " | ".join(str(pools[c]["crashes"]) if c in pools else ""
@@ -163,11 +168,13 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
     if "learned" in pools and "physics" in pools:
         gain = 1.0 - pools["learned"]["rmse_m"] / pools["physics"]["rmse_m"]
         worse = [case.name for case in cases if (case.name, "learned") in table and (case.name, "physics") in table
-                 and table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"] + 1e-3]
+                 and (table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"] + 1e-3
+                      or table[(case.name, "learned")]["crashed"] > table[(case.name, "physics")]["crashed"])]
         lines += ["", f"Learned against fitted physics + observer: pooled RMSE {100 * abs(gain):.0f} % "
                   f"{'lower' if gain >= 0 else 'higher'} ({pools['learned']['rmse_m']:.3f} m against "
-                  f"{pools['physics']['rmse_m']:.3f} m); worse by more than 1 mm on {len(worse)} of {len(cases)} "
-                  "references" + (f" ({', '.join(worse)})" if worse else "") + "."]
+                  f"{pools['physics']['rmse_m']:.3f} m, pooled as above); worse by more than 1 mm, or crashed where it "
+                  f"did not, on {len(worse)} of {len(cases)} references"
+                  + (f" ({', '.join(worse)})" if worse else "") + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -218,14 +225,6 @@ def plots(cases, table: dict, controllers, prefix: str) -> list:
     return written
 
 
-def _write_atomic(path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--set", choices=tuple(SETS), default="heldout", help="which references (default heldout)")
@@ -250,6 +249,7 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
     args = ap.parse_args(argv)
 
+    from lhdyn_ros import files
     from lhdyn_ros.planning.mpc import PlannerConfig
 
     overrides = {}
@@ -296,7 +296,7 @@ def main(argv=None) -> int:
     text = markdown(cases, table, controllers, title)
     print(text)
     if args.markdown:
-        _write_atomic(args.markdown, text)
+        files.write_text(args.markdown, text)
     if args.plots:
         for p in plots(cases, table, controllers, args.plots):
             print("wrote", p)
