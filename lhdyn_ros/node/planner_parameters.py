@@ -127,8 +127,9 @@ SIM_PARAMETERS = (
           ("wall", "lockstep")),
     Param("wait_command_s", 0.5, "lockstep: the longest wait for a command before the plant steps anyway "
           "(counted)", range=(0.0, 3600.0)),
-    Param("max_catchup_s", 0.05, "the most plant time integrated at once to catch up with the wall clock; "
-          "further behind, the plant pauses (counted)", range=(0.0025, 10.0)),
+    Param("max_catchup_s", 0.03, "the most plant time integrated at once to catch up with the wall clock; "
+          "further behind, the plant pauses (counted). Below the nodes' max_gap_s (0.05 s), so that the odometry "
+          "stamps of a late tick still make a history window", range=(0.0025, 10.0)),
     Param("odom_rate_hz", 100.0, "odometry and motor-speed messages per second", range=(1.0, 1000.0)),
     Param("frame_id", "world", "odometry header frame"),
     Param("child_frame_id", "base_link", "odometry child frame"),
