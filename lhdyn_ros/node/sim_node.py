@@ -2,10 +2,10 @@
 
 The plant integrates at 400 Hz (RK4, drag, motor lag, wind) and is advanced to the wall clock: on every
 odometry tick and before every new command, in whole 2.5 ms steps, with the command held over each. When
-the process is starved of CPU and falls more than ``max_catchup_s`` behind, the plant pauses instead of
-integrating the lost time in one go on a stale command (counted: ``pauses``, ``paused_s``; its stamps then
-lag the ROS clock by that much, which the planner's odometry-clock commands allow for). It
-publishes, ``odom_rate_hz`` (100) times a second, the noisy measurement of :meth:`Plant.measure`:
+the process is starved of CPU and the plant would run more than ``max_catchup_s`` past its last odometry
+message, it pauses instead of integrating the lost time in one go on a stale command (counted: ``pauses``,
+``paused_s``; its stamps then lag the ROS clock by that much, which the planner's odometry-clock commands
+allow for), so the odometry stamps never jump by more than that (the nodes' ``max_gap_s``). It publishes, ``odom_rate_hz`` (100) times a second, the noisy measurement of :meth:`Plant.measure`:
 
 - ``/motor_speeds`` ``std_msgs/msg/Float32MultiArray``: the 4 measured rotor speeds, rad/s (first, so a
   subscriber that holds the motor speeds at each odometry message has this tick's);
@@ -110,6 +110,7 @@ class SimNode(Node):
         self.t0_ns = None                # ROS time of plant t = 0
         self.wall0 = None                # perf_counter of plant t = 0
         self.steps = 0                   # physics steps done
+        self._published_steps = 0        # steps done at the last odometry message
         self.done = False
         self.crash_reason = ""
         self._odom = Odometry()
@@ -147,7 +148,8 @@ class SimNode(Node):
     def advance(self) -> None:
         """Integrate the plant to the wall clock, in whole physics steps, with the held command."""
         target = int((time.perf_counter() - self.wall0) / PHYSICS_DT)
-        behind = target - self.steps - int(round(self.p["max_catchup_s"] / PHYSICS_DT))
+        # never more than max_catchup_s past the last odometry published (ticks and commands both advance it)
+        behind = target - self._published_steps - int(round(self.p["max_catchup_s"] / PHYSICS_DT))
         if behind > 0:  # starved of CPU: the world pauses rather than leaps (counted)
             self.wall0 += behind * PHYSICS_DT
             self.paused_s += behind * PHYSICS_DT
@@ -224,6 +226,7 @@ class SimNode(Node):
         self.pub_odom.publish(odometry_of_row(row, stamp_ns, self.p["frame_id"], self.p["child_frame_id"],
                                               self._odom))
         self.sent.append((stamp_ns, time.perf_counter()))
+        self._published_steps = self.steps
         if self.pub_clock is not None:  # last: a node on this clock acts once this tick's messages are in
             self.pub_clock.publish(Clock(clock=convert.ns_to_stamp(stamp_ns)))
         self._fresh_command = False
