@@ -5,7 +5,8 @@ odometry tick and before every new command, in whole 2.5 ms steps, with the comm
 the process is starved of CPU and the plant would run more than ``max_catchup_s`` past its last odometry
 message, it pauses instead of integrating the lost time in one go on a stale command (counted: ``pauses``,
 ``paused_s``; its stamps then lag the ROS clock by that much, which the planner's odometry-clock commands
-allow for), so the odometry stamps never jump by more than that (the nodes' ``max_gap_s``). It publishes, ``odom_rate_hz`` (100) times a second, the noisy measurement of :meth:`Plant.measure`:
+allow for), so the odometry stamps never jump by more than that (the nodes' ``max_gap_s``). It publishes,
+``odom_rate_hz`` (100) times a second, the noisy measurement of :meth:`Plant.measure`:
 
 - ``/motor_speeds`` ``std_msgs/msg/Float32MultiArray``: the 4 measured rotor speeds, rad/s (first, so a
   subscriber that holds the motor speeds at each odometry message has this tick's);
