@@ -1,8 +1,8 @@
 """ament_python package definition for lhdyn_ros.
 
-`pip install -e .` gives the `lhdyn` command and the `predictor_node` and `candidate_node` scripts; a
-colcon-style install (`setup.cfg` puts scripts in `lib/lhdyn_ros`) additionally registers the package in the
-ament index so that `ros2 run lhdyn_ros predictor_node` (and `candidate_node`) finds it.
+`pip install -e .` gives the `lhdyn` command and the node scripts (`predictor_node`, `candidate_node`,
+`planner_node`, `sim_node`); a colcon-style install (`setup.cfg` puts scripts in `lib/lhdyn_ros`) additionally
+registers the package in the ament index so that `ros2 run lhdyn_ros predictor_node` (and the others) finds it.
 """
 from glob import glob
 
@@ -49,6 +49,8 @@ setup(
             "lhdyn = lhdyn_ros.cli:main",
             "predictor_node = lhdyn_ros.node.predictor_node:main",
             "candidate_node = lhdyn_ros.node.candidate_node:main",
+            "planner_node = lhdyn_ros.node.planner_node:main",
+            "sim_node = lhdyn_ros.node.sim_node:main",
         ],
     },
 )

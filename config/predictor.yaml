@@ -1,7 +1,6 @@
-# predictor_node and candidate_node parameters and their defaults (each node loads this file first and
-# takes the parameters it declares; [predictor_node] or [candidate_node]: only that node's; override
-# with `--ros-args -p name:=value` or your own --params-file). Generated from
-# lhdyn_ros/node/parameters.py (python -m lhdyn_ros.node.parameters > config/predictor.yaml).
+# predictor_node and candidate_node parameters and their defaults (a node loads this file first and takes the parameters it
+# declares; [name]: only that node's; override with `--ros-args -p name:=value` or your own
+# --params-file). Generated from lhdyn_ros/node/parameters.py (python -m lhdyn_ros.node.parameters > config/predictor.yaml).
 /**:
   ros__parameters:
     # checkpoint file (.pt from `lhdyn train`); empty: the bundled model

@@ -320,7 +320,7 @@ def spawn_argv(node, p: dict) -> list:
 
 def main(argv=None) -> int:
     release_large_blocks()
-    rclpy.init(args=parameters.with_default_params(sys.argv if argv is None else argv))
+    rclpy.init(args=parameters.with_params_file(sys.argv if argv is None else argv))
     node = None
     code = 0
     try:

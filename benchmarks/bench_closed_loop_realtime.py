@@ -1,0 +1,290 @@
+"""Real-time closed loop through ROS 2: planning time, the predictor's latency with and without the planner,
+non-finite commands, and where the planner's forecasts should come from.
+
+One run, every phase on the same machine in the same minutes (report ratios):
+
+1. ``baseline``: sim_node flown by RotorPy's SE(3) controller + predictor_node (no planner): the predictor's
+   odometry -> Path p50/p99 without the planner (``lhdyn fly --realtime --controller se3``);
+2. one flight per planner budget (``--budgets HxKxI[s],...``: horizon T x knots x iterations, s: no line
+   search; GN), the planner
+   node on ``--controller``'s dynamics in its own process beside the predictor: plan p50/p99 against the
+   control period, the predictor's p99 as a ratio to phase 1, non-finite commands, fallbacks, RMSE;
+3. ``--command-rates``: the ``--compare`` budget again with the commands taken from the plan at each rate
+   instead of 100 Hz (50 Hz: one command per plan);
+4. ``--lockstep`` (default on): the ``--compare`` budget through the same three nodes with the plant in
+   lockstep with the planner (what they fly when the CPU is not what limits them);
+5. ``--round-trip`` (default on): the ``--compare`` planner on one history planned in this process, alternately
+   with its rollouts computed in-process (:class:`lhdyn_ros.planning.dynamics.EngineDynamics`) and sent as
+   ``/predictor_node/candidates`` batches to the running predictor's candidate server (the answers' states
+   are the predictor's, from its own newest odometry), while an SE(3) hover flight feeds it odometry at
+   100 Hz.
+
+    .venv/bin/python benchmarks/bench_closed_loop_realtime.py [--reference lemniscate:1] [--seconds 8]
+        [--controller learned] [--budgets 50x8x2,30x3x1s,20x3x1s] [--command-rates 50] [--json OUT]
+        [--markdown docs/results/closed_loop_realtime.md]
+
+Machine: say which (cores, load); every figure of a run is measured in that run.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lhdyn_ros.planning.fly import FlyOptions, load_reference, setup
+from lhdyn_ros.planning.mpc import PlannerConfig
+from lhdyn_ros.planning.realtime import run_realtime
+
+def fly_realtime(opts, cfg=None, **kw) -> dict:
+    """One real-time flight of ``opts`` (a FlyOptions), as ``lhdyn fly --realtime`` flies it."""
+    return run_realtime(opts, cfg, setup(opts), load_reference(opts.reference, opts.seed, opts.seconds), **kw)
+
+
+KEYS = ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "plans", "fallbacks", "fallback_commands",
+        "nonfinite_commands", "effort_rad_s")
+
+
+def budget(spec: str) -> PlannerConfig:
+    """``HxKxI`` (horizon T x knots x Gauss-Newton iterations), ``s`` at the end: skip_line_search (one
+    batched call of 4·K + 1 rollouts per iteration); the rest A's defaults."""
+    skip = spec.endswith("s")
+    h, k, i = (int(x) for x in spec.lower().rstrip("s").split("x"))
+    return PlannerConfig(horizon=h, knots=k, iterations=i, first_iterations=max(i, 2), skip_line_search=skip)
+
+
+def summary(r: dict) -> dict:
+    out = {k: r.get(k) for k in KEYS}
+    out["fallback_reasons"] = r.get("fallback_reasons")
+    out["predictor_latency_ms"] = r["predictor_latency_ms"]
+    out["sim_late_ticks"] = r["counts"]["late_ticks"]
+    out["sim_max_lag_s"] = r["max_lag_s"]
+    return out
+
+
+class CandidateDynamics:
+    """A Dynamics whose rollout is a round trip through ``/predictor_node/candidates``: the controls published
+    as one batch, the answer (K, T, 13) awaited (float64). The predictor forecasts from its own history."""
+
+    def __init__(self, like, node, timeout_s: float = 2.0):
+        from std_msgs.msg import Float32MultiArray
+
+        from lhdyn_ros.tools.replay import QOS
+        self.name, self.dt, self.history = "candidates", like.dt, like.history
+        self.u_hover, self.u_min, self.u_max = like.u_hover, like.u_min, like.u_max
+        self.node, self.timeout_s = node, timeout_s
+        self.pub = node.create_publisher(Float32MultiArray, "/predictor_node/candidates", QOS)
+        node.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts", self._on_answer, QOS)
+        self.seq, self.answers, self.lost = 0, {}, 0
+        self.cond = threading.Condition()
+
+    def _on_answer(self, msg) -> None:
+        label = msg.layout.dim[0].label
+        dims = [d.size for d in msg.layout.dim]
+        with self.cond:
+            self.answers[label] = np.asarray(msg.data, dtype=np.float64).reshape(dims)
+            self.cond.notify_all()
+
+    def rollout(self, history_rows, controls):
+        from lhdyn_ros.node import convert
+        self.seq += 1
+        label = f"candidate#{self.seq}"
+        msg = convert.multiarray_out(np.asarray(controls, dtype=np.float32), [label, "step", "motor"])
+        self.pub.publish(msg)
+        end = time.monotonic() + self.timeout_s
+        with self.cond:
+            while label not in self.answers and time.monotonic() < end:
+                self.cond.wait(0.005)
+            out = self.answers.pop(label, None)
+        if out is None:
+            self.lost += 1
+            return np.full(controls.shape[:2] + (13,), np.nan)
+        return out
+
+
+def round_trip(opts, cfg, n_plans: int, run_dir: Path) -> dict:
+    """Phase 4 (module doc): in-process against candidates round-trip plan times, alternately, during an SE(3)
+    real-time flight that feeds the predictor."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from lhdyn_ros import state
+    from lhdyn_ros.planning import dynamics
+    from lhdyn_ros.planning.mpc import Planner
+    from lhdyn_ros.planning.reference import Reference
+
+    local = dynamics.make(opts.controller, opts.model)
+    rclpy.init()
+    node = rclpy.create_node("lhdyn_bench_round_trip")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    remote = CandidateDynamics(local, node)
+    rows = np.zeros((local.history, state.ROW_DIM))
+    rows[:, state.Q.start], rows[:, state.P.start + 2], rows[:, state.U] = 1.0, 1.0, local.u_hover
+    ref = Reference.from_poses(np.array([0.0, 60.0]), np.array([[0, 0, 1.0], [3, 0, 1.0]]), np.zeros(2))
+    plans = {"in_process": Planner(local, cfg), "round_trip": Planner(remote, cfg)}
+    times = {k: [] for k in plans}
+    result = {}
+
+    def flight():  # long enough for the start-up and the plans; the SE(3) flight feeds the predictor meanwhile
+        result["flight"] = fly_realtime(FlyOptions(reference="hover:0.3", controller="se3",
+                                                   seconds=60.0 + 0.2 * n_plans, model=opts.model), cfg,
+                                        run_dir=run_dir, predictor_params={"candidate_node": "spawn"})
+    th = threading.Thread(target=flight, daemon=True)
+    th.start()
+    end = time.monotonic() + 180.0  # until the candidate server answers (its model loaded, odometry flowing)
+    while time.monotonic() < end and not np.all(np.isfinite(remote.rollout(rows, rows[None, -1:, state.U]))):
+        time.sleep(0.5)
+    for p in plans.values():
+        p.plan(rows, 0.0, ref)  # buffers built
+    for i in range(n_plans):
+        for name, p in plans.items():
+            r = p.plan(rows, 0.02 * (i + 1), ref)
+            times[name].append(r.ms)
+        time.sleep(0.02)
+    th.join()
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.shutdown()
+    out = {name: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "n": len(v)}
+           for name, v in times.items()}
+    out["round_trip_lost_batches"] = remote.lost
+    out["predictor_latency_ms"] = result.get("flight", {}).get("predictor_latency_ms")
+    return out
+
+
+def markdown(report: dict) -> str:
+    """The run as a markdown table (docs/planner_node.md splices it in: scripts/update_docs_tables.py)."""
+    base = report["baseline"]["predictor_latency_ms"]
+    rows = [("SE(3) alone, no planner (baseline)", "-", "-", "-", f"{base.get('p50', float('nan')):.1f}",
+             f"{base.get('p99', float('nan')):.1f}", "1.00", "-", "-", f"{report['baseline']['rmse_m']:.3f}")]
+
+    def row(name, s):
+        lat = s["predictor_latency_ms"]
+        ratio = s["predictor_p99_ratio"]
+        return (name, f"{s['plan_ms_p50']:.1f}", f"{s['plan_ms_p99']:.1f}",
+                "yes" if s["plan_p99_within_period"] else "no", f"{lat.get('p50', float('nan')):.1f}",
+                f"{lat.get('p99', float('nan')):.1f}", "-" if ratio is None else f"{ratio:.2f}",
+                str(s["nonfinite_commands"]), str(s["fallback_commands"]),
+                f"{s['rmse_m']:.3f}" + (" (crashed)" if s["crashed"] else ""))
+    for spec, s in report["budgets"].items():
+        rows.append(row(f"planner T x knots x iterations {spec}, commands 100 Hz", s))
+    for rate, s in report["command_rates"].items():
+        rows.append(row(f"planner {report['compare']}, commands {rate} Hz", s))
+    head = ("run", "plan p50 ms", "plan p99 ms", f"p99 within {report['period_ms']:.0f} ms", "predictor p50 ms",
+            "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands", "RMSE m")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    ls = report.get("lockstep")
+    if ls:
+        lines += ["", "The same nodes in lockstep (the plant waits for each command; sim_node `clock: lockstep`, "
+                  f"the planner on its /clock), planner {report['compare']}: RMSE {ls['rmse_m']:.4f} m, max "
+                  f"{ls['max_error_m']:.3f} m, crashed {ls['crashed']}, non-finite commands "
+                  f"{ls['nonfinite_commands']}, plan p50 {ls['plan_ms_p50']:.1f} / p99 {ls['plan_ms_p99']:.1f} ms "
+                  "of wall time."]
+    rt = report.get("round_trip")
+    if rt:
+        lines += ["", f"Plan {report['compare']}, same planner and history, alternately: in-process "
+                  f"p50 {rt['in_process']['p50']:.1f} / p99 {rt['in_process']['p99']:.1f} ms; through "
+                  f"`/predictor_node/candidates` p50 {rt['round_trip']['p50']:.1f} / p99 "
+                  f"{rt['round_trip']['p99']:.1f} ms ({rt['round_trip_lost_batches']} batches unanswered in 2 s)."]
+    lines += ["", f"{report['controller']} dynamics, reference {report['reference']}, {report['seconds']:g} s per "
+              f"flight, planning at {report['rate_hz']:g} Hz; machine: {report['machine']}, load "
+              f"{report['load_at_end']:.1f} at the end."]
+    return "\n".join(lines) + "\n"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--reference", default="lemniscate:1")
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--controller", default="learned", choices=("learned", "physics", "nominal"))
+    ap.add_argument("--model", default=None)
+    ap.add_argument("--rate", type=float, default=50.0, help="planning rate, Hz")
+    ap.add_argument("--budgets", default="50x8x2,30x3x1s,20x3x1s",
+                    help="horizon x knots x iterations[s], ... (s: skip_line_search; 50x8x2: the planner's defaults)")
+    ap.add_argument("--compare", default="30x3x1s", help="the budget flown at the other command rates and "
+                    "planned in-process against the candidates round trip")
+    ap.add_argument("--command-rates", default="50", help="command rates to fly the first budget with besides 100 Hz")
+    ap.add_argument("--round-trip", type=int, default=100, help="plans of each kind in phase 4 (0: skip)")
+    ap.add_argument("--lockstep", type=int, default=1, help="fly the --compare budget through the same nodes in "
+                    "lockstep too (sim_node clock: lockstep, planner on use_sim_time; 0: skip)")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--markdown", default=None, help="write the table here (docs/results/closed_loop_realtime.md)")
+    ap.add_argument("--keep", default="/tmp/lhdyn_bench_closed_loop_realtime", help="the nodes' logs and results")
+    args = ap.parse_args()
+    from lhdyn_ros import resources
+    os.environ.update(resources.loopback_env())
+    os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 80))  # this process and every node's
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    keep = Path(args.keep)
+    period_ms = 1e3 / args.rate
+    report = {"machine": f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f} at start",
+              "reference": args.reference, "seconds": args.seconds, "controller": args.controller,
+              "rate_hz": args.rate, "period_ms": period_ms, "compare": args.compare}
+    base_opts = dict(reference=args.reference, seconds=args.seconds, model=args.model, rate=args.rate)
+
+    t0 = time.time()
+    base = fly_realtime(FlyOptions(controller="se3", **base_opts), run_dir=keep / "baseline")
+    report["baseline"] = summary(base)
+    p99_base = base["predictor_latency_ms"].get("p99")
+    print(f"baseline (SE(3), no planner): predictor odometry->Path p50 {base['predictor_latency_ms'].get('p50', 0):.1f}"
+          f" p99 {p99_base or 0:.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
+
+    def one(name, cfg, params=None):
+        r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), cfg, run_dir=keep / name,
+                         planner_params=params)
+        s = summary(r)
+        lat = r["predictor_latency_ms"]
+        s["predictor_p99_ratio"] = lat["p99"] / p99_base if lat.get("n") and p99_base else None
+        s["plan_p99_within_period"] = bool(r["plans"] and r["plan_ms_p99"] <= period_ms)
+        print(f"{name}: plan p50 {r['plan_ms_p50']:.1f} p99 {r['plan_ms_p99']:.1f} ms (period {period_ms:.0f} ms), "
+              f"predictor p99 {lat.get('p99', float('nan')):.1f} ms = {s['predictor_p99_ratio'] or float('nan'):.2f}x "
+              f"baseline, non-finite commands {r['nonfinite_commands']}, fallbacks {r['fallbacks']} "
+              f"{r['fallback_reasons']}, RMSE {r['rmse_m']:.3f} m, crashed {r['crashed']}", flush=True)
+        return s
+
+    report["budgets"] = {}
+    budgets = [b for b in args.budgets.split(",") if b]
+    for spec in budgets:
+        report["budgets"][spec] = one(f"budget_{spec}", budget(spec))
+    report["command_rates"] = {}
+    for rate in [float(x) for x in args.command_rates.split(",") if x]:
+        report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{args.compare}", budget(args.compare),
+                                                   {"command_rate_hz": rate})
+    if args.lockstep:  # the same nodes, the plant waiting for each command: what they fly given the CPU
+        r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), budget(args.compare),
+                         run_dir=keep / "lockstep", sim_params={"clock": "lockstep", "wait_command_s": 5.0},
+                         planner_params={"use_sim_time": True, "plan_timeout_s": 10.0})
+        report["lockstep"] = {k: r[k] for k in KEYS} | {
+            "fallback_reasons": r["fallback_reasons"],
+            "command_waits_timed_out": r["counts"]["command_waits_timed_out"]}
+        print(f"lockstep {args.compare} through the same nodes: RMSE {r['rmse_m']:.4f} m, max "
+              f"{r['max_error_m']:.3f} m, crashed {r['crashed']}, non-finite commands {r['nonfinite_commands']}",
+              flush=True)
+    if args.round_trip:
+        rt = round_trip(argparse.Namespace(**base_opts, controller=args.controller), budget(args.compare),
+                        args.round_trip, keep / "round_trip")
+        report["round_trip"] = rt
+        print(f"plan {args.compare} in-process p50 {rt['in_process']['p50']:.1f} p99 {rt['in_process']['p99']:.1f} ms; "
+              f"through /predictor_node/candidates p50 {rt['round_trip']['p50']:.1f} p99 {rt['round_trip']['p99']:.1f}"
+              f" ms ({rt['round_trip_lost_batches']} batches unanswered)", flush=True)
+    report["wall_s"] = time.time() - t0
+    report["load_at_end"] = os.getloadavg()[0]
+    from lhdyn_ros import files
+    if args.json:
+        files.write_json(args.json, report, indent=1)
+    if args.markdown:
+        files.write_text(args.markdown, markdown(report))
+    print(markdown(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
