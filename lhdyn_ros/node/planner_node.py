@@ -33,30 +33,18 @@ import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 
 from .. import state
 from ..errors import LhdynError
-from . import parameters, planner_parameters
+from . import convert, parameters, planner_parameters
 from .controller import Controller
 from .forecaster import Skip
 from .health import ERROR, WARN, Health
+from .predictor_node import _queued  # the executor's own take of waiting messages
 
 CONFIG = "config/planner.yaml"
-
-
-def _qos(depth, reliable: bool = True) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), durability=DurabilityPolicy.VOLATILE,
-                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT)
-
-
-def _take_waiting(sub):
-    """The next message already queued on ``sub`` (the executor's own take), or None."""
-    with sub.handle:
-        taken = sub.handle.take_message(sub.msg_type, sub.raw)
-    return None if taken is None else taken[0]
 
 
 def build_dynamics(p: dict):
@@ -121,16 +109,16 @@ class PlannerNode(Node):
         self._sources: dict[str, int] = {}
         self._at_odometry = ({}, {})     # (counts, command sources) when the newest odometry was accepted
         self.nonfinite_commands = 0
-        self.pub_cmd = self.create_publisher(Float32MultiArray, p["command_topic"], _qos(p["qos_depth"]))
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(p["qos_depth"]))
+        self.pub_cmd = self.create_publisher(Float32MultiArray, p["command_topic"], convert.qos(p["qos_depth"]))
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", convert.qos(p["qos_depth"]))
         reliable_in = p["input_reliability"] == "reliable"
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         # before odometry: the executor serves ready subscriptions in creation order, so motor speeds stay fresh
         self._motor_sub = self.create_subscription(motor_cls, p["motor_topic"], self.on_motors,
-                                                   _qos(p["qos_depth"], reliable_in))
+                                                   convert.qos(p["qos_depth"], reliable_in))
         self._odom_sub = self.create_subscription(Odometry, p["odom_topic"], self.on_odometry,
-                                                  _qos(p["odom_qos_depth"], reliable_in))
-        self.create_subscription(Path, p["reference_topic"], self.on_reference, _qos(p["qos_depth"]))
+                                                  convert.qos(p["odom_qos_depth"], reliable_in))
+        self.create_subscription(Path, p["reference_topic"], self.on_reference, convert.qos(p["qos_depth"]))
         self.create_timer(1.0 / float(p["command_rate_hz"]), self.on_tick)
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
         self.get_logger().info(f"planning at {p['command_rate_hz'] / self.per_plan:g} Hz with {p['controller']} "
@@ -169,13 +157,7 @@ class PlannerNode(Node):
     def _drain(self) -> None:
         """Messages already waiting (motor speeds first) into the history, so a plan starts from the newest."""
         for sub, callback in ((self._motor_sub, self.on_motors), (self._odom_sub, self.on_odometry)):
-            for _ in range(16):
-                try:
-                    msg = _take_waiting(sub)
-                except Exception:  # rclpy internals changed: the executor delivers them instead
-                    return
-                if msg is None:
-                    break
+            for msg in _queued(sub, 16):
                 callback(msg)
 
     def on_tick(self) -> None:

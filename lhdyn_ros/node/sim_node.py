@@ -39,7 +39,6 @@ import rclpy
 import rclpy.executors
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float32MultiArray
 
@@ -51,11 +50,6 @@ from .planner_parameters import SIM_PARAMETERS
 
 #: the plant's integration step, s (400 Hz)
 PHYSICS_DT = 1.0 / 400.0
-
-
-def _qos(depth: int) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), durability=DurabilityPolicy.VOLATILE,
-                      reliability=ReliabilityPolicy.RELIABLE)
 
 
 def odometry_of_row(row: np.ndarray, stamp_ns: int, frame_id: str, child_frame_id: str,
@@ -115,12 +109,12 @@ class SimNode(Node):
         self.done = False
         self.crash_reason = ""
         self._odom = Odometry()
-        self.pub_motor = self.create_publisher(Float32MultiArray, p["motor_topic"], _qos(p["qos_depth"]))
-        self.pub_odom = self.create_publisher(Odometry, p["odom_topic"], _qos(p["qos_depth"]))
+        self.pub_motor = self.create_publisher(Float32MultiArray, p["motor_topic"], convert.qos(p["qos_depth"]))
+        self.pub_odom = self.create_publisher(Odometry, p["odom_topic"], convert.qos(p["qos_depth"]))
         self.lockstep = p["clock"] == "lockstep"
-        self.pub_clock = self.create_publisher(Clock, "/clock", _qos(1)) if self.lockstep else None
+        self.pub_clock = self.create_publisher(Clock, "/clock", convert.qos(1)) if self.lockstep else None
         self._fresh_command = False      # a command arrived since the last odometry message
-        self.create_subscription(Float32MultiArray, p["command_topic"], self.on_command, _qos(p["qos_depth"]))
+        self.create_subscription(Float32MultiArray, p["command_topic"], self.on_command, convert.qos(p["qos_depth"]))
         self._wait_start = time.monotonic()
         self.timer = self.create_timer(1.0 / p["odom_rate_hz"], self.on_tick)
         self.get_logger().info(f"plant {p['vehicle']} wind {p['wind']} noise x{p['noise_scale']}, reference "
