@@ -5,6 +5,7 @@
 registers the package in the ament index so that `ros2 run lhdyn_ros predictor_node` (and the others) finds it.
 """
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
@@ -19,7 +20,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*")),
+        (f"share/{PACKAGE}/config", [f for f in glob("config/*") if Path(f).is_file()]),
+        (f"share/{PACKAGE}/config/references", glob("config/references/*")),
     ],
     python_requires=">=3.10",
     # ranges, so that an installed (e.g. CUDA) torch is kept; requirements.txt pins the tested versions
