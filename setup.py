@@ -19,7 +19,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*")),
+        (f"share/{PACKAGE}/config", glob("config/*.*")),
+        (f"share/{PACKAGE}/config/references", glob("config/references/*.csv")),
     ],
     python_requires=">=3.10",
     # ranges, so that an installed (e.g. CUDA) torch is kept; requirements.txt pins the tested versions
