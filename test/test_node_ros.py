@@ -89,7 +89,9 @@ def test_candidate_batch_in_one_message_out(node, ros_client):
                                          got.append, 10)
     pub = ros_client.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
     flights = load_flights([BAG], seconds=1.0)
-    ros_client.wait_for({pub: 1}, 20)
+    # candidate_node subscribes once it has loaded the model (tens of seconds on a busy machine)
+    assert ros_client.wait_for({pub: 1}, 120), log.read_text()[-2000:]
+    ros_client.spin_for(1.0)  # its reader matches this writer a little after the reverse
     ros_client.replay(flights, rate_hz=100.0)
     k = 8
     cand = np.full((k, 60, 4), flights[0].u[-1], dtype=np.float32) * np.linspace(0.9, 1.1, k)[:, None, None]
