@@ -1,7 +1,6 @@
-# predictor_node and candidate_node parameters and their defaults (each node loads this file first and
-# takes the parameters it declares; [predictor_node] or [candidate_node]: only that node's; override
-# with `--ros-args -p name:=value` or your own --params-file). Generated from
-# lhdyn_ros/node/parameters.py (python -m lhdyn_ros.node.parameters > config/predictor.yaml).
+# predictor_node and candidate_node parameters and their defaults (a node loads this file first and takes the parameters it
+# declares; [name]: only that node's; override with `--ros-args -p name:=value` or your own
+# --params-file). Generated from lhdyn_ros/node/parameters.py (python -m lhdyn_ros.node.parameters > config/predictor.yaml).
 /**:
   ros__parameters:
     # checkpoint file (.pt from `lhdyn train`); empty: the bundled model
@@ -17,7 +16,8 @@
     motor_topic: "/motor_speeds"
     # std_msgs/msg/Float32MultiArray (data, 4 values) or sensor_msgs/msg/JointState (velocity)
     motor_type: "std_msgs/msg/Float32MultiArray"
-    # units of motor speeds (and of planned controls / candidates): rad_s or rpm
+    # units of motor inputs (and of planned controls / candidates): speeds rad_s or rpm, or commands
+    # normalized (0..1), normalized_signed (-1..1) or pwm_us; a model trained on other units is refused
     motor_units: "rad_s"
     # frame of the odometry twist: body (REP 105 child frame) or world
     twist_frame: "body"

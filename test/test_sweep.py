@@ -116,6 +116,7 @@ def _check_results(out: Path, tcn_steps=6):
     return [json.loads(p.read_text()) for p in results]
 
 
+@pytest.mark.integration
 @pytest.mark.slow
 def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env):
     """kill -9 of the driver while the second trial trains; --resume runs only what was unfinished, the
@@ -178,6 +179,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.integration
 @pytest.mark.slow
 def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_env):
     port = _free_port()
@@ -199,26 +201,31 @@ def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_env):
     assert r.returncode == 0 and "Table I, parametrisation `paper`" in r.stdout
 
 
+@pytest.mark.integration
+@pytest.mark.slow
 def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
-    """A trial whose options lhdyn train refuses fails; the others finish; the report lists it."""
+    """A trial that lhdyn train refuses (windows longer than every flight) fails; the report lists it."""
     bad = STUDY.replace("exclude: [{history: 1, encoder: tcn}, {history: 20, encoder: mlp}]",
-                        "exclude: [{history: 20}]").replace("fixed: {predictor: decoupled,",
-                                                           "fixed: {predictor: decoupled, rate_prior: last,")
+                        "exclude: [{history: 20}]").replace("cases: [{history: 1, unroll: 1}",
+                                                           "cases: [{history: 1, unroll: 100000}")
     out = tmp_path / "sweep"
     r = _lhdyn(ray_env, "sweep", _study(tmp_path, bad), "--dataset", dataset, "--out", out, "--num-cpus", 2)
     assert r.returncode == 1, r.stderr[-3000:]
-    assert "[failed] paper-mlp-decoupled-H1-U1-vqwu-s0" in r.stderr and "rate_prior needs" in r.stderr
+    assert "[failed] paper-mlp-decoupled-H1-U100000-vqwu-s0" in r.stderr and "long enough" in r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["failed"]) == 2 and summary["finished"] == 0
     r = _lhdyn(ray_env, "sweep-report", out)
-    assert "Failed trials of `tiny_history`" in r.stdout and "rate_prior needs" in r.stdout
+    assert "Failed trials of `tiny_history`" in r.stdout and "long enough" in r.stdout
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("text, message", [
     ("name: x\ntable: nope\nbudgets: {cpu: {}}\n", "table must be one of"),
     ("name: x\ntable: inputs\ngrid: {colour: [1]}\nbudgets: {cpu: {}}\n", "unknown option(s) ['colour']"),
     ("name: x\ntable: inputs\nbudgets: {paper: {}}\n", "no budget 'cpu'"),
     ("name: x\ntable: inputs\n: : :\n", "not valid YAML"),
+    ("name: x\ntable: inputs\nfixed: {rate_prior: last}\nbudgets: {cpu: {}}\n", "rate_prior needs attitude_frame"),
+    ("name: x\ntable: inputs\nevaluation: {horizon: 0}\nbudgets: {cpu: {}}\n", "--horizon: must be >= 1"),
 ])
 def test_bad_study_file_gives_one_line(dataset, tmp_path, text, message):
     from lhdyn_ros import cli
@@ -229,6 +236,7 @@ def test_bad_study_file_gives_one_line(dataset, tmp_path, text, message):
     assert cli.COMMANDS["sweep"][0] == "lhdyn_ros.sweep"
 
 
+@pytest.mark.integration
 def test_resume_refuses_another_study_or_dataset(dataset, tmp_path):
     from lhdyn_ros.sweep import load_study
     study = _study(tmp_path)
@@ -262,6 +270,7 @@ def test_studies_expand_as_the_paper_tables():
     assert len(t3["trials"]) == 14 and all(t["train"]["inputs"].endswith("u") for t in t3["trials"])
 
 
+@pytest.mark.integration
 def test_other_commands_never_import_ray():
     code = ("import sys, lhdyn_ros.cli, lhdyn_ros.train, lhdyn_ros.evaluate, lhdyn_ros.engine, "
             "lhdyn_ros.sweep, lhdyn_ros.sweep_report, lhdyn_ros.node.predictor_node; "
@@ -309,6 +318,8 @@ def test_report_layouts_and_orderings(tmp_path):
               (("t1", "table1_history_unroll.yaml", t1), ("t2", "table2_predictors.yaml", t2),
                ("t3", "table3_inputs.yaml", t3))]
     text = R.report(sweeps)
+    levels = {line.split(" ")[0] for line in text.splitlines() if line.startswith("#")}
+    assert levels == {"###", "####"}  # a fragment for a document's "## Results" section, no title of its own
     row = "| table1_history_unroll | {} | {} | coupled | {} |"
     assert row.format("TCN best in every (H, U) row", "paper", "not held (dv 8/9, dq 8/9)") in text
     assert row.format("U↑: a longer multi-step loss lowers the error (each encoder and H over U 1→5→10)", "bundled",

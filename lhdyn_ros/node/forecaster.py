@@ -21,6 +21,7 @@ import numpy as np
 
 from .. import state
 from ..rollout import DEFAULT_DT
+from ..data.motors import SPEED_UNITS, MotorInput
 from ..errors import LhdynError, ModelError
 from . import convert
 from .history import NotReady, SampleRing
@@ -149,10 +150,19 @@ def load_engines(p: dict):
 
     path = p["model_path"] or default_model_path()
     engine, info = load_engine(path, mode=p["engine_mode"])
+    motor_input = MotorInput.from_dict((info.get("preprocessing") or {}).get("motors"))
+    speeds = {motor_input.units, p["motor_units"]} <= set(SPEED_UNITS)  # rpm is converted to the rad/s rows
+    if motor_input.units != p["motor_units"] and not speeds:
+        raise ModelError(f"the model takes motor inputs in {motor_input.units}, the node's motor_units is "
+                         f"{p['motor_units']}", path, hint=f"set motor_units:={motor_input.units}, or serve a "
+                                                           f"model trained on {p['motor_units']}")
     if engine.history > int(p["ring_capacity"]):
         raise ModelError(f"config history {engine.history} is longer than ring_capacity {p['ring_capacity']}",
                          path, hint="raise ring_capacity or use a model with a shorter history")
-    return engine, ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=candidate_budget(p))
+    candidates = ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=candidate_budget(p))
+    if motor_input.is_command:  # the model's thrust curve turns incoming commands into its rows
+        engine.motor_input = candidates.motor_input = motor_input
+    return engine, candidates
 
 
 def build(p: dict, candidates: bool = False) -> Forecaster:
@@ -179,19 +189,24 @@ def build(p: dict, candidates: bool = False) -> Forecaster:
 class Forecaster:
     """See the module docstring. ``p``: the node's parameter values (:mod:`.parameters`); ``engines``: the
     pair of :func:`load_engines`, or None when there is no model (``fatal`` says why): every forecast is
-    then a :class:`Skip`."""
+    then a :class:`Skip`. ``grid`` ``(H, dt)``: no engines, only the inputs and :meth:`history_rows` of that
+    grid (a planner with its own dynamics)."""
 
-    def __init__(self, p: dict, engines=None, fatal: str | None = None):
+    def __init__(self, p: dict, engines=None, fatal: str | None = None, grid: tuple | None = None):
         self.p = p
         self.engine, self.candidate_engine = engines if engines is not None else (None, None)
-        self.fatal = fatal or (None if engines is not None else "no model")
+        self.fatal = fatal or (None if engines is not None or grid is not None else "no model")
         self.dt = self.engine.dt if self.engine is not None else DEFAULT_DT  # without a model: only logged
         self.history = self.engine.history if self.engine is not None else 1
+        if grid is not None:  # inputs only (planner_node): history rows of H = grid[0] rows dt = grid[1] s apart
+            self.history, self.dt = int(grid[0]), float(grid[1])
         self.horizon = int(p["horizon"])
         self.info = {"model": p["model_path"] or default_model_path()}  # for /diagnostics
         if self.engine is not None:
             self.info["engine"] = repr(self.engine)
         self.ring = SampleRing(int(p["ring_capacity"]), float(p["reset_backwards_s"]))
+        #: motor values -> rows: the node's units, or a command model's thrust curve (set by load_engines)
+        self.motor_units = getattr(self.engine, "motor_input", None) or p["motor_units"]
         self.lock = threading.Lock()  # the ring and the motor state, between a node's threads
         self.u_last = None           # latest motor speeds (rad/s)
         self.u_arrival = None        # their arrival time
@@ -207,7 +222,7 @@ class Forecaster:
     # ---------------------------------------------------------------------------------------- inputs
     def motors(self, msg, now: float) -> Skip | None:
         try:
-            u = convert.motors_in(msg, self.p["motor_units"])
+            u = convert.motors_in(msg, self.motor_units)
         except convert.BadInput as exc:
             return Skip("motor_bad", f"{self.p['motor_topic']}: dropped motor message: {exc}")
         with self.lock:
@@ -216,7 +231,7 @@ class Forecaster:
 
     def planned_controls(self, msg, now: float) -> Skip | None:
         try:
-            plan = convert.multiarray_in(msg, (4,), self.p["motor_units"], "~/planned_controls",
+            plan = convert.multiarray_in(msg, (4,), self.motor_units, "~/planned_controls",
                                          max_lead=10 * self.horizon)
         except convert.BadInput as exc:
             return Skip("plan_bad", f"dropped planned controls: {exc}")
@@ -297,7 +312,7 @@ class Forecaster:
 
     def history_rows(self, t_end, now: float) -> np.ndarray | Skip:
         """(H, 17) rows ending at ``t_end`` (a new array) or why not."""
-        if self.engine is None:
+        if self.fatal is not None:
             return Skip("no_model", self.fatal, error=True)
         if t_end is None:
             return Skip("no_odom", f"{self.p['odom_topic']}: no odometry received yet")
@@ -381,7 +396,7 @@ class Forecaster:
         if isinstance(layout, Skip):
             return layout
         try:
-            controls = convert.multiarray_in(msg, (layout[1], 4), self.p["motor_units"], "~/candidates",
+            controls = convert.multiarray_in(msg, (layout[1], 4), self.motor_units, "~/candidates",
                                              max_lead=int(self.p["max_candidates"]))
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")

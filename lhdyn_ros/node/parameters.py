@@ -14,6 +14,7 @@ import textwrap
 from dataclasses import dataclass
 
 from ..errors import LhdynError
+from ..state import MOTOR_UNITS
 
 PREDICTOR, CANDIDATE = "predictor_node", "candidate_node"
 
@@ -49,8 +50,9 @@ PARAMETERS = (
     Param("motor_topic", "/motor_speeds", "motor speeds input"),
     Param("motor_type", MOTOR_TYPES[0], "std_msgs/msg/Float32MultiArray (data, 4 values) or "
           "sensor_msgs/msg/JointState (velocity)", MOTOR_TYPES),
-    Param("motor_units", "rad_s", "units of motor speeds (and of planned controls / candidates): rad_s or rpm",
-          ("rad_s", "rpm")),
+    Param("motor_units", "rad_s", "units of motor inputs (and of planned controls / candidates): speeds rad_s or "
+          "rpm, or commands normalized (0..1), normalized_signed (-1..1) or pwm_us; a model trained on other units "
+          "is refused", MOTOR_UNITS),
     Param("twist_frame", "body", "frame of the odometry twist: body (REP 105 child frame) or world",
           ("body", "world")),
     Param("horizon", 60, "forecast steps of the model's dt", range=(1, 1000)),
@@ -134,19 +136,19 @@ def defaults(node: str | None = None) -> dict:
     return {p.name: p.default for p in (PARAMETERS if node is None else records(node))}
 
 
-def check(values: dict) -> dict:
-    """``values`` (name -> value) checked against the records they name; :class:`LhdynError` naming the first
-    bad one."""
-    for p in PARAMETERS:
+def check(values: dict, records: tuple = PARAMETERS, config: str = "config/predictor.yaml") -> dict:
+    """``values`` (name -> value) checked against those of ``records`` they name (default: predictor_node's and
+    candidate_node's; ``config``: the file the hint names); :class:`LhdynError` naming the first bad one."""
+    for p in records:
         if p.name not in values:
             continue
         v = values[p.name]
         if type(v) is not type(p.default):
             raise LhdynError(f"{v!r} is a {type(v).__name__}, expected a {type(p.default).__name__}",
-                             f"parameter {p.name}", hint="fix config/predictor.yaml or the --ros-args -p value")
+                             f"parameter {p.name}", hint=f"fix {config} or the --ros-args -p value")
         if (p.choices and v not in p.choices) or (p.range and not p.range[0] <= v <= p.range[1]):
             raise LhdynError(f"{v!r} is not {p.constraint()}", f"parameter {p.name}",
-                             hint="fix config/predictor.yaml or the --ros-args -p value")
+                             hint=f"fix {config} or the --ros-args -p value")
     return dict(values)
 
 
@@ -165,13 +167,14 @@ def descriptor(p: Param):
     return d
 
 
-def declare(node, which: str = PREDICTOR) -> dict:
-    """Declare the parameters of ``which`` node on the rclpy ``node`` (read-only, with their descriptors) and
-    return the checked values; :class:`LhdynError` naming the first bad one (wrong type, out of range, not a
-    choice)."""
+def declare(node, which: str | tuple = PREDICTOR, config: str = "config/predictor.yaml") -> dict:
+    """Declare the parameters of ``which`` (a node name, :data:`PREDICTOR` or :data:`CANDIDATE`, or a tuple of
+    records such as the planner's) on the rclpy ``node`` (read-only, with their descriptors) and return the
+    checked values; :class:`LhdynError` naming the first bad one (wrong type, out of range, not a choice)."""
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
-    for p in records(which):
+    recs = records(which) if isinstance(which, str) else tuple(which)
+    for p in recs:
         try:
             node.declare_parameter(p.name, p.default, descriptor(p))
         except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
@@ -179,17 +182,17 @@ def declare(node, which: str = PREDICTOR) -> dict:
                     str: "a string"}[type(p.default)]
             what = "wrong type" if isinstance(exc, InvalidParameterTypeException) else "out of range"
             raise LhdynError(f"{what}: must be {kind} {p.constraint()}".rstrip(), f"parameter {p.name}",
-                             hint="fix config/predictor.yaml or the --ros-args -p value") from None
-    return check({p.name: node.get_parameter(p.name).value for p in records(which)})
+                             hint=f"fix {config} or the --ros-args -p value") from None
+    return check({p.name: node.get_parameter(p.name).value for p in recs}, recs, config)
 
 
-def with_default_params(args: list) -> list:
-    """``args`` (a node's argv) with config/predictor.yaml loaded first, so later ``--params-file`` / ``-p``
-    override it."""
+def with_params_file(args: list, name: str = "predictor.yaml") -> list:
+    """``args`` (``sys.argv``-like) with ``config/<name>`` loaded first, so later ``--params-file`` / ``-p``
+    override it; unchanged when the file is not installed (the code defaults equal the file's)."""
     from .. import resources
     try:
-        defaults = str(resources.config_file("predictor.yaml"))
-    except FileNotFoundError:  # the code defaults equal the file's
+        defaults = str(resources.config_file(name))
+    except FileNotFoundError:
         return list(args)
     return [args[0], "--ros-args", "--params-file", defaults] + list(args[1:])
 
@@ -208,16 +211,18 @@ def ros_args(values: dict, node: str) -> list:
     return [a for p in records(node) for a in ("-p", f"{p.name}:={yaml_value(values[p.name])}")]
 
 
-def yaml_text() -> str:
-    """``config/predictor.yaml``: every parameter with its default, its description as a comment."""
-    lines = ["# predictor_node and candidate_node parameters and their defaults (each node loads this file first and",
-             "# takes the parameters it declares; [predictor_node] or [candidate_node]: only that node's; override",
-             "# with `--ros-args -p name:=value` or your own --params-file). Generated from",
-             "# lhdyn_ros/node/parameters.py (python -m lhdyn_ros.node.parameters > config/predictor.yaml).",
+def yaml_text(records: tuple = PARAMETERS, node: str = "predictor_node and candidate_node",
+              module: str = "lhdyn_ros.node.parameters", config: str = "config/predictor.yaml") -> str:
+    """``config`` (default ``config/predictor.yaml``): every parameter of ``records`` with its default, its
+    description as a comment (``[name]``: a parameter only that node declares)."""
+    lines = [f"# {node} parameters and their defaults (a node loads this file first and takes the parameters it",
+             "# declares; [name]: only that node's; override with `--ros-args -p name:=value` or your own",
+             f"# --params-file). Generated from {module.replace('.', '/')}.py (python -m {module} > {config}).",
              "/**:", "  ros__parameters:"]
-    for p in PARAMETERS:
+    shared = records is PARAMETERS  # the one file predictor_node and candidate_node both read: say whose
+    for p in records:
         text = p.description + (f" ({p.constraint()})" if p.range else "")
-        text = f"[{p.nodes[0]}] {text}" if len(p.nodes) == 1 else text
+        text = f"[{p.nodes[0]}] {text}" if shared and len(p.nodes) == 1 else text
         lines += textwrap.wrap(text, 104, initial_indent="    # ", subsequent_indent="    # ")
         lines.append(f"    {p.name}: {yaml_value(p.default)}")
     return "\n".join(lines) + "\n"

@@ -44,9 +44,9 @@ from .candidate_node import Spawner, spawn_argv
 from .convert import qos as _qos
 from .forecaster import Skip, default_model_path, release_large_blocks
 from .health import ERROR, WARN, Health
-from .parameters import with_default_params
+from .parameters import with_params_file
 
-__all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks", "with_default_params"]
+__all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks", "with_params_file"]
 
 
 def _queued(sub, limit: int):
@@ -208,7 +208,7 @@ class PredictorNode(Node):
 
 def main(argv=None) -> int:
     release_large_blocks()
-    args = with_default_params(sys.argv if argv is None else argv)
+    args = with_params_file(sys.argv if argv is None else argv)
     rclpy.init(args=args)
     node = None
     code = 0
