@@ -425,7 +425,8 @@ def test_killed_candidate_node_is_started_again_and_answers_while_forecasts_go_o
         {s.name: {kv.key: kv.value for kv in s.values} for s in m.status}), 10)
     pub = client.create_publisher(Float32MultiArray, "/predictor_node/candidates", 10)
     try:
-        assert client.wait_for({client.pub_odom: 2, client.pub_motor: 2, pub: 1}, 90), log.read_text()
+        # both nodes up (candidate_node loads its model: minutes on a machine at load average 15)
+        assert client.wait_for({client.pub_odom: 2, client.pub_motor: 2, pub: 1}, 300), log.read_text()
         feeder = make_feeder(client)
         assert _wait(lambda: feeder.diag.get("candidate_node", "").startswith("running"), 30, client.spin_for)
         child = int(feeder.diag["candidate_node"].rsplit(" ", 1)[1])
