@@ -1,8 +1,8 @@
 """ament_python package definition for lhdyn_ros.
 
-`pip install -e .` gives the `lhdyn` command and the `predictor_node` script; a colcon-style install
-(`setup.cfg` puts scripts in `lib/lhdyn_ros`) additionally registers the package in the ament index so that
-`ros2 run lhdyn_ros predictor_node` finds it.
+`pip install -e .` gives the `lhdyn` command and the node scripts (`predictor_node`, `candidate_node`,
+`planner_node`, `sim_node`); a colcon-style install (`setup.cfg` puts scripts in `lib/lhdyn_ros`) additionally
+registers the package in the ament index so that `ros2 run lhdyn_ros predictor_node` (and the others) finds it.
 """
 from glob import glob
 
@@ -14,11 +14,13 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={PACKAGE: ["pretrained/*.pt", "pretrained/*.json", "pretrained/*.md"]},
+    package_data={PACKAGE: ["pretrained/*.pt", "pretrained/*.json", "pretrained/*.md", "data/msgs/README.md",
+                           "data/msgs/*/msg/*.msg", "data/msgs/*/LICENSE*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*")),
+        (f"share/{PACKAGE}/config", glob("config/*.*")),
+        (f"share/{PACKAGE}/config/references", glob("config/references/*.csv")),
     ],
     python_requires=">=3.10",
     # ranges, so that an installed (e.g. CUDA) torch is kept; requirements.txt pins the tested versions
@@ -26,6 +28,8 @@ setup(
         "torch>=2.1",
         "numpy>=1.24",
         "rosbags>=0.10",
+        "pyulog>=1.1",
+        "mcap>=1.1",
         "tqdm>=4.60",
         "matplotlib>=3.6",
     ],
@@ -45,6 +49,9 @@ setup(
         "console_scripts": [
             "lhdyn = lhdyn_ros.cli:main",
             "predictor_node = lhdyn_ros.node.predictor_node:main",
+            "candidate_node = lhdyn_ros.node.candidate_node:main",
+            "planner_node = lhdyn_ros.node.planner_node:main",
+            "sim_node = lhdyn_ros.node.sim_node:main",
         ],
     },
 )

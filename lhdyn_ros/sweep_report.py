@@ -8,13 +8,14 @@ Reads ``SWEEP/study.json``, ``SWEEP/results/*.json`` and ``SWEEP/failed/*.json``
 """
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from . import files, paper_results as P
+from . import files, options, paper_results as P
 from .errors import DataError
 
 ENC_NAME = {"mlp": "MLP", "lstm": "LSTM", "gru": "GRU", "tcn": "TCN"}
@@ -44,8 +45,15 @@ def load_sweep(path) -> dict:
     return {"dir": str(root), "study": study, "records": records, "failed": failed, "missing": missing}
 
 
-def _opt(record, name, default):
-    return record["train"].get(name, default)
+@functools.cache
+def _train_defaults() -> dict:
+    from .train import TrainConfig
+    return options.values(TrainConfig(dataset="", out=""))
+
+
+def _opt(record, name):
+    """A trial's ``lhdyn train`` option: the study's value, else the option's default."""
+    return record["train"].get(name, _train_defaults()[name])
 
 
 def _inputs_row(inputs: str) -> str:
@@ -147,16 +155,16 @@ def _ratio(get, m):
 def _header(sweep) -> list:
     st = sweep["study"]
     recs = sweep["records"]
-    lines = [f"## {st.get('description') or st['name']}", "",
+    lines = [f"### {st.get('description') or st['name']}", "",
              f"Study `{st['name']}` (`{st.get('file')}`), budget `{st['budget']}`: {len(st['trials'])} trials, "
              f"{len(recs)} finished, {len(sweep['failed'])} failed, {len(sweep['missing'])} not run. "
              f"Evaluation: {st['evaluation']['horizon']} steps on the `{st['evaluation']['split']}` flights, "
              f"windows every {st['evaluation']['stride']} steps."]
     if recs:
-        tr = recs[0]["train"]
+        first = recs[0]
         seeds = sorted({r["seed"] for r in recs})
-        lines[-1] += (f" Training: preset `{tr.get('preset', 'compact')}`, {tr.get('iterations')} iterations at batch "
-                      f"{tr.get('batch', 512)}, seeds {seeds} (mean ± std over seeds; no ± with one seed).")
+        lines[-1] += (f" Training: preset `{_opt(first, 'preset')}`, {first['train'].get('iterations')} iterations "
+                      f"at batch {_opt(first, 'batch')}, seeds {seeds} (mean ± std over seeds; no ± with one seed).")
     lines.append("")
     return lines
 
@@ -175,11 +183,11 @@ def section_history_unroll(sweep, orderings: list) -> list:
     lines = _header(sweep)
     lines.append("Cells: ours, mean ± std; in parentheses the paper's PI-TCN / NeuroBEM value. "
                  "δv [m²/s²], δq [rad].")
-    keyfn = lambda r: (_opt(r, "encoder", "tcn"), _opt(r, "history", 20), _opt(r, "unroll", 10))  # noqa: E731
+    keyfn = lambda r: (_opt(r, "encoder"), _opt(r, "history"), _opt(r, "unroll"))  # noqa: E731
     for param in _params(sweep):
         for prot in _protocols(sweep):
             stats = {m: _group(recs, param, prot, keyfn, m) for m in ("dv", "dq")}
-            lines += ["", f"### Table I, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
+            lines += ["", f"#### Table I, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
                       "| H | U | " + " | ".join(f"{ENC_NAME[e]} δv | {ENC_NAME[e]} δq" for e in P.ENCODERS) + " |",
                       "|---|---|" + "---|" * 8]
             for h, u in P.TABLE1_ROWS:
@@ -218,11 +226,11 @@ def section_predictors(sweep, orderings: list) -> list:
     lines = _header(sweep)
     lines.append("Test flights ordered by mean speed; cells: ours, mean ± std over seeds. The paper's rows are "
                  "other trajectories (below). δv [m²/s²], δq [rad].")
-    keyfn = lambda r: _opt(r, "predictor", "decoupled")  # noqa: E731
+    keyfn = lambda r: _opt(r, "predictor")  # noqa: E731
     flights = _flights(recs)
     for param in _params(sweep):
         for prot in _protocols(sweep):
-            lines += ["", f"### Table II, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
+            lines += ["", f"#### Table II, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
                       "| Flight | v_mean [m/s] | v_max [m/s] | " +
                       " | ".join(f"{PRED_NAME[p]} δv | {PRED_NAME[p]} δq" for p in P.PREDICTORS) + " |",
                       "|---|---|---|" + "---|" * 6]
@@ -262,12 +270,12 @@ def section_inputs(sweep, orderings: list) -> list:
     lines.append("u is always an input. Cells: ours, mean ± std; in parentheses the paper's PI-TCN / NeuroBEM "
                  "value where it reports one (its table gives each predictor's error for the rows whose inputs "
                  "contain that quantity). δv [m²/s²], δω [rad²/s²], δq [rad].")
-    keyfn = lambda r: _inputs_row(_opt(r, "inputs", "v,q,w,u"))  # noqa: E731
+    keyfn = lambda r: _inputs_row(options.shown(_opt(r, "inputs")))  # noqa: E731
     mark = lambda row, c: "✓" if c in row else "✗"  # noqa: E731
     for param in _params(sweep):
         for prot in _protocols(sweep):
             stats = {m: _group(recs, param, prot, keyfn, m) for m in ("dv", "dw", "dq")}
-            lines += ["", f"### Table III, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
+            lines += ["", f"#### Table III, parametrisation `{param}`, {PROTOCOL_TEXT[prot]}", "",
                       "| v | ω | q | δv | δω | δq |", "|---|---|---|---|---|---|"]
             for row in P.TABLE3_ROWS:
                 cells = [_fmt(stats[m].get(row), [P.TABLE3[row][m][ds] for ds in P.DATASETS])
@@ -307,12 +315,13 @@ def _problems(sweep) -> list:
 
 
 def report(sweeps) -> str:
-    """The markdown report of one or more sweeps."""
+    """The markdown report of one or more sweeps: a fragment without a title, one ``###`` section per study
+    (``####`` per table) and ``### The paper's orderings`` (it sits under a document's ``##`` heading, as
+    the ``## Results`` of docs/reproduction.md)."""
     orderings, body = [], []
     for sw in sweeps:
         body += SECTIONS[sw["study"]["table"]](sw, orderings) + _problems(sw) + [""]
-    lines = ["# Reproduction of the paper's Tables I-III", ""] + body
-    lines += ["## The paper's orderings", "",
+    lines = body + ["### The paper's orderings", "",
               "Each ordering is checked case by case on the means over seeds (strictly lower error); \"held\" "
               "means every case, for δv and δq (and δω for the inputs), with the count of cases that held. "
               "The same "
@@ -337,7 +346,7 @@ def plots(sweeps, out_dir) -> list:
     for sw in sweeps:
         if sw["study"]["table"] != "history_unroll" or not sw["records"]:
             continue
-        keyfn = lambda r: (_opt(r, "encoder", "tcn"), _opt(r, "history", 20), _opt(r, "unroll", 10))  # noqa: E731
+        keyfn = lambda r: (_opt(r, "encoder"), _opt(r, "history"), _opt(r, "unroll"))  # noqa: E731
         for param in _params(sw):
             for prot in _protocols(sw):
                 fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))

@@ -27,9 +27,15 @@ from nav_msgs.msg import Path
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from .. import quaternion as quat
-from .cdr import multiarray_header  # noqa: F401  (the header of multiarray_out's bytes; torch-free module)
 from .. import state
-from ..data.bagio import RPM_TO_RAD_S
+from ..data.motors import MotorInput
+
+
+def qos(depth: int, reliable: bool = True):
+    """The nodes' QoS: keep the last ``depth``, volatile, reliable or best effort."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), durability=DurabilityPolicy.VOLATILE,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT)
 
 
 class BadInput(ValueError):
@@ -75,24 +81,32 @@ def odometry_in(msg, twist_frame: str = "body", notes: list | None = None):
     return t, row
 
 
-def _motor_values(values, units: str, n: int, what: str) -> np.ndarray:
+def _rows(u, units: str | MotorInput) -> np.ndarray:
+    """Motor values in ``units`` (a name, or the model's :class:`MotorInput` with its thrust curve) -> the
+    row's ``u`` (rad/s, or a command's thrust-equivalent speed)."""
+    mi = units if isinstance(units, MotorInput) else MotorInput(units)
+    return mi.to_rows(u)
+
+
+def _motor_values(values, units: str | MotorInput, n: int, what: str) -> np.ndarray:
     u = np.asarray(values, dtype=np.float64)
     if u.shape != (n,):
         raise BadInput(f"{what} has {u.size} values, expected {n}")
     if not np.all(np.isfinite(u)):
         raise BadInput(f"non-finite value in {what}")
-    return u * RPM_TO_RAD_S if units == "rpm" else u
+    return _rows(u, units)
 
 
-def motors_in(msg, units: str = "rad_s", n: int = 4) -> np.ndarray:
-    """Motor speeds (rad/s, shape (4,)) from ``Float32MultiArray`` (data) or ``JointState`` (velocity)."""
+def motors_in(msg, units: str | MotorInput = "rad_s", n: int = 4) -> np.ndarray:
+    """Motor inputs as the row's ``u`` (shape (4,)) from ``Float32MultiArray`` (data) or ``JointState``
+    (velocity); ``units``: the node's ``motor_units`` or the model's :class:`MotorInput`."""
     if hasattr(msg, "velocity"):
         return _motor_values(msg.velocity, units, n, "JointState.velocity")
     return _motor_values(msg.data, units, n, "Float32MultiArray.data")
 
 
-def multiarray_in(msg, trailing: tuple, units: str, what: str, max_lead: int = 4096) -> np.ndarray:
-    """A ``Float32MultiArray`` as an array of shape ``(lead..., *trailing)``, motor units -> rad/s.
+def multiarray_in(msg, trailing: tuple, units: str | MotorInput, what: str, max_lead: int = 4096) -> np.ndarray:
+    """A ``Float32MultiArray`` as an array of shape ``(lead..., *trailing)``, motor units -> the row's ``u``.
 
     The dims must multiply to ``len(data)`` when given; without dims the data length decides the leading
     size. Raises :class:`BadInput` on wrong lengths or non-finite values.
@@ -113,9 +127,7 @@ def multiarray_in(msg, trailing: tuple, units: str, what: str, max_lead: int = 4
         raise BadInput(f"{what}: {lead} entries exceed the limit of {max_lead}")
     if not np.all(np.isfinite(data)):
         raise BadInput(f"{what}: non-finite value")
-    if units == "rpm":
-        data = data * RPM_TO_RAD_S
-    return data.reshape((lead,) + tuple(trailing))
+    return _rows(data, units).reshape((lead,) + tuple(trailing))
 
 
 def multiarray_out(arr: np.ndarray, labels: list[str]) -> Float32MultiArray:
@@ -132,10 +144,28 @@ def multiarray_out(arr: np.ndarray, labels: list[str]) -> Float32MultiArray:
     return msg
 
 
+def multiarray_header(shape: tuple, labels: list[str]) -> bytes:
+    """The serialized ``std_msgs/msg/Float32MultiArray`` (XCDR1 little endian, the layout
+    :class:`RawMultiArray` reads) of an array of ``shape`` with one labelled dim per axis, up to its
+    data: this header followed by the array's float32 bytes (row-major) is the message
+    :func:`multiarray_out` gives, byte for byte (alignment padding zero)."""
+    head = bytearray(b"\x00\x01\x00\x00")
+    head += len(shape).to_bytes(4, "little")
+    stride = count = math.prod(int(s) for s in shape)
+    for label, size in zip(labels, shape):
+        text = label.encode() + b"\x00"
+        head += len(text).to_bytes(4, "little") + text
+        head += b"\x00" * (-(len(head) - 4) % 4)
+        head += int(size).to_bytes(4, "little") + int(stride).to_bytes(4, "little")
+        stride //= max(int(size), 1)
+    head += (0).to_bytes(4, "little") + count.to_bytes(4, "little")
+    return bytes(head)
+
+
 class RawMultiArray:
     """A serialized ``Float32MultiArray`` (XCDR1 little endian, as rmw_fastrtps delivers it) read in place:
     ``layout.dim`` (label, size, stride) and ``data``, a float32 view into the bytes (``bytes`` or any
-    buffer: a ``memoryview`` of shared memory). Taking a large array this way skips rclpy's conversion to a
+    buffer). Taking a large array this way skips rclpy's conversion to a
     Python message, which holds the GIL (~10 ms for 2.4 M values)."""
 
     class _Layout:
