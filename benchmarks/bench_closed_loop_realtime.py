@@ -40,6 +40,7 @@ from lhdyn_ros.planning.fly import FlyOptions, load_reference, setup
 from lhdyn_ros.planning.mpc import PlannerConfig
 from lhdyn_ros.planning.realtime import run_realtime
 
+
 def fly_realtime(opts, cfg=None, **kw) -> dict:
     """One real-time flight of ``opts`` (a FlyOptions), as ``lhdyn fly --realtime`` flies it."""
     return run_realtime(opts, cfg, setup(opts), load_reference(opts.reference, opts.seed, opts.seconds), **kw)

@@ -132,7 +132,7 @@ def main():
         if args.reference:
             h, u = (torch.from_numpy(x) for x in inputs(1, 60, engine.history))
             with torch.inference_mode():
-                ref = median_time(lambda: rollout.unroll(m, h, u), 3)
+                ref = median_time(lambda m=m, h=h, u=u: rollout.unroll(m, h, u), 3)
             print(f"{name:8s}     1 x   60: eager rollout.unroll {ref * 1e3:.1f} ms")
         for pair in args.batches.split(","):
             k, t = (int(x) for x in pair.split("x"))

@@ -31,7 +31,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 
 from lhdyn_ros import resources, state
-from lhdyn_ros.tools.replay import ReplayClient, Received, accuracy, latency_summary, launch, load_flights, stop
+from lhdyn_ros.tools.replay import Received, ReplayClient, accuracy, latency_summary, launch, load_flights, stop
 
 REPO = Path(__file__).resolve().parents[1]
 TRACE = "/tmp/lhdyn_bench_trace.npz"

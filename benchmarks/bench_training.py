@@ -25,7 +25,9 @@ import types
 import numpy as np
 import torch
 
-from lhdyn_ros import model as M, quaternion as quat, state
+from lhdyn_ros import model as M
+from lhdyn_ros import quaternion as quat
+from lhdyn_ros import state
 from lhdyn_ros.data.flight import Dataset, Flight
 from lhdyn_ros.data.windows import WindowSet
 from lhdyn_ros.train import train_step

@@ -141,7 +141,7 @@ def table(rows, a) -> str:
             if r is None:
                 cells.append("")
                 continue
-            mark = lambda k: "**" if kind not in BASELINE_KINDS and base and \
+            mark = lambda k, kind=kind, base=base, r=r: "**" if kind not in BASELINE_KINDS and base and \
                 r[k] < min(b[k] for b in base) else ""  # noqa: E731
             cells.append(" / ".join(f"{mark(k)}{r[k]:.4f}{mark(k)}" for k in METRICS))
         lines.append(f"| {m:g} | " + " | ".join(cells) + " |")

@@ -29,9 +29,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / "test")]
 
+import fault_injection as fi  # noqa: E402
 import numpy as np  # noqa: E402
 
-import fault_injection as fi  # noqa: E402
 from lhdyn_ros.errors import LhdynError  # noqa: E402
 
 STORAGES = ("mcap", "sqlite3", "ros1")

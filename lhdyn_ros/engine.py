@@ -345,7 +345,7 @@ class ForecastEngine:
 
     def __init__(self, model, info: dict | None = None, mode: str = "fast",
                  max_buffer_bytes: int | None = None, wait: bool = True, threads: int = 1,
-                 like: "ForecastEngine | None" = None):
+                 like: ForecastEngine | None = None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, not {mode!r}")
         self.model = model.eval()

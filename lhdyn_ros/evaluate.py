@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import checkpoint, files, metrics, options, quaternion as quat, rollout, state
+from . import checkpoint, files, metrics, options, rollout, state
+from . import quaternion as quat
 from .baselines import ConstantVelocity, NominalPhysics, fit_physics
 from .data.flight import Dataset
 from .data.windows import WindowSet

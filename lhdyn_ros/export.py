@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import checkpoint, files, quaternion as quat, resources, rollout, state
+from . import checkpoint, files, resources, rollout, state
+from . import quaternion as quat
 from .errors import ModelError, UsageError
 
 INPUT = "window"

@@ -71,7 +71,7 @@ class View:
             expect *= n
         return True
 
-    def broadcast(self, shape: tuple) -> "View":
+    def broadcast(self, shape: tuple) -> View:
         pad = len(shape) - len(self.shape)
         sh, st = (1,) * pad + tuple(self.shape), (0,) * pad + tuple(self.strides)
         return View(self.base, self.off, tuple(shape), tuple(0 if a == 1 and b != 1 else s

@@ -86,7 +86,7 @@ class Accumulator:
         sums = {k: v.sum(0) for k, v in e.items()}
         self.curves = sums if self.curves is None else {k: self.curves[k] + sums[k] for k in sums}
 
-    def merge(self, other: "Accumulator") -> None:
+    def merge(self, other: Accumulator) -> None:
         if other.n == 0:
             return
         self.n += other.n

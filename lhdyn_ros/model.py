@@ -55,8 +55,8 @@ from torch import nn
 
 from . import quaternion as quat
 from . import state
-from .options import option
 from .baselines import body_accelerations, observed_start, window_estimate
+from .options import option
 
 #: Order of the input components inside the feature vector (any subset keeps this order).
 INPUT_ORDER = ("v", "q", "w", "u")
@@ -161,7 +161,7 @@ class ModelConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         known = {f for f in cls.__dataclass_fields__}
         unknown = set(d) - known
         if unknown:

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import files, options, paper_results as P
+from . import files, options
+from . import paper_results as P
 from .errors import DataError
 
 ENC_NAME = {"mlp": "MLP", "lstm": "LSTM", "gru": "GRU", "tcn": "TCN"}
@@ -197,7 +198,7 @@ def section_history_unroll(sweep, orderings: list) -> list:
                     for i, m in enumerate(("dv", "dq")):
                         cells.append(_fmt(stats[m].get((e, h, u)), [None if c is None else c[i] for c in pap]))
                 lines.append(f"| {h} | {u} | " + " | ".join(cells) + " |")
-            get = lambda e, h, u, m: _mean(stats[m], (e, h, u))  # noqa: E731
+            get = lambda e, h, u, m, stats=stats: _mean(stats[m], (e, h, u))  # noqa: E731
             for name, counts in history_unroll_checks(get).items():
                 orderings.append((sweep["study"]["name"], name, param, prot, _verdict(counts)))
             rv, rq = _ratio(get, "dv"), _ratio(get, "dq")

@@ -17,8 +17,8 @@ resumed run sees the same batches as an uninterrupted one.
 """
 from __future__ import annotations
 
-import math
 import argparse
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -36,7 +36,6 @@ from .errors import ModelError, TrainingError, UsageError
 from .model import ENCODERS, PRESETS, ModelConfig, build_model, describe, preset
 from .options import flag, option
 from .state import Q, V, W
-
 
 DEFAULT_ITERATIONS = 3000
 LOSSES = ("mse", "log")

@@ -16,11 +16,10 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+from data_bags import bag_path, make_flight, write_bag
 
 from lhdyn_ros import cli
 from lhdyn_ros.data.flight import Dataset
-
-from data_bags import bag_path, make_flight, write_bag
 
 OUTCOMES = ("clean", "refused", "different", "traceback")
 FAILURES = ("different", "traceback")

@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from ulog_writer import q_to_px4, to_frd, to_ned
 
 from lhdyn_ros.data import bagio
-
-from ulog_writer import q_to_px4, to_frd, to_ned
 
 T0_NS = 1_650_000_000 * 1_000_000_000
 BOOT_US = 42_000_000  # PX4 boot time of the first sample, µs

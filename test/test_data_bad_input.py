@@ -7,13 +7,12 @@ import sys
 
 import numpy as np
 import pytest
+from data_bags import bag_path, make_flight, write_bag
 
 from lhdyn_ros import cli
 from lhdyn_ros import quaternion as quat
 from lhdyn_ros.data import bagio
 from lhdyn_ros.data.flight import Dataset
-
-from data_bags import bag_path, make_flight, write_bag
 
 
 def convert(capsys, *args):

@@ -4,13 +4,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from data_bags import make_flight
 
 from lhdyn_ros import cli
 from lhdyn_ros import quaternion as quat
 from lhdyn_ros.data import importers
 from lhdyn_ros.data.flight import Dataset
-
-from data_bags import make_flight
 
 FIX = Path(__file__).resolve().parent / "fixtures"
 

@@ -8,17 +8,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from data_bags import make_flight, write_bag
+from px4_bags import write_mavros_bag, write_px4_bag
+from synthetic_flights import make_flight as physical_flight
+from ulog_writer import q_to_px4, to_frd, to_ned, write_px4_flight
 
 from lhdyn_ros import cli
 from lhdyn_ros import quaternion as quat
 from lhdyn_ros.data import bagio, frame_check, frames
 from lhdyn_ros.data.flight import Dataset
 from lhdyn_ros.data.motors import MotorInput
-
-from data_bags import make_flight, write_bag
-from px4_bags import write_mavros_bag, write_px4_bag
-from synthetic_flights import make_flight as physical_flight
-from ulog_writer import q_to_px4, to_frd, to_ned, write_px4_flight
 
 FIX = Path(__file__).resolve().parent / "fixtures" / "px4"
 SECONDS = 4.0

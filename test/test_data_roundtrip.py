@@ -6,13 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from data_bags import assert_matches_ground_truth, make_flight, write_bag
 
 from lhdyn_ros import cli
 from lhdyn_ros.data import bagio, resample
 from lhdyn_ros.data.flight import Dataset
 from lhdyn_ros.data.windows import WindowSet
-
-from data_bags import assert_matches_ground_truth, make_flight, write_bag
 
 REPO = Path(__file__).resolve().parents[1]
 BAGS = REPO / "bags"

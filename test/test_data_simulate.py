@@ -166,9 +166,9 @@ def test_bad_arguments(capsys, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1"])
 def test_fresh_simulation_to_dataset_matches_ground_truth(sim_dir, tmp_path, storage):
-    from lhdyn_ros.data.flight import Dataset
-
     from data_bags import assert_matches_ground_truth
+
+    from lhdyn_ros.data.flight import Dataset
 
     assert cli.main(["bag2dataset", str(sim_dir), "-o", str(tmp_path / "ds"), "--quiet"]) == 0
     assert_matches_ground_truth(Dataset.open(tmp_path / "ds"), sim_dir, storage, min_duration=5.5)

@@ -6,12 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from data_bags import make_flight, write_bag
 
 from lhdyn_ros import cli
 from lhdyn_ros.data import splits
 from lhdyn_ros.data.flight import Dataset
-
-from data_bags import make_flight, write_bag
 
 
 def _bags(tmp_path, names, seconds=3.0):

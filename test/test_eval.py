@@ -3,13 +3,14 @@ import json
 
 import numpy as np
 import pytest
+import synthetic_flights as sf
 import torch
 
-from lhdyn_ros import checkpoint, cli, files, metrics, model as M, quaternion as quat, state
+from lhdyn_ros import checkpoint, cli, files, metrics, state
+from lhdyn_ros import model as M
+from lhdyn_ros import quaternion as quat
 from lhdyn_ros.baselines import fit_physics
 from lhdyn_ros.data.flight import Dataset, Flight, write_dataset
-
-import synthetic_flights as sf
 
 torch.set_num_threads(1)
 
@@ -270,7 +271,8 @@ def test_evaluate_flags_come_from_eval_config_and_the_library_takes_the_same_rec
     evaluate_models(cfg=EvalConfig(...)) scores what the command does."""
     import argparse
 
-    from lhdyn_ros import evaluate as E, options
+    from lhdyn_ros import evaluate as E
+    from lhdyn_ros import options
     p = argparse.ArgumentParser()
     E.add_arguments(p)
     args = p.parse_args(["--model", "m.pt", "--dataset", "D"])

@@ -5,7 +5,8 @@ import onnxruntime
 import pytest
 import torch
 
-from lhdyn_ros import checkpoint, cli, files, model as M, resources, rollout, state
+from lhdyn_ros import checkpoint, cli, files, resources, rollout, state
+from lhdyn_ros import model as M
 from lhdyn_ros.engine import ForecastEngine
 from lhdyn_ros.export import HISTORY_INPUT, INPUT, OUTPUT, input_names, probe_window
 

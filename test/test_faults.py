@@ -7,16 +7,16 @@ import zlib
 
 import numpy as np
 import pytest
+import synthetic_flights as sf
 import torch
+from data_bags import make_flight, write_bag
+from fault_injection import FAILURES, dataset_key, fuzz, make_clean_bag, one_error_line, run_cli
 
-from lhdyn_ros import checkpoint, quaternion as quat
+from lhdyn_ros import checkpoint
+from lhdyn_ros import quaternion as quat
 from lhdyn_ros.data import bagio, limits, simulate
 from lhdyn_ros.data.flight import MANIFEST, Dataset, write_dataset
 from lhdyn_ros.evaluate import json_safe
-
-import synthetic_flights as sf
-from data_bags import make_flight, write_bag
-from fault_injection import FAILURES, dataset_key, fuzz, make_clean_bag, one_error_line, run_cli
 
 torch.set_num_threads(1)
 BUNDLED = "lhdyn_ros/pretrained/compact_tcn.pt"

@@ -3,7 +3,9 @@ import numpy as np
 import pytest
 import torch
 
-from lhdyn_ros import checkpoint, files, model as M, quaternion as quat, rollout, state
+from lhdyn_ros import checkpoint, files, rollout, state
+from lhdyn_ros import model as M
+from lhdyn_ros import quaternion as quat
 from lhdyn_ros.errors import ModelError
 
 torch.set_num_threads(1)
@@ -259,6 +261,7 @@ def test_midpoint_rate_prior_and_detached_attitude_gradient():
 
 def test_bundled_model_loads_and_its_table_is_there():
     import json
+
     from lhdyn_ros import resources
     d = resources.pretrained_dir()
     m, info = checkpoint.load_model(resources.bundled_model())

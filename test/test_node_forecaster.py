@@ -8,12 +8,22 @@ import torch
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float32MultiArray
 
-from lhdyn_ros import checkpoint, quaternion as quat
+from lhdyn_ros import checkpoint
 from lhdyn_ros import model as M
+from lhdyn_ros import quaternion as quat
 from lhdyn_ros.errors import ModelError
 from lhdyn_ros.node import convert, parameters
-from lhdyn_ros.node.forecaster import (FUTURE_CONFIRM, MAX_FRAME_ID, Accepted, Forecast, Forecaster, Skip,
-                                       candidate_budget, candidate_bytes, load_engines)
+from lhdyn_ros.node.forecaster import (
+    FUTURE_CONFIRM,
+    MAX_FRAME_ID,
+    Accepted,
+    Forecast,
+    Forecaster,
+    Skip,
+    candidate_budget,
+    candidate_bytes,
+    load_engines,
+)
 
 DT_NS = 10_000_000
 T0_NS = 1_700_000_000 * 10**9  # a wall-clock-like stamp: the node clock below is the same clock

@@ -17,7 +17,7 @@ from nav_msgs.srv import GetPlan
 from std_msgs.msg import Float32MultiArray
 
 from lhdyn_ros.node import convert
-from lhdyn_ros.tools.replay import ReplayClient, accuracy, launch, latency_summary, load_flights, stop
+from lhdyn_ros.tools.replay import ReplayClient, accuracy, latency_summary, launch, load_flights, stop
 
 pytestmark = pytest.mark.ros
 REPO = Path(__file__).resolve().parents[1]

@@ -14,11 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from lhdyn_ros.data.flight import Dataset
-
 from synthetic_flights import make_flight as physical_flight
 from ulog_writer import write_px4_flight
+
+from lhdyn_ros.data.flight import Dataset
 
 pytestmark = [pytest.mark.slow, pytest.mark.ros]
 REPO = Path(__file__).resolve().parents[1]

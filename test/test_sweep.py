@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 import synthetic_flights as sf
 
 REPO = Path(__file__).resolve().parents[1]

@@ -8,13 +8,12 @@ import time
 
 import numpy as np
 import pytest
+import synthetic_flights as sf
 import torch
 
 from lhdyn_ros import checkpoint, cli, options
 from lhdyn_ros.data.flight import Dataset, write_dataset
 from lhdyn_ros.train import TrainConfig, learning_rate, train
-
-import synthetic_flights as sf
 
 torch.set_num_threads(1)
 

@@ -80,7 +80,7 @@ class ULogWriter:
             n = len(cols["timestamp"])
             for i in range(n):
                 vals = []
-                for t, f, k in fields:
+                for _t, f, k in fields:
                     x = cols[f][i]
                     vals.extend(np.atleast_1d(x).tolist() if k else [x.item() if hasattr(x, "item") else x])
                 items.append((int(cols["timestamp"][i]), struct.pack(fmt, msg_id, *vals)))

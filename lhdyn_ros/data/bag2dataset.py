@@ -14,15 +14,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass
 import sys
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 from .. import options
 from ..errors import DataError, UsageError
-from ..state import MOTOR_UNITS, RATE_HZ, TWIST_FRAMES
 from ..options import option
+from ..state import MOTOR_UNITS, RATE_HZ, TWIST_FRAMES
 from . import bagio, importers, resample, splits, ulog
 from .flight import SPLITS, check_output, write_dataset
 from .limits import LIMITS, Limits

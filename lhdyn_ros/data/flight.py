@@ -75,7 +75,7 @@ class Flight:
         return len(self.data)
 
     @classmethod
-    def from_arrays(cls, name, t, p, v, q, w, u, split="train", meta=None) -> "Flight":
+    def from_arrays(cls, name, t, p, v, q, w, u, split="train", meta=None) -> Flight:
         """Stack per-quantity arrays (shapes (N,), (N,3), (N,3), (N,4), (N,3), (N,4)) into a Flight."""
         t = np.asarray(t, dtype=np.float64).reshape(-1, 1)
         data = np.hstack([t] + [np.asarray(a, dtype=np.float64) for a in (p, v, q, w, u)])
@@ -208,7 +208,7 @@ class Dataset:
     manifest: dict
 
     @classmethod
-    def open(cls, root) -> "Dataset":
+    def open(cls, root) -> Dataset:
         root = Path(root)
         path = root / MANIFEST
         if not root.exists():

@@ -47,7 +47,7 @@ class Limits:
             "plausibility limits (samples outside are dropped and counted)"), cls)
 
     @classmethod
-    def from_args(cls, args) -> "Limits":
+    def from_args(cls, args) -> Limits:
         lim = options.from_args(cls, args)
         lim.check()
         return lim
@@ -87,7 +87,7 @@ class Limits:
                                 hint="re-create the dataset with `lhdyn bag2dataset`, which drops such samples")
 
     @classmethod
-    def of_dataset(cls, manifest: dict) -> "Limits":
+    def of_dataset(cls, manifest: dict) -> Limits:
         """The limits a dataset was converted with (recorded in its manifest), else the defaults."""
         saved = (manifest.get("conversion") or {}).get("limits")
         if isinstance(saved, dict):

@@ -29,7 +29,8 @@ from collections import Counter
 
 import numpy as np
 
-from .. import quaternion as quat, state
+from .. import quaternion as quat
+from .. import state
 from ..errors import DataError
 from .flight import Flight
 from .limits import LIMITS, QUAT_DROP_TOL, Limits

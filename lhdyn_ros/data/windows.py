@@ -32,7 +32,7 @@ class WindowSet:
 
     @classmethod
     def from_flights(cls, flights, history: int, future: int, stride: int = 1,
-                     dtype=np.float32, where: str = "dataset") -> "WindowSet":
+                     dtype=np.float32, where: str = "dataset") -> WindowSet:
         """Windows over ``flights`` (objects with ``.rows`` (N, 17) and ``.name``).
 
         Flights shorter than ``history + future`` contribute no windows; if none is long enough, a

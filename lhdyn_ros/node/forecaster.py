@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import state
-from ..rollout import DEFAULT_DT
 from ..data.motors import SPEED_UNITS, MotorInput
 from ..errors import LhdynError, ModelError
+from ..rollout import DEFAULT_DT
 from . import convert
 from .history import NotReady, SampleRing
 

@@ -160,7 +160,7 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
             for i in range(sub):
                 j = int(math.floor((t + i * plant.dt + lead - plan_t) / TICK + 1e-9))
                 cmds.append(plan[min(max(j, 0), len(plan) - 1)])
-        for i, c in enumerate(cmds):
+        for c in cmds:
             plant.step(c, plant.dt)
         log["cmd"].append(np.mean(cmds, axis=0))
     rows = {"rows_measured": np.array(log["measured"]), "rows_true": np.array(log["true"])} if keep_rows else {}

@@ -20,13 +20,12 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 import rclpy
 import rclpy.executors
+from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from nav_msgs.msg import Odometry, Path
 from std_msgs.msg import Float32MultiArray
 
 from .. import quaternion as quat
