@@ -6,7 +6,8 @@
     # checkpoint file (.pt from `lhdyn train`); empty: the bundled model
     # lhdyn_ros/pretrained/compact_tcn.pt
     model_path: ""
-    # fast (streamed TCN) or exact (the reference computation)
+    # fast (the model's streamed step compiled natively; exact until it is built) or exact (the
+    # reference computation)
     engine_mode: "fast"
     # [predictor_node] torch intra-op threads (1 is fastest for one forecast at a time) (from 1 to 64)
     torch_threads: 1

@@ -31,16 +31,13 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import rclpy
-import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 
-from ..errors import LhdynError
-from . import convert, forecaster, parameters
+from . import convert, forecaster, parameters, spin
 from .forecaster import Skip, release_large_blocks
 from .health import ERROR, WARN, Health
 
@@ -318,28 +315,18 @@ def spawn_argv(node, p: dict) -> list:
             *parameters.ros_args(values, parameters.CANDIDATE)]
 
 
+def _started() -> CandidateNode:
+    """The node, at the priority its parameters ask for (logged)."""
+    node = CandidateNode()
+    node.health.values["priority"] = set_priority(node.p["candidate_nice"], node.p["candidate_sched_policy"])
+    node.get_logger().info(f"priority {node.health.values['priority']}, "
+                           f"{node.p['candidate_torch_threads']} torch threads")
+    return node
+
+
 def main(argv=None) -> int:
     release_large_blocks()
-    rclpy.init(args=parameters.with_params_file(sys.argv if argv is None else argv))
-    node = None
-    code = 0
-    try:
-        node = CandidateNode()
-        node.health.values["priority"] = set_priority(node.p["candidate_nice"], node.p["candidate_sched_policy"])
-        node.get_logger().info(f"priority {node.health.values['priority']}, "
-                               f"{node.p['candidate_torch_threads']} torch threads")
-        rclpy.spin(node)
-    except LhdynError as exc:
-        print(f"candidate_node: error: {exc.line()}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return code
+    return spin.run("candidate_node", parameters.with_params_file(sys.argv if argv is None else argv), _started)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,8 @@ SCHED_POLICIES = ("other", "batch", "idle")
 PARAMETERS = (
     Param("model_path", "", "checkpoint file (.pt from `lhdyn train`); empty: the bundled model "
           "lhdyn_ros/pretrained/compact_tcn.pt"),
-    Param("engine_mode", "fast", "fast (streamed TCN) or exact (the reference computation)", ("fast", "exact")),
+    Param("engine_mode", "fast", "fast (the model's streamed step compiled natively; exact until it is built) "
+          "or exact (the reference computation)", ("fast", "exact")),
     Param("torch_threads", 1, "torch intra-op threads (1 is fastest for one forecast at a time)", range=(1, 64),
           nodes=(PREDICTOR,)),
     Param("odom_topic", "/odom", "nav_msgs/msg/Odometry input"),

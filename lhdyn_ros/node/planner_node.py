@@ -28,8 +28,6 @@ import sys
 import time
 
 import numpy as np
-import rclpy
-import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
@@ -38,7 +36,7 @@ from std_msgs.msg import Float32MultiArray
 
 from .. import state
 from ..errors import LhdynError
-from . import convert, parameters, planner_parameters
+from . import convert, parameters, planner_parameters, spin
 from .controller import Controller
 from .forecaster import Skip
 from .health import ERROR, WARN, Health
@@ -222,23 +220,8 @@ class PlannerNode(Node):
 
 
 def main(argv=None) -> int:
-    rclpy.init(args=parameters.with_params_file(sys.argv if argv is None else argv, "planner.yaml"))
-    node = None
-    code = 0
-    try:
-        node = PlannerNode()
-        rclpy.spin(node)
-    except LhdynError as exc:
-        print(f"planner_node: error: {exc.line()}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return code
+    args = parameters.with_params_file(sys.argv if argv is None else argv, "planner.yaml")
+    return spin.run("planner_node", args, PlannerNode)
 
 
 if __name__ == "__main__":

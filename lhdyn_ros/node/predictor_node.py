@@ -29,8 +29,6 @@ from __future__ import annotations
 import sys
 import time
 
-import rclpy
-import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from nav_msgs.srv import GetPlan
@@ -38,8 +36,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 
-from ..errors import LhdynError
-from . import convert, forecaster, parameters
+from . import convert, forecaster, parameters, spin
 from .candidate_node import Spawner, spawn_argv
 from .convert import qos as _qos
 from .forecaster import Skip, default_model_path, release_large_blocks
@@ -208,26 +205,7 @@ class PredictorNode(Node):
 
 def main(argv=None) -> int:
     release_large_blocks()
-    args = with_params_file(sys.argv if argv is None else argv)
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = PredictorNode()
-        rclpy.spin(node)
-    except LhdynError as exc:
-        print(f"predictor_node: error: {exc.line()}", file=sys.stderr)
-        code = 2
-    except KeyboardInterrupt:
-        pass
-    except rclpy.executors.ExternalShutdownException:
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return code
+    return spin.run("predictor_node", with_params_file(sys.argv if argv is None else argv), PredictorNode)
 
 
 if __name__ == "__main__":

@@ -45,7 +45,7 @@ from std_msgs.msg import Float32MultiArray
 from .. import quaternion as quat
 from .. import state
 from ..errors import LhdynError
-from . import convert, parameters
+from . import convert, parameters, spin
 from .planner_parameters import SIM_PARAMETERS
 
 #: the plant's integration step, s (400 Hz)
@@ -278,30 +278,22 @@ class SimNode(Node):
             files.write_json(self.p["result_path"], self.result(), indent=None)
 
 
-def main(argv=None) -> int:
-    rclpy.init(args=sys.argv if argv is None else argv)
-    node = None
-    code = 0
+def _until_done(node: SimNode) -> None:
+    while rclpy.ok() and not node.done:
+        rclpy.spin_once(node, timeout_sec=0.1)
+
+
+def _write_result(node: SimNode) -> int:
     try:
-        node = SimNode()
-        while rclpy.ok() and not node.done:
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except LhdynError as exc:
-        print(f"sim_node: error: {exc.line()}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            try:
-                node.write_result()
-            except OSError as exc:
-                print(f"sim_node: error: result_path {node.p['result_path']}: {exc}", file=sys.stderr)
-                code = 2
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return code
+        node.write_result()
+    except OSError as exc:
+        print(f"sim_node: error: result_path {node.p['result_path']}: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def main(argv=None) -> int:
+    return spin.run("sim_node", sys.argv if argv is None else argv, SimNode, _until_done, _write_result)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,36 @@
+"""Every node's ``main``: rclpy started, the node built and spun until Ctrl-C or shutdown, a user error one line."""
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+import rclpy
+import rclpy.executors
+
+from ..errors import LhdynError
+
+
+def run(name: str, args: list, make: Callable, spin: Callable | None = None,
+        finish: Callable | None = None) -> int:
+    """Start rclpy with ``args``, build the node with ``make()`` and spin it (``spin(node)``, default
+    :func:`rclpy.spin`) until Ctrl-C or shutdown; the exit code. A :class:`LhdynError` (a bad parameter, an
+    unusable file) is one line ``NAME: error: ...`` on stderr and exit code 2; anything else keeps its
+    traceback. ``finish(node)`` runs before the node is destroyed and may return a non-zero exit code."""
+    rclpy.init(args=args)
+    node, code = None, 0
+    try:
+        node = make()
+        (spin or rclpy.spin)(node)
+    except LhdynError as exc:
+        print(f"{name}: error: {exc.line()}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            if finish is not None:
+                code = finish(node) or code
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
