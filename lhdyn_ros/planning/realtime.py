@@ -136,20 +136,6 @@ def latency(sent_stamps, sent_perf, received: dict) -> dict:
             "max": float(a.max()), "without_forecast": int(len(sent_stamps) - len(a))}
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 60.0, signalled: bool = False) -> int | None:
-    """SIGINT (unless ``signalled`` already: a second one could cut short the result the node writes on the
-    way out), then SIGKILL after ``timeout``."""
-    if proc.poll() is None:
-        if not signalled:
-            proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.returncode
-
-
 def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | None = None,
                  planner_params: dict | None = None, predictor_params: dict | None = None,
                  sim_params: dict | None = None) -> dict:
@@ -162,6 +148,7 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     ``sim_params={"clock": "lockstep"}`` with ``planner_params={"use_sim_time": True}``: the same nodes
     in lockstep, independent of the machine's load)."""
     from .. import resources
+    from ..tools.replay import stop  # rclpy: loaded only for the real-time mode
     from .mpc import PlannerConfig
 
     cfg = cfg or PlannerConfig()
@@ -210,7 +197,7 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
                              "--realtime")
     finally:
         for name, proc in procs.items():
-            _stop(proc, signalled=name in signalled)
+            stop(proc, 60.0, signalled=name in signalled)
         for f in logs.values():
             f.close()
         receiver.close()

@@ -315,13 +315,15 @@ def launch(args: list, log_path=None, env: dict | None = None):
     return subprocess.Popen(args, env=resources.loopback_env(env), stdout=out, stderr=subprocess.STDOUT)
 
 
-def stop(proc, timeout: float = 10.0) -> int | None:
-    """SIGINT, then SIGKILL after ``timeout``; returns the exit code."""
+def stop(proc, timeout: float = 10.0, signalled: bool = False) -> int | None:
+    """SIGINT (unless ``signalled`` already: a second one could cut short what the process writes on the way
+    out), then SIGKILL after ``timeout``; returns the exit code."""
     import signal
     import subprocess
 
     if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
+        if not signalled:
+            proc.send_signal(signal.SIGINT)
         try:
             proc.wait(timeout)
         except subprocess.TimeoutExpired:
