@@ -92,8 +92,9 @@ def _engine(model, info):
     from .engine import ForecastEngine
 
     engine = ForecastEngine(model, info, mode="fast")
-    print(f"lhdyn evaluate: {info.get('path', 'model')}: engine {getattr(engine, 'status', type(engine).__name__)}",
-          file=sys.stderr)
+    status = getattr(engine, "status", "")
+    if status.startswith("exact (") and "native form" in status:  # it fell back (no compiler, disagreed): say so
+        print(f"lhdyn evaluate: {info.get('path', 'model')}: engine {status}", file=sys.stderr)
     g = torch.Generator().manual_seed(0)
     hist = torch.zeros(2, model.cfg.history, state.ROW_DIM)
     hist[..., state.V] = torch.randn(2, 1, 3, generator=g)
