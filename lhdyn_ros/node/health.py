@@ -49,6 +49,16 @@ class Health:
         else:
             self._suppressed[key] = self._suppressed.get(key, 0) + 1
 
+    def report(self, r) -> None:
+        """A forecaster's :class:`~.forecaster.Skip` (a problem: ERROR when ``r.error``, else WARN) or
+        :class:`~.forecaster.Note` (a problem when its ``status`` is set, else a note); None: nothing."""
+        if r is None:
+            return
+        if getattr(r, "status", True):
+            self.problem(r.key, r.text, ERROR if getattr(r, "error", False) else WARN)
+        else:
+            self.note(r.key, r.text)
+
     def note(self, key: str, text: str) -> None:
         """A repaired input (message kept): counted and logged throttled, the status stays as it is."""
         self.count(key)

@@ -39,7 +39,7 @@ from ..errors import LhdynError
 from . import convert, parameters, planner_parameters, spin
 from .controller import Controller
 from .forecaster import Skip
-from .health import ERROR, WARN, Health
+from .health import ERROR, Health
 from .predictor_node import _queued  # the executor's own take of waiting messages
 
 CONFIG = "config/planner.yaml"
@@ -130,10 +130,7 @@ class PlannerNode(Node):
 
     def report(self, r) -> None:
         """A :class:`Skip` or :class:`~.forecaster.Note` to the log and /diagnostics (None: nothing)."""
-        if isinstance(r, Skip) or (r is not None and getattr(r, "status", False)):
-            self.health.problem(r.key, r.text, ERROR if getattr(r, "error", False) else WARN)
-        elif r is not None:
-            self.health.note(r.key, r.text)
+        self.health.report(r)
 
     def on_motors(self, msg) -> None:
         self.report(self.ctl.motors(msg, self._now()))

@@ -40,7 +40,7 @@ from . import convert, forecaster, parameters, spin
 from .candidate_node import Spawner, spawn_argv
 from .convert import qos as _qos
 from .forecaster import Skip, default_model_path, release_large_blocks
-from .health import ERROR, WARN, Health
+from .health import ERROR, Health
 from .parameters import with_params_file
 
 __all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks", "with_params_file"]
@@ -103,10 +103,7 @@ class PredictorNode(Node):
 
     def report(self, r) -> None:
         """A forecaster :class:`Skip` or :class:`~.forecaster.Note` to the log and /diagnostics (None: nothing)."""
-        if isinstance(r, Skip) or (r is not None and r.status):
-            self.health.problem(r.key, r.text, ERROR if getattr(r, "error", False) else WARN)
-        elif r is not None:
-            self.health.note(r.key, r.text)
+        self.health.report(r)
 
     def on_motors(self, msg) -> None:
         self.report(self.fc.motors(msg, time.monotonic()))
