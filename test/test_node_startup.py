@@ -108,3 +108,34 @@ def test_bad_parameter_value_exits_with_one_line(tmp_path, arg, text):
     errors = [line for line in r.stderr.splitlines() if line.startswith("predictor_node: error:")]
     assert len(errors) == 1 and text in errors[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+_SPIN_SCRIPT = """
+import os, signal, sys, time
+from rclpy.node import Node
+from lhdyn_ros.node import spin
+
+def interrupted_take(node):
+    if sys.argv[1] == "ctrl-c":
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)
+        except KeyboardInterrupt:
+            pass  # what a take in flight does with it: swallowed, and a conversion error raised instead
+    raise RuntimeError("Unable to convert call argument '0' to Python object")
+
+sys.exit(spin.run("probe", sys.argv, lambda: Node("probe"), interrupted_take))
+"""
+
+
+@pytest.mark.parametrize("how, code", [("ctrl-c", 0), ("fault", 1)])
+def test_a_take_broken_by_ctrl_c_is_a_clean_stop_and_without_one_a_fault(how, code):
+    """rclpy's take can raise instead of KeyboardInterrupt when Ctrl-C lands inside it: after a Ctrl-C the
+    node's exit code is 0; the same exception with no Ctrl-C is a fault with its traceback."""
+    import subprocess
+
+    from lhdyn_ros import resources
+    r = subprocess.run([sys.executable, "-c", _SPIN_SCRIPT, how], env=resources.loopback_env(),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == code, r.stderr
+    assert ("Traceback" in r.stderr) == (code != 0), r.stderr

@@ -1,6 +1,7 @@
 """Every node's ``main``: rclpy started, the node built and spun until Ctrl-C or shutdown, a user error one line."""
 from __future__ import annotations
 
+import signal
 import sys
 from collections.abc import Callable
 
@@ -9,6 +10,14 @@ import rclpy.executors
 
 from ..errors import LhdynError
 
+_interrupted: list[int] = []
+
+
+def _on_sigint(signum, frame) -> None:
+    """Python's own Ctrl-C behaviour, remembered: rclpy's handler chains to this one."""
+    _interrupted.append(signum)
+    raise KeyboardInterrupt
+
 
 def run(name: str, args: list, make: Callable, spin: Callable | None = None,
         finish: Callable | None = None) -> int:
@@ -16,6 +25,7 @@ def run(name: str, args: list, make: Callable, spin: Callable | None = None,
     :func:`rclpy.spin`) until Ctrl-C or shutdown; the exit code. A :class:`LhdynError` (a bad parameter, an
     unusable file) is one line ``NAME: error: ...`` on stderr and exit code 2; anything else keeps its
     traceback. ``finish(node)`` runs before the node is destroyed and may return a non-zero exit code."""
+    signal.signal(signal.SIGINT, _on_sigint)  # before rclpy.init, which chains its handler to it
     rclpy.init(args=args)
     node, code = None, 0
     try:
@@ -26,6 +36,12 @@ def run(name: str, args: list, make: Callable, spin: Callable | None = None,
         code = 2
     except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
         pass
+    except Exception:
+        # Ctrl-C lands at any point of a spin: rclpy's handler shuts the context down and a take in flight
+        # raises (RuntimeError "Unable to convert call argument", RCLError) instead of KeyboardInterrupt.
+        # After a Ctrl-C that is the stop, not a fault; without one the exception keeps its traceback.
+        if node is None or not _interrupted:
+            raise
     finally:
         if node is not None:
             if finish is not None:
