@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import files
 from ..errors import DataError
 from ..state import MOTOR_UNITS, RPM_TO_RAD_S
 from .bag_read import MotorStream, OdomStream, Streams
@@ -101,8 +102,12 @@ def write_csv(path, fmt: str, t, p, v, q, w, u, with_position: bool = True):
         + spec["u"]
     parts = [np.reshape(t, (-1, 1))] + ([p] if with_position else []) + [v, q, w, u]
     data = np.hstack([np.asarray(x, dtype=np.float64) for x in parts])
-    with Path(path).open("w", newline="") as fh:
-        wr = csv.writer(fh)
-        wr.writerow(header)
-        for row in data:
-            wr.writerow([repr(float(x)) for x in row])
+
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as fh:
+            wr = csv.writer(fh)
+            wr.writerow(header)
+            for row in data:
+                wr.writerow([repr(float(x)) for x in row])
+
+    files.write_atomic(path, write)

@@ -18,7 +18,6 @@ assigning whole flights to train / valid / test. The same seed gives the same me
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import files
 from .. import quaternion as quat
 from ..errors import LhdynError
 
@@ -492,12 +492,21 @@ def run_plan(plan: Plan, out_dir: str) -> dict:
     sim_wall = time.perf_counter() - start
     bag = f"{plan.name}.bag" if plan.storage == "ros1" else plan.name
     t0_ns = T0_NS + plan.index * 1000 * 1_000_000_000
-    _remove(out / bag)
-    write_flight_bag(out / bag, plan.storage, gt, t0_ns, np.random.default_rng([plan.seed, 99]),
-                     scaled_noise(plan.noise_scale))
+    stage = files.temp_dir(out / plan.name)  # the bag is written whole in a hidden sibling, then moved in
+    try:
+        write_flight_bag(stage / bag, plan.storage, gt, t0_ns, np.random.default_rng([plan.seed, 99]),
+                         scaled_noise(plan.noise_scale))
+        _publish(stage, out, bag)
+    finally:
+        _remove(stage)
     gt_file = f"{plan.name}.gt.npz"
-    np.savez_compressed(out / gt_file, t=gt["t"], t0_ns=np.int64(t0_ns), p=gt["p"], v=gt["v"], q=gt["q"], w=gt["w"],
-             u=gt["u"], wind=gt["wind"])
+
+    def save_gt(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:  # a file object: np.savez would append .npz to the temporary name
+            np.savez_compressed(fh, t=gt["t"], t0_ns=np.int64(t0_ns), p=gt["p"], v=gt["v"], q=gt["q"], w=gt["w"],
+                                u=gt["u"], wind=gt["wind"])
+
+    files.write_atomic(out / gt_file, save_gt)
     speed = np.linalg.norm(gt["v"], axis=1)
     entry = asdict(plan)
     entry.update({"bag": bag, "ground_truth": gt_file, "t0_ns": int(t0_ns), "speed_flown": gt["speed_flown"],
@@ -506,6 +515,20 @@ def run_plan(plan: Plan, out_dir: str) -> dict:
                   "duration_s": float(gt["t"][-1]), "vehicle_params": gt["vehicle_params"],
                   "wind_rms": float(np.sqrt(np.mean(np.sum(gt["wind"] ** 2, axis=1)))), "sim_wall_s": sim_wall})
     return entry
+
+
+def _publish(stage: Path, out: Path, bag: str) -> None:
+    """Move the finished bag ``stage/bag`` to ``out/bag``: a ROS 2 bag directory in one swap
+    (:func:`lhdyn_ros.files.replace_dir`); a ROS 1 file's ``.sha256`` beside it first, then the file, each
+    renamed into place (:func:`lhdyn_ros.files.write_atomic`), so a bag is never seen without its digest."""
+    import shutil
+
+    src = stage / bag
+    if src.is_dir():
+        files.replace_dir(src, out / bag)
+        return
+    for f in sorted(stage.iterdir(), key=lambda f: f == src):  # the digest before the bag
+        files.write_atomic(out / f.name, lambda tmp, f=f: shutil.move(f, tmp))
 
 
 def _remove(path: Path):
@@ -555,7 +578,7 @@ def simulate(out_dir, minutes, seed, storages=("mcap",), flight_seconds=60.0, jo
         "flights": entries,
         "splits": {s: [e["name"] for e in entries if e["split"] == s] for s in ("train", "valid", "test")},
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    files.write_json(out / "manifest.json", manifest)
     if progress:
         rate = sim_s / wall_s if wall_s else float("nan")
         print(f"simulated {len(entries)} flights, {sim_s / 60:.1f} min of flight, {rate:.1f} sim-s per "

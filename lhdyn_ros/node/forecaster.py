@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import state
+from .. import files, state
 from ..data.motors import SPEED_UNITS, MotorInput
 from ..errors import LhdynError, ModelError
 from ..rollout import DEFAULT_DT
@@ -438,7 +438,15 @@ class Trace:
         self.rows.append((stamp_ns, callback_start, compute[0], compute[1], published))
 
     def write(self) -> None:
+        """Write the trace atomically (:func:`lhdyn_ros.files.write_atomic`); ``.npz`` is appended to a path
+        without it, as :func:`numpy.savez` does."""
         if self.rows:
             rows = list(self.rows)
-            np.savez(self.path, stamp_ns=np.array([r[0] for r in rows], dtype=np.int64),
-                     times=np.array([r[1:] for r in rows], dtype=float))
+            path = self.path if str(self.path).endswith(".npz") else f"{self.path}.npz"
+
+            def save(tmp):
+                with open(tmp, "wb") as fh:  # a file object: np.savez would append .npz to the temporary name
+                    np.savez(fh, stamp_ns=np.array([r[0] for r in rows], dtype=np.int64),
+                             times=np.array([r[1:] for r in rows], dtype=float))
+
+            files.write_atomic(path, save)
