@@ -17,13 +17,26 @@ def _messages(path):
         return [(c.topic, c.msgtype, t, bytes(d)) for c, t, d in r.messages()]
 
 
+FLIGHT_S = 4  # three flights of 4 s, one per storage
+SIM_ARGS = ["--minutes", str(3 * FLIGHT_S / 60), "--flight-seconds", str(FLIGHT_S), "--seed", "3",
+            "--storage", "mcap,sqlite3,ros1", "--regime", "classic", "--quiet"]
+
+
 @pytest.fixture(scope="module")
 def sim_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "a"
-    args = ["simulate", "-o", str(out), "--minutes", str(3 * 6 / 60), "--flight-seconds", "6", "--seed", "3",
-            "--storage", "mcap,sqlite3,ros1", "--regime", "classic", "--quiet"]
-    assert cli.main(args) == 0
+    assert cli.main(["simulate", "-o", str(out), *SIM_ARGS]) == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def sim_dataset(sim_dir, tmp_path_factory):
+    """``lhdyn bag2dataset`` of :func:`sim_dir` (all three storages), opened."""
+    from lhdyn_ros.data.flight import Dataset
+
+    out = tmp_path_factory.mktemp("simds") / "ds"
+    assert cli.main(["bag2dataset", str(sim_dir), "-o", str(out), "--quiet"]) == 0
+    return Dataset.open(out)
 
 
 def test_plans_cover_families_speeds_and_splits():
@@ -53,8 +66,12 @@ def test_manifest_and_files(sim_dir):
     for e in m["flights"]:
         assert (sim_dir / e["bag"]).exists()
         gt = np.load(sim_dir / e["ground_truth"])
-        assert gt["v"].shape == (6 * 200 + 1, 3)
+        assert gt["v"].shape == (FLIGHT_S * 200 + 1, 3)
         assert np.all(np.isfinite(gt["p"]))
+    # every file was written whole beside its name and moved in: no hidden temporary sibling is left
+    written = {p.name for p in sim_dir.iterdir()}
+    assert written == {"manifest.json"} | {e["bag"] for e in m["flights"]} \
+        | {e["ground_truth"] for e in m["flights"]} | {m["flights"][2]["bag"] + ".sha256"}, written
 
 
 @pytest.mark.integration
@@ -84,9 +101,7 @@ def test_bag_conventions(sim_dir):
 @pytest.mark.slow
 def test_same_seed_same_bags(sim_dir, tmp_path):
     out = tmp_path / "b"
-    assert cli.main(["simulate", "-o", str(out), "--minutes", str(3 * 6 / 60), "--flight-seconds", "6",
-                     "--seed", "3", "--storage", "mcap,sqlite3,ros1", "--regime", "classic", "--quiet",
-                     "--jobs", "2"]) == 0
+    assert cli.main(["simulate", "-o", str(out), *SIM_ARGS, "--jobs", "2"]) == 0
     m = json.loads((sim_dir / "manifest.json").read_text())
     assert json.loads((out / "manifest.json").read_text())["flights"] == m["flights"]
     for e in m["flights"]:
@@ -142,14 +157,15 @@ def test_flight_tracks_its_trajectory_with_drag_and_wind():
 
 
 @pytest.mark.integration
-@pytest.mark.slow
 def test_a_flight_not_flown_as_planned_is_flown_again_slower(monkeypatch):
-    # the large vehicle loses this 6.4 m/s min-snap plan in gusts (mean 20.9 m/s, 34 m from the reference)
-    plan = simulate.Plan(56, "x", "minsnap", 6.401, 30.0, 2132154065, "train", "mcap", wind="gusty",
-                         vehicle="large")
+    # the large vehicle in strong gusts lags its 8 m/s lemniscate by a median 1.5 m, at 6 m/s by 0.3 m: with
+    # the tolerance at 0.8 m the first attempt is not kept, the slower second one is
+    monkeypatch.setattr(simulate, "FOLLOW_DISTANCE", 0.8)
+    plan = simulate.Plan(0, "x", "lemniscate", 8.0, 3.0, 5, "train", "mcap", wind="strong", vehicle="large")
     gt = simulate.simulate_flight(plan)
-    assert len(gt["retries"]) == 1 and gt["retries"][0].startswith("not followed at 6.40 m/s")
-    assert gt["speed_flown"] == pytest.approx(0.75 * 6.401)
+    assert len(gt["retries"]) == 1 and gt["retries"][0].startswith("not followed at 8.00 m/s"), gt["retries"]
+    assert gt["speed_flown"] == pytest.approx(0.75 * 8.0)
+    assert gt["tracking_m"] < simulate.FOLLOW_DISTANCE
     assert np.linalg.norm(gt["v"], axis=1).mean() < simulate.FOLLOW_SPEED * gt["speed_flown"]
     monkeypatch.setattr(simulate, "FOLLOW_DISTANCE", 0.0)  # nothing is followed that closely
     with pytest.raises(LhdynError, match="not flown as planned at any speed tried") as err:
@@ -165,10 +181,7 @@ def test_bad_arguments(capsys, tmp_path):
 @pytest.mark.integration
 @pytest.mark.slow
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1"])
-def test_fresh_simulation_to_dataset_matches_ground_truth(sim_dir, tmp_path, storage):
+def test_fresh_simulation_to_dataset_matches_ground_truth(sim_dir, sim_dataset, storage):
     from data_bags import assert_matches_ground_truth
 
-    from lhdyn_ros.data.flight import Dataset
-
-    assert cli.main(["bag2dataset", str(sim_dir), "-o", str(tmp_path / "ds"), "--quiet"]) == 0
-    assert_matches_ground_truth(Dataset.open(tmp_path / "ds"), sim_dir, storage, min_duration=5.5)
+    assert_matches_ground_truth(sim_dataset, sim_dir, storage, min_duration=FLIGHT_S - 0.5)
