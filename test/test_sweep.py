@@ -1,8 +1,10 @@
-"""lhdyn sweep and sweep-report: 2-trial sweeps of a few iterations through a local Ray and through a
-separately started ``ray start --head`` on 127.0.0.1, resume, the report, bad study files.
+"""lhdyn sweep and sweep-report: 2-trial sweeps of a few iterations through a local Ray and through one
+separately started ``ray start --head`` on 127.0.0.1 (shared by the tests that join a cluster), resume, the
+report, bad study files.
 
-Every Ray process of these tests runs with its own ``RAY_TMPDIR``; the teardown ends exactly those (found by
-that variable in their environment) and the tests check that none outlives a sweep.
+Every Ray of these tests runs with its own ``RAY_TMPDIR``; the teardowns end exactly those processes (found
+by that variable in their environment) and check that none outlives its sweep or the head. What needs no Ray
+of its own (the report, refusals before Ray starts) runs in this process through ``cli.main``.
 """
 import json
 import os
@@ -16,6 +18,8 @@ from pathlib import Path
 
 import pytest
 import synthetic_flights as sf
+
+from lhdyn_ros import cli
 
 REPO = Path(__file__).resolve().parents[1]
 ray = pytest.importorskip("ray", reason="ray[tune] is in requirements.txt; lhdyn sweep needs it")
@@ -74,15 +78,48 @@ def _zombie(pid) -> bool:
         return True
 
 
-@pytest.fixture
-def ray_env(tmp_path):
+def _new_ray_env() -> dict:
     tmpdir = tempfile.mkdtemp(prefix="lhr-", dir="/tmp")  # short: Ray's socket paths live under it
-    env = dict(os.environ, RAY_TMPDIR=tmpdir, OMP_NUM_THREADS="1",
-               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    return dict(os.environ, RAY_TMPDIR=tmpdir, OMP_NUM_THREADS="1",
+                PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+
+
+@pytest.fixture
+def ray_env():
+    """The environment of a sweep on a local Ray of its own; no process of it may outlive the test."""
+    env = _new_ray_env()
     yield env
-    _end(_ray_pids(tmpdir))  # the started head of the cluster test; a local Ray has stopped by itself
-    left = _gone(tmpdir)
+    _end(_ray_pids(env["RAY_TMPDIR"]))  # a local Ray has stopped by itself; anything left is ended
+    left = _gone(env["RAY_TMPDIR"])
     assert not left, f"Ray processes outlived the test: {left}"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_head():
+    """One ``ray start --head`` on 127.0.0.1 (2 CPUs) for the sweeps that join a running cluster
+    (``--address``): ``{"env", "address", "pids"}``. Ended at the end of the module; none of its processes
+    may be left."""
+    env = _new_ray_env()
+    port = _free_port()
+    ray_cli = str(Path(sys.executable).parent / "ray")
+    start = subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
+                            "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
+                           env=env, capture_output=True, text=True, timeout=120)
+    try:
+        assert start.returncode == 0, start.stderr[-2000:]
+        pids = _ray_pids(env["RAY_TMPDIR"])
+        assert pids
+        yield {"env": env, "address": f"127.0.0.1:{port}", "pids": pids}
+    finally:
+        _end(_ray_pids(env["RAY_TMPDIR"]))
+        left = _gone(env["RAY_TMPDIR"])
+        assert not left, f"processes of the Ray head outlived the tests: {left}"
 
 
 @pytest.fixture(scope="module")
@@ -96,9 +133,17 @@ def _study(tmp_path, text=STUDY):
     return p
 
 
-def _lhdyn(env, *args, timeout=240):
+def _lhdyn(env, *args, timeout=600):  # a hang guard, not a speed limit: a loaded 2-core machine is slow
     return subprocess.run([sys.executable, "-m", "lhdyn_ros.cli", *map(str, args)], env=env, capture_output=True,
                           text=True, timeout=timeout)
+
+
+def _cli(capsys, *args):
+    """``lhdyn ARGS`` in this process: (exit code, stdout, stderr)."""
+    capsys.readouterr()
+    rc = cli.main([str(a) for a in args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
 
 
 def _check_results(out: Path, tcn_steps=6):
@@ -115,40 +160,45 @@ def _check_results(out: Path, tcn_steps=6):
     return [json.loads(p.read_text()) for p in results]
 
 
+TCN_KEY = "paper-tcn-decoupled-H20-U10-vqwu-s0"
+
+
 @pytest.mark.integration
 @pytest.mark.slow
-def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env):
+def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env, ray_head, capsys):
     """kill -9 of the driver while the second trial trains; --resume runs only what was unfinished, the
-    interrupted training continues from its checkpoint, and no Ray process of the killed driver is left."""
+    interrupted training continues from its checkpoint, and no Ray process of the killed driver is left.
+    A second --resume (on the started head) re-runs nothing; the report of the sweep."""
     out = tmp_path / "sweep"
-    study = _study(tmp_path, STUDY.replace("iterations: 6}]", "iterations: 150}]"))
+    study = _study(tmp_path, STUDY.replace("iterations: 6}]", "iterations: 30}]"))
     cmd = [sys.executable, "-m", "lhdyn_ros.cli", "sweep", str(study), "--dataset", str(dataset), "--out", str(out),
            "--num-cpus", "1"]
     driver = subprocess.Popen(cmd, env=ray_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    ckpt = out / "runs" / "paper-tcn-decoupled-H20-U10-vqwu-s0" / "last.pt"
-    deadline = time.time() + 180
+    ckpt = out / "runs" / TCN_KEY / "last.pt"
+    deadline = time.time() + 1500  # a hang guard (a loaded 2-core machine is slow; a quiet one needs ~30 s)
     while not ckpt.exists() and driver.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     driver.kill()  # SIGKILL: no cleanup in the driver
     driver.wait()
     assert ckpt.exists(), driver.stderr.read()[-3000:]
     finished = {p.stem for p in (out / "results").glob("*.json")}
-    assert "paper-mlp-decoupled-H1-U1-vqwu-s0" in finished
+    assert finished == {"paper-mlp-decoupled-H1-U1-vqwu-s0"}  # the TCN trial was killed while it trained
 
-    r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 1)
-    assert r.returncode == 2 and "--resume" in r.stderr  # never overwrites a sweep
+    rc, _, err = _cli(capsys, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 1)
+    assert rc == 2 and "--resume" in err  # never overwrites a sweep
     r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 1, "--resume")
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["finished"] == 2 and summary["failed"] == []
-    assert summary["finished_before"] == len(finished) and summary["ran_now"] == 2 - len(finished)
-    assert summary["resumed_from_checkpoint"] == summary["ran_now"]  # the interrupted one, from last.pt
-    records = _check_results(out, tcn_steps=150)
+    assert summary["finished_before"] == 1 and summary["ran_now"] == 1
+    assert summary["resumed_from_checkpoint"] == 1  # the interrupted one, from last.pt
+    records = _check_results(out, tcn_steps=30)
     left = _gone(ray_env["RAY_TMPDIR"])
     assert not left, f"Ray processes left after the resumed sweep: {left}"
 
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")}
-    r = _lhdyn(ray_env, "sweep", study, "--dataset", dataset, "--out", out, "--num-cpus", 2, "--resume")
+    r = _lhdyn(ray_head["env"], "sweep", study, "--dataset", dataset, "--out", out, "--address",
+               ray_head["address"], "--resume")
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ran_now"] == 0 and summary["finished_before"] == 2  # nothing finished is re-run
@@ -156,8 +206,8 @@ def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env):
 
     # the report: our numbers in the Table I layout next to the paper's, the orderings, the plots
     md, plots = tmp_path / "report.md", tmp_path / "plots"
-    r = _lhdyn(ray_env, "sweep-report", out, "--markdown", md, "--plots", plots)
-    assert r.returncode == 0, r.stderr
+    rc, _, err = _cli(capsys, "sweep-report", out, "--markdown", md, "--plots", plots)
+    assert rc == 0, err
     text = md.read_text()
     mlp = next(x for x in records if x["train"]["encoder"] == "mlp")["metrics"]["coupled"]
     tcn = next(x for x in records if x["train"]["encoder"] == "tcn")["metrics"]["paper"]
@@ -172,49 +222,36 @@ def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env):
                                                            "tiny_history_paper_paper_vs_H.png"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.integration
 @pytest.mark.slow
-def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_env):
-    port = _free_port()
-    ray_cli = str(Path(sys.executable).parent / "ray")
-    start = subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
-                            "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
-                           env=ray_env, capture_output=True, text=True, timeout=120)
-    assert start.returncode == 0, start.stderr[-2000:]
-    head = _ray_pids(ray_env["RAY_TMPDIR"])
-    assert head
+def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_head, capsys):
     out = tmp_path / "sweep"
-    r = _lhdyn(ray_env, "sweep", _study(tmp_path), "--dataset", dataset, "--out", out,
-               "--address", f"127.0.0.1:{port}")
+    r = _lhdyn(ray_head["env"], "sweep", _study(tmp_path), "--dataset", dataset, "--out", out,
+               "--address", ray_head["address"])
     assert r.returncode == 0, r.stderr[-3000:]
-    assert f"on Ray at 127.0.0.1:{port}" in r.stderr
+    assert f"on Ray at {ray_head['address']}" in r.stderr
     _check_results(out)
-    assert all(Path(f"/proc/{p}").exists() for p in head[:1])  # the cluster is left running by the driver
-    r = _lhdyn(ray_env, "sweep-report", out)
-    assert r.returncode == 0 and "Table I, parametrisation `paper`" in r.stdout
+    assert all(Path(f"/proc/{p}").exists() for p in ray_head["pids"][:1])  # the driver leaves the cluster running
+    rc, text, err = _cli(capsys, "sweep-report", out)
+    assert rc == 0 and "Table I, parametrisation `paper`" in text, err
 
 
 @pytest.mark.integration
 @pytest.mark.slow
-def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
+def test_failed_trials_are_reported(dataset, tmp_path, ray_head, capsys):
     """A trial that lhdyn train refuses (windows longer than every flight) fails; the report lists it."""
     bad = STUDY.replace("exclude: [{history: 1, encoder: tcn}, {history: 20, encoder: mlp}]",
                         "exclude: [{history: 20}]").replace("cases: [{history: 1, unroll: 1}",
                                                            "cases: [{history: 1, unroll: 100000}")
     out = tmp_path / "sweep"
-    r = _lhdyn(ray_env, "sweep", _study(tmp_path, bad), "--dataset", dataset, "--out", out, "--num-cpus", 2)
+    r = _lhdyn(ray_head["env"], "sweep", _study(tmp_path, bad), "--dataset", dataset, "--out", out,
+               "--address", ray_head["address"])
     assert r.returncode == 1, r.stderr[-3000:]
     assert "[failed] paper-mlp-decoupled-H1-U100000-vqwu-s0" in r.stderr and "long enough" in r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["failed"]) == 2 and summary["finished"] == 0
-    r = _lhdyn(ray_env, "sweep-report", out)
-    assert "Failed trials of `tiny_history`" in r.stdout and "long enough" in r.stdout
+    rc, text, _ = _cli(capsys, "sweep-report", out)
+    assert "Failed trials of `tiny_history`" in text and "long enough" in text
 
 
 @pytest.mark.integration
@@ -226,17 +263,16 @@ def test_failed_trials_are_reported(dataset, tmp_path, ray_env):
     ("name: x\ntable: inputs\nfixed: {rate_prior: last}\nbudgets: {cpu: {}}\n", "rate_prior needs attitude_frame"),
     ("name: x\ntable: inputs\nevaluation: {horizon: 0}\nbudgets: {cpu: {}}\n", "--horizon: must be >= 1"),
 ])
-def test_bad_study_file_gives_one_line(dataset, tmp_path, text, message):
-    from lhdyn_ros import cli
-    r = _lhdyn(dict(os.environ, PYTHONPATH=str(REPO)), "sweep", _study(tmp_path, text), "--dataset", dataset,
-               "--out", tmp_path / "o")
-    assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+def test_bad_study_file_gives_one_line(dataset, tmp_path, capsys, text, message):
+    rc, _, err = _cli(capsys, "sweep", _study(tmp_path, text), "--dataset", dataset, "--out", tmp_path / "o")
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "o").exists()
     assert cli.COMMANDS["sweep"][0] == "lhdyn_ros.sweep"
 
 
 @pytest.mark.integration
-def test_resume_refuses_another_study_or_dataset(dataset, tmp_path):
+def test_resume_refuses_another_study_or_dataset(dataset, tmp_path, capsys):
+    """In a real ``lhdyn sweep`` process (its whole stderr is the one line) and in this one."""
     from lhdyn_ros.sweep import load_study
     study = _study(tmp_path)
     out = tmp_path / "sweep"
@@ -244,13 +280,13 @@ def test_resume_refuses_another_study_or_dataset(dataset, tmp_path):
     saved = load_study(study)
     saved["dataset_fingerprint"] = "another"
     (out / "study.json").write_text(json.dumps(saved))
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    r = _lhdyn(env, "sweep", study, "--dataset", dataset, "--out", out, "--resume")
+    r = _lhdyn(dict(os.environ, PYTHONPATH=str(REPO)), "sweep", study, "--dataset", dataset, "--out", out, "--resume")
     assert r.returncode == 2 and "the dataset differs" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     saved["fingerprint"] = "another"
     (out / "study.json").write_text(json.dumps(saved))
-    r = _lhdyn(env, "sweep", study, "--dataset", dataset, "--out", out, "--resume")
-    assert r.returncode == 2 and "the study differs" in r.stderr, r.stderr
+    rc, _, err = _cli(capsys, "sweep", study, "--dataset", dataset, "--out", out, "--resume")
+    assert rc == 2 and "the study differs" in err and len(err.strip().splitlines()) == 1, err
     assert sorted(p.name for p in out.iterdir()) == ["study.json"]  # nothing started
 
 
