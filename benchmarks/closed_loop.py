@@ -235,7 +235,8 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicle", default="hummingbird", help="vehicle of --reference flights")
     ap.add_argument("--seconds", type=float, default=None, help="flight length (default: each case's; a CSV's own)")
     ap.add_argument("--seed", type=int, default=0, help="seed of --reference flights (default 0)")
-    ap.add_argument("--model", default=None, help="checkpoint for physics and learned (default: the bundled one)")
+    ap.add_argument("--model", default=None,
+                    help="checkpoint for physics and learned (default: the bundled one; not on the --finetuned case)")
     ap.add_argument("--finetuned", default=None, metavar="MODEL.pt",
                     help="the model fine-tuned on the unseen 'large' vehicle (its held-out case is left out without)")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list (default all four)")
@@ -268,7 +269,7 @@ def main(argv=None) -> int:
     else:
         cases = []
         for c in SETS[args.set]:
-            model = args.model or c.model
+            model = c.model if c.model == FINETUNED else (args.model or c.model)
             if model == FINETUNED:
                 if not args.finetuned:
                     print(f"closed_loop: {c.name} left out (it needs --finetuned MODEL.pt)", file=sys.stderr)

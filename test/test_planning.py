@@ -15,7 +15,7 @@ import torch
 from lhdyn_ros import baselines, engine, rollout, state
 from lhdyn_ros.errors import DataError
 from lhdyn_ros.planning import dynamics
-from lhdyn_ros.planning.fly import fly
+from lhdyn_ros.planning.fly import as_flight, fly
 from lhdyn_ros.planning.mpc import Planner, PlannerConfig, evaluate_action_sequences, interpolation_matrix
 from lhdyn_ros.planning.plant import Plant
 from lhdyn_ros.planning.reference import Reference
@@ -209,6 +209,24 @@ def test_short_lockstep_flights_track(dyn):
     for r in (se3, planned):
         assert not r["crashed"] and r["rmse_m"] < 0.15 and r["max_error_m"] < 0.3
     assert planned["plans"] == 90 and planned["fallbacks"] == 0
+
+
+def test_a_flown_flight_is_a_dataset_flight(tmp_path):
+    from lhdyn_ros.data.flight import Dataset, write_dataset
+
+    ref = Reference.builtin("hover", 1.0, seed=2, seconds=1.0)
+    r = fly(ref, "se3", seconds=0.5, keep_rows=True)
+    f = as_flight(r, "hover-se3")
+    assert f.data.shape == (51, 18) and np.allclose(np.diff(f.t), 0.01) and f.t[0] == 0.0
+    assert np.array_equal(f.rows, r["rows_measured"]) and not np.array_equal(f.rows, r["rows_true"])
+    crashed = as_flight(dict(r, crashed=True), "cut", crash_cut=0.2)
+    assert len(crashed) == 31 and np.array_equal(crashed.rows, f.rows[:31])
+    with pytest.raises(ValueError, match="keep_rows"):
+        as_flight(fly(ref, "se3", seconds=0.1), "no rows")
+    write_dataset(tmp_path / "ds", [f, as_flight(r, "valid", split="valid")], 100.0)
+    ds = Dataset.open(tmp_path / "ds")
+    (back,) = ds.flights("train")
+    assert np.array_equal(back.data, f.data) and back.meta["controller"] == "se3"
 
 
 def test_lhdyn_fly_end_to_end_on_a_csv(tmp_path):

@@ -199,6 +199,23 @@ def summarize(log, n_warm, plant, plan_ms, fallbacks, reasons, crashed, why, met
     return out
 
 
+def as_flight(result: dict, name: str, split: str = "train", crash_cut: float = 0.3):
+    """The measured rows of a ``fly(..., keep_rows=True)`` result as a :class:`lhdyn_ros.data.flight.Flight`
+    on the 100 Hz tick grid, t from 0 s: what the controller saw (noisy odometry and rotor speeds, the SE(3)
+    warm-up included). A crashed flight loses its last ``crash_cut`` s (the divergence is the plant's, not
+    data to learn)."""
+    from ..data.flight import Flight
+
+    rows = np.asarray(result.get("rows_measured", ()), dtype=np.float64)
+    if rows.ndim != 2 or rows.shape[1] != state.ROW_DIM:
+        raise ValueError(f"{name}: the result has no measured rows (fly with keep_rows=True)")
+    if result["crashed"]:
+        rows = rows[:max(0, len(rows) - int(round(crash_cut / TICK)))]
+    t = np.arange(len(rows)) * TICK
+    meta = {k: result.get(k) for k in ("controller", "reference", "vehicle", "wind", "noise", "seed")}
+    return Flight(name, np.column_stack([t, rows]), split=split, meta={"source": "lhdyn fly", **meta})
+
+
 def write_json(path, result: dict) -> None:
     """``result`` to ``path`` atomically (:func:`lhdyn_ros.files.write_json`)."""
     files.write_json(path, result, indent=None)
@@ -252,5 +269,5 @@ def run(args) -> int:
     return 0
 
 
-__all__ = ["FlyOptions", "fly", "make_planner", "summarize", "write_json", "line", "CONTROLLERS",
+__all__ = ["FlyOptions", "fly", "make_planner", "summarize", "as_flight", "write_json", "line", "CONTROLLERS",
            "add_arguments", "run"]

@@ -1,0 +1,139 @@
+"""Fine-tune a model on flights flown by the planner itself (one DAgger round), then compare in closed loop.
+
+    python benchmarks/dagger.py --out out/dagger                       # fly, record, fine-tune the bundled model
+    python benchmarks/closed_loop.py --model out/dagger/run/model.pt --out out/closed_loop_dagger ...
+
+The models are trained on flights of the SE(3) controller; the planner commands what SE(3) never does (rotor
+speeds swinging between their limits within 0.1 s at an aggressive start), where a network's forecast has no
+data behind it. One round:
+
+1. fly :data:`CASES` (the closed-loop benchmark's ``TUNING`` references, and more seeds of the same kind;
+   none of the ``HELDOUT`` ones) with the planner on the model to fine-tune (``--controller``, default
+   ``learned``), in RotorPy, lockstep (:func:`lhdyn_ros.planning.fly.fly`); every flight's measured rows
+   (the noisy 100 Hz odometry and rotor speeds the planner saw, from the first tick on, SE(3)'s warm-up
+   included; a crashed flight up to its last ``CRASH_CUT`` s before the crash) are saved as
+   ``OUT/flights/NAME.npy``, atomically, so a killed run resumes;
+2. write them as one dataset (``OUT/dataset``, :func:`lhdyn_ros.data.flight.write_dataset`): the
+   ``valid`` cases are its validation flights, the others its training flights;
+3. ``lhdyn train --init MODEL --dataset OUT/dataset --out OUT/run`` (the physics prior is refitted on the
+   training flights, as every fine-tune does, so ``physics`` on ``OUT/run/model.pt`` is the fitted physics of
+   the same flights); ``--resume`` continues a killed run.
+
+Compare ``closed_loop.py --model OUT/run/model.pt`` (both the physics and the learned planner on the
+fine-tuned checkpoint) with the bundled model's table. Nothing here reads the held-out references.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from closed_loop import TUNING, Case  # noqa: E402
+
+#: seconds of a crashed flight left out before its crash (the diverging part is the plant's, not data)
+CRASH_CUT = 0.3
+
+#: the flights: the tuning references, more seeds of their kinds (300s), and two validation flights (400s)
+CASES = TUNING + (
+    Case("dagger-racetrack-7-gusty", "racetrack:7", 301, "gusty", kind="train"),
+    Case("dagger-lemniscate-6-strong", "lemniscate:6", 302, "strong", kind="train"),
+    Case("dagger-oscillation-4-gusty", "oscillation:4", 303, "gusty", noise=2.0, kind="train"),
+    Case("dagger-parabola-2-calm", "parabola:2", 304, "none", kind="train"),
+    Case("dagger-valid-racetrack-6-steady", "racetrack:6", 401, "steady", kind="valid"),
+    Case("dagger-valid-lemniscate-4-gusty", "lemniscate:4", 402, "gusty", kind="valid"),
+)
+
+
+def fly_one(args) -> str:
+    """Fly one case with the planner and save its measured rows (t + 17 columns) as OUT/flights/NAME.npy."""
+    case, controller, model, out = args
+    path = out / "flights" / f"{case.name}.npy"
+    if path.exists():
+        return f"{case.name}: exists"
+    import torch
+
+    torch.set_num_threads(1)
+    from lhdyn_ros import files
+    from lhdyn_ros.planning import fly as flymod
+
+    reference = flymod.load_reference(case.reference, case.seed, case.seconds)
+    planner = flymod.make_planner(controller, model, case.vehicle)
+    r = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise, case.seed, case.seconds,
+                   model=model, keep_rows=True)
+    flight = flymod.as_flight(r, case.name, crash_cut=CRASH_CUT)
+    files.write_atomic(path, lambda p: _save(p, flight.data))
+    return f"{case.name:<34} {flymod.line(r)}; {len(flight)} rows kept"
+
+
+def _save(path, array) -> None:
+    with open(path, "wb") as fh:
+        np.save(fh, array, allow_pickle=False)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="directory: flights/, dataset/, run/ (resumable)")
+    ap.add_argument("--init", default="bundled", help="checkpoint to fly and fine-tune (default: the bundled one)")
+    ap.add_argument("--controller", default="learned", choices=("learned", "physics", "nominal"),
+                    help="whose planner flies the data (default learned: on-policy)")
+    ap.add_argument("--iterations", type=int, default=300, help="fine-tuning iterations (default 300)")
+    ap.add_argument("--batch", type=int, default=256, help="windows per iteration (default 256)")
+    ap.add_argument("--train-args", default="--detach-attitude --out-lr-scale 0.03 --loss log --eval-every 100",
+                    help="more lhdyn train options")
+    ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
+    args = ap.parse_args(argv)
+
+    from lhdyn_ros.data.flight import Flight, write_dataset
+
+    out = Path(args.out)
+    (out / "flights").mkdir(parents=True, exist_ok=True)
+    model = None if args.init == "bundled" else args.init
+    jobs = [(c, args.controller, model, out) for c in CASES]
+    if args.jobs > 1:
+        with mp.get_context("fork").Pool(args.jobs) as pool:
+            for line in pool.imap(fly_one, jobs, chunksize=1):
+                print(line, flush=True)
+    else:
+        for j in jobs:
+            print(fly_one(j), flush=True)
+
+    dataset = out / "dataset"
+    if not (dataset / "dataset.json").exists():
+        flights = []
+        for c in CASES:
+            data = np.load(out / "flights" / f"{c.name}.npy")
+            if len(data) < 100:
+                print(f"dagger: {c.name} left out ({len(data)} rows)", file=sys.stderr)
+                continue
+            flights.append(Flight(c.name, data, split="valid" if c.kind == "valid" else "train",
+                                  meta={"source": "closed loop", "controller": args.controller,
+                                        "reference": c.reference, "seed": c.seed, "wind": c.wind,
+                                        "noise": c.noise, "vehicle": c.vehicle}))
+        write_dataset(dataset, flights, 100.0, extra={"dagger": {"init": args.init, "controller": args.controller}})
+        print(f"dagger: wrote {dataset} ({len(flights)} flights)")
+    cmd = [str(Path(sys.executable).parent / "lhdyn"), "train", "--dataset", str(dataset), "--out", str(out / "run"),
+           "--init", args.init, "--iterations", str(args.iterations), "--batch", str(args.batch), "--threads", "1",
+           "--quiet", *args.train_args.split()]
+    if (out / "run" / "last.pt").exists():
+        cmd.append("--resume")
+    print("dagger:", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+    hist = json.loads((out / "run" / "history.json").read_text())
+    for h in hist["history"]:
+        print(f"  step {h['step']:>4}: valid loss {h['loss']:.3f}, dv {h['dv']:.4f}, dw {h['dw']:.4f}, "
+              f"dq {h['dq']:.4f}")
+    print(f"dagger: {out / 'run' / 'model.pt'} (best valid loss {hist['best_val_loss']:.3f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
