@@ -225,6 +225,20 @@ def plots(cases, table: dict, controllers, prefix: str) -> list:
     return written
 
 
+def planner_overrides(ap, items) -> dict:
+    """``--planner FIELD=VALUE`` items as PlannerConfig keyword arguments (an unknown field is a usage error)."""
+    from lhdyn_ros.planning.mpc import PlannerConfig
+
+    overrides, default = {}, PlannerConfig()
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in PlannerConfig.__dataclass_fields__:
+            ap.error(f"--planner {item}: no PlannerConfig field {key!r}")
+        kind = type(getattr(default, key))
+        overrides[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return overrides
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--set", choices=tuple(SETS), default="heldout", help="which references (default heldout)")
@@ -251,16 +265,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from lhdyn_ros import files
-    from lhdyn_ros.planning.mpc import PlannerConfig
 
-    overrides = {}
-    fields = PlannerConfig.__dataclass_fields__
-    for item in args.planner:
-        key, _, value = item.partition("=")
-        if key not in fields:
-            ap.error(f"--planner {item}: no PlannerConfig field {key!r}")
-        kind = type(getattr(PlannerConfig(), key))
-        overrides[key] = kind(value)
+    overrides = planner_overrides(ap, args.planner)
     if args.reference:
         cases = tuple(Case(Path(r).stem.replace(":", "-") if r.endswith(".csv") else r.replace(":", "-"), r,
                            args.seed, args.wind, args.noise, args.vehicle,

@@ -55,7 +55,7 @@ CASES = TUNING + (
 
 def fly_one(args) -> str:
     """Fly one case with the planner and save its measured rows (t + 17 columns) as OUT/flights/NAME.npy."""
-    case, controller, model, out = args
+    case, controller, model, out, overrides = args
     path = out / "flights" / f"{case.name}.npy"
     if path.exists():
         return f"{case.name}: exists"
@@ -64,9 +64,10 @@ def fly_one(args) -> str:
     torch.set_num_threads(1)
     from lhdyn_ros import files
     from lhdyn_ros.planning import fly as flymod
+    from lhdyn_ros.planning.mpc import PlannerConfig
 
     reference = flymod.load_reference(case.reference, case.seed, case.seconds)
-    planner = flymod.make_planner(controller, model, case.vehicle)
+    planner = flymod.make_planner(controller, model, case.vehicle, PlannerConfig(**overrides))
     r = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise, case.seed, case.seconds,
                    model=model, keep_rows=True)
     flight = flymod.as_flight(r, case.name, crash_cut=CRASH_CUT)
@@ -89,15 +90,20 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=256, help="windows per iteration (default 256)")
     ap.add_argument("--train-args", default="--detach-attitude --out-lr-scale 0.03 --loss log --eval-every 100",
                     help="more lhdyn train options")
+    ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a PlannerConfig override of the planner that flies (repeat), e.g. w_max_rate=0")
     ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
     args = ap.parse_args(argv)
+    from closed_loop import planner_overrides
+
+    overrides = planner_overrides(ap, args.planner)
 
     from lhdyn_ros.data.flight import Flight, write_dataset
 
     out = Path(args.out)
     (out / "flights").mkdir(parents=True, exist_ok=True)
     model = None if args.init == "bundled" else args.init
-    jobs = [(c, args.controller, model, out) for c in CASES]
+    jobs = [(c, args.controller, model, out, overrides) for c in CASES]
     if args.jobs > 1:
         with mp.get_context("fork").Pool(args.jobs) as pool:
             for line in pool.imap(fly_one, jobs, chunksize=1):

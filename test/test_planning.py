@@ -16,7 +16,14 @@ from lhdyn_ros import baselines, engine, rollout, state
 from lhdyn_ros.errors import DataError
 from lhdyn_ros.planning import dynamics
 from lhdyn_ros.planning.fly import as_flight, fly
-from lhdyn_ros.planning.mpc import Planner, PlannerConfig, evaluate_action_sequences, interpolation_matrix
+from lhdyn_ros.planning.mpc import (
+    Planner,
+    PlannerConfig,
+    evaluate_action_sequences,
+    interpolation_matrix,
+    reference_window,
+    residuals,
+)
 from lhdyn_ros.planning.plant import Plant
 from lhdyn_ros.planning.reference import Reference
 
@@ -150,6 +157,22 @@ def test_evaluate_action_sequences_ranks_tracking_above_not(dyn):
     tilt[:, [0, 3]] *= 1.03  # a roll torque
     costs = evaluate_action_sequences(dyn["nominal"], _hover_history(hover), np.stack([up, good, tilt]), ref, 0.0)
     assert np.argmin(costs) == 1 and costs.shape == (3,) and np.all(costs > 0)
+
+
+def test_body_rates_beyond_max_rate_cost_steeply():
+    ref = reference_window(Reference.from_poses(np.array([0.0, 5.0]), np.zeros((2, 3))), 0.0, 3, 0.01)
+    states = np.zeros((3, 3, 13))
+    states[..., 6] = 1.0
+    states[1, :, 10] = 19.0   # below max_rate (20 rad/s): only the quadratic rate term
+    states[2, :, 10] = 30.0   # 10 rad/s beyond it
+    u = np.zeros((3, 3, 4))
+    cost = {}
+    for w in (0.0, 3.0):
+        cfg = PlannerConfig(w_max_rate=w, max_rate=20.0)
+        r = residuals(states, u, ref, np.zeros(4), np.zeros(4), cfg)
+        cost[w] = np.sum(r * r, axis=1)
+    assert np.allclose(cost[3.0][:2], cost[0.0][:2])
+    assert np.isclose(cost[3.0][2] - cost[0.0][2], 3 * (3.0 * 10.0) ** 2)
 
 
 def test_interpolation_matrix_is_linear_between_knots():

@@ -9,8 +9,9 @@ The cost of a control sequence is a sum of squared residuals (:func:`residuals`)
 per forecast step j, position and velocity error against the reference at ``t + (j+1)·dt`` (the last step
 weighted ``terminal`` times), the thrust axis against the reference's flatness thrust axis
 ``normalize(a_ref + g)`` and (``w_max_tilt`` > 0) a penalty on tilt beyond ``max_tilt``, the yaw error, the
-body rates, and per control step the deviation from hover and the change from the previous control (the
-first one from the last measured speeds). Position errors beyond ``huber`` m cost linearly.
+body rates and (``w_max_rate`` > 0) their norm beyond ``max_rate``, and per control step the deviation from
+hover and the change from the previous control (the first one from the last measured speeds). Position errors
+beyond ``huber`` m cost linearly.
 
 Method (``method``):
 
@@ -71,6 +72,8 @@ class PlannerConfig:
     terminal: float = option(3.0, "weight multiple of the last step's position and velocity", minimum=0.0)
     max_tilt: float = option(60.0, "tilt beyond which the cost rises steeply, deg", minimum=0.0)
     w_max_tilt: float = option(0.0, "weight on cos(max_tilt) - cos(tilt) beyond max_tilt (0: off)", minimum=0.0)
+    max_rate: float = option(20.0, "body-rate norm beyond which the cost rises steeply, rad/s", minimum=0.0)
+    w_max_rate: float = option(3.0, "weight on the body-rate norm beyond max_rate, s/rad (0: off)", minimum=0.0)
     huber: float = option(0.25, "position error beyond which its cost grows linearly, m (0: quadratic)",
                           minimum=0.0)
 
@@ -132,7 +135,9 @@ def residuals(states, controls, ref: dict, u_prev, u_hover, cfg: PlannerConfig):
     parts.append(cfg.w_max_tilt * np.maximum(np.cos(np.radians(cfg.max_tilt)) - b3[..., 2:3], 0.0))
     dyaw = np.angle(np.exp(1j * (_yaw(q) - ref["yaw"])))
     parts.append(cfg.w_yaw * dyaw[..., None])
-    parts.append(cfg.w_rate * states[..., state.W])
+    w = states[..., state.W]
+    parts.append(cfg.w_rate * w)
+    parts.append(cfg.w_max_rate * np.maximum(np.linalg.norm(w, axis=-1, keepdims=True) - cfg.max_rate, 0.0))
     parts.append(cfg.w_effort * (controls - u_hover))
     du = np.diff(controls, axis=1, prepend=np.broadcast_to(u_prev, (K, 1, 4)))
     parts.append(cfg.w_smooth * du)
