@@ -129,5 +129,9 @@
     mpc_max_tilt: 60.0
     # weight on cos(max_tilt) - cos(tilt) beyond max_tilt (0: off) (from 0.0 to 1000000000.0)
     mpc_w_max_tilt: 0.0
+    # body-rate norm beyond which the cost rises steeply, rad/s (from 0.0 to 1000000000.0)
+    mpc_max_rate: 20.0
+    # weight on the body-rate norm beyond max_rate, s/rad (0: off) (from 0.0 to 1000000000.0)
+    mpc_w_max_rate: 3.0
     # position error beyond which its cost grows linearly, m (0: quadratic) (from 0.0 to 1000000000.0)
     mpc_huber: 0.25
