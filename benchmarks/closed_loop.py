@@ -124,6 +124,21 @@ def pooled(results: list) -> dict:
             "plan_ms_p50": float(np.median(ms50)) if ms50 else 0.0, "plan_ms_p99": max(ms99) if ms99 else 0.0}
 
 
+#: the start transient, s: the pooled RMSE is also given from this time on (see :func:`settled`)
+SETTLED_S = 1.5
+
+
+def settled(results: list, after: float = SETTLED_S) -> float:
+    """RMSE over every sample from ``after`` s on of every flight (the flown path's ``t``, ``p``, ``p_ref``):
+    the tracking once the start (SE(3)'s warm-up lag and the first plans' catching up) is over."""
+    sq, n = 0.0, 0
+    for r in results:
+        t = np.asarray(r["t"])
+        e = np.linalg.norm(np.asarray(r["p"]) - np.asarray(r["p_ref"]), axis=1)[t >= after]
+        sq, n = sq + float(np.sum(e * e)), n + len(e)
+    return float(np.sqrt(sq / n)) if n else float("nan")
+
+
 def markdown(cases, table: dict, controllers, title: str) -> str:
     """Per reference and pooled: RMSE / max error (m), crashes, effort (rad/s), plan ms p50 / p99."""
     lines = [title, "",
@@ -153,11 +168,14 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
         rs = [table[(case.name, c)] for case in common]
         if rs:
             pools[c] = pooled(rs)
+            pools[c]["settled_m"] = settled(rs)
             pools[c]["crashes"] = sum(table[(case.name, c)]["crashed"] for case in cases if (case.name, c) in table)
     lines.append(f"| **pooled RMSE / max error** ({len(common)} of {len(cases)} references: those no controller "
                  "crashed on) | | " + " | ".join(
         f"**{pools[c]['rmse_m']:.3f}** / {pools[c]['max_error_m']:.2f}" if c in pools else ""
         for c in controllers) + " |")
+    lines.append(f"| pooled RMSE from {SETTLED_S:g} s on (the start left out) | | " + " | ".join(
+        f"{pools[c]['settled_m']:.3f}" if c in pools else "" for c in controllers) + " |")
     lines.append("| crashes | | " + " | ".join(str(pools[c]["crashes"]) if c in pools else ""
                                               for c in controllers) + " |")
     lines.append("| effort, RMS rad/s from hover | | " + " | ".join(
@@ -175,6 +193,9 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
                   f"{pools['physics']['rmse_m']:.3f} m, pooled as above); worse by more than 1 mm, or crashed where it "
                   f"did not, on {len(worse)} of {len(cases)} references"
                   + (f" ({', '.join(worse)})" if worse else "") + "."]
+        late = 1.0 - pools["learned"]["settled_m"] / pools["physics"]["settled_m"]
+        lines[-1] += (f" From {SETTLED_S:g} s on: {100 * abs(late):.0f} % {'lower' if late >= 0 else 'higher'} "
+                      f"({pools['learned']['settled_m']:.3f} m against {pools['physics']['settled_m']:.3f} m).")
     return "\n".join(lines) + "\n"
 
 
