@@ -78,6 +78,11 @@
     # a command is the plan's control this far ahead of now (the motors lag their command); -1: the
     # vehicle's motor time constant (RotorPy tau_m) (from -1.0 to 1.0)
     command_lead_s: -1.0
+    # latency compensation: each plan starts from the state this long after its odometry stamp,
+    # predicted by the same dynamics under the commands already sent, and its controls are timed from
+    # there; -1: measured (the odometry's age when planning starts + the median of the recent planning
+    # times); 0: off (plan from the newest odometry). At most plan_hold_s (from -1.0 to 1.0)
+    plan_delay_s: -1.0
     # the last good plan's controls are sent until it is this old (from its odometry stamp); after that,
     # with no newer good plan, the hover motor speeds of the controller's vehicle (from 0.0 to 10.0)
     plan_hold_s: 0.1

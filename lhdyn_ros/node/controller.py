@@ -3,12 +3,21 @@
 :class:`Controller` keeps the inputs in a :class:`~.forecaster.Forecaster` (the same checks, ring and history
 window as predictor_node; it has no engine, only the grid of the planner's dynamics), the reference, and
 the last good plan. :meth:`Controller.replan` runs :meth:`lhdyn_ros.planning.mpc.Planner.plan` on the
-history ending at the newest odometry; :meth:`Controller.command` is the command for a given time:
+history ending at the newest odometry t, rolled forward over the expected delay until the plan's commands
+act (:mod:`lhdyn_ros.planning.delay`, ``plan_delay_s``): k whole steps under the controls already queued,
+so the plan's time base is ``t + k·dt``; :meth:`Controller.command` is the command for a given time:
 
 1. the newest good plan's control for that time plus ``command_lead_s`` (the motors' lag; control j of a
-   plan from odometry time t is held over ``[t + j·dt, t + (j+1)·dt)``), while the plan is at most
+   plan with time base t' is held over ``[t' + j·dt, t' + (j+1)·dt)``), while the plan is at most
    ``plan_hold_s`` old;
 2. else the hover motor speeds of the dynamics' vehicle (``Dynamics.u_hover``).
+
+The delay (``plan_delay_s`` -1, measured): the newest odometry's age when planning starts plus the median
+of the last :data:`DELAY_WINDOW` planning times, both on the node's clock (under ``use_sim_time`` the
+simulator's, which stands while a lockstep plant waits); 0: off; > 0: that fixed delay; at most
+``plan_hold_s``. Each good plan's odometry -> plan-ready delay and, once the odometry of its time base
+arrived, the position error of the predicted start against it (and of the uncompensated start) are kept
+for :meth:`Controller.delay_stats`.
 
 A plan is good when :class:`~lhdyn_ros.planning.mpc.PlanResult` says ok, its controls are finite and within
 the motor limits, and it took at most ``plan_timeout_s``. Each plan not made or not good is a :class:`Skip`
@@ -21,15 +30,23 @@ the odometry's clock (:meth:`Controller.odometry_time`).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
+from .. import state
+from ..planning import delay
 from . import convert
 from .forecaster import Forecaster, Skip
+from .history import NotReady
 
 #: the most poses a reference Path may hold
 MAX_REFERENCE_POSES = 1_000_000
+#: planning times whose median is the expected planning time of the measured delay
+DELAY_WINDOW = 20
+#: delay figures kept for the statistics (the newest)
+STATS_KEPT = 100_000
 
 
 @dataclass(frozen=True)
@@ -93,9 +110,17 @@ class Controller:
         self.reference = None        # lhdyn_ros.planning.reference.Reference
         self.ref_origin = None       # node-clock time (s) of the reference's t = 0
         self.ref_end = None          # node-clock time (s) of its last pose (topic references)
-        self.plan = None             # (odometry time t s, controls (T, 4)) of the newest good plan
+        self.plan = None             # (time base t' s on the odometry clock, controls (T, 4)) of the newest good plan
         self.plan_ms: list[float] = []
         self.last_skip: Skip | None = None
+        self.delay_s = float(p["plan_delay_s"])
+        self.max_delay_steps = int(math.floor(float(p["plan_hold_s"]) / self.dt + 1e-9))
+        self.plan_s = deque(maxlen=DELAY_WINDOW)        # node-clock planning times, s
+        self.latency_s = deque(maxlen=STATS_KEPT)      # odometry stamp -> plan ready, s (good plans)
+        self.delay_steps = deque(maxlen=STATS_KEPT)    # k of each good plan
+        self.start_error_m = deque(maxlen=STATS_KEPT)  # (predicted, uncompensated) start against the odometry
+        self._checks = deque(maxlen=32)  # (t', predicted p (3,), uncompensated p (3,)) awaiting the odometry of t'
+        self.delay_nonfinite = 0     # forecasts over the delay that were not finite (planned from t instead)
 
     # ---------------------------------------------------------------------------------------- inputs
     def set_reference_file(self, reference) -> None:
@@ -129,14 +154,33 @@ class Controller:
         return self.inputs.motors(msg, now)
 
     # -------------------------------------------------------------------------------------- planning
-    def replan(self, now: float, t_now: float):
+    def replan(self, now: float, t_now: float, clock=None):
         """Plan from the newest odometry: the :class:`~lhdyn_ros.planning.mpc.PlanResult` if it is good (it
-        becomes the plan commands come from), else the :class:`Skip` saying why not."""
-        r = self._replan(now, t_now)
+        becomes the plan commands come from), else the :class:`Skip` saying why not. ``clock``: the node
+        clock (the ``now`` kind of time) read when the plan is done; None: ``now`` plus the planning time."""
+        r = self._replan(now, t_now, clock)
         self.last_skip = r if isinstance(r, Skip) else None
         return r
 
-    def _replan(self, now: float, t_now: float):
+    def expected_delay(self, now: float) -> float:
+        """The delay (s) from the newest odometry stamp to a plan started at ``now`` acting (module doc)."""
+        if self.delay_s >= 0:
+            return self.delay_s
+        age = max(0.0, now - self.inputs.odom_arrival)
+        return age + (float(np.median(self.plan_s)) if self.plan_s else 0.0)
+
+    def _check_start(self) -> None:
+        """The predicted start of the last plan against the odometry of its time, once that has arrived."""
+        fc = self.inputs
+        while self._checks and fc.ring.newest_t is not None and fc.ring.newest_t >= self._checks[0][0] - 1e-9:
+            t1, p_pred, p_stale = self._checks.popleft()
+            try:
+                p = fc.ring.window(t1, 2, self.dt, float(self.p["max_gap_s"]))[-1, state.P]
+            except NotReady:  # the ring moved on (a gap, a reset): no figure
+                continue
+            self.start_error_m.append((float(np.linalg.norm(p_pred - p)), float(np.linalg.norm(p_stale - p))))
+
+    def _replan(self, now: float, t_now: float, clock):
         fc = self.inputs
         if fc.odom_arrival is None:
             return Skip("no_odom", f"{self.p['odom_topic']}: no odometry received yet")
@@ -152,7 +196,20 @@ class Controller:
         rows = fc.history_rows(t, now)
         if isinstance(rows, Skip):
             return Skip(rows.key, rows.text.replace("no forecast", "no plan"), rows.error)
-        res = self.planner.plan(rows, t - self.ref_origin, self.reference)
+        self._check_start()
+        k = delay.steps_ahead(self.expected_delay(now), self.dt, self.max_delay_steps)
+        start = rows
+        if k > 0:  # the rotor speeds over the delay: the commands already sent (they act command_lead_s later)
+            queued = delay.queued_controls(self.plan, t + self.dt * np.arange(k + 1), self.dt,
+                                           float(self.p["plan_hold_s"]) + self.lead, self.u_hover)
+            start = delay.predict_history(self.dynamics.rollout, rows, queued)
+            if not np.all(np.isfinite(start)):  # the planner would refuse it: plan from the measured state
+                self.delay_nonfinite += 1
+                k, start = 0, rows
+        t_base = t + k * self.dt
+        res = self.planner.plan(start, t_base - self.ref_origin, self.reference)
+        done = clock() if clock is not None else now + 1e-3 * float(res.ms)
+        self.plan_s.append(max(0.0, done - now))
         self.plan_ms.append(float(res.ms))
         u = np.asarray(res.controls, dtype=np.float64)
         if not res.ok:
@@ -164,8 +221,30 @@ class Controller:
         if res.ms > 1e3 * float(self.p["plan_timeout_s"]):
             return Skip("plan_timeout", f"plan discarded: it took {res.ms:.1f} ms (plan_timeout_s "
                         f"{self.p['plan_timeout_s']} s)")
-        self.plan = (t, u)
+        self.plan = (t_base, u)
+        self.latency_s.append(max(0.0, done - fc.odom_arrival))
+        self.delay_steps.append(k)
+        if k > 0:
+            self._checks.append((t_base, start[-1, state.P].copy(), rows[-1, state.P].copy()))
         return res
+
+    def delay_stats(self) -> dict:
+        """Latency figures of the good plans: odometry stamp -> plan ready (ms, p50 / p99 / max, on the
+        node's clock), the steps k planned ahead (mean, max), and the position error (m, p50 / p99) of the
+        predicted start and of the uncompensated one (the state at t) against the odometry of the plan's
+        time base."""
+        def pct(a, q):
+            return float(np.percentile(a, q)) if len(a) else None
+        lat = 1e3 * np.asarray(self.latency_s, dtype=float)
+        steps = np.asarray(self.delay_steps, dtype=float)
+        err = np.asarray(self.start_error_m, dtype=float).reshape(-1, 2)
+        return {"plan_delay_s": self.delay_s, "latency_ms_p50": pct(lat, 50), "latency_ms_p99": pct(lat, 99),
+                "latency_ms_max": float(lat.max()) if len(lat) else None,
+                "delay_steps_mean": float(steps.mean()) if len(steps) else None,
+                "delay_steps_max": int(steps.max()) if len(steps) else None,
+                "start_error_m_p50": pct(err[:, 0], 50), "start_error_m_p99": pct(err[:, 0], 99),
+                "uncompensated_error_m_p50": pct(err[:, 1], 50), "uncompensated_error_m_p99": pct(err[:, 1], 99),
+                "start_checks": int(len(err)), "delay_nonfinite": self.delay_nonfinite}
 
     def odometry_time(self, now: float) -> float | None:
         """The time now on the odometry's clock (s): the newest accepted stamp plus the (monotonic) time since
@@ -180,8 +259,8 @@ class Controller:
         t_now = self.odometry_time(now)
         if self.plan is not None and t_now is not None:
             t, u = self.plan
-            # the control the motors should reach command_lead_s from now (< 0: odometry ahead of the node clock)
-            j = max(0, int(math.floor((t_now + self.lead - t) / self.dt + 1e-9)))
+            # the control the motors should reach command_lead_s from now (before the plan's time base: its first)
+            j = delay.control_index(t, t_now + self.lead, self.dt)
             if t_now - t <= float(self.p["plan_hold_s"]) and j < len(u) and np.all(np.isfinite(u[j])):
                 return Command(u[j], "plan" if self.last_skip is None else "held_plan")
         return Command(self.u_hover, "hover")

@@ -3,9 +3,10 @@
 Subscribes ``nav_msgs/msg/Odometry`` and the measured motor speeds (the same topics, checks and history
 window as predictor_node: :mod:`.forecaster`), and a reference: ``reference_file`` (CSV, header
 ``t,x,y,z[,vx,vy,vz,yaw]``) or ``~/reference`` ``nav_msgs/msg/Path`` (pose times from their header stamps,
-yaw from their orientations). ``control_rate_hz`` (50) times a second it plans from the newest odometry
-with :class:`lhdyn_ros.planning.mpc.Planner` in this process (the dynamics' forecasts in-process, no
-round trip), and ``command_rate_hz`` (100) times a second it publishes:
+yaw from their orientations). ``control_rate_hz`` (50) times a second it plans from the newest odometry,
+rolled forward over the delay until the plan acts (``plan_delay_s``: :mod:`lhdyn_ros.planning.delay`), with
+:class:`lhdyn_ros.planning.mpc.Planner` in this process (the dynamics' forecasts in-process, no round
+trip), and ``command_rate_hz`` (100) times a second it publishes:
 
 - ``/motor_commands`` ``std_msgs/msg/Float32MultiArray``: 4 motor speeds, rad/s: the newest good plan's
   control for the current time, or the safe command (:mod:`.controller`: the last good plan while it is at
@@ -158,12 +159,14 @@ class PlannerNode(Node):
     def on_tick(self) -> None:
         if self._tick % self.per_plan == 0 and self.ctl.inputs.odom_arrival is not None:
             self._drain()
-            r = self.ctl.replan(self._now(), self.get_clock().now().nanoseconds * 1e-9)
+            r = self.ctl.replan(self._now(), self.get_clock().now().nanoseconds * 1e-9, clock=self._now)
             if isinstance(r, Skip):
                 self.report(r)
             else:
                 self.health.count("plans")
                 self.health.compute_ms.append(float(r.ms))
+                self.health.values.update({"delay_steps": str(self.ctl.delay_steps[-1]),
+                                           "latency_ms": f"{1e3 * self.ctl.latency_s[-1]:.1f}"})
                 self.health.good("planning")
         self._tick += 1
         if self.ctl.inputs.odom_arrival is not None:  # commands start with the first odometry
@@ -204,7 +207,7 @@ class PlannerNode(Node):
                 "control_rate_hz": self.p["command_rate_hz"] / self.per_plan,
                 "command_rate_hz": self.p["command_rate_hz"],
                 "config": {k: v for k, v in self.p.items() if k.startswith(planner_parameters.MPC_PREFIX)},
-                "plan_ms": ms.round(3).tolist()}
+                "delay": self.ctl.delay_stats(), "plan_ms": ms.round(3).tolist()}
 
     def destroy_node(self):
         if self.p.get("result_path"):
