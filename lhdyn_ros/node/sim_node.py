@@ -99,6 +99,7 @@ class SimNode(Node):
         self.paused_s = 0.0              # wall time the plant stood still because the process was starved
         self.max_command_gap_s = 0.0
         self.max_lag_s = 0.0
+        self.command_late_s = []         # plant time by which each command (after the warm-up) acted late
         self.log = {k: [] for k in ("t", "p", "p_ref", "cmd", "wind")}  # per tick (lhdyn_ros.planning.fly's)
         self.n_warm = 0                  # ticks in the warm-up
         self.sent = []                   # (stamp_ns, perf_counter at publish) of every odometry message
@@ -114,7 +115,8 @@ class SimNode(Node):
         self.lockstep = p["clock"] == "lockstep"
         self.pub_clock = self.create_publisher(Clock, "/clock", convert.qos(1)) if self.lockstep else None
         self._fresh_command = False      # a command arrived since the last odometry message
-        self.create_subscription(Float32MultiArray, p["command_topic"], self.on_command, convert.qos(p["qos_depth"]))
+        self._cmd_sub = self.create_subscription(Float32MultiArray, p["command_topic"], self.on_command,
+                                                 convert.qos(p["qos_depth"]))
         self._wait_start = time.monotonic()
         self.timer = self.create_timer(1.0 / p["odom_rate_hz"], self.on_tick)
         self.get_logger().info(f"plant {p['vehicle']} wind {p['wind']} noise x{p['noise_scale']}, reference "
@@ -140,9 +142,11 @@ class SimNode(Node):
         self.get_logger().info("flight started")
         return True
 
-    def advance(self) -> None:
-        """Integrate the plant to the wall clock, in whole physics steps, with the held command."""
-        target = int((time.perf_counter() - self.wall0) / PHYSICS_DT)
+    def advance(self, until: float | None = None) -> None:
+        """Integrate the plant to the wall clock (or to perf_counter time ``until``, if earlier), in whole
+        physics steps, with the held command."""
+        now = time.perf_counter()
+        target = int(((now if until is None else min(until, now)) - self.wall0) / PHYSICS_DT)
         # never more than max_catchup_s past the last odometry published (ticks and commands both advance it)
         behind = target - self._published_steps - int(round(self.p["max_catchup_s"] / PHYSICS_DT))
         if behind > 0:  # starved of CPU: the world pauses rather than leaps (counted)
@@ -159,7 +163,11 @@ class SimNode(Node):
         self.plant.step(self.cmd, n * PHYSICS_DT)
         self.steps = target
 
-    def on_command(self, msg: Float32MultiArray) -> None:
+    def on_command(self, msg: Float32MultiArray, info: dict | None = None) -> None:
+        """A command, applied from the time the middleware received it (``info['received_timestamp']``, system
+        clock ns), not from when this process got the CPU to take it: the plant is integrated to that time
+        with the previous command first. A command taken after the plant already passed that time acts from
+        now (its lateness in plant time is kept: ``command_late_ms``)."""
         try:
             u = convert.motors_in(msg)
         except convert.BadInput as exc:
@@ -168,8 +176,13 @@ class SimNode(Node):
                                       throttle_duration_sec=2.0)
             return
         now = time.perf_counter()
+        received = info.get("received_timestamp") if info else None
+        if received:  # the same instant on perf_counter's clock
+            now -= min(max(0.0, (time.time_ns() - int(received)) * 1e-9), 1.0)
         if self.wall0 is not None and not self.done and not self.lockstep:
-            self.advance()  # the previous command up to now
+            self.advance(until=now)  # the previous command up to the arrival
+            if not self._warming_up():
+                self.command_late_s.append(max(0.0, self.steps * PHYSICS_DT - (now - self.wall0)))
         self._fresh_command = True
         if self.cmd_arrival is not None:
             self.max_command_gap_s = max(self.max_command_gap_s, now - self.cmd_arrival)
@@ -196,9 +209,25 @@ class SimNode(Node):
     def _warming_up(self) -> bool:
         return self.steps * PHYSICS_DT < self.p["warmup_s"] - 1e-9
 
+    def _take_commands(self) -> None:
+        """The commands already waiting, each from its arrival (:meth:`on_command`), before the tick advances
+        the plant to now (the executor would hand them over after it)."""
+        sub = self._cmd_sub
+        for _ in range(int(self.p["qos_depth"])):
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            except Exception:  # noqa: BLE001 - rclpy's internals changed or the node is closing: the executor takes them
+                return
+            if taken is None:
+                return
+            self.on_command(*taken)
+
     def on_tick(self) -> None:
         if self.done or not self._started():
             return
+        if not self.lockstep:
+            self._take_commands()
         if self.lockstep:
             if not self._step_lockstep():
                 return
@@ -269,6 +298,8 @@ class SimNode(Node):
                     "paused_s": self.paused_s,
                     "commands_bad": self.counts["commands_bad"], "max_command_gap_s": self.max_command_gap_s,
                     "max_lag_s": self.max_lag_s, "hover_speed_rad_s": float(self.hover[0]),
+                    "cmd": np.round(np.array(self.log["cmd"]).reshape(-1, 4), 2).tolist(),
+                    "command_late_ms": _percentiles(1e3 * np.asarray(self.command_late_s, dtype=float)),
                     "odom_sent_stamp_ns": [s for s, _ in self.sent], "odom_sent_perf_s": sent[:, 1].tolist()})
         return out
 
@@ -276,6 +307,11 @@ class SimNode(Node):
         if self.p["result_path"] and self.log["t"]:  # nothing flown (it never started): no result
             from .. import files
             files.write_json(self.p["result_path"], self.result(), indent=None)
+
+
+def _percentiles(a: np.ndarray) -> dict:
+    return {"n": int(len(a)), "p50": float(np.percentile(a, 50)) if len(a) else None,
+            "p99": float(np.percentile(a, 99)) if len(a) else None, "max": float(a.max()) if len(a) else None}
 
 
 def _until_done(node: SimNode) -> None:
