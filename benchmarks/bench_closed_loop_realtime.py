@@ -5,12 +5,14 @@ One run, every phase on the same machine in the same minutes (report ratios):
 
 1. ``baseline``: sim_node flown by RotorPy's SE(3) controller + predictor_node (no planner): the predictor's
    odometry -> Path p50/p99 without the planner (``lhdyn fly --realtime --controller se3``);
-2. one flight per planner budget (``--budgets HxKxI[s],...``: horizon T x knots x iterations, s: no line
-   search; GN), the planner
-   node on ``--controller``'s dynamics in its own process beside the predictor: plan p50/p99 against the
-   control period, the predictor's p99 as a ratio to phase 1, non-finite commands, fallbacks, RMSE;
-3. ``--command-rates``: the ``--compare`` budget again with the commands taken from the plan at each rate
-   instead of 100 Hz (50 Hz: one command per plan);
+2. one flight per planner budget and seed (``--budgets HxKxI[s],...``: horizon T x knots x iterations, s: no
+   line search; GN; ``--cfg``: other PlannerConfig fields for all of them; ``--seeds``), the planner node on
+   ``--controller``'s dynamics in its own process beside the predictor, latency compensation on
+   (``plan_delay_s`` -1, measured): plan p50/p99 against the control period, the planner's odometry ->
+   plan-ready delay and the error of its predicted start against the stale one, the predictor's p99 as a
+   ratio to phase 1, non-finite commands, fallbacks, RMSE;
+3. ``--uncompensated``: the ``--compare`` budget with the compensation off (``plan_delay_s`` 0), and
+   ``--command-rates``: with the commands taken from the plan at each rate instead of 100 Hz;
 4. ``--lockstep`` (default on): the ``--compare`` budget through the same three nodes with the plant in
    lockstep with the planner (what they fly when the CPU is not what limits them);
 5. ``--round-trip`` (default on): the ``--compare`` planner on one history planned in this process, alternately
@@ -19,9 +21,9 @@ One run, every phase on the same machine in the same minutes (report ratios):
    are the predictor's, from its own newest odometry), while an SE(3) hover flight feeds it odometry at
    100 Hz.
 
-    .venv/bin/python benchmarks/bench_closed_loop_realtime.py [--reference lemniscate:1] [--seconds 8]
-        [--controller learned] [--budgets 50x8x2,30x3x1s,20x3x1s] [--command-rates 50] [--json OUT]
-        [--markdown docs/results/closed_loop_realtime.md]
+    .venv/bin/python benchmarks/bench_closed_loop_realtime.py [--reference lemniscate:1] [--seconds 6]
+        [--controller learned] [--budgets 30x2x1s,20x2x1s] [--cfg w_smooth=0.1,w_rate=0.5] [--seeds 0,1]
+        [--command-rates 50] [--json OUT] [--markdown docs/results/closed_loop_realtime.md]
 
 Machine: say which (cores, load); every figure of a run is measured in that run.
 """
@@ -50,12 +52,25 @@ KEYS = ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "plans
         "nonfinite_commands", "effort_rad_s")
 
 
-def budget(spec: str) -> PlannerConfig:
+def budget(spec: str, **fields) -> PlannerConfig:
     """``HxKxI`` (horizon T x knots x Gauss-Newton iterations), ``s`` at the end: skip_line_search (one
-    batched call of 4·K + 1 rollouts per iteration); the rest A's defaults."""
+    batched call of 4·K + 1 rollouts per iteration); ``fields``: other PlannerConfig fields; the rest the
+    planner's defaults."""
     skip = spec.endswith("s")
     h, k, i = (int(x) for x in spec.lower().rstrip("s").split("x"))
-    return PlannerConfig(horizon=h, knots=k, iterations=i, first_iterations=max(i, 2), skip_line_search=skip)
+    return PlannerConfig(**{**dict(horizon=h, knots=k, iterations=i, first_iterations=max(i, 2),
+                                   skip_line_search=skip), **fields})
+
+
+def cfg_fields(text: str) -> dict:
+    """``name=value,...`` -> PlannerConfig fields, each value of its field's type."""
+    import dataclasses
+    types = {f.name: type(f.default) for f in dataclasses.fields(PlannerConfig)}
+    out = {}
+    for item in filter(None, text.split(",")):
+        k, v = item.split("=")
+        out[k] = (v.lower() in ("1", "true")) if types[k] is bool else types[k](v)
+    return out
 
 
 def summary(r: dict) -> dict:
@@ -64,6 +79,9 @@ def summary(r: dict) -> dict:
     out["predictor_latency_ms"] = r["predictor_latency_ms"]
     out["sim_late_ticks"] = r["counts"]["late_ticks"]
     out["sim_max_lag_s"] = r["max_lag_s"]
+    out["sim_pauses"], out["sim_paused_s"] = r["counts"]["pauses"], r["paused_s"]
+    out["command_late_ms"] = r.get("command_late_ms")
+    out["delay"] = r.get("delay")
     return out
 
 
@@ -163,23 +181,33 @@ def round_trip(opts, cfg, n_plans: int, run_dir: Path) -> dict:
 def markdown(report: dict) -> str:
     """The run as a markdown table (docs/planner_node.md splices it in: scripts/update_docs_tables.py)."""
     base = report["baseline"]["predictor_latency_ms"]
-    rows = [("SE(3) alone, no planner (baseline)", "-", "-", "-", f"{base.get('p50', float('nan')):.1f}",
-             f"{base.get('p99', float('nan')):.1f}", "1.00", "-", "-", f"{report['baseline']['rmse_m']:.3f}")]
+    nan = float("nan")
+
+    def f(x, fmt=".1f"):
+        return "-" if x is None else format(x, fmt)
+    rows = [("SE(3) alone, no planner (baseline)", "-", "-", "-", "-", "-", "-", f(base.get("p50")),
+             f(base.get("p99")), "1.00", "-", "-", f(report["baseline"]["rmse_m"], ".3f"))]
 
     def row(name, s):
-        lat = s["predictor_latency_ms"]
+        lat, d = s["predictor_latency_ms"], s.get("delay") or {}
         ratio = s["predictor_p99_ratio"]
-        return (name, f"{s['plan_ms_p50']:.1f}", f"{s['plan_ms_p99']:.1f}",
-                "yes" if s["plan_p99_within_period"] else "no", f"{lat.get('p50', float('nan')):.1f}",
-                f"{lat.get('p99', float('nan')):.1f}", "-" if ratio is None else f"{ratio:.2f}",
+        start = (f"{f(d.get('start_error_m_p50'), '.3f')} / {f(d.get('uncompensated_error_m_p50'), '.3f')}"
+                 if d.get("start_checks") else "-")
+        return (name, f(s["plan_ms_p50"]), f(s["plan_ms_p99"]), "yes" if s["plan_p99_within_period"] else "no",
+                f"{f(d.get('latency_ms_p50'))} / {f(d.get('latency_ms_p99'))}", f(d.get("delay_steps_mean")),
+                start, f(lat.get("p50", nan)), f(lat.get("p99", nan)), f(ratio, ".2f"),
                 str(s["nonfinite_commands"]), str(s["fallback_commands"]),
                 f"{s['rmse_m']:.3f}" + (" (crashed)" if s["crashed"] else ""))
-    for spec, s in report["budgets"].items():
-        rows.append(row(f"planner T x knots x iterations {spec}, commands 100 Hz", s))
+    for name, s in report["budgets"].items():
+        rows.append(row(f"planner {name}, compensated", s))
+    for name, s in report.get("uncompensated", {}).items():
+        rows.append(row(f"planner {name}, uncompensated (plan_delay_s 0)", s))
     for rate, s in report["command_rates"].items():
         rows.append(row(f"planner {report['compare']}, commands {rate} Hz", s))
-    head = ("run", "plan p50 ms", "plan p99 ms", f"p99 within {report['period_ms']:.0f} ms", "predictor p50 ms",
-            "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands", "RMSE m")
+    head = ("run", "plan p50 ms", "plan p99 ms", f"p99 within {report['period_ms']:.0f} ms",
+            "odometry -> plan p50 / p99 ms", "steps ahead", "start error m, predicted / stale",
+            "predictor p50 ms", "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands",
+            "RMSE m")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     ls = report.get("lockstep")
@@ -195,25 +223,55 @@ def markdown(report: dict) -> str:
                   f"p50 {rt['in_process']['p50']:.1f} / p99 {rt['in_process']['p99']:.1f} ms; through "
                   f"`/predictor_node/candidates` p50 {rt['round_trip']['p50']:.1f} / p99 "
                   f"{rt['round_trip']['p99']:.1f} ms ({rt['round_trip_lost_batches']} batches unanswered in 2 s)."]
+    cfg = ", ".join(f"{k} {v}" for k, v in report.get("cfg", {}).items()) or "the planner's defaults"
     lines += ["", f"{report['controller']} dynamics, reference {report['reference']}, {report['seconds']:g} s per "
-              f"flight, planning at {report['rate_hz']:g} Hz; machine: {report['machine']}, load "
-              f"{report['load_at_end']:.1f} at the end."]
+              f"flight (SE(3) for the first {report['warmup_s']:g} s), planning at {report['rate_hz']:g} Hz, cost "
+              f"weights: {cfg}; budgets T x knots x iterations (s: one batched call per iteration, no line "
+              f"search); machine: {report['machine']}, load {report['load_at_end']:.1f} at the end "
+              f"({report['others']})."]
     return "\n".join(lines) + "\n"
+
+
+def _planner_delay(run_dir: Path) -> dict | None:
+    """The planner node's latency figures of a flight (its result file's ``delay``)."""
+    import json
+    try:
+        return json.loads((run_dir / "planner.json").read_text()).get("delay")
+    except (OSError, ValueError):
+        return None
+
+
+def others() -> str:
+    """The other processes using the CPU now (ps: %CPU over their lifetime, nice), for the report."""
+    import subprocess
+    try:
+        out = subprocess.run(["ps", "-eo", "pcpu,ni,comm", "--sort=-pcpu", "--no-headers"], capture_output=True,
+                             text=True, timeout=10).stdout.splitlines()
+    except (OSError, subprocess.SubprocessError):
+        return "others unknown"
+    busy = [line.split() for line in out if line.split() and float(line.split()[0]) >= 10.0]
+    return "other processes at >= 10 % CPU: " + (", ".join(f"{c} nice {n} {p} %" for p, n, c in busy[:6]) or "none")
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--reference", default="lemniscate:1")
-    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--seconds", type=float, default=6.0)
+    ap.add_argument("--warmup", type=float, default=0.5, help="seconds flown by SE(3) first (the planner's "
+                    "history fills meanwhile)")
     ap.add_argument("--controller", default="learned", choices=("learned", "physics", "nominal"))
     ap.add_argument("--model", default=None)
     ap.add_argument("--rate", type=float, default=50.0, help="planning rate, Hz")
-    ap.add_argument("--budgets", default="50x8x2,30x3x1s,20x3x1s",
+    ap.add_argument("--budgets", default="30x2x1s,20x2x1s",
                     help="horizon x knots x iterations[s], ... (s: skip_line_search; 50x8x2: the planner's defaults)")
-    ap.add_argument("--compare", default="30x3x1s", help="the budget flown at the other command rates and "
-                    "planned in-process against the candidates round trip")
-    ap.add_argument("--command-rates", default="50", help="command rates to fly the first budget with besides 100 Hz")
-    ap.add_argument("--round-trip", type=int, default=100, help="plans of each kind in phase 4 (0: skip)")
+    ap.add_argument("--cfg", default="w_smooth=0.1,w_rate=0.5", help="other PlannerConfig fields of every "
+                    "budget, name=value,... (lockstep flies them too)")
+    ap.add_argument("--seeds", default="0", help="seeds (noise) flown per budget")
+    ap.add_argument("--compare", default="30x2x1s", help="the budget flown uncompensated, at the other command "
+                    "rates, in lockstep and planned in-process against the candidates round trip")
+    ap.add_argument("--uncompensated", type=int, default=1, help="fly --compare with plan_delay_s 0 too (0: skip)")
+    ap.add_argument("--command-rates", default="", help="command rates to fly --compare with besides 100 Hz")
+    ap.add_argument("--round-trip", type=int, default=0, help="plans of each kind in phase 5 (0: skip)")
     ap.add_argument("--lockstep", type=int, default=1, help="fly the --compare budget through the same nodes in "
                     "lockstep too (sim_node clock: lockstep, planner on use_sim_time; 0: skip)")
     ap.add_argument("--json", default=None)
@@ -226,10 +284,13 @@ def main():
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     keep = Path(args.keep)
     period_ms = 1e3 / args.rate
+    fields = cfg_fields(args.cfg)
     report = {"machine": f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f} at start",
               "reference": args.reference, "seconds": args.seconds, "controller": args.controller,
-              "rate_hz": args.rate, "period_ms": period_ms, "compare": args.compare}
-    base_opts = dict(reference=args.reference, seconds=args.seconds, model=args.model, rate=args.rate)
+              "rate_hz": args.rate, "period_ms": period_ms, "compare": args.compare, "cfg": fields,
+              "warmup_s": args.warmup, "others": others(), "nice": os.nice(0)}
+    base_opts = dict(reference=args.reference, seconds=args.seconds, model=args.model, rate=args.rate,
+                     warmup=args.warmup)
 
     t0 = time.time()
     base = fly_realtime(FlyOptions(controller="se3", **base_opts), run_dir=keep / "baseline")
@@ -238,9 +299,10 @@ def main():
     print(f"baseline (SE(3), no planner): predictor odometry->Path p50 {base['predictor_latency_ms'].get('p50', 0):.1f}"
           f" p99 {p99_base or 0:.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
 
-    def one(name, cfg, params=None):
-        r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), cfg, run_dir=keep / name,
+    def one(name, cfg, params=None, seed=0):
+        r = fly_realtime(FlyOptions(controller=args.controller, seed=seed, **base_opts), cfg, run_dir=keep / name,
                          planner_params=params)
+        r["delay"] = _planner_delay(keep / name)
         s = summary(r)
         lat = r["predictor_latency_ms"]
         s["predictor_p99_ratio"] = lat["p99"] / p99_base if lat.get("n") and p99_base else None
@@ -251,16 +313,24 @@ def main():
               f"{r['fallback_reasons']}, RMSE {r['rmse_m']:.3f} m, crashed {r['crashed']}", flush=True)
         return s
 
-    report["budgets"] = {}
+    report["budgets"], report["uncompensated"] = {}, {}
     budgets = [b for b in args.budgets.split(",") if b]
+    seeds = [int(x) for x in args.seeds.split(",") if x]
     for spec in budgets:
-        report["budgets"][spec] = one(f"budget_{spec}", budget(spec))
+        for seed in seeds:
+            report["budgets"][f"{spec} seed {seed}"] = one(f"budget_{spec}_{seed}", budget(spec, **fields),
+                                                           seed=seed)
+    if args.uncompensated:
+        for seed in seeds:
+            report["uncompensated"][f"{args.compare} seed {seed}"] = one(
+                f"uncompensated_{args.compare}_{seed}", budget(args.compare, **fields), {"plan_delay_s": 0.0},
+                seed=seed)
     report["command_rates"] = {}
     for rate in [float(x) for x in args.command_rates.split(",") if x]:
-        report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{args.compare}", budget(args.compare),
-                                                   {"command_rate_hz": rate})
+        report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{args.compare}",
+                                                   budget(args.compare, **fields), {"command_rate_hz": rate})
     if args.lockstep:  # the same nodes, the plant waiting for each command: what they fly given the CPU
-        r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), budget(args.compare),
+        r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), budget(args.compare, **fields),
                          run_dir=keep / "lockstep", sim_params={"clock": "lockstep", "wait_command_s": 5.0},
                          planner_params={"use_sim_time": True, "plan_timeout_s": 10.0})
         report["lockstep"] = {k: r[k] for k in KEYS} | {
@@ -270,7 +340,7 @@ def main():
               f"{r['max_error_m']:.3f} m, crashed {r['crashed']}, non-finite commands {r['nonfinite_commands']}",
               flush=True)
     if args.round_trip:
-        rt = round_trip(argparse.Namespace(**base_opts, controller=args.controller), budget(args.compare),
+        rt = round_trip(argparse.Namespace(**base_opts, controller=args.controller), budget(args.compare, **fields),
                         args.round_trip, keep / "round_trip")
         report["round_trip"] = rt
         print(f"plan {args.compare} in-process p50 {rt['in_process']['p50']:.1f} p99 {rt['in_process']['p99']:.1f} ms; "
