@@ -24,6 +24,7 @@ One run, every phase on the same machine in the same minutes (report ratios):
     .venv/bin/python benchmarks/bench_closed_loop_realtime.py [--reference lemniscate:1] [--seconds 6]
         [--controller learned] [--budgets 30x2x1s,20x2x1s] [--cfg w_smooth=0.1,w_rate=0.5] [--seeds 0,1]
         [--command-rates 50] [--json OUT] [--markdown docs/results/closed_loop_realtime.md]
+    .venv/bin/python benchmarks/bench_closed_loop_realtime.py --from-json OUT --markdown FILE   # the table again
 
 Machine: say which (cores, load); every figure of a run is measured in that run.
 """
@@ -186,7 +187,8 @@ def markdown(report: dict) -> str:
     def f(x, fmt=".1f"):
         return "-" if x is None else format(x, fmt)
     rows = [("SE(3) alone, no planner (baseline)", "-", "-", "-", "-", "-", "-", f(base.get("p50")),
-             f(base.get("p99")), "1.00", "-", "-", f(report["baseline"]["rmse_m"], ".3f"))]
+             f(base.get("p99")), "1.00", "-", "-", f(report["baseline"].get("sim_paused_s"), ".2f"),
+             f(report["baseline"]["rmse_m"], ".3f"))]
 
     def row(name, s):
         lat, d = s["predictor_latency_ms"], s.get("delay") or {}
@@ -196,7 +198,7 @@ def markdown(report: dict) -> str:
         return (name, f(s["plan_ms_p50"]), f(s["plan_ms_p99"]), "yes" if s["plan_p99_within_period"] else "no",
                 f"{f(d.get('latency_ms_p50'))} / {f(d.get('latency_ms_p99'))}", f(d.get("delay_steps_mean")),
                 start, f(lat.get("p50", nan)), f(lat.get("p99", nan)), f(ratio, ".2f"),
-                str(s["nonfinite_commands"]), str(s["fallback_commands"]),
+                str(s["nonfinite_commands"]), str(s["fallback_commands"]), f(s.get("sim_paused_s"), ".2f"),
                 f"{s['rmse_m']:.3f}" + (" (crashed)" if s["crashed"] else ""))
     for name, s in report["budgets"].items():
         rows.append(row(f"planner {name}, compensated", s))
@@ -207,7 +209,7 @@ def markdown(report: dict) -> str:
     head = ("run", "plan p50 ms", "plan p99 ms", f"p99 within {report['period_ms']:.0f} ms",
             "odometry -> plan p50 / p99 ms", "steps ahead", "start error m, predicted / stale",
             "predictor p50 ms", "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands",
-            "RMSE m")
+            "plant paused s", "RMSE m")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     ls = report.get("lockstep")
@@ -242,15 +244,23 @@ def _planner_delay(run_dir: Path) -> dict | None:
 
 
 def others() -> str:
-    """The other processes using the CPU now (ps: %CPU over their lifetime, nice), for the report."""
+    """The other processes using the CPU (ps: %CPU over each one's lifetime, nice, program), for the report."""
     import subprocess
     try:
-        out = subprocess.run(["ps", "-eo", "pcpu,ni,comm", "--sort=-pcpu", "--no-headers"], capture_output=True,
-                             text=True, timeout=10).stdout.splitlines()
+        out = subprocess.run(["ps", "-eo", "pid=,pcpu=,ni=,args="], capture_output=True, text=True,
+                             timeout=10).stdout.splitlines()
     except (OSError, subprocess.SubprocessError):
         return "others unknown"
-    busy = [line.split() for line in out if line.split() and float(line.split()[0]) >= 10.0]
-    return "other processes at >= 10 % CPU: " + (", ".join(f"{c} nice {n} {p} %" for p, n, c in busy[:6]) or "none")
+    busy = []
+    for line in out:
+        pid, cpu, ni, *args = line.split()
+        if int(pid) == os.getpid() or float(cpu) < 10.0 or args[0] == "ps":
+            continue
+        prog = next((Path(a).name for a in args[1:] if a.endswith(".py") or a.startswith("lhdyn_ros.")),
+                    Path(args[0]).name)
+        busy.append((float(cpu), f"{prog} nice {ni} {float(cpu):.0f} %"))
+    busy.sort(reverse=True)
+    return "other processes at >= 10 % CPU: " + (", ".join(b for _, b in busy[:8]) or "none")
 
 
 def main():
@@ -275,9 +285,18 @@ def main():
     ap.add_argument("--lockstep", type=int, default=1, help="fly the --compare budget through the same nodes in "
                     "lockstep too (sim_node clock: lockstep, planner on use_sim_time; 0: skip)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--from-json", default=None, help="no flights: write the table of a run's --json file")
     ap.add_argument("--markdown", default=None, help="write the table here (docs/results/closed_loop_realtime.md)")
     ap.add_argument("--keep", default="/tmp/lhdyn_bench_closed_loop_realtime", help="the nodes' logs and results")
     args = ap.parse_args()
+    if args.from_json:
+        import json
+        text = markdown(json.loads(Path(args.from_json).read_text()))
+        if args.markdown:
+            from lhdyn_ros import files
+            files.write_text(args.markdown, text)
+        print(text)
+        return 0
     from lhdyn_ros import resources
     os.environ.update(resources.loopback_env())
     os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 80))  # this process and every node's
