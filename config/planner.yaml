@@ -83,6 +83,10 @@
     # there; -1: measured (the odometry's age when planning starts + the median of the recent planning
     # times); 0: off (plan from the newest odometry). At most plan_hold_s (from -1.0 to 1.0)
     plan_delay_s: -1.0
+    # the odometry clock's rate against the node clock is measured over this window (below 1 for a
+    # simulator slower than real time) and scales the time since the newest odometry and the latency
+    # compensation; 0: taken as 1 (from 0.0 to 60.0)
+    odom_rate_window_s: 0.5
     # the last good plan's controls are sent until it is this old (from its odometry stamp); after that,
     # with no newer good plan, the hover motor speeds of the controller's vehicle (from 0.0 to 10.0)
     plan_hold_s: 0.1

@@ -198,3 +198,26 @@ def test_measured_delay_is_the_odometry_age_plus_the_recent_planning_time(nomina
     ctl.replan(now, now, clock=lambda: now + 0.012)
     stats = ctl.delay_stats()
     assert stats["start_checks"] >= 1 and stats["start_error_m_p99"] < 0.01
+
+
+def test_a_slow_odometry_clock_scales_the_command_time_and_the_delay(nominal):
+    """A simulator starved of CPU runs at half the node's speed (stamps 5 ms apart every 10 ms): the time since
+    the newest odometry and the expected delay count at that rate; odom_rate_window_s 0 takes it as 1."""
+    from lhdyn_ros.planning.reference import Reference
+
+    got = {}
+    for window in (0.5, 0.0):
+        ctl = make_controller(nominal, plan_delay_s=-1.0, odom_rate_window_s=window)
+        ctl.set_reference_file(Reference.from_poses(np.array([0.0, 10.0]), np.zeros((2, 3)) + [0, 0, 1.0],
+                                                    np.zeros(2)))
+        for k in range(80):
+            now, stamp = 100.0 + DT * k, 50.0 + 0.5 * DT * k
+            ctl.motors(Float32MultiArray(data=[float(x) for x in ctl.u_hover]), now)
+            row = moving_rows(stamp, 1, (0.0, 0.0, 0.0))[0]
+            r = ctl.odometry(odometry_of_row(row, int(round(stamp * 1e9)), "world", "base_link"), now,
+                             int(round(now * 1e9)))
+            assert not isinstance(r, Skip), r
+        got[window] = (ctl.clock_rate(), ctl.odometry_time(now + 0.02) - stamp, ctl.expected_delay(now + 0.02))
+    assert got[0.5][0] == pytest.approx(0.5, abs=1e-6)
+    assert got[0.5][1] == pytest.approx(0.01) and got[0.5][2] == pytest.approx(0.01)
+    assert got[0.0] == pytest.approx((1.0, 0.02, 0.02))

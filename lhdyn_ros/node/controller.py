@@ -15,7 +15,9 @@ so the plan's time base is ``t + k·dt``; :meth:`Controller.command` is the comm
 The delay (``plan_delay_s`` -1, measured): the newest odometry's age when planning starts plus the median
 of the last :data:`DELAY_WINDOW` planning times, both on the node's clock (under ``use_sim_time`` the
 simulator's, which stands while a lockstep plant waits); 0: off; > 0: that fixed delay; at most
-``plan_hold_s``. Each good plan's odometry -> plan-ready delay and, once the odometry of its time base
+``plan_hold_s``. Delays and times since the newest odometry are scaled by :meth:`Controller.clock_rate`,
+the odometry clock's measured rate (a simulator starved of CPU runs slower than the node's clock). Each
+good plan's odometry -> plan-ready delay and, once the odometry of its time base
 arrived, the position error of the predicted start against it (and of the uncompensated start) are kept
 for :meth:`Controller.delay_stats`.
 
@@ -47,6 +49,8 @@ MAX_REFERENCE_POSES = 1_000_000
 DELAY_WINDOW = 20
 #: delay figures kept for the statistics (the newest)
 STATS_KEPT = 100_000
+#: the slowest odometry clock rate taken (against the node's clock)
+MIN_CLOCK_RATE = 0.1
 
 
 @dataclass(frozen=True)
@@ -121,6 +125,8 @@ class Controller:
         self.start_error_m = deque(maxlen=STATS_KEPT)  # (predicted, uncompensated) start against the odometry
         self._checks = deque(maxlen=32)  # (t', predicted p (3,), uncompensated p (3,)) awaiting the odometry of t'
         self.delay_nonfinite = 0     # forecasts over the delay that were not finite (planned from t instead)
+        self.rate_window = float(p["odom_rate_window_s"])
+        self._arrivals = deque(maxlen=256)  # (arrival now, stamp t) of the accepted odometry
 
     # ---------------------------------------------------------------------------------------- inputs
     def set_reference_file(self, reference) -> None:
@@ -146,9 +152,27 @@ class Controller:
 
     def odometry(self, msg, now: float, clock_ns: int):
         r = self.inputs.odometry(msg, now, clock_ns)
-        if not isinstance(r, Skip) and self.ref_origin is None and self.reference is not None:
-            self.ref_origin = r.t
+        if not isinstance(r, Skip):
+            if self._arrivals and r.t < self._arrivals[-1][1]:  # the history restarted: so does the rate
+                self._arrivals.clear()
+            self._arrivals.append((now, r.t))
+            if self.ref_origin is None and self.reference is not None:
+                self.ref_origin = r.t
         return r
+
+    def clock_rate(self) -> float:
+        """The odometry clock's rate against the node's (``now``) over the last ``odom_rate_window_s``: 1 for a
+        vehicle, below 1 for a simulator that runs slower than real time (starved of CPU, it pauses); between
+        :data:`MIN_CLOCK_RATE` and 1; 1 with too little odometry or a window of 0."""
+        a = self._arrivals
+        if self.rate_window <= 0 or len(a) < 5:
+            return 1.0
+        now, t = a[-1]
+        i = next((j for j in range(len(a) - 1, -1, -1) if now - a[j][0] >= self.rate_window), 0)
+        span = now - a[i][0]
+        if span < 0.5 * self.rate_window:
+            return 1.0
+        return float(min(1.0, max(MIN_CLOCK_RATE, (t - a[i][1]) / span)))
 
     def motors(self, msg, now: float) -> Skip | None:
         return self.inputs.motors(msg, now)
@@ -167,7 +191,7 @@ class Controller:
         if self.delay_s >= 0:
             return self.delay_s
         age = max(0.0, now - self.inputs.odom_arrival)
-        return age + (float(np.median(self.plan_s)) if self.plan_s else 0.0)
+        return self.clock_rate() * (age + (float(np.median(self.plan_s)) if self.plan_s else 0.0))
 
     def _check_start(self) -> None:
         """The predicted start of the last plan against the odometry of its time, once that has arrived."""
@@ -248,10 +272,11 @@ class Controller:
 
     def odometry_time(self, now: float) -> float | None:
         """The time now on the odometry's clock (s): the newest accepted stamp plus the (monotonic) time since
-        it arrived; None before the first. Commands are indexed on it, so an odometry source whose clock is
-        not the node's (or a simulator that pauses) gets the plan's controls for its own time."""
+        it arrived times :meth:`clock_rate`; None before the first. Commands are indexed on it, so an odometry
+        source whose clock is not the node's (or a simulator that pauses) gets the plan's controls for its own
+        time."""
         fc = self.inputs
-        return None if fc.odom_arrival is None else fc.ring.newest_t + (now - fc.odom_arrival)
+        return None if fc.odom_arrival is None else fc.ring.newest_t + self.clock_rate() * (now - fc.odom_arrival)
 
     def command(self, now: float) -> Command:
         """The command for monotonic time ``now`` (s) (:meth:`odometry_time`): see the module docstring.
