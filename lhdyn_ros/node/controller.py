@@ -122,6 +122,7 @@ class Controller:
         self.plan_s = deque(maxlen=DELAY_WINDOW)        # node-clock planning times, s
         self.latency_s = deque(maxlen=STATS_KEPT)      # odometry stamp -> plan ready, s (good plans)
         self.delay_steps = deque(maxlen=STATS_KEPT)    # k of each good plan
+        self.rates = deque(maxlen=STATS_KEPT)          # the odometry clock rate at each good plan
         self.start_error_m = deque(maxlen=STATS_KEPT)  # (predicted, uncompensated) start against the odometry
         self._checks = deque(maxlen=32)  # (t', predicted p (3,), uncompensated p (3,)) awaiting the odometry of t'
         self.delay_nonfinite = 0     # forecasts over the delay that were not finite (planned from t instead)
@@ -248,15 +249,16 @@ class Controller:
         self.plan = (t_base, u)
         self.latency_s.append(max(0.0, done - fc.odom_arrival))
         self.delay_steps.append(k)
+        self.rates.append(self.clock_rate())
         if k > 0:
             self._checks.append((t_base, start[-1, state.P].copy(), rows[-1, state.P].copy()))
         return res
 
     def delay_stats(self) -> dict:
         """Latency figures of the good plans: odometry stamp -> plan ready (ms, p50 / p99 / max, on the
-        node's clock), the steps k planned ahead (mean, max), and the position error (m, p50 / p99) of the
-        predicted start and of the uncompensated one (the state at t) against the odometry of the plan's
-        time base."""
+        node's clock), the steps k planned ahead (mean, max), the odometry clock rate (mean, min), and the
+        position error (m, p50 / p99) of the predicted start and of the uncompensated one (the state at t)
+        against the odometry of the plan's time base."""
         def pct(a, q):
             return float(np.percentile(a, q)) if len(a) else None
         lat = 1e3 * np.asarray(self.latency_s, dtype=float)
@@ -268,7 +270,9 @@ class Controller:
                 "delay_steps_max": int(steps.max()) if len(steps) else None,
                 "start_error_m_p50": pct(err[:, 0], 50), "start_error_m_p99": pct(err[:, 0], 99),
                 "uncompensated_error_m_p50": pct(err[:, 1], 50), "uncompensated_error_m_p99": pct(err[:, 1], 99),
-                "start_checks": int(len(err)), "delay_nonfinite": self.delay_nonfinite}
+                "start_checks": int(len(err)), "delay_nonfinite": self.delay_nonfinite,
+                "clock_rate_mean": float(np.mean(self.rates)) if self.rates else None,
+                "clock_rate_min": float(np.min(self.rates)) if self.rates else None}
 
     def odometry_time(self, now: float) -> float | None:
         """The time now on the odometry's clock (s): the newest accepted stamp plus the (monotonic) time since
