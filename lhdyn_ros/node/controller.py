@@ -115,7 +115,8 @@ class Controller:
         self.ref_origin = None       # node-clock time (s) of the reference's t = 0
         self.ref_end = None          # node-clock time (s) of its last pose (topic references)
         self.plan = None             # (time base t' s on the odometry clock, controls (T, 4)) of the newest good plan
-        self.plan_ms: list[float] = []
+        self.plan_ms = deque(maxlen=STATS_KEPT)     # planning times, ms (good and bad plans)
+        self.plans_timed = 0         # plans timed in all (plan_ms keeps the newest STATS_KEPT)
         self.last_skip: Skip | None = None
         self.delay_s = float(p["plan_delay_s"])
         self.max_delay_steps = int(math.floor(float(p["plan_hold_s"]) / self.dt + 1e-9))
@@ -236,6 +237,7 @@ class Controller:
         done = clock() if clock is not None else now + 1e-3 * float(res.ms)
         self.plan_s.append(max(0.0, done - now))
         self.plan_ms.append(float(res.ms))
+        self.plans_timed += 1
         u = np.asarray(res.controls, dtype=np.float64)
         if not res.ok:
             return Skip("plan_failed", f"no plan: {res.reason}", error=True)

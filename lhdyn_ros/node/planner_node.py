@@ -151,10 +151,12 @@ class PlannerNode(Node):
             self.health.count("references")
 
     def _drain(self) -> None:
-        """Messages already waiting (motor speeds first) into the history, so a plan starts from the newest."""
-        for sub, callback in ((self._motor_sub, self.on_motors), (self._odom_sub, self.on_odometry)):
-            for msg in _queued(sub, 16):
-                callback(msg)
+        """Messages already waiting into the history, so a plan starts from the newest: motor speeds and
+        odometry in the order they were received, so each odometry row gets the motor speeds of its time."""
+        waiting = [(info["received_timestamp"], i, msg) for i, sub in enumerate((self._motor_sub, self._odom_sub))
+                   for msg, info in _queued(sub, 16, info=True)]
+        for _, i, msg in sorted(waiting, key=lambda w: w[:2]):
+            (self.on_motors, self.on_odometry)[i](msg)
 
     def on_tick(self) -> None:
         if self._tick % self.per_plan == 0 and self.ctl.inputs.odom_arrival is not None:
@@ -199,7 +201,7 @@ class PlannerNode(Node):
             return {k: v for k, v in c.items()
                     if k not in ("odometry", "plans", "references") and not k.startswith("command.")}
         return {"controller": self.p["controller"], "plan_ms_p50": pct(50), "plan_ms_p99": pct(99),
-                "plan_ms_max": float(ms.max()) if len(ms) else None, "plans": int(len(ms)),
+                "plan_ms_max": float(ms.max()) if len(ms) else None, "plans": self.ctl.plans_timed,
                 "plans_good": counts.get("plans", 0), "commands": sources,
                 "fallback_commands": sources.get("held_plan", 0) + sources.get("hover", 0),
                 "fallbacks": causes(counts), "nonfinite_commands": self.nonfinite_commands,

@@ -46,9 +46,10 @@ from .parameters import with_params_file
 __all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks", "with_params_file"]
 
 
-def _queued(sub, limit: int):
+def _queued(sub, limit: int, info: bool = False):
     """The messages already queued on ``sub``, at most ``limit`` (the executor's own take; none if rclpy's
-    internals changed or the subscription is being destroyed)."""
+    internals changed or the subscription is being destroyed); with ``info``, ``(message, message info)``
+    pairs (``received_timestamp``: ns)."""
     for _ in range(limit):
         try:
             with sub.handle:
@@ -57,7 +58,7 @@ def _queued(sub, limit: int):
             return
         if taken is None:
             return
-        yield taken[0]
+        yield taken if info else taken[0]
 
 
 class PredictorNode(Node):
