@@ -124,6 +124,21 @@ def pooled(results: list) -> dict:
             "plan_ms_p50": float(np.median(ms50)) if ms50 else 0.0, "plan_ms_p99": max(ms99) if ms99 else 0.0}
 
 
+#: the start transient, s: the pooled RMSE is also given from this time on (see :func:`settled`)
+SETTLED_S = 1.5
+
+
+def settled(results: list, after: float = SETTLED_S) -> float:
+    """RMSE over every sample from ``after`` s on of every flight (the flown path's ``t``, ``p``, ``p_ref``):
+    the tracking once the start (SE(3)'s warm-up lag and the first plans' catching up) is over."""
+    sq, n = 0.0, 0
+    for r in results:
+        t = np.asarray(r["t"])
+        e = np.linalg.norm(np.asarray(r["p"]) - np.asarray(r["p_ref"]), axis=1)[t >= after]
+        sq, n = sq + float(np.sum(e * e)), n + len(e)
+    return float(np.sqrt(sq / n)) if n else float("nan")
+
+
 def markdown(cases, table: dict, controllers, title: str) -> str:
     """Per reference and pooled: RMSE / max error (m), crashes, effort (rad/s), plan ms p50 / p99."""
     lines = [title, "",
@@ -153,11 +168,14 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
         rs = [table[(case.name, c)] for case in common]
         if rs:
             pools[c] = pooled(rs)
+            pools[c]["settled_m"] = settled(rs)
             pools[c]["crashes"] = sum(table[(case.name, c)]["crashed"] for case in cases if (case.name, c) in table)
     lines.append(f"| **pooled RMSE / max error** ({len(common)} of {len(cases)} references: those no controller "
                  "crashed on) | | " + " | ".join(
         f"**{pools[c]['rmse_m']:.3f}** / {pools[c]['max_error_m']:.2f}" if c in pools else ""
         for c in controllers) + " |")
+    lines.append(f"| pooled RMSE from {SETTLED_S:g} s on (the start left out) | | " + " | ".join(
+        f"{pools[c]['settled_m']:.3f}" if c in pools else "" for c in controllers) + " |")
     lines.append("| crashes | | " + " | ".join(str(pools[c]["crashes"]) if c in pools else ""
                                               for c in controllers) + " |")
     lines.append("| effort, RMS rad/s from hover | | " + " | ".join(
@@ -175,6 +193,9 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
                   f"{pools['physics']['rmse_m']:.3f} m, pooled as above); worse by more than 1 mm, or crashed where it "
                   f"did not, on {len(worse)} of {len(cases)} references"
                   + (f" ({', '.join(worse)})" if worse else "") + "."]
+        late = 1.0 - pools["learned"]["settled_m"] / pools["physics"]["settled_m"]
+        lines[-1] += (f" From {SETTLED_S:g} s on: {100 * abs(late):.0f} % {'lower' if late >= 0 else 'higher'} "
+                      f"({pools['learned']['settled_m']:.3f} m against {pools['physics']['settled_m']:.3f} m).")
     return "\n".join(lines) + "\n"
 
 
@@ -225,6 +246,20 @@ def plots(cases, table: dict, controllers, prefix: str) -> list:
     return written
 
 
+def planner_overrides(ap, items) -> dict:
+    """``--planner FIELD=VALUE`` items as PlannerConfig keyword arguments (an unknown field is a usage error)."""
+    from lhdyn_ros.planning.mpc import PlannerConfig
+
+    overrides, default = {}, PlannerConfig()
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in PlannerConfig.__dataclass_fields__:
+            ap.error(f"--planner {item}: no PlannerConfig field {key!r}")
+        kind = type(getattr(default, key))
+        overrides[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return overrides
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--set", choices=tuple(SETS), default="heldout", help="which references (default heldout)")
@@ -235,7 +270,8 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicle", default="hummingbird", help="vehicle of --reference flights")
     ap.add_argument("--seconds", type=float, default=None, help="flight length (default: each case's; a CSV's own)")
     ap.add_argument("--seed", type=int, default=0, help="seed of --reference flights (default 0)")
-    ap.add_argument("--model", default=None, help="checkpoint for physics and learned (default: the bundled one)")
+    ap.add_argument("--model", default=None,
+                    help="checkpoint for physics and learned (default: the bundled one; not on the --finetuned case)")
     ap.add_argument("--finetuned", default=None, metavar="MODEL.pt",
                     help="the model fine-tuned on the unseen 'large' vehicle (its held-out case is left out without)")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list (default all four)")
@@ -250,16 +286,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from lhdyn_ros import files
-    from lhdyn_ros.planning.mpc import PlannerConfig
 
-    overrides = {}
-    fields = PlannerConfig.__dataclass_fields__
-    for item in args.planner:
-        key, _, value = item.partition("=")
-        if key not in fields:
-            ap.error(f"--planner {item}: no PlannerConfig field {key!r}")
-        kind = type(getattr(PlannerConfig(), key))
-        overrides[key] = kind(value)
+    overrides = planner_overrides(ap, args.planner)
     if args.reference:
         cases = tuple(Case(Path(r).stem.replace(":", "-") if r.endswith(".csv") else r.replace(":", "-"), r,
                            args.seed, args.wind, args.noise, args.vehicle,
@@ -268,7 +296,7 @@ def main(argv=None) -> int:
     else:
         cases = []
         for c in SETS[args.set]:
-            model = args.model or c.model
+            model = c.model if c.model == FINETUNED else (args.model or c.model)
             if model == FINETUNED:
                 if not args.finetuned:
                     print(f"closed_loop: {c.name} left out (it needs --finetuned MODEL.pt)", file=sys.stderr)

@@ -78,6 +78,15 @@
     # a command is the plan's control this far ahead of now (the motors lag their command); -1: the
     # vehicle's motor time constant (RotorPy tau_m) (from -1.0 to 1.0)
     command_lead_s: -1.0
+    # latency compensation: each plan starts from the state this long after its odometry stamp,
+    # predicted by the same dynamics under the commands already sent, and its controls are timed from
+    # there; -1: measured (the odometry's age when planning starts + the median of the recent planning
+    # times); 0: off (plan from the newest odometry). At most plan_hold_s (from -1.0 to 1.0)
+    plan_delay_s: -1.0
+    # the odometry clock's rate against the node clock is measured over this window (below 1 for a
+    # simulator slower than real time) and scales the time since the newest odometry and the latency
+    # compensation; 0: taken as 1 (from 0.0 to 60.0)
+    odom_rate_window_s: 0.5
     # the last good plan's controls are sent until it is this old (from its odometry stamp); after that,
     # with no newer good plan, the hover motor speeds of the controller's vehicle (from 0.0 to 10.0)
     plan_hold_s: 0.1
@@ -129,5 +138,9 @@
     mpc_max_tilt: 60.0
     # weight on cos(max_tilt) - cos(tilt) beyond max_tilt (0: off) (from 0.0 to 1000000000.0)
     mpc_w_max_tilt: 0.0
+    # body-rate norm beyond which the cost rises steeply, rad/s (from 0.0 to 1000000000.0)
+    mpc_max_rate: 20.0
+    # weight on the body-rate norm beyond max_rate, s/rad (0: off) (from 0.0 to 1000000000.0)
+    mpc_w_max_rate: 3.0
     # position error beyond which its cost grows linearly, m (0: quadratic) (from 0.0 to 1000000000.0)
     mpc_huber: 0.25

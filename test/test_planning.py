@@ -15,8 +15,15 @@ import torch
 from lhdyn_ros import baselines, engine, rollout, state
 from lhdyn_ros.errors import DataError
 from lhdyn_ros.planning import dynamics
-from lhdyn_ros.planning.fly import fly
-from lhdyn_ros.planning.mpc import Planner, PlannerConfig, evaluate_action_sequences, interpolation_matrix
+from lhdyn_ros.planning.fly import as_flight, fly
+from lhdyn_ros.planning.mpc import (
+    Planner,
+    PlannerConfig,
+    evaluate_action_sequences,
+    interpolation_matrix,
+    reference_window,
+    residuals,
+)
 from lhdyn_ros.planning.plant import Plant
 from lhdyn_ros.planning.reference import Reference
 
@@ -152,6 +159,22 @@ def test_evaluate_action_sequences_ranks_tracking_above_not(dyn):
     assert np.argmin(costs) == 1 and costs.shape == (3,) and np.all(costs > 0)
 
 
+def test_body_rates_beyond_max_rate_cost_steeply():
+    ref = reference_window(Reference.from_poses(np.array([0.0, 5.0]), np.zeros((2, 3))), 0.0, 3, 0.01)
+    states = np.zeros((3, 3, 13))
+    states[..., 6] = 1.0
+    states[1, :, 10] = 19.0   # below max_rate (20 rad/s): only the quadratic rate term
+    states[2, :, 10] = 30.0   # 10 rad/s beyond it
+    u = np.zeros((3, 3, 4))
+    cost = {}
+    for w in (0.0, 3.0):
+        cfg = PlannerConfig(w_max_rate=w, max_rate=20.0)
+        r = residuals(states, u, ref, np.zeros(4), np.zeros(4), cfg)
+        cost[w] = np.sum(r * r, axis=1)
+    assert np.allclose(cost[3.0][:2], cost[0.0][:2])
+    assert np.isclose(cost[3.0][2] - cost[0.0][2], 3 * (3.0 * 10.0) ** 2)
+
+
 def test_interpolation_matrix_is_linear_between_knots():
     B = interpolation_matrix(30, 6)
     assert np.allclose(B.sum(1), 1.0) and np.allclose(B[0], np.eye(6)[0]) and np.allclose(B[-1], np.eye(6)[-1])
@@ -209,6 +232,24 @@ def test_short_lockstep_flights_track(dyn):
     for r in (se3, planned):
         assert not r["crashed"] and r["rmse_m"] < 0.15 and r["max_error_m"] < 0.3
     assert planned["plans"] == 90 and planned["fallbacks"] == 0
+
+
+def test_a_flown_flight_is_a_dataset_flight(tmp_path):
+    from lhdyn_ros.data.flight import Dataset, write_dataset
+
+    ref = Reference.builtin("hover", 1.0, seed=2, seconds=1.0)
+    r = fly(ref, "se3", seconds=0.5, keep_rows=True)
+    f = as_flight(r, "hover-se3")
+    assert f.data.shape == (51, 18) and np.allclose(np.diff(f.t), 0.01) and f.t[0] == 0.0
+    assert np.array_equal(f.rows, r["rows_measured"]) and not np.array_equal(f.rows, r["rows_true"])
+    crashed = as_flight(dict(r, crashed=True), "cut", crash_cut=0.2)
+    assert len(crashed) == 31 and np.array_equal(crashed.rows, f.rows[:31])
+    with pytest.raises(ValueError, match="keep_rows"):
+        as_flight(fly(ref, "se3", seconds=0.1), "no rows")
+    write_dataset(tmp_path / "ds", [f, as_flight(r, "valid", split="valid")], 100.0)
+    ds = Dataset.open(tmp_path / "ds")
+    (back,) = ds.flights("train")
+    assert np.array_equal(back.data, f.data) and back.meta["controller"] == "se3"
 
 
 def test_lhdyn_fly_end_to_end_on_a_csv(tmp_path):
