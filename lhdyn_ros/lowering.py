@@ -26,7 +26,8 @@ import torch
 from torch.fx.experimental.proxy_tensor import make_fx
 
 BIG = 1 << 62  # slice ends at or beyond this mean "to the end"
-MR, NR = 4, 16  # matmul register tile: rows x columns
+MR = 6  # rows of the vectorised matmul's register block
+PANEL = 16  # columns of a packed weight panel (two AVX vectors)
 
 
 class Unsupported(RuntimeError):
@@ -438,32 +439,130 @@ class CFunction:
         return out
 
     def matmul(self, bias, lhs, rhs, shape) -> View:
-        A, W = self.tensor(lhs), self.tensor(rhs)
+        A, W = self.tensor(lhs), self.view(rhs) if not self.is_const(rhs) else None
         M, Kd = A.shape
-        N = W.shape[1]
+        N = int(shape[1])
         out = self.alloc((M, N))
         b = None if bias is None else self.tensor(bias).broadcast((M, N))
         if b is not None and b.strides[0] != 0:  # a per-row bias: add it after
             b_rows, b = b, None
         else:
             b_rows = None
-        if not (W.strides[1] == 1 and W.base.startswith("K[")):
-            W = self.contig(W)
-        name = f"mm_{M}_{Kd}_{N}_{W.strides[0]}"
-        if name not in self.kernels:
-            self.kernels[name] = _mm_kernel(name, M, Kd, N, W.strides[0])
         a_ptr = f"{A.base} + {A.off}"
-        bias_ptr = "0" if b is None else f"{b.base} + {b.off}"
-        self.lines.append(f"    {name}({a_ptr}, {A.strides[0]}, {A.strides[1]}, {W.base} + {W.off}, {bias_ptr}, "
-                          f"{out.base} + {out.off});")
+        if W is None and (bias is None or b_rows is not None or self.is_const(bias)):
+            # a constant right-hand side: packed once here into panels, the vectorised kernel
+            w = self.value(rhs).detach().to(torch.float32).numpy()
+            self.consts.append(pack_panels(w))
+            w_ptr = f"K[{len(self.consts) - 1}]"
+            bias_ptr = "0"
+            if b is not None:
+                vec = torch.as_tensor(self.value(bias)).detach().to(torch.float32).expand(M, N)[0].numpy()
+                self.consts.append(np.pad(vec, (0, -N % PANEL)).astype(np.float32))
+                bias_ptr = f"K[{len(self.consts) - 1}]"
+            name = f"mmp_{M}_{Kd}_{N}"
+            if name not in self.kernels:
+                self.kernels[name] = _packed_kernel(name, M, Kd, N)
+            self.lines.append(f"    {name}({a_ptr}, {A.strides[0]}, {A.strides[1]}, {w_ptr}, {bias_ptr}, "
+                              f"{out.base} + {out.off});")
+        else:
+            W = self.tensor(rhs)
+            if not (W.strides[1] == 1 and W.base.startswith("K[")):
+                W = self.contig(W)
+            name = f"mm_{M}_{Kd}_{N}_{W.strides[0]}"
+            if name not in self.kernels:
+                self.kernels[name] = _mm_kernel(name, M, Kd, N, W.strides[0])
+            bias_ptr = "0" if b is None else f"{b.base} + {b.off}"
+            self.lines.append(f"    {name}({a_ptr}, {A.strides[0]}, {A.strides[1]}, {W.base} + {W.off}, {bias_ptr}, "
+                              f"{out.base} + {out.off});")
         if b_rows is not None:
             self.write(out, "({0} + {1})", [out, b_rows])
         return out
 
 
+def pack_panels(w: np.ndarray) -> np.ndarray:
+    """A constant ``(K, N)`` right-hand side as ``ceil(N / PANEL)`` contiguous ``(K, PANEL)`` column panels,
+    zero-padded (what :func:`_packed_kernel` reads: one panel row is two AVX vectors)."""
+    k, n = w.shape
+    p = np.zeros(((n + PANEL - 1) // PANEL, k, PANEL), dtype=np.float32)
+    for j in range(p.shape[0]):
+        cols = w[:, j * PANEL:(j + 1) * PANEL]
+        p[j, :, :cols.shape[1]] = cols
+    return p
+
+
+def _packed_block(M: int, K: int, N: int, rows: int, group: int, row0: str) -> list:
+    """AVX2/FMA C for rows ``row0 .. row0 + rows`` of C, ``group`` panels at a time: ``rows x group x 2``
+    vector accumulators, one broadcast of A per row and k, two panel loads per panel and k."""
+    NP = (N + PANEL - 1) // PANEL
+    last = N - (NP - 1) * PANEL
+    code = []
+
+    def one(g: int, jp: str) -> list:
+        acc = [(r, p) for r in range(rows) for p in range(g)]
+        s = ["        {"]
+        s += [f"            __m256 c{r}_{p}a = bias ? _mm256_loadu_ps(bias + ({jp} + {p}) * {PANEL}) : "
+              f"_mm256_setzero_ps(), c{r}_{p}b = bias ? _mm256_loadu_ps(bias + ({jp} + {p}) * {PANEL} + 8) : "
+              f"_mm256_setzero_ps();" for r, p in acc]
+        s.append(f"            const float *a = A + ({row0}) * sa0;")
+        s.append(f"            for (long k = 0; k < {K}; k++) {{")
+        for p in range(g):
+            s.append(f"                const __m256 w{p}a = _mm256_loadu_ps(P + (({jp} + {p}) * {K} + k) * {PANEL}), "
+                     f"w{p}b = _mm256_loadu_ps(P + (({jp} + {p}) * {K} + k) * {PANEL} + 8);")
+        for r in range(rows):
+            s.append(f"                {{ const __m256 x = _mm256_broadcast_ss(a + {r} * sa0 + k * sa1); " +
+                     " ".join(f"c{r}_{p}a = _mm256_fmadd_ps(x, w{p}a, c{r}_{p}a); "
+                              f"c{r}_{p}b = _mm256_fmadd_ps(x, w{p}b, c{r}_{p}b);" for p in range(g)) + " }")
+        s.append("            }")
+        for r, p in acc:
+            dst = f"C + ({row0} + {r}) * {N} + ({jp} + {p}) * {PANEL}"
+            s.append(f"            if ({jp} + {p} < {NP - 1} || {int(last == PANEL)}) {{ _mm256_storeu_ps({dst}, "
+                     f"c{r}_{p}a); _mm256_storeu_ps({dst} + 8, c{r}_{p}b); }}")
+            s.append(f"            else {{ float t[{PANEL}]; _mm256_storeu_ps(t, c{r}_{p}a); _mm256_storeu_ps(t + 8, "
+                     f"c{r}_{p}b); for (long j = 0; j < {last}; j++) ({dst})[j] = t[j]; }}")
+        s.append("        }")
+        return s
+
+    full = NP // group * group
+    if full:
+        code.append(f"        for (long jp = 0; jp < {full}; jp += {group})")
+        code += one(group, "jp")
+    if NP > full:
+        code += one(NP - full, str(full))
+    return code
+
+
+def _packed_kernel(name: str, M: int, K: int, N: int) -> str:
+    """C for ``C (M, N) = A (M, K; strides sa0, sa1) @ W [+ bias]``, W packed by :func:`pack_panels` (and the
+    bias zero-padded to whole panels): AVX2/FMA register blocks of :data:`MR` rows x one panel (fewer rows:
+    more panels at once, so a batch-1 row still has 8 independent accumulators), chosen at build time;
+    plain C where the compiler targets no AVX2/FMA."""
+    lines = [f"static void {name}(const float *A, long sa0, long sa1, const float *P, const float *bias, float *C)",
+             "{", "#if defined(__AVX2__) && defined(__FMA__)"]
+    full = M // MR * MR
+    if full:
+        lines.append(f"    for (long i0 = 0; i0 < {full}; i0 += {MR}) {{")
+        lines += _packed_block(M, K, N, MR, 1, "i0")
+        lines.append("    }")
+    rest = M - full
+    if rest:
+        lines.append("    {")
+        lines += _packed_block(M, K, N, rest, max(1, min(4, MR // rest)), str(full))
+        lines.append("    }")
+    lines += ["#else", f"""    for (long i = 0; i < {M}; i++)
+        for (long j = 0; j < {N}; j++) {{
+            float s = bias ? bias[j] : 0.0f;
+            const float *w = P + (j / {PANEL}) * {K * PANEL} + j % {PANEL};
+            for (long k = 0; k < {K}; k++) s += A[i * sa0 + k * sa1] * w[k * {PANEL}];
+            C[i * {N} + j] = s;
+        }}""", "#endif", "}", ""]
+    return "\n".join(lines)
+
+
 def _mm_kernel(name: str, M: int, K: int, N: int, ldw: int) -> str:
-    """C for ``C (M, N) = A (M, K; strides sa0, sa1) @ W (K, N; row stride ldw) [+ bias (N,)]``, tiled
-    MR x NR with constant bounds (the accumulators stay in registers)."""
+    """C for ``C (M, N) = A (M, K; strides sa0, sa1) @ W (K, N; row stride ldw) [+ bias (N,)]`` (a right-hand
+    side computed at run time), tiled 4 x 16 with constant bounds."""
+    MR = 4
+    NR = 16
     return f"""static void {name}(const float *A, long sa0, long sa1, const float *W, const float *bias, float *C)
 {{
     for (long i0 = 0; i0 < {M}; i0 += {MR}) {{
@@ -507,7 +606,8 @@ def module_source(functions: list, extra: str) -> str:
     kernels: dict = {}
     for f in functions:
         kernels.update(f.kernels)
-    head = "#include <math.h>\n#include <string.h>\n\n"
+    head = ("#include <math.h>\n#include <string.h>\n#if defined(__AVX2__) && defined(__FMA__)\n"
+            "#include <immintrin.h>\n#endif\n\n")
     return head + "\n".join(kernels.values()) + "\n" + "\n".join(f.source() for f in functions) + "\n" + extra
 
 
@@ -516,7 +616,8 @@ def cache_dir() -> Path:
     return Path(os.environ.get("LHDYN_ENGINE_CACHE") or Path.home() / ".cache" / "lhdyn_ros" / "engine")
 
 
-CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-shared", "-fPIC")
+#: -fno-trapping-math lets the compiler turn selects (leaky ReLU) into vector blends instead of branches
+CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC")
 
 
 def _machine_key() -> str:
