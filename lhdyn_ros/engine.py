@@ -42,8 +42,11 @@ from . import quaternion as quat
 from . import rollout, state
 
 MODES = ("fast", "exact")
-#: samples per call of the batched native function; a remainder runs through the one-sample function
-TILE = 8
+#: samples per call of the batched native function (a multiple of the matmul's row block, lowering.MR)
+TILE = 24
+#: a remainder of this many samples or more runs as one padded tile, a smaller one sample by sample (the
+#: batch-1 function costs about twice a tile's time per sample)
+PAD_FROM = TILE // 2
 #: the agreement the load-time check asks of the native form against :func:`lhdyn_ros.rollout.unroll`
 CHECK_ATOL, CHECK_RTOL = 1e-4, 1e-4
 
@@ -222,41 +225,52 @@ class _Native:
         fn(tiles, fut.shape[1], hist.ctypes.data, fut.ctypes.data, out.ctypes.data, *tables, ws.ctypes.data)
 
     def forecast(self, hist: np.ndarray, fut: np.ndarray, threads: int = 1, spaces: dict | None = None) -> np.ndarray:
-        """(K, H, 17), (K, T, 4) contiguous float32 -> (K, T, 13) float32; ``threads`` 2 splits the tiles over
-        two threads (the library runs without the GIL); ``spaces``: the caller's workspaces, by function and
-        thread."""
+        """(K, H, 17), (K, T, 4) contiguous float32 -> (K, T, 13) float32. Whole tiles of :data:`TILE` run
+        through the batched function; a remainder of at least :data:`PAD_FROM` samples runs as one more tile,
+        padded with copies of its last sample, a smaller one through the batch-1 function. ``threads`` 2
+        splits the tiles over two threads (the library runs without the GIL); ``spaces``: the caller's
+        workspaces, by function and thread."""
         spaces = {} if spaces is None else spaces
 
-        def run(key, thread, lo, hi):
+        def run(key, thread, h, f, o):
             ws = spaces.get((key, thread))
             if ws is None:
                 ws = spaces[(key, thread)] = np.zeros(self.fns[key][1], dtype=np.float32)
-            self.run(key, ws, hist[lo:hi], fut[lo:hi], out[lo:hi])
+            self.run(key, ws, h, f, o)
 
         k = hist.shape[0]
         out = np.empty((k, fut.shape[1], state.STATE_DIM), dtype=np.float32)
         full = k // TILE * TILE
-        parts = []
+        jobs = []  # (key, samples it costs, hist, fut, out)
         if full:
-            if threads > 1 and full >= 2 * TILE:
-                half = full // TILE // 2 * TILE
-                parts += [("t", 0, 0, half), ("t", 1, half, full)]
-            else:
-                parts.append(("t", 0, 0, full))
-        if k > full:
-            parts.append(("1", 0, full, k))
-        if len(parts) > 1 and threads > 1:
-            second = [p for p in parts if p[1] == 1]
+            halves = [0, full // TILE // 2 * TILE, full] if threads > 1 and full >= 2 * TILE else [0, full]
+            jobs += [("t", hi - lo, hist[lo:hi], fut[lo:hi], out[lo:hi]) for lo, hi in zip(halves, halves[1:])]
+        rest = k - full
+        padded = None
+        if rest >= PAD_FROM:
+            pick = np.minimum(np.arange(full, full + TILE), k - 1)
+            padded = np.empty((TILE, fut.shape[1], state.STATE_DIM), dtype=np.float32)
+            jobs.append(("t", TILE, np.ascontiguousarray(hist[pick]), np.ascontiguousarray(fut[pick]), padded))
+        elif rest:
+            jobs.append(("1", 2 * rest, hist[full:], fut[full:], out[full:]))
+        if threads > 1 and len(jobs) > 1:  # the larger share on this thread, the rest on the other
+            load = [0, 0]
+            mine, other = [], []
+            for job in sorted(jobs, key=lambda j: -j[1]):
+                side = 0 if load[0] <= load[1] else 1
+                load[side] += job[1]
+                (mine if side == 0 else other).append(job)
             with _pool() as pool:
-                pending = [pool.submit(run, *p) for p in second]
-                for p in parts:
-                    if p[1] == 0:
-                        run(*p)
+                pending = [pool.submit(run, j[0], 1, *j[2:]) for j in other]
+                for j in mine:
+                    run(j[0], 0, *j[2:])
                 for f in pending:
                     f.result()
         else:
-            for p in parts:
-                run(*p)
+            for j in jobs:
+                run(j[0], 0, *j[2:])
+        if padded is not None:
+            out[full:] = padded[:rest]
         return out
 
 

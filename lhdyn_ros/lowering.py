@@ -13,6 +13,7 @@ Each matmul with a constant right-hand side becomes a kernel specialised to its 
 """
 from __future__ import annotations
 
+import bisect
 import hashlib
 import operator
 import os
@@ -100,17 +101,47 @@ class CFunction:
         self.views: dict = {}
         self.consts: list = []
         self.ws_floats = 0
+        self._bufs: dict = {}  # workspace buffers: offset -> floats
+        self._starts: list = []  # their offsets, sorted
+        self._refs: dict = {}  # offset -> how many live nodes' values lie in it
+        self._free_bufs: list = []
+        self._fresh: list = []  # buffers allocated by the node being emitted
         self.inputs: list = []
         self.outputs: list = []
         self._run()
 
     # --------------------------------------------------------------------------------------- values
     def alloc(self, shape) -> View:
+        """A workspace buffer of ``shape``: a freed one that is large enough (the smallest), else a new one at
+        the end, 64-byte aligned. Buffers are freed once no live node's value lies in them (:meth:`_free`),
+        so the workspace is the live set, not the sum of every op's result (it stays in the caches)."""
         shape = tuple(int(s) for s in shape)
         n = int(np.prod(shape)) if shape else 1
-        off = self.ws_floats
-        self.ws_floats += (n + 15) // 16 * 16  # 64-byte aligned buffers
+        size = (n + 15) // 16 * 16
+        fits = [off for off in self._free_bufs if self._bufs[off] >= size]
+        if fits:
+            off = min(fits, key=lambda o: self._bufs[o])
+            self._free_bufs.remove(off)
+        else:
+            off = self.ws_floats
+            self.ws_floats += size
+            self._bufs[off] = size
+            bisect.insort(self._starts, off)
+        self._refs[off] = 0
+        self._fresh.append(off)
         return View("ws", off, shape, _contig_strides(shape))
+
+    def _owner(self, v) -> int | None:
+        """The workspace buffer (its offset) a node's value lies in; None for inputs and constants."""
+        if isinstance(v, tuple):
+            v = v[1]
+        if not isinstance(v, View) or v.base != "ws":
+            return None
+        return self._starts[bisect.bisect_right(self._starts, v.off) - 1]
+
+    def _free(self, off: int | None) -> None:
+        if off is not None and self._refs.get(off, 0) == 0 and off not in self._free_bufs:
+            self._free_bufs.append(off)
 
     def is_const(self, a) -> bool:
         if isinstance(a, torch.fx.Node):
@@ -185,7 +216,13 @@ class CFunction:
     # ---------------------------------------------------------------------------------------- graph
     def _run(self) -> None:
         outs = None
-        for n in self.gm.graph.nodes:
+        nodes = list(self.gm.graph.nodes)
+        order = {n: i for i, n in enumerate(nodes)}
+        dying: dict = {}  # graph position -> the nodes whose last use it is
+        for n in nodes:
+            dying.setdefault(max((order[u] for u in n.users), default=order[n]), []).append(n)
+        for i, n in enumerate(nodes):
+            self._fresh = []
             if n.op == "placeholder":
                 val = n.meta["val"]
                 if val.dtype != torch.float32:
@@ -197,8 +234,18 @@ class CFunction:
                 self.const[n] = getattr(self.gm, n.target)
             elif n.op == "call_function":
                 self.call(n)
+                owner = self._owner(self.views.get(n))
+                if owner is not None:
+                    self._refs[owner] += 1
             elif n.op == "output":
                 outs = n.args[0]
+            for off in self._fresh:  # temporaries of this node that no value lies in
+                self._free(off)
+            for d in dying.get(i, []):
+                owner = self._owner(self.views.get(d))
+                if owner is not None:
+                    self._refs[owner] -= 1
+                    self._free(owner)
         outs = list(outs) if isinstance(outs, (list, tuple)) else [outs]
         for i, o in enumerate(outs):
             v = self.tensor(o)
