@@ -675,15 +675,16 @@ def _machine_key() -> str:
     return platform.machine() + flags
 
 
-def library_path(source: str) -> Path:
-    key = hashlib.sha256((source + " ".join(CFLAGS) + _machine_key()).encode()).hexdigest()[:20]
+def library_path(source: str, flags: tuple = CFLAGS) -> Path:
+    key = hashlib.sha256((source + " ".join(flags) + _machine_key()).encode()).hexdigest()[:20]
     return cache_dir() / f"lhdyn_{key}.so"
 
 
-def start_build(source: str):
+def start_build(source: str, flags: tuple = CFLAGS):
     """``(path of the shared library, the compiler process or None when it is cached)``. The compiler
-    writes beside the final path and the file is renamed into place, so a library there is whole."""
-    path = library_path(source)
+    writes beside the final path and the file is renamed into place, so a library there is whole.
+    ``flags``: the compiler's (a target without ``-march=native`` builds the portable kernels)."""
+    path = library_path(source, flags)
     if path.is_file():
         return path, None
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -691,7 +692,7 @@ def start_build(source: str):
     c_file.write_text(source)
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     cc = os.environ.get("CC", "gcc")
-    cmd = f"{cc} {' '.join(CFLAGS)} -o {tmp} {c_file} -lm && mv -f {tmp} {path}; rc=$?; rm -f {c_file}; exit $rc"
+    cmd = f"{cc} {' '.join(flags)} -o {tmp} {c_file} -lm && mv -f {tmp} {path}; rc=$?; rm -f {c_file}; exit $rc"
     proc = subprocess.Popen(["sh", "-c", cmd], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     return path, proc

@@ -1,8 +1,11 @@
 """ForecastEngine against the eager reference rollout (lhdyn_ros.rollout.unroll)."""
+import functools
+
 import numpy as np
 import pytest
 import torch
 
+from lhdyn_ros import engine as E
 from lhdyn_ros import model as M
 from lhdyn_ros import rollout, state
 from lhdyn_ros.engine import BufferLimit, ForecastEngine
@@ -244,7 +247,8 @@ def test_tcn_any_history_matches_reference(history):
 
 SHAPES = [dict(kernel_size=2, encoder_sizes=(16,)), dict(kernel_size=5, encoder_sizes=(16, 12)),
           dict(kernel_size=3, encoder_sizes=(8, 8, 8, 8), history=32),
-          dict(kernel_size=2, encoder_sizes=(24, 16, 16, 8), decoder_sizes=(16,))]
+          dict(kernel_size=2, encoder_sizes=(24, 16, 16, 8), decoder_sizes=(16,)),
+          dict(kernel_size=3, encoder_sizes=(5, 3), decoder_sizes=(7,))]  # tiny, odd: under one register block
 PREDICTORS = [dict(predictor="multi_head", attitude_frame="body", velocity_frame="body"),
               dict(predictor="full_state", velocity_frame="body", prior="physics", observer=True)]
 
@@ -264,16 +268,19 @@ def test_native_engine_any_tcn_shape_and_predictor(options):
     assert eng.mode == "fast", eng.status
     assert "checked against rollout.unroll" in eng.status
     assert (ref[:, -1, state.V] - h[:, -1, state.V]).abs().max() > 0.05
-    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5  # a tile of 8 and a remainder of 1
+    assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5  # one tile and a remainder of 1
     assert (eng.forecast(h[:1], u[:1]) - ref[:1]).abs().max().item() < 1e-5
 
 
-TILE_PLUS = 9  # one batched tile (engine.TILE) and one sample through the batch-1 function
+TILE_PLUS = E.TILE + 1  # one batched tile and one sample through the batch-1 function
 
 
-def test_native_engine_two_threads_equal_one():
+@pytest.mark.parametrize("k", [E.TILE - 1, E.PAD_FROM - 1 + E.TILE, E.PAD_FROM + E.TILE, 3 * E.TILE])
+def test_native_engine_any_batch_one_thread_and_two(k):
+    """Batches that are not a multiple of the tile: a remainder run sample by sample (below PAD_FROM) or as
+    one padded tile; one thread and two give the same numbers, equal to the eager rollout."""
     m = _perturbed(M.preset("compact", attitude_frame="body", velocity_frame="body"), seed=13)
-    h, u = _inputs(40, steps=12, seed=14)
+    h, u = _inputs(k, steps=12, seed=14)
     one = ForecastEngine(m, None, mode="fast").forecast(h, u)
     two = ForecastEngine(m, None, mode="fast", threads=2).forecast(h, u)
     with torch.inference_mode():
@@ -311,7 +318,6 @@ def test_a_change_to_the_definition_changes_baselines_model_and_engine(monkeypat
 
 def test_engine_falls_back_to_exact_when_the_native_form_disagrees(monkeypatch):
     """The load-time check: a native form that disagrees with rollout.unroll is not used, and says so."""
-    from lhdyn_ros import engine as E
 
     m = _perturbed(M.preset("compact"), seed=16)
     real = E._Native.forecast
@@ -342,3 +348,79 @@ def test_engine_answers_in_exact_mode_while_the_native_form_builds(tmp_path, mon
     assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5  # answered meanwhile, by the exact mode
     assert eng.wait(600) and eng.ready and eng.mode == "fast"
     assert (eng.forecast(h, u) - ref).abs().max().item() < 1e-5
+
+
+#: (rows M, inner K, columns N) of the lowering's matmul kernels: M below, at and off the register block
+#: (lowering.MR = 6), N below, at and off a panel (16) and one or several panels, K of 1
+MATMULS = [(1, 1, 1), (1, 14, 64), (2, 3, 17), (5, 70, 3), (7, 5, 16), (13, 42, 40), (24, 192, 64),
+           (25, 64, 6), (6, 1, 33)]
+
+
+def _three(w, b, w2):
+    """``leaky_relu(x @ w.T + b)``, ``x @ w2`` (no bias) and ``x @ y`` (a right-hand side computed at run time)."""
+    return lambda x, y: (torch.nn.functional.leaky_relu(torch.nn.functional.linear(x, w, b), 0.1), x @ w2, x @ y)
+
+
+@functools.lru_cache(maxsize=1)
+def _matmul_functions():
+    """Each MATMULS shape traced as :func:`_three` and lowered (once for both targets): the functions, the
+    exported wrappers' C, and [(wrapper name, CFunction, torch function, inputs)]."""
+    from lhdyn_ros import lowering
+
+    g = torch.Generator().manual_seed(21)
+    cases, fns, extra = [], [], []
+    for i, (m, k, n) in enumerate(MATMULS):
+        fn = _three(torch.randn(n, k, generator=g), torch.randn(n, generator=g), torch.randn(k, n, generator=g))
+        args = (torch.randn(m, k, generator=g), torch.randn(k, n, generator=g))
+        f = lowering.CFunction(lowering.trace(fn, *args), f"f{i}")
+        extra.append(f"void call{i}(const float *const *K, float *ws, const float *in0, const float *in1, "
+                     f"float *out0, float *out1, float *out2) {{ f{i}(K, ws, in0, in1, out0, out1, out2); }}\n")
+        fns.append(f)
+        cases.append((f"call{i}", f, fn, args))
+    return fns, "".join(extra), cases
+
+
+def _matmul_library(flags):
+    """:func:`_matmul_functions` built with ``flags``: [(C function, its constants' table, CFunction, torch
+    function, inputs)]."""
+    import ctypes
+
+    from lhdyn_ros import lowering
+
+    fns, extra, cases = _matmul_functions()
+    path, proc = lowering.start_build(lowering.module_source(fns, extra), flags)
+    assert proc is None or proc.wait() == 0, proc.stderr.read().decode()
+    lib = ctypes.CDLL(str(path))
+    out = []
+    for name, f, fn, args in cases:
+        consts = [np.ascontiguousarray(c, dtype=np.float32) for c in f.consts]
+        table = (ctypes.c_void_p * max(1, len(consts)))(*[c.ctypes.data for c in consts])
+        out.append((getattr(lib, name), consts, table, f, fn, args))
+    return out
+
+
+@pytest.mark.parametrize("target", ["native", "portable"])
+def test_lowered_matmul_kernels_equal_torch_at_every_shape_edge(target, tmp_path, monkeypatch):
+    """The vectorised kernel (AVX2/FMA, packed weight panels; ``native``) and its plain-C fallback (a target
+    without AVX2: ``-march=x86-64``), and the kernel for a right-hand side computed at run time: rows not a
+    multiple of the register block, columns not a multiple of a panel, one column, an inner size of 1."""
+    import ctypes
+
+    from lhdyn_ros import lowering
+
+    monkeypatch.setenv("LHDYN_ENGINE_CACHE", str(tmp_path))
+    flags = lowering.CFLAGS if target == "native" else \
+        tuple("-march=x86-64" if f == "-march=native" else f for f in lowering.CFLAGS)
+    checked = 0
+    for fn_c, _, table, f, fn, args in _matmul_library(flags):
+        ws = np.zeros(max(16, f.ws_floats), dtype=np.float32)
+        ins = [np.ascontiguousarray(a.numpy()) for a in args]
+        got = [np.full(shape, np.nan, dtype=np.float32) for shape in f.outputs]
+        fn_c.restype = None
+        fn_c(table, ws.ctypes.data_as(ctypes.c_void_p), *[a.ctypes.data_as(ctypes.c_void_p) for a in ins + got])
+        for g, ref in zip(got, fn(*args)):
+            ref = ref.numpy()
+            assert g.shape == ref.shape
+            assert np.abs(g - ref).max() <= 1e-5 * max(1.0, np.abs(ref).max()), (f.name, ref.shape)
+            checked += 1
+    assert checked == 3 * len(MATMULS)
