@@ -143,6 +143,69 @@ long {name}_ws(void) {{ return {B * H * R + B * 3 + 2 * total + 3 * B * R + B * 
 """
 
 
+def _candidate_driver(one: _Graphs, tile: _Graphs, history: int, rf: int) -> str:
+    """The exported C function for candidates (:meth:`ForecastEngine.forecast_candidates`): one history,
+    observed and its last ``rf - 1`` rows pushed once at batch 1 (the observer reads the history's last row
+    but not its motor speeds, so this part is the same for every candidate: the load-time check holds it to
+    the per-candidate rollout), then tiles of :data:`TILE` candidates, each starting from those caches with
+    its own first control, stepped T times (writes ``out`` (tiles * TILE, T, 13))."""
+    B, H, R, S, U = TILE, history, state.ROW_DIM, state.STATE_DIM, state.U.start
+    sizes = [a * b for a, b in one.caches]
+    offs1, offs_t, o1, ot = [], [], 0, 0
+    for size in sizes:
+        offs1.append(o1)
+        offs_t.append(ot)
+        o1, ot = o1 + size, ot + B * size
+    total1, total_t = o1, ot
+    c1a = ", ".join(f"c1a + {x}" for x in offs1)
+    c1b = ", ".join(f"c1b + {x}" for x in offs1)
+    ca = ", ".join(f"ca + {x}" for x in offs_t)
+    cb = ", ".join(f"cb + {x}" for x in offs_t)
+    fill = "\n".join(f"            for (long b = 0; b < {B}; b++) memcpy(ca + {ot_} + b * {n}, c1a + {o1_}, "
+                     f"sizeof(float) * {n});" for ot_, o1_, n in zip(offs_t, offs1, sizes))
+    obs = "observe_1(KO, gws, hist, rows, dist1);" if one.observer else \
+        f"memcpy(rows, hist, sizeof(float) * {H * R});"
+    dist_arg = ", dist" if one.observer else ""
+    tables = ("const float *const *KO, " if one.observer else "") + "const float *const *KP, const float *const *KS"
+    return f"""
+void lhdyn_candidates_t(long tiles, long T, const float *hist, const float *u0, const float *fut, float *out,
+                        {tables}, float *ws)
+{{
+    float *rows = ws, *dist1 = rows + {H * R}, *c1a = dist1 + 16, *c1b = c1a + {total1}, *row1 = c1b + {total1};
+    float *dist = row1 + {R + 15}, *ca = dist + {B * 3}, *cb = ca + {total_t}, *row = cb + {total_t};
+    float *row2 = row + {B * R}, *u = row2 + {B * R}, *gws = u + {B * 4 + 16};
+    (void)dist; (void)dist1;
+    {obs}
+    memset(c1a, 0, sizeof(float) * {total1});
+    for (long j = {H - rf}; j < {H - 1}; j++) {{
+        memcpy(row1, rows + j * {R}, sizeof(float) * {R});
+        push_1(KP, gws, row1, {c1a}, {c1b});
+        float *sw = c1a; c1a = c1b; c1b = sw;
+    }}
+    for (long b = 0; b < {B}; b++) memcpy(dist + b * 3, dist1, sizeof(float) * 3);
+    for (long t = 0; t < tiles; t++) {{
+        const float *f = fut + t * {B} * T * 4;
+        float *o = out + t * {B} * T * {S};
+{fill}
+        for (long b = 0; b < {B}; b++) {{
+            memcpy(row + b * {R}, rows + {(H - 1) * R}, sizeof(float) * {R});
+            memcpy(row + b * {R} + {U}, u0 + (t * {B} + b) * 4, sizeof(float) * 4);
+        }}
+        for (long i = 0; i < T; i++) {{
+            for (long b = 0; b < {B}; b++) memcpy(u + b * 4, f + (b * T + i) * 4, sizeof(float) * 4);
+            step_t(KS, gws, row, u, {ca}{dist_arg}, row2, {cb});
+            float *sw = ca; ca = cb; cb = sw;
+            sw = row; row = row2; row2 = sw;
+            for (long b = 0; b < {B}; b++) memcpy(o + (b * T + i) * {S}, row + b * {R}, sizeof(float) * {S});
+        }}
+    }}
+}}
+
+long lhdyn_candidates_t_ws(void) {{ return {H * R + 16 + 2 * total1 + R + 15 + B * 3 + 2 * total_t + 2 * B * R
+                                          + B * 4 + 16 + 16} + {max(one.ws, tile.ws)}; }}
+"""
+
+
 class _Native:
     """The compiled form of a streamable model (see the module docstring): the C source of its traced
     graphs at batch 1 and :data:`TILE`, built in the background (:func:`lowering.start_build`) and cached;
@@ -164,7 +227,8 @@ class _Native:
             one, tile = _Graphs(model, 1, "_1"), _Graphs(model, TILE, "_t")
             src = lowering.module_source(one.functions + tile.functions,
                                          one.driver("lhdyn_forecast_1", 1, H, rf, "_1")
-                                         + tile.driver("lhdyn_forecast_t", TILE, H, rf, "_t"))
+                                         + tile.driver("lhdyn_forecast_t", TILE, H, rf, "_t")
+                                         + _candidate_driver(one, tile, H, rf))
             consts = {"1": one.consts, "t": tile.consts}
             arrays = {f"{key}_{g}_{i}": a for key, c in consts.items() for g, graph in enumerate(c)
                       for i, a in enumerate(graph)}
@@ -215,6 +279,14 @@ class _Native:
             tables = [(ctypes.c_void_p * max(1, len(a)))(*[x.ctypes.data for x in a]) for a in arrays]
             fn.argtypes = [ctypes.c_long, ctypes.c_long] + [ctypes.c_void_p] * (3 + len(tables) + 1)
             self.fns[key] = (fn, int(size()), arrays, tables)
+        fn = lib.lhdyn_candidates_t
+        fn.restype = None
+        size = lib.lhdyn_candidates_t_ws
+        size.restype = ctypes.c_long
+        one, tile = self.fns["1"], self.fns["t"]  # batch 1's observer and push, the tile's step
+        arrays, tables = one[2][:-1] + tile[2][-1:], one[3][:-1] + tile[3][-1:]
+        fn.argtypes = [ctypes.c_long, ctypes.c_long] + [ctypes.c_void_p] * (4 + len(tables) + 1)
+        self.fns["c"] = (fn, int(size()), arrays, tables)
         self.lib = lib
 
     def run(self, key: str, ws: np.ndarray, hist: np.ndarray, fut: np.ndarray, out: np.ndarray) -> None:
@@ -271,6 +343,48 @@ class _Native:
                 run(j[0], 0, *j[2:])
         if padded is not None:
             out[full:] = padded[:rest]
+        return out
+
+
+    def candidates(self, hist: np.ndarray, u0: np.ndarray, fut: np.ndarray, threads: int = 1,
+                   spaces: dict | None = None) -> np.ndarray:
+        """One history (H, 17), each candidate's first control (K, 4) and the rest (K, T, 4) (the convention
+        of :func:`candidate_inputs`), contiguous float32 -> (K, T, 13) float32: whole tiles and a padded last
+        one (at least :data:`PAD_FROM` candidates) through the candidate function, a smaller remainder
+        through :meth:`forecast`. ``threads`` 2: the tiles split over two threads."""
+        spaces = {} if spaces is None else spaces
+        k, steps = fut.shape[0], fut.shape[1]
+        out = np.empty((k, steps, state.STATE_DIM), dtype=np.float32)
+        tiles = k // TILE + (1 if k % TILE >= PAD_FROM else 0)
+        n = tiles * TILE
+        if n > k:  # the last tile padded with copies of the last candidate
+            pick = np.minimum(np.arange(n), k - 1)
+            u0, fut = np.ascontiguousarray(u0[pick]), np.ascontiguousarray(fut[pick])
+        res = out if n == k else np.empty((n, steps, state.STATE_DIM), dtype=np.float32)
+
+        def run(thread, lo, hi):
+            fn, size, _, tables = self.fns["c"]
+            ws = spaces.get(("c", thread))
+            if ws is None:
+                ws = spaces[("c", thread)] = np.zeros(size, dtype=np.float32)
+            fn((hi - lo) // TILE, steps, hist.ctypes.data, u0[lo:].ctypes.data, fut[lo:].ctypes.data,
+               res[lo:].ctypes.data, *tables, ws.ctypes.data)
+
+        if threads > 1 and tiles >= 2:
+            half = tiles // 2 * TILE
+            with _pool() as pool:
+                other = pool.submit(run, 1, half, n)
+                run(0, 0, half)
+                other.result()
+        elif tiles:
+            run(0, 0, n)
+        if n > k:
+            out[:] = res[:k]
+        done = min(n, k)
+        if done < k:  # a few candidates left: one by one
+            h = np.repeat(hist[None], k - done, axis=0)
+            h[:, -1, state.U] = u0[done:]
+            out[done:] = self.forecast(h, np.ascontiguousarray(fut[done:]), threads, spaces)
         return out
 
 
@@ -437,18 +551,29 @@ class ForecastEngine:
                             f"{self.check['max_diff']:.3g}; falling back)")
 
     def _check(self, nat) -> dict:
-        """The native form against :func:`lhdyn_ros.rollout.unroll` on a probe (both of its functions)."""
+        """The native form against :func:`lhdyn_ros.rollout.unroll` on a probe: its batch-1 and tile
+        functions, and its candidate function (one history, a tile and a padded one of candidates)."""
         hist, fut = _probe(self.history)
         with torch.inference_mode():
             ref = rollout.unroll(self.model, hist, fut, dt=self.dt).numpy()
+        controls = torch.cat([hist[:1, -1, state.U].expand(TILE + PAD_FROM, 1, 4),
+                              _probe(self.history, TILE + PAD_FROM, fut.shape[1] - 1)[1]], dim=1)
+        controls[:, 0] += torch.linspace(-30.0, 30.0, TILE + PAD_FROM).unsqueeze(1)
+        with torch.inference_mode():
+            ref_c = rollout.unroll(self.model, *candidate_inputs(hist[0], controls), dt=self.dt).numpy()
         try:
             got = nat.forecast(hist.numpy(), fut.numpy(), 1)
-            diff = float(np.abs(got - ref).max()) if np.isfinite(got).all() else float("inf")
-            ok = bool(np.allclose(got, ref, rtol=CHECK_RTOL, atol=CHECK_ATOL))
+            c = controls.numpy()
+            got_c = nat.candidates(np.ascontiguousarray(hist[0].numpy()), np.ascontiguousarray(c[:, 0]),
+                                   np.ascontiguousarray(np.concatenate([c[:, 1:], c[:, -1:]], axis=1)))
+            diff = max(float(np.abs(g - r).max()) if np.isfinite(g).all() else float("inf")
+                       for g, r in ((got, ref), (got_c, ref_c)))
+            ok = all(np.allclose(g, r, rtol=CHECK_RTOL, atol=CHECK_ATOL) for g, r in ((got, ref), (got_c, ref_c)))
         except Exception as exc:  # pragma: no cover - a broken library
             diff, ok = float("inf"), False
             nat.error = f"{type(exc).__name__}: {exc}"
-        return {"ok": ok, "max_diff": diff, "shape": f"{hist.shape[0]}x{fut.shape[1]}"}
+        return {"ok": ok, "max_diff": diff,
+                "shape": f"{hist.shape[0]}x{fut.shape[1]} and {TILE + PAD_FROM} candidates x {fut.shape[1]}"}
 
     # ------------------------------------------------------------------------------------------ buffers
     def buffer_bytes(self, batch: int, steps: int) -> int:
@@ -545,10 +670,29 @@ class ForecastEngine:
         if out is None:
             out = np.empty((k, steps, state.STATE_DIM)) if numpy else torch.empty(k, steps, state.STATE_DIM)
         for lo in range(0, k, chunk):
-            hist, fut = candidate_inputs(history_rows, controls[lo:lo + chunk])
-            res = self.forecast(hist, fut)
+            part = controls[lo:lo + chunk]
+            if self.mode == "fast":
+                res = self._native_candidates(history_rows, part)
+            else:
+                res = self.forecast(*candidate_inputs(history_rows, part))
             out[lo:lo + len(res)] = res
         return out
+
+    def _native_candidates(self, history_rows, controls):
+        """:meth:`forecast_candidates` of one batch by the native candidate function (the shared history
+        observed and pushed once)."""
+        hist = np.asarray(history_rows if isinstance(history_rows, np.ndarray) else
+                          torch.as_tensor(history_rows).numpy(), dtype=np.float32)
+        if hist.ndim != 2 or hist.shape[1] != state.ROW_DIM or hist.shape[0] < self.history:
+            raise ValueError(f"history_rows must be (>= {self.history}, {state.ROW_DIM}), got {hist.shape}")
+        c = np.asarray(controls if isinstance(controls, np.ndarray) else controls.numpy(), dtype=np.float32)
+        if c.ndim != 3 or c.shape[-1] != 4 or c.shape[1] < 1:
+            raise ValueError(f"controls must be (K, T, 4), got {c.shape}")
+        self._reserve(c.shape[0], c.shape[1])
+        res = self._native.candidates(np.ascontiguousarray(hist[-self.history:]), np.ascontiguousarray(c[:, 0]),
+                                      np.ascontiguousarray(np.concatenate([c[:, 1:], c[:, -1:]], axis=1)),
+                                      self.threads, self._spaces)
+        return res.astype(np.float64) if isinstance(controls, np.ndarray) else torch.from_numpy(res)
 
     def _exact_forecast(self, hist: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         (R,) = self._get_buffers(hist.shape[0], fut.shape[1])

@@ -318,7 +318,6 @@ def test_a_change_to_the_definition_changes_baselines_model_and_engine(monkeypat
 
 def test_engine_falls_back_to_exact_when_the_native_form_disagrees(monkeypatch):
     """The load-time check: a native form that disagrees with rollout.unroll is not used, and says so."""
-
     m = _perturbed(M.preset("compact"), seed=16)
     real = E._Native.forecast
 
