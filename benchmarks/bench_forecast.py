@@ -14,10 +14,13 @@ model too large for the caches). Printed: the engine's time, its floors, and the
 
 Models: the bundled one (compact sizes with the prior, observer and rate prior, the node's default), the
 paper preset (untrained: the cost does not depend on the weights). Batch 1 (the node) and K candidates x T
-steps (the planners). ``--paced S``: the bundled model's batch-1 forecast paced at 100 Hz for S seconds, no
-ROS, as the node calls it: the spread of compute time.
+steps through ``forecast`` (K histories) and through ``forecast_candidates`` (``cand``: one history, K control
+sequences, the planners' call). ``--kernel``: the engine's lowered matmul kernel alone, GFLOP/s at the model's
+shapes and at 512³, beside torch's in the same run. ``--paced S``: the bundled model's batch-1 forecast paced
+at 100 Hz for S seconds, no ROS, as the node calls it: the spread of compute time.
 
-    .venv/bin/python benchmarks/bench_forecast.py [--threads 1] [--batches 64x30,256x60,1024x600] [--paced 30]
+    .venv/bin/python benchmarks/bench_forecast.py [--threads 1] [--batches 64x30,256x60,1024x600] [--kernel]
+        [--models bundled,paper] [--paced 30]
 """
 from __future__ import annotations
 
@@ -29,7 +32,7 @@ import torch
 
 from lhdyn_ros import checkpoint, resources, rollout, state
 from lhdyn_ros import model as M
-from lhdyn_ros.engine import ForecastEngine
+from lhdyn_ros.engine import TILE, ForecastEngine
 
 
 def median_time(fn, repeats: int, warm: int = 1) -> float:
@@ -46,6 +49,43 @@ def median_time(fn, repeats: int, warm: int = 1) -> float:
 def matmul_gflops(repeats: int = 15) -> float:
     a, b = torch.randn(512, 512), torch.randn(512, 512)
     return 2 * 512 ** 3 / median_time(lambda: a @ b, repeats, warm=3) / 1e9
+
+
+def _times(w):
+    return lambda x: x @ w
+
+
+def kernel_gflops(shapes, repeats: int = 7) -> dict:
+    """GFLOP/s of the engine's lowered matmul kernel (:mod:`lhdyn_ros.lowering`: a constant right-hand side,
+    packed panels) at each ``(M, K, N)`` of ``shapes``, each call looped in C (no Python per call)."""
+    import ctypes
+
+    from lhdyn_ros import lowering
+
+    g = torch.Generator().manual_seed(0)
+    fns, extra, calls = [], [], {}
+    for i, (m, k, n) in enumerate(shapes):
+        w = torch.randn(k, n, generator=g)
+        f = lowering.CFunction(lowering.trace(_times(w), torch.randn(m, k, generator=g)), f"k{i}")
+        extra.append(f"void loop{i}(long n, const float *const *K, float *ws, const float *a, float *c) "
+                     f"{{ for (long r = 0; r < n; r++) k{i}(K, ws, a, c); }}\n")
+        fns.append(f)
+    path, proc = lowering.start_build(lowering.module_source(fns, "".join(extra)))
+    if proc is not None and proc.wait() != 0:
+        raise RuntimeError(proc.stderr.read().decode())
+    lib = ctypes.CDLL(str(path))
+    for i, ((m, k, n), f) in enumerate(zip(shapes, fns)):
+        consts = [np.ascontiguousarray(c, dtype=np.float32) for c in f.consts]
+        table = (ctypes.c_void_p * len(consts))(*[c.ctypes.data for c in consts])
+        ws = np.zeros(max(16, f.ws_floats), dtype=np.float32)
+        a, c = np.random.default_rng(0).standard_normal((m, k)).astype(np.float32), np.empty((m, n), np.float32)
+        loop = getattr(lib, f"loop{i}")
+        loop.restype = None
+        reps = max(1, int(2e8 / (2 * m * k * n)))
+        args = (ctypes.c_long(reps), table, *(x.ctypes.data_as(ctypes.c_void_p) for x in (ws, a, c)))
+        t = median_time(lambda loop=loop, args=args: loop(*args), repeats)
+        calls[(m, k, n)] = 2 * m * k * n * reps / t / 1e9
+    return calls
 
 
 def read_gbps(nbytes: int, repeats: int = 15) -> float:
@@ -88,14 +128,20 @@ def measured(fn, repeats: int, threads: int, wbytes: int):
     return t, 0.5 * (g0 + g1), 0.5 * (b0 + b1)
 
 
-def report(name: str, engine: ForecastEngine, batch: int, steps: int, repeats: int, threads: int) -> dict:
+def report(name: str, engine: ForecastEngine, batch: int, steps: int, repeats: int, threads: int,
+           candidates: bool = False) -> dict:
     h, u = inputs(batch, steps, engine.history)
     macs, wbytes = step_macs(engine.model), weight_bytes(engine.model)
-    t, gflops, gbps = measured(lambda: engine.forecast(h, u), repeats, threads, wbytes)
+    if candidates:  # one history, K control sequences: ForecastEngine.forecast_candidates, the planners' call
+        c = (u + np.random.default_rng(1).uniform(-30, 30, u.shape)).astype(np.float32)
+        t, gflops, gbps = measured(lambda: engine.forecast_candidates(h[0], c), repeats, threads, wbytes)
+        name = f"{name} cand"
+    else:
+        t, gflops, gbps = measured(lambda: engine.forecast(h, u), repeats, threads, wbytes)
     flop_floor = 2 * macs * batch * steps / (gflops * 1e9)
     mem_floor = steps * wbytes / (gbps * 1e9)
     floor = max(flop_floor, mem_floor)
-    print(f"{name:8s} {batch:5d} x {steps:4d}: {t * 1e3:9.2f} ms | FLOP floor {flop_floor * 1e3:8.3f} ms "
+    print(f"{name:12s} {batch:5d} x {steps:4d}: {t * 1e3:9.2f} ms | FLOP floor {flop_floor * 1e3:8.3f} ms "
           f"(matmul {gflops:5.1f} GFLOP/s) | memory floor {mem_floor * 1e3:7.3f} ms ({gbps:5.1f} GB/s over "
           f"{wbytes / 2**20:.2f} MiB) | {t / floor:5.2f}x its floor | "
           f"{batch * steps / t / 1e3:8.1f} k candidate-steps/s")
@@ -112,6 +158,7 @@ def main():
     ap.add_argument("--models", default="bundled,paper")
     ap.add_argument("--reference", action="store_true", help="also time the eager rollout.unroll (slow)")
     ap.add_argument("--paced", type=float, default=0.0, metavar="S")
+    ap.add_argument("--kernel", action="store_true", help="also the engine's matmul kernel's GFLOP/s (one thread)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.paced:
@@ -122,6 +169,13 @@ def main():
     print(f"torch {torch.__version__}, {args.threads} thread(s); floors: matmul {matmul_gflops():.1f} GFLOP/s, "
           f"one small torch op {op_us():.1f} us, read {read_gbps(64 << 20):.1f} GB/s (64 MiB), "
           f"{read_gbps(256 << 10):.1f} GB/s (256 KiB)")
+    if args.kernel:
+        shapes = [(TILE, 192, 64), (TILE, 64, 128), (1, 192, 64), (512, 512, 512)]
+        before = matmul_gflops()
+        rates = kernel_gflops(shapes)
+        after = matmul_gflops()
+        print(f"engine matmul kernel (one thread; torch 512^3 {0.5 * (before + after):.1f} GFLOP/s around it): " +
+              ", ".join(f"{m}x{k}x{n} {r:.1f} GFLOP/s" for (m, k, n), r in rates.items()))
     for name in args.models.split(","):
         m = models[name]()
         t0 = time.perf_counter()
@@ -136,7 +190,8 @@ def main():
             print(f"{name:8s}     1 x   60: eager rollout.unroll {ref * 1e3:.1f} ms")
         for pair in args.batches.split(","):
             k, t = (int(x) for x in pair.split("x"))
-            report(name, engine, k, t, max(3, args.repeats // (1 + k * t // 20000)), args.threads)
+            for cand in (False, True):
+                report(name, engine, k, t, max(3, args.repeats // (1 + k * t // 20000)), args.threads, cand)
 
 
 def paced(seconds: float, rate_hz: float = state.RATE_HZ) -> None:
