@@ -75,7 +75,8 @@
     candidates_topic: "/predictor_node/candidates"
     # [candidate_node] where the answers go (predictor_node passes its own ~/candidate_forecasts)
     candidate_forecasts_topic: "/predictor_node/candidate_forecasts"
-    # candidate_node's torch intra-op threads for a batch (from 1 to 64)
+    # candidate_node's threads for a batch (torch intra-op, and the native engine's: 2 splits its tiles
+    # over two) (from 1 to 64)
     candidate_torch_threads: 1
     # candidate_node's nice value, all its threads, relative to the process that started it (0: the
     # priority of predictor_node, or of your shell; higher: its batches yield the CPU to everything

@@ -160,7 +160,7 @@ def load_engines(p: dict):
         raise ModelError(f"config history {engine.history} is longer than ring_capacity {p['ring_capacity']}",
                          path, hint="raise ring_capacity or use a model with a shorter history")
     candidates = ForecastEngine(engine.model, info, mode=p["engine_mode"], max_buffer_bytes=candidate_budget(p),
-                                wait=False, like=engine)
+                                wait=False, like=engine, threads=int(p["candidate_torch_threads"]))
     if motor_input.is_command:  # the model's thrust curve turns incoming commands into its rows
         engine.motor_input = candidates.motor_input = motor_input
     return engine, candidates
