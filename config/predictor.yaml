@@ -77,7 +77,7 @@
     candidate_forecasts_topic: "/predictor_node/candidate_forecasts"
     # candidate_node's threads for a batch (torch intra-op, and the native engine's: 2 splits its tiles
     # over two) (from 1 to 64)
-    candidate_torch_threads: 1
+    candidate_torch_threads: 2
     # candidate_node's nice value, all its threads, relative to the process that started it (0: the
     # priority of predictor_node, or of your shell; higher: its batches yield the CPU to everything
     # else; lower needs CAP_SYS_NICE) (from -20 to 19)

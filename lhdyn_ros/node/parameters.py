@@ -94,7 +94,7 @@ PARAMETERS = (
           "(predictor_node passes its own ~/candidates, fully resolved)", nodes=(CANDIDATE,)),
     Param("candidate_forecasts_topic", "/predictor_node/candidate_forecasts", "where the "
           "answers go (predictor_node passes its own ~/candidate_forecasts)", nodes=(CANDIDATE,)),
-    Param("candidate_torch_threads", 1, "candidate_node's threads for a batch (torch intra-op, and the native "
+    Param("candidate_torch_threads", 2, "candidate_node's threads for a batch (torch intra-op, and the native "
           "engine's: 2 splits its tiles over two)", range=(1, 64)),
     Param("candidate_nice", 0, "candidate_node's nice value, all its threads, relative to the process that started "
           "it (0: the priority of predictor_node, or of your shell; higher: its batches yield the CPU to "
