@@ -20,7 +20,7 @@ shapes and at 512³, beside torch's in the same run. ``--paced S``: the bundled 
 at 100 Hz for S seconds, no ROS, as the node calls it: the spread of compute time.
 
     .venv/bin/python benchmarks/bench_forecast.py [--threads 1] [--batches 64x30,256x60,1024x600] [--kernel]
-        [--models bundled,paper] [--paced 30]
+        [--models bundled,paper] [--paced 30] [--markdown docs/results/node_benchmarks.md]
 """
 from __future__ import annotations
 
@@ -145,7 +145,7 @@ def report(name: str, engine: ForecastEngine, batch: int, steps: int, repeats: i
           f"(matmul {gflops:5.1f} GFLOP/s) | memory floor {mem_floor * 1e3:7.3f} ms ({gbps:5.1f} GB/s over "
           f"{wbytes / 2**20:.2f} MiB) | {t / floor:5.2f}x its floor | "
           f"{batch * steps / t / 1e3:8.1f} k candidate-steps/s")
-    return {"model": name, "batch": batch, "steps": steps, "s": t, "flop_floor_s": flop_floor,
+    return {"model": name, "batch": batch, "steps": steps, "s": t, "flop_floor_s": flop_floor, "macs": macs,
             "mem_floor_s": mem_floor, "ratio": t / floor, "gflops": gflops, "gbps": gbps}
 
 
@@ -159,6 +159,7 @@ def main():
     ap.add_argument("--reference", action="store_true", help="also time the eager rollout.unroll (slow)")
     ap.add_argument("--paced", type=float, default=0.0, metavar="S")
     ap.add_argument("--kernel", action="store_true", help="also the engine's matmul kernel's GFLOP/s (one thread)")
+    ap.add_argument("--markdown", default=None, help="append the run's table (command, machine, load) to this file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.paced:
@@ -166,6 +167,7 @@ def main():
     models = {"bundled": lambda: checkpoint.load_model(resources.bundled_model())[0],
               "paper": lambda: M.build_model(M.preset("paper")).eval(),
               "compact": lambda: M.build_model(M.preset("compact")).eval()}
+    rows, notes = [], []
     print(f"torch {torch.__version__}, {args.threads} thread(s); floors: matmul {matmul_gflops():.1f} GFLOP/s, "
           f"one small torch op {op_us():.1f} us, read {read_gbps(64 << 20):.1f} GB/s (64 MiB), "
           f"{read_gbps(256 << 10):.1f} GB/s (256 KiB)")
@@ -174,15 +176,16 @@ def main():
         before = matmul_gflops()
         rates = kernel_gflops(shapes)
         after = matmul_gflops()
-        print(f"engine matmul kernel (one thread; torch 512^3 {0.5 * (before + after):.1f} GFLOP/s around it): " +
-              ", ".join(f"{m}x{k}x{n} {r:.1f} GFLOP/s" for (m, k, n), r in rates.items()))
+        notes.append(f"engine matmul kernel (one thread; torch 512³ {0.5 * (before + after):.1f} GFLOP/s around it): " +
+                     ", ".join(f"{m}x{k}x{n} {r:.1f} GFLOP/s" for (m, k, n), r in rates.items()))
+        print(notes[-1])
     for name in args.models.split(","):
         m = models[name]()
         t0 = time.perf_counter()
         engine = ForecastEngine(m, threads=args.threads)
         print(f"{name}: {M.describe(m)}; {step_macs(m) / 1e3:.0f} k multiply-adds per step; engine "
               f"{engine.status} (ready in {time.perf_counter() - t0:.1f} s)")
-        report(name, engine, 1, 60, args.repeats * 4, args.threads)
+        rows.append(report(name, engine, 1, 60, args.repeats * 4, args.threads))
         if args.reference:
             h, u = (torch.from_numpy(x) for x in inputs(1, 60, engine.history))
             with torch.inference_mode():
@@ -191,7 +194,33 @@ def main():
         for pair in args.batches.split(","):
             k, t = (int(x) for x in pair.split("x"))
             for cand in (False, True):
-                report(name, engine, k, t, max(3, args.repeats // (1 + k * t // 20000)), args.threads, cand)
+                rows.append(report(name, engine, k, t, max(3, args.repeats // (1 + k * t // 20000)), args.threads,
+                                   cand))
+    if args.markdown:
+        write_markdown(args, rows, notes)
+
+
+def write_markdown(args, rows: list, notes: list) -> None:
+    """Append the run's table to ``args.markdown``: per model and K x T, the time, the FLOP floor (the
+    multiply-adds of a candidate-step x 2 x K x T / torch's matmul rate measured around it) and the ratio."""
+    import os
+    import platform
+
+    command = (f"bench_forecast.py --threads {args.threads} --models {args.models} --batches {args.batches}"
+               + (" --kernel" if args.kernel else ""))
+    lines = ["", f"`{command}`: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
+             f"{os.getloadavg()[0]:.1f} at the end, {args.threads} thread(s)", ""]
+    lines += [f"- {n}" for n in notes]
+    lines += ["", "| model | call | K x T | ms | FLOP per candidate-step | matmul GFLOP/s (torch, around it) | "
+              "FLOP floor ms | / FLOP floor | engine GFLOP/s |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        model, _, call = r["model"].partition(" ")
+        flop = 2 * r["macs"] * r["batch"] * r["steps"]
+        lines.append(f"| {model} | {'forecast_candidates' if call else 'forecast'} | {r['batch']} x {r['steps']} | "
+                     f"{r['s'] * 1e3:.2f} | {2 * r['macs'] / 1e3:.1f} k | {r['gflops']:.1f} | "
+                     f"{r['flop_floor_s'] * 1e3:.2f} | {r['s'] / r['flop_floor_s']:.2f} | {flop / r['s'] / 1e9:.1f} |")
+    with open(args.markdown, "a") as f:
+        f.write("\n".join(lines) + "\n")
 
 
 def paced(seconds: float, rate_hz: float = state.RATE_HZ) -> None:

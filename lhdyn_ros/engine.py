@@ -18,7 +18,10 @@ Modes:
   window's last RF - 1 rows, then :func:`lhdyn_ros.rollout.stream_step` T times: each step computes the
   newest column of every TCN level from cached older columns), traced to ATen graphs at batch 1 and
   :data:`TILE` and lowered to C by :mod:`lhdyn_ros.lowering`, which a C compiler builds into a shared
-  library run through ``ctypes``: one call per forecast, no Python or torch dispatch per step. So the
+  library run through ``ctypes``: one call per forecast, no Python or torch dispatch per step. A batch runs
+  in tiles of :data:`TILE` samples (a remainder as one padded tile, or sample by sample when it is small);
+  :meth:`ForecastEngine.forecast_candidates` (one history, K control sequences) observes and pushes the
+  shared history once and steps every tile from copies of its caches. So the
   engine holds no second copy of the prior, the observer, the TCN step or the state update: a change to
   the model's code changes the native form too (tested). The library is built in the background and
   cached (:func:`lhdyn_ros.lowering.cache_dir`; keyed by the C source, the compiler flags and the CPU),

@@ -8,8 +8,12 @@ whatever the model's code computes, and an op this module does not know is an er
 are evaluated once by torch at emit time (constant folding); the weights the loops read are passed in as an
 array of pointers, so the C source depends on the model's shapes and options, not on its weights.
 
-Each matmul with a constant right-hand side becomes a kernel specialised to its sizes (rows tiled by
-:data:`MR`, columns by :data:`NR`, so the compiler keeps the accumulators in vector registers).
+Each matmul with a constant right-hand side (a layer's weights) is packed once, at emit time, into column
+panels of :data:`PANEL` (:func:`pack_panels`, zero-padded) and run by a kernel specialised to its sizes: with
+AVX2 and FMA (chosen by the compiler's target, ``-march=native``) register blocks of :data:`MR` rows x one
+panel, 12 vector accumulators fed by one broadcast of the left-hand side per row and two panel loads per
+step of the inner dimension (fewer rows: more panels at once); plain C otherwise. A right-hand side computed
+at run time gets a plain tiled kernel. Workspace buffers are reused once no live value lies in them.
 """
 from __future__ import annotations
 
