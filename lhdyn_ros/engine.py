@@ -363,7 +363,7 @@ class _Native:
         if n > k:  # the last tile padded with copies of the last candidate
             pick = np.minimum(np.arange(n), k - 1)
             u0, fut = np.ascontiguousarray(u0[pick]), np.ascontiguousarray(fut[pick])
-        res = out if n == k else np.empty((n, steps, state.STATE_DIM), dtype=np.float32)
+        res = out[:n] if n <= k else np.empty((n, steps, state.STATE_DIM), dtype=np.float32)
 
         def run(thread, lo, hi):
             fn, size, _, tables = self.fns["c"]

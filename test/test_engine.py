@@ -289,6 +289,26 @@ def test_native_engine_any_batch_one_thread_and_two(k):
     assert torch.equal(one, two)
 
 
+@pytest.mark.parametrize("k", [E.PAD_FROM - 1, E.TILE + E.PAD_FROM - 1, 2 * E.TILE + E.PAD_FROM])
+def test_native_candidates_any_batch_one_thread_and_two(k):
+    """The candidate function (the shared history observed and pushed once, tiles stepped from copies of its
+    caches) with a remainder run sample by sample or as a padded tile, on one thread and two, equals the
+    eager rollout of each candidate's own history (an observer model: its estimate is shared too)."""
+    m = _perturbed(M.preset("compact", attitude_frame="body", velocity_frame="body", prior="physics",
+                            observer=True), seed=22)
+    m.set_physics_prior(PHYSICS)
+    h, u = _inputs(1, steps=12, seed=23)
+    controls = 700 + 100 * torch.rand(k, 12, 4, generator=torch.Generator().manual_seed(24))
+    with torch.inference_mode():
+        ref = rollout.unroll(m, *E.candidate_inputs(h[0], controls))
+    one = ForecastEngine(m, None, mode="fast")
+    assert one.mode == "fast", one.status
+    got = one.forecast_candidates(h[0], controls)
+    assert (got - ref).abs().max().item() < 1e-5
+    assert (ref[:, -1] - ref[:1, -1]).abs().max() > 1e-3  # the candidates differ
+    assert torch.equal(got, ForecastEngine(m, None, mode="fast", threads=2).forecast_candidates(h[0], controls))
+
+
 def test_a_change_to_the_definition_changes_baselines_model_and_engine(monkeypatch, tmp_path):
     """The prior's gyroscopic term is written once (baselines); patched there, the nominal-physics baseline,
     the model's eager rollout and the engine's native form (traced anew) all follow it."""
