@@ -8,11 +8,16 @@ whatever the model's code computes, and an op this module does not know is an er
 are evaluated once by torch at emit time (constant folding); the weights the loops read are passed in as an
 array of pointers, so the C source depends on the model's shapes and options, not on its weights.
 
-Each matmul with a constant right-hand side becomes a kernel specialised to its sizes (rows tiled by
-:data:`MR`, columns by :data:`NR`, so the compiler keeps the accumulators in vector registers).
+Each matmul with a constant right-hand side (a layer's weights) is packed once, at emit time, into column
+panels of :data:`PANEL` (:func:`pack_panels`, zero-padded) and run by a kernel specialised to its sizes: with
+AVX2 and FMA (chosen by the compiler's target, ``-march=native``) register blocks of :data:`MR` rows x one
+panel, 12 vector accumulators fed by one broadcast of the left-hand side per row and two panel loads per
+step of the inner dimension (fewer rows: more panels at once); plain C otherwise. A right-hand side computed
+at run time gets a plain tiled kernel. Workspace buffers are reused once no live value lies in them.
 """
 from __future__ import annotations
 
+import bisect
 import hashlib
 import operator
 import os
@@ -26,7 +31,8 @@ import torch
 from torch.fx.experimental.proxy_tensor import make_fx
 
 BIG = 1 << 62  # slice ends at or beyond this mean "to the end"
-MR, NR = 4, 16  # matmul register tile: rows x columns
+MR = 6  # rows of the vectorised matmul's register block
+PANEL = 16  # columns of a packed weight panel (two AVX vectors)
 
 
 class Unsupported(RuntimeError):
@@ -99,17 +105,47 @@ class CFunction:
         self.views: dict = {}
         self.consts: list = []
         self.ws_floats = 0
+        self._bufs: dict = {}  # workspace buffers: offset -> floats
+        self._starts: list = []  # their offsets, sorted
+        self._refs: dict = {}  # offset -> how many live nodes' values lie in it
+        self._free_bufs: list = []
+        self._fresh: list = []  # buffers allocated by the node being emitted
         self.inputs: list = []
         self.outputs: list = []
         self._run()
 
     # --------------------------------------------------------------------------------------- values
     def alloc(self, shape) -> View:
+        """A workspace buffer of ``shape``: a freed one that is large enough (the smallest), else a new one at
+        the end, 64-byte aligned. Buffers are freed once no live node's value lies in them (:meth:`_free`),
+        so the workspace is the live set, not the sum of every op's result (it stays in the caches)."""
         shape = tuple(int(s) for s in shape)
         n = int(np.prod(shape)) if shape else 1
-        off = self.ws_floats
-        self.ws_floats += (n + 15) // 16 * 16  # 64-byte aligned buffers
+        size = (n + 15) // 16 * 16
+        fits = [off for off in self._free_bufs if self._bufs[off] >= size]
+        if fits:
+            off = min(fits, key=lambda o: self._bufs[o])
+            self._free_bufs.remove(off)
+        else:
+            off = self.ws_floats
+            self.ws_floats += size
+            self._bufs[off] = size
+            bisect.insort(self._starts, off)
+        self._refs[off] = 0
+        self._fresh.append(off)
         return View("ws", off, shape, _contig_strides(shape))
+
+    def _owner(self, v) -> int | None:
+        """The workspace buffer (its offset) a node's value lies in; None for inputs and constants."""
+        if isinstance(v, tuple):
+            v = v[1]
+        if not isinstance(v, View) or v.base != "ws":
+            return None
+        return self._starts[bisect.bisect_right(self._starts, v.off) - 1]
+
+    def _free(self, off: int | None) -> None:
+        if off is not None and self._refs.get(off, 0) == 0 and off not in self._free_bufs:
+            self._free_bufs.append(off)
 
     def is_const(self, a) -> bool:
         if isinstance(a, torch.fx.Node):
@@ -184,7 +220,13 @@ class CFunction:
     # ---------------------------------------------------------------------------------------- graph
     def _run(self) -> None:
         outs = None
-        for n in self.gm.graph.nodes:
+        nodes = list(self.gm.graph.nodes)
+        order = {n: i for i, n in enumerate(nodes)}
+        dying: dict = {}  # graph position -> the nodes whose last use it is
+        for n in nodes:
+            dying.setdefault(max((order[u] for u in n.users), default=order[n]), []).append(n)
+        for i, n in enumerate(nodes):
+            self._fresh = []
             if n.op == "placeholder":
                 val = n.meta["val"]
                 if val.dtype != torch.float32:
@@ -196,8 +238,18 @@ class CFunction:
                 self.const[n] = getattr(self.gm, n.target)
             elif n.op == "call_function":
                 self.call(n)
+                owner = self._owner(self.views.get(n))
+                if owner is not None:
+                    self._refs[owner] += 1
             elif n.op == "output":
                 outs = n.args[0]
+            for off in self._fresh:  # temporaries of this node that no value lies in
+                self._free(off)
+            for d in dying.get(i, []):
+                owner = self._owner(self.views.get(d))
+                if owner is not None:
+                    self._refs[owner] -= 1
+                    self._free(owner)
         outs = list(outs) if isinstance(outs, (list, tuple)) else [outs]
         for i, o in enumerate(outs):
             v = self.tensor(o)
@@ -438,32 +490,130 @@ class CFunction:
         return out
 
     def matmul(self, bias, lhs, rhs, shape) -> View:
-        A, W = self.tensor(lhs), self.tensor(rhs)
+        A, W = self.tensor(lhs), self.view(rhs) if not self.is_const(rhs) else None
         M, Kd = A.shape
-        N = W.shape[1]
+        N = int(shape[1])
         out = self.alloc((M, N))
         b = None if bias is None else self.tensor(bias).broadcast((M, N))
         if b is not None and b.strides[0] != 0:  # a per-row bias: add it after
             b_rows, b = b, None
         else:
             b_rows = None
-        if not (W.strides[1] == 1 and W.base.startswith("K[")):
-            W = self.contig(W)
-        name = f"mm_{M}_{Kd}_{N}_{W.strides[0]}"
-        if name not in self.kernels:
-            self.kernels[name] = _mm_kernel(name, M, Kd, N, W.strides[0])
         a_ptr = f"{A.base} + {A.off}"
-        bias_ptr = "0" if b is None else f"{b.base} + {b.off}"
-        self.lines.append(f"    {name}({a_ptr}, {A.strides[0]}, {A.strides[1]}, {W.base} + {W.off}, {bias_ptr}, "
-                          f"{out.base} + {out.off});")
+        if W is None and (bias is None or b_rows is not None or self.is_const(bias)):
+            # a constant right-hand side: packed once here into panels, the vectorised kernel
+            w = self.value(rhs).detach().to(torch.float32).numpy()
+            self.consts.append(pack_panels(w))
+            w_ptr = f"K[{len(self.consts) - 1}]"
+            bias_ptr = "0"
+            if b is not None:
+                vec = torch.as_tensor(self.value(bias)).detach().to(torch.float32).expand(M, N)[0].numpy()
+                self.consts.append(np.pad(vec, (0, -N % PANEL)).astype(np.float32))
+                bias_ptr = f"K[{len(self.consts) - 1}]"
+            name = f"mmp_{M}_{Kd}_{N}"
+            if name not in self.kernels:
+                self.kernels[name] = _packed_kernel(name, M, Kd, N)
+            self.lines.append(f"    {name}({a_ptr}, {A.strides[0]}, {A.strides[1]}, {w_ptr}, {bias_ptr}, "
+                              f"{out.base} + {out.off});")
+        else:
+            W = self.tensor(rhs)
+            if not (W.strides[1] == 1 and W.base.startswith("K[")):
+                W = self.contig(W)
+            name = f"mm_{M}_{Kd}_{N}_{W.strides[0]}"
+            if name not in self.kernels:
+                self.kernels[name] = _mm_kernel(name, M, Kd, N, W.strides[0])
+            bias_ptr = "0" if b is None else f"{b.base} + {b.off}"
+            self.lines.append(f"    {name}({a_ptr}, {A.strides[0]}, {A.strides[1]}, {W.base} + {W.off}, {bias_ptr}, "
+                              f"{out.base} + {out.off});")
         if b_rows is not None:
             self.write(out, "({0} + {1})", [out, b_rows])
         return out
 
 
+def pack_panels(w: np.ndarray) -> np.ndarray:
+    """A constant ``(K, N)`` right-hand side as ``ceil(N / PANEL)`` contiguous ``(K, PANEL)`` column panels,
+    zero-padded (what :func:`_packed_kernel` reads: one panel row is two AVX vectors)."""
+    k, n = w.shape
+    p = np.zeros(((n + PANEL - 1) // PANEL, k, PANEL), dtype=np.float32)
+    for j in range(p.shape[0]):
+        cols = w[:, j * PANEL:(j + 1) * PANEL]
+        p[j, :, :cols.shape[1]] = cols
+    return p
+
+
+def _packed_block(M: int, K: int, N: int, rows: int, group: int, row0: str) -> list:
+    """AVX2/FMA C for rows ``row0 .. row0 + rows`` of C, ``group`` panels at a time: ``rows x group x 2``
+    vector accumulators, one broadcast of A per row and k, two panel loads per panel and k."""
+    NP = (N + PANEL - 1) // PANEL
+    last = N - (NP - 1) * PANEL
+    code = []
+
+    def one(g: int, jp: str) -> list:
+        acc = [(r, p) for r in range(rows) for p in range(g)]
+        s = ["        {"]
+        s += [f"            __m256 c{r}_{p}a = bias ? _mm256_loadu_ps(bias + ({jp} + {p}) * {PANEL}) : "
+              f"_mm256_setzero_ps(), c{r}_{p}b = bias ? _mm256_loadu_ps(bias + ({jp} + {p}) * {PANEL} + 8) : "
+              f"_mm256_setzero_ps();" for r, p in acc]
+        s.append(f"            const float *a = A + ({row0}) * sa0;")
+        s.append(f"            for (long k = 0; k < {K}; k++) {{")
+        for p in range(g):
+            s.append(f"                const __m256 w{p}a = _mm256_loadu_ps(P + (({jp} + {p}) * {K} + k) * {PANEL}), "
+                     f"w{p}b = _mm256_loadu_ps(P + (({jp} + {p}) * {K} + k) * {PANEL} + 8);")
+        for r in range(rows):
+            s.append(f"                {{ const __m256 x = _mm256_broadcast_ss(a + {r} * sa0 + k * sa1); " +
+                     " ".join(f"c{r}_{p}a = _mm256_fmadd_ps(x, w{p}a, c{r}_{p}a); "
+                              f"c{r}_{p}b = _mm256_fmadd_ps(x, w{p}b, c{r}_{p}b);" for p in range(g)) + " }")
+        s.append("            }")
+        for r, p in acc:
+            dst = f"C + ({row0} + {r}) * {N} + ({jp} + {p}) * {PANEL}"
+            s.append(f"            if ({jp} + {p} < {NP - 1} || {int(last == PANEL)}) {{ _mm256_storeu_ps({dst}, "
+                     f"c{r}_{p}a); _mm256_storeu_ps({dst} + 8, c{r}_{p}b); }}")
+            s.append(f"            else {{ float t[{PANEL}]; _mm256_storeu_ps(t, c{r}_{p}a); _mm256_storeu_ps(t + 8, "
+                     f"c{r}_{p}b); for (long j = 0; j < {last}; j++) ({dst})[j] = t[j]; }}")
+        s.append("        }")
+        return s
+
+    full = NP // group * group
+    if full:
+        code.append(f"        for (long jp = 0; jp < {full}; jp += {group})")
+        code += one(group, "jp")
+    if NP > full:
+        code += one(NP - full, str(full))
+    return code
+
+
+def _packed_kernel(name: str, M: int, K: int, N: int) -> str:
+    """C for ``C (M, N) = A (M, K; strides sa0, sa1) @ W [+ bias]``, W packed by :func:`pack_panels` (and the
+    bias zero-padded to whole panels): AVX2/FMA register blocks of :data:`MR` rows x one panel (fewer rows:
+    more panels at once, so a batch-1 row still has 8 independent accumulators), chosen at build time;
+    plain C where the compiler targets no AVX2/FMA."""
+    lines = [f"static void {name}(const float *A, long sa0, long sa1, const float *P, const float *bias, float *C)",
+             "{", "#if defined(__AVX2__) && defined(__FMA__)"]
+    full = M // MR * MR
+    if full:
+        lines.append(f"    for (long i0 = 0; i0 < {full}; i0 += {MR}) {{")
+        lines += _packed_block(M, K, N, MR, 1, "i0")
+        lines.append("    }")
+    rest = M - full
+    if rest:
+        lines.append("    {")
+        lines += _packed_block(M, K, N, rest, max(1, min(4, MR // rest)), str(full))
+        lines.append("    }")
+    lines += ["#else", f"""    for (long i = 0; i < {M}; i++)
+        for (long j = 0; j < {N}; j++) {{
+            float s = bias ? bias[j] : 0.0f;
+            const float *w = P + (j / {PANEL}) * {K * PANEL} + j % {PANEL};
+            for (long k = 0; k < {K}; k++) s += A[i * sa0 + k * sa1] * w[k * {PANEL}];
+            C[i * {N} + j] = s;
+        }}""", "#endif", "}", ""]
+    return "\n".join(lines)
+
+
 def _mm_kernel(name: str, M: int, K: int, N: int, ldw: int) -> str:
-    """C for ``C (M, N) = A (M, K; strides sa0, sa1) @ W (K, N; row stride ldw) [+ bias (N,)]``, tiled
-    MR x NR with constant bounds (the accumulators stay in registers)."""
+    """C for ``C (M, N) = A (M, K; strides sa0, sa1) @ W (K, N; row stride ldw) [+ bias (N,)]`` (a right-hand
+    side computed at run time), tiled 4 x 16 with constant bounds."""
+    MR = 4
+    NR = 16
     return f"""static void {name}(const float *A, long sa0, long sa1, const float *W, const float *bias, float *C)
 {{
     for (long i0 = 0; i0 < {M}; i0 += {MR}) {{
@@ -507,7 +657,8 @@ def module_source(functions: list, extra: str) -> str:
     kernels: dict = {}
     for f in functions:
         kernels.update(f.kernels)
-    head = "#include <math.h>\n#include <string.h>\n\n"
+    head = ("#include <math.h>\n#include <string.h>\n#if defined(__AVX2__) && defined(__FMA__)\n"
+            "#include <immintrin.h>\n#endif\n\n")
     return head + "\n".join(kernels.values()) + "\n" + "\n".join(f.source() for f in functions) + "\n" + extra
 
 
@@ -516,7 +667,8 @@ def cache_dir() -> Path:
     return Path(os.environ.get("LHDYN_ENGINE_CACHE") or Path.home() / ".cache" / "lhdyn_ros" / "engine")
 
 
-CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-shared", "-fPIC")
+#: -fno-trapping-math lets the compiler turn selects (leaky ReLU) into vector blends instead of branches
+CFLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC")
 
 
 def _machine_key() -> str:
@@ -527,15 +679,16 @@ def _machine_key() -> str:
     return platform.machine() + flags
 
 
-def library_path(source: str) -> Path:
-    key = hashlib.sha256((source + " ".join(CFLAGS) + _machine_key()).encode()).hexdigest()[:20]
+def library_path(source: str, flags: tuple = CFLAGS) -> Path:
+    key = hashlib.sha256((source + " ".join(flags) + _machine_key()).encode()).hexdigest()[:20]
     return cache_dir() / f"lhdyn_{key}.so"
 
 
-def start_build(source: str):
+def start_build(source: str, flags: tuple = CFLAGS):
     """``(path of the shared library, the compiler process or None when it is cached)``. The compiler
-    writes beside the final path and the file is renamed into place, so a library there is whole."""
-    path = library_path(source)
+    writes beside the final path and the file is renamed into place, so a library there is whole.
+    ``flags``: the compiler's (a target without ``-march=native`` builds the portable kernels)."""
+    path = library_path(source, flags)
     if path.is_file():
         return path, None
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -543,7 +696,7 @@ def start_build(source: str):
     c_file.write_text(source)
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     cc = os.environ.get("CC", "gcc")
-    cmd = f"{cc} {' '.join(CFLAGS)} -o {tmp} {c_file} -lm && mv -f {tmp} {path}; rc=$?; rm -f {c_file}; exit $rc"
+    cmd = f"{cc} {' '.join(flags)} -o {tmp} {c_file} -lm && mv -f {tmp} {path}; rc=$?; rm -f {c_file}; exit $rc"
     proc = subprocess.Popen(["sh", "-c", cmd], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     return path, proc
