@@ -34,15 +34,14 @@ Inputs may be NumPy arrays or torch tensors; the result has the same kind (NumPy
 """
 from __future__ import annotations
 
-import os
 import subprocess
 import time
 
 import numpy as np
 import torch
 
+from . import files, rollout, state
 from . import quaternion as quat
-from . import rollout, state
 
 MODES = ("fast", "exact")
 #: samples per call of the batched native function (a multiple of the matmul's row block, lowering.MR)
@@ -236,10 +235,11 @@ class _Native:
             arrays = {f"{key}_{g}_{i}": a for key, c in consts.items() for g, graph in enumerate(c)
                       for i, a in enumerate(graph)}
             arrays.update({f"{key}_n": np.array([len(graph) for graph in c]) for key, c in consts.items()})
-            traced.parent.mkdir(parents=True, exist_ok=True)
-            tmp = traced.with_suffix(f".{os.getpid()}.npz")
-            np.savez(tmp, source=np.array(src), **arrays)
-            os.replace(tmp, traced)
+
+            def save(tmp):
+                with open(tmp, "wb") as f:  # a file object: np.savez appends .npz to a name without it
+                    np.savez(f, source=np.array(src), **arrays)
+            files.write_atomic(traced, save)
         self.consts = consts
         self.trace_s = time.perf_counter() - t0
         self.source = src
