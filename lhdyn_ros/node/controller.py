@@ -288,10 +288,10 @@ class Controller:
         """The command for monotonic time ``now`` (s) (:meth:`odometry_time`): see the module docstring.
         Always finite."""
         t_now = self.odometry_time(now)
-        if self.plan is not None and t_now is not None:
-            t, u = self.plan
-            # the control the motors should reach command_lead_s from now (before the plan's time base: its first)
-            j = delay.control_index(t, t_now + self.lead, self.dt)
-            if t_now - t <= float(self.p["plan_hold_s"]) and j < len(u) and np.all(np.isfinite(u[j])):
-                return Command(u[j], "plan" if self.last_skip is None else "held_plan")
+        if t_now is not None:
+            # the control the motors should reach command_lead_s from now (before the plan's time base: its
+            # first), while the plan is at most plan_hold_s old now
+            u = delay.plan_control(self.plan, t_now + self.lead, self.dt, float(self.p["plan_hold_s"]) + self.lead)
+            if u is not None:
+                return Command(u, "plan" if self.last_skip is None else "held_plan")
         return Command(self.u_hover, "hover")

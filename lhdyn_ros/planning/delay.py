@@ -39,20 +39,27 @@ def steps_ahead(delay_s: float, dt: float, max_steps: int) -> int:
     return int(min(max_steps, math.ceil(delay_s / dt - 1e-6)))
 
 
+def plan_control(plan, t: float, dt: float, hold_s: float) -> np.ndarray | None:
+    """The control (4,) of ``plan`` = ``(t_plan, controls (T, 4))`` acting at time ``t`` (s), while ``t`` is at
+    most ``hold_s`` after ``t_plan``, within the plan and finite; else None (also for no plan)."""
+    if plan is None:
+        return None
+    t_plan, u = plan
+    j = control_index(t_plan, t, dt)
+    if t - t_plan <= hold_s and j < len(u) and np.all(np.isfinite(u[j])):
+        return np.asarray(u[j], dtype=np.float64)
+    return None
+
+
 def queued_controls(plan, times, dt: float, hold_s: float, fallback) -> np.ndarray:
-    """(n, 4) rotor speeds (rad/s) at ``times`` (n,) s from ``plan`` = ``(t_plan, controls (T, 4))`` or None:
-    its control for each time while that time is at most ``hold_s`` after ``t_plan`` and within the plan,
-    else ``fallback`` (4,)."""
+    """(n, 4) rotor speeds (rad/s) at ``times`` (n,) s: :func:`plan_control` of ``plan`` for each time, else
+    ``fallback`` (4,)."""
     times = np.asarray(times, dtype=np.float64).reshape(-1)
     out = np.broadcast_to(np.asarray(fallback, dtype=np.float64).reshape(4), (len(times), 4)).copy()
-    if plan is None:
-        return out
-    t_plan, u = plan
-    u = np.asarray(u, dtype=np.float64)
     for i, t in enumerate(times):
-        j = control_index(t_plan, t, dt)
-        if t - t_plan <= hold_s and j < len(u) and np.all(np.isfinite(u[j])):
-            out[i] = u[j]
+        u = plan_control(plan, t, dt, hold_s)
+        if u is not None:
+            out[i] = u
     return out
 
 
