@@ -34,7 +34,7 @@ setup(
         "matplotlib>=3.6",
     ],
     extras_require={
-        "sim": ["rotorpy>=2.0", "scipy>=1.10"],
+        "sim": ["rotorpy>=2.0", "scipy>=1.10", "numba>=0.59"],
         "export": ["onnx>=1.15", "onnxruntime>=1.16"],
         "tensorboard": ["tensorboard>=2.10"],
         "sweep": ["ray[tune]>=2.61", "pyyaml>=6"],

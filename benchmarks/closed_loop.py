@@ -7,7 +7,10 @@
 
 Controllers: (a) ``se3``, RotorPy's geometric controller alone; (b) ``nominal``, (c) ``physics``, (d)
 ``learned``: :class:`lhdyn_ros.planning.mpc.Planner` with the same settings and budget, only the dynamics
-differ (:mod:`lhdyn_ros.planning.dynamics`). Each flight is one ``lhdyn fly`` run
+differ (:mod:`lhdyn_ros.planning.dynamics`); (e) ``oracle`` and (f) ``oracle-wind``: the same planner on the
+simulator's own physics (:mod:`lhdyn_ros.planning.oracle`), from the same measured state, without and with
+the wind at the plan's start: the bound of what a better model can give this planner.
+Each flight is one ``lhdyn fly`` run
 (:func:`lhdyn_ros.planning.fly.fly`) whose result is written to ``OUT/NAME__CONTROLLER.json`` atomically; a
 flight whose file exists is not flown again, so a killed run resumes. The table: per reference and pooled
 (RMSE over all samples of all references, max error, crashes, control effort, planning time p50/p99).
@@ -31,9 +34,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-CONTROLLERS = ("se3", "nominal", "physics", "learned")
+CONTROLLERS = ("se3", "nominal", "physics", "learned", "oracle", "oracle-wind")
 LABELS = {"se3": "(a) SE(3) alone", "nominal": "(b) planner, nominal model",
-          "physics": "(c) planner, fitted physics + observer", "learned": "(d) planner, learned model"}
+          "physics": "(c) planner, fitted physics + observer", "learned": "(d) planner, learned model",
+          "oracle": "(e) planner, oracle: the simulator's physics", "oracle-wind": "(f) oracle + the current wind"}
 
 
 @dataclass(frozen=True)
@@ -205,7 +209,8 @@ def plots(cases, table: dict, controllers, prefix: str) -> list:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colors = {"se3": "tab:gray", "nominal": "tab:orange", "physics": "tab:blue", "learned": "tab:red"}
+    colors = {"se3": "tab:gray", "nominal": "tab:orange", "physics": "tab:blue", "learned": "tab:red",
+              "oracle": "tab:green", "oracle-wind": "tab:olive"}
     n = len(cases)
     cols = min(4, n)
     rows = int(np.ceil(n / cols))
@@ -266,7 +271,8 @@ def main(argv=None) -> int:
     ap.add_argument("--reference", action="append",
                     help="fly these instead (a CSV file or family[:speed]; repeat); conditions from the flags below")
     ap.add_argument("--wind", default="none", help="wind of --reference flights (default none)")
-    ap.add_argument("--noise", type=float, default=1.0, help="noise scale of --reference flights (default 1)")
+    ap.add_argument("--noise", type=float, default=None,
+                    help="noise scale: of --reference flights (default 1); given with a set, it replaces each case's")
     ap.add_argument("--vehicle", default="hummingbird", help="vehicle of --reference flights")
     ap.add_argument("--seconds", type=float, default=None, help="flight length (default: each case's; a CSV's own)")
     ap.add_argument("--seed", type=int, default=0, help="seed of --reference flights (default 0)")
@@ -274,7 +280,7 @@ def main(argv=None) -> int:
                     help="checkpoint for physics and learned (default: the bundled one; not on the --finetuned case)")
     ap.add_argument("--finetuned", default=None, metavar="MODEL.pt",
                     help="the model fine-tuned on the unseen 'large' vehicle (its held-out case is left out without)")
-    ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list (default all four)")
+    ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list (default all)")
     ap.add_argument("--only", default=None, help="comma list of case names to fly")
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                     help="a PlannerConfig override (repeat), e.g. horizon=60")
@@ -290,7 +296,7 @@ def main(argv=None) -> int:
     overrides = planner_overrides(ap, args.planner)
     if args.reference:
         cases = tuple(Case(Path(r).stem.replace(":", "-") if r.endswith(".csv") else r.replace(":", "-"), r,
-                           args.seed, args.wind, args.noise, args.vehicle,
+                           args.seed, args.wind, 1.0 if args.noise is None else args.noise, args.vehicle,
                            args.seconds if args.seconds else (None if r.endswith(".csv") else 10.0), args.model,
                            kind="given") for r in args.reference)
     else:
@@ -302,7 +308,9 @@ def main(argv=None) -> int:
                     print(f"closed_loop: {c.name} left out (it needs --finetuned MODEL.pt)", file=sys.stderr)
                     continue
                 model = args.finetuned
-            cases.append(Case(**{**c.__dict__, "model": model, "seconds": args.seconds or c.seconds}))
+            noise = c.noise if args.noise is None else args.noise
+            cases.append(Case(**{**c.__dict__, "model": model, "seconds": args.seconds or c.seconds,
+                                 "noise": noise}))
         cases = tuple(cases)
     if args.only:
         keep = set(args.only.split(","))

@@ -17,6 +17,9 @@ Factories, the same structure with different contents, so that a comparison diff
 - :func:`nominal`: that structure with the prior computed from the simulator vehicle's parameters
   (:func:`nominal_prior`) and no observer.
 
+And a benchmark bound, not a model to fly with: :func:`oracle`, the simulator's own physics
+(:mod:`lhdyn_ros.planning.oracle`).
+
 Motor limits ``u_min``/``u_max`` are the vehicle's (RotorPy's ``rotor_speed_min/max``); ``u_hover`` is the
 speed at which the model's own prior thrust balances its gravity, equal on the four rotors.
 """
@@ -105,15 +108,28 @@ def nominal(vehicle: str = "hummingbird", model_path=None) -> EngineDynamics:
     return EngineDynamics("nominal", without_network(bare), info, vehicle)
 
 
+def oracle(vehicle: str = "hummingbird", wind_known: bool = False, lead: float | None = None):
+    """The simulator's own physics for ``vehicle`` (:class:`lhdyn_ros.planning.oracle.OracleDynamics`): a
+    benchmark tool for the best any model could do with this planner, not a model to fly with. It starts
+    from the history's last (measured) row; ``wind_known``: the true wind at the plan's start, held."""
+    from .oracle import OracleDynamics
+
+    return OracleDynamics(_vehicle(vehicle)[2], wind_known=wind_known, lead=lead)
+
+
 FACTORIES = {"learned": learned, "physics": physics, "nominal": nominal}
+#: the oracle bounds by name: without and with the current wind
+ORACLES = {"oracle": False, "oracle-wind": True}
 
 
-def make(kind: str, model_path=None, vehicle: str = "hummingbird") -> EngineDynamics:
-    """``learned``, ``physics`` or ``nominal`` by name."""
+def make(kind: str, model_path=None, vehicle: str = "hummingbird"):
+    """``learned``, ``physics``, ``nominal``, or a benchmark bound ``oracle`` / ``oracle-wind``, by name."""
     if kind == "nominal":
         return nominal(vehicle, model_path)
+    if kind in ORACLES:
+        return oracle(vehicle, wind_known=ORACLES[kind])
     if kind not in FACTORIES:
-        raise ValueError(f"unknown dynamics {kind!r} (use one of {', '.join(FACTORIES)})")
+        raise ValueError(f"unknown dynamics {kind!r} (use one of {', '.join([*FACTORIES, *ORACLES])})")
     return FACTORIES[kind](model_path, vehicle)
 
 

@@ -28,10 +28,11 @@ import numpy as np
 from .. import files, options, state
 from ..errors import LhdynError
 from .mpc import Planner, PlannerConfig
-from .plant import Plant
+from .plant import Plant, command_index
 from .reference import Reference
 
-CONTROLLERS = ("se3", "nominal", "physics", "learned")
+#: ``oracle`` and ``oracle-wind``: the planner on the simulator's own physics, a benchmark bound
+CONTROLLERS = ("se3", "nominal", "physics", "learned", "oracle", "oracle-wind")
 TICK = 0.01  # s: odometry period and the models' step
 
 
@@ -150,16 +151,16 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
             cmds = [np.asarray(cmd, dtype=np.float64)] * sub
         else:
             if plan is None or (k - n_warm) % every == 0:
+                if hasattr(planner.dynamics, "observe_plant"):  # the oracle's wind (a benchmark bound)
+                    planner.dynamics.observe_plant(plant)
                 result = planner.plan(np.array(history), t, reference)
                 plan, plan_t = result.controls, t
                 plan_ms.append(result.ms)
                 if not result.ok:
                     fallbacks += 1
                     reasons[result.reason] = reasons.get(result.reason, 0) + 1
-            cmds = []
-            for i in range(sub):
-                j = int(math.floor((t + i * plant.dt + lead - plan_t) / TICK + 1e-9))
-                cmds.append(plan[min(max(j, 0), len(plan) - 1)])
+            cmds = [plan[min(command_index(t + i * plant.dt - plan_t, lead, TICK), len(plan) - 1)]
+                    for i in range(sub)]
         for c in cmds:
             plant.step(c, plant.dt)
         log["cmd"].append(np.mean(cmds, axis=0))
@@ -251,6 +252,9 @@ def run(args) -> int:
         raise LhdynError(f"{opts.rate:g} Hz is above the odometry rate", "--rate", hint="use at most 100")
     where = setup(opts)
     reference = load_reference(opts.reference, opts.seed, opts.seconds)
+    if opts.realtime and opts.controller.startswith("oracle"):
+        raise LhdynError(f"{opts.controller} is a lockstep benchmark bound (it reads the simulator's wind)",
+                         "--controller", hint="fly it without --realtime")
     if opts.realtime:
         try:
             from .realtime import run_realtime

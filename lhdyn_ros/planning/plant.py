@@ -8,6 +8,8 @@ as the flights the models were trained on. Frames and units as :mod:`lhdyn_ros.s
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .. import quaternion as quat
@@ -16,6 +18,13 @@ from ..data import simulate
 
 #: physics rate, Hz (the simulator's)
 PHYSICS_HZ = simulate.PHYSICS_HZ
+
+
+def command_index(since_plan_s: float, lead_s: float, tick: float = state.DT) -> int:
+    """Index of a plan's control to command ``since_plan_s`` s after the plan's time base, for motors that lag
+    their command by ``lead_s`` s: control j is the rotor speed over ``[j·tick, (j+1)·tick)``, so the command
+    is the control ``lead_s`` ahead (the first-order lag's inverse to first order); never below 0."""
+    return max(0, int(math.floor((since_plan_s + lead_s) / tick + 1e-9)))
 
 
 class Plant:
