@@ -38,6 +38,7 @@ CONTROLLERS = ("se3", "nominal", "physics", "learned", "oracle", "oracle-wind")
 LABELS = {"se3": "(a) SE(3) alone", "nominal": "(b) planner, nominal model",
           "physics": "(c) planner, fitted physics + observer", "learned": "(d) planner, learned model",
           "oracle": "(e) planner, oracle: the simulator's physics", "oracle-wind": "(f) oracle + the current wind"}
+SHORT = {"oracle": "Oracle (the simulator's physics, no wind)", "oracle-wind": "Oracle + the current wind"}
 
 
 @dataclass(frozen=True)
@@ -187,20 +188,39 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
     lines.append("| plan ms p50 / p99 | | " + " | ".join(
         (f"{pools[c]['plan_ms_p50']:.0f} / {pools[c]['plan_ms_p99']:.0f}" if pools[c]["plan_ms_p50"] else "–")
         if c in pools else "" for c in controllers) + " |")
-    if "learned" in pools and "physics" in pools:
-        gain = 1.0 - pools["learned"]["rmse_m"] / pools["physics"]["rmse_m"]
-        worse = [case.name for case in cases if (case.name, "learned") in table and (case.name, "physics") in table
-                 and (table[(case.name, "learned")]["rmse_m"] > table[(case.name, "physics")]["rmse_m"] + 1e-3
-                      or table[(case.name, "learned")]["crashed"] > table[(case.name, "physics")]["crashed"])]
-        lines += ["", f"Learned against fitted physics + observer: pooled RMSE {100 * abs(gain):.0f} % "
-                  f"{'lower' if gain >= 0 else 'higher'} ({pools['learned']['rmse_m']:.3f} m against "
-                  f"{pools['physics']['rmse_m']:.3f} m, pooled as above); worse by more than 1 mm, or crashed where it "
-                  f"did not, on {len(worse)} of {len(cases)} references"
-                  + (f" ({', '.join(worse)})" if worse else "") + "."]
-        late = 1.0 - pools["learned"]["settled_m"] / pools["physics"]["settled_m"]
-        lines[-1] += (f" From {SETTLED_S:g} s on: {100 * abs(late):.0f} % {'lower' if late >= 0 else 'higher'} "
-                      f"({pools['learned']['settled_m']:.3f} m against {pools['physics']['settled_m']:.3f} m).")
+    lines += _compare(cases, table, pools, "learned", "physics", "Learned against fitted physics + observer")
+    for bound in ("oracle", "oracle-wind"):
+        lines += _compare(cases, table, pools, bound, "physics",
+                          f"{SHORT[bound]} against fitted physics + observer", ranks=False)
+    if any(c.startswith("oracle") for c in pools):
+        lines += ["", f"Position RMSE from {SETTLED_S:g} s on per reference, m:", "",
+                  "| reference | " + " | ".join(LABELS[c] for c in controllers) + " |",
+                  "|---|" + "---|" * len(controllers)]
+        for case in cases:
+            lines.append(f"| {case.name} | " + " | ".join(
+                f"{settled([table[(case.name, c)]]):.3f}" if (case.name, c) in table else "not flown"
+                for c in controllers) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _compare(cases, table: dict, pools: dict, a: str, b: str, label: str, ranks: bool = True) -> list:
+    """One line: controller ``a``'s pooled RMSE against ``b``'s (all, and from :data:`SETTLED_S` on); with
+    ``ranks``, the references where ``a`` is worse by more than 1 mm or crashed where ``b`` did not."""
+    if a not in pools or b not in pools:
+        return []
+    gain = 1.0 - pools[a]["rmse_m"] / pools[b]["rmse_m"]
+    text = (f"{label}: pooled RMSE {100 * abs(gain):.0f} % {'lower' if gain >= 0 else 'higher'} "
+            f"({pools[a]['rmse_m']:.3f} m against {pools[b]['rmse_m']:.3f} m, pooled as above)")
+    if ranks:
+        worse = [case.name for case in cases if (case.name, a) in table and (case.name, b) in table
+                 and (table[(case.name, a)]["rmse_m"] > table[(case.name, b)]["rmse_m"] + 1e-3
+                      or table[(case.name, a)]["crashed"] > table[(case.name, b)]["crashed"])]
+        text += (f"; worse by more than 1 mm, or crashed where it did not, on {len(worse)} of {len(cases)} "
+                 "references" + (f" ({', '.join(worse)})" if worse else ""))
+    late = 1.0 - pools[a]["settled_m"] / pools[b]["settled_m"]
+    text += (f". From {SETTLED_S:g} s on: {100 * abs(late):.0f} % {'lower' if late >= 0 else 'higher'} "
+             f"({pools[a]['settled_m']:.3f} m against {pools[b]['settled_m']:.3f} m).")
+    return ["", text]
 
 
 def plots(cases, table: dict, controllers, prefix: str) -> list:
