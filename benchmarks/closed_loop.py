@@ -133,15 +133,21 @@ def pooled(results: list) -> dict:
 SETTLED_S = 1.5
 
 
-def settled(results: list, after: float = SETTLED_S) -> float:
-    """RMSE over every sample from ``after`` s on of every flight (the flown path's ``t``, ``p``, ``p_ref``):
-    the tracking once the start (SE(3)'s warm-up lag and the first plans' catching up) is over."""
+def settled(results: list, after: float = SETTLED_S, before: float = np.inf) -> float:
+    """RMSE over every sample from ``after`` s on (and before ``before`` s) of every flight (the flown path's
+    ``t``, ``p``, ``p_ref``): the tracking once the start (SE(3)'s warm-up lag and the first plans' catching
+    up) is over; ``start`` is the other part."""
     sq, n = 0.0, 0
     for r in results:
         t = np.asarray(r["t"])
-        e = np.linalg.norm(np.asarray(r["p"]) - np.asarray(r["p_ref"]), axis=1)[t >= after]
+        e = np.linalg.norm(np.asarray(r["p"]) - np.asarray(r["p_ref"]), axis=1)[(t >= after) & (t < before)]
         sq, n = sq + float(np.sum(e * e)), n + len(e)
     return float(np.sqrt(sq / n)) if n else float("nan")
+
+
+def start(results: list) -> float:
+    """RMSE over the samples after the warm-up and before :data:`SETTLED_S` of every flight."""
+    return settled(results, after=min(r["warmup_s"] for r in results), before=SETTLED_S)
 
 
 def markdown(cases, table: dict, controllers, title: str) -> str:
@@ -174,6 +180,7 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
         if rs:
             pools[c] = pooled(rs)
             pools[c]["settled_m"] = settled(rs)
+            pools[c]["start_m"] = start(rs)
             pools[c]["crashes"] = sum(table[(case.name, c)]["crashed"] for case in cases if (case.name, c) in table)
     lines.append(f"| **pooled RMSE / max error** ({len(common)} of {len(cases)} references: those no controller "
                  "crashed on) | | " + " | ".join(
@@ -181,6 +188,8 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
         for c in controllers) + " |")
     lines.append(f"| pooled RMSE from {SETTLED_S:g} s on (the start left out) | | " + " | ".join(
         f"{pools[c]['settled_m']:.3f}" if c in pools else "" for c in controllers) + " |")
+    lines.append(f"| pooled RMSE before {SETTLED_S:g} s (the start) | | " + " | ".join(
+        f"{pools[c]['start_m']:.3f}" if c in pools else "" for c in controllers) + " |")
     lines.append("| crashes | | " + " | ".join(str(pools[c]["crashes"]) if c in pools else ""
                                               for c in controllers) + " |")
     lines.append("| effort, RMS rad/s from hover | | " + " | ".join(
