@@ -88,6 +88,9 @@
     # candidate_node: a request arriving while a batch computes waits (one at most; a newer one replaces
     # it, counted candidates_superseded) instead of being refused at once (candidates_busy)
     candidate_pending: true
+    # candidate_node: odometry and motor messages each kept waiting in DDS until it takes them, every
+    # 0.05 s and with each request (64: enough up to 1280 Hz) (from 2 to 100000)
+    candidate_input_depth: 64
     # candidate_node: a batch whose thread uses no CPU time for this long ends the node (exit code 3;
     # predictor_node starts it again) (from 0.1 to 1000000.0)
     candidate_hang_s: 120.0

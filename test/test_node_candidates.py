@@ -470,3 +470,33 @@ def test_sigkill_of_predictor_node_ends_its_candidate_node(tmp_path, node_model)
         proc.kill()
         proc.wait(10)
     assert _wait(lambda: all(_gone(k) for k in children), 15), log.read_text()[-2000:]
+
+
+@pytest.mark.ros
+def test_inputs_taken_from_dds_give_each_odometry_row_the_motor_speeds_received_before_it(cand, ros_client):
+    """Odometry and motor speeds published over DDS reach the history in the order they were received:
+    odometry row i carries the motor message sent just before it (each one different), not the newest."""
+    from nav_msgs.msg import Odometry
+
+    node, _, _, spin_until = cand
+    odom = ros_client.create_publisher(Odometry, "/odom_cand_test", 10)
+    motors = ros_client.create_publisher(Float32MultiArray, "/motor_cand_test", 10)
+    assert spin_until(lambda: odom.get_subscription_count() >= 1 and motors.get_subscription_count() >= 1)
+    spin_until(lambda: False, 1.0)
+    flight = load_flights([BAG], seconds=1.0)[0]
+    newest = node.fc.ring.newest_t
+    base = 2 * 10**18 if newest is None else int(round(newest * 1e9)) + 1_000_000_000
+    n = 30
+    for i in range(n):
+        motors.publish(motor_msg(flight.u[0] + i))
+        time.sleep(0.003)
+        odom.publish(odometry_msg(flight, i, base + i * 10_000_000))
+        time.sleep(0.003)
+    last_t = (base + (n - 1) * 10_000_000) * 1e-9
+    assert spin_until(lambda: node.fc.ring.newest_t is not None and abs(node.fc.ring.newest_t - last_t) < 1e-6)
+    rows = node.fc.history_rows(node.fc.ring.newest_t, time.monotonic())
+    h = rows.shape[0]
+    want = flight.u[0] + np.arange(n - h, n)[:, None]
+    np.testing.assert_allclose(rows[:, -4:], want, atol=1e-3)
+    ros_client.destroy_publisher(odom)
+    ros_client.destroy_publisher(motors)

@@ -105,6 +105,9 @@ PARAMETERS = (
     Param("candidate_pending", True, "candidate_node: a request arriving while a batch computes "
           "waits (one at most; a newer one replaces it, counted candidates_superseded) instead of being refused "
           "at once (candidates_busy)"),
+    Param("candidate_input_depth", 64, "candidate_node: odometry and motor messages each kept waiting in DDS "
+          "until it takes them, every 0.05 s and with each request (64: enough up to 1280 Hz)",
+          range=(2, 100000)),
     Param("candidate_hang_s", 120.0, "candidate_node: a batch whose thread uses no CPU time for "
           "this long ends the node (exit code 3; predictor_node starts it again)", range=(0.1, 1e6)),
     Param("model_sha256", "", "SHA-256 the checkpoint file must have (predictor_node passes "

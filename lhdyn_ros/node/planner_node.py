@@ -41,7 +41,6 @@ from . import convert, parameters, planner_parameters, spin
 from .controller import Controller
 from .forecaster import Skip
 from .health import ERROR, Health
-from .predictor_node import _queued  # the executor's own take of waiting messages
 
 CONFIG = "config/planner.yaml"
 
@@ -153,9 +152,7 @@ class PlannerNode(Node):
     def _drain(self) -> None:
         """Messages already waiting into the history, so a plan starts from the newest: motor speeds and
         odometry in the order they were received, so each odometry row gets the motor speeds of its time."""
-        waiting = [(info["received_timestamp"], i, msg) for i, sub in enumerate((self._motor_sub, self._odom_sub))
-                   for msg, info in _queued(sub, 16, info=True)]
-        for _, i, msg in sorted(waiting, key=lambda w: w[:2]):
+        for i, msg, _ in spin.queued_in_order((self._motor_sub, self._odom_sub), 16):
             (self.on_motors, self.on_odometry)[i](msg)
 
     def on_tick(self) -> None:

@@ -46,21 +46,6 @@ from .parameters import with_params_file
 __all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks", "with_params_file"]
 
 
-def _queued(sub, limit: int, info: bool = False):
-    """The messages already queued on ``sub``, at most ``limit`` (the executor's own take; none if rclpy's
-    internals changed or the subscription is being destroyed); with ``info``, ``(message, message info)``
-    pairs (``received_timestamp``: ns)."""
-    for _ in range(limit):
-        try:
-            with sub.handle:
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
-        except Exception:
-            return
-        if taken is None:
-            return
-        yield taken if info else taken[0]
-
-
 class PredictorNode(Node):
     """Odometry + motor speeds in, 60-step forecasts out (see the module docstring)."""
 
@@ -119,13 +104,14 @@ class PredictorNode(Node):
             return
         # messages that arrived while this one waited (or while the last forecast ran) all enter the
         # history; the forecast is made for the newest accepted only
-        for waiting in _queued(self._odom_sub, self._drain_limit):
+        for waiting in spin.queued(self._odom_sub, self._drain_limit):
             t_new = self._ingest(waiting)
             if t_new is not None:
                 if t is not None:
                     self.health.count("odometry_superseded")
                 t = t_new
-        for plan in _queued(self._plan_sub, self._drain_limit):  # and the newest plan that arrived meanwhile is used
+        # and the newest plan that arrived meanwhile is used
+        for plan in spin.queued(self._plan_sub, self._drain_limit):
             self.on_plan(plan)
         if t is not None and self.fc.rate_limited(t):
             self.health.count("odometry_rate_limited")

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import signal
 import sys
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
 
 import rclpy
 import rclpy.executors
@@ -50,3 +51,33 @@ def run(name: str, args: list, make: Callable, spin: Callable | None = None,
         if rclpy.ok():
             rclpy.shutdown()
     return code
+
+
+def queued(sub, limit: int, info: bool = False) -> Iterator:
+    """The messages already queued on subscription ``sub``, at most ``limit`` (the executor's own take; none
+    if rclpy's internals changed or the subscription is being destroyed); with ``info``, ``(message, message
+    info)`` pairs (``received_timestamp``: system clock ns)."""
+    for _ in range(limit):
+        try:
+            with sub.handle:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        except Exception:
+            return
+        if taken is None:
+            return
+        yield taken if info else taken[0]
+
+
+def queued_in_order(subs: tuple, limit: int, clock: Callable[[], float] = time.monotonic) -> list:
+    """The messages queued on the subscriptions ``subs``, at most ``limit`` of each, merged in the order the
+    middleware received them: ``(index into subs, message, arrival)``, the arrival on ``clock`` (s) from the
+    message's ``received_timestamp`` (now, if it has none or it lies ahead)."""
+    now, wall_ns = clock(), time.time_ns()
+    taken = []
+    for i, sub in enumerate(subs):
+        for msg, info in queued(sub, limit, info=True):
+            received = int(info.get("received_timestamp") or 0)
+            age = (wall_ns - received) * 1e-9 if received else 0.0
+            taken.append((received or wall_ns, i, msg, now - max(0.0, age)))
+    taken.sort(key=lambda w: w[:2])
+    return [(i, msg, arrival) for _, i, msg, arrival in taken]
