@@ -18,10 +18,17 @@ bytes are handed over, then converts them (the same for both; rclpy's Python con
 alone costs ~1 ms of the client's time). ``--receive message``: after that conversion.
 
     .venv/bin/python benchmarks/bench_latency.py [--seconds 60] [--phases sequential|concurrent]
-        [--receive raw|message] [-p NAME:=VALUE] [--model PATH] [--json OUT]
+        [--receive raw|message] [-p NAME:=VALUE] [--model PATH] [--json OUT] [--runs N] [--markdown FILE]
+
+``--runs N`` repeats the measurement N times in a row (each with its processes started afresh);
+``--markdown FILE`` appends one table row per run (and the command, machine and load) to FILE
+(docs/results/node_benchmarks.md).
 """
 import argparse
 import json
+import os
+import platform
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -70,6 +77,8 @@ def main():
                          "rclpy has converted it to a Python message (~1 ms more for a 60-pose Path)")
     ap.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                     help="extra predictor_node parameter, e.g. -p forecast_newest_only:=false")
+    ap.add_argument("--runs", type=int, default=1, help="measurements in a row, processes started afresh for each")
+    ap.add_argument("--markdown", default=None, help="append one table row per run to this file")
     args = ap.parse_args()
     model = args.model or str(resources.bundled_model())
     if not Path(model).is_file():
@@ -87,6 +96,13 @@ def main():
             break
         chosen.append(f)
         total += float(f.t[-1])
+    rows = [measure(args, model, chosen, total) for _ in range(args.runs)]
+    if args.markdown:
+        append_markdown(args.markdown, rows, len(chosen))
+
+
+def measure(args, model: str, chosen: list, total: float) -> dict:
+    """One run (see the module docstring): prints its figures and returns them."""
     node_cmd = [sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p", f"model_path:={model}",
                 "-p", f"trace_path:={TRACE}"]
     Path(TRACE).unlink(missing_ok=True)
@@ -170,9 +186,40 @@ def main():
     print(f"bar: forecast p99 {f['p99_ms']:.2f} ms <= 2 x echo p99 + compute p99 = {bound:.2f} ms: "
           f"{'PASS' if f['p99_ms'] <= bound else 'FAIL'}")
     print(f"accuracy: {json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in acc.items()})}")
+    result = {"latency": lat, "accuracy": acc, "compute_ms_p99": compute_p99, "bound_ms": bound, "parts_ms": parts,
+              "fill": 19 * len(chosen), "superseded": int(superseded)}
     if args.json:
-        Path(args.json).write_text(json.dumps({"latency": lat, "accuracy": acc, "compute_ms_p99": compute_p99,
-                                               "bound_ms": bound, "parts_ms": parts}, indent=2))
+        from lhdyn_ros import files
+        files.write_json(args.json, result)
+    return result
+
+
+def append_markdown(path: str, rows: list, flights: int) -> None:
+    """The runs as table rows under the command line, machine and load."""
+    cmd = " ".join(["bench_latency.py", *(shlex.quote(a) for a in _args_for_doc())])
+    lines = [f"`{cmd}`: {platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at "
+             f"the end, {flights} flights", "",
+             "| run | echo p99 | forecast p50 | forecast p99 | compute p99 | back p99 | bound 2·echo p99 + compute "
+             "p99 | bar | odometry without forecast beyond the history fill |", "|---|---|---|---|---|---|---|---|---|"]
+    for i, r in enumerate(rows, 1):
+        f, e = r["latency"]["forecast"], r["latency"]["echo"]
+        back = r["parts_ms"]["back"]["p99"] if r["parts_ms"] else float("nan")
+        lines.append(f"| {i} | {e['p99_ms']:.2f} ms | {f['p50_ms']:.2f} ms | {f['p99_ms']:.2f} ms | "
+                     f"{r['compute_ms_p99']:.2f} ms | {back:.2f} ms | {r['bound_ms']:.2f} ms | "
+                     f"{'PASS' if f['p99_ms'] <= r['bound_ms'] else 'FAIL'} | "
+                     f"{r['latency']['odometry_without_forecast'] - r['fill']} |")
+    with open(path, "a") as fh:
+        fh.write("\n" + "\n".join(lines) + "\n")
+
+
+def _args_for_doc() -> list:
+    """This run's arguments without ``--markdown FILE``."""
+    out, argv = [], sys.argv[1:]
+    for i, a in enumerate(argv):
+        if a == "--markdown" or (i and argv[i - 1] == "--markdown") or a.startswith("--markdown="):
+            continue
+        out.append(a)
+    return out
 
 
 if __name__ == "__main__":
