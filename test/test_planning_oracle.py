@@ -85,3 +85,12 @@ def test_make_names_the_oracles_and_a_short_flight_tracks():
     result = fly(ref, "oracle-wind", wind="steady", noise=1.0, seed=2, seconds=1.0)
     assert not result["crashed"] and result["fallbacks"] == 0 and result["rmse_m"] < 0.05
     assert result["model"] == "oracle-wind"
+
+
+def test_lhdyn_fly_refuses_the_oracle_in_real_time(capsys):
+    """The oracle reads the simulator's wind: a lockstep bound only, refused with one line in ROS 2 mode."""
+    from lhdyn_ros import cli
+
+    assert cli.main(["fly", "--reference", "hover", "--controller", "oracle", "--realtime"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--controller" in err[0] and "without --realtime" in err[0]
