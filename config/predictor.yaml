@@ -75,6 +75,17 @@
     candidates_topic: "/predictor_node/candidates"
     # [candidate_node] where the answers go (predictor_node passes its own ~/candidate_forecasts)
     candidate_forecasts_topic: "/predictor_node/candidate_forecasts"
+    # [candidate_node] candidate requests answered with their costs (the ~/candidates layout;
+    # predictor_node passes its own ~/candidate_cost_requests)
+    candidate_cost_requests_topic: "/predictor_node/candidate_cost_requests"
+    # [candidate_node] where the costs answers go: K costs, the best candidate's index and its T x 13
+    # states (predictor_node passes its own ~/candidate_costs)
+    candidate_costs_topic: "/predictor_node/candidate_costs"
+    # [candidate_node] nav_msgs/msg/Path the costs are measured against (reliable, transient local,
+    # depth 1): pose times from their header stamps, on the odometry's clock, yaw from their
+    # orientations; a new message replaces the reference (predictor_node passes its own
+    # ~/candidate_reference)
+    candidate_reference_topic: "/predictor_node/candidate_reference"
     # candidate_node's threads for a batch (torch intra-op, and the native engine's: 2 splits its tiles
     # over two) (from 1 to 64)
     candidate_torch_threads: 2
@@ -113,3 +124,34 @@
     # start, compute start and end, published, as time.perf_counter s) to this .npz (the last 100 000
     # forecasts); empty: off
     trace_path: ""
+    # [candidate_node] position error weight, 1/m (from 0.0 to 1000000000.0)
+    cost_w_pos: 40.0
+    # [candidate_node] velocity error weight, s/m (from 0.0 to 1000000000.0)
+    cost_w_vel: 1.0
+    # [candidate_node] thrust-axis error weight (against the flatness axis) (from 0.0 to 1000000000.0)
+    cost_w_tilt: 0.5
+    # [candidate_node] yaw error weight, 1/rad (from 0.0 to 1000000000.0)
+    cost_w_yaw: 1.0
+    # [candidate_node] body-rate weight, s/rad (from 0.0 to 1000000000.0)
+    cost_w_rate: 0.05
+    # [candidate_node] weight on the deviation from hover speed, 1/(rad/s) (from 0.0 to 1000000000.0)
+    cost_w_effort: 0.001
+    # [candidate_node] weight on the control change per step, 1/(rad/s) (from 0.0 to 1000000000.0)
+    cost_w_smooth: 0.01
+    # [candidate_node] weight multiple of the last step's position and velocity (from 0.0 to
+    # 1000000000.0)
+    cost_terminal: 3.0
+    # [candidate_node] tilt beyond which the cost rises steeply, deg (from 0.0 to 1000000000.0)
+    cost_max_tilt: 60.0
+    # [candidate_node] weight on cos(max_tilt) - cos(tilt) beyond max_tilt (0: off) (from 0.0 to
+    # 1000000000.0)
+    cost_w_max_tilt: 0.0
+    # [candidate_node] body-rate norm beyond which the cost rises steeply, rad/s (from 0.0 to
+    # 1000000000.0)
+    cost_max_rate: 20.0
+    # [candidate_node] weight on the body-rate norm beyond max_rate, s/rad (0: off) (from 0.0 to
+    # 1000000000.0)
+    cost_w_max_rate: 3.0
+    # [candidate_node] position error beyond which its cost grows linearly, m (0: quadratic) (from 0.0
+    # to 1000000000.0)
+    cost_huber: 0.25

@@ -33,11 +33,12 @@ from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 
-from . import convert, forecaster, parameters, spin
+from . import candidate_costs, convert, forecaster, parameters, spin
 from .forecaster import Skip, release_large_blocks
 from .health import ERROR, WARN, Health
 
@@ -102,8 +103,18 @@ def _request_qos():
 
 
 def _answer_qos():
-    """``candidate_forecasts_topic``: reliable, depth 1 (DDS keeps the last answer), volatile."""
+    """``candidate_forecasts_topic``, ``candidate_costs_topic``: reliable, depth 1 (DDS keeps the last answer),
+    volatile."""
     return convert.qos(1)
+
+
+def reference_qos():
+    """``candidate_reference_topic``: reliable, depth 1, transient local (a node started later gets the last
+    reference published)."""
+    from rclpy.qos import DurabilityPolicy
+    q = convert.qos(1)
+    q.durability = DurabilityPolicy.TRANSIENT_LOCAL
+    return q
 
 
 class CandidateNode(Node):
@@ -121,6 +132,10 @@ class CandidateNode(Node):
         else:
             self.health.message = "waiting for candidates"
         self.on_hung = on_hung or self._exit_hung
+        self.cost_cfg = parameters.cost_config(p)
+        self.cost_reference = None  # candidate_costs.CostReference of candidate_reference_topic
+        self.u_hover = (candidate_costs.hover_speed(self.fc.candidate_engine)
+                        if self.fc.candidate_engine is not None else None)
         self._cv = threading.Condition()
         self._next = None      # the CandidateRequest waiting for the batch thread
         self._busy = False     # a batch computes
@@ -130,6 +145,7 @@ class CandidateNode(Node):
         self.watchdog = Watchdog(p["candidate_hang_s"], lambda: thread_cpu_s(self._worker.ident))
         reliable_in = p["input_reliability"] == "reliable"
         self.pub = self.create_publisher(Float32MultiArray, p["candidate_forecasts_topic"], _answer_qos())
+        self.pub_costs = self.create_publisher(Float32MultiArray, p["candidate_costs_topic"], _answer_qos())
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", convert.qos(p["qos_depth"]))
         motor_cls = JointState if p["motor_type"] == "sensor_msgs/msg/JointState" else Float32MultiArray
         self.create_subscription(motor_cls, p["motor_topic"], self.on_motors,
@@ -139,9 +155,14 @@ class CandidateNode(Node):
         # last: a subscriber on the requests means the history is being kept
         self.create_subscription(Float32MultiArray, p["candidates_topic"], self.on_candidates, _request_qos(),
                                  raw=True)
+        self.create_subscription(PathMsg, p["candidate_reference_topic"], self.on_cost_reference, reference_qos())
+        self.create_subscription(Float32MultiArray, p["candidate_cost_requests_topic"], self.on_cost_request,
+                                 _request_qos(), raw=True)
         self.create_timer(float(p["diagnostics_period_s"]), self.on_timer)
-        self.get_logger().info(f"answering {p['candidates_topic']} on {p['candidate_forecasts_topic']} from "
-                               f"{p['odom_topic']} + {p['motor_topic']}; engine {self.fc.candidate_engine!r}")
+        self.get_logger().info(f"answering {p['candidates_topic']} on {p['candidate_forecasts_topic']} and "
+                               f"{p['candidate_cost_requests_topic']} on {p['candidate_costs_topic']} (reference "
+                               f"{p['candidate_reference_topic']}) from {p['odom_topic']} + {p['motor_topic']}; "
+                               f"engine {self.fc.candidate_engine!r}")
 
     def report(self, r) -> None:
         """A refusal (:class:`Skip`) to the log and /diagnostics."""
@@ -166,6 +187,30 @@ class CandidateNode(Node):
         self.health.count("candidate_requests")
         if isinstance(req, Skip):
             return self.report(req)
+        self._enqueue(req)
+
+    def on_cost_reference(self, msg) -> None:
+        """A reference for the costs (replaces the current one), or refused (the current one is kept)."""
+        r = candidate_costs.reference_in(msg, self.p["candidate_reference_topic"])
+        if isinstance(r, Skip):
+            return self.report(r)
+        self.cost_reference = r
+        self.health.count("cost_references")
+
+    def on_cost_request(self, raw: bytes) -> None:
+        """A cost request checked with its history (now) and the reference, handed to the batch thread, or
+        refused."""
+        req = self.fc.candidate_request(raw, time.monotonic(), need=candidate_costs.cost_bytes)
+        raw = None
+        self.health.count("cost_requests")
+        req = candidate_costs.cost_request(req, self.cost_reference, self.p["candidate_reference_topic"])
+        if isinstance(req, Skip):
+            return self.report(req)
+        self._enqueue(req)
+
+    def _enqueue(self, req) -> None:
+        """A checked request (:class:`~.forecaster.CandidateRequest` or
+        :class:`~.candidate_costs.CostRequest`) to the batch thread: computed next, waiting, or refused."""
         refused = None
         with self._cv:
             if (self._busy or self._next is not None) and not self.p["candidate_pending"]:
@@ -190,7 +235,7 @@ class CandidateNode(Node):
                     return
                 req, self._next, self._busy = self._next, None, True
             try:
-                self._answer(req)
+                self._answer_costs(req) if isinstance(req, candidate_costs.CostRequest) else self._answer(req)
             except Exception as exc:  # a bug must not end the thread: the batch is refused, the node goes on
                 self.report(Skip("candidates_failed", f"dropped candidates {req.label}: "
                                  f"{type(exc).__name__}: {exc}", error=True))
@@ -211,6 +256,20 @@ class CandidateNode(Node):
         head = convert.multiarray_header(r.states.shape, [r.label, "step", "state"])
         self.pub.publish(b"".join((head, memoryview(r.states).cast("B"))))
         self.health.count("candidate_batches")
+        self.health.good("answering candidates")
+
+    def _answer_costs(self, req) -> None:
+        self.watchdog.begin()
+        try:
+            t0 = time.perf_counter()
+            r = candidate_costs.compute_costs(self.fc, req, self.cost_cfg, self.u_hover)
+            self.health.compute_ms.append((time.perf_counter() - t0) * 1e3)
+        finally:
+            self.watchdog.end()
+        if isinstance(r, Skip):
+            return self.report(r)
+        self.pub_costs.publish(candidate_costs.answer_bytes(r))
+        self.health.count("cost_answers")
         self.health.good("answering candidates")
 
     def on_timer(self) -> None:
@@ -309,6 +368,9 @@ def spawn_argv(node, p: dict) -> list:
     the checkpoint it loaded."""
     values = dict(p, candidates_topic=node.resolve_topic_name("~/candidates"),
                   candidate_forecasts_topic=node.resolve_topic_name("~/candidate_forecasts"),
+                  candidate_cost_requests_topic=node.resolve_topic_name("~/candidate_cost_requests"),
+                  candidate_costs_topic=node.resolve_topic_name("~/candidate_costs"),
+                  candidate_reference_topic=node.resolve_topic_name("~/candidate_reference"),
                   odom_topic=node.resolve_topic_name(p["odom_topic"]),
                   motor_topic=node.resolve_topic_name(p["motor_topic"]), model_sha256=forecaster.model_digest(p))
     return [sys.executable, "-m", __name__, "--ros-args", "-r", f"__ns:={node.get_namespace()}",

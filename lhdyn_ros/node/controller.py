@@ -93,6 +93,17 @@ def path_reference_in(msg) -> tuple:
     return times, pos, yaw
 
 
+def path_reference(msg) -> tuple:
+    """``nav_msgs/msg/Path`` -> ``(Reference, t_first, t_last)``: the reference whose t = 0 is the first pose's
+    stamp ``t_first`` (s, the stamps' clock) and ``t_last`` its last pose's (one pose: held, a second pose
+    1 s later); :class:`~.convert.BadInput` as :func:`path_reference_in`."""
+    from ..planning.reference import Reference
+    times, pos, yaw = path_reference_in(msg)
+    if len(times) == 1:  # one pose: hold it
+        times, pos, yaw = np.r_[times, times + 1.0], np.repeat(pos, 2, 0), np.repeat(yaw, 2)
+    return Reference.from_poses(times - times[0], pos, yaw), float(times[0]), float(times[-1])
+
+
 class Controller:
     """See the module docstring. ``p``: planner_node's parameter values; ``dynamics``: a
     :class:`lhdyn_ros.planning.dynamics.Dynamics`; ``planner``: a :class:`lhdyn_ros.planning.mpc.Planner`
@@ -141,15 +152,10 @@ class Controller:
     def reference_msg(self, msg) -> Skip | None:
         """A ``nav_msgs/msg/Path`` reference (replaces the current one), or why it was refused (the current one
         is kept)."""
-        from ..planning.reference import Reference
         try:
-            times, pos, yaw = path_reference_in(msg)
+            self.reference, self.ref_origin, self.ref_end = path_reference(msg)
         except convert.BadInput as exc:
             return Skip("reference_bad", f"{self.p['reference_topic']}: dropped reference: {exc}")
-        if len(times) == 1:  # one pose: hold it
-            times, pos, yaw = np.r_[times, times + 1.0], np.repeat(pos, 2, 0), np.repeat(yaw, 2)
-        self.reference = Reference.from_poses(times - times[0], pos, yaw)
-        self.ref_origin, self.ref_end = float(times[0]), float(times[-1])
         return None
 
     def odometry(self, msg, now: float, clock_ns: int):

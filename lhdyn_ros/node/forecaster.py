@@ -74,11 +74,12 @@ class Forecast:
 @dataclass(frozen=True)
 class CandidateRequest:
     """A checked ``~/candidates`` message: ``controls`` (K, T, 4) rad/s float64, ``rows`` (H, 17) the history
-    it starts from, ``label`` its first dim's label (echoed in the answer)."""
+    it starts from, ending at odometry time ``t`` (s), ``label`` its first dim's label (echoed in the answer)."""
 
     controls: np.ndarray
     rows: np.ndarray
     label: str
+    t: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -367,8 +368,9 @@ class Forecaster:
         return Skip("forecast_nonfinite", f"{what} not finite from finite inputs: the model "
                     f"({self.p['model_path'] or 'bundled'}) diverges on this state; not published", error=True)
 
-    def candidate_layout(self, msg) -> tuple | Skip:
-        """``(K, T)`` of a ``~/candidates`` message from its layout alone (cheap: no data read), or why not."""
+    def candidate_layout(self, msg, need=candidate_bytes) -> tuple | Skip:
+        """``(K, T)`` of a ``~/candidates`` message from its layout alone (cheap: no data read), or why not;
+        ``need(K, T)``: the bytes its answer adds besides the engine's buffers (:func:`candidate_bytes`)."""
         if self.engine is None:
             return Skip("no_model", f"candidates ignored: {self.fatal}", error=True)
         dims = [int(d.size) for d in msg.layout.dim]
@@ -380,21 +382,22 @@ class Forecaster:
         if not 1 <= k <= int(self.p["max_candidates"]):
             return Skip("candidates_bad", f"dropped candidates: {k} candidates, the limit is max_candidates "
                         f"{self.p['max_candidates']}")
-        if candidate_bytes(k, steps) + self.candidate_engine.buffer_bytes(1, steps) > candidate_budget(self.p):
+        if need(k, steps) + self.candidate_engine.buffer_bytes(1, steps) > candidate_budget(self.p):
             return Skip("candidates_too_large", f"dropped candidates: {k} x {steps} steps needs "
-                        f"{candidate_bytes(k, steps) / 2**20:.0f} MiB for its controls and results (with their DDS "
+                        f"{need(k, steps) / 2**20:.0f} MiB for its controls and results (with their DDS "
                         f"copies) alone, over candidate_memory_mb {self.p['candidate_memory_mb']} MiB")
         return k, steps
 
-    def candidate_request(self, msg, now: float) -> CandidateRequest | Skip:
-        """A ``~/candidates`` message checked (layout, values) with the history it starts from: the newest
-        odometry's, now. ``msg``: a message object or its serialized bytes, read in place
-        (:class:`~.convert.RawMultiArray`; rclpy's conversion of a large message holds the GIL for ~10 ms)."""
+    def candidate_request(self, msg, now: float, need=candidate_bytes) -> CandidateRequest | Skip:
+        """A ``~/candidates`` message checked (layout, values; ``need``: as :meth:`candidate_layout`) with the
+        history it starts from: the newest odometry's, now. ``msg``: a message object or its serialized bytes,
+        read in place (:class:`~.convert.RawMultiArray`; rclpy's conversion of a large message holds the GIL
+        for ~10 ms)."""
         try:
             msg = convert.RawMultiArray(msg) if isinstance(msg, (bytes, bytearray, memoryview)) else msg
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
-        layout = self.candidate_layout(msg)
+        layout = self.candidate_layout(msg, need)
         if isinstance(layout, Skip):
             return layout
         try:
@@ -402,10 +405,11 @@ class Forecaster:
                                              max_lead=int(self.p["max_candidates"]))
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
-        rows = self.history_rows(self.ring.newest_t, now)
+        t = self.ring.newest_t
+        rows = self.history_rows(t, now)
         if isinstance(rows, Skip):
             return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)
-        return CandidateRequest(controls, rows, msg.layout.dim[0].label or "candidate")
+        return CandidateRequest(controls, rows, msg.layout.dim[0].label or "candidate", t)
 
     def compute_candidates(self, req: CandidateRequest, out: np.ndarray | None = None) -> CandidateForecasts | Skip:
         """The forecasts of a checked request (:meth:`candidate_request`); ``out``: a float32 (K, T, 13) array

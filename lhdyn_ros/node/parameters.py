@@ -9,8 +9,10 @@ check, and :func:`yaml_text` is ``config/predictor.yaml`` (the test compares the
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import textwrap
+import typing
 from dataclasses import dataclass
 
 from ..errors import LhdynError
@@ -94,6 +96,16 @@ PARAMETERS = (
           "(predictor_node passes its own ~/candidates, fully resolved)", nodes=(CANDIDATE,)),
     Param("candidate_forecasts_topic", "/predictor_node/candidate_forecasts", "where the "
           "answers go (predictor_node passes its own ~/candidate_forecasts)", nodes=(CANDIDATE,)),
+    Param("candidate_cost_requests_topic", "/predictor_node/candidate_cost_requests", "candidate requests "
+          "answered with their costs (the ~/candidates layout; predictor_node passes its own "
+          "~/candidate_cost_requests)", nodes=(CANDIDATE,)),
+    Param("candidate_costs_topic", "/predictor_node/candidate_costs", "where the costs answers go: K costs, "
+          "the best candidate's index and its T x 13 states (predictor_node passes its own ~/candidate_costs)",
+          nodes=(CANDIDATE,)),
+    Param("candidate_reference_topic", "/predictor_node/candidate_reference", "nav_msgs/msg/Path the costs are "
+          "measured against (reliable, transient local, depth 1): pose times from their header stamps, on the "
+          "odometry's clock, yaw from their orientations; a new message replaces the reference (predictor_node "
+          "passes its own ~/candidate_reference)", nodes=(CANDIDATE,)),
     Param("candidate_torch_threads", 2, "candidate_node's threads for a batch (torch intra-op, and the native "
           "engine's: 2 splits its tiles over two)", range=(1, 64)),
     Param("candidate_nice", 0, "candidate_node's nice value, all its threads, relative to the process that started "
@@ -125,7 +137,55 @@ PARAMETERS = (
           "forecasts); empty: off", nodes=(PREDICTOR,)),
 )
 
+
+
+#: the largest value of a range that the dataclass field bounds only from below
+UNBOUNDED = {int: 2**31 - 1, float: 1e9}
+
+
+def config_records(cls, prefix: str) -> tuple:
+    """One :class:`Param` per field of the dataclass ``cls`` (fields made with :func:`lhdyn_ros.options.option`):
+    ``prefix + name``, the field's default and help, its choices, ``range`` from its ``minimum`` up. A field
+    whose default is None or not a bool, int, float or str is not a ROS parameter (skipped)."""
+    hints = typing.get_type_hints(cls)
+    records = []
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        kind = next((a for a in typing.get_args(kind) if a is not type(None)), kind)
+        if f.default is dataclasses.MISSING or f.default is None or kind not in (bool, int, float, str):
+            continue
+        meta = f.metadata
+        default = kind(f.default)
+        choices = tuple(str(c) for c in meta.get("choices") or ()) if kind is str else ()
+        rng = None
+        if kind in (int, float) and meta.get("minimum") is not None:
+            rng = (kind(meta["minimum"]), UNBOUNDED[kind])
+        records.append(Param(prefix + f.name, default, meta.get("help", "") or f.name, choices, rng))
+    return tuple(records)
+
+
+def _cost_records() -> tuple:
+    """candidate_node's ``cost_<field>`` records: the fields of :class:`lhdyn_ros.planning.mpc.PlannerConfig`
+    that the cost reads (:data:`COST_FIELDS`), made by :func:`config_records` as planner_node's ``mpc_`` are."""
+    from ..planning.mpc import PlannerConfig
+    return tuple(dataclasses.replace(r, nodes=(CANDIDATE,)) for r in config_records(PlannerConfig, COST_PREFIX)
+                 if r.name[len(COST_PREFIX):] in COST_FIELDS)
+
+
+#: the :class:`~lhdyn_ros.planning.mpc.PlannerConfig` fields ``mpc.residuals`` reads (a test checks the list)
+COST_FIELDS = ("w_pos", "w_vel", "w_tilt", "w_yaw", "w_rate", "w_effort", "w_smooth", "terminal", "max_tilt",
+               "w_max_tilt", "max_rate", "w_max_rate", "huber")
+#: prefix of candidate_node's cost weights
+COST_PREFIX = "cost_"
+PARAMETERS = PARAMETERS + _cost_records()
 BY_NAME = {p.name: p for p in PARAMETERS}
+
+
+def cost_config(values: dict):
+    """The :class:`~lhdyn_ros.planning.mpc.PlannerConfig` of candidate_node's ``cost_`` parameter ``values``
+    (its other fields at their defaults: the cost does not read them)."""
+    from ..planning.mpc import PlannerConfig
+    return PlannerConfig(**{f: values[COST_PREFIX + f] for f in COST_FIELDS})
 
 
 def records(node: str = PREDICTOR) -> tuple:

@@ -6,7 +6,7 @@ planner_node's records are three kinds, each defined once:
 - the input handling it shares with predictor_node (topics, QoS, staleness, gaps: the same record);
 - its own (controller, reference, command topic and rates, fallback);
 - ``mpc_<field>`` for every field of :class:`lhdyn_ros.planning.mpc.PlannerConfig`, made from the dataclass
-  field (default, help, choices, minimum) by :func:`config_records`.
+  field (default, help, choices, minimum) by :func:`.parameters.config_records`.
 
 ``config/planner.yaml`` is :func:`yaml_text` (``python -m lhdyn_ros.node.planner_parameters >
 config/planner.yaml``; the test compares them). sim_node's records (:data:`SIM_PARAMETERS`) are declared the
@@ -15,10 +15,9 @@ same way; it loads no file.
 from __future__ import annotations
 
 import dataclasses
-import typing
 
 from . import parameters
-from .parameters import Param
+from .parameters import Param, config_records
 
 #: records shared with predictor_node, by name (the same default, description and range)
 SHARED = ("odom_topic", "motor_topic", "motor_type", "motor_units", "twist_frame", "motor_stale_s", "max_gap_s",
@@ -27,8 +26,6 @@ SHARED = ("odom_topic", "motor_topic", "motor_type", "motor_units", "twist_frame
 CONTROLLERS = ("learned", "physics", "nominal")
 #: prefix of the parameters made from PlannerConfig's fields
 MPC_PREFIX = "mpc_"
-#: the largest value of a range that the dataclass field bounds only from below
-UNBOUNDED = {int: 2**31 - 1, float: 1e9}
 
 OWN = (
     Param("odom_stale_s", 0.1, "no plan when the newest odometry arrived longer ago (odom_stale: safe command)",
@@ -71,30 +68,9 @@ OWN = (
 )
 
 
-def config_records(cls, prefix: str = MPC_PREFIX) -> tuple:
-    """One :class:`Param` per field of the dataclass ``cls`` (fields made with :func:`lhdyn_ros.options.option`):
-    ``prefix + name``, the field's default and help, its choices, ``range`` from its ``minimum`` up. A field
-    whose default is None or not a bool, int, float or str is not a ROS parameter (skipped)."""
-    hints = typing.get_type_hints(cls)
-    records = []
-    for f in dataclasses.fields(cls):
-        kind = hints[f.name]
-        kind = next((a for a in typing.get_args(kind) if a is not type(None)), kind)
-        if f.default is dataclasses.MISSING or f.default is None or kind not in (bool, int, float, str):
-            continue
-        meta = f.metadata
-        default = kind(f.default)
-        choices = tuple(str(c) for c in meta.get("choices") or ()) if kind is str else ()
-        rng = None
-        if kind in (int, float) and meta.get("minimum") is not None:
-            rng = (kind(meta["minimum"]), UNBOUNDED[kind])
-        records.append(Param(prefix + f.name, default, meta.get("help", "") or f.name, choices, rng))
-    return tuple(records)
-
-
 def planner_config_records() -> tuple:
     from ..planning.mpc import PlannerConfig
-    return config_records(PlannerConfig)
+    return config_records(PlannerConfig, MPC_PREFIX)
 
 
 def planner_config(values: dict):
