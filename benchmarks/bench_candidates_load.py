@@ -13,13 +13,18 @@ candidate_node used per answered batch, beyond what keeping its history costs (i
 phase without candidates), against the CPU time of one batch in this process on one torch thread
 (``ForecastEngine.forecast_candidates``, measured just before the phase): the node's overhead, which the
 load does not change much; and the cores candidate_node got during the phase (its CPU time / the phase's wall
-time): the machine's share. ``--node-args`` given several times: the settings take turns, ``--rounds``
+time): the machine's share. ``--answers states,costs``: each size once per answer kind, in the same node
+run: ``states`` asks on ``~/candidates`` for the K x T x 13 forecasts, ``costs`` publishes a reference Path
+(``~/candidate_reference``, transient local) and asks on ``~/candidate_cost_requests`` for the K costs and the
+best candidate's states (``~/candidate_costs``); the answer's bytes are reported with each. ``--node-args`` given
+several times: the settings take turns, ``--rounds``
 times, each with a node started afresh, so that all see the machine's load alike. Where a core is free for
 it, the node answers ``min(rate, 1 / CPU per batch)`` a second. Then candidate_node's peak RSS growth against
 ``candidate_memory_mb``, and ``--calls`` ``~/get_forecast`` calls at once from ``--clients`` clients.
 
     .venv/bin/python benchmarks/bench_candidates_load.py [--sizes 256x60,512x60] [--rate 10] [--seconds 10]
-        [--node-args "-p candidate_torch_threads:=2" ...] [--rounds 1] [--calls 1000] [--clients 50] [--markdown FILE]
+        [--answers states,costs] [--node-args "-p candidate_torch_threads:=2" ...] [--rounds 1] [--calls 1000]
+        [--clients 50] [--markdown FILE]
 
 ``--markdown FILE`` appends the run's table (and its command and machine) to FILE
 (docs/results/node_benchmarks.md).
@@ -39,7 +44,31 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 REFUSALS = ("candidates_busy", "candidates_superseded", "candidates_too_large", "candidates_bad",
-            "candidates_not_ready", "candidates_failed", "forecast_nonfinite", "no_model")
+            "candidates_not_ready", "candidates_failed", "forecast_nonfinite", "no_model", "costs_no_reference",
+            "costs_outside_reference", "reference_bad")
+#: per answer kind: (request topic, answer topic, candidate_node's count of requests, of answers)
+ANSWERS = {"states": ("/predictor_node/candidates", "/predictor_node/candidate_forecasts", "candidate_requests",
+                      "candidate_batches"),
+           "costs": ("/predictor_node/candidate_cost_requests", "/predictor_node/candidate_costs", "cost_requests",
+                     "cost_answers")}
+
+
+def reference_path(seconds: float):
+    """A nav_msgs/msg/Path from 10 s ago to ``seconds`` + 60 s ahead on this clock (a straight line at 1 m up,
+    0.5 m/s along x, 10 poses a second): the costs' reference, whatever the odometry's stamps of the phase."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path as PathMsg
+
+    from lhdyn_ros.node import convert
+    now_ns = time.time_ns()
+    msg = PathMsg()
+    msg.header.frame_id = "world"
+    for i, dt in enumerate(np.arange(-10.0, seconds + 60.0, 0.1)):
+        ps = PoseStamped()
+        ps.header.stamp = convert.ns_to_stamp(now_ns + int(round(dt * 1e9)))
+        ps.pose.position.x, ps.pose.position.z, ps.pose.orientation.w = 0.05 * i, 1.0, 1.0
+        msg.poses.append(ps)
+    return msg
 
 
 def planner(args) -> None:
@@ -47,25 +76,32 @@ def planner(args) -> None:
     back and candidate_node's counts to ``--out``."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Path as PathMsg
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float32MultiArray
 
     from lhdyn_ros.node import convert
+    from lhdyn_ros.node.candidate_node import reference_qos
 
     rclpy.init()
     node = rclpy.create_node("bench_planner")
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-    pub = node.create_publisher(Float32MultiArray, "/predictor_node/candidates", qos)
-    sent, answered, counts = {}, {}, {}
+    request_topic, answer_topic, requests, answers = ANSWERS[args.answer]
+    pub = node.create_publisher(Float32MultiArray, request_topic, qos)
+    if args.answer == "costs":
+        pub_ref = node.create_publisher(PathMsg, "/predictor_node/candidate_reference", reference_qos())
+        pub_ref.publish(reference_path(args.seconds))
+    sent, answered, counts, nbytes = {}, {}, {}, []
 
     def on_answer(raw):
         answered[convert.RawMultiArray(raw).layout.dim[0].label] = time.perf_counter()
+        nbytes.append(len(raw))
 
     def on_diag(msg):
         for s in msg.status:
             if s.name == "lhdyn_ros: candidate_node":
                 counts.update({kv.key[6:]: int(kv.value) for kv in s.values if kv.key.startswith("count.")})
-    node.create_subscription(Float32MultiArray, "/predictor_node/candidate_forecasts", on_answer, qos, raw=True)
+    node.create_subscription(Float32MultiArray, answer_topic, on_answer, qos, raw=True)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     rng = np.random.default_rng(0)
     k, steps = args.size
@@ -91,9 +127,9 @@ def planner(args) -> None:
     # the batch computing and the one waiting, then two diagnostics periods for the counts
     end = time.monotonic() + 30
     decided = lambda: sum(counts.get(key, 0) - before.get(key, 0)  # noqa: E731
-                          for key in ("candidate_batches",) + REFUSALS)
-    reached = lambda: counts.get("candidate_requests", 0) - before.get("candidate_requests", 0)  # noqa: E731
-    computed = lambda: counts.get("candidate_batches", 0) - before.get("candidate_batches", 0)  # noqa: E731
+                          for key in (answers,) + REFUSALS)
+    reached = lambda: counts.get(requests, 0) - before.get(requests, 0)  # noqa: E731
+    computed = lambda: counts.get(answers, 0) - before.get(answers, 0)  # noqa: E731
     while time.monotonic() < end and (decided() < reached() or reached() == 0 or len(answered) < computed()):
         rclpy.spin_once(node, timeout_sec=0.1)
     end = time.monotonic() + 2.2
@@ -101,9 +137,9 @@ def planner(args) -> None:
         rclpy.spin_once(node, timeout_sec=0.1)
     lat = [(answered[label] - sent[label]) * 1e3 for label in answered if label in sent]
     Path(args.out).write_text(json.dumps({
-        "sent": n, "answered": len(lat), "latency_ms": lat,
-        "reached": counts.get("candidate_requests", 0) - before.get("candidate_requests", 0),
-        "counts": {key: counts.get(key, 0) - before.get(key, 0) for key in ("candidate_batches",) + REFUSALS}}))
+        "sent": n, "answered": len(lat), "latency_ms": lat, "answer_bytes": float(np.mean(nbytes)) if nbytes else 0,
+        "reached": counts.get(requests, 0) - before.get(requests, 0),
+        "counts": {key: counts.get(key, 0) - before.get(key, 0) for key in (answers,) + REFUSALS}}))
     node.destroy_node()
     rclpy.shutdown()
 
@@ -181,20 +217,20 @@ def run(c, engine, flight, sizes, node_args: str, args) -> dict:
         out["alone"], cpu, wall = phase()
         out["idle_cores"] = cpu / wall  # candidate_node keeping its history, no batches
         out["rss_alone"] = peak_rss_mb(cand_pid)
-        for size in sizes:
+        for size, answer in ((s, a) for s in sizes for a in args.answers.split(",")):
             Path(args.out).unlink(missing_ok=True)
             planner_proc = launch([sys.executable, __file__, "--role", "planner", "--size", f"{size[0]}x{size[1]}",
-                                   "--rate", str(args.rate), "--seconds", str(args.seconds), "--out", args.out],
-                                  "/tmp/lhdyn_bench_candidates_planner.log")
+                                   "--rate", str(args.rate), "--seconds", str(args.seconds), "--out", args.out,
+                                   "--answers", answer], "/tmp/lhdyn_bench_candidates_planner.log")
             batch_ms = in_process_batch_cpu_ms(engine, *size)  # meanwhile the planner starts
             end = time.monotonic() + 120
-            while c.count_publishers("/predictor_node/candidates") < 1 and time.monotonic() < end:
+            while c.count_publishers(ANSWERS[answer][0]) < 1 and time.monotonic() < end:
                 c.spin_for(0.1)
             c.spin_for(1.0)  # it waits 1.5 s before its first batch: the odometry flows by then
             loaded, cpu, wall = phase()
             planner_proc.wait(120)
             planner_proc = None
-            out["rows"].append((size, json.loads(Path(args.out).read_text()), loaded, batch_ms, cpu, wall))
+            out["rows"].append((size, answer, json.loads(Path(args.out).read_text()), loaded, batch_ms, cpu, wall))
         out["rss_loaded"] = peak_rss_mb(cand_pid)
         if args.calls:
             # every client's response reader sees the responses to all clients: as deep as all calls in flight
@@ -225,6 +261,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="256x60", help="comma-separated K x T sizes, one phase each")
     ap.add_argument("--rate", type=float, default=10.0, help="batches a second the planner asks for")
+    ap.add_argument("--answers", default="states", help="comma-separated answer kinds, one phase each per size: "
+                    "states (~/candidates: K x T x 13 forecasts) and/or costs (~/candidate_cost_requests: K costs "
+                    "and the best candidate's states, against a reference Path)")
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each phase (s)")
     ap.add_argument("--node-args", action="append", default=None, help="more --ros-args for predictor_node (and "
                     "so its candidate_node), e.g. '-p candidate_torch_threads:=2'; given several times: the "
@@ -238,7 +277,7 @@ def main() -> None:
     ap.add_argument("--out", default="/tmp/lhdyn_bench_candidates.json")
     args = ap.parse_args()
     if args.role == "planner":
-        args.size = tuple(int(x) for x in args.size.split("x"))
+        args.size, args.answer = tuple(int(x) for x in args.size.split("x")), args.answers
         return planner(args)
 
     from lhdyn_ros import resources
@@ -268,24 +307,27 @@ def main() -> None:
 
     load = os.getloadavg()[0]
     command = (f"bench_candidates_load.py --sizes {args.sizes} --rate {args.rate:g} --seconds {args.seconds:g}"
+               + (f" --answers {args.answers}" if args.answers != "states" else "")
                + "".join(f" --node-args '{a}'" for a in args.node_args or []) +
                (f" --rounds {args.rounds}" if args.rounds > 1 else ""))
     lines = [f"`{command}`: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
              f"{load:.1f} at the end",
              "",
-             "| node args | K x T | asked | reached the node | answered | answered / asked | refused | batch CPU "
-             "in-process, 1 thread | node CPU per answered batch (beyond keeping the history) / in-process | "
-             "cores the node got | answer p50 / p99 | odometry -> Path p99 / without |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| node args | K x T | answer | asked | reached the node | answered | answered / asked | refused | "
+             "answer bytes | batch CPU in-process, 1 thread (forecasts only) | node CPU per answered batch (beyond "
+             "keeping the history) / in-process | cores the node got | answer p50 / p99 | odometry -> Path p99 / "
+             "without |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
-        for (k, steps), got, loaded, batch_ms, cpu, wall in r["rows"]:
+        for (k, steps), answer, got, loaded, batch_ms, cpu, wall in r["rows"]:
             counts = got["counts"]
-            refused = ", ".join(f"{key} {n}" for key, n in counts.items() if n and key != "candidate_batches")
+            refused = ", ".join(f"{key} {n}" for key, n in counts.items() if n and key != ANSWERS[answer][3])
             cores = cpu / wall
             per = (cpu - r["idle_cores"] * wall) * 1e3 / max(got["answered"], 1) / batch_ms
-            lines.append(f"| {r['node_args'] or 'defaults'} | {k} x {steps} | {got['sent']} | {got['reached']} | "
-                         f"{got['answered']} | {got['answered'] / max(got['sent'], 1):.2f} | {refused or 'none'} | "
-                         f"{batch_ms:.0f} ms | {per:.2f} | {cores:.2f} | {pct(got['latency_ms'], 50):.0f} / "
+            lines.append(f"| {r['node_args'] or 'defaults'} | {k} x {steps} | {answer} | {got['sent']} | "
+                         f"{got['reached']} | {got['answered']} | {got['answered'] / max(got['sent'], 1):.2f} | "
+                         f"{refused or 'none'} | {got['answer_bytes']:,.0f} | {batch_ms:.0f} ms | {per:.2f} | "
+                         f"{cores:.2f} | {pct(got['latency_ms'], 50):.0f} / "
                          f"{pct(got['latency_ms'], 99):.0f} ms | {pct(loaded, 99) / pct(r['alone'], 99):.2f} |")
     bound = BY_NAME["candidate_memory_mb"].default
     lines.append("")
