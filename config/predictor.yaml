@@ -124,34 +124,38 @@
     # start, compute start and end, published, as time.perf_counter s) to this .npz (the last 100 000
     # forecasts); empty: off
     trace_path: ""
-    # [candidate_node] position error weight, 1/m (from 0.0 to 1000000000.0)
+    # candidate_node's costs answer: position error weight, 1/m (from 0.0 to 1000000000.0)
     cost_w_pos: 40.0
-    # [candidate_node] velocity error weight, s/m (from 0.0 to 1000000000.0)
+    # candidate_node's costs answer: velocity error weight, s/m (from 0.0 to 1000000000.0)
     cost_w_vel: 1.0
-    # [candidate_node] thrust-axis error weight (against the flatness axis) (from 0.0 to 1000000000.0)
+    # candidate_node's costs answer: thrust-axis error weight (against the flatness axis) (from 0.0 to
+    # 1000000000.0)
     cost_w_tilt: 0.5
-    # [candidate_node] yaw error weight, 1/rad (from 0.0 to 1000000000.0)
+    # candidate_node's costs answer: yaw error weight, 1/rad (from 0.0 to 1000000000.0)
     cost_w_yaw: 1.0
-    # [candidate_node] body-rate weight, s/rad (from 0.0 to 1000000000.0)
+    # candidate_node's costs answer: body-rate weight, s/rad (from 0.0 to 1000000000.0)
     cost_w_rate: 0.05
-    # [candidate_node] weight on the deviation from hover speed, 1/(rad/s) (from 0.0 to 1000000000.0)
+    # candidate_node's costs answer: weight on the deviation from hover speed, 1/(rad/s) (from 0.0 to
+    # 1000000000.0)
     cost_w_effort: 0.001
-    # [candidate_node] weight on the control change per step, 1/(rad/s) (from 0.0 to 1000000000.0)
+    # candidate_node's costs answer: weight on the control change per step, 1/(rad/s) (from 0.0 to
+    # 1000000000.0)
     cost_w_smooth: 0.01
-    # [candidate_node] weight multiple of the last step's position and velocity (from 0.0 to
-    # 1000000000.0)
-    cost_terminal: 3.0
-    # [candidate_node] tilt beyond which the cost rises steeply, deg (from 0.0 to 1000000000.0)
-    cost_max_tilt: 60.0
-    # [candidate_node] weight on cos(max_tilt) - cos(tilt) beyond max_tilt (0: off) (from 0.0 to
-    # 1000000000.0)
-    cost_w_max_tilt: 0.0
-    # [candidate_node] body-rate norm beyond which the cost rises steeply, rad/s (from 0.0 to
-    # 1000000000.0)
-    cost_max_rate: 20.0
-    # [candidate_node] weight on the body-rate norm beyond max_rate, s/rad (0: off) (from 0.0 to
-    # 1000000000.0)
-    cost_w_max_rate: 3.0
-    # [candidate_node] position error beyond which its cost grows linearly, m (0: quadratic) (from 0.0
+    # candidate_node's costs answer: weight multiple of the last step's position and velocity (from 0.0
     # to 1000000000.0)
+    cost_terminal: 3.0
+    # candidate_node's costs answer: tilt beyond which the cost rises steeply, deg (from 0.0 to
+    # 1000000000.0)
+    cost_max_tilt: 60.0
+    # candidate_node's costs answer: weight on cos(max_tilt) - cos(tilt) beyond max_tilt (0: off) (from
+    # 0.0 to 1000000000.0)
+    cost_w_max_tilt: 0.0
+    # candidate_node's costs answer: body-rate norm beyond which the cost rises steeply, rad/s (from 0.0
+    # to 1000000000.0)
+    cost_max_rate: 20.0
+    # candidate_node's costs answer: weight on the body-rate norm beyond max_rate, s/rad (0: off) (from
+    # 0.0 to 1000000000.0)
+    cost_w_max_rate: 3.0
+    # candidate_node's costs answer: position error beyond which its cost grows linearly, m (0:
+    # quadratic) (from 0.0 to 1000000000.0)
     cost_huber: 0.25

@@ -54,7 +54,10 @@ def test_cost_fields_are_the_planner_config_fields_the_cost_reads():
     cfg = mpc.PlannerConfig()
     for f in parameters.COST_FIELDS:
         p = parameters.BY_NAME[parameters.COST_PREFIX + f]
-        assert p.default == getattr(cfg, f) and p.nodes == (parameters.CANDIDATE,)
+        assert p.default == getattr(cfg, f) and parameters.CANDIDATE in p.nodes
+    # predictor_node passes them on to the candidate_node it starts
+    names = {parameters.COST_PREFIX + f for f in parameters.COST_FIELDS}
+    assert names <= set(parameters.defaults(parameters.PREDICTOR))
     assert parameters.cost_config(dict(parameters.defaults(), cost_w_pos=7.0)).w_pos == 7.0
 
 

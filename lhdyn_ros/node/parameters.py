@@ -166,10 +166,11 @@ def config_records(cls, prefix: str) -> tuple:
 
 def _cost_records() -> tuple:
     """candidate_node's ``cost_<field>`` records: the fields of :class:`lhdyn_ros.planning.mpc.PlannerConfig`
-    that the cost reads (:data:`COST_FIELDS`), made by :func:`config_records` as planner_node's ``mpc_`` are."""
+    that the cost reads (:data:`COST_FIELDS`), made by :func:`config_records` as planner_node's ``mpc_`` are;
+    predictor_node declares them too and passes them on to the candidate_node it starts."""
     from ..planning.mpc import PlannerConfig
-    return tuple(dataclasses.replace(r, nodes=(CANDIDATE,)) for r in config_records(PlannerConfig, COST_PREFIX)
-                 if r.name[len(COST_PREFIX):] in COST_FIELDS)
+    return tuple(dataclasses.replace(r, description=f"candidate_node's costs answer: {r.description}")
+                 for r in config_records(PlannerConfig, COST_PREFIX) if r.name[len(COST_PREFIX):] in COST_FIELDS)
 
 
 #: the :class:`~lhdyn_ros.planning.mpc.PlannerConfig` fields ``mpc.residuals`` reads (a test checks the list)
