@@ -5,8 +5,10 @@ A planner publishes K control sequences of T steps (``Float32MultiArray`` K x T 
 odometry and publishes the K x T x 13 states on ``candidate_forecasts_topic``
 (``/predictor_node/candidate_forecasts``), the request's first-dim label echoed. It keeps its own history:
 a :class:`~.forecaster.Forecaster` (predictor_node's code) fed by the odometry and motor topics, so it needs
-nothing from predictor_node. Bad requests are refused with one line and counted on its own ``/diagnostics``
-status, ``lhdyn_ros: candidate_node``.
+nothing from predictor_node. Requests on ``candidate_cost_requests_topic`` (the same layout) are answered
+on ``candidate_costs_topic`` with the K planner costs and the best candidate's states instead, against the
+reference Path of ``candidate_reference_topic`` (:mod:`.candidate_costs`). Bad requests are refused with one
+line and counted on its own ``/diagnostics`` status, ``lhdyn_ros: candidate_node``.
 
 One batch computes at a time, in a thread of its own, while the executor thread keeps the history current
 and takes requests. A request arriving meanwhile waits (``candidate_pending``: one at most, a newer one
