@@ -287,8 +287,9 @@ def test_non_finite_costs_are_refused_as_the_models_fault(costs):
 @pytest.mark.ros
 def test_a_candidate_node_started_after_the_reference_gets_it_and_answers_costs(tmp_path, node_model, make_feeder,
                                                                                ros_client):
-    """The reference is published (transient local) before candidate_node starts; the started process gets
-    it, answers a cost request from the odometry it takes, and counts a refused one on /diagnostics."""
+    """The reference is published (transient local) before predictor_node starts its candidate_node; that
+    process gets it, answers a cost request on predictor_node's topics from the odometry it takes, and counts a
+    refused one on /diagnostics."""
     from diagnostic_msgs.msg import DiagnosticArray
 
     from lhdyn_ros.node.candidate_node import reference_qos
@@ -303,11 +304,11 @@ def test_a_candidate_node_started_after_the_reference_gets_it_and_answers_costs(
     diag = client.create_subscription(DiagnosticArray, "/diagnostics", lambda m: status.update(
         {s.name: {kv.key: kv.value for kv in s.values} for s in m.status}), 10)
     pub = client.create_publisher(Float32MultiArray, "/predictor_node/candidate_cost_requests", 10)
-    log = tmp_path / "candidate_node.log"
-    proc = launch([sys.executable, "-m", "lhdyn_ros.node.candidate_node", "--ros-args", "-p",
+    log = tmp_path / "nodes.log"
+    proc = launch([sys.executable, "-m", "lhdyn_ros.node.predictor_node", "--ros-args", "-p",
                    f"model_path:={node_model}", "-p", "diagnostics_period_s:=0.3", "-p", "max_gap_s:=0.5"], log)
     try:
-        assert client.wait_for({pub: 1, client.pub_odom: 1}, 300), log.read_text()
+        assert client.wait_for({pub: 1, client.pub_odom: 2}, 300), log.read_text()
         feeder = make_feeder(client)
         mine = lambda: status.get("lhdyn_ros: candidate_node", {})  # noqa: E731
         assert _wait(lambda: int(mine().get("count.cost_references", 0)) == 1
