@@ -197,6 +197,30 @@ def test_costs_are_the_planners_evaluate_action_sequences_for_the_same_history(c
 
 
 @pytest.mark.ros
+def test_costs_in_several_chunks_are_those_of_one_evaluation(costs):
+    """64 x 600 is computed in chunks (COST_CHUNK_STEPS): the same costs and best candidate as one call."""
+    from lhdyn_ros.node.controller import path_reference
+    from lhdyn_ros.node.forecaster import CandidateRequest
+    from lhdyn_ros.planning import mpc
+
+    node = costs[0]
+    flight = _feed(node)
+    t = node.fc.ring.newest_t
+    rows = node.fc.history_rows(t, time.monotonic())
+    controls = flight.u[0] * np.random.default_rng(2).uniform(0.95, 1.05, size=(64, 600, 4))
+    ref = candidate_costs.CostReference(*path_reference(_reference_around(node, flight, after=8.0)))
+    req = candidate_costs.cost_request(CandidateRequest(controls, rows, "chunks", t), ref, "ref")
+    assert 64 * 600 > 2 * candidate_costs.COST_CHUNK_STEPS
+    r = candidate_costs.compute_costs(node.fc, req, node.cost_cfg, node.u_hover)
+    dyn = candidate_costs._Rollout(node.fc.candidate_engine, node.u_hover)
+    want, states = mpc.evaluate_action_sequences(dyn, rows, controls, ref.reference, t - ref.t_first, node.cost_cfg,
+                                                 return_states=True)
+    np.testing.assert_allclose(r.costs, want, rtol=1e-6)
+    assert r.best == int(np.argmin(want)) and r.best >= candidate_costs.COST_CHUNK_STEPS // 600  # not in chunk 0
+    assert np.array_equal(r.states, states[r.best])
+
+
+@pytest.mark.ros
 @pytest.mark.parametrize("what, text", [
     ("nan", "reference pose 2: non-finite position"),
     ("backwards", "reference pose 3: stamp"),
