@@ -245,14 +245,19 @@ class CandidateNode(Node):
                 with self._cv:
                     self._busy = False
 
-    def _answer(self, req) -> None:
+    def _compute(self, compute, req):
+        """``compute(req)`` timed (``compute_ms``) under the watchdog."""
         self.watchdog.begin()
         try:
             t0 = time.perf_counter()
-            r = self.fc.compute_candidates(req)
+            r = compute(req)
             self.health.compute_ms.append((time.perf_counter() - t0) * 1e3)
         finally:
             self.watchdog.end()
+        return r
+
+    def _answer(self, req) -> None:
+        r = self._compute(self.fc.compute_candidates, req)
         if isinstance(r, Skip):
             return self.report(r)
         head = convert.multiarray_header(r.states.shape, [r.label, "step", "state"])
@@ -261,13 +266,7 @@ class CandidateNode(Node):
         self.health.good("answering candidates")
 
     def _answer_costs(self, req) -> None:
-        self.watchdog.begin()
-        try:
-            t0 = time.perf_counter()
-            r = candidate_costs.compute_costs(self.fc, req, self.cost_cfg, self.u_hover)
-            self.health.compute_ms.append((time.perf_counter() - t0) * 1e3)
-        finally:
-            self.watchdog.end()
+        r = self._compute(lambda q: candidate_costs.compute_costs(self.fc, q, self.cost_cfg, self.u_hover), req)
         if isinstance(r, Skip):
             return self.report(r)
         self.pub_costs.publish(candidate_costs.answer_bytes(r))
