@@ -11,7 +11,10 @@ before = ingest + history, compute, publish, back = published -> received).
 ``--phases sequential`` (default): one run, one client, the same messages replayed twice: first into the
 echo node alone, then into predictor_node alone, so neither baseline nor node competes with the other for
 the 2 CPU cores. ``--phases concurrent``: both processes up at once and fed the same
-messages, so the echo's numbers include the node's CPU load (and vice versa).
+messages, so the echo's numbers include the node's CPU load (and vice versa). Each phase starts once its
+process is up: predictor_node with its candidate_node (spawned by default) done loading, which takes the
+two cores for a few seconds. The client's garbage collector is off while it replays (its one full
+collection of a run pauses it ~100 ms).
 
 ``--receive raw`` (default): the client notes the receive time of a forecast or echo when its serialized
 bytes are handed over, then converts them (the same for both; rclpy's Python conversion of a 60-pose Path
@@ -25,6 +28,7 @@ alone costs ~1 ms of the client's time). ``--receive message``: after that conve
 (docs/results/node_benchmarks.md).
 """
 import argparse
+import gc
 import json
 import os
 import platform
@@ -121,8 +125,11 @@ def measure(args, model: str, chosen: list, total: float) -> dict:
                 diag.update({kv.key: kv.value for kv in s.values})
     c.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
 
-    def node_up():
-        return c.count_publishers("/predictor_node/forecast") >= 1 and c.pub_motor.get_subscription_count() >= 1
+    spawned = not any(x.replace(" ", "") == "candidate_node:=none" for x in args.param)
+
+    def node_up():  # and its candidate_node, if it spawns one, done loading (it subscribes to requests last)
+        return (c.count_publishers("/predictor_node/forecast") >= 1 and c.pub_motor.get_subscription_count() >= 1
+                and (not spawned or c.count_subscribers("/predictor_node/candidates") >= 1))
 
     def echo_up():
         return c.count_publishers("/odom_echo") >= 1
@@ -137,8 +144,13 @@ def measure(args, model: str, chosen: list, total: float) -> dict:
 
     def phase():
         c.rx = Received()
-        c.replay(chosen, rate_hz=state.RATE_HZ)
-        c.spin_for(1.5)
+        gc.collect()
+        gc.disable()  # the measuring client adds no collector pauses of its own (~100 ms for its full heap)
+        try:
+            c.replay(chosen, rate_hz=state.RATE_HZ)
+            c.spin_for(1.5)
+        finally:
+            gc.enable()
         return c.rx
     try:
         if args.phases == "concurrent":
