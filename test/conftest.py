@@ -40,6 +40,26 @@ def node_model(tmp_path_factory) -> str:
     return str(path)
 
 
+@pytest.fixture(scope="module")
+def own_domain():
+    """The DDS domain of a module's ROS tests: the session's (a module that needs one of its own, e.g. because it
+    kills participants that then linger in discovery for their 20 s lease, overrides this fixture)."""
+    yield
+
+
+@pytest.fixture(scope="module")
+def ros_client(own_domain):
+    """rclpy started for the module (on its domain) and one :class:`lhdyn_ros.tools.replay.ReplayClient` node."""
+    import rclpy
+
+    from lhdyn_ros.tools.replay import ReplayClient
+    rclpy.init()
+    client = ReplayClient()
+    yield client
+    client.destroy_node()
+    rclpy.shutdown()
+
+
 class Feeder:
     """Streams the sample flight at 100 Hz in real time, sample by sample, with optional corruption."""
 

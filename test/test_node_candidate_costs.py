@@ -5,7 +5,6 @@ counted; a candidate_node started after the reference was published gets it (tra
 from __future__ import annotations
 
 import inspect
-import os
 import re
 import sys
 import time
@@ -13,15 +12,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
+from ros_helpers import diverging, domain_of_module, feed, spinner
 from std_msgs.msg import Float32MultiArray
 
 from lhdyn_ros.node import candidate_costs, convert, parameters
-from lhdyn_ros.tools.replay import ReplayClient, launch, load_flights, motor_msg, odometry_msg, stop
+from lhdyn_ros.tools.replay import launch, stop
 
 BAG = Path(__file__).resolve().parents[1] / "bags" / "flight_000_lemniscate"  # conftest.SAMPLE_BAG
 
@@ -66,7 +65,10 @@ def test_answer_bytes_are_the_message_a_planner_reads_back():
     states = np.arange(5 * 13, dtype=np.float32).reshape(5, 13)
     raw = candidate_costs.answer_bytes(candidate_costs.CandidateCosts(costs, 1, states, "plan#3"))
     want = convert.multiarray_out(np.concatenate([costs, [1.0], states.ravel()]), ["plan#3"])
-    assert raw == serialize_message(want)
+    back = deserialize_message(raw, Float32MultiArray)  # rclpy reads it as that message (its padding bytes
+    dims = [(d.label, d.size, d.stride) for d in back.layout.dim]  # are unspecified: compared by content)
+    assert dims == [(d.label, d.size, d.stride) for d in want.layout.dim] and back.layout.data_offset == 0
+    assert np.asarray(back.data, np.float32).tobytes() == np.asarray(want.data, np.float32).tobytes()
     c, best, s, label = candidate_costs.answer_in(raw, 3, 5)
     assert best == 1 and label == "plan#3" and np.array_equal(c, costs) and np.array_equal(s, states)
     with pytest.raises(convert.BadInput, match="expected 1 dim of 82"):
@@ -76,19 +78,9 @@ def test_answer_bytes_are_the_message_a_planner_reads_back():
 # ------------------------------------------------------------------------------ a node in this process
 @pytest.fixture(scope="module", autouse=True)
 def own_domain():
-    before = os.environ["ROS_DOMAIN_ID"]
-    os.environ["ROS_DOMAIN_ID"] = str(170 + os.getpid() % 25)
-    yield
-    os.environ["ROS_DOMAIN_ID"] = before
+    """This module's nodes on a DDS domain of their own (as test_node_candidates.py's)."""
+    yield from domain_of_module(170, 25)
 
-
-@pytest.fixture(scope="module")
-def ros_client(own_domain):
-    rclpy.init()
-    client = ReplayClient()
-    yield client
-    client.destroy_node()
-    rclpy.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -116,11 +108,7 @@ def costs(ros_client, node_model):
     pub = ros_client.create_publisher(Float32MultiArray, "/cost_test/cost_requests", 10)
     pub_ref = ros_client.create_publisher(PathMsg, "/cost_test/reference", reference_qos())
 
-    def spin_until(cond, timeout=30.0):
-        end = time.monotonic() + timeout
-        while not cond() and time.monotonic() < end:
-            executor.spin_once(0.05)
-        return cond()
+    spin_until = spinner(executor)
     assert spin_until(lambda: pub.get_subscription_count() >= 1 and pub_ref.get_subscription_count() >= 1
                       and node.pub_costs.get_subscription_count() >= 1)
     spin_until(lambda: False, 1.0)  # the readers match the writers a little after the reverse
@@ -131,13 +119,7 @@ def costs(ros_client, node_model):
 
 
 def _feed(node, n=30):
-    flight = load_flights([BAG], seconds=1.0)[0]
-    node.on_motors(motor_msg(flight.u[0]))
-    base = node.fc.ring.newest_t
-    base = 10**18 if base is None else int(round(base * 1e9)) + 10_000_000
-    for i in range(n):
-        node.on_odometry(odometry_msg(flight, i, base + i * 10_000_000))
-    return flight
+    return feed(node, BAG, n)
 
 
 def _reference_around(node, flight, before=0.5, after=2.0):
@@ -289,21 +271,14 @@ def test_bad_cost_requests_are_refused_naming_the_cause(costs, case, key, text):
 
 @pytest.mark.ros
 def test_non_finite_costs_are_refused_as_the_models_fault(costs):
-    from test_node_candidates import _NaNEngine
-
     node, pub, pub_ref, got, spin_until = costs
     flight = _feed(node)
     pub_ref.publish(_reference_around(node, flight))
     assert spin_until(lambda: node.cost_reference is not None
                       and node.cost_reference.t_first < node.fc.ring.newest_t)
-    engine = node.fc.candidate_engine
-    node.fc.candidate_engine = _NaNEngine(engine)
-    n, before = len(got), node.health.counts.get("forecast_nonfinite", 0)
-    try:
-        pub.publish(_request(np.tile(flight.u[0], (3, 60, 1)).astype(np.float32), "diverges"))
-        assert spin_until(lambda: node.health.counts.get("forecast_nonfinite", 0) == before + 1)
-    finally:
-        node.fc.candidate_engine = engine
+    n = len(got)
+    assert diverging(node, lambda: pub.publish(_request(np.tile(flight.u[0], (3, 60, 1)).astype(np.float32),
+                                                        "diverges")), spin_until)
     assert "costs of diverges not finite from finite inputs" in node.health.message and len(got) == n
 
 

@@ -13,14 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import serialize_message
+from ros_helpers import diverging, domain_of_module, feed, spinner
 from std_msgs.msg import Float32MultiArray
 
 from lhdyn_ros.node import convert, parameters
 from lhdyn_ros.node.candidate_node import EXIT_HUNG, Spawner, Watchdog
-from lhdyn_ros.tools.replay import ReplayClient, launch, load_flights, motor_msg, odometry_msg, stop
+from lhdyn_ros.tools.replay import launch, load_flights, motor_msg, odometry_msg, stop
 
 BAG = Path(__file__).resolve().parents[1] / "bags" / "flight_000_lemniscate"  # conftest.SAMPLE_BAG
 
@@ -123,38 +123,13 @@ def test_parameters_passed_on_the_command_line_keep_their_type():
     assert "candidates_topic" not in parameters.defaults(parameters.PREDICTOR)
 
 
-class _NaNEngine:
-    """A candidate engine whose results are not finite (a model that diverges)."""
-
-    def __init__(self, engine):
-        self.engine, self.max_buffer_bytes = engine, None
-
-    def __getattr__(self, name):
-        return getattr(self.engine, name)
-
-    def forecast_candidates(self, rows, controls, out=None):
-        out[:] = np.nan
-        return out
-
-
 # ------------------------------------------------------------------------------ a node in this process
 @pytest.fixture(scope="module", autouse=True)
 def own_domain():
     """This module's nodes on a DDS domain of their own: a SIGKILLed participant stays in the others'
     discovery until its lease ends (20 s), and its endpoints would match the next tests' clients."""
-    before = os.environ["ROS_DOMAIN_ID"]
-    os.environ["ROS_DOMAIN_ID"] = str(200 + os.getpid() % 30)
-    yield
-    os.environ["ROS_DOMAIN_ID"] = before
+    yield from domain_of_module(200, 30)
 
-
-@pytest.fixture(scope="module")
-def ros_client(own_domain):
-    rclpy.init()
-    client = ReplayClient()
-    yield client
-    client.destroy_node()
-    rclpy.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -178,11 +153,7 @@ def cand(ros_client, node_model):
     ros_client.create_subscription(Float32MultiArray, "/cand_test/candidate_forecasts", got.append, 10, raw=True)
     pub = ros_client.create_publisher(Float32MultiArray, "/cand_test/candidates", 10)
 
-    def spin_until(cond, timeout=30.0):
-        end = time.monotonic() + timeout
-        while not cond() and time.monotonic() < end:
-            executor.spin_once(0.05)
-        return cond()
+    spin_until = spinner(executor)
     assert spin_until(lambda: pub.get_subscription_count() >= 1 and node.pub.get_subscription_count() >= 1)
     spin_until(lambda: False, 1.0)  # the readers match the writers a little after the reverse
     yield node, pub, got, spin_until
@@ -192,13 +163,7 @@ def cand(ros_client, node_model):
 
 
 def _feed(node, n=30):
-    flight = load_flights([BAG], seconds=1.0)[0]
-    node.on_motors(motor_msg(flight.u[0]))
-    base = node.fc.ring.newest_t
-    base = 10**18 if base is None else int(round(base * 1e9)) + 10_000_000
-    for i in range(n):
-        node.on_odometry(odometry_msg(flight, i, base + i * 10_000_000))
-    return flight
+    return feed(node, BAG, n)
 
 
 def _request(controls, label):
@@ -308,14 +273,9 @@ def test_non_finite_results_are_refused_as_the_models_fault(cand):
 
     node, pub, got, spin_until = cand
     flight = _feed(node)
-    engine = node.fc.candidate_engine
-    node.fc.candidate_engine = _NaNEngine(engine)
-    n, before = len(got), node.health.counts.get("forecast_nonfinite", 0)
-    try:
-        pub.publish(_request(np.tile(flight.u[0], (3, 60, 1)).astype(np.float32), "diverges"))
-        assert spin_until(lambda: node.health.counts.get("forecast_nonfinite", 0) == before + 1)
-    finally:
-        node.fc.candidate_engine = engine
+    n = len(got)
+    assert diverging(node, lambda: pub.publish(_request(np.tile(flight.u[0], (3, 60, 1)).astype(np.float32),
+                                                        "diverges")), spin_until)
     assert node.health.level == DiagnosticStatus.ERROR and "not finite from finite inputs" in node.health.message
     assert len(got) == n
 

@@ -17,20 +17,11 @@ from nav_msgs.srv import GetPlan
 from std_msgs.msg import Float32MultiArray
 
 from lhdyn_ros.node import convert
-from lhdyn_ros.tools.replay import ReplayClient, accuracy, latency_summary, launch, load_flights, stop
+from lhdyn_ros.tools.replay import accuracy, latency_summary, launch, load_flights, stop
 
 pytestmark = pytest.mark.ros
 REPO = Path(__file__).resolve().parents[1]
 BAG = REPO / "bags" / "flight_000_lemniscate"  # conftest.SAMPLE_BAG
-
-
-@pytest.fixture(scope="module")
-def ros_client():
-    rclpy.init()
-    client = ReplayClient()
-    yield client
-    client.destroy_node()
-    rclpy.shutdown()
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,64 @@
+"""Helpers of the tests that run ROS nodes in the test process."""
+import os
+import time
+
+import numpy as np
+
+
+def domain_of_module(base: int, span: int):
+    """Body of a module's ``own_domain`` override: ROS_DOMAIN_ID ``base + pid % span`` while the module runs."""
+    before = os.environ["ROS_DOMAIN_ID"]
+    os.environ["ROS_DOMAIN_ID"] = str(base + os.getpid() % span)
+    yield
+    os.environ["ROS_DOMAIN_ID"] = before
+
+
+def spinner(executor):
+    """``spin_until(cond, timeout=30.0)``: spin ``executor`` until ``cond()`` holds or the timeout (s) passes;
+    the last ``cond()``."""
+    def spin_until(cond, timeout=30.0):
+        end = time.monotonic() + timeout
+        while not cond() and time.monotonic() < end:
+            executor.spin_once(0.05)
+        return cond()
+    return spin_until
+
+
+def feed(node, bag, n: int = 30):
+    """``n`` odometry messages of ``bag``'s flight at 100 Hz (after its first motor speeds) into ``node``'s
+    history by direct calls (``on_motors`` / ``on_odometry``), stamped after what it holds; the flight."""
+    from lhdyn_ros.tools.replay import load_flights, motor_msg, odometry_msg
+    flight = load_flights([bag], seconds=1.0)[0]
+    node.on_motors(motor_msg(flight.u[0]))
+    base = node.fc.ring.newest_t
+    base = 10**18 if base is None else int(round(base * 1e9)) + 10_000_000
+    for i in range(n):
+        node.on_odometry(odometry_msg(flight, i, base + i * 10_000_000))
+    return flight
+
+
+class _NaNEngine:
+    """A candidate engine whose results are not finite (a model that diverges)."""
+
+    def __init__(self, engine):
+        self.engine, self.max_buffer_bytes = engine, None
+
+    def __getattr__(self, name):
+        return getattr(self.engine, name)
+
+    def forecast_candidates(self, rows, controls, out=None):
+        out[:] = np.nan
+        return out
+
+
+def diverging(node, send, spin_until) -> bool:
+    """``send()`` a request while ``node``'s candidate engine returns NaN; whether the node counted it as a
+    non-finite forecast (``forecast_nonfinite``). The engine is restored after."""
+    engine = node.fc.candidate_engine
+    node.fc.candidate_engine = _NaNEngine(engine)
+    before = node.health.counts.get("forecast_nonfinite", 0)
+    try:
+        send()
+        return spin_until(lambda: node.health.counts.get("forecast_nonfinite", 0) == before + 1)
+    finally:
+        node.fc.candidate_engine = engine
