@@ -52,8 +52,9 @@ LINKS = [
     ("predictor", "clients", "~/forecast (Path), ~/forecast_state", "topic", 0.35),
     ("clients", "predictor", "~/get_forecast (GetPlan service)", "service", 0.0),
     ("clients", "predictor", "~/planned_controls", "topic", -0.35),
-    ("sampler", "candidate", "/predictor_node/candidates", "topic", 0.25),
-    ("candidate", "sampler", "/predictor_node/candidate_forecasts", "topic", -0.25),
+    ("sampler", "candidate", "~/candidates, ~/candidate_cost_requests\n~/candidate_reference (Path)", "topic", 0.25),
+    ("candidate", "sampler", "~/candidate_forecasts (K x T x 13)\n~/candidate_costs (K costs + best)", "topic",
+     -0.25),
     ("route", "planner", "~/reference (Path)", "topic", 0.0),
 ]
 
