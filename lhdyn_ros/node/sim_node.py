@@ -175,10 +175,7 @@ class SimNode(Node):
             self.get_logger().warning(f"{self.p['command_topic']}: refused command: {exc}",
                                       throttle_duration_sec=2.0)
             return
-        now = time.perf_counter()
-        received = info.get("received_timestamp") if info else None
-        if received:  # the same instant on perf_counter's clock
-            now -= min(max(0.0, (time.time_ns() - int(received)) * 1e-9), 1.0)
+        now = time.perf_counter() - min(spin.received_age(info), 1.0)  # the arrival on perf_counter's clock
         if self.wall0 is not None and not self.done and not self.lockstep:
             self.advance(until=now)  # the previous command up to the arrival
             if not self._warming_up():

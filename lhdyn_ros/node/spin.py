@@ -68,6 +68,15 @@ def queued(sub, limit: int, info: bool = False) -> Iterator:
         yield taken if info else taken[0]
 
 
+def received_age(info: dict | None, wall_ns: int | None = None) -> float:
+    """Seconds since the middleware received a message (its message info's ``received_timestamp``, system
+    clock ns), as of ``wall_ns`` (default: now); 0 if it has none or it lies ahead."""
+    received = int((info or {}).get("received_timestamp") or 0)
+    if not received:
+        return 0.0
+    return max(0.0, ((time.time_ns() if wall_ns is None else wall_ns) - received) * 1e-9)
+
+
 def queued_in_order(subs: tuple, limit: int, clock: Callable[[], float] = time.monotonic) -> list:
     """The messages queued on the subscriptions ``subs``, at most ``limit`` of each, merged in the order the
     middleware received them: ``(index into subs, message, arrival)``, the arrival on ``clock`` (s) from the
@@ -77,7 +86,6 @@ def queued_in_order(subs: tuple, limit: int, clock: Callable[[], float] = time.m
     for i, sub in enumerate(subs):
         for msg, info in queued(sub, limit, info=True):
             received = int(info.get("received_timestamp") or 0)
-            age = (wall_ns - received) * 1e-9 if received else 0.0
-            taken.append((received or wall_ns, i, msg, now - max(0.0, age)))
+            taken.append((received or wall_ns, i, msg, now - received_age(info, wall_ns)))
     taken.sort(key=lambda w: w[:2])
     return [(i, msg, arrival) for _, i, msg, arrival in taken]

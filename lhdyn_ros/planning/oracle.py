@@ -157,7 +157,7 @@ class OracleDynamics:
         self.rotors = np.array([p["rotor_pos"][k] for k in p["rotor_pos"]], dtype=np.float64)  # (4, 3) body m
         if self.rotors.shape != (4, 3):
             raise ValueError(f"the oracle needs 4 rotors, the vehicle has {len(self.rotors)}")
-        self.g = 9.81
+        self.g = -state.GRAVITY[2]
         # the kernel's scalars: mass, g, k_eta, k_m, k_h, k_flap, tau_m, c_D (3), k_rotor (3)
         self._scalars = np.concatenate([[self.mass, self.g, self.k_eta, self.k_m, self.k_h, self.k_flap,
                                          self.tau_m], self.c_D, self.k_rotor]).astype(np.float64)
