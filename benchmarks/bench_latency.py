@@ -98,7 +98,7 @@ def main():
     for f in flights:
         if total >= args.seconds:
             break
-        chosen.append(f)
+        chosen.append(f.from_first_motors())  # so that the fill is each flight's first 19 messages
         total += float(f.t[-1])
     rows = [measure(args, model, chosen, total) for _ in range(args.runs)]
     if args.markdown:
@@ -128,7 +128,9 @@ def measure(args, model: str, chosen: list, total: float) -> dict:
     spawned = not any(x.replace(" ", "") == "candidate_node:=none" for x in args.param)
 
     def node_up():  # and its candidate_node, if it spawns one, done loading (it subscribes to requests last)
-        return (c.count_publishers("/predictor_node/forecast") >= 1 and c.pub_motor.get_subscription_count() >= 1
+        readers = 2 if spawned else 1  # predictor_node's and candidate_node's subscriptions to the inputs
+        return (c.count_publishers("/predictor_node/forecast") >= 1
+                and c.pub_motor.get_subscription_count() >= readers and c.pub_odom.get_subscription_count() >= readers
                 and (not spawned or c.count_subscribers("/predictor_node/candidates") >= 1))
 
     def echo_up():
@@ -195,6 +197,8 @@ def measure(args, model: str, chosen: list, total: float) -> dict:
           f"(of which {19 * len(chosen)} are the 0.19 s history fill at each flight start)")
     superseded = diag.get("count.odometry_superseded", "0")
     print(f"non-finite forecasts: {lat['nonfinite_paths']}; stale odometry superseded by a newer one: {superseded}")
+    counts = {k[len("count."):]: v for k, v in sorted(diag.items()) if k.startswith("count.")}
+    print("predictor_node's counts (its last /diagnostics): " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     print(f"bar: forecast p99 {f['p99_ms']:.2f} ms <= 2 x echo p99 + compute p99 = {bound:.2f} ms: "
           f"{'PASS' if f['p99_ms'] <= bound else 'FAIL'}")
     print(f"accuracy: {json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in acc.items()})}")

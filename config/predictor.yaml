@@ -29,10 +29,11 @@
     publish_mode: "every_odometry"
     # [predictor_node] forecast rate in publish_mode 'rate' (from 0.1 to 1000.0)
     publish_rate_hz: 50.0
-    # [predictor_node] every_odometry: odometry messages already waiting behind the current one all
-    # enter the history, but only the newest is forecast (when forecasting falls behind, a stale
-    # message's forecast is wasted work and delays the rest)
-    forecast_newest_only: true
+    # [predictor_node] every_odometry: false, each odometry message is forecast in turn (at most
+    # odom_qos_depth wait); true, messages already waiting behind the current one all enter the history
+    # but only the newest is forecast (for a machine whose forecast takes most of the odometry period: a
+    # stale message's forecast delays the rest)
+    forecast_newest_only: false
     # [predictor_node] every_odometry: skip a message less than 0.8/this after the last forecast, in
     # odometry time (1 kHz bursts) (from 0.1 to 10000.0)
     max_forecast_rate_hz: 200.0

@@ -54,6 +54,23 @@ def test_window_refuses_short_history_gaps_and_future():
         ring.window(10.0, 20, 0.01, 0.05)
 
 
+def test_window_is_ready_at_the_twentieth_message_of_exact_100_hz_stamps_at_wall_clock_scale():
+    # ROS stamps near 1.8e9 s: t_end - 19 * 0.01 in float64 lands 2.4e-7 s before the first stamp
+    base_ns = 1797528412_020_000_000
+    ts = [(base_ns + k * 10_000_000) * 1e-9 for k in range(20)]
+    assert ts[-1] - 0.01 * 19 < ts[0]
+    ring = SampleRing(64)
+    for t in ts:
+        assert ring.push(t, _row(t - ts[0])) is None
+    w = ring.window(ts[-1], 20, 0.01, 0.05)
+    np.testing.assert_allclose(w[:, state.U], [_row(t - ts[0])[state.U] for t in ts], atol=1e-6)
+    ring = SampleRing(64)
+    for t in ts[1:]:
+        ring.push(t, _row(t - ts[0]))
+    with pytest.raises(NotReady, match="history"):
+        ring.window(ts[-1], 20, 0.01, 0.05)  # one period short: still refused
+
+
 def test_ring_drops_backwards_resets_on_clock_jump_and_stays_bounded():
     ring = SampleRing(16, reset_backwards_s=1.0)
     for k in range(100):

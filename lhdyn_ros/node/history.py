@@ -19,6 +19,8 @@ from .. import quaternion as quat
 from .. import state
 from ..data import resample
 
+STAMP_TOL_S = 1e-6  # s: stamps are ns, grid times are float sums of dt
+
 
 class NotReady(Exception):
     """The samples cannot make a window now; ``str(exc)`` says why (shown in warnings and diagnostics)."""
@@ -80,11 +82,13 @@ class SampleRing:
         # the rows are gathered for the samples from there on.
         order = (self.head - self.count + np.arange(self.count)) % self.capacity  # oldest first
         ts_all = self.t[order]
-        start = int(np.searchsorted(ts_all, t_first, side="right")) - 1
+        # a stamp within STAMP_TOL_S of the first grid time counts as reaching it (t_end - 19·dt in floating
+        # point lands a hair before a sample exactly 19 periods back); the interpolation clamps to that sample
+        start = int(np.searchsorted(ts_all, t_first + STAMP_TOL_S, side="right")) - 1
         if start < 0:
             span = ts_all[-1] - ts_all[0]
             raise NotReady(f"history {span:.3f} s of odometry, need {(history - 1) * dt:.3f} s")
-        if t_end > ts_all[-1] + 1e-9:
+        if t_end > ts_all[-1] + STAMP_TOL_S:
             raise NotReady("forecast time is after the newest odometry")
         ts, rows = ts_all[start:], self.rows[order[start:]]
         gaps = np.diff(ts)

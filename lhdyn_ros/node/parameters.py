@@ -62,9 +62,10 @@ PARAMETERS = (
     Param("publish_mode", "every_odometry", "every_odometry: forecast on each odometry message (at most "
           "max_forecast_rate_hz); rate: on a timer at publish_rate_hz", ("every_odometry", "rate"), nodes=(PREDICTOR,)),
     Param("publish_rate_hz", 50.0, "forecast rate in publish_mode 'rate'", range=(0.1, 1000.0), nodes=(PREDICTOR,)),
-    Param("forecast_newest_only", True, "every_odometry: odometry messages already waiting behind the current "
-          "one all enter the history, but only the newest is forecast (when forecasting falls behind, a stale "
-          "message's forecast is wasted work and delays the rest)", nodes=(PREDICTOR,)),
+    Param("forecast_newest_only", False, "every_odometry: false, each odometry message is forecast in turn (at "
+          "most odom_qos_depth wait); true, messages already waiting behind the current one all enter the "
+          "history but only the newest is forecast (for a machine whose forecast takes most of the odometry "
+          "period: a stale message's forecast delays the rest)", nodes=(PREDICTOR,)),
     Param("max_forecast_rate_hz", 200.0, "every_odometry: skip a message less than 0.8/this after the last "
           "forecast, in odometry time (1 kHz bursts)", range=(0.1, 10000.0), nodes=(PREDICTOR,)),
     Param("planned_controls_timeout_s", 0.2, "a ~/planned_controls message is used for this long after "

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import rclpy
@@ -50,6 +50,12 @@ class RecordedFlight:
     u: np.ndarray
     frame_id: str = "world"
     child_frame_id: str = "base_link"
+
+    def from_first_motors(self) -> RecordedFlight:
+        """The flight without the odometry recorded before its first motor speeds (a forecast needs both)."""
+        keep = self.t >= self.tu[0]
+        return replace(self, t=self.t[keep], p=self.p[keep], q=self.q[keep],
+                                   v_world=self.v_world[keep], w_body=self.w_body[keep])
 
     def position_at(self, t: np.ndarray) -> np.ndarray:
         """Recorded position (m, world) interpolated at times ``t`` (s); NaN outside the recording."""
