@@ -5,23 +5,35 @@ import time
 from pathlib import Path
 
 import pytest
+from ros_helpers import SESSION_DOMAINS, domain_id
 
 from lhdyn_ros import resources
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "flight_000_lemniscate"
 os.environ.update(resources.loopback_env())
-# one DDS domain per test session: concurrent sessions on one machine (each with its own /predictor_node)
-# must not answer each other's clients
-os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+# one DDS domain per test session, and per pytest-xdist worker: concurrent sessions (each with its own
+# /predictor_node) must not answer each other's clients
+os.environ["ROS_DOMAIN_ID"] = str(domain_id(*SESSION_DOMAINS))
+# one torch thread in every test process (each xdist worker) and in the processes they start: set before
+# torch is imported, which reads it then
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def pytest_collection_modifyitems(items):
-    """Every ``ros`` test is an ``integration`` test (the tiers: pytest.ini)."""
+    """Every ``ros`` test is an ``integration`` test (the tiers: pytest.ini). Under pytest-xdist (.ci/run:
+    ``--dist loadfile --no-loadscope-reorder``, a module's tests in one worker, modules handed out in this
+    order) the modules with a ``slow`` test go first, then those with an ``integration`` test, then the unit
+    modules, so that no long module starts last while the other workers idle."""
     for item in items:
         if item.get_closest_marker("ros") and not item.get_closest_marker("integration"):
             item.add_marker(pytest.mark.integration)
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        tier = {}
+        for item in items:
+            rank = 0 if item.get_closest_marker("slow") else 1 if item.get_closest_marker("integration") else 2
+            tier[item.path] = min(tier.get(item.path, 2), rank)
+        items.sort(key=lambda item: tier[item.path])  # stable: each module's tests keep their order
 
 
 @pytest.fixture(scope="session")

@@ -4,11 +4,26 @@ import time
 
 import numpy as np
 
+#: the test run: the pid of its first pytest process (pytest-xdist's workers inherit it), so that concurrent runs
+#: on one machine mostly take different DDS domains
+RUN_ID = int(os.environ.setdefault("LHDYN_TEST_RUN_ID", str(os.getpid())))
+#: this process's pytest-xdist worker number (0 without xdist)
+WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw"))
+#: ``(base, span)`` of the sessions' DDS domains (test/conftest.py), below the modules' own (:func:`domain_of_module`)
+SESSION_DOMAINS = (100, 70)
+
+
+def domain_id(base: int, span: int, worker: int = WORKER) -> int:
+    """The DDS domain in ``[base, base + span)`` of ``worker`` in this run: the workers of one run (up to
+    ``span`` of them) get different ones, so their nodes never answer each other's clients."""
+    return base + (RUN_ID + worker) % span
+
 
 def domain_of_module(base: int, span: int):
-    """Body of a module's ``own_domain`` override: ROS_DOMAIN_ID ``base + pid % span`` while the module runs."""
+    """Body of a module's ``own_domain`` override: ROS_DOMAIN_ID :func:`domain_id` ``(base, span)`` while the
+    module runs (ranges of the overrides: 170-194, 200-229; the session's: :data:`SESSION_DOMAINS`)."""
     before = os.environ["ROS_DOMAIN_ID"]
-    os.environ["ROS_DOMAIN_ID"] = str(base + os.getpid() % span)
+    os.environ["ROS_DOMAIN_ID"] = str(domain_id(base, span))
     yield
     os.environ["ROS_DOMAIN_ID"] = before
 
