@@ -314,8 +314,7 @@ def test_a_change_to_the_definition_changes_baselines_model_and_engine(monkeypat
     the model's eager rollout and the engine's native form (traced anew) all follow it."""
     from lhdyn_ros import baselines
 
-    monkeypatch.setenv("LHDYN_ENGINE_CACHE", str(tmp_path / "before"))  # a patch is not in the sources' digest
-    m = _zero_residual()
+    m = _zero_residual()  # its native form before the patch: the one the physics-prior test cached
     h, u = _inputs(2, steps=20, seed=15)
     h[..., state.W] *= 4.0  # fast body rates: the gyroscopic term matters
     phys = baselines.NominalPhysics(0.01, PHYSICS)
@@ -324,7 +323,7 @@ def test_a_change_to_the_definition_changes_baselines_model_and_engine(monkeypat
                   ForecastEngine(m, None, mode="fast").forecast(h, u))
     original = baselines._gyro
     monkeypatch.setattr(baselines, "_gyro", lambda w: 3.0 * original(w))
-    monkeypatch.setenv("LHDYN_ENGINE_CACHE", str(tmp_path / "after"))
+    monkeypatch.setenv("LHDYN_ENGINE_CACHE", str(tmp_path))  # a patch is not in the sources' digest
     with torch.no_grad():
         after = (rollout.unroll(phys, h[:, -1:], u), rollout.unroll(m, h, u))
         eng = ForecastEngine(m, None, mode="fast")
