@@ -10,6 +10,8 @@ if ! .venv/bin/ruff check --quiet --output-format concise .; then
        "fix them (.venv/bin/ruff check --fix . fixes the ones marked [*]), then re-run" >&2
   exit 1
 fi
+# the suite's processes keep the bytecode of modules they import that scripts/setup_env.sh did not compile
+unset PYTHONDONTWRITEBYTECODE
 # LHDYN_TEST_WORKERS pytest-xdist processes (default 2; 0 runs in this one), each module's tests in one of
 # them (its module fixtures built once), modules in the order test/conftest.py gives (slow ones first)
 exec .venv/bin/python -m pytest -n "${LHDYN_TEST_WORKERS:-2}" --dist loadfile --no-loadscope-reorder "$@"
