@@ -24,4 +24,4 @@ import torch.utils.tensorboard, torch.onnx' || true
   wait $! || true
   echo "$want" > "$stamp"
 fi
-echo "lhdyn_ros environment ready: $(pwd)/.venv"
+echo "lhdyn_ros environment ready: $(pwd)/.venv (${SECONDS} s)"
