@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shlex
 import sys
 import time
@@ -305,13 +304,9 @@ def main() -> None:
         c.destroy_node()
         rclpy.shutdown()
 
-    load = os.getloadavg()[0]
-    command = (f"bench_candidates_load.py --sizes {args.sizes} --rate {args.rate:g} --seconds {args.seconds:g}"
-               + (f" --answers {args.answers}" if args.answers != "states" else "")
-               + "".join(f" --node-args '{a}'" for a in args.node_args or []) +
-               (f" --rounds {args.rounds}" if args.rounds > 1 else ""))
-    lines = [f"`{command}`: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
-             f"{load:.1f} at the end",
+    from lhdyn_ros.tools import results
+
+    lines = [results.header(),
              "",
              "| node args | K x T | answer | asked | reached the node | answered | answered / asked | refused | "
              "answer bytes | batch CPU in-process, 1 thread (forecasts only) | node CPU per answered batch (beyond "
@@ -344,8 +339,7 @@ def main() -> None:
     text = "\n".join(lines)
     print(text)
     if args.markdown:
-        with open(args.markdown, "a") as f:
-            f.write(text + "\n\n")
+        results.append(args.markdown, lines)
 
 
 if __name__ == "__main__":

@@ -203,15 +203,11 @@ def main():
 def write_markdown(args, rows: list, notes: list) -> None:
     """Append the run's table to ``args.markdown``: per model and K x T, the time, the FLOP floor (the
     multiply-adds of a candidate-step x 2 x K x T / torch's matmul rate measured around it) and the ratio."""
-    import os
-    import platform
+    from lhdyn_ros.tools import results
 
-    command = (f"bench_forecast.py --threads {args.threads} --models {args.models} --batches {args.batches}"
-               + (" --kernel" if args.kernel else ""))
-    lines = ["", f"`{command}`: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
-             f"{os.getloadavg()[0]:.1f} at the end, {args.threads} thread(s)", ""]
-    lines += [f"- {n}" for n in notes]
-    lines += ["", "| model | call | K x T | ms | FLOP per candidate-step | matmul GFLOP/s (torch, around it) | "
+    lines = [results.header(f"{args.threads} thread(s)"), ""]
+    lines += [f"- {n}" for n in notes] + ([""] if notes else [])
+    lines += ["| model | call | K x T | ms | FLOP per candidate-step | matmul GFLOP/s (torch, around it) | "
               "FLOP floor ms | / FLOP floor | engine GFLOP/s |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         model, _, call = r["model"].partition(" ")
@@ -219,8 +215,7 @@ def write_markdown(args, rows: list, notes: list) -> None:
         lines.append(f"| {model} | {'forecast_candidates' if call else 'forecast'} | {r['batch']} x {r['steps']} | "
                      f"{r['s'] * 1e3:.2f} | {2 * r['macs'] / 1e3:.1f} k | {r['gflops']:.1f} | "
                      f"{r['flop_floor_s'] * 1e3:.2f} | {r['s'] / r['flop_floor_s']:.2f} | {flop / r['s'] / 1e9:.1f} |")
-    with open(args.markdown, "a") as f:
-        f.write("\n".join(lines) + "\n")
+    results.append(args.markdown, lines)
 
 
 def paced(seconds: float, rate_hz: float = state.RATE_HZ) -> None:

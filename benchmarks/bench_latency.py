@@ -30,9 +30,6 @@ alone costs ~1 ms of the client's time). ``--receive message``: after that conve
 import argparse
 import gc
 import json
-import os
-import platform
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -42,6 +39,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 
 from lhdyn_ros import resources, state
+from lhdyn_ros.tools import results
 from lhdyn_ros.tools.replay import Received, ReplayClient, accuracy, latency_summary, launch, load_flights, stop
 
 REPO = Path(__file__).resolve().parents[1]
@@ -212,9 +210,7 @@ def measure(args, model: str, chosen: list, total: float) -> dict:
 
 def append_markdown(path: str, rows: list, flights: int) -> None:
     """The runs as table rows under the command line, machine and load."""
-    cmd = " ".join(["bench_latency.py", *(shlex.quote(a) for a in _args_for_doc())])
-    lines = [f"`{cmd}`: {platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at "
-             f"the end, {flights} flights", "",
+    lines = [results.header(f"{flights} flights"), "",
              "| run | echo p99 | forecast p50 | forecast p99 | compute p99 | back p99 | bound 2·echo p99 + compute "
              "p99 | bar | odometry without forecast beyond the history fill |", "|---|---|---|---|---|---|---|---|---|"]
     for i, r in enumerate(rows, 1):
@@ -224,18 +220,7 @@ def append_markdown(path: str, rows: list, flights: int) -> None:
                      f"{r['compute_ms_p99']:.2f} ms | {back:.2f} ms | {r['bound_ms']:.2f} ms | "
                      f"{'PASS' if f['p99_ms'] <= r['bound_ms'] else 'FAIL'} | "
                      f"{r['latency']['odometry_without_forecast'] - r['fill']} |")
-    with open(path, "a") as fh:
-        fh.write("\n" + "\n".join(lines) + "\n")
-
-
-def _args_for_doc() -> list:
-    """This run's arguments without ``--markdown FILE``."""
-    out, argv = [], sys.argv[1:]
-    for i, a in enumerate(argv):
-        if a == "--markdown" or (i and argv[i - 1] == "--markdown") or a.startswith("--markdown="):
-            continue
-        out.append(a)
-    return out
+    results.append(path, lines)
 
 
 if __name__ == "__main__":
