@@ -97,6 +97,33 @@ class MotorInput:
         return self.curved(self.linear(u))
 
 
+    def from_rows(self, u) -> np.ndarray:
+        """The inverse of :meth:`to_rows`: a row's ``u`` back to the recorded units (a planner's command at
+        the edge). Commands: ``sqrt(f(c)) = u / COMMAND_SCALE`` solved for ``c`` in 0…1 (rows outside the
+        range are clipped into it first), then to ``normalized`` / ``normalized_signed`` / ``pwm_us``."""
+        u = np.asarray(u, dtype=np.float64)
+        if self.units == "rad_s":
+            return u
+        if self.units == "rpm":
+            return u / state.RPM_TO_RAD_S
+        s2 = np.clip(u / COMMAND_SCALE, 0.0, 1.0) ** 2  # f(c) = (1 - m) c + m c² = s²
+        m = 0.0 if self.curve is None else float(self.curve)
+        if m < 1e-9:
+            c = s2
+        else:
+            c = (np.sqrt((1.0 - m) ** 2 + 4.0 * m * s2) - (1.0 - m)) / (2.0 * m)
+        if self.units == "normalized":
+            return c
+        if self.units == "normalized_signed":
+            return 2.0 * c - 1.0
+        return self.pwm_min + c * (self.pwm_max - self.pwm_min)
+
+    def row_limits(self, speed_limits: tuple) -> tuple:
+        """``(lowest, highest)`` row ``u``: ``speed_limits`` (rad/s, the vehicle's rotors) for speeds; for
+        commands 0 and ``COMMAND_SCALE`` (commands 0 and 1)."""
+        return (0.0, COMMAND_SCALE) if self.is_command else (float(speed_limits[0]), float(speed_limits[1]))
+
+
 def outside_range(mi: MotorInput, u) -> int:
     """How many samples hold a command outside 0…1 (they are clipped)."""
     if not mi.is_command:

@@ -21,7 +21,10 @@ And a benchmark bound, not a model to fly with: :func:`oracle`, the simulator's 
 (:mod:`lhdyn_ros.planning.oracle`).
 
 Motor limits ``u_min``/``u_max`` are the vehicle's (RotorPy's ``rotor_speed_min/max``); ``u_hover`` is the
-speed at which the model's own prior thrust balances its gravity, equal on the four rotors.
+speed at which the model's own prior thrust balances its gravity, equal on the four rotors. A checkpoint
+trained on motor *commands* (its ``motors`` record, :class:`lhdyn_ros.data.motors.MotorInput`) has rows of
+thrust-equivalent speeds instead: its limits are those of commands 0 and 1, and
+``EngineDynamics.motors.from_rows`` turns a planned control back into the command units at the edge.
 """
 from __future__ import annotations
 
@@ -33,6 +36,7 @@ import numpy as np
 import torch
 
 from .. import state
+from ..data.motors import MotorInput
 
 
 class Dynamics(Protocol):
@@ -60,7 +64,9 @@ class EngineDynamics:
         self.engine = ForecastEngine(self.model, info or {}, mode="fast")
         self.dt = float(self.engine.dt)
         self.history = int(self.engine.history)
-        lo, hi = motor_limits(vehicle)
+        # the rows' motor units (the checkpoint's record): rad/s, or a command's thrust-equivalent speed
+        self.motors = MotorInput.from_dict(((info or {}).get("preprocessing") or {}).get("motors"))
+        lo, hi = self.motors.row_limits(motor_limits(vehicle))
         self.u_min, self.u_max = np.full(4, lo), np.full(4, hi)
         self.u_hover = np.full(4, hover_speed(model))
         self.calls = 0
@@ -105,7 +111,8 @@ def nominal(vehicle: str = "hummingbird", model_path=None) -> EngineDynamics:
     bare = build_model(cfg)
     bare.load_state_dict(model.state_dict(), strict=False)
     bare.set_physics_prior(nominal_prior(vehicle, cfg.dt))
-    return EngineDynamics("nominal", without_network(bare), info, vehicle)
+    speeds = {**info, "preprocessing": {**(info.get("preprocessing") or {}), "motors": {"units": "rad_s"}}}
+    return EngineDynamics("nominal", without_network(bare), speeds, vehicle)  # the vehicle's rotors: rad/s
 
 
 def oracle(vehicle: str = "hummingbird", wind_known: bool = False, lead: float | None = None):
