@@ -1,7 +1,7 @@
 """A 50 Hz log: train at its rate, or resample it to 100 Hz? Both measured on the same flights.
 
     python benchmarks/rates.py --work DIR [--minutes 6] [--flight-seconds 30] [--seed 11] [--jobs 1] \
-        [--iterations 300] [--markdown docs/results/rates.md]
+        [--iterations 300] [--repeats 1] [--markdown docs/results/rates.md]
 
 Every step is skipped when its output exists, so a killed run resumes (a killed training run with
 ``lhdyn train --resume``):
@@ -12,13 +12,14 @@ Every step is skipped when its output exists, so a killed run resumes (a killed 
    bytes, stamps and receive times as recorded (:func:`decimate_bag`). No simulate manifest beside them, so
    the splits are ``bag2dataset``'s rule for one's own recordings: whole recordings, about 70/15/15.
 3. ``DIR/ds50``, ``DIR/ds100``: ``lhdyn bag2dataset --rate 50`` (every row a recorded sample) and ``--rate
-   100`` (the grid is phase-locked to the first odometry stamp: even rows are the recorded samples, odd rows
-   interpolated between them).
+   100`` (the grid is phase-locked to the first odometry stamp: every other row is a recorded sample, the
+   rows between are interpolated).
 4. ``DIR/runs``: (a) ``50hz``: from scratch at 50 Hz (model dt 0.02 s); (b) ``100hz``: from scratch at 100 Hz;
    (c) ``100hz-bundled``: fine-tuned from the bundled 100 Hz model (``--init bundled`` refuses another step).
-   All with the bundled model's options (:data:`RECIPE`), the same ``--iterations`` and batch (512 windows
-   of H + U = 30 rows each: the same number of windows and the same compute per iteration; a 50 Hz window
-   spans twice the time), one torch thread, at idle priority (``nice -n 15 chrt -i 0``).
+   ``--repeats N``: (a) and (b) also with training seeds 1 .. N - 1. All with the bundled model's options
+   (:data:`RECIPE`), the same ``--iterations`` and batch (512 windows of H + U = 30 rows each: the same number
+   of windows and the same compute per iteration; a 50 Hz window spans twice the time), one torch thread, at
+   idle priority (``nice -n 15 chrt -i 0``).
 5. Evaluation on the test flights over the same time, 0.6 s: 30 steps at 50 Hz, 60 at 100 Hz, from the same
    forecast origins (every recorded sample where a 20-row history fits at both rates: the last history row is
    a recorded sample at both). Scored against the recorded 50 Hz samples only: a 100 Hz forecast's steps 2,
@@ -46,10 +47,19 @@ REPO = Path(__file__).resolve().parents[1]
 #: the bundled model's options (docs/training.md, "The bundled model"); H 20 and U 10 are the defaults
 RECIPE = ("--attitude-frame", "body", "--velocity-frame", "body", "--detach-attitude", "--out-lr-scale", "0.03",
           "--prior", "physics", "--observer", "--rate-prior", "midpoint", "--loss", "log")
-#: run name -> (dataset, extra options)
-RUNS = {"50hz": ("ds50", ()), "100hz": ("ds100", ()), "100hz-bundled": ("ds100", ("--init", "bundled"))}
-LABELS = {"50hz": "(a) 50 Hz, from scratch", "100hz": "(b) 100 Hz, from scratch",
-          "100hz-bundled": "(c) 100 Hz, fine-tuned from the bundled model", "bundled": "bundled model, not tuned"}
+BUNDLED_LABEL = "bundled model, not tuned"
+
+
+def runs(repeats: int) -> dict:
+    """Run name -> (dataset, rate, label, extra ``lhdyn train`` options): (a) and (b) with training seeds 0 ..
+    ``repeats - 1`` (seed 0 unnamed), then (c)."""
+    out = {}
+    for seed in range(repeats):
+        tag, opt = ("", ()) if seed == 0 else (f"-seed{seed}", ("--seed", seed))
+        out[f"50hz{tag}"] = ("ds50", 50, f"(a) 50 Hz, from scratch{f', seed {seed}' if seed else ''}", opt)
+        out[f"100hz{tag}"] = ("ds100", 100, f"(b) 100 Hz, from scratch{f', seed {seed}' if seed else ''}", opt)
+    out["100hz-bundled"] = ("ds100", 100, "(c) 100 Hz, fine-tuned from the bundled model", ("--init", "bundled"))
+    return out
 HORIZON_S = 0.6
 HISTORY = 20  # rows, every model here and the observer baseline
 DECIMATE = 4  # 200 Hz -> 50 Hz
@@ -109,10 +119,10 @@ def prepare(work: Path, minutes: float, seconds: float, seed: int, jobs: int) ->
             lhdyn("bag2dataset", *bags, "-o", work / f"ds{rate}", "--rate", rate, "--quiet")
 
 
-def train_all(work: Path, iterations: int) -> dict:
+def train_all(work: Path, iterations: int, repeats: int) -> dict:
     """Step 4: each run trained (or resumed) until it has ``iterations`` steps; returns its history.json."""
     out = {}
-    for name, (ds, extra) in RUNS.items():
+    for name, (ds, _, _, extra) in runs(repeats).items():
         run = work / "runs" / name
         hist = run / "history.json"
         done = hist.is_file() and json.loads(hist.read_text()).get("steps", 0) >= iterations
@@ -147,7 +157,7 @@ def aligned_windows(f50, f100, horizon50: int, history: int = HISTORY):
     return r50[i50], r100[i100]
 
 
-def evaluate(work: Path) -> dict:
+def evaluate(work: Path, repeats: int) -> dict:
     """Step 5: every candidate on the aligned test windows; metrics per flight and pooled."""
     import torch
 
@@ -158,14 +168,13 @@ def evaluate(work: Path) -> dict:
     torch.set_num_threads(1)
     ds50, ds100 = Dataset.open(work / "ds50"), Dataset.open(work / "ds100")
     h50 = int(round(HORIZON_S * ds50.rate_hz))
-    groups = {  # rate -> candidates (learned models, then nominal physics, physics + observer)
-        50: ev.load_candidates([work / "runs" / "50hz" / "model.pt"], [LABELS["50hz"]], ["coupled"],
-                               ("physics", "observer"), ds50),
-        100: ev.load_candidates([work / "runs" / n / "model.pt" for n in ("100hz", "100hz-bundled")]
-                                + [resources.bundled_model()],
-                                [LABELS["100hz"], LABELS["100hz-bundled"], LABELS["bundled"]], ["coupled"],
-                                ("physics", "observer"), ds100),
-    }
+    groups = {}  # rate -> candidates (learned models, then nominal physics, physics + observer)
+    for rate, ds in ((50, ds50), (100, ds100)):
+        mine = [(work / "runs" / n / "model.pt", label) for n, (_, r, label, _) in runs(repeats).items() if r == rate]
+        if rate == 100:
+            mine.append((resources.bundled_model(), BUNDLED_LABEL))
+        groups[rate] = ev.load_candidates([m for m, _ in mine], [lb for _, lb in mine], ["coupled"],
+                                          ("physics", "observer"), ds)
     rows = []  # (label, rate, scored on, learned?)
     for rate, cands in groups.items():
         for c in cands:
@@ -200,7 +209,7 @@ def evaluate(work: Path) -> dict:
         per_flight.append({"flight": f50.name, "mean_speed": f50.summary()["mean_speed"],
                            "windows": len(w50), "results": {" | ".join(map(str, k)): _short(v)
                                                             for k, v in res.items()}})
-    cpu_ratio = cpu[LABELS["100hz"]] / max(cpu[LABELS["50hz"]], 1e-9)
+    cpu_ratio = cpu[runs(1)["100hz"][2]] / max(cpu[runs(1)["50hz"][2]], 1e-9)
     return {
         "horizon_s": HORIZON_S, "history": HISTORY, "steps": {"50": h50, "100": 2 * h50},
         "datasets": {r: _describe(d) for r, d in (("50", ds50), ("100", ds100))},
@@ -234,8 +243,11 @@ def markdown(res: dict, histories: dict, iterations: int) -> str:
         f"`bag2dataset`'s rule). Every model: the bundled model's options (compact decoupled TCN, H 20, U 10, "
         f"physics prior, observer, log loss), {iterations} iterations of {batch} windows, one torch thread. "
         f"Windows in the train split: {d50['train']['windows_h20_u10']} at 50 Hz (0.6 s each), "
-        f"{d100['train']['windows_h20_u10']} at 100 Hz (0.3 s each); each run saw "
-        f"{iterations * batch} windows. Coupled forecasts over {res['horizon_s']} s ({res['steps']['50']} steps "
+        f"{d100['train']['windows_h20_u10']} at 100 Hz (0.3 s each); each run saw {iterations * batch} "
+        f"windows ({iterations * batch / d50['train']['windows_h20_u10']:.1f} passes over the 50 Hz ones, "
+        f"{iterations * batch / d100['train']['windows_h20_u10']:.1f} over the 100 Hz ones) at the same compute "
+        f"per iteration (30 rows per window at both rates). Coupled forecasts over {res['horizon_s']} s "
+        f"({res['steps']['50']} steps "
         f"at 50 Hz, {res['steps']['100']} at 100 Hz) from the same {res['rows'][0]['windows']} origins on the "
         "test flights, scored against the recorded 50 Hz samples (a 100 Hz forecast's even steps); `all 60 "
         "grid rows` also scores its odd steps, against interpolated rows. δv [m²/s²], δω [rad²/s²], δq [rad], "
@@ -276,11 +288,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--jobs", type=int, default=1, help="simulation processes")
     ap.add_argument("--iterations", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=1, help="training seeds of the from-scratch runs (a), (b)")
     ap.add_argument("--markdown", type=Path)
     a = ap.parse_args(argv)
     prepare(a.work, a.minutes, a.flight_seconds, a.seed, a.jobs)
-    histories = train_all(a.work, a.iterations)
-    res = evaluate(a.work)
+    histories = train_all(a.work, a.iterations, a.repeats)
+    res = evaluate(a.work, a.repeats)
     res["iterations"] = a.iterations
     res["train_seconds"] = {n: h.get("seconds") for n, h in histories.items()}
     from lhdyn_ros import files
