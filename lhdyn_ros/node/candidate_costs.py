@@ -13,6 +13,19 @@ reference time ``t - t_first`` (the first pose's stamp, on the same clock), so f
 the reference at the stamp ``t + (j+1)·dt``. A request whose t is outside ``[t_first, t_last]`` is refused;
 past ``t_last`` the horizon sees the last pose held (zero velocity).
 
+A planner's request may say more in the label of its step dim (:func:`step_label`, :func:`request_spec`):
+``step;t=<s>;queued=<n>;cost=<w,...>``, each item optional:
+
+- ``t``: the odometry stamp (s, Python's float text, exact) its history ends at, instead of the newest: the
+  ring's window at that stamp (refused, ``costs_not_in_history``, when the ring does not hold it);
+- ``queued`` = n > 0: the first n steps of every candidate are the rotor speeds at t, t + dt, ...,
+  t + (n-1)·dt (the commands already sent, identical in every candidate, else refused): the history is rolled
+  forward n - 1 steps under them (:func:`lhdyn_ros.planning.delay.predict_history`, planner_node's latency
+  compensation) to the window ending at t' = t + (n-1)·dt, and the candidates are the remaining T steps from
+  t'; costs and states are theirs, from t' (reference time ``t' - t_first``);
+- ``cost``: the values of the cost fields (:data:`~.parameters.COST_FIELDS`, in that order) for this request
+  instead of the ``cost_`` parameters, so a planner's costs are its own ``mpc_`` weights.
+
 Answer (:func:`answer_bytes`): a ``Float32MultiArray`` with one dim ``[(label, K + 1 + 13·T)]`` (the request's
 first-dim label echoed), data = the K costs (dimensionless, the planner's weighted sum of squares), then
 the best candidate's index k (exact as a float32 for K < 2**24), then its T x 13 states row-major
@@ -25,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import state
-from . import convert
+from . import convert, parameters
 from .forecaster import CandidateRequest, Skip, candidate_budget
 
 #: candidate-steps per cost evaluation (one rollout and its residuals): bounds the float64 temporaries
@@ -46,13 +59,27 @@ class CostReference:
 
 
 @dataclass(frozen=True)
+class RequestSpec:
+    """What a request's step label says (module doc): the history's end ``t`` (s; None: the newest odometry),
+    the ``queued`` step count and the cost fields' values ``cost`` (None: the node's ``cost_`` parameters)."""
+
+    t: float | None = None
+    queued: int = 0
+    cost: tuple | None = None
+
+
+@dataclass(frozen=True)
 class CostRequest:
     """A checked cost request: the :class:`~.forecaster.CandidateRequest`, the reference it is measured
-    against and its reference time ``t`` (s since the reference's first pose)."""
+    against and its reference time ``t`` (s since the reference's first pose, from t'), the ``queued`` step
+    count of its controls (0: none) and the :class:`~lhdyn_ros.planning.mpc.PlannerConfig` ``cfg`` it names
+    (None: the node's)."""
 
     request: CandidateRequest
     reference: CostReference
     t: float
+    queued: int = 0
+    cfg: object = None
 
     @property
     def label(self) -> str:
@@ -87,17 +114,96 @@ def cost_bytes(k: int, steps: int) -> int:
     return k * steps * (5 * 16 + 2 * 32) + chunk * COST_CHUNK_BYTES + 4 * (k + 1 + state.STATE_DIM * steps)
 
 
-def cost_request(req: CandidateRequest | Skip, ref: CostReference | None, topic: str) -> CostRequest | Skip:
+def step_label(t: float | None = None, queued: int = 0, cfg=None) -> str:
+    """The step dim's label of a request that names its history's end ``t`` (s), its ``queued`` steps and the
+    cost fields of ``cfg`` (a :class:`~lhdyn_ros.planning.mpc.PlannerConfig`); read by :func:`request_spec`."""
+    items = ["step"]
+    if t is not None:
+        items.append(f"t={float(t)!r}")
+    if queued:
+        items.append(f"queued={int(queued)}")
+    if cfg is not None:
+        items.append("cost=" + ",".join(repr(float(getattr(cfg, f))) for f in parameters.COST_FIELDS))
+    return ";".join(items)
+
+
+def request_spec(label: str) -> RequestSpec:
+    """A step dim label (:func:`step_label`; one without ``;``: nothing said) read; :class:`~.convert.BadInput`
+    naming the item otherwise."""
+    items = label.split(";")[1:]
+    t, queued, cost = None, 0, None
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in ("t", "queued", "cost"):
+            raise convert.BadInput(f"step label item {item!r} is not t=, queued= or cost=")
+        try:
+            if key == "t":
+                t = float(value)
+                ok = bool(np.isfinite(t))
+            elif key == "queued":
+                queued = int(value)
+                ok = 0 <= queued <= 10_000
+            else:
+                cost = tuple(float(v) for v in value.split(","))
+                ok = len(cost) == len(parameters.COST_FIELDS) and bool(np.all(np.isfinite(cost)))
+        except ValueError:
+            ok = False
+        if not ok:
+            raise convert.BadInput(f"step label item {item!r} is not valid (t=<s>, queued=<n>, "
+                                   f"cost=<{len(parameters.COST_FIELDS)} values>)")
+        for f, v in zip(parameters.COST_FIELDS, cost if key == "cost" else ()):
+            lo = parameters.BY_NAME[parameters.COST_PREFIX + f].range[0]
+            if v < lo:
+                raise convert.BadInput(f"step label item cost: {f} {v!r} is below its minimum {lo!r}")
+    return RequestSpec(t, queued, cost)
+
+
+def request_in(fc, raw, now: float, ref: CostReference | None, topic: str) -> CostRequest | Skip:
+    """A serialized cost request checked (layout and values by :meth:`~.forecaster.Forecaster.candidate_request`
+    with ``need`` = :func:`cost_bytes`, its step label by :func:`request_spec`) with its history and against
+    the reference ``ref`` (None: none received on ``topic`` yet)."""
+    try:
+        msg = convert.RawMultiArray(raw) if isinstance(raw, (bytes, bytearray, memoryview)) else raw
+        dims = msg.layout.dim
+        spec = request_spec(dims[1].label if len(dims) == 3 else "")
+    except convert.BadInput as exc:
+        return Skip("candidates_bad", f"dropped cost request: {exc}")
+    if spec.t is not None:
+        ring, H, dt = fc.ring, fc.history, fc.dt
+        oldest = float(ring.t[(ring.head - ring.count) % ring.capacity]) if ring.count else None
+        if oldest is None or spec.t > ring.newest_t + 1e-6 or spec.t - (H - 1) * dt < oldest - 1e-6:
+            held = "nothing" if oldest is None else f"{oldest:.3f} .. {ring.newest_t:.3f} s"
+            return Skip("costs_not_in_history", f"dropped cost request {dims[0].label}: its history ends at "
+                        f"odometry stamp {spec.t:.3f} s, not in this node's history ({held})")
+    return cost_request(fc.candidate_request(msg, now, need=cost_bytes, t_end=spec.t), ref, topic, spec, fc.dt)
+
+
+def cost_request(req: CandidateRequest | Skip, ref: CostReference | None, topic: str,
+                 spec: RequestSpec = RequestSpec(), dt: float = state.DT) -> CostRequest | Skip:
     """A request checked by :meth:`~.forecaster.Forecaster.candidate_request` (with ``need`` =
-    :func:`cost_bytes`) checked against the reference ``ref`` (None: none received on ``topic`` yet)."""
+    :func:`cost_bytes`) checked against the reference ``ref`` (None: none received on ``topic`` yet) and its
+    step label's ``spec``; ``dt`` the model's step (s)."""
     if isinstance(req, Skip):
         return req
+    n = spec.queued
+    if n:
+        if n >= req.controls.shape[1]:
+            return Skip("candidates_bad", f"dropped cost request {req.label}: {n} queued steps leave none of its "
+                        f"{req.controls.shape[1]} steps to the candidates")
+        if not np.array_equal(req.controls[:, :n], np.broadcast_to(req.controls[:1, :n], req.controls[:, :n].shape)):
+            return Skip("candidates_bad", f"dropped cost request {req.label}: its {n} queued steps differ between "
+                        "candidates")
     if ref is None:
         return Skip("costs_no_reference", f"dropped cost request {req.label}: no reference received yet on {topic}")
-    if not ref.t_first <= req.t <= ref.t_last:
-        return Skip("costs_outside_reference", f"dropped cost request {req.label}: its odometry time {req.t:.3f} s "
+    t = req.t + (n - 1) * dt if n else req.t  # t', as planner_node's t + k·dt
+    if not ref.t_first <= t <= ref.t_last:
+        return Skip("costs_outside_reference", f"dropped cost request {req.label}: its odometry time {t:.3f} s "
                     f"is outside the reference's {ref.t_first:.3f} .. {ref.t_last:.3f} s (stamps on {topic})")
-    return CostRequest(req, ref, req.t - ref.t_first)
+    cfg = None
+    if spec.cost is not None:
+        from ..planning.mpc import PlannerConfig
+        cfg = PlannerConfig(**dict(zip(parameters.COST_FIELDS, spec.cost)))
+    return CostRequest(req, ref, t - ref.t_first, n, cfg)
 
 
 class _Rollout:
@@ -123,6 +229,7 @@ def compute_costs(fc, req: CostRequest, cfg, u_hover) -> CandidateCosts | Skip:
     """The costs of a checked request in chunks of :data:`COST_CHUNK_STEPS` candidate-steps, with ``cfg``
     (a :class:`~lhdyn_ros.planning.mpc.PlannerConfig`) and the hover speeds ``u_hover`` (4,); a cost that is
     not finite (a forecast that is not, from finite inputs) refuses the request (``forecast_nonfinite``)."""
+    from ..planning.delay import predict_history
     from ..planning.mpc import evaluate_action_sequences
 
     controls, rows = req.request.controls, req.request.rows
@@ -130,6 +237,13 @@ def compute_costs(fc, req: CostRequest, cfg, u_hover) -> CandidateCosts | Skip:
     engine = fc.candidate_engine
     engine.max_buffer_bytes = candidate_budget(fc.p) - cost_bytes(k, steps)
     dyn = _Rollout(engine, u_hover)
+    cfg = req.cfg if req.cfg is not None else cfg
+    if req.queued:  # the history rolled forward over the queued steps; the candidates from t'
+        rows = predict_history(dyn.rollout, rows, controls[0, :req.queued])
+        if not np.all(np.isfinite(rows)):
+            return fc._model_fault(f"the queued steps' forecast of {req.label}")
+        controls = controls[:, req.queued:]
+        steps = controls.shape[1]
     chunk = max(1, COST_CHUNK_STEPS // steps)
     costs = np.empty(k)
     best, best_states = -1, None
@@ -154,7 +268,8 @@ def answer_bytes(r: CandidateCosts) -> bytes:
 
 def answer_in(msg, k: int, steps: int) -> tuple:
     """A planner's side: ``(costs (K,), best index, states (T, 13), label)`` of an answer message (a message
-    object or its bytes) to a request of ``k`` x ``steps``; :class:`~.convert.BadInput` if it is not one."""
+    object or its bytes) to a request of ``k`` x ``steps`` (the candidates' steps, the queued ones not
+    counted); :class:`~.convert.BadInput` if it is not one."""
     msg = convert.RawMultiArray(msg) if isinstance(msg, (bytes, bytearray, memoryview)) else msg
     data = np.asarray(msg.data, dtype=np.float32)
     n = k + 1 + state.STATE_DIM * steps

@@ -224,10 +224,10 @@ class CandidateNode(Node):
         """A cost request checked with its history (the inputs waiting until now) and the reference, handed to
         the batch thread, or refused."""
         self.take_inputs()
-        req = self.fc.candidate_request(raw, time.monotonic(), need=candidate_costs.cost_bytes)
+        req = candidate_costs.request_in(self.fc, raw, time.monotonic(), self.cost_reference,
+                                         self.p["candidate_reference_topic"])
         raw = None
         self.health.count("cost_requests")
-        req = candidate_costs.cost_request(req, self.cost_reference, self.p["candidate_reference_topic"])
         if isinstance(req, Skip):
             return self.report(req)
         self._enqueue(req)

@@ -21,6 +21,11 @@ good plan's odometry -> plan-ready delay and, once the odometry of its time base
 arrived, the position error of the predicted start against it (and of the uncompensated start) are kept
 for :meth:`Controller.delay_stats`.
 
+With ``forecast_source`` candidates the planner's MPPI takes its costs from ``remote`` (planner_node's round
+trip to candidate_node), told the odometry stamp t and the queued controls of each plan first (``begin``), so
+that candidate_node makes the same start; a :class:`~lhdyn_ros.planning.mpc.CostsUnavailable` (no answer in
+time) is a ``plan_timeout``.
+
 A plan is good when :class:`~lhdyn_ros.planning.mpc.PlanResult` says ok, its controls are finite and within
 the motor limits, and it took at most ``plan_timeout_s``. Each plan not made or not good is a :class:`Skip`
 (the cause key is the ``count.`` key on /diagnostics): ``no_odom``, ``odom_stale``, ``not_ready``,
@@ -32,6 +37,7 @@ the odometry's clock (:meth:`Controller.odometry_time`).
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -39,6 +45,7 @@ import numpy as np
 
 from .. import state
 from ..planning import delay
+from ..planning.mpc import CostsUnavailable
 from . import convert
 from .forecaster import Forecaster, Skip
 from .history import NotReady
@@ -109,9 +116,10 @@ class Controller:
     :class:`lhdyn_ros.planning.dynamics.Dynamics`; ``planner``: a :class:`lhdyn_ros.planning.mpc.Planner`
     over it with the :class:`~lhdyn_ros.planning.mpc.PlannerConfig` ``cfg``."""
 
-    def __init__(self, p: dict, dynamics, planner, cfg):
+    def __init__(self, p: dict, dynamics, planner, cfg, remote=None):
         self.p = p
         self.dynamics, self.planner = dynamics, planner
+        self.remote = remote         # the planner's costs object of forecast_source candidates (its begin(t, queued))
         steps = int(cfg.horizon)
         # the forecaster reads "horizon" only to keep stamps within builtin_interfaces/Time
         self.inputs = Forecaster(dict(p, horizon=steps, frame_id="", model_path=p.get("model_path", ""),
@@ -230,16 +238,26 @@ class Controller:
             return Skip(rows.key, rows.text.replace("no forecast", "no plan"), rows.error)
         self._check_start()
         k = delay.steps_ahead(self.expected_delay(now), self.dt, self.max_delay_steps)
-        start = rows
+        start, queued = rows, None
         if k > 0:  # the rotor speeds over the delay: the commands already sent (they act command_lead_s later)
             queued = delay.queued_controls(self.plan, t + self.dt * np.arange(k + 1), self.dt,
                                            float(self.p["plan_hold_s"]) + self.lead, self.u_hover)
             start = delay.predict_history(self.dynamics.rollout, rows, queued)
             if not np.all(np.isfinite(start)):  # the planner would refuse it: plan from the measured state
                 self.delay_nonfinite += 1
-                k, start = 0, rows
+                k, start, queued = 0, rows, None
         t_base = t + k * self.dt
-        res = self.planner.plan(start, t_base - self.ref_origin, self.reference)
+        if self.remote is not None:  # candidate_node makes the same start: the window at t, then the queued steps
+            self.remote.begin(t, queued)
+        t0 = time.perf_counter()
+        try:
+            res = self.planner.plan(start, t_base - self.ref_origin, self.reference)
+        except CostsUnavailable as exc:  # no costs answer within the budget: as a plan that took too long
+            ms = 1e3 * (time.perf_counter() - t0)
+            self.plan_s.append(max(0.0, (clock() if clock is not None else now + 1e-3 * ms) - now))
+            self.plan_ms.append(ms)
+            self.plans_timed += 1
+            return Skip("plan_timeout", f"plan discarded: {exc}")
         done = clock() if clock is not None else now + 1e-3 * float(res.ms)
         self.plan_s.append(max(0.0, done - now))
         self.plan_ms.append(float(res.ms))

@@ -388,9 +388,11 @@ class Forecaster:
                         f"copies) alone, over candidate_memory_mb {self.p['candidate_memory_mb']} MiB")
         return k, steps
 
-    def candidate_request(self, msg, now: float, need=candidate_bytes) -> CandidateRequest | Skip:
+    def candidate_request(self, msg, now: float, need=candidate_bytes, t_end: float | None = None
+                          ) -> CandidateRequest | Skip:
         """A ``~/candidates`` message checked (layout, values; ``need``: as :meth:`candidate_layout`) with the
-        history it starts from: the newest odometry's, now. ``msg``: a message object or its serialized bytes,
+        history it starts from: the newest odometry's, now (``t_end``: the window ending at that odometry
+        time instead, s). ``msg``: a message object or its serialized bytes,
         read in place (:class:`~.convert.RawMultiArray`; rclpy's conversion of a large message holds the GIL
         for ~10 ms)."""
         try:
@@ -405,7 +407,7 @@ class Forecaster:
                                              max_lead=int(self.p["max_candidates"]))
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
-        t = self.ring.newest_t
+        t = self.ring.newest_t if t_end is None else t_end
         rows = self.history_rows(t, now)
         if isinstance(rows, Skip):
             return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)

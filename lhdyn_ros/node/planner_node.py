@@ -25,11 +25,14 @@ first). With ``use_sim_time`` every time it keeps (arrivals, staleness, timers) 
 """
 from __future__ import annotations
 
+import math
+import os
 import sys
 import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -37,7 +40,8 @@ from std_msgs.msg import Float32MultiArray
 
 from .. import state
 from ..errors import LhdynError
-from . import convert, parameters, planner_parameters, spin
+from ..planning.mpc import CostsUnavailable
+from . import candidate_costs, convert, parameters, planner_parameters, spin
 from .controller import Controller
 from .forecaster import Skip
 from .health import ERROR, Health
@@ -66,6 +70,118 @@ def command_lead(p: dict) -> float:
     return float(vehicle_params(p["vehicle"], 0.0, np.random.default_rng(0))["tau_m"])
 
 
+class RemoteCosts:
+    """MPPI's cost function of ``forecast_source`` candidates: each call one request on
+    ``candidate_cost_requests_topic`` and its answer on ``candidate_costs_topic`` (candidate_node,
+    :mod:`.candidate_costs`), in place of :class:`~lhdyn_ros.planning.mpc.RolloutCosts`.
+
+    The request names what the in-process source would plan from, so that candidate_node makes the same start
+    and the same costs: the odometry stamp t its history ends at, the queued rotor speeds over the delay (the
+    first steps of every candidate, :meth:`begin`) and the planner's cost weights (its ``mpc_`` values); its
+    first-dim label ``<node>#<n>`` matches the answer. The reference goes to ``candidate_reference_topic``
+    (:meth:`set_reference`). The answers are taken by a node of its own spun in a thread of its own, so a
+    plan waits on an event, at most until ``plan_timeout_s`` after :meth:`begin`; no answer by then (no
+    candidate_node, a refused request, a slow one): :class:`~lhdyn_ros.planning.mpc.CostsUnavailable`."""
+
+    def __init__(self, node: Node, p: dict, cfg):
+        import threading
+
+        from rclpy.executors import SingleThreadedExecutor
+
+        from .candidate_node import reference_qos
+        self.cfg, self.timeout_s = cfg, float(p["plan_timeout_s"])
+        self.topic = node.resolve_topic_name(p["candidate_cost_requests_topic"])
+        self.answers_topic = node.resolve_topic_name(p["candidate_costs_topic"])
+        self.prefix = f"{node.get_fully_qualified_name()}:{os.getpid()}"
+        self._node = Node(f"_{node.get_name()}_costs", namespace=node.get_namespace(), context=node.context,
+                          use_global_arguments=False, start_parameter_services=False, enable_rosout=False)
+        self.pub = self._node.create_publisher(Float32MultiArray, self.topic, convert.qos(4))
+        self.pub_ref = self._node.create_publisher(Path, node.resolve_topic_name(p["candidate_reference_topic"]),
+                                                   reference_qos())
+        self._node.create_subscription(Float32MultiArray, self.answers_topic, self._on_answer, convert.qos(1),
+                                       raw=True)
+        self._lock, self._event = threading.Lock(), threading.Event()
+        self._waiting, self._answer, self.n = None, None, 0
+        self._t, self._queued, self._deadline = None, None, 0.0
+        self.executor = SingleThreadedExecutor(context=node.context)
+        self.executor.add_node(self._node)
+        self._thread = threading.Thread(target=self._spin, name="planner_costs", daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except Exception:  # the context shut down (Ctrl-C): the thread ends
+            pass
+
+    def _on_answer(self, raw: bytes) -> None:
+        try:
+            label = convert.RawMultiArray(raw).layout.dim[0].label
+        except (convert.BadInput, IndexError):
+            return
+        with self._lock:
+            if label == self._waiting:
+                self._answer = raw
+                self._event.set()
+
+    def set_reference(self, msg: Path) -> None:
+        """The reference the costs are measured against (transient local: a candidate_node started later gets
+        it)."""
+        self.pub_ref.publish(msg)
+
+    def begin(self, t: float, queued) -> None:
+        """A plan starts: its history ends at odometry stamp ``t`` (s) and ``queued`` (k + 1, 4) rad/s are the
+        rotor speeds over the delay (None: none); its answers are due within ``plan_timeout_s`` from now."""
+        self._t, self._queued = float(t), None if queued is None else np.asarray(queued, dtype=np.float32)
+        self._deadline = time.perf_counter() + self.timeout_s
+
+    def __call__(self, history_rows, controls, ref, u_prev):
+        if self.pub.get_subscription_count() == 0:
+            raise CostsUnavailable(f"no candidate_node subscribes to {self.topic}")
+        k, steps = controls.shape[:2]
+        data = np.asarray(controls, dtype=np.float32)
+        n = 0 if self._queued is None else len(self._queued)
+        if n:
+            data = np.concatenate([np.broadcast_to(self._queued, (k, n, 4)), data], axis=1)
+        self.n += 1
+        label = f"{self.prefix}#{self.n}"
+        head = convert.multiarray_header(data.shape, [label, candidate_costs.step_label(self._t, n, self.cfg), "motor"])
+        with self._lock:
+            self._waiting, self._answer = label, None
+            self._event.clear()
+        self.pub.publish(head + np.ascontiguousarray(data, dtype="<f4").tobytes())
+        if not self._event.wait(max(0.0, self._deadline - time.perf_counter())):
+            raise CostsUnavailable(f"no costs answer on {self.answers_topic} within plan_timeout_s "
+                                   f"{self.timeout_s} s")
+        with self._lock:
+            raw, self._waiting = self._answer, None
+        try:
+            c, best, states, _ = candidate_costs.answer_in(raw, k, steps)
+        except convert.BadInput as exc:
+            raise CostsUnavailable(f"{self.answers_topic}: {exc}") from None
+        return c.astype(np.float64), best, states.astype(np.float64)
+
+    def close(self) -> None:
+        self.executor.shutdown(1.0)
+        self._node.destroy_node()
+
+
+def reference_path(reference, origin_s: float) -> Path:
+    """A :class:`~lhdyn_ros.planning.reference.Reference` whose t = 0 is ``origin_s`` (s, the odometry's clock)
+    as a ``nav_msgs/msg/Path``: one pose per sample at its stamp, its position and yaw."""
+    msg = Path()
+    msg.header.frame_id = "world"
+    origin_ns = int(round(origin_s * 1e9))
+    for t, p, yaw in zip(reference.t, reference.p, reference.yaw):
+        ps = PoseStamped()
+        ps.header.stamp = convert.ns_to_stamp(origin_ns + int(round(float(t) * 1e9)))
+        ps.header.frame_id = "world"
+        ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = (float(x) for x in p)
+        ps.pose.orientation.w, ps.pose.orientation.z = math.cos(yaw / 2), math.sin(yaw / 2)
+        msg.poses.append(ps)
+    return msg
+
+
 def warm_up(planner, dyn, n: int = 3) -> None:
     """A few plans from a hover at the origin, so the first real plan is not the slow one; then reset."""
     from ..planning.reference import Reference
@@ -92,10 +208,18 @@ class PlannerNode(Node):
         torch.set_num_threads(int(p["torch_threads"]))
         self.health = Health(self.get_logger(), "lhdyn_ros: planner_node", p["warn_throttle_s"])
         self.cfg = planner_parameters.planner_config(p)
+        planner_parameters.check_source(p)
         self.dynamics = dyn = build_dynamics(p)
-        planner = Planner(dyn, self.cfg)
-        warm_up(planner, dyn)
-        self.ctl = Controller(dict(p, command_lead_s=command_lead(p)), dyn, planner, self.cfg)
+        self.remote = None
+        if p["forecast_source"] == "candidates":  # MPPI's costs from candidate_node; the dynamics for the delay
+            warm_up(Planner(dyn, self.cfg), dyn)
+            self.remote = RemoteCosts(self, p, self.cfg)
+            planner = Planner(dyn, self.cfg, costs=self.remote)
+        else:
+            planner = Planner(dyn, self.cfg)
+            warm_up(planner, dyn)
+        self._reference_sent = False
+        self.ctl = Controller(dict(p, command_lead_s=command_lead(p)), dyn, planner, self.cfg, self.remote)
         if not np.all(np.isfinite(self.ctl.u_hover)):
             raise LhdynError("the dynamics' hover motor speeds are not finite", f"controller {p['controller']}")
         if p["reference_file"]:
@@ -148,6 +272,22 @@ class PlannerNode(Node):
         self.report(r)
         if r is None:
             self.health.count("references")
+            if self.remote is not None:
+                self.remote.set_reference(msg)
+                self._reference_sent = True
+
+    def _send_file_reference(self) -> None:
+        """forecast_source candidates, a reference file: once its origin is known (the first odometry), the file
+        as a Path to candidate_node, and the planner on that same Path (velocities from the poses' differences,
+        as candidate_node reads them)."""
+        ctl = self.ctl
+        if self._reference_sent or ctl.reference is None or ctl.ref_origin is None:
+            return
+        msg = reference_path(ctl.reference, ctl.ref_origin)
+        self.report(ctl.reference_msg(msg))
+        ctl.ref_end = None  # a file reference: held at its end, as in process
+        self.remote.set_reference(msg)
+        self._reference_sent = True
 
     def _drain(self) -> None:
         """Messages already waiting into the history, so a plan starts from the newest: motor speeds and
@@ -158,6 +298,8 @@ class PlannerNode(Node):
     def on_tick(self) -> None:
         if self._tick % self.per_plan == 0 and self.ctl.inputs.odom_arrival is not None:
             self._drain()
+            if self.remote is not None:
+                self._send_file_reference()
             r = self.ctl.replan(self._now(), self.get_clock().now().nanoseconds * 1e-9, clock=self._now)
             if isinstance(r, Skip):
                 self.report(r)
@@ -197,7 +339,8 @@ class PlannerNode(Node):
         def causes(c):
             return {k: v for k, v in c.items()
                     if k not in ("odometry", "plans", "references") and not k.startswith("command.")}
-        return {"controller": self.p["controller"], "plan_ms_p50": pct(50), "plan_ms_p99": pct(99),
+        return {"controller": self.p["controller"], "forecast_source": self.p["forecast_source"],
+                "plan_ms_p50": pct(50), "plan_ms_p99": pct(99),
                 "plan_ms_max": float(ms.max()) if len(ms) else None, "plans": self.ctl.plans_timed,
                 "plans_good": counts.get("plans", 0), "commands": sources,
                 "fallback_commands": sources.get("held_plan", 0) + sources.get("hover", 0),
@@ -209,6 +352,8 @@ class PlannerNode(Node):
                 "delay": self.ctl.delay_stats(), "plan_ms": ms.round(3).tolist()}
 
     def destroy_node(self):
+        if self.remote is not None:
+            self.remote.close()
         if self.p.get("result_path"):
             from .. import files
             try:

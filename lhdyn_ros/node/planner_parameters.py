@@ -22,8 +22,11 @@ from .parameters import Param, config_records
 #: records shared with predictor_node, by name (the same default, description and range)
 SHARED = ("odom_topic", "motor_topic", "motor_type", "motor_units", "twist_frame", "motor_stale_s", "max_gap_s",
           "reset_backwards_s", "future_stamp_s", "ring_capacity", "qos_depth", "odom_qos_depth", "input_reliability",
-          "warn_throttle_s", "diagnostics_period_s", "torch_threads")
+          "warn_throttle_s", "diagnostics_period_s", "torch_threads", "candidate_cost_requests_topic",
+          "candidate_costs_topic", "candidate_reference_topic")
 CONTROLLERS = ("learned", "physics", "nominal")
+#: where MPPI's costs come from: this process's rollout of the dynamics, or candidate_node's costs answers
+FORECAST_SOURCES = ("in_process", "candidates")
 #: prefix of the parameters made from PlannerConfig's fields
 MPC_PREFIX = "mpc_"
 
@@ -33,6 +36,11 @@ OWN = (
     Param("controller", "learned", "the planner's dynamics: learned (the checkpoint's network, through the "
           "engine), physics (the checkpoint's fitted physics prior and its disturbance observer) or nominal "
           "(the vehicle's rigid-body parameters)", CONTROLLERS),
+    Param("forecast_source", FORECAST_SOURCES[0], "where MPPI's candidate costs come from: in_process (the "
+          "controller's dynamics in this process) or candidates (a round trip to candidate_node: a cost request on "
+          "candidate_cost_requests_topic, the answer on candidate_costs_topic, against the reference it is sent on "
+          "candidate_reference_topic; mpc_method mppi only; no answer within plan_timeout_s: plan_timeout)",
+          FORECAST_SOURCES),
     Param("model_path", "", "checkpoint of the learned and physics controllers; empty: the bundled model "
           "lhdyn_ros/pretrained/compact_tcn.pt"),
     Param("vehicle", "hummingbird", "simulator vehicle whose parameters the nominal controller uses"),
@@ -79,6 +87,16 @@ def planner_config(values: dict):
     names = {f.name for f in dataclasses.fields(PlannerConfig)}
     return PlannerConfig(**{k[len(MPC_PREFIX):]: v for k, v in values.items()
                             if k.startswith(MPC_PREFIX) and k[len(MPC_PREFIX):] in names})
+
+
+def check_source(values: dict) -> None:
+    """The ``forecast_source`` against the method: candidates answer one cost per candidate, and Gauss-Newton
+    needs the residual vectors (:class:`~lhdyn_ros.errors.LhdynError`, one line)."""
+    from ..errors import LhdynError
+    if values["forecast_source"] == "candidates" and values[MPC_PREFIX + "method"] != "mppi":
+        raise LhdynError(f"forecast_source candidates needs mpc_method mppi, not {values[MPC_PREFIX + 'method']} "
+                         "(Gauss-Newton needs residual vectors; a costs answer has one cost per candidate)",
+                         "parameter forecast_source", hint="set mpc_method:=mppi or forecast_source:=in_process")
 
 
 def planner_records() -> tuple:

@@ -25,7 +25,11 @@ Method (``method``):
   made.
 - ``mppi``: model-predictive path integral control over the same knots, ``samples`` candidates per
   iteration (knot noise ``sigma`` rad/s, the previous plan and the hover plan among them), weights
-  ``exp(-(cost - min) / (temperature · (median - min)))``.
+  ``exp(-(cost - min) / (temperature · (median - min)))``. It reads only a cost per candidate (and the
+  cheapest one's states), from a cost function object (:class:`RolloutCosts`: ``dynamics.rollout`` and
+  :func:`residuals` in this process, the default; or another source of the same costs, e.g. planner_node's
+  round trip to candidate_node), so one MPPI serves both. Its noise comes from ``default_rng(0)``, restarted
+  by :meth:`Planner.reset`: the same history, reference and config give the same plans.
 
 Safety: :meth:`Planner.plan` always returns finite controls within ``[u_min, u_max]``. A history or a
 forecast that is not finite makes it fall back to the last good plan, shifted, or else to hover speeds;
@@ -149,6 +153,26 @@ def _costs(r):
     return np.where(np.isfinite(c), c, np.inf)
 
 
+class CostsUnavailable(Exception):
+    """A cost function could not give the costs (a remote one got no answer in time); ``str(exc)`` says why.
+    :meth:`Planner.plan` lets it through: the caller falls back as for a plan that took too long."""
+
+
+class RolloutCosts:
+    """MPPI's cost function in this process: ``costs(history_rows (H, 17), controls (K, T, 4), ref, u_prev)
+    -> (costs (K,), index of the cheapest, its states (T, 13))``, the forecasts of ``dynamics.rollout`` scored
+    by :func:`residuals` with ``cfg`` (inf for a forecast that is not finite)."""
+
+    def __init__(self, dynamics, cfg: PlannerConfig):
+        self.dynamics, self.cfg = dynamics, cfg
+
+    def __call__(self, history_rows, controls, ref: dict, u_prev):
+        states = self.dynamics.rollout(history_rows, controls)
+        c = _costs(residuals(states, controls, ref, u_prev, self.dynamics.u_hover, self.cfg))
+        i = int(np.argmin(c))
+        return c, i, states[i]
+
+
 def evaluate_action_sequences(dynamics, history_rows, controls, reference, t: float, cfg: PlannerConfig | None = None,
                               return_states: bool = False):
     """Costs (K,) of control sequences ``controls`` (K, T, 4) rad/s from ``history_rows`` (H, 17) at time
@@ -180,11 +204,13 @@ def interpolation_matrix(steps: int, knots: int) -> np.ndarray:
 
 class Planner:
     """MPC over ``dynamics`` with ``cfg`` (module doc). ``plan(history_rows, t, reference)`` each control
-    period; ``reset()`` before a new flight."""
+    period; ``reset()`` before a new flight. ``costs``: MPPI's cost function (default :class:`RolloutCosts` of
+    ``dynamics``; Gauss-Newton always rolls out ``dynamics`` itself, it needs the residual vectors)."""
 
-    def __init__(self, dynamics, cfg: PlannerConfig | None = None):
+    def __init__(self, dynamics, cfg: PlannerConfig | None = None, costs=None):
         self.dynamics = dynamics
         self.cfg = cfg or PlannerConfig()
+        self.costs = costs if costs is not None else RolloutCosts(dynamics, self.cfg)
         if self.cfg.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, not {self.cfg.method!r}")
         if self.cfg.knots > self.cfg.horizon:
@@ -194,10 +220,10 @@ class Planner:
             else np.zeros(1)
         self.u_min = np.asarray(dynamics.u_min, dtype=np.float64)
         self.u_max = np.asarray(dynamics.u_max, dtype=np.float64)
-        self._rng = np.random.default_rng(0)
         self.reset()
 
     def reset(self) -> None:
+        self._rng = np.random.default_rng(0)  # MPPI's noise: the same sequence in every flight
         self._knots = None     # (N, 4) of the last good plan
         self._t_plan = None    # its time, s
         self._lam = self.cfg.damping
@@ -325,12 +351,11 @@ class Planner:
             noise[0] = 0.0
             cand = np.clip(mean[None] + noise, self.u_min, self.u_max)
             cand[1] = hover
-            r, states = self._evaluate(hist, cand, ref, u_prev)
+            c, i, states = self.costs(hist, self._clip(self.dense(cand)), ref, u_prev)
             rollouts += len(cand)
-            c = _costs(r)
-            i = int(np.argmin(c))
+            c = np.where(np.isfinite(c), np.asarray(c, dtype=np.float64), np.inf)
             if c[i] < best[1]:
-                best = (cand[i], float(c[i]), states[i])
+                best = (cand[i], float(c[i]), states)
             finite = np.isfinite(c)
             if not finite.any():
                 break
@@ -338,9 +363,9 @@ class Planner:
             w = np.zeros(len(c))
             w[finite] = np.exp(-(c[finite] - cmin) / (cfg.temperature * max(cmed - cmin, 1e-9)))
             mean = np.einsum("k,knc->nc", w / w.sum(), cand)
-        r, states = self._evaluate(hist, mean[None], ref, u_prev)
+        c, _, states = self.costs(hist, self._clip(self.dense(mean[None])), ref, u_prev)
         rollouts += 1
-        c = float(_costs(r)[0])
+        c = float(c[0]) if np.isfinite(c[0]) else np.inf
         if c <= best[1]:
-            return mean, c, states[0], rollouts
+            return mean, c, states, rollouts
         return best[0], best[1], best[2], rollouts
