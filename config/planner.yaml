@@ -42,6 +42,16 @@
     diagnostics_period_s: 1.0
     # torch intra-op threads (1 is fastest for one forecast at a time) (from 1 to 64)
     torch_threads: 1
+    # candidate requests answered with their costs (the ~/candidates layout; predictor_node passes its
+    # own ~/candidate_cost_requests)
+    candidate_cost_requests_topic: "/predictor_node/candidate_cost_requests"
+    # where the costs answers go: K costs, the best candidate's index and its T x 13 states
+    # (predictor_node passes its own ~/candidate_costs)
+    candidate_costs_topic: "/predictor_node/candidate_costs"
+    # nav_msgs/msg/Path the costs are measured against (reliable, transient local, depth 1): pose times
+    # from their header stamps, on the odometry's clock, yaw from their orientations; a new message
+    # replaces the reference (predictor_node passes its own ~/candidate_reference)
+    candidate_reference_topic: "/predictor_node/candidate_reference"
     # no plan when the newest odometry arrived longer ago (odom_stale: safe command) (from 0.001 to
     # 3600.0)
     odom_stale_s: 0.1
@@ -49,6 +59,11 @@
     # checkpoint's fitted physics prior and its disturbance observer) or nominal (the vehicle's rigid-
     # body parameters)
     controller: "learned"
+    # where MPPI's candidate costs come from: in_process (the controller's dynamics in this process) or
+    # candidates (a round trip to candidate_node: a cost request on candidate_cost_requests_topic, the
+    # answer on candidate_costs_topic, against the reference it is sent on candidate_reference_topic;
+    # mpc_method mppi only; no answer within plan_timeout_s: plan_timeout)
+    forecast_source: "in_process"
     # checkpoint of the learned and physics controllers; empty: the bundled model
     # lhdyn_ros/pretrained/compact_tcn.pt
     model_path: ""
@@ -118,6 +133,9 @@
     mpc_sigma: 40.0
     # mppi: temperature relative to the cost spread (from 1e-06 to 1000000000.0)
     mpc_temperature: 0.1
+    # mppi: plan the last iteration's weighted mean without rolling it out (one rollout, or
+    # candidate_node round trip, less per plan; its cost is then the cheapest sample's)
+    mpc_skip_mean_check: false
     # position error weight, 1/m (from 0.0 to 1000000000.0)
     mpc_w_pos: 40.0
     # velocity error weight, s/m (from 0.0 to 1000000000.0)

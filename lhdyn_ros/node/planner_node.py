@@ -81,7 +81,9 @@ class RemoteCosts:
     first-dim label ``<node>#<n>`` matches the answer. The reference goes to ``candidate_reference_topic``
     (:meth:`set_reference`). The answers are taken by a node of its own spun in a thread of its own, so a
     plan waits on an event, at most until ``plan_timeout_s`` after :meth:`begin`; no answer by then (no
-    candidate_node, a refused request, a slow one): :class:`~lhdyn_ros.planning.mpc.CostsUnavailable`."""
+    candidate_node, a refused request, a slow one): :class:`~lhdyn_ros.planning.mpc.CostsUnavailable`. A request
+    given up on is still computed by candidate_node; the next one waits behind it there at most (its
+    ``candidate_pending``: one waits, a newer one replaces it), and its late answer is ignored here."""
 
     def __init__(self, node: Node, p: dict, cfg):
         import threading
@@ -162,8 +164,11 @@ class RemoteCosts:
         return c.astype(np.float64), best, states.astype(np.float64)
 
     def close(self) -> None:
-        self.executor.shutdown(1.0)
-        self._node.destroy_node()
+        try:
+            self.executor.shutdown(1.0)
+            self._node.destroy_node()
+        except Exception as exc:  # the context is already shut down (Ctrl-C): nothing left to release
+            print(f"planner_node: costs client closed with {type(exc).__name__}: {exc}", file=sys.stderr)
 
 
 def reference_path(reference, origin_s: float) -> Path:
@@ -352,14 +357,14 @@ class PlannerNode(Node):
                 "delay": self.ctl.delay_stats(), "plan_ms": ms.round(3).tolist()}
 
     def destroy_node(self):
-        if self.remote is not None:
-            self.remote.close()
         if self.p.get("result_path"):
             from .. import files
             try:
                 files.write_json(self.p["result_path"], self.result(), indent=None)
             except OSError as exc:
                 print(f"planner_node: error: result_path {self.p['result_path']}: {exc}", file=sys.stderr)
+        if self.remote is not None:
+            self.remote.close()
         super().destroy_node()
 
 

@@ -61,6 +61,9 @@ class FlyOptions:
     max_error: float = options.option(3.0, "position error that counts as a crash, m", minimum=0.1)
     json: str | None = options.option(None, "write the result here (atomically)", metavar="OUT.json")
     realtime: bool = options.option(False, "fly through ROS 2: predictor and planner nodes as processes")
+    forecast_source: str = options.option("in_process", "--realtime: the planner's MPPI costs from its own "
+                                          "rollout (in_process) or from the predictor's candidate_node "
+                                          "(candidates; --method mppi)", choices=("in_process", "candidates"))
 
 
 def setup(opts: FlyOptions) -> dict:
@@ -255,6 +258,9 @@ def run(args) -> int:
     if opts.realtime and opts.controller.startswith("oracle"):
         raise LhdynError(f"{opts.controller} is a lockstep benchmark bound (it reads the simulator's wind)",
                          "--controller", hint="fly it without --realtime")
+    if opts.forecast_source != "in_process" and not opts.realtime:
+        raise LhdynError(f"--forecast-source {opts.forecast_source} flies through ROS 2", "--forecast-source",
+                         hint="add --realtime")
     if opts.realtime:
         try:
             from .realtime import run_realtime

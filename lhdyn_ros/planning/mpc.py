@@ -25,7 +25,8 @@ Method (``method``):
   made.
 - ``mppi``: model-predictive path integral control over the same knots, ``samples`` candidates per
   iteration (knot noise ``sigma`` rad/s, the previous plan and the hover plan among them), weights
-  ``exp(-(cost - min) / (temperature · (median - min)))``. It reads only a cost per candidate (and the
+  ``exp(-(cost - min) / (temperature · (median - min)))``; the last iteration's weighted mean is rolled out and
+  kept unless a sample was cheaper (``skip_mean_check``: kept as it is). It reads only a cost per candidate (and the
   cheapest one's states), from a cost function object (:class:`RolloutCosts`: ``dynamics.rollout`` and
   :func:`residuals` in this process, the default; or another source of the same costs, e.g. planner_node's
   round trip to candidate_node), so one MPPI serves both. Its noise comes from ``default_rng(0)``, restarted
@@ -66,6 +67,9 @@ class PlannerConfig:
     samples: int = option(64, "mppi: candidates per iteration", minimum=2)
     sigma: float = option(40.0, "mppi: knot noise standard deviation, rad/s", minimum=0.0)
     temperature: float = option(0.1, "mppi: temperature relative to the cost spread", minimum=1e-6)
+    skip_mean_check: bool = option(False, "mppi: plan the last iteration's weighted mean without rolling it out "
+                                          "(one rollout, or candidate_node round trip, less per plan; its cost is "
+                                          "then the cheapest sample's)")
     w_pos: float = option(40.0, "position error weight, 1/m", minimum=0.0)
     w_vel: float = option(1.0, "velocity error weight, s/m", minimum=0.0)
     w_tilt: float = option(0.5, "thrust-axis error weight (against the flatness axis)", minimum=0.0)
@@ -363,6 +367,8 @@ class Planner:
             w = np.zeros(len(c))
             w[finite] = np.exp(-(c[finite] - cmin) / (cfg.temperature * max(cmed - cmin, 1e-9)))
             mean = np.einsum("k,knc->nc", w / w.sum(), cand)
+        if cfg.skip_mean_check:  # the next plan's first sample (noise 0) is this mean, shifted
+            return mean, best[1], best[2], rollouts
         c, _, states = self.costs(hist, self._clip(self.dense(mean[None])), ref, u_prev)
         rollouts += 1
         c = float(c[0]) if np.isfinite(c[0]) else np.inf

@@ -8,7 +8,9 @@ machine sees the commands:
   as any user of the flight would have them; its odometry -> Path latency is measured here;
 - ``planner_node`` (:mod:`lhdyn_ros.node.planner_node`): the same :class:`~lhdyn_ros.planning.mpc.Planner`
   as lockstep on the ``controller``'s dynamics, in its own process, the reference from a CSV written here;
-  not started for ``--controller se3``;
+  not started for ``--controller se3``. With ``--forecast-source candidates`` (``--method mppi``) its MPPI
+  gets the costs from the candidate_node that predictor_node then starts (``candidate_torch_threads`` 1), and
+  sim_node also waits for that node's odometry subscription;
 - ``sim_node`` (:mod:`lhdyn_ros.node.sim_node`): the plant in real time, flown by RotorPy's SE(3)
   controller for the warm-up (the whole flight for ``se3``) and then by the planner's commands. It starts
   its clock once the other two subscribe to its odometry and the planner publishes commands.
@@ -56,6 +58,9 @@ def _ros_args(params: dict) -> list:
 
 #: predictor_node's parameters in a flight besides the model: no candidate server (nobody asks it here)
 PREDICTOR_PARAMS = {"torch_threads": 1, "candidate_node": "none"}
+#: ``--forecast-source candidates``: predictor_node starts its candidate_node (one torch thread, as the
+#: in-process planner's), which answers the planner's cost requests
+CANDIDATE_PARAMS = {"torch_threads": 1, "candidate_node": "spawn", "candidate_torch_threads": 1}
 
 
 def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, seconds: float,
@@ -68,13 +73,15 @@ def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, se
 
     py = [sys.executable, "-m"]
     model = {"model_path": str(opts.model)} if opts.model else {}
-    cmds = {"predictor_node": py + ["lhdyn_ros.node.predictor_node"] + _ros_args(
-        {**model, **PREDICTOR_PARAMS, **(predictor_params or {})})}
+    source = getattr(opts, "forecast_source", "in_process")
     planner = opts.controller != "se3"
+    remote = planner and source == "candidates"
+    cmds = {"predictor_node": py + ["lhdyn_ros.node.predictor_node"] + _ros_args(
+        {**model, **(CANDIDATE_PARAMS if remote else PREDICTOR_PARAMS), **(predictor_params or {})})}
     if planner:
         params = {**model, "controller": opts.controller, "vehicle": where["vehicle"], "torch_threads": 1,
                   "reference_file": str(reference_csv), "control_rate_hz": float(opts.rate),
-                  "result_path": str(run_dir / "planner.json")}
+                  "forecast_source": source, "result_path": str(run_dir / "planner.json")}
         params.update({MPC_PREFIX + k: v for k, v in asdict(cfg).items()})
         params.update(planner_params or {})
         cmds["planner_node"] = py + ["lhdyn_ros.node.planner_node"] + _ros_args(params)
@@ -82,7 +89,7 @@ def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, se
         "vehicle": where["vehicle"], "wind": where["wind"], "noise_scale": float(where["noise"]),
         "seed": int(opts.seed), "reference": str(opts.reference), "reference_seed": int(opts.seed),
         "seconds": float(seconds), "warmup_s": float(seconds if not planner else opts.warmup),
-        "max_error_m": float(opts.max_error), "wait_subscribers": 2 if planner else 1,
+        "max_error_m": float(opts.max_error), "wait_subscribers": (3 if remote else 2) if planner else 1,
         "start_timeout_s": START_TIMEOUT_S, "result_path": str(run_dir / "sim.json"), **(sim_params or {})})
     return cmds
 
@@ -154,6 +161,9 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     cfg = cfg or PlannerConfig()
     if opts.rate > 100.0:
         raise LhdynError(f"{opts.rate:g} Hz is above the odometry rate", "--rate", hint="use at most 100")
+    if getattr(opts, "forecast_source", "in_process") == "candidates" and cfg.method != "mppi":
+        raise LhdynError(f"candidate_node answers one cost per candidate; {cfg.method} needs residual vectors",
+                         "--forecast-source candidates", hint="add --method mppi")
     seconds = reference.duration if opts.seconds is None else float(opts.seconds)
     tmp = None
     if run_dir is None:
@@ -225,6 +235,7 @@ def _combine(run_dir: Path, opts, cfg, where, reference, seconds, received) -> d
     """The flight's result: the simulator's summary, the planner's plan times and fallbacks, the latency."""
     sim = _read_json(run_dir / "sim.json", "sim_node")
     out = {"controller": opts.controller, "mode": "realtime", "reference": reference.name, **where,
+           "forecast_source": getattr(opts, "forecast_source", "in_process"),
            "seed": opts.seed, "seconds": seconds, "rate_hz": float(opts.rate), "warmup_s": float(opts.warmup),
            "reference_mean_speed": reference.mean_speed(), "model": opts.model}
     out.update({k: v for k, v in sim.items() if k not in ("odom_sent_stamp_ns", "odom_sent_perf_s", "controller",
