@@ -210,6 +210,42 @@ def test_planner_never_returns_non_finite_or_out_of_limit(dyn, kw):
     assert np.allclose(first_bad.controls, dyn["learned"].u_hover)
 
 
+def test_mppi_takes_its_costs_from_its_cost_function_object(dyn):
+    """MPPI reads only a cost per candidate: a cost function that shifts and scales every cost by the same
+    amounts (its weights depend on (c - min) / (median - min)) plans the same controls; one that ranks the
+    candidates differently does not. reset() restarts the noise: the same flight plans the same."""
+    from lhdyn_ros.planning.mpc import RolloutCosts
+
+    cfg = PlannerConfig(method="mppi", iterations=2, first_iterations=2, samples=16, horizon=20, knots=3)
+    ref = Reference.builtin("circle", 2.0, seed=0, seconds=3.0)
+    hist = _hover_history()
+    own = RolloutCosts(dyn["learned"], cfg)
+    calls = []
+
+    def affine(h, controls, r, u_prev):
+        calls.append(len(controls))
+        c, i, states = own(h, controls, r, u_prev)
+        return 3.0 * c + 1e3, i, states
+
+    def reversed_rank(h, controls, r, u_prev):
+        c, i, states = own(h, controls, r, u_prev)
+        return 1.0 / c, int(np.argmax(c)), states
+
+    plans = {}
+    for name, costs in (("rollout", None), ("affine", affine), ("reversed", reversed_rank)):
+        planner = Planner(dyn["learned"], cfg, costs=costs)
+        plans[name] = [planner.plan(hist, 0.01 * j, ref).controls for j in range(3)]
+        planner.reset()
+        assert np.array_equal(planner.plan(hist, 0.0, ref).controls, plans[name][0])
+    assert calls == [16, 16, 1] * 3 + [16, 16, 1]  # two iterations and the mean, per plan
+    for a, b in zip(plans["rollout"], plans["affine"]):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    assert max(np.abs(a - b).max() for a, b in zip(plans["rollout"], plans["reversed"])) > 1.0
+    skip = Planner(dyn["learned"], PlannerConfig(**{**cfg.__dict__, "skip_mean_check": True}), costs=affine)
+    calls.clear()
+    assert skip.plan(hist, 0.0, ref).ok and calls == [16, 16]  # no rollout of the mean
+
+
 # --------------------------------------------------------------------------------------------- flights
 def test_plant_measures_like_the_recorded_flights():
     ref = Reference.builtin("circle", 1.0, seed=0, seconds=2.0)
