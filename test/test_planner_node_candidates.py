@@ -178,8 +178,9 @@ def test_candidates_source_picks_the_controls_of_the_in_process_source(server, l
             assert ctl.reference_msg(ref) is None
         rb.set_reference(ref)
         assert wait_until(lambda: server.cost_reference is not None and rb.pub.get_subscription_count() >= 1
-                          and server.pub_costs.get_subscription_count() >= 1), server.health.counts
-        time.sleep(0.5)  # the readers match the writers a little after the reverse
+                          and rc.pub.get_subscription_count() >= 1
+                          and server.pub_costs.get_subscription_count() >= 2), server.health.counts
+        time.sleep(1.0)  # the readers match the writers a little after the reverse (as test_node_candidate_costs)
         answers = server.health.counts.get("cost_answers", 0)
         now = flight.feed(30, (a, b, c), server)
         diff_same, diff_changed, steps = [], [], []
@@ -246,7 +247,7 @@ def test_requests_naming_their_start_are_checked(server, ros_client, learned):
         now = flight.feed(40, (), server)
         server.on_cost_reference(flight.reference())
         assert spin_until(lambda: pub.get_subscription_count() >= 1 and server.pub_costs.get_subscription_count() >= 1)
-        spin_until(lambda: False, 0.5)  # the readers match the writers a little after the reverse
+        spin_until(lambda: False, 1.0)  # the readers match the writers a little after the reverse
         t_old = server.fc.ring.newest_t - 0.05
         u = np.tile(flight.f.u[0], (4, 25, 1)).astype(np.float32)
 

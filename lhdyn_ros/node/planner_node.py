@@ -6,7 +6,8 @@ window as predictor_node: :mod:`.forecaster`), and a reference: ``reference_file
 yaw from their orientations). ``control_rate_hz`` (50) times a second it plans from the newest odometry,
 rolled forward over the delay until the plan acts (``plan_delay_s``: :mod:`lhdyn_ros.planning.delay`), with
 :class:`lhdyn_ros.planning.mpc.Planner` in this process (the dynamics' forecasts in-process, no round
-trip), and ``command_rate_hz`` (100) times a second it publishes:
+trip; or, ``forecast_source: candidates``, MPPI's costs from candidate_node: :class:`RemoteCosts`), and
+``command_rate_hz`` (100) times a second it publishes:
 
 - ``/motor_commands`` ``std_msgs/msg/Float32MultiArray``: 4 motor speeds, rad/s: the newest good plan's
   control for the current time, or the safe command (:mod:`.controller`: the last good plan while it is at
