@@ -66,7 +66,7 @@ def test_step_label_round_trips_and_bad_items_are_named():
 # ------------------------------------------------------------------------------ a node in this process
 @pytest.fixture(scope="module", autouse=True)
 def own_domain():
-    yield from domain_of_module(230, 20)
+    yield from domain_of_module(60, 30)  # below the others (100-229), domain ids stop at 232
 
 
 @pytest.fixture(scope="module")
