@@ -246,6 +246,37 @@ def test_mppi_takes_its_costs_from_its_cost_function_object(dyn):
     assert skip.plan(hist, 0.0, ref).ok and calls == [16, 16]  # no rollout of the mean
 
 
+def test_scoring_the_queued_steps_would_not_shift_every_cost_equally(dyn):
+    """planner_node's latency compensation starts a plan k steps ahead, the history rolled forward under the
+    k + 1 rotor speeds already queued; candidate_node does the same and scores only the candidate steps. Scoring
+    the queued steps with each candidate instead would add the same cost to every candidate (MPPI's weights
+    then unchanged) only without the smoothness term and with a model whose forecast continued over the
+    queued steps is the one restarted from the rolled-forward window: the smoothness term at the junction
+    compares a candidate's first control with the last queued speed instead of the speed at t', and the
+    learned model's observer is estimated from the window a forecast starts from. (The terminal term is the
+    last step's either way.)"""
+    from lhdyn_ros.planning import delay
+
+    rng = np.random.default_rng(3)
+    hist = _hover_history(u=dyn["nominal"].u_hover[0])
+    hist[:, state.V.start] = np.linspace(0.0, 0.5, len(hist))
+    queued = hist[-1, state.U] + rng.normal(0.0, 15.0, (4, 4))  # at t .. t + 3 dt: k = 3
+    ref = Reference.builtin("circle", 2.0, seed=0, seconds=3.0)
+    shifts = {}
+    for name, w_smooth in (("nominal", 0.0), ("nominal", 0.05), ("learned", 0.0)):
+        d = dyn[name]
+        cand = d.u_hover + rng.normal(0.0, 20.0, (8, 20, 4))
+        cfg = PlannerConfig(w_smooth=w_smooth)
+        start = delay.predict_history(d.rollout, hist, queued)
+        own = evaluate_action_sequences(d, start, cand, ref, 0.5 + 3 * d.dt, cfg)
+        full = evaluate_action_sequences(d, hist, np.concatenate([np.broadcast_to(queued[:3], (8, 3, 4)), cand], 1),
+                                         ref, 0.5, cfg)
+        shift = full - own
+        shifts[name, w_smooth] = float(np.ptp(shift) / np.ptp(own))  # against the spread MPPI weighs
+    # measured: 6e-13; 0.19 of the costs' spread at w_smooth 0.05; 1.2e-3 for the learned model's observer
+    assert shifts["nominal", 0.0] < 1e-9 and shifts["nominal", 0.05] > 0.01 and shifts["learned", 0.0] > 1e-4, shifts
+
+
 # --------------------------------------------------------------------------------------------- flights
 def test_plant_measures_like_the_recorded_flights():
     ref = Reference.builtin("circle", 1.0, seed=0, seconds=2.0)
