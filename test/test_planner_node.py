@@ -386,16 +386,18 @@ def test_lhdyn_fly_realtime_runs_predictor_planner_and_simulator_and_writes_the_
 @ros
 def test_lhdyn_fly_realtime_flies_through_candidate_node(tmp_path):
     """``--forecast-source candidates``: predictor_node starts its candidate_node and the planner's MPPI gets
-    every cost from it (the only test of the three processes on the candidate path; ~25 s). The plan budget is
-    generous (``plan_timeout_s`` 5 s): this checks the path, not its speed (on a loaded 2-core machine a round
-    trip can pass the default 50 ms; measured: benchmarks and the docs)."""
+    every cost from it (the only test of the three processes on the candidate path; ~15 s). The plan budget is
+    generous (``plan_timeout_s`` 0.5 s, 10x the default): this checks the path, not its speed (on a loaded
+    2-core machine a round trip can pass the default 50 ms); not more, because a request sent while
+    candidate_node's subscription is still matching is lost and costs its plan that budget."""
     from lhdyn_ros.planning import fly, realtime
 
-    opts = fly.FlyOptions(reference="hover:0.2", controller="learned", seconds=2.0, realtime=True,
+    opts = fly.FlyOptions(reference="hover:0.2", controller="learned", seconds=3.0, realtime=True,
                           forecast_source="candidates")
-    cfg = PlannerConfig(method="mppi", horizon=20, knots=2, samples=16, iterations=1, skip_mean_check=True)
-    r = realtime.run_realtime(opts, cfg, fly.setup(opts), fly.load_reference(opts.reference, 0, 2.0),
-                              run_dir=tmp_path, planner_params={"plan_timeout_s": 5.0})
+    cfg = PlannerConfig(method="mppi", horizon=20, knots=2, samples=16, iterations=1, first_iterations=1,
+                        skip_mean_check=True)
+    r = realtime.run_realtime(opts, cfg, fly.setup(opts), fly.load_reference(opts.reference, 0, 3.0),
+                              run_dir=tmp_path, planner_params={"plan_timeout_s": 0.5})
     planner = json.loads((tmp_path / "planner.json").read_text())
     assert r["forecast_source"] == planner["forecast_source"] == "candidates"
     assert planner["plans_good"] > 0 and r["commands_by_source"].get("plan", 0) > 0, (r["fallback_reasons"],
@@ -404,4 +406,4 @@ def test_lhdyn_fly_realtime_flies_through_candidate_node(tmp_path):
     log = (tmp_path / "predictor_node.log").read_text()
     assert "candidate_node" in log and "candidate_cost_requests" in log
     with pytest.raises(Exception, match="--method mppi"):  # Gauss-Newton needs residual vectors
-        realtime.run_realtime(opts, PlannerConfig(), fly.setup(opts), fly.load_reference(opts.reference, 0, 2.0))
+        realtime.run_realtime(opts, PlannerConfig(), fly.setup(opts), fly.load_reference(opts.reference, 0, 3.0))
