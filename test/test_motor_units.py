@@ -40,3 +40,37 @@ def test_the_planner_limits_of_a_command_model_are_commands_0_and_1(tmp_path):
     assert nom.motors.units == "rad_s" and nom.u_max[0] == dynamics.motor_limits("hummingbird")[1]
     speeds = dynamics.learned(checkpoint.save_checkpoint(tmp_path / "speed.pt", net, state.RATE_HZ))
     assert speeds.u_max[0] == dynamics.motor_limits("hummingbird")[1]
+
+
+def _planner_params(**over):
+    from lhdyn_ros.node import parameters, planner_parameters
+
+    records = planner_parameters.planner_records()
+    light = {"mpc_horizon": 20, "mpc_knots": 2, "mpc_iterations": 1, "mpc_first_iterations": 1}
+    return parameters.check(dict({r.name: r.default for r in records}, **{**light, **over}), records)
+
+
+def test_planner_node_takes_and_sends_a_command_models_units_and_refuses_others(tmp_path):
+    from std_msgs.msg import Float32MultiArray
+
+    from lhdyn_ros.errors import LhdynError
+    from lhdyn_ros.node import planner_parameters
+    from lhdyn_ros.node.controller import Controller
+    from lhdyn_ros.node.planner_node import build_dynamics
+    from lhdyn_ros.planning.mpc import Planner
+
+    net = M.build_model(M.preset("compact"))
+    path = checkpoint.save_checkpoint(tmp_path / "cmd.pt", net, state.RATE_HZ,
+                                      {"motors": {"units": "pwm_us", "curve": 0.3}})
+    with pytest.raises(LhdynError, match="motor_units:=pwm_us"):
+        build_dynamics(_planner_params(controller="learned", model_path=str(path)))  # motor_units rad_s
+    p = _planner_params(controller="learned", model_path=str(path), motor_units="pwm_us")
+    dyn = build_dynamics(p)
+    cfg = planner_parameters.planner_config(p)
+    ctl = Controller(dict(p, command_lead_s=0.0), dyn, Planner(dyn, cfg), cfg)
+    pwm = np.array([1100.0, 1400.0, 1650.0, 1900.0])
+    assert ctl.motors(Float32MultiArray(data=pwm.tolist()), 1.0) is None
+    rows = ctl.inputs.u_last
+    np.testing.assert_allclose(rows, MotorInput("pwm_us", curve=0.3).to_rows(pwm))
+    np.testing.assert_allclose(ctl.outgoing(rows), pwm, rtol=1e-9)
+    assert np.all(ctl.outgoing(ctl.u_hover) >= 1000.0) and np.all(ctl.outgoing(ctl.u_hover) <= 2000.0)

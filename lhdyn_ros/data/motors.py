@@ -53,6 +53,11 @@ class MotorInput:
     def is_command(self) -> bool:
         return self.units in COMMAND_UNITS
 
+    def serves(self, units: str) -> bool:
+        """Whether a node whose ``motor_units`` is ``units`` can feed a model of these units: the same, or
+        both speeds (rpm is converted to the rad/s rows)."""
+        return units == self.units or {units, self.units} <= set(SPEED_UNITS)
+
     def to_dict(self) -> dict:
         return asdict(self)
 

@@ -125,6 +125,11 @@ class Controller:
         self.inputs = Forecaster(dict(p, horizon=steps, frame_id="", model_path=p.get("model_path", ""),
                                       planned_controls_timeout_s=0.0, max_forecast_rate_hz=1e9),
                                  grid=(dynamics.history, dynamics.dt))
+        #: the rows' motor units: a command-trained model's thrust curve takes incoming commands to its rows
+        #: (its motor_units checked by planner_node.build_dynamics), and :meth:`outgoing` takes plans back
+        self.motor_input = getattr(dynamics, "motors", None)
+        if self.motor_input is not None and self.motor_input.is_command:
+            self.inputs.motor_units = self.motor_input
         self.dt = float(dynamics.dt)
         self.lead = float(p["command_lead_s"])
         self.u_hover = np.asarray(dynamics.u_hover, dtype=np.float64).reshape(4)
@@ -307,6 +312,12 @@ class Controller:
         time."""
         fc = self.inputs
         return None if fc.odom_arrival is None else fc.ring.newest_t + self.clock_rate() * (now - fc.odom_arrival)
+
+    def outgoing(self, u) -> np.ndarray:
+        """A command (4,) in row units as published: rad/s, or a command-trained model's units."""
+        u = np.asarray(u, dtype=np.float64)
+        mi = self.motor_input
+        return mi.from_rows(u) if mi is not None and mi.is_command else u
 
     def command(self, now: float) -> Command:
         """The command for monotonic time ``now`` (s) (:meth:`odometry_time`): see the module docstring.

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import files, state
-from ..data.motors import SPEED_UNITS, MotorInput
+from ..data.motors import MotorInput
 from ..errors import LhdynError, ModelError
 from ..rollout import DEFAULT_DT
 from . import convert
@@ -152,8 +152,7 @@ def load_engines(p: dict):
     path = p["model_path"] or default_model_path()
     engine, info = load_engine(path, mode=p["engine_mode"], wait=False)  # exact until the native form is built
     motor_input = MotorInput.from_dict((info.get("preprocessing") or {}).get("motors"))
-    speeds = {motor_input.units, p["motor_units"]} <= set(SPEED_UNITS)  # rpm is converted to the rad/s rows
-    if motor_input.units != p["motor_units"] and not speeds:
+    if not motor_input.serves(p["motor_units"]):
         raise ModelError(f"the model takes motor inputs in {motor_input.units}, the node's motor_units is "
                          f"{p['motor_units']}", path, hint=f"set motor_units:={motor_input.units}, or serve a "
                                                            f"model trained on {p['motor_units']}")

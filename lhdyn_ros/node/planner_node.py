@@ -55,12 +55,18 @@ def build_dynamics(p: dict):
     :class:`LhdynError` when the checkpoint cannot serve it."""
     from ..planning import dynamics
     try:
-        return dynamics.make(p["controller"], p["model_path"] or None, p["vehicle"])
+        dyn = dynamics.make(p["controller"], p["model_path"] or None, p["vehicle"])
     except LhdynError:
         raise
     except (ValueError, OSError, KeyError) as exc:
         raise LhdynError(str(exc), f"controller {p['controller']}",
                          hint="check model_path (a checkpoint of lhdyn train) and vehicle") from None
+    motors = getattr(dyn, "motors", None)
+    if motors is not None and not motors.serves(p["motor_units"]):
+        raise LhdynError(f"the model takes motor inputs in {motors.units}, the node's motor_units is "
+                         f"{p['motor_units']}", f"controller {p['controller']}",
+                         hint=f"set motor_units:={motors.units}, or plan with a model trained on {p['motor_units']}")
+    return dyn
 
 
 def command_lead(p: dict) -> float:
@@ -106,6 +112,8 @@ class RemoteCosts:
         self._lock, self._event = threading.Lock(), threading.Event()
         self._waiting, self._answer, self.n = None, None, 0
         self._t, self._queued, self._deadline = None, None, 0.0
+        #: rows' motor units -> the units candidate_node takes (its motor_units: a command model's, or rad/s)
+        self.outgoing = lambda u: u
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(self._node)
         self._thread = threading.Thread(target=self._spin, name="planner_costs", daemon=True)
@@ -142,10 +150,11 @@ class RemoteCosts:
         if self.pub.get_subscription_count() == 0:
             raise CostsUnavailable(f"no candidate_node subscribes to {self.topic}")
         k, steps = controls.shape[:2]
-        data = np.asarray(controls, dtype=np.float32)
+        data = np.asarray(self.outgoing(controls), dtype=np.float32)
         n = 0 if self._queued is None else len(self._queued)
         if n:
-            data = np.concatenate([np.broadcast_to(self._queued, (k, n, 4)), data], axis=1)
+            queued = np.asarray(self.outgoing(self._queued), dtype=np.float32)
+            data = np.concatenate([np.broadcast_to(queued, (k, n, 4)), data], axis=1)
         self.n += 1
         label = f"{self.prefix}#{self.n}"
         head = convert.multiarray_header(data.shape, [label, candidate_costs.step_label(self._t, n, self.cfg), "motor"])
@@ -226,6 +235,8 @@ class PlannerNode(Node):
             warm_up(planner, dyn)
         self._reference_sent = False
         self.ctl = Controller(dict(p, command_lead_s=command_lead(p)), dyn, planner, self.cfg, self.remote)
+        if self.remote is not None:
+            self.remote.outgoing = self.ctl.outgoing
         if not np.all(np.isfinite(self.ctl.u_hover)):
             raise LhdynError("the dynamics' hover motor speeds are not finite", f"controller {p['controller']}")
         if p["reference_file"]:
@@ -326,7 +337,7 @@ class PlannerNode(Node):
             self.nonfinite_commands += 1
             self.health.problem("command_nonfinite", "a non-finite command was replaced by hover", ERROR)
             u, c = self.ctl.u_hover, c.__class__(self.ctl.u_hover, "hover")
-        self.pub_cmd.publish(Float32MultiArray(data=u.astype(np.float32).tolist()))
+        self.pub_cmd.publish(Float32MultiArray(data=self.ctl.outgoing(u).astype(np.float32).tolist()))
         self.health.count(f"command.{c.source}")
         self._sources[c.source] = self._sources.get(c.source, 0) + 1
 
