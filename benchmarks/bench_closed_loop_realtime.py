@@ -15,7 +15,9 @@ One run, every phase on the same machine in the same minutes (report ratios):
    ``--command-rates``: with the commands taken from the plan at each rate instead of 100 Hz;
 4. ``--lockstep`` (default on): the ``--compare`` budget through the same three nodes with the plant in
    lockstep with the planner (what they fly when the CPU is not what limits them);
-5. ``--round-trip`` (default on): the ``--compare`` planner on one history planned in this process, alternately
+5. ``--sources``: an MPPI budget flown per seed with its candidates' costs in-process and through
+   candidate_node (planner_node ``forecast_source`` candidates);
+6. ``--round-trip`` (default off): the ``--compare`` planner on one history planned in this process, alternately
    with its rollouts computed in-process (:class:`lhdyn_ros.planning.dynamics.EngineDynamics`) and sent as
    ``/predictor_node/candidates`` batches to the running predictor's candidate server (the answers' states
    are the predictor's, from its own newest odometry), while an SE(3) hover flight feeds it odometry at
@@ -23,7 +25,8 @@ One run, every phase on the same machine in the same minutes (report ratios):
 
     .venv/bin/python benchmarks/bench_closed_loop_realtime.py [--reference lemniscate:1] [--seconds 6]
         [--controller learned] [--budgets 30x2x1s,20x2x1s] [--cfg w_smooth=0.1,w_rate=0.5] [--seeds 0,1]
-        [--command-rates 50] [--json OUT] [--markdown docs/results/closed_loop_realtime.md]
+        [--command-rates 50] [--sources 30x3x1 [--mppi-cfg samples=64,...]] [--json OUT]
+        [--markdown docs/results/closed_loop_realtime.md]
     .venv/bin/python benchmarks/bench_closed_loop_realtime.py --from-json OUT --markdown FILE   # the table again
 
 Machine: say which (cores, load); every figure of a run is measured in that run.
@@ -206,6 +209,8 @@ def markdown(report: dict) -> str:
         rows.append(row(f"planner {name}, uncompensated (plan_delay_s 0)", s))
     for rate, s in report["command_rates"].items():
         rows.append(row(f"planner {report['compare']}, commands {rate} Hz", s))
+    for name, s in report.get("sources", {}).items():
+        rows.append(row(f"planner {name}", s))
     head = ("run", "plan p50 ms", "plan p99 ms", f"p99 within {report['period_ms']:.0f} ms",
             "odometry -> plan p50 / p99 ms", "steps ahead", "start error m, predicted / stale",
             "predictor p50 ms", "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands",
@@ -225,6 +230,11 @@ def markdown(report: dict) -> str:
                   f"p50 {rt['in_process']['p50']:.1f} / p99 {rt['in_process']['p99']:.1f} ms; through "
                   f"`/predictor_node/candidates` p50 {rt['round_trip']['p50']:.1f} / p99 "
                   f"{rt['round_trip']['p99']:.1f} ms ({rt['round_trip_lost_batches']} batches unanswered in 2 s)."]
+    if report.get("sources"):
+        mcfg = ", ".join(f"{k} {v}" for k, v in report.get("mppi_cfg", {}).items())
+        lines += ["", f"MPPI {report['mppi']} ({mcfg}): in-process, its candidates' costs from the planner's own "
+                  "engine; candidates, from candidate_node's costs answer (planner_node forecast_source candidates, "
+                  "predictor_node spawning candidate_node)."]
     cfg = ", ".join(f"{k} {v}" for k, v in report.get("cfg", {}).items()) or "the planner's defaults"
     lines += ["", f"{report['controller']} dynamics, reference {report['reference']}, {report['seconds']:g} s per "
               f"flight (SE(3) for the first {report['warmup_s']:g} s), planning at {report['rate_hz']:g} Hz, cost "
@@ -281,6 +291,10 @@ def main():
                     "rates, in lockstep and planned in-process against the candidates round trip")
     ap.add_argument("--uncompensated", type=int, default=1, help="fly --compare with plan_delay_s 0 too (0: skip)")
     ap.add_argument("--command-rates", default="", help="command rates to fly --compare with besides 100 Hz")
+    ap.add_argument("--sources", default="", help="an MPPI budget HxKxI flown per seed twice, its costs in-process "
+                    "and through candidate_node (forecast_source candidates), e.g. 30x3x1 (empty: skip)")
+    ap.add_argument("--mppi-cfg", default="samples=64,sigma=20,skip_mean_check=1,first_iterations=1",
+                    help="PlannerConfig fields of --sources besides --cfg")
     ap.add_argument("--round-trip", type=int, default=0, help="plans of each kind in phase 5 (0: skip)")
     ap.add_argument("--lockstep", type=int, default=1, help="fly the --compare budget through the same nodes in "
                     "lockstep too (sim_node clock: lockstep, planner on use_sim_time; 0: skip)")
@@ -318,9 +332,9 @@ def main():
     print(f"baseline (SE(3), no planner): predictor odometry->Path p50 {base['predictor_latency_ms'].get('p50', 0):.1f}"
           f" p99 {p99_base or 0:.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
 
-    def one(name, cfg, params=None, seed=0):
-        r = fly_realtime(FlyOptions(controller=args.controller, seed=seed, **base_opts), cfg, run_dir=keep / name,
-                         planner_params=params)
+    def one(name, cfg, params=None, seed=0, source="in_process"):
+        r = fly_realtime(FlyOptions(controller=args.controller, seed=seed, forecast_source=source, **base_opts), cfg,
+                         run_dir=keep / name, planner_params=params)
         r["delay"] = _planner_delay(keep / name)
         s = summary(r)
         lat = r["predictor_latency_ms"]
@@ -348,6 +362,14 @@ def main():
     for rate in [float(x) for x in args.command_rates.split(",") if x]:
         report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{args.compare}",
                                                    budget(args.compare, **fields), {"command_rate_hz": rate})
+    report["sources"], report["mppi"] = {}, args.sources
+    if args.sources:  # the same MPPI planner, its candidates' costs from its own engine or from candidate_node
+        mppi = budget(args.sources, **{**fields, "method": "mppi", **cfg_fields(args.mppi_cfg)})
+        report["mppi_cfg"] = cfg_fields(args.mppi_cfg)
+        for seed in seeds:
+            for source in ("in_process", "candidates"):
+                report["sources"][f"MPPI {args.sources} seed {seed}, {source.replace('_', '-')}"] = one(
+                    f"mppi_{args.sources}_{seed}_{source}", mppi, seed=seed, source=source)
     if args.lockstep:  # the same nodes, the plant waiting for each command: what they fly given the CPU
         r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), budget(args.compare, **fields),
                          run_dir=keep / "lockstep", sim_params={"clock": "lockstep", "wait_command_s": 5.0},
