@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import files, state
-from ..data.motors import SPEED_UNITS, MotorInput
+from ..data.motors import MotorInput
 from ..errors import LhdynError, ModelError
 from ..rollout import DEFAULT_DT
 from . import convert
@@ -152,8 +152,7 @@ def load_engines(p: dict):
     path = p["model_path"] or default_model_path()
     engine, info = load_engine(path, mode=p["engine_mode"], wait=False)  # exact until the native form is built
     motor_input = MotorInput.from_dict((info.get("preprocessing") or {}).get("motors"))
-    speeds = {motor_input.units, p["motor_units"]} <= set(SPEED_UNITS)  # rpm is converted to the rad/s rows
-    if motor_input.units != p["motor_units"] and not speeds:
+    if not motor_input.serves(p["motor_units"]):
         raise ModelError(f"the model takes motor inputs in {motor_input.units}, the node's motor_units is "
                          f"{p['motor_units']}", path, hint=f"set motor_units:={motor_input.units}, or serve a "
                                                            f"model trained on {p['motor_units']}")
@@ -388,9 +387,11 @@ class Forecaster:
                         f"copies) alone, over candidate_memory_mb {self.p['candidate_memory_mb']} MiB")
         return k, steps
 
-    def candidate_request(self, msg, now: float, need=candidate_bytes) -> CandidateRequest | Skip:
+    def candidate_request(self, msg, now: float, need=candidate_bytes, t_end: float | None = None
+                          ) -> CandidateRequest | Skip:
         """A ``~/candidates`` message checked (layout, values; ``need``: as :meth:`candidate_layout`) with the
-        history it starts from: the newest odometry's, now. ``msg``: a message object or its serialized bytes,
+        history it starts from: the newest odometry's, now (``t_end``: the window ending at that odometry
+        time instead, s). ``msg``: a message object or its serialized bytes,
         read in place (:class:`~.convert.RawMultiArray`; rclpy's conversion of a large message holds the GIL
         for ~10 ms)."""
         try:
@@ -405,7 +406,7 @@ class Forecaster:
                                              max_lead=int(self.p["max_candidates"]))
         except convert.BadInput as exc:
             return Skip("candidates_bad", f"dropped candidates: {exc}")
-        t = self.ring.newest_t
+        t = self.ring.newest_t if t_end is None else t_end
         rows = self.history_rows(t, now)
         if isinstance(rows, Skip):
             return Skip("candidates_not_ready", f"dropped candidates: {rows.text}", rows.error)
