@@ -33,9 +33,12 @@ TOPICS = {"candidate_cost_requests_topic": "/plan_test/cost_requests", "candidat
 #: max |in-process - candidates| of the controls, rad/s. The costs answer is float32 (relative rounding 6e-8:
 #: ~1e-5 of a cost of ~230 here) and so are the request's controls; that moves MPPI's weights and mean knot a
 #: little, and each plan passes it on (warm start, the queued steps of the next request): measured 7e-5 rad/s on
-#: the first plan, up to 4e-3 by the sixth. 1e-2 rad/s is 1e-5 of the rotor speeds (500-900 rad/s); one changed
-#: cost weight moves the controls by 6-180 rad/s.
-TOLERANCE = 1e-2
+#: the first plan and up to 4e-3 by the sixth alone, 0.015-0.044 beside other tests in two pytest-xdist
+#: processes. 0.1 rad/s is 1e-4 of the rotor speeds (500-900 rad/s); one changed cost weight moves the controls
+#: by 6-180 rad/s (asserted above 3 rad/s).
+TOLERANCE = 0.1
+#: the smallest difference a changed cost weight must make, rad/s
+CHANGED = 3.0
 
 
 def test_candidates_source_is_mppi_only_in_one_line():
@@ -198,7 +201,7 @@ def test_candidates_source_picks_the_controls_of_the_in_process_source(server, l
             ctl.remote.close()
     assert steps == [3] * 6 and b.delay_steps[-1] == 3, steps  # each plan from t + 3 dt, the queued steps first
     assert max(diff_same) < TOLERANCE, diff_same
-    assert max(diff_changed) > 100 * TOLERANCE, diff_changed
+    assert max(diff_changed) > CHANGED, diff_changed
     # every MPPI cost came from candidate_node: one answer per request
     assert server.health.counts.get("cost_answers", 0) - answers == rb.n + rc.n and rb.n >= 6 * 2
 
