@@ -47,7 +47,7 @@ from lhdyn_ros.planning.mpc import PlannerConfig
 from lhdyn_ros.planning.realtime import run_realtime
 
 
-def fly_realtime(opts, cfg=None, **kw) -> dict:
+def _fly_realtime(opts, cfg=None, **kw) -> dict:
     """One real-time flight of ``opts`` (a FlyOptions), as ``lhdyn fly --realtime`` flies it."""
     return run_realtime(opts, cfg, setup(opts), load_reference(opts.reference, opts.seed, opts.seconds), **kw)
 
@@ -156,7 +156,7 @@ def round_trip(opts, cfg, n_plans: int, run_dir: Path) -> dict:
     result = {}
 
     def flight():  # long enough for the start-up and the plans; the SE(3) flight feeds the predictor meanwhile
-        result["flight"] = fly_realtime(FlyOptions(reference="hover:0.3", controller="se3",
+        result["flight"] = _fly_realtime(FlyOptions(reference="hover:0.3", controller="se3",
                                                    seconds=60.0 + 0.2 * n_plans, model=opts.model), cfg,
                                         run_dir=run_dir, predictor_params={"candidate_node": "spawn"})
     th = threading.Thread(target=flight, daemon=True)
@@ -236,6 +236,8 @@ def markdown(report: dict) -> str:
                   "engine; candidates, from candidate_node's costs answer (planner_node forecast_source candidates, "
                   "predictor_node spawning candidate_node)."]
     cfg = ", ".join(f"{k} {v}" for k, v in report.get("cfg", {}).items()) or "the planner's defaults"
+    if report.get("predictor_params"):
+        cfg += "; predictor_node " + ", ".join(f"{k} {v}" for k, v in report["predictor_params"].items())
     lines += ["", f"{report['controller']} dynamics, reference {report['reference']}, {report['seconds']:g} s per "
               f"flight (SE(3) for the first {report['warmup_s']:g} s), planning at {report['rate_hz']:g} Hz, cost "
               f"weights: {cfg}; budgets T x knots x iterations (s: one batched call per iteration, no line "
@@ -298,6 +300,8 @@ def main():
     ap.add_argument("--round-trip", type=int, default=0, help="plans of each kind in phase 5 (0: skip)")
     ap.add_argument("--lockstep", type=int, default=1, help="fly the --compare budget through the same nodes in "
                     "lockstep too (sim_node clock: lockstep, planner on use_sim_time; 0: skip)")
+    ap.add_argument("--predictor-param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="a predictor_node parameter for every flight, e.g. forecast_newest_only:=true")
     ap.add_argument("--json", default=None)
     ap.add_argument("--from-json", default=None, help="no flights: write the table of a run's --json file")
     ap.add_argument("--markdown", default=None, help="write the table here (docs/results/closed_loop_realtime.md)")
@@ -324,6 +328,15 @@ def main():
               "warmup_s": args.warmup, "others": others(), "nice": os.nice(0)}
     base_opts = dict(reference=args.reference, seconds=args.seconds, model=args.model, rate=args.rate,
                      warmup=args.warmup)
+
+    predictor = {}
+    for item in args.predictor_param:
+        name, _, value = item.partition(":=")
+        predictor[name] = {"true": True, "false": False}.get(value.lower(), value)
+    report["predictor_params"] = predictor
+
+    def fly_realtime(opts, cfg=None, **kw):  # every flight with the predictor parameters
+        return _fly_realtime(opts, cfg, predictor_params=predictor or None, **kw)
 
     t0 = time.time()
     base = fly_realtime(FlyOptions(controller="se3", **base_opts), run_dir=keep / "baseline")
