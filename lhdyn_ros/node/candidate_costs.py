@@ -40,6 +40,7 @@ import numpy as np
 from .. import state
 from . import convert, parameters
 from .forecaster import CandidateRequest, Skip, candidate_budget
+from .history import STAMP_TOL_S
 
 #: candidate-steps per cost evaluation (one rollout and its residuals): bounds the float64 temporaries
 COST_CHUNK_STEPS = 16384
@@ -170,8 +171,8 @@ def request_in(fc, raw, now: float, ref: CostReference | None, topic: str) -> Co
         return Skip("candidates_bad", f"dropped cost request: {exc}")
     if spec.t is not None:
         ring, H, dt = fc.ring, fc.history, fc.dt
-        oldest = float(ring.t[(ring.head - ring.count) % ring.capacity]) if ring.count else None
-        if oldest is None or spec.t > ring.newest_t + 1e-6 or spec.t - (H - 1) * dt < oldest - 1e-6:
+        oldest = ring.oldest_t
+        if oldest is None or spec.t > ring.newest_t + STAMP_TOL_S or spec.t - (H - 1) * dt < oldest - STAMP_TOL_S:
             held = "nothing" if oldest is None else f"{oldest:.3f} .. {ring.newest_t:.3f} s"
             return Skip("costs_not_in_history", f"dropped cost request {dims[0].label}: its history ends at "
                         f"odometry stamp {spec.t:.3f} s, not in this node's history ({held})")

@@ -256,17 +256,16 @@ class Controller:
             self.remote.begin(t, queued)
         t0 = time.perf_counter()
         try:
-            res = self.planner.plan(start, t_base - self.ref_origin, self.reference)
+            res, unavailable = self.planner.plan(start, t_base - self.ref_origin, self.reference), None
         except CostsUnavailable as exc:  # no costs answer within the budget: as a plan that took too long
-            ms = 1e3 * (time.perf_counter() - t0)
-            self.plan_s.append(max(0.0, (clock() if clock is not None else now + 1e-3 * ms) - now))
-            self.plan_ms.append(ms)
-            self.plans_timed += 1
-            return Skip("plan_timeout", f"plan discarded: {exc}")
-        done = clock() if clock is not None else now + 1e-3 * float(res.ms)
+            res, unavailable = None, exc
+        ms = float(res.ms) if res is not None else 1e3 * (time.perf_counter() - t0)
+        done = clock() if clock is not None else now + 1e-3 * ms
         self.plan_s.append(max(0.0, done - now))
-        self.plan_ms.append(float(res.ms))
+        self.plan_ms.append(ms)
         self.plans_timed += 1
+        if unavailable is not None:
+            return Skip("plan_timeout", f"plan discarded: {unavailable}")
         u = np.asarray(res.controls, dtype=np.float64)
         if not res.ok:
             return Skip("plan_failed", f"no plan: {res.reason}", error=True)

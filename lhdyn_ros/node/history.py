@@ -50,6 +50,10 @@ class SampleRing:
     def newest_t(self) -> float | None:
         return float(self.t[(self.head - 1) % self.capacity]) if self.count else None
 
+    @property
+    def oldest_t(self) -> float | None:
+        return float(self.t[(self.head - self.count) % self.capacity]) if self.count else None
+
     def push(self, t: float, row: np.ndarray) -> str | None:
         """Add one sample. Returns ``None`` when accepted, else why it was not (the ring is unchanged),
         or ``"reset"`` when a large backwards jump restarted the history with this sample."""
