@@ -21,7 +21,7 @@ def domain_id(base: int, span: int, worker: int = WORKER) -> int:
 
 def domain_of_module(base: int, span: int):
     """Body of a module's ``own_domain`` override: ROS_DOMAIN_ID :func:`domain_id` ``(base, span)`` while the
-    module runs (ranges of the overrides: 170-194, 200-229; the session's: :data:`SESSION_DOMAINS`)."""
+    module runs (ranges of the overrides: 30-54, 60-89, 170-194, 200-229; the session's: :data:`SESSION_DOMAINS`)."""
     before = os.environ["ROS_DOMAIN_ID"]
     os.environ["ROS_DOMAIN_ID"] = str(domain_id(base, span))
     yield

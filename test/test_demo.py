@@ -9,8 +9,16 @@ import sys
 
 import numpy as np
 import pytest
+from ros_helpers import domain_of_module
 
 from lhdyn_ros.tools.replay import Received, RecordedFlight, accuracy
+
+
+@pytest.fixture(scope="module")
+def own_domain():
+    """The demo's predictor_node on a domain of this module's (per worker and run): no node left from another
+    module's test answers its client."""
+    yield from domain_of_module(30, 25)
 
 
 def _straight_flight(seconds=2.0, v=(2.0, -1.0, 0.5)):
@@ -45,11 +53,10 @@ def test_accuracy_compares_forecast_constant_velocity_and_hold_on_one_time_axis(
 
 
 @pytest.mark.ros
-def test_demo_replays_a_sample_bag_with_its_plan_and_writes_its_results(tmp_path, repo_root):
+def test_demo_replays_a_sample_bag_with_its_plan_and_writes_its_results(tmp_path, repo_root, own_domain):
     out = tmp_path / "demo"
-    env = dict(os.environ, ROS_DOMAIN_ID="57")
     r = subprocess.run([sys.executable, "-m", "lhdyn_ros.cli", "demo", "--seconds", "4", "--out", str(out)],
-                       cwd=repo_root, env=env, capture_output=True, text=True, timeout=180)
+                       cwd=repo_root, env=dict(os.environ), capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:] + (out / "predictor_node.log").read_text()[-2000:]
     assert "recorded future motor speeds as ~/planned_controls" in r.stdout
     assert "const. vel." in r.stdout and "hold pos." in r.stdout and "(over the horizon)" in r.stdout
