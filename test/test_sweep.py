@@ -1,6 +1,6 @@
-"""lhdyn sweep and sweep-report: 2-trial sweeps of a few iterations through a local Ray and through one
-separately started ``ray start --head`` on 127.0.0.1 (shared by the tests that join a cluster), resume, the
-report, bad study files.
+"""lhdyn sweep and sweep-report: sweeps of two trials (and one that fails) of a few iterations through a local
+Ray and through one separately started ``ray start --head`` on 127.0.0.1 (shared by the tests that join a
+cluster), resume, the report, failed trials, bad study files.
 
 Every Ray of these tests runs with its own ``RAY_TMPDIR``; the teardowns end exactly those processes (found
 by that variable in their environment) and check that none outlives its sweep or the head. What needs no Ray
@@ -224,34 +224,25 @@ def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env, ray
 
 @pytest.mark.integration
 @pytest.mark.slow
-def test_sweep_on_a_started_ray_head(dataset, tmp_path, ray_head, capsys):
+def test_sweep_on_a_started_ray_head_with_a_failed_trial(dataset, tmp_path, ray_head, capsys):
+    """The two trials and a third that lhdyn train refuses (windows longer than every flight) on the started
+    head: the two finish, the third fails (exit 1, its one line), the head keeps running, the report lists it."""
+    failing = "paper-mlp-decoupled-H1-U100000-vqwu-s0"
+    study = STUDY.replace("cases: [{history: 1, unroll: 1},",
+                          "cases: [{history: 1, unroll: 1}, {history: 1, unroll: 100000},")
     out = tmp_path / "sweep"
-    r = _lhdyn(ray_head["env"], "sweep", _study(tmp_path), "--dataset", dataset, "--out", out,
+    r = _lhdyn(ray_head["env"], "sweep", _study(tmp_path, study), "--dataset", dataset, "--out", out,
                "--address", ray_head["address"])
-    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.returncode == 1, r.stderr[-3000:]
     assert f"on Ray at {ray_head['address']}" in r.stderr
+    assert f"[failed] {failing}" in r.stderr and "long enough" in r.stderr, r.stderr[-3000:]
     _check_results(out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failed"] == [failing] and summary["finished"] == 2 and summary["trials"] == 3
     assert all(Path(f"/proc/{p}").exists() for p in ray_head["pids"][:1])  # the driver leaves the cluster running
     rc, text, err = _cli(capsys, "sweep-report", out)
     assert rc == 0 and "Table I, parametrisation `paper`" in text, err
-
-
-@pytest.mark.integration
-@pytest.mark.slow
-def test_failed_trials_are_reported(dataset, tmp_path, ray_head, capsys):
-    """A trial that lhdyn train refuses (windows longer than every flight) fails; the report lists it."""
-    bad = STUDY.replace("exclude: [{history: 1, encoder: tcn}, {history: 20, encoder: mlp}]",
-                        "exclude: [{history: 20}]").replace("cases: [{history: 1, unroll: 1}",
-                                                           "cases: [{history: 1, unroll: 100000}")
-    out = tmp_path / "sweep"
-    r = _lhdyn(ray_head["env"], "sweep", _study(tmp_path, bad), "--dataset", dataset, "--out", out,
-               "--address", ray_head["address"])
-    assert r.returncode == 1, r.stderr[-3000:]
-    assert "[failed] paper-mlp-decoupled-H1-U100000-vqwu-s0" in r.stderr and "long enough" in r.stderr
-    summary = json.loads((out / "summary.json").read_text())
-    assert len(summary["failed"]) == 2 and summary["finished"] == 0
-    rc, text, _ = _cli(capsys, "sweep-report", out)
-    assert "Failed trials of `tiny_history`" in text and "long enough" in text
+    assert "Failed trials of `tiny_history`" in text and failing in text and "long enough" in text
 
 
 @pytest.mark.integration
