@@ -9,8 +9,9 @@ machine sees the commands:
 - ``planner_node`` (:mod:`lhdyn_ros.node.planner_node`): the same :class:`~lhdyn_ros.planning.mpc.Planner`
   as lockstep on the ``controller``'s dynamics, in its own process, the reference from a CSV written here;
   not started for ``--controller se3``. With ``--forecast-source candidates`` (``--method mppi``) its MPPI
-  gets the costs from the candidate_node that predictor_node then starts (``candidate_torch_threads`` 1), and
-  sim_node also waits for that node's odometry subscription;
+  gets the costs from the candidate_node that predictor_node then starts (``candidate_torch_threads`` 1);
+  sim_node is started once this process sees both ends of the cost requests and answers (a request sent
+  while they still match is lost), and it also waits for candidate_node's odometry subscription;
 - ``sim_node`` (:mod:`lhdyn_ros.node.sim_node`): the plant in real time, flown by RotorPy's SE(3)
   controller for the warm-up (the whole flight for ``se3``) and then by the planner's commands. It starts
   its clock once the other two subscribe to its odometry and the planner publishes commands.
@@ -61,6 +62,13 @@ PREDICTOR_PARAMS = {"torch_threads": 1, "candidate_node": "none"}
 #: ``--forecast-source candidates``: predictor_node starts its candidate_node (one torch thread, as the
 #: in-process planner's), which answers the planner's cost requests
 CANDIDATE_PARAMS = {"torch_threads": 1, "candidate_node": "spawn", "candidate_torch_threads": 1}
+
+
+def costs_path_ready(node, requests_topic: str, answers_topic: str) -> bool:
+    """Whether ``node`` (an rclpy node in the flight's domain) sees a publisher and a subscriber on both the
+    cost requests and the costs answers topics: planner_node's and candidate_node's ends of the cost path."""
+    return all(node.count_publishers(t) >= 1 and node.count_subscribers(t) >= 1
+               for t in (requests_topic, answers_topic))
 
 
 def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, seconds: float,
@@ -155,6 +163,7 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     ``sim_params={"clock": "lockstep"}`` with ``planner_params={"use_sim_time": True}``: the same nodes
     in lockstep, independent of the machine's load)."""
     from .. import resources
+    from ..node.parameters import BY_NAME
     from ..tools.replay import stop  # rclpy: loaded only for the real-time mode
     from .mpc import PlannerConfig
 
@@ -182,9 +191,13 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     cmds = node_commands(opts, cfg, where, run_dir, reference_csv, seconds, planner_params, predictor_params,
                          sim_params)
     procs, logs, signalled = {}, {}, set()
+    remote = "planner_node" in cmds and getattr(opts, "forecast_source", "in_process") == "candidates"
+    cost_topics = {k: BY_NAME[k].default for k in ("candidate_cost_requests_topic", "candidate_costs_topic")}
     receiver = _ForecastReceiver(int(env["ROS_DOMAIN_ID"]))
     try:
         for name, argv in cmds.items():
+            if name == "sim_node" and remote:
+                _await_costs_path(receiver, procs, run_dir, {**cost_topics, **(planner_params or {})})
             logs[name] = open(run_dir / f"{name}.log", "wb")
             procs[name] = subprocess.Popen(argv, env=env, stdout=logs[name], stderr=subprocess.STDOUT)
         sim = procs["sim_node"]
@@ -215,6 +228,21 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     if tmp is not None:
         tmp.cleanup()
     return result
+
+
+def _await_costs_path(receiver, procs: dict, run_dir: Path, p: dict) -> None:
+    """Spin ``receiver`` until :func:`costs_path_ready` on ``p``'s cost topics (at most START_TIMEOUT_S)."""
+    end = time.monotonic() + START_TIMEOUT_S
+    topics = (p["candidate_cost_requests_topic"], p["candidate_costs_topic"])
+    while not costs_path_ready(receiver.node, *topics):
+        dead = [n for n, proc in procs.items() if proc.poll() is not None]
+        if dead:
+            raise LhdynError(f"{dead[0]} exited with code {procs[dead[0]].returncode}: "
+                             f"{_tail(run_dir / f'{dead[0]}.log')}", "--realtime")
+        if time.monotonic() > end:
+            raise LhdynError(f"planner_node and candidate_node did not both appear on {topics[0]} and {topics[1]} "
+                             f"within {START_TIMEOUT_S:.0f} s: {_tail(run_dir / 'predictor_node.log')}", "--realtime")
+        receiver.spin_for(0.1)
 
 
 def _tail(path: Path, lines: int = 3) -> str:
