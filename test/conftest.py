@@ -5,16 +5,16 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_helpers import SESSION_DOMAINS, domain_id
+from ros_helpers import SESSION_DOMAINS, claim_domain
 
 from lhdyn_ros import resources
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "flight_000_lemniscate"
 os.environ.update(resources.loopback_env())
-# one DDS domain per test session, and per pytest-xdist worker: concurrent sessions (each with its own
-# /predictor_node) must not answer each other's clients
-os.environ["ROS_DOMAIN_ID"] = str(domain_id(*SESSION_DOMAINS))
+# one DDS domain per test process, each pytest-xdist worker's held by it alone on this machine: concurrent
+# sessions (each with its own /predictor_node) must not answer each other's clients
+os.environ["ROS_DOMAIN_ID"] = str(claim_domain(*SESSION_DOMAINS))
 # one torch thread in every test process (each xdist worker) and in the processes they start: set before
 # torch is imported, which reads it then
 os.environ.setdefault("OMP_NUM_THREADS", "1")

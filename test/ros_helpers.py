@@ -1,11 +1,13 @@
 """Helpers of the tests that run ROS nodes in the test process."""
+import fcntl
 import os
+import tempfile
 import time
 
 import numpy as np
 
-#: the test run: the pid of its first pytest process (pytest-xdist's workers inherit it), so that concurrent runs
-#: on one machine mostly take different DDS domains
+#: the test run: the pid of its first pytest process (pytest-xdist's workers inherit it), where each process's
+#: search for a free DDS domain starts (:func:`claim_domain`)
 RUN_ID = int(os.environ.setdefault("LHDYN_TEST_RUN_ID", str(os.getpid())))
 #: this process's pytest-xdist worker number (0 without xdist)
 WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw"))
@@ -14,18 +16,56 @@ SESSION_DOMAINS = (100, 70)
 
 
 def domain_id(base: int, span: int, worker: int = WORKER) -> int:
-    """The DDS domain in ``[base, base + span)`` of ``worker`` in this run: the workers of one run (up to
-    ``span`` of them) get different ones, so their nodes never answer each other's clients."""
+    """Where the search of :func:`claim_domain` in ``[base, base + span)`` starts for ``worker`` of this run: the
+    workers of one run start at different domains."""
     return base + (RUN_ID + worker) % span
 
 
+#: the domains this process holds: {domain: its open lock file} (a lock is released when its file is closed,
+#: or when the process ends, however it ends)
+CLAIMS: dict = {}
+
+
+def lock_path(domain: int) -> str:
+    return os.path.join(tempfile.gettempdir(), f"lhdyn-test-ros-domain-{domain}.lock")
+
+
+def claim_domain(base: int, span: int) -> int:
+    """A DDS domain in ``[base, base + span)`` that no other test process on this machine holds (of this run or
+    of a concurrent one, in any checkout), held by this one until :func:`release_domain`: the first free one
+    from :func:`domain_id` on, each taken with an exclusive ``flock`` on its lock file (:func:`lock_path`). So
+    no two test processes share a domain, and no node of another answers a client of this one."""
+    for k in range(span):
+        d = base + (domain_id(base, span) - base + k) % span
+        if d in CLAIMS:
+            continue
+        f = open(lock_path(d), "a")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            continue
+        CLAIMS[d] = f
+        return d
+    raise RuntimeError(f"every DDS domain of {base}-{base + span - 1} is held by other test processes "
+                       f"({lock_path(base)} ...): wait for them to end")
+
+
+def release_domain(domain: int) -> None:
+    f = CLAIMS.pop(domain, None)
+    if f is not None:
+        f.close()
+
+
 def domain_of_module(base: int, span: int):
-    """Body of a module's ``own_domain`` override: ROS_DOMAIN_ID :func:`domain_id` ``(base, span)`` while the
+    """Body of a module's ``own_domain`` override: ROS_DOMAIN_ID a :func:`claim_domain` ``(base, span)`` while the
     module runs (ranges of the overrides: 30-54, 60-89, 170-194, 200-229; the session's: :data:`SESSION_DOMAINS`)."""
     before = os.environ["ROS_DOMAIN_ID"]
-    os.environ["ROS_DOMAIN_ID"] = str(domain_id(base, span))
+    domain = claim_domain(base, span)
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
     yield
     os.environ["ROS_DOMAIN_ID"] = before
+    release_domain(domain)
 
 
 def spinner(executor):
