@@ -11,8 +11,10 @@ import numpy as np
 RUN_ID = int(os.environ.setdefault("LHDYN_TEST_RUN_ID", str(os.getpid())))
 #: this process's pytest-xdist worker number (0 without xdist)
 WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw"))
-#: ``(base, span)`` of the sessions' DDS domains (test/conftest.py), below the modules' own (:func:`domain_of_module`)
-SESSION_DOMAINS = (100, 70)
+#: ``(base, span)`` of the sessions' DDS domains (test/conftest.py), above the modules' own (:func:`domain_of_module`).
+#: Every test domain is below 150: ``lhdyn fly --realtime`` and benchmarks/bench_closed_loop_realtime.py take
+#: 150-229 when ROS_DOMAIN_ID is not set (a benchmark beside the suite), and domain 0 is ROS's default
+SESSION_DOMAINS = (100, 50)
 
 
 def domain_id(base: int, span: int, worker: int = WORKER) -> int:
@@ -59,7 +61,7 @@ def release_domain(domain: int) -> None:
 
 def domain_of_module(base: int, span: int):
     """Body of a module's ``own_domain`` override: ROS_DOMAIN_ID a :func:`claim_domain` ``(base, span)`` while the
-    module runs (ranges of the overrides: 30-54, 60-89, 170-194, 200-229; the session's: :data:`SESSION_DOMAINS`)."""
+    module runs (ranges of the overrides: 5-24, 30-54, 60-89, 90-99; the session's: :data:`SESSION_DOMAINS`)."""
     before = os.environ["ROS_DOMAIN_ID"]
     domain = claim_domain(base, span)
     os.environ["ROS_DOMAIN_ID"] = str(domain)

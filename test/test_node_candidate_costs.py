@@ -79,7 +79,7 @@ def test_answer_bytes_are_the_message_a_planner_reads_back():
 @pytest.fixture(scope="module", autouse=True)
 def own_domain():
     """This module's nodes on a DDS domain of their own (as test_node_candidates.py's)."""
-    yield from domain_of_module(170, 25)
+    yield from domain_of_module(5, 20)
 
 
 

@@ -128,7 +128,7 @@ def test_parameters_passed_on_the_command_line_keep_their_type():
 def own_domain():
     """This module's nodes on a DDS domain of their own: a SIGKILLed participant stays in the others'
     discovery until its lease ends (20 s), and its endpoints would match the next tests' clients."""
-    yield from domain_of_module(200, 30)
+    yield from domain_of_module(90, 10)
 
 
 

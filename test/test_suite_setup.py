@@ -8,9 +8,6 @@ from pathlib import Path
 import pytest
 from ros_helpers import CLAIMS, SESSION_DOMAINS, claim_domain, lock_path, release_domain
 
-#: Fast DDS's largest domain id (its ports: 7400 + 250 * domain + offsets, below 65536)
-MAX_DOMAIN = 232
-
 
 def test_this_process_holds_its_session_domain_alone():
     d = int(os.environ["ROS_DOMAIN_ID"])
@@ -37,7 +34,7 @@ def test_the_modules_domain_ranges_and_the_sessions_are_apart():
     assert len(ranges) >= 4  # the session's, the demo's and the two modules' that kill participants
     ids = [d for base, span in ranges for d in range(base, base + span)]
     assert len(set(ids)) == len(ids), ranges
-    assert all(0 <= i <= MAX_DOMAIN for i in ids) and all(span >= 8 for _, span in ranges)
+    assert all(0 < i < 150 for i in ids) and all(span >= 8 for _, span in ranges)  # ros_helpers.SESSION_DOMAINS
 
 
 def test_torch_runs_one_thread_in_every_test_process():
