@@ -1,6 +1,7 @@
 """Shared test setup: loopback-only DDS for every ROS process, one torch thread, small temp datasets, the
 model the live-node tests serve and a real-time feeder of the sample flight."""
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -34,6 +35,16 @@ def pytest_collection_modifyitems(items):
             rank = 0 if item.get_closest_marker("slow") else 1 if item.get_closest_marker("integration") else 2
             tier[item.path] = min(tier.get(item.path, 2), rank)
         items.sort(key=lambda item: tier[item.path])  # stable: each module's tests keep their order
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """After each module, torch back on one thread in this process: a node built here (candidate_node's
+    ``candidate_torch_threads``, a planner's ``torch_threads``) sets its own count, which would stay for the
+    next modules of this worker (two threads per worker on two cores, beside the other worker)."""
+    yield
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
