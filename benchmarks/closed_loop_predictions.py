@@ -1,12 +1,24 @@
 """How well each model predicts a flight the planner flies: open-loop forecasts of the recorded rotor speeds
-from the planner-flown history, against the simulator's truth.
+from the flown history, against the simulator's truth, in the start and in steady flight.
 
     python benchmarks/closed_loop_predictions.py --reference minsnap:3 --seed 104 --flyer physics
+    python benchmarks/closed_loop_predictions.py --reference racetrack:6 --seed 201 --noise 0 --flyer learned \\
+        --markdown docs/results/closed_loop_predictions.md
 
-One lockstep flight (:func:`lhdyn_ros.planning.fly.fly`, ``--flyer`` flies it); then from every 5th tick
-after 0.4 s, each model forecasts ``--steps`` steps from the last 20 measured rows with the true rotor
-speeds that followed (the candidate convention), and the mean position error at 5, 15 and ``--steps``
-steps ahead and the mean body-rate error over the forecast are printed per model.
+One lockstep flight (:func:`lhdyn_ros.planning.fly.fly`; ``--flyer`` flies it: a planner's model, or ``se3``,
+the controller the training flights were flown with). Then, from every 5th tick of each window (``--split``
+s parts the start from steady flight), each model forecasts ``--steps`` steps from the last H measured rows
+with the true rotor speeds that followed (the candidate convention). Printed per model and window: the mean
+position error at 5, 15 and ``--steps`` steps ahead (cm), the mean velocity error at steps 1, 2, 5, 10 and
+15 (m/s; step 1's is the start estimate plus one step of the model's acceleration error) and the mean
+body-rate error over the forecast (rad/s). The models: ``nominal``, ``physics`` (+ observer), ``learned``
+and ``oracle`` (the simulator's physics without the wind, from the same measured row).
+
+Then where the fitted physics prior misses in steady flight: the RMS of its one-step acceleration residual
+(true Δv/dt minus the prior's acceleration at the true state and rotor speeds, m/s² world), what is left
+after the disturbance observer's estimate from the measured window, per body axis, and what is left after
+an in-sample least-squares fit of the body-frame residual on ``v, |v| v, Σu² v, Σu², 1`` (rotor drag and
+translational-lift-like terms).
 """
 from __future__ import annotations
 
@@ -18,43 +30,118 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+VEL_STEPS = (1, 2, 5, 10, 15)
+
+
+def errors(model, measured, truth, ticks, steps: int) -> dict:
+    """Mean errors of ``model``'s forecasts from each tick in ``ticks`` (module doc)."""
+    from lhdyn_ros import state
+
+    pos = {m: [] for m in (5, 15, steps)}
+    vel, rate = [], []
+    for k in ticks:
+        pred = model.rollout(measured[k - model.history + 1:k + 1], truth[k:k + steps, state.U][None])[0]
+        true = truth[k + 1:k + steps + 1]
+        e = np.linalg.norm(pred[:, state.P] - true[:, state.P], axis=1)
+        for m in pos:
+            pos[m].append(e[m - 1])
+        vel.append(np.linalg.norm(pred[:, state.V] - true[:, state.V], axis=1)[[s - 1 for s in VEL_STEPS]])
+        rate.append(np.linalg.norm(pred[:, state.W] - true[:, state.W], axis=1).mean())
+    return {"pos_cm": {m: 100 * float(np.mean(v)) for m, v in pos.items()},
+            "vel": [float(x) for x in np.mean(vel, axis=0)], "rate": float(np.mean(rate)), "n": len(rate)}
+
+
+def prior_residual(measured, truth, first: int, history: int = 20) -> dict:
+    """RMS of the bundled prior's one-step acceleration residual from tick ``first`` on (module doc), m/s²."""
+    import torch
+
+    from lhdyn_ros import quaternion as quat
+    from lhdyn_ros import state
+    from lhdyn_ros.baselines import body_accelerations, window_estimate
+    from lhdyn_ros.planning import dynamics
+
+    model, _ = dynamics._load(None)
+    c = [getattr(model, "prior_" + k) for k in ("g", "thrust", "drag", "mixer", "gyro", "bias")]
+    rows_t = torch.tensor(truth, dtype=torch.float32)
+    rows_m = torch.tensor(measured, dtype=torch.float32)
+    dt = model.cfg.dt
+    f, _ = body_accelerations(rows_t, *c[1:])
+    a_prior = c[0] + quat.rotate(rows_t[:, state.Q], f)
+    ks = np.arange(max(first, history), len(truth) - 1)
+    res = ((rows_t[ks + 1, state.V] - rows_t[ks, state.V]) / dt - a_prior[ks])
+    window = torch.stack([rows_m[k - history + 1:k + 1] for k in ks])
+    d, _, _ = window_estimate(window, *c, dt)
+    after = res - quat.rotate(window[:, -1, state.Q], d)
+    body = quat.rotate_inverse(rows_t[ks, state.Q], res).numpy()
+    vb = quat.rotate_inverse(rows_t[ks, state.Q], rows_t[ks, state.V]).numpy()
+    u2 = ((rows_t[ks][:, state.U] * state.U_SCALE) ** 2).sum(1, keepdim=True).numpy()
+    X = np.hstack([vb, np.linalg.norm(vb, axis=1, keepdims=True) * vb, u2 * vb, u2, np.ones_like(u2)])
+    fit = X @ np.linalg.lstsq(X, body, rcond=None)[0]
+
+    def rms(x):
+        return float(np.sqrt((np.asarray(x) ** 2).sum(-1).mean()))
+
+    return {"prior": rms(res.numpy()), "after_observer": rms(after.numpy()),
+            "body_axes": [float(x) for x in np.sqrt((body ** 2).mean(0))], "after_fit": rms(body - fit)}
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--reference", default="minsnap:3", help="family[:speed] or a CSV file (default minsnap:3)")
     ap.add_argument("--seed", type=int, default=104, help="seed of the reference, wind and noise (default 104)")
     ap.add_argument("--wind", default="none", help="wind (default none)")
+    ap.add_argument("--noise", type=float, default=1.0, help="measurement noise scale (default 1)")
     ap.add_argument("--seconds", type=float, default=5.0, help="flight length, s (default 5)")
-    ap.add_argument("--flyer", default="physics", help="the planner's model that flies (default physics)")
-    ap.add_argument("--steps", type=int, default=30, help="forecast steps (default 30)")
+    ap.add_argument("--flyer", default="physics", help="who flies: a planner's model or se3 (default physics)")
+    ap.add_argument("--steps", type=int, default=30, help="forecast steps, at least 15 (default 30)")
+    ap.add_argument("--split", type=float, default=1.5, help="s: forecasts before it are the start's (default 1.5)")
+    ap.add_argument("--markdown", help="append the table to this file (with the command and machine)")
     a = ap.parse_args(argv)
+    if a.steps < max(VEL_STEPS):
+        ap.error(f"--steps must be at least {max(VEL_STEPS)}")
 
     import torch
 
-    from lhdyn_ros import state
     from lhdyn_ros.planning import dynamics
     from lhdyn_ros.planning import fly as flymod
+    from lhdyn_ros.tools import results
 
     torch.set_num_threads(1)
     ref = flymod.load_reference(a.reference, a.seed, a.seconds)
-    models = {k: dynamics.make(k) for k in ("nominal", "physics", "learned")}
-    planner = flymod.Planner(models[a.flyer], flymod.PlannerConfig())
-    r = flymod.fly(ref, a.flyer, planner, wind=a.wind, seed=a.seed, seconds=a.seconds, keep_rows=True)
+    models = {k: dynamics.make(k) for k in ("nominal", "physics", "learned", "oracle")}
+    planner = None if a.flyer == "se3" else flymod.Planner(models[a.flyer], flymod.PlannerConfig())
+    r = flymod.fly(ref, a.flyer, planner, wind=a.wind, noise=a.noise, seed=a.seed, seconds=a.seconds,
+                   keep_rows=True, max_error=50.0 if a.flyer == "se3" else 3.0)
     print(flymod.line(r))
     measured, truth, T = r["rows_measured"], r["rows_true"], a.steps
-    marks = (5, 15, T)
+    split = int(round(a.split / flymod.TICK))
+    windows = {"start": range(40, split, 5), "steady": range(split, len(measured) - T - 1, 5)}
+    rows = []
     for name, d in models.items():
-        err = {m: [] for m in marks}
-        rate = []
-        for k in range(40, len(measured) - T - 1, 5):
-            pred = d.rollout(measured[k - d.history + 1:k + 1], truth[k:k + T, state.U][None])[0]
-            true = truth[k + 1:k + T + 1]
-            e = np.linalg.norm(pred[:, state.P] - true[:, state.P], axis=1)
-            for m in marks:
-                err[m].append(e[m - 1])
-            rate.append(np.linalg.norm(pred[:, state.W] - true[:, state.W], axis=1).mean())
-        cells = ", ".join(f"@{m} {100 * np.mean(err[m]):.2f} cm" for m in marks)
-        print(f"{name:>8}: position error {cells}; body-rate error {np.mean(rate):.3f} rad/s ({len(rate)} forecasts)")
+        for win, ticks in windows.items():
+            if len(ticks) == 0:
+                continue
+            e = errors(d, measured, truth, ticks, T)
+            pos = ", ".join(f"@{m} {v:.2f} cm" for m, v in e["pos_cm"].items())
+            vel = " ".join(f"{v:.3f}" for v in e["vel"])
+            print(f"{name:>8} {win:>6}: position error {pos}; velocity error at steps {VEL_STEPS} {vel} m/s; "
+                  f"body-rate error {e['rate']:.3f} rad/s ({e['n']} forecasts)")
+            rows.append(f"| {name} | {win} | " + " | ".join(f"{v:.2f}" for v in e["pos_cm"].values()) + " | "
+                        + " | ".join(f"{v:.3f}" for v in e["vel"]) + f" | {e['rate']:.3f} | {e['n']} |")
+    pr = prior_residual(measured, truth, split)
+    axes = " / ".join(f"{x:.2f}" for x in pr["body_axes"])
+    resid = (f"prior's one-step acceleration residual in steady flight: RMS {pr['prior']:.2f} m/s² "
+             f"(body x / y / z {axes}); after the observer {pr['after_observer']:.2f}; after the "
+             f"least-squares fit {pr['after_fit']:.2f}")
+    print(resid)
+    if a.markdown:
+        head = " | ".join(f"pos @{m} cm" for m in (5, 15, T))
+        vhead = " | ".join(f"vel @{s} m/s" for s in VEL_STEPS)
+        results.append(a.markdown, [
+            results.header(f"flown by {a.flyer}: {flymod.line(r).strip()}; {a.wind} wind, noise x{a.noise:g}; "
+                           f"start: ticks 40 to {a.split:g} s, steady: after"),
+            "", f"| model | window | {head} | {vhead} | body rate rad/s | forecasts |",
+            "|---|---|" + "---|" * (3 + len(VEL_STEPS) + 2), *rows, "", resid[0].upper() + resid[1:] + "."])
     return 0
 
 
