@@ -56,6 +56,17 @@ KEYS = ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "plans
         "nonfinite_commands", "effort_rad_s")
 
 
+def node_params(items: list) -> dict:
+    """``NAME:=VALUE`` items as a node's parameters: true / false as bools, integers as ints, others as given
+    (the node checks them)."""
+    out = {}
+    for item in items:
+        name, _, value = item.partition(":=")
+        lowered = value.lower()
+        out[name] = {"true": True, "false": False}.get(lowered, int(value) if value.lstrip("-").isdigit() else value)
+    return out
+
+
 def budget(spec: str, **fields) -> PlannerConfig:
     """``HxKxI`` (horizon T x knots x Gauss-Newton iterations), ``s`` at the end: skip_line_search (one
     batched call of 4·K + 1 rollouts per iteration); ``fields``: other PlannerConfig fields; the rest the
@@ -236,8 +247,9 @@ def markdown(report: dict) -> str:
                   "engine; candidates, from candidate_node's costs answer (planner_node forecast_source candidates, "
                   "predictor_node spawning candidate_node)."]
     cfg = ", ".join(f"{k} {v}" for k, v in report.get("cfg", {}).items()) or "the planner's defaults"
-    if report.get("predictor_params"):
-        cfg += "; predictor_node " + ", ".join(f"{k} {v}" for k, v in report["predictor_params"].items())
+    for node in ("predictor", "planner"):
+        if report.get(f"{node}_params"):
+            cfg += f"; {node}_node " + ", ".join(f"{k} {v}" for k, v in report[f"{node}_params"].items())
     lines += ["", f"{report['controller']} dynamics, reference {report['reference']}, {report['seconds']:g} s per "
               f"flight (SE(3) for the first {report['warmup_s']:g} s), planning at {report['rate_hz']:g} Hz, cost "
               f"weights: {cfg}; budgets T x knots x iterations (s: one batched call per iteration, no line "
@@ -302,6 +314,8 @@ def main():
                     "lockstep too (sim_node clock: lockstep, planner on use_sim_time; 0: skip)")
     ap.add_argument("--predictor-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="a predictor_node parameter for every flight, e.g. forecast_newest_only:=true")
+    ap.add_argument("--planner-param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="a planner_node parameter for every planner flight, e.g. nice:=5")
     ap.add_argument("--json", default=None)
     ap.add_argument("--from-json", default=None, help="no flights: write the table of a run's --json file")
     ap.add_argument("--markdown", default=None, help="write the table here (docs/results/closed_loop_realtime.md)")
@@ -329,14 +343,11 @@ def main():
     base_opts = dict(reference=args.reference, seconds=args.seconds, model=args.model, rate=args.rate,
                      warmup=args.warmup)
 
-    predictor = {}
-    for item in args.predictor_param:
-        name, _, value = item.partition(":=")
-        predictor[name] = {"true": True, "false": False}.get(value.lower(), value)
-    report["predictor_params"] = predictor
+    predictor, planner = node_params(args.predictor_param), node_params(args.planner_param)
+    report["predictor_params"], report["planner_params"] = predictor, planner
 
-    def fly_realtime(opts, cfg=None, **kw):  # every flight with the predictor parameters
-        return _fly_realtime(opts, cfg, predictor_params=predictor or None, **kw)
+    def fly_realtime(opts, cfg=None, **kw):  # every flight with the predictor's and planner's parameters
+        return _fly_realtime(opts, cfg, predictor_params=predictor or None, planner_params=planner or None, **kw)
 
     t0 = time.time()
     base = fly_realtime(FlyOptions(controller="se3", **base_opts), run_dir=keep / "baseline")

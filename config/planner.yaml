@@ -105,6 +105,13 @@
     # the last good plan's controls are sent until it is this old (from its odometry stamp); after that,
     # with no newer good plan, the hover motor speeds of the controller's vehicle (from 0.0 to 10.0)
     plan_hold_s: 0.1
+    # planner_node's nice value, all its threads, relative to the process that started it (0: the same
+    # priority; higher: the nodes it shares the cores with, predictor_node's forecasts among them, run
+    # first when both are ready; lower needs CAP_SYS_NICE) (from -20 to 19)
+    nice: 0
+    # planner_node's Linux scheduling policy, all its threads: other (normal), batch (CPU-bound, fewer
+    # preemptions) or idle (runs only on a core nothing else wants)
+    sched_policy: "other"
     # benchmarks: at shutdown, write the plan times, command counts and fallbacks to this JSON file
     # (atomically); empty: off
     result_path: ""

@@ -9,6 +9,7 @@ tests check behaviour, not speed (speed: benchmarks/bench_closed_loop_realtime.p
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 
@@ -240,7 +241,7 @@ def test_planner_node_flies_the_simulator_in_closed_loop(tmp_path, watcher):
     # the plant in lockstep with the planner (its /clock, the planner on it): the flight does not depend on
     # the machine's load (real time: benchmarks/bench_closed_loop_realtime.py)
     planner = launch(planner_args(reference_file=ref, result_path=tmp_path / "planner.json", use_sim_time="true",
-                                  plan_timeout_s=10.0), tmp_path / "planner.log")
+                                  plan_timeout_s=10.0, nice=1), tmp_path / "planner.log")
     sim = launch([sys.executable, "-m", "lhdyn_ros.node.sim_node", "--ros-args", "-p", f"reference:={ref}",
                   "-p", "seconds:=3.0", "-p", "warmup_s:=0.2", "-p", "wait_subscribers:=1", "-p", "max_error_m:=1.0",
                   "-p", "clock:=lockstep", "-p", "wait_command_s:=5.0",
@@ -264,6 +265,8 @@ def test_planner_node_flies_the_simulator_in_closed_loop(tmp_path, watcher):
     # every step after the warm-up waited for its command (lockstep): 280 of them
     assert res["counts"]["command_waits_timed_out"] == 0 and res["counts"]["commands"] >= 280, res["counts"]
     assert watcher.nonfinite == 0 and len(watcher.commands) > 0
+    started = os.getpriority(os.PRIO_PROCESS, 0)
+    assert f"priority SCHED_OTHER, nice {min(19, started + 1)}" in log, log[:2000]  # the nice parameter
 
 
 class LockstepFeed:

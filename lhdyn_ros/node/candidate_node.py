@@ -47,6 +47,7 @@ from std_msgs.msg import Float32MultiArray
 from . import candidate_costs, convert, forecaster, parameters, spin
 from .forecaster import Skip, release_large_blocks
 from .health import ERROR, WARN, Health
+from .priority import set_priority
 
 #: times predictor_node starts candidate_node again after it ended, in one predictor_node's life
 MAX_RESTARTS = 3
@@ -54,7 +55,6 @@ MAX_RESTARTS = 3
 INTAKE_PERIOD_S = 0.05
 #: candidate_node's exit code when a batch hung (:class:`Watchdog`)
 EXIT_HUNG = 3
-_POLICIES = {"other": "SCHED_OTHER", "batch": "SCHED_BATCH", "idle": "SCHED_IDLE"}
 
 
 def thread_cpu_s(ident: int | None) -> float | None:
@@ -88,21 +88,6 @@ class Watchdog:
         if cpu is not None and cpu != self._cpu:
             self._since, self._cpu = now, cpu
         return now - self._since > self.timeout_s
-
-
-def set_priority(nice_increment: int, policy: str) -> str:
-    """Every thread of this process (the threads they start inherit it) at scheduling ``policy`` (a key of
-    ``candidate_sched_policy``) and the nice value it was started with plus ``nice_increment`` (0: the same
-    priority as the process that started it); what was set, or why not (one line)."""
-    name = _POLICIES[policy]
-    nice = min(19, max(-20, os.getpriority(os.PRIO_PROCESS, 0) + int(nice_increment)))
-    try:
-        for tid in (int(t) for t in os.listdir("/proc/self/task")):
-            os.sched_setscheduler(tid, getattr(os, name), os.sched_param(0))
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
-    except (OSError, AttributeError) as exc:  # a lower nice needs CAP_SYS_NICE; not Linux
-        return f"{name}, nice {os.getpriority(os.PRIO_PROCESS, 0)} (not set: {exc})"
-    return f"{name}, nice {nice}"
 
 
 def _request_qos():

@@ -46,6 +46,7 @@ from . import candidate_costs, convert, parameters, planner_parameters, spin
 from .controller import Controller
 from .forecaster import Skip
 from .health import ERROR, Health
+from .priority import set_priority
 
 CONFIG = "config/planner.yaml"
 
@@ -380,9 +381,17 @@ class PlannerNode(Node):
         super().destroy_node()
 
 
+def _started() -> PlannerNode:
+    """The node, at the priority its parameters ask for (logged)."""
+    node = PlannerNode()
+    node.health.values["priority"] = set_priority(node.p["nice"], node.p["sched_policy"])
+    node.get_logger().info(f"priority {node.health.values['priority']}")
+    return node
+
+
 def main(argv=None) -> int:
     args = parameters.with_params_file(sys.argv if argv is None else argv, "planner.yaml")
-    return spin.run("planner_node", args, PlannerNode)
+    return spin.run("planner_node", args, _started)
 
 
 if __name__ == "__main__":
