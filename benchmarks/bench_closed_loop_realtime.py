@@ -347,7 +347,8 @@ def main():
     report["predictor_params"], report["planner_params"] = predictor, planner
 
     def fly_realtime(opts, cfg=None, **kw):  # every flight with the predictor's and planner's parameters
-        return _fly_realtime(opts, cfg, predictor_params=predictor or None, planner_params=planner or None, **kw)
+        kw["planner_params"] = {**planner, **(kw.get("planner_params") or {})} or None
+        return _fly_realtime(opts, cfg, predictor_params=predictor or None, **kw)
 
     t0 = time.time()
     base = fly_realtime(FlyOptions(controller="se3", **base_opts), run_dir=keep / "baseline")

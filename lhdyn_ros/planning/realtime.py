@@ -7,8 +7,9 @@ machine sees the commands:
 - ``predictor_node`` (:mod:`lhdyn_ros.node.predictor_node`): 60-step forecasts of every odometry message,
   as any user of the flight would have them; its odometry -> Path latency is measured here;
 - ``planner_node`` (:mod:`lhdyn_ros.node.planner_node`): the same :class:`~lhdyn_ros.planning.mpc.Planner`
-  as lockstep on the ``controller``'s dynamics, in its own process, the reference from a CSV written here;
-  not started for ``--controller se3``. With ``--forecast-source candidates`` (``--method mppi``) its MPPI
+  as lockstep on the ``controller``'s dynamics, in its own process, the reference from a CSV written here,
+  at :data:`PLANNER_NICE` (its plans yield the CPU to the predictor's forecasts and the plant on a shared
+  core); not started for ``--controller se3``. With ``--forecast-source candidates`` (``--method mppi``) its MPPI
   gets the costs from the candidate_node that predictor_node then starts (``candidate_torch_threads`` 1), and
   sim_node also waits for that node's odometry subscription;
 - ``sim_node`` (:mod:`lhdyn_ros.node.sim_node`): the plant in real time, flown by RotorPy's SE(3)
@@ -56,6 +57,9 @@ def _ros_args(params: dict) -> list:
     return out
 
 
+#: planner_node's ``nice`` in a flight: the predictor's forecasts and the plant run first on a shared core, and
+#: the plans still fit their period (docs/results/closed_loop_realtime.md, ``--planner-param nice:=0`` beside it)
+PLANNER_NICE = 5
 #: predictor_node's parameters in a flight besides the model: no candidate server (nobody asks it here)
 PREDICTOR_PARAMS = {"torch_threads": 1, "candidate_node": "none"}
 #: ``--forecast-source candidates``: predictor_node starts its candidate_node (one torch thread, as the
@@ -81,7 +85,7 @@ def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, se
     if planner:
         params = {**model, "controller": opts.controller, "vehicle": where["vehicle"], "torch_threads": 1,
                   "reference_file": str(reference_csv), "control_rate_hz": float(opts.rate),
-                  "forecast_source": source, "result_path": str(run_dir / "planner.json")}
+                  "forecast_source": source, "nice": PLANNER_NICE, "result_path": str(run_dir / "planner.json")}
         params.update({MPC_PREFIX + k: v for k, v in asdict(cfg).items()})
         params.update(planner_params or {})
         cmds["planner_node"] = py + ["lhdyn_ros.node.planner_node"] + _ros_args(params)
