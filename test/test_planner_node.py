@@ -407,3 +407,31 @@ def test_lhdyn_fly_realtime_flies_through_candidate_node(tmp_path):
     assert "candidate_node" in log and "candidate_cost_requests" in log
     with pytest.raises(Exception, match="--method mppi"):  # Gauss-Newton needs residual vectors
         realtime.run_realtime(opts, PlannerConfig(), fly.setup(opts), fly.load_reference(opts.reference, 0, 3.0))
+
+
+@ros
+def test_a_planner_config_with_ints_for_floats_reaches_planner_node_as_its_config():
+    """``lhdyn fly --realtime`` passes its PlannerConfig to planner_node as ``-p mpc_<field>:=value``; ROS
+    parameters are typed, and planner_node refuses an integer for a floating-point one. A config written with
+    ints (``sigma=20``) and one with a value printed in e-notation (``1e-05``) declare as the same config."""
+    from pathlib import Path as FilePath
+
+    import rclpy
+    from rclpy.node import Node
+
+    from lhdyn_ros.planning import fly, realtime
+
+    cfg = PlannerConfig(method="mppi", sigma=20, temperature=1, w_effort=1e-5, horizon=30, knots=3)
+    opts = fly.FlyOptions(reference="hover:0.2", controller="nominal", seconds=1.0)
+    argv = realtime.node_commands(opts, cfg, fly.setup(opts), FilePath("run"), FilePath("ref.csv"), 1.0)
+    args = argv["planner_node"][argv["planner_node"].index("--ros-args"):]
+    context = rclpy.Context()
+    rclpy.init(args=["planner_node", *args], context=context)
+    try:
+        node = Node("planner_node", context=context)
+        values = parameters.declare(node, planner_parameters.planner_records(), "config/planner.yaml")
+        assert planner_parameters.planner_config(values) == cfg
+        assert type(values["mpc_sigma"]) is float and values["mpc_sigma"] == 20.0
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)

@@ -38,6 +38,7 @@ forecast that is not finite makes it fall back to the last good plan, shifted, o
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -84,6 +85,14 @@ class PlannerConfig:
     w_max_rate: float = option(3.0, "weight on the body-rate norm beyond max_rate, s/rad (0: off)", minimum=0.0)
     huber: float = option(0.25, "position error beyond which its cost grows linearly, m (0: quadratic)",
                           minimum=0.0)
+
+    def __post_init__(self):
+        # an int given for a float field (PlannerConfig(sigma=20)) is stored as that float, so that the
+        # config's values keep their fields' types wherever they go (ROS parameters are typed: 20 is an integer)
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(f.default, float) and isinstance(v, int) and not isinstance(v, bool):
+                setattr(self, f.name, float(v))
 
 
 @dataclass
@@ -357,7 +366,7 @@ class Planner:
             cand[1] = hover
             c, i, states = self.costs(hist, self._clip(self.dense(cand)), ref, u_prev)
             rollouts += len(cand)
-            c = np.where(np.isfinite(c), np.asarray(c, dtype=np.float64), np.inf)
+            c = np.asarray(c, dtype=np.float64)  # inf for a forecast that is not finite (the cost function's)
             if c[i] < best[1]:
                 best = (cand[i], float(c[i]), states)
             finite = np.isfinite(c)

@@ -49,9 +49,12 @@ def _domain_id() -> str:
 
 
 def _ros_args(params: dict) -> list:
+    """``--ros-args -p name:=value ...``; a float keeps its type (``20.0``, ``1.0e-05``: a ROS double)."""
+    from ..node.parameters import yaml_value
+
     out = ["--ros-args"]
     for k, v in params.items():
-        text = ("true" if v else "false") if isinstance(v, bool) else str(v)
+        text = yaml_value(v) if isinstance(v, (bool, float)) else str(v)
         out += ["-p", f"{k}:={text}"]
     return out
 
