@@ -127,10 +127,11 @@
     # gauss-newton: take each step without trying it at 1, 1/2, 1/4 (one batched call per iteration
     # instead of two)
     mpc_skip_line_search: false
-    # mppi: candidates per iteration (from 2 to 2147483647)
-    mpc_samples: 64
+    # mppi: candidates per iteration (a plan's rollouts are better spent on iterations than on samples)
+    # (from 2 to 2147483647)
+    mpc_samples: 32
     # mppi: knot noise standard deviation, rad/s (from 0.0 to 1000000000.0)
-    mpc_sigma: 40.0
+    mpc_sigma: 30.0
     # mppi: temperature relative to the cost spread (from 1e-06 to 1000000000.0)
     mpc_temperature: 0.1
     # mppi: plan the last iteration's weighted mean without rolling it out (one rollout, or

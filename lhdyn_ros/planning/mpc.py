@@ -65,8 +65,9 @@ class PlannerConfig:
     max_step: float = option(150.0, "largest change of one knot per iteration, rad/s", minimum=1.0)
     skip_line_search: bool = option(False, "gauss-newton: take each step without trying it at 1, 1/2, 1/4 "
                                                   "(one batched call per iteration instead of two)")
-    samples: int = option(64, "mppi: candidates per iteration", minimum=2)
-    sigma: float = option(40.0, "mppi: knot noise standard deviation, rad/s", minimum=0.0)
+    samples: int = option(32, "mppi: candidates per iteration (a plan's rollouts are better spent on iterations "
+                              "than on samples)", minimum=2)
+    sigma: float = option(30.0, "mppi: knot noise standard deviation, rad/s", minimum=0.0)
     temperature: float = option(0.1, "mppi: temperature relative to the cost spread", minimum=1e-6)
     skip_mean_check: bool = option(False, "mppi: plan the last iteration's weighted mean without rolling it out "
                                           "(one rollout, or candidate_node round trip, less per plan; its cost is "
