@@ -30,6 +30,7 @@ def _fly(dyn, cfg):
     return fly(ref, "learned", Planner(dyn, cfg), seconds=3.0, rate=25.0, warmup=0.5)
 
 
+@pytest.mark.integration  # RotorPy in the loop
 def test_mppi_default_budget_tracks_at_25_hz_where_one_iteration_of_twice_the_samples_falls_behind(learned):
     """The default budget (2 iterations of 32 samples, sigma 30 rad/s) tracks the gentle lemniscate within
     0.1 m RMSE (measured 0.051 m; Gauss-Newton 30x2x1s 0.034 m); the same 64 rollouts as one iteration at
