@@ -88,7 +88,7 @@ def main(argv=None) -> int:
                     help="whose planner flies the data (default learned: on-policy)")
     ap.add_argument("--iterations", type=int, default=300, help="fine-tuning iterations (default 300)")
     ap.add_argument("--batch", type=int, default=256, help="windows per iteration (default 256)")
-    ap.add_argument("--train-args", default="--detach-attitude --out-lr-scale 0.03 --loss log --eval-every 100",
+    ap.add_argument("--train-args", default="--parametrisation bundled --eval-every 100",
                     help="more lhdyn train options")
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                     help="a PlannerConfig override of the planner that flies (repeat), e.g. w_max_rate=0")

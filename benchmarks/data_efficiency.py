@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     import torch
 
-    from lhdyn_ros import checkpoint, files
+    from lhdyn_ros import checkpoint, files, options
     from lhdyn_ros.model import ModelConfig
     from lhdyn_ros.train import TrainConfig, train
 
@@ -86,9 +86,11 @@ def main(argv=None) -> int:
     data, out = Path(a.data), Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     test = data / "ds" / "unseen-vehicle"
-    # from scratch: the model options of --init (what lhdyn train --init takes from a checkpoint)
+    # from scratch: the model options of --init (what lhdyn train --init takes from a checkpoint); both trained
+    # models: the bundled recipe's training options (lhdyn_ros.train.PARAMETRISATIONS) with --loss
     mcfg = ModelConfig.from_dict(checkpoint.read_checkpoint(a.init)["config"])
-    opts = dict(model=mcfg, detach_attitude=True, out_lr_scale=0.03, loss=a.loss)
+    common = dict(parametrisation="bundled", loss=a.loss, eval_every=100)
+    opts = dict(common, **options.values(mcfg))
     rows = []
     for minutes in a.minutes:
         ds = subset(data / "ds" / "train-large", out / f"ds_{minutes:g}min", minutes)
@@ -104,11 +106,10 @@ def main(argv=None) -> int:
                 model = None
             else:
                 if kind == "finetune":
-                    kw = dict(init=a.init, iterations=a.finetune_iterations, detach_attitude=True,
-                              out_lr_scale=0.03, loss=a.loss)
+                    kw = dict(common, init=a.init, iterations=a.finetune_iterations)
                 else:
                     kw = dict(opts, iterations=a.scratch_iterations)
-                cfg = TrainConfig(dataset=str(ds), out=str(run), eval_every=100, **kw)
+                cfg = options.build(TrainConfig, dict(dataset=str(ds), out=str(run), **kw))
                 train(cfg, resume=True, quiet=True, log=lambda m: None)
                 model = run / "model.pt"
             row = {"minutes": minutes, "kind": kind,

@@ -75,8 +75,8 @@ def main(argv=None) -> int:
     for name in ("speeds", "commands"):
         run = w / f"run_{name}"
         if not (run / "model.pt").is_file():
-            lhdyn("train", "--dataset", w / name, "--out", run, "--init", "bundled", "--loss", "log", "--iterations",
-                  a.iterations, "--detach-attitude", "--out-lr-scale", "0.03")
+            lhdyn("train", "--dataset", w / name, "--out", run, "--init", "bundled", "--parametrisation", "bundled",
+                  "--iterations", a.iterations)
         print(f"\n{name}: lhdyn evaluate --model {run / 'model.pt'} --dataset {w / name}")
         print("| Model | protocol | δv [m²/s²] | δω [rad²/s²] | δq [rad] | δp mean [m] | δp at step 60 [m] |")
         for line in overall(lhdyn("evaluate", "--model", run / "model.pt", "--dataset", w / name)):

@@ -44,9 +44,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-#: the bundled model's options (docs/training.md, "The bundled model"); H 20 and U 10 are the defaults
-RECIPE = ("--attitude-frame", "body", "--velocity-frame", "body", "--detach-attitude", "--out-lr-scale", "0.03",
-          "--prior", "physics", "--observer", "--rate-prior", "midpoint", "--loss", "log")
+#: the bundled model's options (lhdyn_ros.train.PARAMETRISATIONS, docs/training.md "The bundled model"); H 20 and
+#: U 10 are the defaults
+RECIPE = ("--parametrisation", "bundled")
 BUNDLED_LABEL = "bundled model, not tuned"
 
 

@@ -39,6 +39,16 @@ from .state import Q, V, W
 
 DEFAULT_ITERATIONS = 3000
 LOSSES = ("mse", "log")
+#: ``--parametrisation``: the options each recipe sets; every option it does not name keeps its own default,
+#: the paper's model (world frames, no prior, no observer, no rate prior, the mse loss of eq. 6). ``bundled``
+#: is the bundled model's recipe, the better of the two on the recipe benchmark (docs/training.md, "Recipes")
+#: and the default; ``paper`` reproduces the paper's model.
+PARAMETRISATIONS = {
+    "bundled": dict(attitude_frame="body", velocity_frame="body", rate_prior="midpoint", prior="physics",
+                    observer=True, detach_attitude=True, out_lr_scale=0.03, loss="log"),
+    "paper": {},
+}
+DEFAULT_PARAMETRISATION = "bundled"
 
 
 @dataclass
@@ -47,11 +57,22 @@ class TrainConfig:
 
     ``model`` holds the model options (``--encoder``, ``--history`` ...: the option fields of
     :class:`~lhdyn_ros.model.ModelConfig`); the layer sizes come from ``preset``, the step from the dataset.
+    ``parametrisation`` chooses the defaults of the options :data:`PARAMETRISATIONS` names: built with
+    :func:`lhdyn_ros.options.build` (``lhdyn train``, ``lhdyn sweep``) the options not given take the
+    recipe's values; constructed directly, a TrainConfig holds the field defaults (the paper's) and
+    ``parametrisation`` None.
     """
+
+    RECIPES = options.Recipes("parametrisation", PARAMETRISATIONS, DEFAULT_PARAMETRISATION)
 
     dataset: str = option(help="dataset directory (from lhdyn bag2dataset)", metavar="DIR")
     out: str = option(help="run directory: model.pt (best), last.pt (for --resume)", metavar="RUN")
-    preset: str = option("compact", "layer sizes", choices=PRESETS)
+    parametrisation: str | None = option(None, "the recipe of the options whose help names one: "
+                                         "bundled (the bundled model's: body frames, physics prior, observer, "
+                                         "midpoint rate prior, detached attitude, log loss; measured best in "
+                                         "docs/training.md) or paper (the paper's model, for reproduction)",
+                                         choices=tuple(PARAMETRISATIONS))
+    preset: str = option("compact", "layer sizes (independent of --parametrisation)", choices=PRESETS)
     model: ModelConfig = field(default_factory=ModelConfig)
     unroll: int = option(10, "multi-step loss horizon U, steps", minimum=1, metavar="U")
     detach_attitude: bool = option(False, "velocity errors do not train the attitude network (q detached where "
@@ -93,8 +114,8 @@ class TrainConfig:
 
 def _init_from(cfg: TrainConfig, dt: float):
     """``(model config, state_dict, path)`` of the ``init`` checkpoint; model options given that disagree
-    with it (the records differ where ``cfg.model`` is not the default), or a different step ``dt``, are
-    refused."""
+    with it (the records differ where ``cfg.model`` is not the default of its parametrisation), or a
+    different step ``dt``, are refused."""
     from . import resources
 
     path = resources.bundled_model() if cfg.init == "bundled" else Path(cfg.init)
@@ -103,7 +124,9 @@ def _init_from(cfg: TrainConfig, dt: float):
         mcfg = ModelConfig.from_dict(blob["config"])
     except (KeyError, TypeError, ValueError) as exc:
         raise TrainingError(f"its model config is unusable ({exc})", str(path), hint="use another --init") from exc
-    given, saved, default = (options.values(c) for c in (cfg.model, mcfg, ModelConfig()))
+    recipe = PARAMETRISATIONS.get(cfg.parametrisation, {})  # the values an option not given holds
+    default = {**options.values(ModelConfig()), **recipe}
+    given, saved = (options.values(c) for c in (cfg.model, mcfg))
     for name, value in given.items():
         if value != default[name] and value != saved[name]:
             raise UsageError(f"{flag(name)} {options.shown(value)} disagrees with the checkpoint's "
@@ -427,7 +450,8 @@ def open_data(run: Run) -> None:
         cfg.model, run.init_state, run.init_path = _init_from(cfg, ds.dt)
     if cfg.detach_attitude and cfg.model.predictor != "decoupled":
         raise UsageError("--detach-attitude separates the two networks of a decoupled predictor",
-                         f"--predictor {cfg.model.predictor}", hint="use --predictor decoupled or drop it")
+                         f"--predictor {cfg.model.predictor}",
+                         hint="use --predictor decoupled or --no-detach-attitude (--parametrisation bundled sets it)")
     run.train_ws = _windows(ds, "train", cfg.model.history, cfg.unroll)
     run.valid_ws = _windows(ds, "valid", cfg.model.history, cfg.unroll)
     n = len(run.valid_ws)

@@ -31,14 +31,11 @@ train() {  # train RUN ARGS...: skipped when RUN finished (history.json written 
       --predictor decoupled --batch 512 --seed 0 --threads 1 --quiet --resume "$@"
 }
 # the bundled model (docs/training.md: "Known kinematics in the structure", the log loss, the regime table)
-train run_tcn --encoder tcn --attitude-frame body --velocity-frame body --detach-attitude --out-lr-scale 0.03 \
-    --prior physics --observer --rate-prior midpoint --loss log --history 20 --unroll 10 --iterations 2000 \
-    --eval-every 250
-# the MLP H 1 U 1 comparisons: the paper's parametrization, and the bundled model's options
-train run_mlp_h1u1 --encoder mlp --history 1 --unroll 1 --iterations 3500 --eval-every 500
-train run_mlp_h1u1_kin --encoder mlp --attitude-frame body --velocity-frame body --detach-attitude \
-    --out-lr-scale 0.03 --prior physics --rate-prior midpoint --loss log --history 1 --unroll 1 --iterations 3500 \
-    --eval-every 500
+train run_tcn --parametrisation bundled --encoder tcn --history 20 --unroll 10 --iterations 2000 --eval-every 250
+# the MLP H 1 U 1 comparisons: the paper's parametrization, and the bundled model's options but the observer
+train run_mlp_h1u1 --parametrisation paper --encoder mlp --history 1 --unroll 1 --iterations 3500 --eval-every 500
+train run_mlp_h1u1_kin --parametrisation bundled --no-observer --encoder mlp --history 1 --unroll 1 \
+    --iterations 3500 --eval-every 500
 
 cp run_tcn/model.pt "$OUT/compact_tcn.pt"
 nice -n 10 "$LHDYN" evaluate --model "$OUT/compact_tcn.pt" --label "TCN H20 U10 (bundled)" \

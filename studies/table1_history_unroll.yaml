@@ -11,6 +11,9 @@ name: table1_history_unroll
 table: history_unroll
 description: "Impact of the history length H and the multi-step loss horizon U (paper Table I)"
 fixed:
+  # the paper's model under every option a parametrisation below does not name (lhdyn train's default
+  # recipe is the bundled one)
+  parametrisation: paper
   predictor: decoupled
 grid:
   encoder: [mlp, lstm, gru, tcn]

@@ -6,6 +6,9 @@ name: table2_predictors
 table: predictors
 description: "Predictor types across flights of different aggressiveness (paper Table II)"
 fixed:
+  # the paper's model under every option a parametrisation below does not name (lhdyn train's default
+  # recipe is the bundled one)
+  parametrisation: paper
   encoder: tcn
   history: 20
   unroll: 10

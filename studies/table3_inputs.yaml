@@ -7,6 +7,9 @@ name: table3_inputs
 table: inputs
 description: "Input state configurations (paper Table III)"
 fixed:
+  # the paper's model under every option a parametrisation below does not name (lhdyn train's default
+  # recipe is the bundled one)
+  parametrisation: paper
   encoder: tcn
   predictor: decoupled
   history: 20

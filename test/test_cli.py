@@ -42,6 +42,6 @@ def test_any_other_exception_is_a_bug_and_keeps_its_traceback(command, error):
 
 
 def test_options_that_do_not_go_together_are_a_usage_error(capsys):
-    assert cli.main(["train", "--dataset", "D", "--out", "R", "--observer"]) == 2
+    assert cli.main(["train", "--dataset", "D", "--out", "R", "--parametrisation", "paper", "--observer"]) == 2
     line = capsys.readouterr().err.strip()
     assert line.startswith("lhdyn train: error: options: observer needs prior 'physics'")

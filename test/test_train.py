@@ -29,7 +29,7 @@ def quiet_train(**kw):
 
 def test_a_few_hundred_steps_lower_the_validation_loss(dataset, tmp_path):
     s = quiet_train(dataset=str(dataset), out=str(tmp_path / "run"), iterations=300, batch=32, eval_every=100,
-                    history=20, unroll=5)
+                    history=20, unroll=5, parametrisation="paper")  # eq. 6's loss: positive, halved
     vals = [h["loss"] for h in s["history"]]
     assert vals[-1] < 0.5 * vals[0], vals
     model, info = checkpoint.load_model(tmp_path / "run" / "model.pt")
@@ -41,7 +41,7 @@ def test_a_few_hundred_steps_lower_the_validation_loss(dataset, tmp_path):
 def test_tcn_with_history_one_trains(dataset, tmp_path):
     """H = 1 (the paper's first Table I row) is below the TCN's receptive field: the window is zero-padded."""
     s = quiet_train(dataset=str(dataset), out=str(tmp_path / "run"), iterations=60, batch=32, eval_every=30,
-                    history=1, unroll=3)
+                    history=1, unroll=3, parametrisation="paper")  # the observer needs H >= 3
     vals = [h["loss"] for h in s["history"]]
     assert vals[-1] < vals[0], vals
     model, info = checkpoint.load_model(tmp_path / "run" / "model.pt")
@@ -99,7 +99,7 @@ def test_resume_after_kill_continues_from_the_saved_step(dataset, tmp_path):
 def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(dataset, tmp_path, capsys):
     run = tmp_path / "run"
     rc = cli.main(["train", "--dataset", str(dataset), "--out", str(run), "--iterations", "50", "--batch", "16",
-                   "--lr", "1e5", "--warmup", "0", "--unroll", "3", "--quiet"])
+                   "--lr", "1e5", "--warmup", "0", "--unroll", "3", "--quiet", "--parametrisation", "paper"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert err[-1].startswith("lhdyn train: error: ") and "loss became" in err[-1]
@@ -139,12 +139,12 @@ def test_bad_input_gives_one_clear_line(dataset, tmp_path, capsys):
     write_dataset(tmp_path / "nan", [bad, sf.make_flight("v", 2.0, 8, "valid")], 100.0)
     line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "nan"), "--out", out, "--quiet"])
     assert "NaN" in line and "bad" in line
-    # model options that do not go together
+    # model options that do not go together (the paper's parametrisation: no recipe option in the way)
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", out, "--quiet",
-                                    "--rate-prior", "last"])
+                                    "--parametrisation", "paper", "--rate-prior", "last"])
     assert "rate_prior needs attitude_frame 'body'" in line
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", out, "--quiet", "--detach-attitude",
-                                    "--predictor", "full_state"])
+                                    "--predictor", "full_state", "--parametrisation", "paper"])
     assert "--detach-attitude" in line and "full_state" in line
 
 
@@ -183,8 +183,8 @@ def test_physics_prior_is_fitted_and_init_fine_tunes(dataset, tmp_path, capsys):
 
 
 def test_flags_come_from_the_config_fields(dataset, tmp_path, capsys):
-    """Every TrainConfig option (the model's included) is a flag with the dataclass default, listed once;
-    --model (an evaluate flag) is refused."""
+    """Every TrainConfig option (the model's included) is a flag with the dataclass default (or, for the options
+    a parametrisation sets, None: not given), listed once; --model (an evaluate flag) is refused."""
     import argparse
 
     from lhdyn_ros import train as T
@@ -193,10 +193,14 @@ def test_flags_come_from_the_config_fields(dataset, tmp_path, capsys):
     args = p.parse_args(["--dataset", "D", "--out", "R"])
     cfg = T.TrainConfig(dataset="D", out="R")
     values = options.values(cfg)
-    assert {"encoder", "history", "inputs", "observer", "unroll", "lr"} <= set(values)
-    assert all(getattr(args, name) == value for name, value in values.items())
-    assert options.from_args(T.TrainConfig, args) == cfg
-    built = options.from_args(T.TrainConfig, p.parse_args(["--dataset", "D", "--out", "R", "--inputs", "u, v"]))
+    assert {"encoder", "history", "inputs", "observer", "unroll", "lr", "parametrisation"} <= set(values)
+    by_recipe = {*T.PARAMETRISATIONS["bundled"], "parametrisation"}
+    assert all(getattr(args, name) == (None if name in by_recipe else value) for name, value in values.items())
+    assert options.from_args(T.TrainConfig, p.parse_args(["--dataset", "D", "--out", "R", "--parametrisation",
+                                                          "paper"])) == T.TrainConfig(dataset="D", out="R",
+                                                                                      parametrisation="paper")
+    built = options.from_args(T.TrainConfig, p.parse_args(["--dataset", "D", "--out", "R", "--inputs", "u, v",
+                                                           "--parametrisation", "paper"]))
     assert built.model.inputs == ("v", "u") and built.model == T.ModelConfig(inputs=("v", "u"))
     assert p.parse_args(["--dataset", "D", "--out", "R", "--encoder", "gru", "--history", "7"]).encoder == "gru"
     text = " ".join(p.format_help().split())
