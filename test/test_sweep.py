@@ -27,7 +27,7 @@ ray = pytest.importorskip("ray", reason="ray[tune] is in requirements.txt; lhdyn
 STUDY = """
 name: tiny_history
 table: history_unroll
-fixed: {predictor: decoupled, batch: 16, eval_every: 3, valid_windows: 64}
+fixed: {parametrisation: paper, predictor: decoupled, batch: 16, eval_every: 3, valid_windows: 64}
 grid: {encoder: [mlp, tcn]}
 cases: [{history: 1, unroll: 1}, {history: 20, unroll: 10, iterations: 6}]
 exclude: [{history: 1, encoder: tcn}, {history: 20, encoder: mlp}]
@@ -260,7 +260,8 @@ def test_failed_trials_are_reported(dataset, tmp_path, ray_head, capsys):
     ("name: x\ntable: inputs\ngrid: {colour: [1]}\nbudgets: {cpu: {}}\n", "unknown option(s) ['colour']"),
     ("name: x\ntable: inputs\nbudgets: {paper: {}}\n", "no budget 'cpu'"),
     ("name: x\ntable: inputs\n: : :\n", "not valid YAML"),
-    ("name: x\ntable: inputs\nfixed: {rate_prior: last}\nbudgets: {cpu: {}}\n", "rate_prior needs attitude_frame"),
+    ("name: x\ntable: inputs\nfixed: {parametrisation: paper, rate_prior: last}\nbudgets: {cpu: {}}\n",
+     "rate_prior needs attitude_frame"),
     ("name: x\ntable: inputs\nevaluation: {horizon: 0}\nbudgets: {cpu: {}}\n", "--horizon: must be >= 1"),
 ])
 def test_bad_study_file_gives_one_line(dataset, tmp_path, capsys, text, message):
