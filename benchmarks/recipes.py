@@ -164,7 +164,7 @@ def markdown(results: dict, histories: dict, iterations: int, batch: int, stride
              "each). Baselines fitted on the same training flights. δv [m²/s²], δq [rad], δp@60 [m]; the best "
              "learned value of each column in bold.", "",
              "| recipe | all four δv / δq / δp@60 | gentle δv / δq / δp@60 | aggressive δv / δq / δp@60 | "
-             "training, CPU min |", "|---|---|---|---|---|"]
+             "training, min |", "|---|---|---|---|---|"]
     learned = [i for i, lb in enumerate(labels) if lb in {lab for lab, _ in CANDIDATES.values()}]
 
     def cells(group):
@@ -182,12 +182,35 @@ def markdown(results: dict, histories: dict, iterations: int, batch: int, stride
     for i, lb in enumerate(labels):
         cpu = f"{minutes[names[i]]:.1f}" if i < len(names) else "–"
         lines.append(f"| {lb} | {cols[0][i]} | {cols[1][i]} | {cols[2][i]} | {cpu} |")
+    lines += ["", "Training minutes: wall time of one torch thread at `nice -n 15` on this machine beside other "
+              "work (a ratio between rows, not a speed).", ""]
+    lines += verdict(table, labels)
     lines += ["", "Per regime (δv / δq / δp@60):", "",
               "| recipe | " + " | ".join(TEST_SETS) + " |", "|---|" + "---|" * len(TEST_SETS)]
     per = [cells(n) for n in TEST_SETS]
     for i, lb in enumerate(labels):
         lines.append(f"| {lb} | " + " | ".join(p[i] for p in per) + " |")
     return "\n".join(lines) + "\n"
+
+
+def verdict(table: dict, labels: list) -> list:
+    """Lines: ``lhdyn train``'s default (the TCN of :data:`lhdyn_ros.train.DEFAULT_PARAMETRISATION`) against
+    the better of the two parametrisations' TCNs, pooled and on the gentle flights, per metric."""
+    from lhdyn_ros.train import DEFAULT_PARAMETRISATION
+
+    two = [CANDIDATES[f"{p}-tcn"][0] for p in ("bundled", "paper")]
+    default = CANDIDATES[f"{DEFAULT_PARAMETRISATION}-tcn"][0]
+    out = []
+    for group in ("all four", "gentle (calm, slow)"):
+        rows = {lb: table[group][labels.index(lb)] for lb in two}
+        cells = []
+        for k, name in (("dv", "δv"), ("dq", "δq"), ("dp_final", "δp@60")):
+            best = min(rows[lb][k] for lb in two)
+            ok = rows[default][k] <= best
+            cells.append(f"{name} {rows[default][k]:.4f} against {best:.4f}: {'no worse' if ok else 'WORSE'}")
+        out.append(f"- `lhdyn train` with no flag ({default}) against the better of `{two[0]}` and `{two[1]}`, "
+                   f"{group}: " + "; ".join(cells))
+    return out
 
 
 def main(argv=None) -> int:
