@@ -200,16 +200,16 @@ def verdict(table: dict, labels: list) -> list:
 
     two = [CANDIDATES[f"{p}-tcn"][0] for p in ("bundled", "paper")]
     default = CANDIDATES[f"{DEFAULT_PARAMETRISATION}-tcn"][0]
+    other = next(lb for lb in two if lb != default)
     out = []
     for group in ("all four", "gentle (calm, slow)"):
         rows = {lb: table[group][labels.index(lb)] for lb in two}
         cells = []
         for k, name in (("dv", "δv"), ("dq", "δq"), ("dp_final", "δp@60")):
-            best = min(rows[lb][k] for lb in two)
-            ok = rows[default][k] <= best
-            cells.append(f"{name} {rows[default][k]:.4f} against {best:.4f}: {'no worse' if ok else 'WORSE'}")
-        out.append(f"- `lhdyn train` with no flag ({default}) against the better of `{two[0]}` and `{two[1]}`, "
-                   f"{group}: " + "; ".join(cells))
+            ok = rows[default][k] <= rows[other][k]
+            cells.append(f"{name} {rows[default][k]:.4f} against {rows[other][k]:.4f}: "
+                         f"{'no worse' if ok else 'WORSE'}")
+        out.append(f"- `lhdyn train` with no flag (`{default}`) against `{other}`, {group}: " + "; ".join(cells))
     return out
 
 
