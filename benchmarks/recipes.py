@@ -12,7 +12,8 @@ Every step is skipped when its output exists, so a killed run resumes (a killed 
    sets, the regime benchmark's own (``benchmarks/regimes.py``, the same regime, length and seed): ``calm``
    and ``slow`` (the gentle flights), ``fast`` and ``gusty`` (the aggressive ones), three 20 s flights each.
 2. ``DIR/runs/NAME``: ``lhdyn train`` of each :data:`CANDIDATES` on ``train`` with the same iterations,
-   batch and seed, one torch thread, at low priority (``nice -n 15``).
+   batch and seed (seed 0; the two parametrisations' TCNs also seed 1), one torch thread, at low priority
+   (``nice -n 15``).
 3. Coupled 60-step forecasts (``lhdyn evaluate``'s :func:`lhdyn_ros.evaluate.evaluate`) of every model and
    of the baselines (nominal physics and physics + observer, fitted on the ``train`` split of ``train``) on
    every test set, every ``--stride`` steps; cached in ``DIR/eval/NAME.json``.
@@ -58,6 +59,9 @@ CANDIDATES = {
     "bundled-paper-training": ("bundled, trained as the paper (mse, not detached, one lr)",
                                ("--parametrisation", "bundled", "--loss", "mse", "--no-detach-attitude",
                                 "--out-lr-scale", "1")),
+    # the two parametrisations' TCNs again with another seed (initial weights and batches): the spread
+    "bundled-tcn-s1": ("bundled, TCN, seed 1", ("--parametrisation", "bundled", "--seed", "1")),
+    "paper-tcn-s1": ("paper, TCN, seed 1", ("--parametrisation", "paper", "--seed", "1")),
 }
 BASELINES = ("physics", "observer")
 METRICS = ("dv", "dw", "dq", "dp_final")
@@ -195,21 +199,18 @@ def markdown(results: dict, histories: dict, iterations: int, batch: int, stride
 
 def verdict(table: dict, labels: list) -> list:
     """Lines: ``lhdyn train``'s default (the TCN of :data:`lhdyn_ros.train.DEFAULT_PARAMETRISATION`) against
-    the better of the two parametrisations' TCNs, pooled and on the gentle flights, per metric."""
+    the other parametrisation's TCN, pooled and on the gentle flights, per metric and seed."""
     from lhdyn_ros.train import DEFAULT_PARAMETRISATION
 
-    two = [CANDIDATES[f"{p}-tcn"][0] for p in ("bundled", "paper")]
-    default = CANDIDATES[f"{DEFAULT_PARAMETRISATION}-tcn"][0]
-    other = next(lb for lb in two if lb != default)
+    other = next(p for p in ("bundled", "paper") if p != DEFAULT_PARAMETRISATION)
     out = []
-    for group in ("all four", "gentle (calm, slow)"):
-        rows = {lb: table[group][labels.index(lb)] for lb in two}
-        cells = []
-        for k, name in (("dv", "δv"), ("dq", "δq"), ("dp_final", "δp@60")):
-            ok = rows[default][k] <= rows[other][k]
-            cells.append(f"{name} {rows[default][k]:.4f} against {rows[other][k]:.4f}: "
-                         f"{'no worse' if ok else 'WORSE'}")
-        out.append(f"- `lhdyn train` with no flag (`{default}`) against `{other}`, {group}: " + "; ".join(cells))
+    for tag in ("", "-s1"):
+        mine, theirs = (CANDIDATES[f"{p}-tcn{tag}"][0] for p in (DEFAULT_PARAMETRISATION, other))
+        for group in ("all four", "gentle (calm, slow)"):
+            a, b = (table[group][labels.index(lb)] for lb in (mine, theirs))
+            cells = [f"{name} {a[k]:.4f} against {b[k]:.4f}: {'no worse' if a[k] <= b[k] else 'WORSE'}"
+                     for k, name in (("dv", "δv"), ("dq", "δq"), ("dp_final", "δp@60"))]
+            out.append(f"- `lhdyn train` with no flag (`{mine}`) against `{theirs}`, {group}: " + "; ".join(cells))
     return out
 
 

@@ -136,3 +136,13 @@ def test_the_studies_keep_the_papers_model():
                 if k not in named and k != "parametrisation":
                     assert options.values(cfg)[k] == v, (study.name, t["key"], k)
             assert cfg.loss == "mse" and cfg.model.prior == "none" and cfg.model.observer is False
+
+
+def test_a_saved_record_loads_as_it_was_saved():
+    """train_config.json / last.pt hold the resolved options: loading one applies no recipe again, and a record
+    written before --parametrisation existed (no such key) loads with the values it holds."""
+    cfg = _cfg("--loss", "mse")
+    assert T.TrainConfig.from_dict(cfg.to_dict()) == cfg
+    old = {k: v for k, v in _cfg("--parametrisation", "paper").to_dict().items() if k != "parametrisation"}
+    loaded = T.TrainConfig.from_dict(old)
+    assert loaded.parametrisation is None and loaded.model.prior == "none" and loaded.loss == "mse"
