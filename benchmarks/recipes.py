@@ -163,8 +163,9 @@ def markdown(results: dict, histories: dict, iterations: int, batch: int, stride
     lines = [header, "",
              f"`benchmarks/recipes.py`: every candidate trained on the same 10 simulated minutes (`mixture` regime: "
              f"{splits['train']} train, {splits['valid']} valid flights of 30 s), {iterations} iterations of {batch} "
-             f"windows (H 20, U 10, compact sizes, seed 0, one torch thread), then coupled 60-step forecasts every "
-             f"{stride} steps on the regime benchmark's calm, slow, fast and gusty test sets (three 20 s flights "
+             f"windows (H 20, U 10, compact sizes, seed 0 unless the row names another, one torch thread), then "
+             f"coupled 60-step forecasts every {stride} steps on the regime benchmark's calm, slow, fast and gusty "
+             "test sets (three 20 s flights "
              "each). Baselines fitted on the same training flights. δv [m²/s²], δq [rad], δp@60 [m]; the best "
              "learned value of each column in bold.", "",
              "| recipe | all four δv / δq / δp@60 | gentle δv / δq / δp@60 | aggressive δv / δq / δp@60 | "
@@ -210,7 +211,8 @@ def verdict(table: dict, labels: list) -> list:
             a, b = (table[group][labels.index(lb)] for lb in (mine, theirs))
             cells = [f"{name} {a[k]:.4f} against {b[k]:.4f}: {'no worse' if a[k] <= b[k] else 'WORSE'}"
                      for k, name in (("dv", "δv"), ("dq", "δq"), ("dp_final", "δp@60"))]
-            out.append(f"- `lhdyn train` with no flag (`{mine}`) against `{theirs}`, {group}: " + "; ".join(cells))
+            out.append(f"- the default recipe (`{mine}`, `lhdyn train` with no flag) against `{theirs}`, {group}: "
+                       + "; ".join(cells))
     return out
 
 
