@@ -307,7 +307,7 @@ def main():
     ap.add_argument("--command-rates", default="", help="command rates to fly --compare with besides 100 Hz")
     ap.add_argument("--sources", default="", help="an MPPI budget HxKxI flown per seed twice, its costs in-process "
                     "and through candidate_node (forecast_source candidates), e.g. 30x3x1 (empty: skip)")
-    ap.add_argument("--mppi-cfg", default="samples=64,sigma=20,skip_mean_check=1,first_iterations=1",
+    ap.add_argument("--mppi-cfg", default="samples=32,sigma=30,skip_mean_check=1,first_iterations=1",
                     help="PlannerConfig fields of --sources besides --cfg")
     ap.add_argument("--round-trip", type=int, default=0, help="plans of each kind in phase 5 (0: skip)")
     ap.add_argument("--lockstep", type=int, default=1, help="fly the --compare budget through the same nodes in "

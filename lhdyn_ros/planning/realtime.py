@@ -62,7 +62,7 @@ def _ros_args(params: dict) -> list:
 
 #: planner_node's ``nice`` in a flight: the predictor's forecasts and the plant run first on a shared core, and
 #: the plans still fit their period (docs/results/closed_loop_realtime.md, ``--planner-param nice:=0`` beside it)
-PLANNER_NICE = 5
+PLANNER_NICE = 2
 #: predictor_node's parameters in a flight besides the model: no candidate server (nobody asks it here)
 PREDICTOR_PARAMS = {"torch_threads": 1, "candidate_node": "none"}
 #: ``--forecast-source candidates``: predictor_node starts its candidate_node (one torch thread, as the
