@@ -32,18 +32,15 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
-#: name -> (regime, minutes, flight seconds, seed, all flights in the test split); the test sets are
-#: benchmarks/regimes.py's sets of the same name
-SETS = {
-    "train": ("mixture", 10.0, 30.0, 5, False),
-    "calm": ("calm", 1.0, 20.0, 101, True),
-    "slow": ("slow", 1.0, 20.0, 104, True),
-    "fast": ("fast", 1.0, 20.0, 105, True),
-    "gusty": ("gusty", 1.0, 20.0, 102, True),
-}
+from regimes import SETS as REGIME_SETS  # noqa: E402
+
 GENTLE, AGGRESSIVE = ("calm", "slow"), ("fast", "gusty")
 TEST_SETS = GENTLE + AGGRESSIVE
+#: name -> (regime, minutes, flight seconds, seed, all flights in the test split): 10 minutes of the mixture,
+#: and the regime benchmark's test sets of those names
+SETS = {"train": ("mixture", 10.0, 30.0, 5, False), **{name: REGIME_SETS[name] for name in TEST_SETS}}
 #: name -> (label, ``lhdyn train`` options beyond the common ones): the two parametrisations, each with
 #: the compact TCN (H 20, which sees the last 15 rows: its receptive field) and with an MLP over the whole
 #: 20-row history, and two mixes (the paper's model with the physics prior and observer; the bundled model
