@@ -48,7 +48,7 @@ class EvalConfig:
     settings."""
 
     split: str = option("test", "split to evaluate", metavar="SPLIT")
-    horizon: int = option(60, "forecast steps", minimum=1, metavar="T")
+    horizon: int = option(state.HORIZON, "forecast steps", minimum=1, metavar="T")
     stride: int = option(1, "step between window starts", minimum=1, metavar="N")
     batch: int = option(1024, "windows per forecast batch", minimum=1, metavar="B")
     protocol: str = option("coupled", "coupled: modules read each other's predictions; paper: each decoupled "

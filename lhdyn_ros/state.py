@@ -26,6 +26,8 @@ ROW_DIM = 17
 
 #: Rows the models read by default: the history length H (steps).
 HISTORY = 20
+#: Steps of a forecast by default (evaluated and served): the paper's 60, 0.6 s at 100 Hz.
+HORIZON = 60
 #: The default grid rate, Hz, and its step, s. Trained models carry their own (``ModelConfig.dt``).
 RATE_HZ = 100.0
 DT = 1.0 / RATE_HZ

@@ -16,7 +16,7 @@ import typing
 from dataclasses import dataclass
 
 from ..errors import LhdynError
-from ..state import MOTOR_UNITS
+from ..state import HORIZON, MOTOR_UNITS
 
 PREDICTOR, CANDIDATE = "predictor_node", "candidate_node"
 
@@ -58,7 +58,7 @@ PARAMETERS = (
           "is refused", MOTOR_UNITS),
     Param("twist_frame", "body", "frame of the odometry twist: body (REP 105 child frame) or world",
           ("body", "world")),
-    Param("horizon", 60, "forecast steps of the model's dt", range=(1, 1000)),
+    Param("horizon", HORIZON, "forecast steps of the model's dt", range=(1, 1000)),
     Param("publish_mode", "every_odometry", "every_odometry: forecast on each odometry message (at most "
           "max_forecast_rate_hz); rate: on a timer at publish_rate_hz", ("every_odometry", "rate"), nodes=(PREDICTOR,)),
     Param("publish_rate_hz", 50.0, "forecast rate in publish_mode 'rate'", range=(0.1, 1000.0), nodes=(PREDICTOR,)),
