@@ -34,9 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -44,6 +42,10 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from train_runs import lhdyn, train_until  # noqa: E402
+
 #: the bundled model's options (lhdyn_ros.train.PARAMETRISATIONS, docs/training.md "The bundled model"); H 20 and
 #: U 10 are the defaults
 RECIPE = ("--parametrisation", "bundled")
@@ -63,17 +65,6 @@ def runs(repeats: int) -> dict:
 HORIZON_S = 0.6
 HISTORY = 20  # rows, every model here and the observer baseline
 DECIMATE = 4  # 200 Hz -> 50 Hz
-
-
-def lhdyn(*args, idle: bool = False) -> str:
-    """Run ``lhdyn ARGS`` at low priority (``idle``: also SCHED_IDLE, for training) on one thread."""
-    cmd = ["nice", "-n", "15"] + (["chrt", "-i", "0"] if idle and shutil.which("chrt") else [])
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
-    r = subprocess.run(cmd + [sys.executable, "-m", "lhdyn_ros.cli", *map(str, args)], capture_output=True,
-                       text=True, env=env)
-    if r.returncode:
-        raise SystemExit(f"lhdyn {' '.join(map(str, args))} failed:\n{r.stderr}")
-    return r.stdout
 
 
 def decimate_bag(src: Path, out: Path, every: int = DECIMATE, storage: str = "mcap") -> dict:
@@ -121,18 +112,9 @@ def prepare(work: Path, minutes: float, seconds: float, seed: int, jobs: int) ->
 
 def train_all(work: Path, iterations: int, repeats: int) -> dict:
     """Step 4: each run trained (or resumed) until it has ``iterations`` steps; returns its history.json."""
-    out = {}
-    for name, (ds, _, _, extra) in runs(repeats).items():
-        run = work / "runs" / name
-        hist = run / "history.json"
-        done = hist.is_file() and json.loads(hist.read_text()).get("steps", 0) >= iterations
-        if not done:
-            resume = ("--resume",) if (run / "last.pt").is_file() else ()
-            print(f"rates: training {name}" + (" (resumed)" if resume else ""), flush=True)
-            lhdyn("train", "--dataset", work / ds, "--out", run, "--iterations", iterations, "--threads", 1,
-                  "--quiet", *RECIPE, *extra, *resume, idle=True)
-        out[name] = json.loads(hist.read_text())
-    return out
+    return {name: train_until(work / "runs" / name, iterations, ("--dataset", work / ds, *RECIPE, *extra), "rates",
+                              idle=True)
+            for name, (ds, _, _, extra) in runs(repeats).items()}
 
 
 def aligned_windows(f50, f100, horizon50: int, history: int = HISTORY):

@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -35,6 +33,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 from regimes import SETS as REGIME_SETS  # noqa: E402
+from train_runs import lhdyn, train_until  # noqa: E402
 
 GENTLE, AGGRESSIVE = ("calm", "slow"), ("fast", "gusty")
 TEST_SETS = GENTLE + AGGRESSIVE
@@ -64,16 +63,6 @@ BASELINES = ("physics", "observer")
 METRICS = ("dv", "dw", "dq", "dp_final")
 
 
-def lhdyn(*args) -> str:
-    """Run ``lhdyn ARGS`` at low priority on one thread."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
-    r = subprocess.run(["nice", "-n", "15", sys.executable, "-m", "lhdyn_ros.cli", *map(str, args)],
-                       capture_output=True, text=True, env=env)
-    if r.returncode:
-        raise SystemExit(f"lhdyn {' '.join(map(str, args))} failed:\n{r.stderr}")
-    return r.stdout
-
-
 def build(work: Path) -> None:
     """Step 1 (each set skipped when its dataset exists)."""
     from lhdyn_ros.data import simulate
@@ -90,19 +79,10 @@ def build(work: Path) -> None:
 
 def train_all(work: Path, iterations: int, batch: int) -> dict:
     """Step 2: each candidate trained (or resumed) until it has ``iterations`` steps; their history.json."""
-    out = {}
-    for name, (_, extra) in CANDIDATES.items():
-        run = work / "runs" / name
-        hist = run / "history.json"
-        done = hist.is_file() and json.loads(hist.read_text()).get("steps", 0) >= iterations
-        if not done:
-            resume = ("--resume",) if (run / "last.pt").is_file() else ()
-            print(f"recipes: training {name}" + (" (resumed)" if resume else ""), flush=True)
-            lhdyn("train", "--dataset", work / "ds" / "train", "--out", run, "--iterations", iterations,
-                  "--batch", batch, "--eval-every", max(1, iterations // 4), "--valid-windows", 1024,
-                  "--threads", 1, "--quiet", *extra, *resume)
-        out[name] = json.loads(hist.read_text())
-    return out
+    common = ("--dataset", work / "ds" / "train", "--batch", batch, "--eval-every", max(1, iterations // 4),
+              "--valid-windows", 1024)
+    return {name: train_until(work / "runs" / name, iterations, (*common, *extra), "recipes")
+            for name, (_, extra) in CANDIDATES.items()}
 
 
 def evaluate_all(work: Path, stride: int) -> dict:
