@@ -57,13 +57,12 @@ KEYS = ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "plans
 
 
 def node_params(items: list) -> dict:
-    """``NAME:=VALUE`` items as a node's parameters: true / false as bools, integers as ints, others as given
-    (the node checks them)."""
+    """``NAME:=VALUE`` items as a node's parameters: true / false as bools, others as given (the node parses
+    and checks them)."""
     out = {}
     for item in items:
         name, _, value = item.partition(":=")
-        lowered = value.lower()
-        out[name] = {"true": True, "false": False}.get(lowered, int(value) if value.lstrip("-").isdigit() else value)
+        out[name] = {"true": True, "false": False}.get(value.lower(), value)
     return out
 
 

@@ -51,16 +51,15 @@ def errors(model, measured, truth, ticks, steps: int) -> dict:
             "vel": [float(x) for x in np.mean(vel, axis=0)], "rate": float(np.mean(rate)), "n": len(rate)}
 
 
-def prior_residual(measured, truth, first: int, history: int = 20) -> dict:
-    """RMS of the bundled prior's one-step acceleration residual from tick ``first`` on (module doc), m/s²."""
+def prior_residual(model, measured, truth, first: int, history: int = 20) -> dict:
+    """RMS of ``model``'s (a DynamicsModel with a physics prior) one-step acceleration residual from tick
+    ``first`` on (module doc), m/s²."""
     import torch
 
     from lhdyn_ros import quaternion as quat
     from lhdyn_ros import state
     from lhdyn_ros.baselines import body_accelerations, window_estimate
-    from lhdyn_ros.planning import dynamics
 
-    model, _ = dynamics._load(None)
     c = [getattr(model, "prior_" + k) for k in ("g", "thrust", "drag", "mixer", "gyro", "bias")]
     rows_t = torch.tensor(truth, dtype=torch.float32)
     rows_m = torch.tensor(measured, dtype=torch.float32)
@@ -128,7 +127,7 @@ def main(argv=None) -> int:
                   f"body-rate error {e['rate']:.3f} rad/s ({e['n']} forecasts)")
             rows.append(f"| {name} | {win} | " + " | ".join(f"{v:.2f}" for v in e["pos_cm"].values()) + " | "
                         + " | ".join(f"{v:.3f}" for v in e["vel"]) + f" | {e['rate']:.3f} | {e['n']} |")
-    pr = prior_residual(measured, truth, split)
+    pr = prior_residual(models["learned"].model, measured, truth, split)  # the bundled model's prior
     axes = " / ".join(f"{x:.2f}" for x in pr["body_axes"])
     resid = (f"prior's one-step acceleration residual in steady flight: RMS {pr['prior']:.2f} m/s² "
              f"(body x / y / z {axes}); after the observer {pr['after_observer']:.2f}; after the "
