@@ -19,7 +19,7 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
 from std_msgs.msg import Float32MultiArray
 
-from lhdyn_ros import resources
+from lhdyn_ros import resources, state
 from lhdyn_ros.node import convert, parameters, planner_parameters
 from lhdyn_ros.node.controller import Controller, path_reference_in
 from lhdyn_ros.node.forecaster import Skip
@@ -438,3 +438,54 @@ def test_a_planner_config_with_ints_for_floats_reaches_planner_node_as_its_confi
         node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
+
+
+@pytest.mark.ros
+def test_planner_node_times_its_inputs_from_their_arrival_not_from_when_it_takes_them(ros_client):
+    """A planner_node that is busy (a plan, a timer, another process on the CPU) takes the odometry waiting
+    for it late. Its arrival is when the middleware received it, so the time the commands are picked for (the
+    newest stamp plus the time since it arrived) and the delay the plan is rolled forward over count from
+    there: here the node takes each message 80 ms after it was sent, through the executor and through the
+    drain before a plan, and holds it 80 ms old, not fresh."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from lhdyn_ros.node.planner_node import PlannerNode
+    from lhdyn_ros.node.sim_node import odometry_of_row
+
+    topics = {"odom_topic": "/arrival_test/odom", "motor_topic": "/arrival_test/motors",
+              "command_topic": "/arrival_test/commands", "reference_topic": "/arrival_test/reference"}
+    node = PlannerNode(parameter_overrides=[Parameter("controller", value="nominal"),
+                                            *(Parameter(k, value=v) for k, v in {**LIGHT, **topics}.items())])
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    qos = convert.qos(5, node.p["input_reliability"] == "reliable")
+    pub_odom = ros_client.create_publisher(Odometry, topics["odom_topic"], qos)
+    pub_motor = ros_client.create_publisher(Float32MultiArray, topics["motor_topic"], qos)
+    try:
+        end = time.monotonic() + 30
+        while (pub_odom.get_subscription_count() < 1 or pub_motor.get_subscription_count() < 1) and \
+                time.monotonic() < end:
+            executor.spin_once(0.05)
+        row = np.zeros(state.ROW_DIM)
+        row[state.Q.start], row[state.P.start + 2] = 1.0, 1.0
+        ages = []
+        for take in ("executor", "drain"):
+            pub_motor.publish(Float32MultiArray(data=[float(x) for x in node.ctl.u_hover]))
+            pub_odom.publish(odometry_of_row(row, time.time_ns() - 1_000_000, "world", "base_link"))
+            sent = time.monotonic()
+            before = node.ctl.inputs.odom_arrival
+            time.sleep(0.08)  # the node is busy: the messages wait in DDS
+            if take == "executor":
+                while node.ctl.inputs.odom_arrival == before and time.monotonic() < end:
+                    executor.spin_once(0.01)
+            else:
+                node._drain()
+            assert node.ctl.inputs.odom_arrival != before, take
+            ages.append((take, time.monotonic() - node.ctl.inputs.odom_arrival, node.ctl.inputs.odom_arrival - sent))
+        for take, age, after_send in ages:
+            assert age >= 0.075, (take, age)  # taken 80 ms late, still 80 ms old (the old arrival: ~0)
+            assert -0.01 < after_send < 0.03, (take, after_send)  # received about when it was sent
+    finally:
+        executor.shutdown(1.0)
+        node.destroy_node()

@@ -270,16 +270,27 @@ class PlannerNode(Node):
         simulator's /clock, which pauses with it)."""
         return self.get_clock().now().nanoseconds * 1e-9 if self.sim_time else time.monotonic()
 
+    def _arrival(self, info) -> float:
+        """A message's arrival on :meth:`_now`'s clock: when the middleware received it (its message info's
+        ``received_timestamp``), not when this process got the CPU to take it (after a plan, behind a timer
+        or another process), so the time since the newest odometry (the commands' time, the delay) counts
+        from its real arrival; under ``use_sim_time`` the ROS clock now (the simulator's clock stands while it
+        waits)."""
+        now = self._now()
+        return now if self.sim_time else now - spin.received_age(info)
+
     def report(self, r) -> None:
         """A :class:`Skip` or :class:`~.forecaster.Note` to the log and /diagnostics (None: nothing)."""
         self.health.report(r)
 
-    def on_motors(self, msg) -> None:
-        self.report(self.ctl.motors(msg, self._now()))
+    def on_motors(self, msg, info, arrival: float | None = None) -> None:
+        """(message, message info): rclpy hands the info to a callback of two arguments."""
+        self.report(self.ctl.motors(msg, self._arrival(info) if arrival is None else arrival))
 
-    def on_odometry(self, msg: Odometry) -> None:
+    def on_odometry(self, msg: Odometry, info, arrival: float | None = None) -> None:
         self.health.count("odometry")
-        r = self.ctl.odometry(msg, self._now(), self.get_clock().now().nanoseconds)
+        now = self._arrival(info) if arrival is None else arrival
+        r = self.ctl.odometry(msg, now, self.get_clock().now().nanoseconds)
         for note in ((r,) if isinstance(r, Skip) else r.notes):
             self.report(note)
         if not isinstance(r, Skip):  # the counts as of the newest odometry: the result's, not the silence after
@@ -309,9 +320,11 @@ class PlannerNode(Node):
 
     def _drain(self) -> None:
         """Messages already waiting into the history, so a plan starts from the newest: motor speeds and
-        odometry in the order they were received, so each odometry row gets the motor speeds of its time."""
-        for i, msg, _ in spin.queued_in_order((self._motor_sub, self._odom_sub), 16):
-            (self.on_motors, self.on_odometry)[i](msg)
+        odometry in the order they were received, so each odometry row gets the motor speeds of its time,
+        each at its arrival (:meth:`_arrival`)."""
+        now = self._now()
+        for i, msg, arrival in spin.queued_in_order((self._motor_sub, self._odom_sub), 16, clock=lambda: now):
+            (self.on_motors, self.on_odometry)[i](msg, None, now if self.sim_time else arrival)
 
     def on_tick(self) -> None:
         if self._tick % self.per_plan == 0 and self.ctl.inputs.odom_arrival is not None:

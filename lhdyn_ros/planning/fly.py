@@ -27,6 +27,7 @@ import numpy as np
 
 from .. import files, options, state
 from ..errors import LhdynError
+from . import delay
 from .mpc import Planner, PlannerConfig
 from .plant import Plant, command_index
 from .reference import Reference
@@ -61,6 +62,12 @@ class FlyOptions:
     max_error: float = options.option(3.0, "position error that counts as a crash, m", minimum=0.1)
     json: str | None = options.option(None, "write the result here (atomically)", metavar="OUT.json")
     realtime: bool = options.option(False, "fly through ROS 2: predictor and planner nodes as processes")
+    plan_delay: float = options.option(0.0, "lockstep: each plan acts this long after the state it starts from, "
+                                       "the previous plan's controls in between (a real-time loop's delay), s",
+                                       minimum=0.0)
+    compensate_delay: bool = options.option(False, "lockstep with --plan-delay: plan from the history rolled "
+                                            "forward over the delay under the queued controls (planner_node's "
+                                            "latency compensation)")
     forecast_source: str = options.option("in_process", "--realtime: the planner's MPPI costs from its own "
                                           "rollout (in_process) or from the predictor's candidate_node "
                                           "(candidates; --method mppi)", choices=("in_process", "candidates"))
@@ -102,9 +109,15 @@ def make_planner(controller: str, model=None, vehicle: str = "hummingbird", cfg:
 
 def fly(reference: Reference, controller: str = "learned", planner: Planner | None = None, vehicle="hummingbird",
         wind="none", noise=1.0, seed=0, seconds: float | None = None, rate: float = 50.0, warmup: float = 0.2,
-        max_error: float = 3.0, model=None, keep_rows: bool = False) -> dict:
+        max_error: float = 3.0, model=None, keep_rows: bool = False, plan_delay: float = 0.0,
+        compensate_delay: bool = False) -> dict:
     """Fly ``reference`` once (module doc); returns the result dict (see :func:`summarize`); ``keep_rows``
-    adds the measured and true rows every tick (``rows_measured``, ``rows_true``, NumPy (N, 17))."""
+    adds the measured and true rows every tick (``rows_measured``, ``rows_true``, NumPy (N, 17)).
+    ``plan_delay`` (s): a plan made from the state at t acts from t + plan_delay (physics step resolution), the
+    plan before it (SE(3) before the first) until then; its controls keep their times (control j over
+    ``[t + j·dt, t + (j+1)·dt)``). ``compensate_delay``: the plan starts from the history rolled forward
+    ⌈plan_delay / dt⌉ steps under the controls already queued, its time base that much later
+    (:mod:`lhdyn_ros.planning.delay`, as planner_node does)."""
     from rotorpy.controllers.quadrotor_control import SE3Control
 
     if controller not in CONTROLLERS:
@@ -123,6 +136,9 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
     log = {k: [] for k in ("t", "p", "p_ref", "cmd", "wind", "measured", "true")}
     plan_ms, fallbacks, reasons = [], 0, {}
     plan, plan_t = None, 0.0
+    pending = deque()  # (acts from s, time base s, controls) of the plans made and not yet acting (plan_delay)
+    newest = None      # (time base, controls) of the newest plan made: the controls queued over the delay
+    ahead = delay.steps_ahead(plan_delay, TICK, 10 ** 6) if compensate_delay else 0
     crashed, why = False, ""
     if planner is not None:
         planner.reset()
@@ -149,21 +165,32 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
         if k == n_ticks:
             break
         use_se3 = controller == "se3" or k < n_warm or len(history) < history.maxlen
-        if use_se3:
-            cmd = se3.update(t, plant.rotorpy_state(row), reference.flat(t))["cmd_motor_speeds"]
-            cmds = [np.asarray(cmd, dtype=np.float64)] * sub
-        else:
-            if plan is None or (k - n_warm) % every == 0:
-                if hasattr(planner.dynamics, "observe_plant"):  # the oracle's wind (a benchmark bound)
-                    planner.dynamics.observe_plant(plant)
-                result = planner.plan(np.array(history), t, reference)
-                plan, plan_t = result.controls, t
-                plan_ms.append(result.ms)
-                if not result.ok:
-                    fallbacks += 1
-                    reasons[result.reason] = reasons.get(result.reason, 0) + 1
-            cmds = [plan[min(command_index(t + i * plant.dt - plan_t, lead, TICK), len(plan) - 1)]
-                    for i in range(sub)]
+        if not use_se3 and (newest is None or (k - n_warm) % every == 0):
+            if hasattr(planner.dynamics, "observe_plant"):  # the oracle's wind (a benchmark bound)
+                planner.dynamics.observe_plant(plant)
+            start, t_base = np.array(history), t
+            if ahead:
+                queued = delay.queued_controls(newest, t + TICK * np.arange(ahead + 1), TICK, math.inf, row[state.U])
+                start, t_base = delay.predict_history(planner.dynamics.rollout, start, queued), t + ahead * TICK
+            result = planner.plan(start, t_base, reference)
+            newest = (t_base, result.controls)
+            pending.append((t + plan_delay, t_base, result.controls))
+            plan_ms.append(result.ms)
+            if not result.ok:
+                fallbacks += 1
+                reasons[result.reason] = reasons.get(result.reason, 0) + 1
+        cmds = []
+        for i in range(sub):
+            ts = t + i * plant.dt
+            while pending and pending[0][0] <= ts + 1e-9:
+                _, plan_t, plan = pending.popleft()
+            if use_se3 or plan is None:
+                if i == 0 or not cmds:
+                    cmd = np.asarray(se3.update(t, plant.rotorpy_state(row), reference.flat(t))["cmd_motor_speeds"],
+                                     dtype=np.float64)
+                cmds.append(cmd)
+            else:
+                cmds.append(plan[min(command_index(ts - plan_t, lead, TICK), len(plan) - 1)])
         for c in cmds:
             plant.step(c, plant.dt)
         log["cmd"].append(np.mean(cmds, axis=0))
@@ -261,6 +288,9 @@ def run(args) -> int:
     if opts.forecast_source != "in_process" and not opts.realtime:
         raise LhdynError(f"--forecast-source {opts.forecast_source} flies through ROS 2", "--forecast-source",
                          hint="add --realtime")
+    if opts.realtime and (opts.plan_delay or opts.compensate_delay):
+        raise LhdynError("--plan-delay and --compensate-delay emulate a real-time loop in lockstep",
+                         "--plan-delay", hint="drop them with --realtime (planner_node measures its delay)")
     if opts.realtime:
         try:
             from .realtime import run_realtime
@@ -272,7 +302,8 @@ def run(args) -> int:
         planner = None if opts.controller == "se3" else make_planner(opts.controller, opts.model, where["vehicle"],
                                                                      cfg)
         result = fly(reference, opts.controller, planner, where["vehicle"], where["wind"], where["noise"],
-                     opts.seed, opts.seconds, opts.rate, opts.warmup, opts.max_error)
+                     opts.seed, opts.seconds, opts.rate, opts.warmup, opts.max_error,
+                     plan_delay=opts.plan_delay, compensate_delay=opts.compensate_delay)
     print(line(result))
     if opts.json:
         write_json(opts.json, result)
