@@ -152,6 +152,11 @@ class Controller:
         self._checks = deque(maxlen=32)  # (t', predicted p (3,), uncompensated p (3,)) awaiting the odometry of t'
         self.delay_nonfinite = 0     # forecasts over the delay that were not finite (planned from t instead)
         self.rate_window = float(p["odom_rate_window_s"])
+        #: the plan period (s): whole command periods, ``control_rate_hz`` rounded to them
+        self.command_period = 1.0 / float(p["command_rate_hz"])
+        self.plan_period = max(1, int(round(float(p["command_rate_hz"]) / float(p["control_rate_hz"])))) \
+            * self.command_period
+        self._plan_started = None   # node-clock time (s) the last plan was started
         self._arrivals = deque(maxlen=256)  # (arrival now, stamp t) of the accepted odometry
 
     # ---------------------------------------------------------------------------------------- inputs
@@ -199,6 +204,17 @@ class Controller:
         return self.inputs.motors(msg, now)
 
     # -------------------------------------------------------------------------------------- planning
+    def plan_due(self, now: float) -> bool:
+        """Whether a plan is due at ``now`` (s, the node's clock) on the command timer's tick: ``plan_period``
+        after the last one started (less half a command period, the ticks' jitter); if so, ``now`` is the new
+        plan's start. By time, not by counting ticks: a plan longer than a command period covers ticks that
+        the timer then skips, so every n-th tick would stretch the plan interval by them (17 ms plans at 50 Hz
+        on 100 Hz ticks: one every 30 ms), and MPPI, which converges from plan to plan, falls behind."""
+        if self._plan_started is not None and now < self._plan_started + self.plan_period - 0.5 * self.command_period:
+            return False
+        self._plan_started = now
+        return True
+
     def replan(self, now: float, t_now: float, clock=None):
         """Plan from the newest odometry: the :class:`~lhdyn_ros.planning.mpc.PlanResult` if it is good (it
         becomes the plan commands come from), else the :class:`Skip` saying why not. ``clock``: the node

@@ -245,7 +245,6 @@ class PlannerNode(Node):
         self.health.values.update({"controller": p["controller"], "dynamics": getattr(dyn, "name", "?"),
                                    "reference": p["reference_file"] or self.resolve_topic_name(p["reference_topic"])})
         self.per_plan = max(1, int(round(p["command_rate_hz"] / p["control_rate_hz"])))
-        self._tick = 0
         self._sources: dict[str, int] = {}
         self._at_odometry = ({}, {})     # (counts, command sources) when the newest odometry was accepted
         self.nonfinite_commands = 0
@@ -327,7 +326,7 @@ class PlannerNode(Node):
             (self.on_motors, self.on_odometry)[i](msg, None, now if self.sim_time else arrival)
 
     def on_tick(self) -> None:
-        if self._tick % self.per_plan == 0 and self.ctl.inputs.odom_arrival is not None:
+        if self.ctl.inputs.odom_arrival is not None and self.ctl.plan_due(self._now()):
             self._drain()
             if self.remote is not None:
                 self._send_file_reference()
@@ -340,7 +339,6 @@ class PlannerNode(Node):
                 self.health.values.update({"delay_steps": str(self.ctl.delay_steps[-1]),
                                            "latency_ms": f"{1e3 * self.ctl.latency_s[-1]:.1f}"})
                 self.health.good("planning")
-        self._tick += 1
         if self.ctl.inputs.odom_arrival is not None:  # commands start with the first odometry
             self.publish_command()
 
