@@ -129,6 +129,41 @@ def test_controller_plans_from_the_history_and_commands_the_plan_for_the_time(no
     assert np.array_equal(ctl.command(now + 0.2).u, nominal.u_hover)
 
 
+def ticks(plan_s, seconds=1.0, period=0.01, due=None):
+    """The command timer as rclpy runs it (measured: a 10 ms timer whose callback takes 23 ms runs once late,
+    at once, and skips the tick after), each plan callback taking ``plan_s``: the start times of the plans,
+    chosen by ``due(now, tick)``."""
+    plans, sched, now, tick = [], 0.0, 0.0, 0
+    while now < seconds:
+        start = max(sched, now)
+        busy = 0.0002
+        if due(start, tick):
+            plans.append(start)
+            busy = plan_s
+        tick += 1
+        sched += period
+        if sched < start:  # the schedule lags: the next boundary after this call
+            sched = period * (math.floor(start / period + 1e-9) + 1)
+        now = start + busy
+    return np.array(plans)
+
+
+@pytest.mark.parametrize("plan_ms", [17.0, 23.0, 30.0])
+def test_plans_come_one_plan_period_apart_when_they_take_longer_than_a_command_period(nominal, plan_ms):
+    """At 50 Hz on 100 Hz command ticks, plans taking 17-30 ms: the next starts on the first tick 20 ms after
+    the last started, so the plan rate is 50 Hz while a plan fits its period and 1 / plan time past it; every
+    second tick instead (the ticks a long plan covered run late or not at all) gives 25-33 Hz for plans of
+    23-30 ms. Never two plans within one command period."""
+    ctl = make_controller(nominal, control_rate_hz=50.0, command_rate_hz=100.0)
+    got = ticks(plan_ms * 1e-3, due=lambda now, tick: ctl.plan_due(now))
+    every_second = ticks(plan_ms * 1e-3, due=lambda now, tick: tick % 2 == 0)
+    want = min(50.0, 1e3 / plan_ms)
+    assert len(got) >= 0.93 * want, (len(got), want)
+    assert np.diff(got).min() >= 0.015 - 1e-9
+    if plan_ms > 20:  # the every-n-th-tick cadence loses plans (so this test can fail)
+        assert len(every_second) <= 0.85 * want, (len(every_second), want)
+
+
 def test_bad_inputs_and_a_slow_plan_give_the_safe_command(nominal):
     ctl = make_controller(nominal, plan_timeout_s=1e-6)
     ctl.reference_msg(path_msg([0.0, 1.0], [[0, 0, 1.0], [0, 0, 1.0]]))
