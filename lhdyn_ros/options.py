@@ -9,9 +9,9 @@ beyond the type and the default::
         encoder: str = option("tcn", "encoder type", choices=ENCODERS)
 
 :func:`add_arguments` turns the fields into ``--kebab-case`` flags (a ``bool`` becomes a ``store_true``
-flag, a required field a required flag), appending ``(default X)`` to the help; :func:`from_args` builds the
-dataclass back from the parsed namespace and checks ``minimum``, raising
-:class:`~lhdyn_ros.errors.UsageError`. The default is written in the dataclass only.
+flag, or ``--x`` / ``--no-x`` when its default is True; a required field a required flag), appending
+``(default X)`` to the help; :func:`from_args` builds the dataclass back from the parsed namespace and checks
+``minimum``, raising :class:`~lhdyn_ros.errors.UsageError`. The default is written in the dataclass only.
 
 Recipes: a dataclass may name sets of option values chosen by one of its options (``RECIPES =
 Recipes("parametrisation", {"bundled": {...}, "paper": {}}, default="bundled")``). An option a recipe names
@@ -158,8 +158,9 @@ def add_arguments(parser: argparse.ArgumentParser, cls, recipes: Recipes | None 
             if kind is bool:
                 parser.add_argument(flag(f.name), action=argparse.BooleanOptionalAction, default=None, help=text)
                 continue
-        elif kind is bool:
-            parser.add_argument(flag(f.name), action="store_true", default=bool(f.default), help=text)
+        elif kind is bool:  # on by default: --x / --no-x; else a store_true --x
+            action = argparse.BooleanOptionalAction if f.default is True else "store_true"
+            parser.add_argument(flag(f.name), action=action, default=bool(f.default), help=text)
             continue
         chooser = recipes is not None and f.name == recipes.chooser
         if not required and not by_recipe:

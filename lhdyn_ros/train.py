@@ -79,6 +79,9 @@ class TrainConfig:
                                    "the velocity network reads it)")
     init: str | None = option(None, "fine-tune from this checkpoint ('bundled': the bundled model); its model "
                               "options win", metavar="MODEL.pt", default_text="none")
+    refit_prior: bool = option(True, "with --init: refit the physics prior on the training flights; "
+                               "--no-refit-prior keeps the checkpoint's (when the new flights are few or "
+                               "narrower than those it was fitted on)")
     iterations: int | None = option(None, "training iterations", minimum=1, metavar="N",
                                     default_text=f"{DEFAULT_ITERATIONS}, or the saved run's on --resume")
     loss: str = option("mse", "multi-step loss: mse (eq. 6) or log (each window's log error; see "
@@ -460,7 +463,8 @@ def open_data(run: Run) -> None:
 
 def build(run: Run) -> None:
     """The model and its optimizer: fresh (seeded), from ``--init``'s weights, with the physics prior fitted
-    on the training flights, or restored from the resumed ``last.pt`` (weights, optimizer, RNG, progress)."""
+    on the training flights (or kept from ``--init`` with ``refit_prior`` False), or restored from the resumed
+    ``last.pt`` (weights, optimizer, RNG, progress)."""
     cfg, ds, log = run.cfg, run.ds, run.log
     torch.manual_seed(cfg.seed)
     run.model = model = build_model(cfg.model).to(run.device)
@@ -470,7 +474,9 @@ def build(run: Run) -> None:
     if run.init_state is not None:
         model.load_state_dict(run.init_state)
         log(f"lhdyn train: fine-tuning from {run.init_path}")
-    if cfg.model.prior == "physics" and run.resumed is None:
+    if cfg.model.prior == "physics" and run.resumed is None and run.init_state is not None and not cfg.refit_prior:
+        log(f"lhdyn train: physics prior kept from {run.init_path}")
+    elif cfg.model.prior == "physics" and run.resumed is None:
         from .baselines import fit_physics
         try:
             params = fit_physics(ds.flights("train"), ds.dt)

@@ -176,6 +176,18 @@ def test_physics_prior_is_fitted_and_init_fine_tunes(dataset, tmp_path, capsys):
     assert s["history"][0]["loss"] == pytest.approx(info_a["metrics"]["loss"], rel=1e-4)
     tuned, _ = checkpoint.load_model(tmp_path / "b" / "model.pt")
     assert tuned.cfg == model.cfg
+    # on other flights, a fine-tune refits the prior, or keeps the checkpoint's with --no-refit-prior
+    other = sf.make_dataset(tmp_path / "other", n_train=2, n_valid=1, n_test=0, seconds=4, seed=5, noise=0.01)
+    for flag, name in ((True, "refit"), (False, "kept")):
+        quiet_train(dataset=str(other), out=str(tmp_path / name), iterations=1, batch=8, eval_every=1,
+                    init=str(tmp_path / "a" / "model.pt"), refit_prior=flag)
+    refit, _ = checkpoint.load_model(tmp_path / "refit" / "model.pt")
+    kept, _ = checkpoint.load_model(tmp_path / "kept" / "model.pt")
+    assert refit.prior_thrust.item() == pytest.approx(fit_physics(Dataset.open(other).flights("train"),
+                                                                  0.01)["c_thrust"], rel=1e-5)
+    assert refit.prior_thrust.item() != pytest.approx(model.prior_thrust.item(), rel=1e-3)
+    for name in ("thrust", "drag", "mixer", "gyro", "bias", "g"):
+        assert torch.equal(getattr(kept, "prior_" + name), getattr(model, "prior_" + name)), name
     # a model option that disagrees with the checkpoint is refused in one line
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path / "c"),
                                     "--init", str(tmp_path / "a" / "model.pt"), "--history", "25"])

@@ -146,3 +146,10 @@ def test_a_saved_record_loads_as_it_was_saved():
     old = {k: v for k, v in _cfg("--parametrisation", "paper").to_dict().items() if k != "parametrisation"}
     loaded = T.TrainConfig.from_dict(old)
     assert loaded.parametrisation is None and loaded.model.prior == "none" and loaded.loss == "mse"
+
+
+def test_a_bool_option_on_by_default_has_a_no_flag():
+    """An option whose default is True is switched off with --no-x (a store_true flag could not)."""
+    assert _cfg().refit_prior is True
+    assert _cfg("--no-refit-prior").refit_prior is False and _cfg("--refit-prior").refit_prior is True
+    assert "--no-refit-prior" in _parser().format_help()
