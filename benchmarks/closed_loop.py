@@ -84,7 +84,8 @@ HELDOUT = (
 SETS = {"heldout": HELDOUT, "tuning": TUNING}
 
 
-def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict, rate: float = 50.0) -> dict:
+def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict, rate: float = 50.0,
+             warmup_by: str = "oracle-wind") -> dict:
     """Fly ``case`` with ``controller`` unless its result file exists; returns the result."""
     from lhdyn_ros.planning import fly as flymod
     from lhdyn_ros.planning.mpc import PlannerConfig
@@ -101,7 +102,7 @@ def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict
         planner = flymod.make_planner(controller, case.model, case.vehicle, PlannerConfig(**planner_overrides))
     start = time.perf_counter()
     result = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise, case.seed,
-                        case.seconds, rate=rate)
+                        case.seconds, rate=rate, warmup_by=warmup_by)
     result.update({"case": case.name, "kind": case.kind, "wall_s": time.perf_counter() - start,
                    "reference_spec": case.reference})
     flymod.write_json(path, result)
@@ -295,6 +296,8 @@ def planner_overrides(ap, items) -> dict:
 
 
 def main(argv=None) -> int:
+    from lhdyn_ros.planning.fly import WARMUP_BY
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--set", choices=tuple(SETS), default="heldout", help="which references (default heldout)")
     ap.add_argument("--reference", action="append",
@@ -318,6 +321,9 @@ def main(argv=None) -> int:
     ap.add_argument("--markdown", default=None, help="write the table here")
     ap.add_argument("--plots", default=None, metavar="PREFIX", help="write PREFIX_paths.png and PREFIX_error.png")
     ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
+    ap.add_argument("--warmup-by", default="oracle-wind", choices=WARMUP_BY,
+                    help="who flies the 0.2 s warm-up of every flight (lhdyn fly --warmup-by; default oracle-wind: "
+                         "every controller takes over on the reference)")
     args = ap.parse_args(argv)
 
     from lhdyn_ros import files
@@ -348,7 +354,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "planner.json").write_text(json.dumps({"overrides": overrides}, indent=1) + "\n")
-    jobs = [(case, c, out, overrides, args.rate) for case in cases for c in controllers]
+    jobs = [(case, c, out, overrides, args.rate, args.warmup_by) for case in cases for c in controllers]
     if args.jobs > 1:
         with mp.get_context("fork").Pool(args.jobs) as pool:
             results = pool.map(_fly_star, jobs, chunksize=1)
@@ -357,7 +363,7 @@ def main(argv=None) -> int:
     table = {(j[0].name, j[1]): r for j, r in zip(jobs, results)}
     which = "given" if args.reference else ("held-out" if args.set == "heldout" else args.set)
     title = (f"Closed loop in RotorPy, lockstep, {which} references. Each cell: position RMSE / max error, m "
-             "(after the 0.2 s warm-up).")
+             f"(after the 0.2 s warm-up, flown by {args.warmup_by}).")
     text = markdown(cases, table, controllers, title)
     print(text)
     if args.markdown:

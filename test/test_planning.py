@@ -301,6 +301,21 @@ def test_short_lockstep_flights_track(dyn):
     assert planned["plans"] == 90 and planned["fallbacks"] == 0
 
 
+def test_the_oracle_warm_up_hands_over_on_the_reference(dyn):
+    # an aggressive start: SE(3) leaves the vehicle a decimetre off the reference after its 0.2 s warm-up;
+    # the oracle-wind planner (with the flight's planner settings) leaves it a few cm off. The flight ends at
+    # the handover, so the nominal planner never plans: the warm-up's plans are not counted as its
+    ref = Reference.builtin("lemniscate", 7.0, seed=204, seconds=0.2)
+    cfg = PlannerConfig(horizon=20, knots=4, iterations=1, first_iterations=3)
+    runs = {by: fly(ref, "nominal", Planner(dyn["nominal"], cfg), wind="strong", seed=204, seconds=0.2,
+                    warmup_by=by) for by in ("se3", "oracle-wind")}
+    end = {by: float(np.linalg.norm(np.subtract(r["p"][-1], r["p_ref"][-1]))) for by, r in runs.items()}
+    assert end["se3"] > 0.08 and end["oracle-wind"] < 0.5 * end["se3"], end
+    assert runs["oracle-wind"]["warmup_by"] == "oracle-wind" and runs["oracle-wind"]["plans"] == 0
+    with pytest.raises(ValueError, match="warmup_by"):
+        fly(ref, "se3", seconds=0.1, warmup_by="physics")
+
+
 def test_a_flown_flight_is_a_dataset_flight(tmp_path):
     from lhdyn_ros.data.flight import Dataset, write_dataset
 

@@ -13,7 +13,11 @@ The loop, per 10 ms tick (the odometry rate, 100 Hz, also the models' step):
    step commands the plan's speed ``tau_m`` ahead (the first-order lag's inverse to first order).
 
 Every flight starts on the reference (its position, velocity and flatness attitude) and flies the first
-``warmup`` s with the SE(3) controller to fill the history; the error counts from then on. It ends at
+``warmup`` s to fill the history; the error counts from then on. ``warmup_by`` flies it: ``se3`` (RotorPy's
+geometric controller, what a user's drone would do), or ``oracle-wind`` (the planner on the simulator's own
+physics and wind, lockstep only: it leaves the vehicle within millimetres of the reference, so every
+controller that takes over starts from the same nearly exact state; SE(3) leaves 0.1-0.2 m at an aggressive
+start, which the first second of any controller's tracking is then about). It ends at
 ``seconds``, or as crashed when the plant diverges (non-finite, |v| > 40 m/s, |ω| > 40 rad/s) or the
 position error exceeds ``max_error`` m. Planning time is wall-clock per plan (not part of the sim's time).
 """
@@ -33,6 +37,8 @@ from .reference import Reference
 
 #: ``oracle`` and ``oracle-wind``: the planner on the simulator's own physics, a benchmark bound
 CONTROLLERS = ("se3", "nominal", "physics", "learned", "oracle", "oracle-wind")
+#: who flies the warm-up (module doc)
+WARMUP_BY = ("se3", "oracle-wind")
 TICK = 0.01  # s: odometry period and the models' step
 
 
@@ -57,7 +63,10 @@ class FlyOptions:
     seconds: float | None = options.option(None, "flight length, s", default_text="the reference's; 12 for a family")
     seed: int = options.option(0, "seed of a built-in reference, the wind and the noise")
     rate: float = options.option(50.0, "planning rate, Hz (at most 100)", minimum=1.0)
-    warmup: float = options.option(0.2, "seconds flown by SE(3) first to fill the history", minimum=0.0)
+    warmup: float = options.option(0.2, "seconds flown first to fill the history", minimum=0.0)
+    warmup_by: str = options.option("se3", "who flies the warm-up: se3, or oracle-wind (the planner on the "
+                                    "simulator's physics and wind; lockstep): every controller then takes over "
+                                    "on the reference", choices=WARMUP_BY)
     max_error: float = options.option(3.0, "position error that counts as a crash, m", minimum=0.1)
     json: str | None = options.option(None, "write the result here (atomically)", metavar="OUT.json")
     realtime: bool = options.option(False, "fly through ROS 2: predictor and planner nodes as processes")
@@ -102,15 +111,21 @@ def make_planner(controller: str, model=None, vehicle: str = "hummingbird", cfg:
 
 def fly(reference: Reference, controller: str = "learned", planner: Planner | None = None, vehicle="hummingbird",
         wind="none", noise=1.0, seed=0, seconds: float | None = None, rate: float = 50.0, warmup: float = 0.2,
-        max_error: float = 3.0, model=None, keep_rows: bool = False) -> dict:
+        max_error: float = 3.0, model=None, keep_rows: bool = False, warmup_by: str = "se3") -> dict:
     """Fly ``reference`` once (module doc); returns the result dict (see :func:`summarize`); ``keep_rows``
     adds the measured and true rows every tick (``rows_measured``, ``rows_true``, NumPy (N, 17))."""
     from rotorpy.controllers.quadrotor_control import SE3Control
 
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {CONTROLLERS}, not {controller!r}")
+    if warmup_by not in WARMUP_BY:
+        raise ValueError(f"warmup_by must be one of {WARMUP_BY}, not {warmup_by!r}")
     if controller != "se3" and planner is None:
         planner = make_planner(controller, model, vehicle)
+    warm = None
+    if warmup_by != "se3":
+        warm = make_planner(warmup_by, None, vehicle, planner.cfg if planner else None)
+        warm.reset()
     seconds = reference.duration if seconds is None else float(seconds)
     every = max(1, int(round(1.0 / (rate * TICK))))
     plant = Plant(vehicle, wind, noise, seed, reference)
@@ -122,7 +137,7 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
     n_warm = int(round(warmup / TICK))
     log = {k: [] for k in ("t", "p", "p_ref", "cmd", "wind", "measured", "true")}
     plan_ms, fallbacks, reasons = [], 0, {}
-    plan, plan_t = None, 0.0
+    plan, plan_t, plan_by = None, 0.0, None
     crashed, why = False, ""
     if planner is not None:
         planner.reset()
@@ -148,20 +163,25 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
             break
         if k == n_ticks:
             break
-        use_se3 = controller == "se3" or k < n_warm or len(history) < history.maxlen
-        if use_se3:
+        warming = k < n_warm or len(history) < history.maxlen
+        flier = warm if warming else (None if controller == "se3" else planner)
+        if flier is None:
             cmd = se3.update(t, plant.rotorpy_state(row), reference.flat(t))["cmd_motor_speeds"]
             cmds = [np.asarray(cmd, dtype=np.float64)] * sub
         else:
-            if plan is None or (k - n_warm) % every == 0:
-                if hasattr(planner.dynamics, "observe_plant"):  # the oracle's wind (a benchmark bound)
-                    planner.dynamics.observe_plant(plant)
-                result = planner.plan(np.array(history), t, reference)
-                plan, plan_t = result.controls, t
-                plan_ms.append(result.ms)
-                if not result.ok:
-                    fallbacks += 1
-                    reasons[result.reason] = reasons.get(result.reason, 0) + 1
+            if plan is None or flier is not plan_by or (k - n_warm) % every == 0:
+                if hasattr(flier.dynamics, "observe_plant"):  # the oracle's wind (a benchmark bound)
+                    flier.dynamics.observe_plant(plant)
+                rows = np.array(history)
+                if len(rows) < flier.dynamics.history:  # the oracle's warm-up: it reads the last row only
+                    rows = np.concatenate([np.repeat(rows[:1], flier.dynamics.history - len(rows), 0), rows])
+                result = flier.plan(rows, t, reference)
+                plan, plan_t, plan_by = result.controls, t, flier
+                if flier is planner:
+                    plan_ms.append(result.ms)
+                    if not result.ok:
+                        fallbacks += 1
+                        reasons[result.reason] = reasons.get(result.reason, 0) + 1
             cmds = [plan[min(command_index(t + i * plant.dt - plan_t, lead, TICK), len(plan) - 1)]
                     for i in range(sub)]
         for c in cmds:
@@ -171,7 +191,7 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
     return rows | summarize(log, n_warm, plant, plan_ms, fallbacks, reasons, crashed, why,
                      {"controller": controller, "reference": reference.name, "vehicle": vehicle, "wind": wind,
                       "noise": noise, "seed": seed, "seconds": seconds, "rate_hz": rate, "warmup_s": warmup,
-                      "reference_mean_speed": reference.mean_speed(),
+                      "warmup_by": warmup_by, "reference_mean_speed": reference.mean_speed(),
                       "planner": asdict(planner.cfg) if planner else None,
                       "model": getattr(planner.dynamics, "name", None) if planner else None})
 
@@ -258,6 +278,9 @@ def run(args) -> int:
     if opts.realtime and opts.controller.startswith("oracle"):
         raise LhdynError(f"{opts.controller} is a lockstep benchmark bound (it reads the simulator's wind)",
                          "--controller", hint="fly it without --realtime")
+    if opts.realtime and opts.warmup_by != "se3":
+        raise LhdynError(f"the {opts.warmup_by} warm-up is a lockstep benchmark tool", "--warmup-by",
+                         hint="fly --realtime with the se3 warm-up")
     if opts.forecast_source != "in_process" and not opts.realtime:
         raise LhdynError(f"--forecast-source {opts.forecast_source} flies through ROS 2", "--forecast-source",
                          hint="add --realtime")
@@ -272,7 +295,7 @@ def run(args) -> int:
         planner = None if opts.controller == "se3" else make_planner(opts.controller, opts.model, where["vehicle"],
                                                                      cfg)
         result = fly(reference, opts.controller, planner, where["vehicle"], where["wind"], where["noise"],
-                     opts.seed, opts.seconds, opts.rate, opts.warmup, opts.max_error)
+                     opts.seed, opts.seconds, opts.rate, opts.warmup, opts.max_error, warmup_by=opts.warmup_by)
     print(line(result))
     if opts.json:
         write_json(opts.json, result)
