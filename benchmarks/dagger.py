@@ -14,7 +14,9 @@ data behind it. One round:
    included; a crashed flight up to its last ``CRASH_CUT`` s before the crash) are saved as
    ``OUT/flights/NAME.npy``, atomically, so a killed run resumes;
 2. write them as one dataset (``OUT/dataset``, :func:`lhdyn_ros.data.flight.write_dataset`): the
-   ``valid`` cases are its validation flights, the others its training flights;
+   ``valid`` cases are its validation flights, the others its training flights (``--extra N`` adds N more
+   training flights, :func:`extra_cases`); ``--aggregate DATASET`` adds an earlier round's flights, as
+   DAgger aggregates every round's data;
 3. ``lhdyn train --init MODEL --dataset OUT/dataset --out OUT/run`` (the physics prior is refitted on the
    training flights, as every fine-tune does, so ``physics`` on ``OUT/run/model.pt`` is the fitted physics of
    the same flights); ``--resume`` continues a killed run.
@@ -25,6 +27,7 @@ fine-tuned checkpoint) with the bundled model's table. Nothing here reads the he
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import subprocess
@@ -51,6 +54,20 @@ CASES = TUNING + (
     Case("dagger-valid-racetrack-6-steady", "racetrack:6", 401, "steady", kind="valid"),
     Case("dagger-valid-lemniscate-4-gusty", "lemniscate:4", 402, "gusty", kind="valid"),
 )
+
+#: the kinds of :data:`CASES`' extra training flights (``--extra N``: seeds 310, 311, ...), cycled
+EXTRA_KINDS = (("racetrack", 7.0, "gusty", 1.0), ("lemniscate", 6.0, "strong", 1.0), ("oscillation", 4.0, "gusty", 2.0),
+               ("parabola", 2.0, "none", 1.0), ("racetrack", 5.0, "steady", 1.0), ("circle", 3.0, "strong", 1.0))
+
+
+def extra_cases(n: int) -> tuple:
+    """``n`` more training flights of the :data:`EXTRA_KINDS` (none of the held-out seeds 201-209)."""
+    out = []
+    for i in range(n):
+        family, speed, wind, noise = EXTRA_KINDS[i % len(EXTRA_KINDS)]
+        out.append(Case(f"dagger-extra-{i}-{family}-{speed:g}-{wind}", f"{family}:{speed:g}", 310 + i, wind,
+                        noise=noise, kind="train"))
+    return tuple(out)
 
 
 def fly_one(args) -> str:
@@ -93,6 +110,9 @@ def main(argv=None) -> int:
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                     help="a PlannerConfig override of the planner that flies (repeat), e.g. w_max_rate=0")
     ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
+    ap.add_argument("--extra", type=int, default=0, metavar="N", help="N more training flights (extra_cases)")
+    ap.add_argument("--aggregate", action="append", default=[], metavar="DATASET",
+                    help="an earlier round's dataset whose flights join this round's (repeat): DAgger's aggregation")
     args = ap.parse_args(argv)
     from closed_loop import planner_overrides
 
@@ -103,7 +123,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     (out / "flights").mkdir(parents=True, exist_ok=True)
     model = None if args.init == "bundled" else args.init
-    jobs = [(c, args.controller, model, out, overrides) for c in CASES]
+    cases = CASES + extra_cases(args.extra)
+    jobs = [(c, args.controller, model, out, overrides) for c in cases]
     if args.jobs > 1:
         with mp.get_context("fork").Pool(args.jobs) as pool:
             for line in pool.imap(fly_one, jobs, chunksize=1):
@@ -114,8 +135,11 @@ def main(argv=None) -> int:
 
     dataset = out / "dataset"
     if not (dataset / "dataset.json").exists():
-        flights = []
-        for c in CASES:
+        from lhdyn_ros.data.flight import Dataset
+
+        flights = [dataclasses.replace(f, name=f"round{i}-{f.name}") for i, d in enumerate(args.aggregate)
+                   for f in Dataset.open(d).flights(mmap=False) if f.split in ("train", "valid")]
+        for c in cases:
             data = np.load(out / "flights" / f"{c.name}.npy")
             if len(data) < 100:
                 print(f"dagger: {c.name} left out ({len(data)} rows)", file=sys.stderr)
