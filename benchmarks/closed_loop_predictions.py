@@ -94,6 +94,7 @@ def main(argv=None) -> int:
     ap.add_argument("--flyer", default="physics", help="who flies: a planner's model or se3 (default physics)")
     ap.add_argument("--steps", type=int, default=30, help="forecast steps, at least 15 (default 30)")
     ap.add_argument("--split", type=float, default=1.5, help="s: forecasts before it are the start's (default 1.5)")
+    ap.add_argument("--model", default=None, help="checkpoint of the physics and learned models (default bundled)")
     ap.add_argument("--markdown", help="append the table to this file (with the command and machine)")
     a = ap.parse_args(argv)
     if a.steps < max(VEL_STEPS):
@@ -107,7 +108,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     ref = flymod.load_reference(a.reference, a.seed, a.seconds)
-    models = {k: dynamics.make(k) for k in ("nominal", "physics", "learned", "oracle")}
+    models = {k: dynamics.make(k, a.model) for k in ("nominal", "physics", "learned", "oracle")}
     planner = None if a.flyer == "se3" else flymod.Planner(models[a.flyer], flymod.PlannerConfig())
     r = flymod.fly(ref, a.flyer, planner, wind=a.wind, noise=a.noise, seed=a.seed, seconds=a.seconds,
                    keep_rows=True, max_error=50.0 if a.flyer == "se3" else 3.0)
@@ -127,7 +128,7 @@ def main(argv=None) -> int:
                   f"body-rate error {e['rate']:.3f} rad/s ({e['n']} forecasts)")
             rows.append(f"| {name} | {win} | " + " | ".join(f"{v:.2f}" for v in e["pos_cm"].values()) + " | "
                         + " | ".join(f"{v:.3f}" for v in e["vel"]) + f" | {e['rate']:.3f} | {e['n']} |")
-    pr = prior_residual(models["learned"].model, measured, truth, split)  # the bundled model's prior
+    pr = prior_residual(models["learned"].model, measured, truth, split)  # the checkpoint's prior
     axes = " / ".join(f"{x:.2f}" for x in pr["body_axes"])
     resid = (f"prior's one-step acceleration residual in steady flight: RMS {pr['prior']:.2f} m/s² "
              f"(body x / y / z {axes}); after the observer {pr['after_observer']:.2f}; after the "
@@ -138,6 +139,7 @@ def main(argv=None) -> int:
         vhead = " | ".join(f"vel @{s} m/s" for s in VEL_STEPS)
         results.append(a.markdown, [
             results.header(f"flown by {a.flyer}: {flymod.line(r).strip()}; {a.wind} wind, noise x{a.noise:g}; "
+                           f"model {a.model or 'bundled'}; "
                            f"start: ticks 40 to {a.split:g} s, steady: after"),
             "", f"| model | window | {head} | {vhead} | body rate rad/s | forecasts |",
             "|---|---|" + "---|" * (3 + len(VEL_STEPS) + 2), *rows, "", resid[0].upper() + resid[1:] + "."])
