@@ -15,9 +15,9 @@ The loop, per 10 ms tick (the odometry rate, 100 Hz, also the models' step):
 Every flight starts on the reference (its position, velocity and flatness attitude) and flies the first
 ``warmup`` s to fill the history; the error counts from then on. ``warmup_by`` flies it: ``se3`` (RotorPy's
 geometric controller, what a user's drone would do), or ``oracle-wind`` (the planner on the simulator's own
-physics and wind, lockstep only: it leaves the vehicle within millimetres of the reference, so every
-controller that takes over starts from the same nearly exact state; SE(3) leaves 0.1-0.2 m at an aggressive
-start, which the first second of any controller's tracking is then about). It ends at
+physics and wind, lockstep only: it hands over a few cm off the reference, so every controller that takes
+over starts from the same nearly exact state; SE(3) hands over 0.1-0.2 m off at an aggressive start, and
+the first second of any controller's tracking is then its recovery from that). It ends at
 ``seconds``, or as crashed when the plant diverges (non-finite, |v| > 40 m/s, |ω| > 40 rad/s) or the
 position error exceeds ``max_error`` m. Planning time is wall-clock per plan (not part of the sim's time).
 """
@@ -125,7 +125,6 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
     warm = None
     if warmup_by != "se3":
         warm = make_planner(warmup_by, None, vehicle, planner.cfg if planner else None)
-        warm.reset()
     seconds = reference.duration if seconds is None else float(seconds)
     every = max(1, int(round(1.0 / (rate * TICK))))
     plant = Plant(vehicle, wind, noise, seed, reference)
@@ -172,10 +171,11 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
             if plan is None or flier is not plan_by or (k - n_warm) % every == 0:
                 if hasattr(flier.dynamics, "observe_plant"):  # the oracle's wind (a benchmark bound)
                     flier.dynamics.observe_plant(plant)
-                rows = np.array(history)
-                if len(rows) < flier.dynamics.history:  # the oracle's warm-up: it reads the last row only
-                    rows = np.concatenate([np.repeat(rows[:1], flier.dynamics.history - len(rows), 0), rows])
-                result = flier.plan(rows, t, reference)
+                window = np.array(history)
+                if len(window) < flier.dynamics.history:  # the oracle's warm-up: it reads the last row only
+                    window = np.concatenate([np.repeat(window[:1], flier.dynamics.history - len(window), 0),
+                                             window])
+                result = flier.plan(window, t, reference)
                 plan, plan_t, plan_by = result.controls, t, flier
                 if flier is planner:
                     plan_ms.append(result.ms)
