@@ -148,7 +148,8 @@ def main(argv=None) -> int:
                                   meta={"source": "closed loop", "controller": args.controller,
                                         "reference": c.reference, "seed": c.seed, "wind": c.wind,
                                         "noise": c.noise, "vehicle": c.vehicle}))
-        write_dataset(dataset, flights, 100.0, extra={"dagger": {"init": args.init, "controller": args.controller}})
+        write_dataset(dataset, flights, 100.0, extra={"dagger": {"init": args.init, "controller": args.controller,
+                                                               "planner": overrides}})
         print(f"dagger: wrote {dataset} ({len(flights)} flights)")
     cmd = [str(Path(sys.executable).parent / "lhdyn"), "train", "--dataset", str(dataset), "--out", str(out / "run"),
            "--init", args.init, "--iterations", str(args.iterations), "--batch", str(args.batch), "--threads", "1",
