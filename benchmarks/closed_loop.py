@@ -54,6 +54,7 @@ class Case:
     seconds: float = 10.0
     model: str | None = None  # checkpoint for physics and learned (None: the bundled one)
     kind: str = ""            # aggressive, windy, unseen shape, ... (for the bars)
+    replicate: int = 0        # > 0: the same reference flown again with other wind gusts and noise
 
 
 #: a case's model that stands for ``--finetuned PATH`` (a model fine-tuned on the case's vehicle); such cases
@@ -84,6 +85,16 @@ HELDOUT = (
 SETS = {"heldout": HELDOUT, "tuning": TUNING}
 
 
+#: a replicate's wind and noise seed: the case's seed + this times the replicate's number
+REPLICATE_SEED = 1000
+
+
+def replicates(cases, n: int) -> tuple:
+    """Each case, then its replicates 1 .. n-1 (the same reference; wind gusts and noise drawn anew)."""
+    return tuple(Case(**{**c.__dict__, "name": f"{c.name}~{i}" if i else c.name, "replicate": i})
+                 for c in cases for i in range(n))
+
+
 def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict, rate: float = 50.0,
              warmup_by: str = "oracle-wind") -> dict:
     """Fly ``case`` with ``controller`` unless its result file exists; returns the result."""
@@ -101,8 +112,8 @@ def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict
     if controller != "se3":
         planner = flymod.make_planner(controller, case.model, case.vehicle, PlannerConfig(**planner_overrides))
     start = time.perf_counter()
-    result = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise, case.seed,
-                        case.seconds, rate=rate, warmup_by=warmup_by)
+    result = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise,
+                        case.seed + REPLICATE_SEED * case.replicate, case.seconds, rate=rate, warmup_by=warmup_by)
     result.update({"case": case.name, "kind": case.kind, "wall_s": time.perf_counter() - start,
                    "reference_spec": case.reference})
     flymod.write_json(path, result)
@@ -321,6 +332,8 @@ def main(argv=None) -> int:
     ap.add_argument("--markdown", default=None, help="write the table here")
     ap.add_argument("--plots", default=None, metavar="PREFIX", help="write PREFIX_paths.png and PREFIX_error.png")
     ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
+    ap.add_argument("--replicates", type=int, default=1, metavar="N",
+                    help="fly each reference N times, with other wind gusts and noise (default 1)")
     ap.add_argument("--warmup-by", default="oracle-wind", choices=WARMUP_BY,
                     help="who flies the 0.2 s warm-up of every flight (lhdyn fly --warmup-by; default oracle-wind: "
                          "every controller takes over on the reference)")
@@ -350,6 +363,7 @@ def main(argv=None) -> int:
     if args.only:
         keep = set(args.only.split(","))
         cases = tuple(c for c in cases if c.name in keep)
+    cases = replicates(cases, max(1, args.replicates))
     controllers = tuple(c for c in args.controllers.split(",") if c)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
