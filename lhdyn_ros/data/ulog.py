@@ -30,6 +30,8 @@ clock comes only from GPS, which many indoor logs lack).
 default logging profile writes ``vehicle_local_position`` and ``actuator_outputs`` at about 10 Hz, too sparse
 for a 100 Hz grid. Such a log is refused in one line naming the topic, its rate and the profile to log with.
 A topic logged in several instances uses instance 0 (for ``actuator_outputs``: the varying one); counted.
+``actuator_outputs`` far above ``pwm_max`` when armed (UAVCAN ESCs log raw commands up to 8191) are refused,
+not clipped. A Git LFS pointer file in place of the log is named as such.
 """
 from __future__ import annotations
 
@@ -51,6 +53,10 @@ STATE_TOPICS = ("vehicle_odometry", "vehicle_local_position", "vehicle_attitude"
 PROFILE_HINT = ("log with SDLOG_PROFILE bits 3 (system identification, 8) and 4 (high rate, 16) set, e.g. "
                 "SDLOG_PROFILE=25, or lower --rate / --min-log-rate")
 _FRAME_NED, _FRAME_FRD, _VEL_BODY_FRD = 1, 2, 3
+LFS_POINTER = b"version https://git-lfs.github.com/spec/"
+#: armed ``actuator_outputs`` above ``pwm_max`` + this share of the PWM span are not PWM µs (UAVCAN ESCs
+#: log raw commands up to 8191): refused rather than clipped to full throttle
+PWM_OVERSHOOT = 0.5
 
 
 def _load(path: Path):
@@ -58,6 +64,11 @@ def _load(path: Path):
 
     if not path.is_file():
         raise DataError("no such file", path, hint="check the path")
+    with open(path, "rb") as fh:
+        head = fh.read(len(LFS_POINTER))
+    if head == LFS_POINTER:
+        raise DataError("a Git LFS pointer, not the log (the repository keeps the file in LFS)", path,
+                        hint="fetch the file itself: `git lfs pull` in that repository, or download it")
     try:
         return ULog(str(path), list(STATE_TOPICS) + [s for s in MOTOR_SOURCES if s != "auto"])
     except Exception as exc:  # pyulog raises bare exceptions (struct.error, IndexError, ...) on a damaged file
@@ -209,6 +220,20 @@ def _varying_outputs(inst):
     return max(inst, key=lambda d: float(np.nanstd(_cols(d, [f"output[{i}]" for i in range(N_MOTORS)]))))
 
 
+def _check_pwm(r: _Reader, d, armed: np.ndarray, mi: MotorInput):
+    """Refuse ``actuator_outputs`` whose armed values are far above ``pwm_max``: not PWM µs (a UAVCAN or
+    other digital ESC group logs its raw command range), which clipping would turn into full throttle."""
+    if not len(armed):
+        return
+    top = float(np.percentile(armed, 99))
+    if top > mi.pwm_max + PWM_OVERSHOOT * (mi.pwm_max - mi.pwm_min):
+        others = ", ".join(s for s in ("esc_status", "actuator_motors") if s in r.logged) or "none logged"
+        raise DataError(f"instance {d.multi_id} reaches {top:.0f} (99th percentile), far above PWM "
+                        f"{mi.pwm_min:g}-{mi.pwm_max:g} µs: not PWM (UAVCAN or digital ESC outputs?)", r.path,
+                        d.name, hint=f"use another --motor-source ({others}), or give this output's range "
+                                     f"as --pwm-min/--pwm-max")
+
+
 def _motors(r: _Reader, source: str, mi: MotorInput):
     """``(t_us, u as recorded, topic, units)``."""
     order = [s for s in MOTOR_SOURCES[1:] if s in r.logged] if source == "auto" else [source]
@@ -241,6 +266,7 @@ def _motors(r: _Reader, source: str, mi: MotorInput):
     else:
         u = _cols(d, [f"output[{i}]" for i in range(N_MOTORS)])
         off = (u < mi.pwm_min - 50.0).any(1)
+        _check_pwm(r, d, u[~off], mi)
     if off.any():
         r.repairs[f"{name}: disarmed samples dropped"] += int(off.sum())
         u = u.copy()
