@@ -54,3 +54,20 @@ def test_git_lfs_pointer_is_named(tmp_path, capsys):
                    "oid sha256:7da5bdd2367d8058cbc3b1a73b996710a513aad982746f8c37930c654a70424d\nsize 33280531\n")
     assert _convert(tmp_path, log) == 2
     _one_line(capsys, "flight.ulg", "Git LFS pointer", "git lfs pull")
+
+
+
+def test_time_on_the_ground_is_dropped_and_counted(tmp_path):
+    """Real logs are armed on the ground before take-off and after landing; PX4's land detector says so
+    (``vehicle_land_detected.landed``, published on change). Those samples are dropped and counted, and what
+    stays is the flight between: the recording starts at take-off and ends at the landing."""
+    fl = make_flight(seconds=8.0, rate=200.0)
+    log = write_px4_flight(tmp_path / "ground.ulg", fl["t"], fl["p"], fl["v"], fl["q"], fl["w"], fl["u"] / 1000,
+                           land_detected=[(-0.001, True), (1.5, False), (6.5, True)])
+    assert _convert(tmp_path, log) == 0
+    ds = Dataset.open(tmp_path / "ds")
+    (f,) = ds.flights()
+    assert 1.5 <= f.t[0] < 1.52 and 6.48 < f.t[-1] < 6.5, (f.t[0], f.t[-1])  # s since the log's first sample
+    rep = ds.manifest["repairs"][str(log)]
+    t = np.asarray(fl["t"])
+    assert rep["vehicle_land_detected: samples on the ground (landed) dropped"] == ((t < 1.5) | (t >= 6.5)).sum()

@@ -132,13 +132,14 @@ def _f(n, k=0):
 
 def write_px4_flight(path, t, p, v, q, w, motors, motor_source="actuator_motors", odometry=False,
                      velocity_frame="ned", t0_us=5_000_000, state_rate_div=1, motor_stamps=None,
-                     params=None, extra_instances=0):
+                     params=None, extra_instances=0, land_detected=None):
     """Write a flight (``t`` s, ``p v`` ENU, ``q`` FLU -> ENU (w,x,y,z), ``w`` FLU rad/s) as a ULog.
 
     ``motors``: the values to log on ``motor_source`` (``actuator_motors`` normalised, ``actuator_outputs``
     PWM µs, ``esc_status`` rpm). ``odometry``: log ``vehicle_odometry`` (velocity in ``velocity_frame``
     ``ned`` or ``body``) instead of the separate topics. ``extra_instances``: more instances of the motor
-    topic with constant values (a second output group). Stamps: ``timestamp_sample`` = the sample time,
+    topic with constant values (a second output group). ``land_detected``: ``(t s, landed)`` pairs logged as
+    ``vehicle_land_detected`` (PX4 publishes it on change). Stamps: ``timestamp_sample`` = the sample time,
     ``timestamp`` 2 ms later (the estimator's delay).
     """
     t_us = t0_us + np.round(np.asarray(t) * 1e6).astype(np.int64)
@@ -200,4 +201,10 @@ def write_px4_flight(path, t, p, v, q, w, motors, motor_source="actuator_motors"
             cols[f"esc[{i}].esc_rpm"] = np.round(m[:, i]).astype(np.int32)
             cols[f"esc[{i}].actuator_function"] = np.full(len(m), 101 + i, np.uint8)
         wr.add("esc_status", cols)
+    if land_detected is not None:
+        tl = t0_us + np.round(np.array([t for t, _ in land_detected]) * 1e6).astype(np.int64)
+        landed = np.array([bool(x) for _, x in land_detected])
+        wr.topic("vehicle_land_detected", [("uint64_t", "timestamp", 0), ("bool", "landed", 0),
+                                           ("bool", "maybe_landed", 0)])
+        wr.add("vehicle_land_detected", {"timestamp": tl, "landed": landed, "maybe_landed": landed})
     return wr.write(path)

@@ -16,7 +16,9 @@ Motors (``--motor-source``; ``auto`` takes the first one logged, in this order):
 - ``actuator_outputs``: ``output[0..3]``, PWM µs (``pwm_us``) of the instance whose first four outputs vary
   most; values below ``pwm_min`` − 50 µs are the disarmed value.
 
-Disarmed samples are dropped and counted (the recording is split there). Frames are converted here, once
+Disarmed samples are dropped and counted (the recording is split there), and so are state samples while
+``vehicle_land_detected`` says ``landed`` (armed on the ground before take-off and after landing: contact, not
+flight). Frames are converted here, once
 (:mod:`.frames`): NED -> ENU world, FRD -> FLU body, the attitude on both sides; nothing after this module
 sees NED, FRD or PWM.
 
@@ -54,6 +56,7 @@ PROFILE_HINT = ("log with SDLOG_PROFILE bits 3 (system identification, 8) and 4 
                 "SDLOG_PROFILE=25, or lower --rate / --min-log-rate")
 _FRAME_NED, _FRAME_FRD, _VEL_BODY_FRD = 1, 2, 3
 LFS_POINTER = b"version https://git-lfs.github.com/spec/"
+LAND_TOPIC = "vehicle_land_detected"
 #: armed ``actuator_outputs`` above ``pwm_max`` + this share of the PWM span are not PWM µs (UAVCAN ESCs
 #: log raw commands up to 8191): refused rather than clipped to full throttle
 PWM_OVERSHOOT = 0.5
@@ -70,7 +73,7 @@ def _load(path: Path):
         raise DataError("a Git LFS pointer, not the log (the repository keeps the file in LFS)", path,
                         hint="fetch the file itself: `git lfs pull` in that repository, or download it")
     try:
-        return ULog(str(path), list(STATE_TOPICS) + [s for s in MOTOR_SOURCES if s != "auto"])
+        return ULog(str(path), list(STATE_TOPICS) + [s for s in MOTOR_SOURCES if s != "auto"] + [LAND_TOPIC])
     except Exception as exc:  # pyulog raises bare exceptions (struct.error, IndexError, ...) on a damaged file
         text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise DataError(f"cannot read ULog: {text}", path, hint="the file is not a ULog, or is truncated") from exc
@@ -216,6 +219,19 @@ def _separate(r: _Reader):
         "vehicle_angular_velocity" if angv is not None else "vehicle_attitude rates")
 
 
+def _landed(r: _Reader, t_us: np.ndarray) -> np.ndarray:
+    """Which state stamps the land detector calls ``landed`` (its last message at or before each stamp; PX4
+    publishes it on change): armed on the ground is contact, not flight, and no model of flight fits it."""
+    d = r.topic(LAND_TOPIC)
+    if d is None or "landed" not in d.data:
+        return np.zeros(len(t_us), dtype=bool)
+    tl = np.asarray(d.data["timestamp"], dtype=np.int64)
+    order = np.argsort(tl, kind="stable")
+    tl, landed = tl[order], np.asarray(d.data["landed"]).astype(bool)[order]
+    i = np.searchsorted(tl, t_us, side="right") - 1
+    return np.where(i >= 0, landed[np.clip(i, 0, None)], False)
+
+
 def _varying_outputs(inst):
     return max(inst, key=lambda d: float(np.nanstd(_cols(d, [f"output[{i}]" for i in range(N_MOTORS)]))))
 
@@ -291,6 +307,11 @@ def read_ulog(path, motor_source: str = "auto", motor_input: MotorInput | None =
     mi = motor_input or MotorInput()
     odo = _odometry(r) or _separate(r)
     t_us, p, q, v, w, otopic = odo
+    landed = _landed(r, t_us)
+    if landed.any():
+        repairs[f"{LAND_TOPIC}: samples on the ground (landed) dropped"] += int(landed.sum())
+        p = p.copy()
+        p[landed] = np.nan
     mt_us, u, mtopic, units = _motors(r, motor_source, mi)
     if mi.units not in ("rad_s", units):
         raise UsageError(f"{mtopic} holds {units}, not {mi.units}", "--motor-units",
