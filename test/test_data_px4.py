@@ -1,6 +1,6 @@
 """PX4 sources: ULog files (written by test/ulog_writer.py), px4_msgs and mavros bags (rosbags with the shipped
 definitions), each converting to the same dataset as the flight's nav_msgs bag; motor commands with a fitted
-thrust curve; sparse, damaged and disarmed logs; a real PX4 log from pyulog's test folder."""
+thrust curve; sparse, damaged and disarmed logs; a PX4 SITL log from pyulog's test folder."""
 from __future__ import annotations
 
 import sqlite3
@@ -250,9 +250,9 @@ def test_mavros_bag_gives_the_nav_msgs_dataset(tmp_path, flight, reference, stor
     assert src["frame_id"] == "map" and src["child_frame_id"] == "base_link"
 
 
-# ---------------------------------------------------------------------------------- a real PX4 hardware log
+# -------------------------------------------------------- a PX4 log from pyulog (SITL: ver_hw PX4_SITL)
 @pytest.mark.skipif(not (FIX / "sample_px4_events.ulg").exists(), reason="fixture missing")
-def test_real_px4_log_is_refused_in_one_line_then_converts_at_its_rates(tmp_path, capsys):
+def test_pyulog_px4_log_is_refused_in_one_line_then_converts_at_its_rates(tmp_path, capsys):
     """pyulog's sample log (default profile: local position at 10 Hz): refused by default with the topic, its
     rate and the profile; accepted at its own rates, and its frames agree."""
     log = FIX / "sample_px4_events.ulg"
