@@ -15,7 +15,7 @@ For each log:
    ``logs/`` holds only this log): the conversion's one-line refusal, or, when it converts, the fine-tune and
    ``lhdyn evaluate``'s output (model and baselines per test flight);
 3. **frames checked against each other** (:mod:`lhdyn_ros.data.frame_check`) on a conversion at the log's own
-   rates (``--min-log-rate 3 --max-gap 0.3 --split train``, the first motor source that converts): ``v``
+   rates (``--min-log-rate 3 --max-gap 0.5 --split train``, the first motor source that converts): ``v``
    against ``dp/dt``, the specific force against the body z axis, ``ω`` against the attitude's derivative.
 
 Runs ``lhdyn`` at ``nice -n 15`` on one torch thread.
@@ -41,7 +41,7 @@ from lhdyn_ros.data.flight import Dataset  # noqa: E402
 MARK = "<!-- commands: test/test_readme_own_drone.py"
 RATE_TOPICS = ("vehicle_odometry", "vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity",
                "actuator_motors", "actuator_outputs", "esc_status")
-OWN_RATES = ["--min-log-rate", "3", "--max-gap", "0.3", "--split", "train"]
+OWN_RATES = ["--min-log-rate", "3", "--max-gap", "0.5", "--split", "train"]
 
 
 def readme_commands() -> list[str]:
@@ -197,8 +197,8 @@ def markdown(logdir: Path, rows: list[dict], results: dict, cmds: list[str]) -> 
         out += ["", f"`lhdyn evaluate` on {row['file']} (README commands):", "", "```",
                 results[row["file"]]["readme"]["outputs"][-1].rstrip(), "```"]
     if not trained:
-        out += ["", "No log here converts with the README's commands, so none was fine-tuned: every log that "
-                "exists is refused in one line naming the topic, its rate and the profile to log with."]
+        out += ["", "No log here converts with the README's commands, so none was fine-tuned: each one present "
+                "is refused in one line (the topic, its rate and the profile to log with; or what the file is)."]
     return "\n".join(out) + "\n"
 
 
