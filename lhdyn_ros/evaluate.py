@@ -226,12 +226,13 @@ def worse_than_baseline(candidates, results) -> list:
 
 def worse_metrics(results, learned, baseline) -> list:
     """:func:`worse_than_baseline` on one flight's metric dicts: for each ``learned`` entry the
-    :data:`VERDICT_METRICS` on which the best of the ``baseline`` entries does better (flags per entry)."""
+    :data:`VERDICT_METRICS` on which the best of the ``baseline`` entries does better (flags per entry); a
+    non-finite figure of a learned entry (a forecast that diverged) counts as worse."""
     base = [r for r, b in zip(results, baseline) if b]
     if not base:
         return [None] * len(results)
     best = {k: min(r[k] for r in base) for k in VERDICT_METRICS}
-    return [[k for k in VERDICT_METRICS if r[k] > best[k]] if m else None for r, m in zip(results, learned)]
+    return [[k for k in VERDICT_METRICS if not r[k] <= best[k]] if m else None for r, m in zip(results, learned)]
 
 
 def evaluate_models(dataset, model_paths, labels=None, cfg: EvalConfig | None = None, fit_dataset=None,

@@ -291,3 +291,15 @@ def test_evaluate_flags_come_from_eval_config_and_the_library_takes_the_same_rec
                           progress=False)
     assert r["horizon"] == 10 and r["stride"] == 7 and [c["label"] for c in r["candidates"]][1:] == \
         ["constant velocity"]
+
+
+def test_a_diverged_forecast_counts_as_worse_than_the_baselines():
+    """A learned model whose forecasts went to inf on one window has NaN figures for that flight: the verdict
+    flags it on every metric (a NaN compared with ``>`` would pass as no worse)."""
+    from lhdyn_ros.evaluate import VERDICT_METRICS, worse_metrics
+
+    learned = dict.fromkeys(VERDICT_METRICS, float("nan"))
+    physics = dict.fromkeys(VERDICT_METRICS, 0.05)
+    good = dict.fromkeys(VERDICT_METRICS, 0.01)
+    assert worse_metrics([learned, physics], [True, False], [False, True]) == [list(VERDICT_METRICS), None]
+    assert worse_metrics([good, physics], [True, False], [False, True]) == [[], None]
