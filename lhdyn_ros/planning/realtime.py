@@ -11,14 +11,16 @@ machine sees the commands:
   at :data:`PLANNER_NICE` (its plans yield the CPU to the predictor's forecasts and the plant on a shared
   core); not started for ``--controller se3``. With ``--forecast-source candidates`` (``--method mppi``) its MPPI
   gets the costs from the candidate_node that predictor_node then starts (``candidate_torch_threads`` 1);
-  sim_node is started once this process sees both ends of the cost requests and answers (a request sent
+  sim_node is started once this process sees both ends of the cost requests and answers too (a request sent
   while they still match is lost), and it also waits for candidate_node's odometry subscription;
 - ``sim_node`` (:mod:`lhdyn_ros.node.sim_node`): the plant in real time, flown by RotorPy's SE(3)
   controller for the warm-up (the whole flight for ``se3``) and then by the planner's commands. It starts
   its clock once the other two subscribe to its odometry and the planner publishes commands.
 
 This process receives the forecasts (serialized, the receive time noted before any conversion) and
-matches them with the odometry send times the simulator records. Returned (``lhdyn fly`` prints its line
+matches them with the odometry send times the simulator records; sim_node is started only once this
+process's forecast subscription has matched predictor_node's publisher, so no forecast of the flight is
+missed for discovery. Returned (``lhdyn fly`` prints its line
 and writes it to ``--json``): the
 lockstep keys (:func:`lhdyn_ros.planning.fly.summarize`: ``rmse_m``, ``max_error_m``, ``crashed``,
 ``plan_ms_p50`` / ``plan_ms_p99`` (the planner node's, per plan), ``effort_rad_s``, ...) plus
@@ -71,11 +73,14 @@ PREDICTOR_PARAMS = {"torch_threads": 1, "candidate_node": "none"}
 CANDIDATE_PARAMS = {"torch_threads": 1, "candidate_node": "spawn", "candidate_torch_threads": 1}
 
 
-def costs_path_ready(node, requests_topic: str, answers_topic: str) -> bool:
-    """Whether ``node`` (an rclpy node in the flight's domain) sees a publisher and a subscriber on both the
-    cost requests and the costs answers topics: planner_node's and candidate_node's ends of the cost path."""
-    return all(node.count_publishers(t) >= 1 and node.count_subscribers(t) >= 1
-               for t in (requests_topic, answers_topic))
+#: predictor_node's forecasts, which this process receives to measure their latency
+FORECAST_TOPIC = "/predictor_node/forecast"
+
+
+def paths_ready(node, topics) -> bool:
+    """Whether ``node`` (an rclpy node in the flight's domain) sees a publisher and a subscriber on every one
+    of ``topics``: both ends of each path (this process's own subscription counts as an end)."""
+    return all(node.count_publishers(t) >= 1 and node.count_subscribers(t) >= 1 for t in topics)
 
 
 def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, seconds: float,
@@ -127,7 +132,7 @@ class _ForecastReceiver:
         self.executor.add_node(self.node)
         self.received: dict[int, float] = {}
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE)
-        self.node.create_subscription(PathMsg, "/predictor_node/forecast", self._on_path, qos, raw=True)
+        self.node.create_subscription(PathMsg, FORECAST_TOPIC, self._on_path, qos, raw=True)
 
     def _on_path(self, raw: bytes) -> None:
         now = time.perf_counter()
@@ -203,8 +208,10 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     receiver = _ForecastReceiver(int(env["ROS_DOMAIN_ID"]))
     try:
         for name, argv in cmds.items():
-            if name == "sim_node" and remote:
-                _await_costs_path(receiver, procs, run_dir, {**cost_topics, **(planner_params or {})})
+            if name == "sim_node":  # the flight starts once every path it measures or needs is matched
+                p = {**cost_topics, **(planner_params or {})}
+                _await_paths(receiver, procs, run_dir, (FORECAST_TOPIC,) + (
+                    (p["candidate_cost_requests_topic"], p["candidate_costs_topic"]) if remote else ()))
             logs[name] = open(run_dir / f"{name}.log", "wb")
             procs[name] = subprocess.Popen(argv, env=env, stdout=logs[name], stderr=subprocess.STDOUT)
         sim = procs["sim_node"]
@@ -237,18 +244,17 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     return result
 
 
-def _await_costs_path(receiver, procs: dict, run_dir: Path, p: dict) -> None:
-    """Spin ``receiver`` until :func:`costs_path_ready` on ``p``'s cost topics (at most START_TIMEOUT_S)."""
+def _await_paths(receiver, procs: dict, run_dir: Path, topics: tuple) -> None:
+    """Spin ``receiver`` until :func:`paths_ready` on ``topics`` (at most START_TIMEOUT_S)."""
     end = time.monotonic() + START_TIMEOUT_S
-    topics = (p["candidate_cost_requests_topic"], p["candidate_costs_topic"])
-    while not costs_path_ready(receiver.node, *topics):
+    while not paths_ready(receiver.node, topics):
         dead = [n for n, proc in procs.items() if proc.poll() is not None]
         if dead:
             raise LhdynError(f"{dead[0]} exited with code {procs[dead[0]].returncode}: "
                              f"{_tail(run_dir / f'{dead[0]}.log')}", "--realtime")
         if time.monotonic() > end:
-            raise LhdynError(f"planner_node and candidate_node did not both appear on {topics[0]} and {topics[1]} "
-                             f"within {START_TIMEOUT_S:.0f} s: {_tail(run_dir / 'predictor_node.log')}", "--realtime")
+            raise LhdynError(f"no publisher and subscriber on each of {', '.join(topics)} within "
+                             f"{START_TIMEOUT_S:.0f} s: {_tail(run_dir / 'predictor_node.log')}", "--realtime")
         receiver.spin_for(0.1)
 
 
