@@ -17,9 +17,10 @@ data behind it. One round:
    ``valid`` cases are its validation flights, the others its training flights (``--extra N`` adds N more
    training flights, :func:`extra_cases`); ``--aggregate DATASET`` adds an earlier round's flights, as
    DAgger aggregates every round's data;
-3. ``lhdyn train --init MODEL --dataset OUT/dataset --out OUT/run`` (the physics prior is refitted on the
-   training flights, as every fine-tune does, so ``physics`` on ``OUT/run/model.pt`` is the fitted physics of
-   the same flights); ``--resume`` continues a killed run.
+3. ``lhdyn train --init MODEL --dataset OUT/dataset --out OUT/run --no-refit-prior`` (the default
+   ``--train-args``: the checkpoint's physics prior is kept, so ``physics`` on ``OUT/run/model.pt`` is
+   MODEL's physics + observer and only the network learns; without ``--no-refit-prior`` the prior is refitted
+   on these flights, as a fine-tune does by default); ``--resume`` continues a killed run.
 
 Compare ``closed_loop.py --model OUT/run/model.pt`` (both the physics and the learned planner on the
 fine-tuned checkpoint) with the bundled model's table. Nothing here reads the held-out references.
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
                     help="whose planner flies the data (default learned: on-policy)")
     ap.add_argument("--iterations", type=int, default=300, help="fine-tuning iterations (default 300)")
     ap.add_argument("--batch", type=int, default=256, help="windows per iteration (default 256)")
-    ap.add_argument("--train-args", default="--parametrisation bundled --eval-every 100",
+    ap.add_argument("--train-args", default="--parametrisation bundled --eval-every 100 --no-refit-prior",
                     help="more lhdyn train options")
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                     help="a PlannerConfig override of the planner that flies (repeat), e.g. w_max_rate=0")
