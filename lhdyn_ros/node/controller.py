@@ -152,10 +152,11 @@ class Controller:
         self._checks = deque(maxlen=32)  # (t', predicted p (3,), uncompensated p (3,)) awaiting the odometry of t'
         self.delay_nonfinite = 0     # forecasts over the delay that were not finite (planned from t instead)
         self.rate_window = float(p["odom_rate_window_s"])
-        #: the plan period (s): whole command periods, ``control_rate_hz`` rounded to them
+        #: the plan period (s): whole command periods, ``control_rate_hz`` rounded to them; the plan rate, Hz
         self.command_period = 1.0 / float(p["command_rate_hz"])
-        self.plan_period = max(1, int(round(float(p["command_rate_hz"]) / float(p["control_rate_hz"])))) \
-            * self.command_period
+        per_plan = max(1, int(round(float(p["command_rate_hz"]) / float(p["control_rate_hz"]))))
+        self.plan_period = per_plan * self.command_period
+        self.plan_rate_hz = float(p["command_rate_hz"]) / per_plan
         self._plan_started = None   # node-clock time (s) the last plan was started
         self._arrivals = deque(maxlen=256)  # (arrival now, stamp t) of the accepted odometry
 

@@ -244,7 +244,6 @@ class PlannerNode(Node):
             self.ctl.set_reference_file(Reference.from_csv(p["reference_file"]))
         self.health.values.update({"controller": p["controller"], "dynamics": getattr(dyn, "name", "?"),
                                    "reference": p["reference_file"] or self.resolve_topic_name(p["reference_topic"])})
-        self.per_plan = max(1, int(round(p["command_rate_hz"] / p["control_rate_hz"])))
         self._sources: dict[str, int] = {}
         self._at_odometry = ({}, {})     # (counts, command sources) when the newest odometry was accepted
         self.nonfinite_commands = 0
@@ -260,7 +259,7 @@ class PlannerNode(Node):
         self.create_subscription(Path, p["reference_topic"], self.on_reference, convert.qos(p["qos_depth"]))
         self.create_timer(1.0 / float(p["command_rate_hz"]), self.on_tick)
         self.create_timer(float(p["diagnostics_period_s"]), self.publish_diagnostics)
-        self.get_logger().info(f"planning at {p['command_rate_hz'] / self.per_plan:g} Hz with {p['controller']} "
+        self.get_logger().info(f"planning at {self.ctl.plan_rate_hz:g} Hz with {p['controller']} "
                                f"dynamics ({getattr(dyn, 'name', '?')}), commands at {p['command_rate_hz']:g} Hz "
                                f"on {p['command_topic']}")
 
@@ -375,7 +374,7 @@ class PlannerNode(Node):
                 "fallback_commands": sources.get("held_plan", 0) + sources.get("hover", 0),
                 "fallbacks": causes(counts), "nonfinite_commands": self.nonfinite_commands,
                 "after_last_odometry": {"fallbacks": causes(self.health.counts), "commands": dict(self._sources)},
-                "control_rate_hz": self.p["command_rate_hz"] / self.per_plan,
+                "control_rate_hz": self.ctl.plan_rate_hz,
                 "command_rate_hz": self.p["command_rate_hz"],
                 "config": {k: v for k, v in self.p.items() if k.startswith(planner_parameters.MPC_PREFIX)},
                 "delay": self.ctl.delay_stats(), "plan_ms": ms.round(3).tolist()}
