@@ -418,12 +418,16 @@ def test_lhdyn_fly_realtime_runs_predictor_planner_and_simulator_and_writes_the_
     assert r["mode"] == "realtime" and r["controller"] == "nominal" and r["planner"]["knots"] == 3
     assert r["nonfinite_commands"] == 0 and r["plans"] > 0
     assert r["predictor_latency_ms"]["n"] > 0  # the predictor forecast the flight's odometry, as received here
+    if len(os.sched_getaffinity(0)) > 1:  # --cpus split (the default): the planner on a CPU of its own
+        assert r["cpus"]["planner_node"] == [max(os.sched_getaffinity(0))]
+        assert r["cpus"]["predictor_node"] == r["cpus"]["receiver"] == r["cpus"]["sim_node"]
+        assert not set(r["cpus"]["planner_node"]) & set(r["cpus"]["predictor_node"])
     assert "nominal on hover:0.2" in proc.stdout
 
 
 @ros
 def test_lhdyn_fly_realtime_flies_through_candidate_node(tmp_path):
-    """``--forecast-source candidates``: predictor_node starts its candidate_node and the planner's MPPI gets
+    """``--forecast-source candidates``: a candidate_node beside predictor_node, and the planner's MPPI gets
     every cost from it (the only test of the three processes on the candidate path; ~15 s). The plan budget is
     generous (``plan_timeout_s`` 0.5 s, 10x the default): this checks the path, not its speed (on a loaded
     2-core machine a round trip can pass the default 50 ms); not more, because a request sent while
@@ -441,8 +445,10 @@ def test_lhdyn_fly_realtime_flies_through_candidate_node(tmp_path):
     assert planner["plans_good"] > 0 and r["commands_by_source"].get("plan", 0) > 0, (r["fallback_reasons"],
                                                                                       planner["fallbacks"])
     assert r["nonfinite_commands"] == 0 and planner["nonfinite_commands"] == 0
-    log = (tmp_path / "predictor_node.log").read_text()
-    assert "candidate_node" in log and "candidate_cost_requests" in log
+    log = (tmp_path / "candidate_node.log").read_text()  # started on its own, beside predictor_node
+    assert "candidate_cost_requests" in log
+    if len(os.sched_getaffinity(0)) > 1:  # --cpus split: the cost path on the planner's CPUs
+        assert r["cpus"]["candidate_node"] == r["cpus"]["planner_node"] != r["cpus"]["predictor_node"]
     with pytest.raises(Exception, match="--method mppi"):  # Gauss-Newton needs residual vectors
         realtime.run_realtime(opts, PlannerConfig(), fly.setup(opts), fly.load_reference(opts.reference, 0, 3.0))
 
@@ -523,4 +529,34 @@ def test_planner_node_times_its_inputs_from_their_arrival_not_from_when_it_takes
             assert -0.01 < after_send < 0.03, (take, after_send)  # received about when it was sent
     finally:
         executor.shutdown(1.0)
+        node.destroy_node()
+
+
+@pytest.mark.ros
+def test_sim_node_integrates_only_at_its_ticks_each_command_from_its_arrival(ros_client):
+    """sim_node in real time: a command between two ticks costs no integration when it arrives (the plant's
+    work would take the CPU from the nodes answering the last odometry); at the next tick the plant runs with
+    the held command up to the command's arrival (as the middleware received it), then with the command."""
+    from rclpy.parameter import Parameter
+
+    from lhdyn_ros.node.sim_node import PHYSICS_DT, SimNode
+
+    node = SimNode(parameter_overrides=[Parameter("seconds", value=2.0), Parameter("warmup_s", value=0.0),
+                                        Parameter("wait_subscribers", value=0),
+                                        Parameter("command_topic", value="/sim_tick_test/commands")])
+    try:
+        steps, real = [], node.plant.step
+        node.plant.step = lambda u, dt: (steps.append((float(u[0]), round(dt / PHYSICS_DT))), real(u, dt))[1]
+        hover = float(node.hover[0])
+        assert node._started()
+        time.sleep(0.006)
+        sent_ns = time.time_ns()
+        node.on_command(Float32MultiArray(data=[hover + 50.0] * 4), {"received_timestamp": sent_ns})
+        time.sleep(0.006)  # the command waits; nothing integrated yet
+        assert steps == [] and node.steps == 0
+        node.on_tick()
+        assert [u for u, _ in steps] == pytest.approx([hover, hover + 50.0], abs=1e-3), steps
+        assert 2 <= steps[0][1] <= 3 and sum(n for _, n in steps) == node.steps, steps  # arrival ~6 ms in
+        assert node.counts["commands"] == 1 and node.command_late_s == [0.0]
+    finally:
         node.destroy_node()

@@ -1,7 +1,10 @@
 """sim_node: the RotorPy plant (:class:`lhdyn_ros.planning.plant.Plant`) as a ROS 2 node, in real time.
 
-The plant integrates at 400 Hz (RK4, drag, motor lag, wind) and is advanced to the wall clock: on every
-odometry tick and before every new command, in whole 2.5 ms steps, with the command held over each. When
+The plant integrates at 400 Hz (RK4, drag, motor lag, wind) and is advanced to the wall clock on every
+odometry tick, in whole 2.5 ms steps: each command acts from the step in which the middleware received it,
+the commands of a tick taken in their arrival order at the tick. All of the plant's work is done then, just
+before the measurement, never in between, where it would take the CPU from the nodes that are answering the
+last measurement (a vehicle's physics costs its computer nothing). When
 the process is starved of CPU and the plant would run more than ``max_catchup_s`` past its last odometry
 message, it pauses instead of integrating the lost time in one go on a stale command (counted: ``pauses``,
 ``paused_s``; its stamps then lag the ROS clock by that much, which the planner's odometry-clock commands
@@ -31,6 +34,7 @@ the plant and the plant for the planner: the flight does not depend on the machi
 """
 from __future__ import annotations
 
+import collections
 import sys
 import time
 
@@ -50,6 +54,8 @@ from .planner_parameters import SIM_PARAMETERS
 
 #: the plant's integration step, s (400 Hz)
 PHYSICS_DT = 1.0 / 400.0
+#: commands kept between two ticks at most (the oldest go first; 100 Hz commands need 1 or 2)
+PENDING_COMMANDS = 256
 
 
 def odometry_of_row(row: np.ndarray, stamp_ns: int, frame_id: str, child_frame_id: str,
@@ -93,6 +99,7 @@ class SimNode(Node):
         self.cmd = self.hover.copy()     # the command held now
         self.topic_cmd = None            # the newest accepted command from the topic
         self.cmd_arrival = None          # wall time (perf_counter) of the last accepted command
+        self._pending = collections.deque(maxlen=PENDING_COMMANDS)  # (arrival, command) since the last tick
         self.p_start = self.plant.truth()[state.P].copy()
         self.counts = {"commands": 0, "commands_bad": 0, "command_stale_steps": 0, "late_ticks": 0, "pauses": 0,
                        "command_waits_timed_out": 0}
@@ -146,7 +153,8 @@ class SimNode(Node):
         """Integrate the plant to the wall clock (or to perf_counter time ``until``, if earlier), in whole
         physics steps, with the held command."""
         now = time.perf_counter()
-        target = int(((now if until is None else min(until, now)) - self.wall0) / PHYSICS_DT)
+        upto = now if until is None else min(until, now)
+        target = int((upto - self.wall0) / PHYSICS_DT)
         # never more than max_catchup_s past the last odometry published (ticks and commands both advance it)
         behind = target - self._published_steps - int(round(self.p["max_catchup_s"] / PHYSICS_DT))
         if behind > 0:  # starved of CPU: the world pauses rather than leaps (counted)
@@ -158,16 +166,15 @@ class SimNode(Node):
         n = target - self.steps
         if n <= 0:
             return
-        if self.cmd_arrival is not None and time.perf_counter() - self.cmd_arrival > self.p["command_timeout_s"]:
+        if self.cmd_arrival is not None and upto - self.cmd_arrival > self.p["command_timeout_s"]:
             self.counts["command_stale_steps"] += n
         self.plant.step(self.cmd, n * PHYSICS_DT)
         self.steps = target
 
     def on_command(self, msg: Float32MultiArray, info: dict | None = None) -> None:
-        """A command, applied from the time the middleware received it (``info['received_timestamp']``, system
-        clock ns), not from when this process got the CPU to take it: the plant is integrated to that time
-        with the previous command first. A command taken after the plant already passed that time acts from
-        now (its lateness in plant time is kept: ``command_late_ms``)."""
+        """A command, to act from the time the middleware received it (``info['received_timestamp']``, system
+        clock ns), not from when this process got the CPU to take it: kept for the next tick
+        (:meth:`_apply_commands`), or applied at once before the flight starts and in lockstep."""
         try:
             u = convert.motors_in(msg)
         except convert.BadInput as exc:
@@ -176,17 +183,32 @@ class SimNode(Node):
                                       throttle_duration_sec=2.0)
             return
         now = time.perf_counter() - min(spin.received_age(info), 1.0)  # the arrival on perf_counter's clock
-        if self.wall0 is not None and not self.done and not self.lockstep:
-            self.advance(until=now)  # the previous command up to the arrival
-            if not self._warming_up():
-                self.command_late_s.append(max(0.0, self.steps * PHYSICS_DT - (now - self.wall0)))
         self._fresh_command = True
+        self.counts["commands"] += 1
+        if self.wall0 is not None and not self.done and not self.lockstep:
+            self._pending.append((now, u))
+        else:
+            self._command(now, u)
+
+    def _command(self, arrival: float, u: np.ndarray) -> None:
+        """``u`` is the topic's command from ``arrival`` (perf_counter s) on; the held one unless warming up."""
         if self.cmd_arrival is not None:
-            self.max_command_gap_s = max(self.max_command_gap_s, now - self.cmd_arrival)
-        self.topic_cmd, self.cmd_arrival = u, now
+            self.max_command_gap_s = max(self.max_command_gap_s, arrival - self.cmd_arrival)
+        self.topic_cmd, self.cmd_arrival = u, arrival
         if not self._warming_up():
             self.cmd = u
-        self.counts["commands"] += 1
+
+    def _apply_commands(self) -> None:
+        """The commands received since the last tick, in their arrival order: the plant integrated to each
+        one's arrival with the one before it. One taken after the plant already passed its arrival acts from
+        then (its lateness in plant time is kept: ``command_late_ms``)."""
+        pending = sorted(self._pending, key=lambda a: a[0])
+        self._pending.clear()
+        for arrival, u in pending:
+            self.advance(until=arrival)
+            if not self._warming_up():
+                self.command_late_s.append(max(0.0, self.steps * PHYSICS_DT - (arrival - self.wall0)))
+            self._command(arrival, u)
 
     def _step_lockstep(self) -> bool:
         """``clock: lockstep``: one odometry period of plant time once a command arrived after the last
@@ -225,6 +247,7 @@ class SimNode(Node):
             return
         if not self.lockstep:
             self._take_commands()
+            self._apply_commands()
         if self.lockstep:
             if not self._step_lockstep():
                 return
