@@ -244,7 +244,7 @@ def markdown(report: dict) -> str:
         mcfg = ", ".join(f"{k} {v}" for k, v in report.get("mppi_cfg", {}).items())
         lines += ["", f"MPPI {report['mppi']} ({mcfg}): in-process, its candidates' costs from the planner's own "
                   "engine; candidates, from candidate_node's costs answer (planner_node forecast_source candidates, "
-                  "predictor_node spawning candidate_node)."]
+                  "candidate_node started on its own)."]
     cfg = ", ".join(f"{k} {v}" for k, v in report.get("cfg", {}).items()) or "the planner's defaults"
     for node in ("predictor", "planner"):
         if report.get(f"{node}_params"):
@@ -252,9 +252,15 @@ def markdown(report: dict) -> str:
     lines += ["", f"{report['controller']} dynamics, reference {report['reference']}, {report['seconds']:g} s per "
               f"flight (SE(3) for the first {report['warmup_s']:g} s), planning at {report['rate_hz']:g} Hz, cost "
               f"weights: {cfg}; budgets T x knots x iterations (s: one batched call per iteration, no line "
-              f"search); machine: {report['machine']}, load {report['load_at_end']:.1f} at the end "
-              f"({report['others']})."]
+              f"search); {CPUS_TEXT[report.get('cpus', 'shared')]}; machine: {report['machine']}, load "
+              f"{report['load_at_end']:.1f} at the end ({report['others']})."]
     return "\n".join(lines) + "\n"
+
+
+#: the flights' --cpus, as the table's note says it
+CPUS_TEXT = {"split": "CPUs split (`--cpus split`: planner_node and candidate_node on the last CPU, "
+                      "predictor_node, sim_node and the latency receiver on the others)",
+             "shared": "CPUs shared (`--cpus shared`: every process on every CPU)"}
 
 
 def _planner_delay(run_dir: Path) -> dict | None:
@@ -315,6 +321,8 @@ def main():
                     help="a predictor_node parameter for every flight, e.g. forecast_newest_only:=true")
     ap.add_argument("--planner-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="a planner_node parameter for every planner flight, e.g. nice:=5")
+    ap.add_argument("--cpus", default="split", choices=("split", "shared"),
+                    help="lhdyn fly --cpus of every flight: split (the planner on a CPU of its own) or shared")
     ap.add_argument("--json", default=None)
     ap.add_argument("--from-json", default=None, help="no flights: write the table of a run's --json file")
     ap.add_argument("--markdown", default=None, help="write the table here (docs/results/closed_loop_realtime.md)")
@@ -338,9 +346,9 @@ def main():
     report = {"machine": f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f} at start",
               "reference": args.reference, "seconds": args.seconds, "controller": args.controller,
               "rate_hz": args.rate, "period_ms": period_ms, "compare": args.compare, "cfg": fields,
-              "warmup_s": args.warmup, "others": others(), "nice": os.nice(0)}
+              "warmup_s": args.warmup, "others": others(), "nice": os.nice(0), "cpus": args.cpus}
     base_opts = dict(reference=args.reference, seconds=args.seconds, model=args.model, rate=args.rate,
-                     warmup=args.warmup)
+                     warmup=args.warmup, cpus=args.cpus)
 
     predictor, planner = node_params(args.predictor_param), node_params(args.planner_param)
     report["predictor_params"], report["planner_params"] = predictor, planner

@@ -37,3 +37,24 @@ def test_set_priority_zero_keeps_the_priority_of_the_parent():
     lines = run_child(0, "other")
     assert lines[0] == f"SCHED_OTHER, nice {started}", lines
     assert all(int(line.split()[1]) == started for line in lines[1:]), lines
+
+
+def test_a_flight_splits_its_processes_over_the_cpus_and_each_child_inherits_its_set():
+    """``lhdyn fly --realtime --cpus split``: planner_node and candidate_node on the last CPU, predictor_node,
+    sim_node and the latency receiver on the others; a process started in :func:`realtime._on_cpus` runs on
+    that set, and the caller's own set is back afterwards."""
+    from lhdyn_ros.planning import realtime
+
+    sets = realtime.cpu_sets("split", {0, 1, 2})
+    assert sets["planner_node"] == sets["candidate_node"] == {2}
+    assert sets["predictor_node"] == sets["receiver"] == sets["sim_node"] == {0, 1}
+    assert realtime.cpu_sets("split", {3}) == {} and realtime.cpu_sets("shared", {0, 1}) == {}
+    mine = os.sched_getaffinity(0)
+    if len(mine) < 2:
+        return
+    one = {min(mine)}
+    with realtime._on_cpus(one):
+        out = subprocess.run([sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"],
+                             capture_output=True, text=True, timeout=60, check=True).stdout
+    assert out.strip() == str(sorted(one))
+    assert os.sched_getaffinity(0) == mine

@@ -80,6 +80,10 @@ class FlyOptions:
     forecast_source: str = options.option("in_process", "--realtime: the planner's MPPI costs from its own "
                                           "rollout (in_process) or from the predictor's candidate_node "
                                           "(candidates; --method mppi)", choices=("in_process", "candidates"))
+    cpus: str = options.option("split", "--realtime: split: planner_node and candidate_node on the last CPU "
+                               "this process may use, predictor_node, the simulator and this process's forecast "
+                               "receiver on the others (with 2 CPUs or more), so plans and forecasts never wait "
+                               "for each other; shared: every process on every CPU", choices=("split", "shared"))
 
 
 def setup(opts: FlyOptions) -> dict:

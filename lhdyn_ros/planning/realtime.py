@@ -10,9 +10,9 @@ machine sees the commands:
   as lockstep on the ``controller``'s dynamics, in its own process, the reference from a CSV written here,
   at :data:`PLANNER_NICE` (its plans yield the CPU to the predictor's forecasts and the plant on a shared
   core); not started for ``--controller se3``. With ``--forecast-source candidates`` (``--method mppi``) its MPPI
-  gets the costs from the candidate_node that predictor_node then starts (``candidate_torch_threads`` 1);
-  sim_node is started once this process sees both ends of the cost requests and answers too (a request sent
-  while they still match is lost), and it also waits for candidate_node's odometry subscription;
+  gets the costs from a ``candidate_node`` started on its own (``candidate_torch_threads`` 1); sim_node is
+  started once this process sees both ends of the cost requests and answers too (a request sent while they
+  still match is lost), and it also waits for candidate_node's odometry subscription;
 - ``sim_node`` (:mod:`lhdyn_ros.node.sim_node`): the plant in real time, flown by RotorPy's SE(3)
   controller for the warm-up (the whole flight for ``se3``) and then by the planner's commands. It starts
   its clock once the other two subscribe to its odometry and the planner publishes commands.
@@ -20,7 +20,13 @@ machine sees the commands:
 This process receives the forecasts (serialized, the receive time noted before any conversion) and
 matches them with the odometry send times the simulator records; sim_node is started only once this
 process's forecast subscription has matched predictor_node's publisher, so no forecast of the flight is
-missed for discovery. Returned (``lhdyn fly`` prints its line
+missed for discovery.
+
+CPUs (``--cpus``, :func:`cpu_sets`): ``split`` runs planner_node and candidate_node on the last CPU this
+process may use and predictor_node, sim_node and this process's receiver on the others, so a plan never holds
+a forecast or the plant back, and the plant (which stands in for the vehicle) never holds a plan back (each
+process inherits the CPU set it is started with, every thread of it); ``shared`` lets every process run on
+every CPU. Returned (``lhdyn fly`` prints its line
 and writes it to ``--json``): the
 lockstep keys (:func:`lhdyn_ros.planning.fly.summarize`: ``rmse_m``, ``max_error_m``, ``crashed``,
 ``plan_ms_p50`` / ``plan_ms_p99`` (the planner node's, per plan), ``effort_rad_s``, ...) plus
@@ -30,6 +36,7 @@ replaced), ``fallbacks`` (plans not made or not used: :mod:`lhdyn_ros.node.contr
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -66,11 +73,40 @@ def _ros_args(params: dict) -> list:
 #: planner_node's ``nice`` in a flight: the predictor's forecasts and the plant run first on a shared core, and
 #: the plans still fit their period (docs/results/closed_loop_realtime.md, ``--planner-param nice:=0`` beside it)
 PLANNER_NICE = 2
-#: predictor_node's parameters in a flight besides the model: no candidate server (nobody asks it here)
+#: predictor_node's parameters in a flight besides the model: no candidate server of its own
 PREDICTOR_PARAMS = {"torch_threads": 1, "candidate_node": "none"}
-#: ``--forecast-source candidates``: predictor_node starts its candidate_node (one torch thread, as the
-#: in-process planner's), which answers the planner's cost requests
-CANDIDATE_PARAMS = {"torch_threads": 1, "candidate_node": "spawn", "candidate_torch_threads": 1}
+#: ``--forecast-source candidates``: candidate_node on its own (one torch thread, as the in-process planner's),
+#: on predictor_node's default topics, answering the planner's cost requests
+CANDIDATE_PARAMS = {"candidate_torch_threads": 1}
+#: ``--cpus split``: the processes on the last CPU (the planner's); the rest on the others
+PLANNER_CPU = ("planner_node", "candidate_node")
+
+
+def cpu_sets(layout: str, allowed: set | None = None) -> dict:
+    """``{process: CPUs}`` of a flight's processes (names of :func:`node_commands` and ``receiver``) for
+    ``layout`` ``split`` or ``shared``, from the CPUs this process may use (``allowed``, default
+    ``os.sched_getaffinity(0)``); empty (every process on every CPU) for ``shared`` or a single CPU."""
+    allowed = sorted(os.sched_getaffinity(0) if allowed is None else allowed)
+    if layout == "shared" or len(allowed) < 2:
+        return {}
+    last, rest = {allowed[-1]}, set(allowed[:-1])
+    return {name: last if name in PLANNER_CPU else rest
+            for name in ("predictor_node", "sim_node", "receiver", *PLANNER_CPU)}
+
+
+@contextlib.contextmanager
+def _on_cpus(cpus: set | None):
+    """This thread on ``cpus`` (None: unchanged) while the block runs: what it starts (a process, a DDS
+    participant's threads) keeps them."""
+    if not cpus:
+        yield
+        return
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cpus)
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
 
 
 #: predictor_node's forecasts, which this process receives to measure their latency
@@ -97,7 +133,9 @@ def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, se
     planner = opts.controller != "se3"
     remote = planner and source == "candidates"
     cmds = {"predictor_node": py + ["lhdyn_ros.node.predictor_node"] + _ros_args(
-        {**model, **(CANDIDATE_PARAMS if remote else PREDICTOR_PARAMS), **(predictor_params or {})})}
+        {**model, **PREDICTOR_PARAMS, **(predictor_params or {})})}
+    if remote:
+        cmds["candidate_node"] = py + ["lhdyn_ros.node.candidate_node"] + _ros_args({**model, **CANDIDATE_PARAMS})
     if planner:
         params = {**model, "controller": opts.controller, "vehicle": where["vehicle"], "torch_threads": 1,
                   "reference_file": str(reference_csv), "control_rate_hz": float(opts.rate),
@@ -205,40 +243,44 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     procs, logs, signalled = {}, {}, set()
     remote = "planner_node" in cmds and getattr(opts, "forecast_source", "in_process") == "candidates"
     cost_topics = {k: BY_NAME[k].default for k in ("candidate_cost_requests_topic", "candidate_costs_topic")}
-    receiver = _ForecastReceiver(int(env["ROS_DOMAIN_ID"]))
-    try:
-        for name, argv in cmds.items():
-            if name == "sim_node":  # the flight starts once every path it measures or needs is matched
-                p = {**cost_topics, **(planner_params or {})}
-                _await_paths(receiver, procs, run_dir, (FORECAST_TOPIC,) + (
-                    (p["candidate_cost_requests_topic"], p["candidate_costs_topic"]) if remote else ()))
-            logs[name] = open(run_dir / f"{name}.log", "wb")
-            procs[name] = subprocess.Popen(argv, env=env, stdout=logs[name], stderr=subprocess.STDOUT)
-        sim = procs["sim_node"]
-        deadline = time.monotonic() + START_TIMEOUT_S + seconds + 30.0
-        while sim.poll() is None and time.monotonic() < deadline:
-            receiver.spin_for(0.2)
-            dead = [n for n, p in procs.items() if n != "sim_node" and p.poll() is not None]
-            if dead:
-                raise LhdynError(f"{dead[0]} exited with code {procs[dead[0]].returncode}: "
-                                 f"{_tail(run_dir / f'{dead[0]}.log')}", "--realtime")
-        if "planner_node" in procs:  # at once: its counts stop with the odometry
-            procs["planner_node"].send_signal(signal.SIGINT)
-            signalled.add("planner_node")
-        receiver.spin_for(0.3)  # the last forecasts
-        if sim.poll() is None:
-            raise LhdynError(f"the flight did not end within {deadline:.0f} s: {_tail(run_dir / 'sim_node.log')}",
-                             "--realtime")
-        if sim.returncode != 0:
-            raise LhdynError(f"sim_node exited with code {sim.returncode}: {_tail(run_dir / 'sim_node.log')}",
-                             "--realtime")
-    finally:
-        for name, proc in procs.items():
-            stop(proc, 60.0, signalled=name in signalled)
-        for f in logs.values():
-            f.close()
-        receiver.close()
+    cpus = cpu_sets(getattr(opts, "cpus", "split"))
+    with _on_cpus(cpus.get("receiver")):  # this thread spins the receiver: on its CPUs for the flight
+        receiver = _ForecastReceiver(int(env["ROS_DOMAIN_ID"]))
+        try:
+            for name, argv in cmds.items():
+                if name == "sim_node":  # the flight starts once every path it measures or needs is matched
+                    p = {**cost_topics, **(planner_params or {})}
+                    _await_paths(receiver, procs, run_dir, (FORECAST_TOPIC,) + (
+                        (p["candidate_cost_requests_topic"], p["candidate_costs_topic"]) if remote else ()))
+                logs[name] = open(run_dir / f"{name}.log", "wb")
+                with _on_cpus(cpus.get(name)):
+                    procs[name] = subprocess.Popen(argv, env=env, stdout=logs[name], stderr=subprocess.STDOUT)
+            sim = procs["sim_node"]
+            deadline = time.monotonic() + START_TIMEOUT_S + seconds + 30.0
+            while sim.poll() is None and time.monotonic() < deadline:
+                receiver.spin_for(0.2)
+                dead = [n for n, p in procs.items() if n != "sim_node" and p.poll() is not None]
+                if dead:
+                    raise LhdynError(f"{dead[0]} exited with code {procs[dead[0]].returncode}: "
+                                     f"{_tail(run_dir / f'{dead[0]}.log')}", "--realtime")
+            if "planner_node" in procs:  # at once: its counts stop with the odometry
+                procs["planner_node"].send_signal(signal.SIGINT)
+                signalled.add("planner_node")
+            receiver.spin_for(0.3)  # the last forecasts
+            if sim.poll() is None:
+                raise LhdynError(f"the flight did not end within {deadline:.0f} s: {_tail(run_dir / 'sim_node.log')}",
+                                 "--realtime")
+            if sim.returncode != 0:
+                raise LhdynError(f"sim_node exited with code {sim.returncode}: {_tail(run_dir / 'sim_node.log')}",
+                                 "--realtime")
+        finally:
+            for name, proc in procs.items():
+                stop(proc, 60.0, signalled=name in signalled)
+            for f in logs.values():
+                f.close()
+            receiver.close()
     result = _combine(run_dir, opts, cfg, where, reference, seconds, receiver.received)
+    result["cpus"] = {name: sorted(c) for name, c in cpus.items() if name in (*procs, "receiver")}
     if tmp is not None:
         tmp.cleanup()
     return result
