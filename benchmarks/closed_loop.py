@@ -17,7 +17,8 @@ flight whose file exists is not flown again, so a killed run resumes. The table:
 Plots: ``PREFIX_paths.png`` (top view of the flown paths per reference) and ``PREFIX_error.png``
 (position error over time).
 
-Nothing was tuned on :data:`HELDOUT`; the planner's settings were chosen on :data:`TUNING` only.
+Nothing was tuned on :data:`HELDOUT`; the planner's settings were chosen on :data:`TUNING` only, and a
+fine-tuned checkpoint is chosen on :data:`VALIDATION` (``--set validation``).
 """
 from __future__ import annotations
 
@@ -82,7 +83,16 @@ HELDOUT = (
     Case("large-lemniscate-3-gusty", "lemniscate:3", 209, "gusty", vehicle="large", model=FINETUNED,
          kind="unseen vehicle, fine-tuned model"),
 )
-SETS = {"heldout": HELDOUT, "tuning": TUNING}
+#: the set a fine-tuned checkpoint is chosen on (its flights are never trained on; seeds of neither set above)
+VALIDATION = (
+    Case("valid-racetrack-7-gusty", "racetrack:7", 501, "gusty", kind="validation"),
+    Case("valid-lemniscate-5-strong", "lemniscate:5", 502, "strong", kind="validation"),
+    Case("valid-circle-3-gusty", "circle:3", 503, "gusty", kind="validation"),
+    Case("valid-oscillation-4-steady", "oscillation:4", 504, "steady", noise=2.0, kind="validation"),
+    Case("valid-parabola-2-calm", "parabola:2", 505, "none", kind="validation"),
+    Case("valid-spiral-2-strong", "spiral:2", 506, "strong", kind="validation"),
+)
+SETS = {"heldout": HELDOUT, "tuning": TUNING, "validation": VALIDATION}
 
 
 #: a replicate's wind and noise seed: the case's seed + this times the replicate's number
