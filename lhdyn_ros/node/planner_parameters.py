@@ -95,14 +95,23 @@ def planner_config(values: dict):
                             if k.startswith(MPC_PREFIX) and k[len(MPC_PREFIX):] in names})
 
 
+def source_problem(source: str, method: str) -> str | None:
+    """Why forecast source ``source`` cannot serve planner ``method`` (None: it can): candidates answer one
+    cost per candidate, and Gauss-Newton needs the residual vectors."""
+    if source == "candidates" and method != "mppi":
+        return (f"forecast_source candidates needs mpc_method mppi, not {method} (Gauss-Newton needs residual "
+                "vectors; a costs answer has one cost per candidate)")
+    return None
+
+
 def check_source(values: dict) -> None:
-    """The ``forecast_source`` against the method: candidates answer one cost per candidate, and Gauss-Newton
-    needs the residual vectors (:class:`~lhdyn_ros.errors.LhdynError`, one line)."""
+    """The ``forecast_source`` against ``mpc_method`` (:func:`source_problem`; one-line
+    :class:`~lhdyn_ros.errors.LhdynError`)."""
     from ..errors import LhdynError
-    if values["forecast_source"] == "candidates" and values[MPC_PREFIX + "method"] != "mppi":
-        raise LhdynError(f"forecast_source candidates needs mpc_method mppi, not {values[MPC_PREFIX + 'method']} "
-                         "(Gauss-Newton needs residual vectors; a costs answer has one cost per candidate)",
-                         "parameter forecast_source", hint="set mpc_method:=mppi or forecast_source:=in_process")
+    problem = source_problem(values["forecast_source"], values[MPC_PREFIX + "method"])
+    if problem:
+        raise LhdynError(problem, "parameter forecast_source",
+                         hint="set mpc_method:=mppi or forecast_source:=in_process")
 
 
 def planner_records() -> tuple:

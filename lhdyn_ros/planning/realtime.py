@@ -214,15 +214,16 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     in lockstep, independent of the machine's load)."""
     from .. import resources
     from ..node.parameters import BY_NAME
+    from ..node.planner_parameters import source_problem
     from ..tools.replay import stop  # rclpy: loaded only for the real-time mode
     from .mpc import PlannerConfig
 
     cfg = cfg or PlannerConfig()
     if opts.rate > 100.0:
         raise LhdynError(f"{opts.rate:g} Hz is above the odometry rate", "--rate", hint="use at most 100")
-    if getattr(opts, "forecast_source", "in_process") == "candidates" and cfg.method != "mppi":
-        raise LhdynError(f"candidate_node answers one cost per candidate; {cfg.method} needs residual vectors",
-                         "--forecast-source candidates", hint="add --method mppi")
+    problem = source_problem(getattr(opts, "forecast_source", "in_process"), cfg.method)
+    if problem:
+        raise LhdynError(problem, "--forecast-source candidates", hint="add --method mppi")
     seconds = reference.duration if opts.seconds is None else float(opts.seconds)
     tmp = None
     if run_dir is None:
