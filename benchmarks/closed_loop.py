@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import sys
 import time
 from dataclasses import dataclass
@@ -34,6 +33,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from lhdyn_ros import parallel  # noqa: E402
 
 CONTROLLERS = ("se3", "nominal", "physics", "learned", "oracle", "oracle-wind")
 LABELS = {"se3": "(a) SE(3) alone", "nominal": "(b) planner, nominal model",
@@ -341,7 +342,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="directory of the per-flight JSON results (resumable)")
     ap.add_argument("--markdown", default=None, help="write the table here")
     ap.add_argument("--plots", default=None, metavar="PREFIX", help="write PREFIX_paths.png and PREFIX_error.png")
-    ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
+    ap.add_argument("--jobs", type=int, default=1, help="flights side by side on a local Ray of N CPUs (default 1)")
     ap.add_argument("--replicates", type=int, default=1, metavar="N",
                     help="fly each reference N times, with other wind gusts and noise (default 1)")
     ap.add_argument("--warmup-by", default="oracle-wind", choices=WARMUP_BY,
@@ -379,11 +380,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "planner.json").write_text(json.dumps({"overrides": overrides}, indent=1) + "\n")
     jobs = [(case, c, out, overrides, args.rate, args.warmup_by) for case in cases for c in controllers]
-    if args.jobs > 1:
-        with mp.get_context("fork").Pool(args.jobs) as pool:
-            results = pool.map(_fly_star, jobs, chunksize=1)
-    else:
-        results = [_fly_star(j) for j in jobs]
+    results = list(parallel.run(_fly_star, jobs, args.jobs))
     table = {(j[0].name, j[1]): r for j, r in zip(jobs, results)}
     which = "given" if args.reference else ("held-out" if args.set == "heldout" else args.set)
     title = (f"Closed loop in RotorPy, lockstep, {which} references. Each cell: position RMSE / max error, m "

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import multiprocessing as mp
 import subprocess
 import sys
 from pathlib import Path
@@ -42,6 +41,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from closed_loop import TUNING, Case  # noqa: E402
+
+from lhdyn_ros import parallel  # noqa: E402
 
 #: seconds of a crashed flight left out before its crash (the diverging part is the plant's, not data)
 CRASH_CUT = 0.3
@@ -110,7 +111,7 @@ def main(argv=None) -> int:
                     help="more lhdyn train options")
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                     help="a PlannerConfig override of the planner that flies (repeat), e.g. w_max_rate=0")
-    ap.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (default 1)")
+    ap.add_argument("--jobs", type=int, default=1, help="flights side by side on a local Ray of N CPUs (default 1)")
     ap.add_argument("--extra", type=int, default=0, metavar="N", help="N more training flights (extra_cases)")
     ap.add_argument("--aggregate", action="append", default=[], metavar="DATASET",
                     help="an earlier round's dataset whose flights join this round's (repeat): DAgger's aggregation")
@@ -126,13 +127,8 @@ def main(argv=None) -> int:
     model = None if args.init == "bundled" else args.init
     cases = CASES + extra_cases(args.extra)
     jobs = [(c, args.controller, model, out, overrides) for c in cases]
-    if args.jobs > 1:
-        with mp.get_context("fork").Pool(args.jobs) as pool:
-            for line in pool.imap(fly_one, jobs, chunksize=1):
-                print(line, flush=True)
-    else:
-        for j in jobs:
-            print(fly_one(j), flush=True)
+    for line in parallel.run(fly_one, jobs, args.jobs):
+        print(line, flush=True)
 
     dataset = out / "dataset"
     if not (dataset / "dataset.json").exists():

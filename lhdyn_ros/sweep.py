@@ -22,7 +22,7 @@ state, for ``--resume``), ``summary.json``.
 
 Resuming (``--resume``) restores the Tune experiment: finished trials are kept, unfinished and failed ones
 run again, and an interrupted training run continues from its last checkpoint (``lhdyn train --resume``).
-Ray is imported inside the functions that need it only: nothing else in the package imports it.
+Ray is imported inside the functions that need it only (here and in :mod:`lhdyn_ros.parallel`).
 """
 from __future__ import annotations
 
@@ -36,6 +36,7 @@ from pathlib import Path
 
 from . import files, options
 from .errors import DataError, LhdynError, UsageError
+from .parallel import quiet_ray_env
 
 TABLES = ("history_unroll", "predictors", "inputs")
 _STUDY_KEYS = {"name", "table", "description", "fixed", "grid", "cases", "exclude", "parametrisations",
@@ -354,14 +355,6 @@ def _reap_stale_session(out: Path, log) -> None:
     info.unlink()
 
 
-def _quiet_ray_env() -> None:
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
-    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
-    os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "1")
-
-
 def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1, gpus_per_trial: float = 0,
               budget: str = "cpu", resume: bool = False, num_cpus: int | None = None, log=print) -> dict:
     """Run (or resume) a study on Ray Tune; returns the summary (also ``SWEEP/summary.json``)."""
@@ -397,7 +390,7 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
     ctx = {"dataset": str(Path(dataset).resolve()), "out": str(out), "study": study["name"],
            "evaluation": study["evaluation"], "fingerprint": ds.fingerprint()}
 
-    _quiet_ray_env()
+    quiet_ray_env()
     import ray
     from ray import tune
 

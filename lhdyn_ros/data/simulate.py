@@ -553,18 +553,12 @@ def simulate(out_dir, minutes, seed, storages=("mcap",), flight_seconds=60.0, jo
     from tqdm import tqdm
 
     bar = tqdm(total=len(plans), unit="flight", desc="simulate", disable=not progress)
-    entries = []
-    if jobs > 1 and len(plans) > 1:
-        import multiprocessing as mp
+    from ..parallel import run
 
-        with mp.get_context("fork").Pool(min(jobs, len(plans))) as pool:
-            for e in pool.imap(_run_plan_star, [(p, str(out)) for p in plans]):
-                entries.append(e)
-                bar.update(1)
-    else:
-        for p in plans:
-            entries.append(run_plan(p, str(out)))
-            bar.update(1)
+    entries = []
+    for e in run(_run_plan_star, [(p, str(out)) for p in plans], min(jobs, len(plans))):
+        entries.append(e)
+        bar.update(1)
     bar.close()
     sim_s = sum(e["duration_s"] for e in entries)
     wall_s = sum(e.pop("sim_wall_s") for e in entries)
@@ -594,7 +588,7 @@ def add_arguments(parser):
     parser.add_argument("--storage", default="mcap",
                         help="mcap, sqlite3 or ros1, or a comma list used in turn per flight (default mcap)")
     parser.add_argument("--flight-seconds", type=float, default=60.0, help="length of each flight (default 60)")
-    parser.add_argument("--jobs", type=int, default=1, help="flights simulated in parallel processes")
+    parser.add_argument("--jobs", type=int, default=1, help="flights simulated side by side on a local Ray of N CPUs")
     parser.add_argument("--regime", choices=tuple(REGIMES), default="mixture",
                         help="what the flights are drawn from: mixture (every training regime, default), classic "
                              "(one setup: Hummingbird, gusts, the paper's families) or a test regime")

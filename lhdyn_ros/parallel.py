@@ -1,0 +1,45 @@
+"""Independent jobs side by side on this machine, with a local Ray (127.0.0.1, no dashboard): the one way the
+benchmarks' ``--jobs`` run (closed-loop flights, DAgger flights). ``lhdyn sweep`` uses Ray Tune
+(:mod:`lhdyn_ros.sweep`)."""
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Iterator, Sequence
+
+
+def quiet_ray_env() -> None:
+    """Ray and Tune without usage reports, deduplicated logs or default loggers (set before ``ray.init``)."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
+    os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "1")
+
+
+def run(fn: Callable, items: Sequence, jobs: int) -> Iterator:
+    """``fn(item)`` for every item, yielded in the items' order. With ``jobs`` ≤ 1 (or one item) they run here,
+    one after another; else as Ray tasks of one CPU each on a local Ray of ``jobs`` CPUs started for the call
+    and shut down after it. Its worker processes get this process's environment with ``sys.path`` as
+    ``PYTHONPATH`` (a script's own modules import there too) and one thread per math library; what a task
+    prints reaches this process's output."""
+    if jobs <= 1 or len(items) <= 1:
+        for item in items:
+            yield fn(item)
+        return
+    quiet_ray_env()
+    paths = [p for p in (*sys.path, *os.environ.get("PYTHONPATH", "").split(os.pathsep)) if p]
+    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[k] = "1"
+    import ray
+
+    ray.init(num_cpus=int(jobs), include_dashboard=False, _node_ip_address="127.0.0.1", logging_level="ERROR",
+             configure_logging=True, object_store_memory=100 * 1024 ** 2)
+    try:
+        task = ray.remote(num_cpus=1)(fn)
+        refs = [task.remote(item) for item in items]
+        for ref in refs:
+            yield ray.get(ref)
+    finally:
+        ray.shutdown()
