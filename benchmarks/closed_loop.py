@@ -128,7 +128,7 @@ def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict
     result.update({"case": case.name, "kind": case.kind, "wall_s": time.perf_counter() - start,
                    "reference_spec": case.reference})
     flymod.write_json(path, result)
-    print(f"{case.name:<28} {flymod.line(result)} [{result['wall_s']:.0f} s]", flush=True)
+    result["flown_now"] = True
     return result
 
 
@@ -380,7 +380,13 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "planner.json").write_text(json.dumps({"overrides": overrides}, indent=1) + "\n")
     jobs = [(case, c, out, overrides, args.rate, args.warmup_by) for case in cases for c in controllers]
-    results = list(parallel.run(_fly_star, jobs, args.jobs))
+    from lhdyn_ros.planning.fly import line
+
+    results = []
+    for j, r in zip(jobs, parallel.run(_fly_star, jobs, args.jobs)):  # each flight's line, in the jobs' order
+        if r.pop("flown_now", False):
+            print(f"{j[0].name:<28} {line(r)} [{r['wall_s']:.0f} s]", flush=True)
+        results.append(r)
     table = {(j[0].name, j[1]): r for j, r in zip(jobs, results)}
     which = "given" if args.reference else ("held-out" if args.set == "heldout" else args.set)
     title = (f"Closed loop in RotorPy, lockstep, {which} references. Each cell: position RMSE / max error, m "
