@@ -17,6 +17,15 @@ def quiet_ray_env() -> None:
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "1")
 
 
+def worker_env(threads: int, paths: Sequence[str]) -> None:
+    """The environment a local Ray's workers inherit (set before ``ray.init``): ``paths`` first on
+    ``PYTHONPATH`` (then what it held, each once), ``threads`` threads per math library."""
+    held = os.environ.get("PYTHONPATH", "").split(os.pathsep)
+    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(p for p in (*paths, *held) if p))
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[k] = str(max(1, int(threads)))
+
+
 def run(fn: Callable, items: Sequence, jobs: int) -> Iterator:
     """``fn(item)`` for every item, yielded in the items' order. With ``jobs`` ≤ 1 (or one item) they run here,
     one after another; else as Ray tasks of one CPU each on a local Ray of ``jobs`` CPUs started for the call
@@ -28,10 +37,7 @@ def run(fn: Callable, items: Sequence, jobs: int) -> Iterator:
             yield fn(item)
         return
     quiet_ray_env()
-    paths = [p for p in (*sys.path, *os.environ.get("PYTHONPATH", "").split(os.pathsep)) if p]
-    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
-    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[k] = "1"
+    worker_env(1, sys.path)
     import ray
 
     ray.init(num_cpus=int(jobs), include_dashboard=False, _node_ip_address="127.0.0.1", logging_level="ERROR",

@@ -36,7 +36,7 @@ from pathlib import Path
 
 from . import files, options
 from .errors import DataError, LhdynError, UsageError
-from .parallel import quiet_ray_env
+from .parallel import quiet_ray_env, worker_env
 
 TABLES = ("history_unroll", "predictors", "inputs")
 _STUDY_KEYS = {"name", "table", "description", "fixed", "grid", "cases", "exclude", "parametrisations",
@@ -396,11 +396,7 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
 
     # a local Ray's workers inherit this environment (lhdyn_ros importable, one thread per CPU of a trial);
     # on a cluster, lhdyn_ros must be installed (or on PYTHONPATH) where `ray start` runs
-    pkg_root = str(Path(__file__).resolve().parents[1])
-    paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p and p != pkg_root]
-    os.environ["PYTHONPATH"] = os.pathsep.join([pkg_root] + paths)
-    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[k] = str(max(1, int(cpus_per_trial)))
+    worker_env(cpus_per_trial, [str(Path(__file__).resolve().parents[1])])
     init = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR", configure_logging=True)
     if address:
         init["address"] = address

@@ -242,7 +242,7 @@ def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | No
     cmds = node_commands(opts, cfg, where, run_dir, reference_csv, seconds, planner_params, predictor_params,
                          sim_params)
     procs, logs, signalled = {}, {}, set()
-    remote = "planner_node" in cmds and getattr(opts, "forecast_source", "in_process") == "candidates"
+    remote = "candidate_node" in cmds
     cost_topics = {k: BY_NAME[k].default for k in ("candidate_cost_requests_topic", "candidate_costs_topic")}
     cpus = cpu_sets(getattr(opts, "cpus", "split"))
     with _on_cpus(cpus.get("receiver")):  # this thread spins the receiver: on its CPUs for the flight
