@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 
 
 def quiet_ray_env() -> None:
@@ -17,13 +18,25 @@ def quiet_ray_env() -> None:
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", "1")
 
 
-def worker_env(threads: int, paths: Sequence[str]) -> None:
-    """The environment a local Ray's workers inherit (set before ``ray.init``): ``paths`` first on
-    ``PYTHONPATH`` (then what it held, each once), ``threads`` threads per math library."""
-    held = os.environ.get("PYTHONPATH", "").split(os.pathsep)
+@contextmanager
+def worker_env(threads: int, paths: Sequence[str]) -> Iterator[None]:
+    """The environment a local Ray's workers inherit, for the ``with`` block that starts and stops it:
+    ``paths`` first on ``PYTHONPATH`` (then what it held, each once), ``threads`` threads per math library.
+    The caller's values come back after the block."""
+    names = ("PYTHONPATH", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {k: os.environ.get(k) for k in names}
+    held = (saved["PYTHONPATH"] or "").split(os.pathsep)
     os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(p for p in (*paths, *held) if p))
-    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    for k in names[1:]:
         os.environ[k] = str(max(1, int(threads)))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def run(fn: Callable, items: Sequence, jobs: int) -> Iterator:
@@ -37,15 +50,15 @@ def run(fn: Callable, items: Sequence, jobs: int) -> Iterator:
             yield fn(item)
         return
     quiet_ray_env()
-    worker_env(1, sys.path)
     import ray
 
-    ray.init(num_cpus=int(jobs), include_dashboard=False, _node_ip_address="127.0.0.1", logging_level="ERROR",
-             configure_logging=True, object_store_memory=100 * 1024 ** 2)
-    try:
-        task = ray.remote(num_cpus=1)(fn)
-        refs = [task.remote(item) for item in items]
-        for ref in refs:
-            yield ray.get(ref)
-    finally:
-        ray.shutdown()
+    with worker_env(1, sys.path):
+        ray.init(num_cpus=int(jobs), include_dashboard=False, _node_ip_address="127.0.0.1", logging_level="ERROR",
+                 configure_logging=True, object_store_memory=100 * 1024 ** 2)
+        try:
+            task = ray.remote(num_cpus=1)(fn)
+            refs = [task.remote(item) for item in items]
+            for ref in refs:
+                yield ray.get(ref)
+        finally:
+            ray.shutdown()

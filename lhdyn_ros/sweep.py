@@ -396,54 +396,54 @@ def run_sweep(study_path, dataset, out, address=None, cpus_per_trial: float = 1,
 
     # a local Ray's workers inherit this environment (lhdyn_ros importable, one thread per CPU of a trial);
     # on a cluster, lhdyn_ros must be installed (or on PYTHONPATH) where `ray start` runs
-    worker_env(cpus_per_trial, [str(Path(__file__).resolve().parents[1])])
-    init = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR", configure_logging=True)
-    if address:
-        init["address"] = address
-    else:
-        init.update(num_cpus=num_cpus or os.cpu_count() or 1, object_store_memory=200 * 1024 ** 2,
-                    _node_ip_address="127.0.0.1")
-    started = time.time()
-    if not address:
-        _reap_stale_session(out, log)
-    ray.init(**init)
-    if not address:
-        session = getattr(getattr(ray._private.worker, "_global_node", None), "get_session_dir_path", None)
-        if session:
-            files.write_json(out / "ray_session.json", {"driver_pid": os.getpid(), "session_dir": session()})
-    try:
-        trainable = tune.with_resources(_tune_trial, {"cpu": cpus_per_trial, "gpu": gpus_per_trial})
-        callback = _progress_callback(out, total, log)
-        if resume and tune.Tuner.can_restore(str(tune_dir)):
-            tuner = tune.Tuner.restore(str(tune_dir), trainable=trainable, resume_unfinished=True,
-                                       restart_errored=True)
-            # Tune does not keep callbacks in its saved state: add the progress lines again
-            tuner._local_tuner.get_run_config().callbacks = [callback]
-            log(f"lhdyn sweep: resuming {tune_dir} ({len(finished_before)}/{total} trials finished)")
+    with worker_env(cpus_per_trial, [str(Path(__file__).resolve().parents[1])]):
+        init = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR", configure_logging=True)
+        if address:
+            init["address"] = address
         else:
-            if resume:
-                log(f"lhdyn sweep: nothing to resume in {tune_dir}, starting the sweep")
-            tuner = tune.Tuner(
-                trainable,
-                param_space={"spec": tune.grid_search(study["trials"]), "ctx": ctx},
-                tune_config=tune.TuneConfig(reuse_actors=False,
-                                            trial_dirname_creator=lambda t: t.config["spec"]["key"]),
-                run_config=tune.RunConfig(name="tune", storage_path=str(out), verbose=0, callbacks=[callback],
-                                          failure_config=tune.FailureConfig(max_failures=0)),
-            )
-            log(f"lhdyn sweep: {study['name']} budget {budget}: {total} trials, {cpus_per_trial:g} CPU"
-                f"{f' + {gpus_per_trial:g} GPU' if gpus_per_trial else ''} per trial on "
-                f"{'Ray at ' + address if address else 'a local Ray'} -> {out}")
-        grid = tuner.fit()
-        errors = {}
-        for r in grid:
-            if r.error is not None:
-                key = r.config["spec"]["key"] if r.config else "?"
-                errors[key] = _error_line(r.error)
-    finally:
-        ray.shutdown()
-        if not address and (out / "ray_session.json").is_file():
-            (out / "ray_session.json").unlink()
+            init.update(num_cpus=num_cpus or os.cpu_count() or 1, object_store_memory=200 * 1024 ** 2,
+                        _node_ip_address="127.0.0.1")
+        started = time.time()
+        if not address:
+            _reap_stale_session(out, log)
+        ray.init(**init)
+        if not address:
+            session = getattr(getattr(ray._private.worker, "_global_node", None), "get_session_dir_path", None)
+            if session:
+                files.write_json(out / "ray_session.json", {"driver_pid": os.getpid(), "session_dir": session()})
+        try:
+            trainable = tune.with_resources(_tune_trial, {"cpu": cpus_per_trial, "gpu": gpus_per_trial})
+            callback = _progress_callback(out, total, log)
+            if resume and tune.Tuner.can_restore(str(tune_dir)):
+                tuner = tune.Tuner.restore(str(tune_dir), trainable=trainable, resume_unfinished=True,
+                                           restart_errored=True)
+                # Tune does not keep callbacks in its saved state: add the progress lines again
+                tuner._local_tuner.get_run_config().callbacks = [callback]
+                log(f"lhdyn sweep: resuming {tune_dir} ({len(finished_before)}/{total} trials finished)")
+            else:
+                if resume:
+                    log(f"lhdyn sweep: nothing to resume in {tune_dir}, starting the sweep")
+                tuner = tune.Tuner(
+                    trainable,
+                    param_space={"spec": tune.grid_search(study["trials"]), "ctx": ctx},
+                    tune_config=tune.TuneConfig(reuse_actors=False,
+                                                trial_dirname_creator=lambda t: t.config["spec"]["key"]),
+                    run_config=tune.RunConfig(name="tune", storage_path=str(out), verbose=0, callbacks=[callback],
+                                              failure_config=tune.FailureConfig(max_failures=0)),
+                )
+                log(f"lhdyn sweep: {study['name']} budget {budget}: {total} trials, {cpus_per_trial:g} CPU"
+                    f"{f' + {gpus_per_trial:g} GPU' if gpus_per_trial else ''} per trial on "
+                    f"{'Ray at ' + address if address else 'a local Ray'} -> {out}")
+            grid = tuner.fit()
+            errors = {}
+            for r in grid:
+                if r.error is not None:
+                    key = r.config["spec"]["key"] if r.config else "?"
+                    errors[key] = _error_line(r.error)
+        finally:
+            ray.shutdown()
+            if not address and (out / "ray_session.json").is_file():
+                (out / "ray_session.json").unlink()
     results = {p.stem for p in (out / "results").glob("*.json")}
     for key, line in errors.items():
         if key not in results and not (out / "failed" / f"{key}.json").exists():

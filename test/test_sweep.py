@@ -166,8 +166,8 @@ TCN_KEY = "paper-tcn-decoupled-H20-U10-vqwu-s0"
 @pytest.mark.integration
 @pytest.mark.slow
 def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env, ray_head, capsys):
-    """kill -9 of the driver while the second trial trains; --resume runs only what was unfinished, the
-    interrupted training continues from its checkpoint, and no Ray process of the killed driver is left.
+    """kill -9 of the driver and its Ray while the second trial trains; --resume runs only what was
+    unfinished, the interrupted training continues from its checkpoint, and no Ray process is left.
     A second --resume (on the started head) re-runs nothing; the report of the sweep."""
     out = tmp_path / "sweep"
     study = _study(tmp_path, STUDY.replace("iterations: 6}]", "iterations: 30}]"))
@@ -178,7 +178,13 @@ def test_local_sweep_killed_resumed_and_reported(dataset, tmp_path, ray_env, ray
     deadline = time.time() + 1500  # a hang guard (a loaded 2-core machine is slow; a quiet one needs ~30 s)
     while not ckpt.exists() and driver.poll() is None and time.time() < deadline:
         time.sleep(0.05)
-    driver.kill()  # SIGKILL: no cleanup in the driver
+    # SIGKILL of the driver and its local Ray at once (a crashed machine): a worker left running would
+    # finish the trial before the driver's death reached it, and --resume would have nothing to continue
+    for pid in [driver.pid, *_ray_pids(ray_env["RAY_TMPDIR"])]:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
     driver.wait()
     assert ckpt.exists(), driver.stderr.read()[-3000:]
     finished = {p.stem for p in (out / "results").glob("*.json")}
