@@ -3,8 +3,9 @@ non-finite commands, and where the planner's forecasts should come from.
 
 One run, every phase on the same machine in the same minutes (report ratios):
 
-1. ``baseline``: sim_node flown by RotorPy's SE(3) controller + predictor_node (no planner): the predictor's
-   odometry -> Path p50/p99 without the planner (``lhdyn fly --realtime --controller se3``);
+1. ``baseline``: sim_node flown by RotorPy's SE(3) controller + predictor_node (no planner), once per seed:
+   the predictor's odometry -> Path p50/p99 without the planner (``lhdyn fly --realtime --controller se3``);
+   the ratios below are to the median of these p99s;
 2. one flight per planner budget and seed (``--budgets HxKxI[s],...``: horizon T x knots x iterations, s: no
    line search; GN; ``--cfg``: other PlannerConfig fields for all of them; ``--seeds``), the planner node on
    ``--controller``'s dynamics in its own process beside the predictor, latency compensation on
@@ -192,16 +193,25 @@ def round_trip(opts, cfg, n_plans: int, run_dir: Path) -> dict:
     return out
 
 
+def baseline_p99(report: dict) -> float:
+    """The predictor's odometry -> Path p99 without the planner (ms): the median over the baseline flights."""
+    return float(np.median([b["predictor_latency_ms"]["p99"] for b in report["baselines"].values()
+                            if b["predictor_latency_ms"].get("n")]))
+
+
 def markdown(report: dict) -> str:
     """The run as a markdown table (docs/planner_node.md splices it in: scripts/update_docs_tables.py)."""
-    base = report["baseline"]["predictor_latency_ms"]
     nan = float("nan")
 
     def f(x, fmt=".1f"):
         return "-" if x is None else format(x, fmt)
-    rows = [("SE(3) alone, no planner (baseline)", "-", "-", "-", "-", "-", "-", f(base.get("p50")),
-             f(base.get("p99")), "1.00", "-", "-", f(report["baseline"].get("sim_paused_s"), ".2f"),
-             f(report["baseline"]["rmse_m"], ".3f"))]
+    p99_base = baseline_p99(report)
+    rows = []
+    for name, b in report["baselines"].items():
+        lat = b["predictor_latency_ms"]
+        rows.append((f"SE(3) alone, no planner, {name} (baseline)", "-", "-", "-", "-", "-", "-", f(lat.get("p50")),
+                     f(lat.get("p99")), f(lat["p99"] / p99_base, ".2f") if lat.get("n") else "-", "-", "-",
+                     f(b.get("sim_paused_s"), ".2f"), f(b["rmse_m"], ".3f")))
 
     def row(name, s):
         lat, d = s["predictor_latency_ms"], s.get("delay") or {}
@@ -223,7 +233,7 @@ def markdown(report: dict) -> str:
         rows.append(row(f"planner {name}", s))
     head = ("run", "plan p50 ms", "plan p99 ms", f"p99 within {report['period_ms']:.0f} ms",
             "odometry -> plan p50 / p99 ms", "steps ahead", "start error m, predicted / stale",
-            "predictor p50 ms", "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands",
+            "predictor p50 ms", "predictor p99 ms", "p99 / baseline median", "non-finite commands", "fallback commands",
             "plant paused s", "RMSE m")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -358,11 +368,16 @@ def main():
         return _fly_realtime(opts, cfg, predictor_params=predictor or None, **kw)
 
     t0 = time.time()
-    base = fly_realtime(FlyOptions(controller="se3", **base_opts), run_dir=keep / "baseline")
-    report["baseline"] = summary(base)
-    p99_base = base["predictor_latency_ms"].get("p99")
-    print(f"baseline (SE(3), no planner): predictor odometry->Path p50 {base['predictor_latency_ms'].get('p50', 0):.1f}"
-          f" p99 {p99_base or 0:.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
+    seeds = [int(x) for x in args.seeds.split(",") if x]
+    report["baselines"] = {}
+    for seed in seeds:  # one per seed: the machine's own spread is in the denominator too
+        base = fly_realtime(FlyOptions(controller="se3", seed=seed, **base_opts), run_dir=keep / f"baseline_{seed}")
+        report["baselines"][f"seed {seed}"] = summary(base)
+        lat = base["predictor_latency_ms"]
+        print(f"baseline (SE(3), no planner) seed {seed}: predictor odometry->Path p50 {lat.get('p50', 0):.1f} p99 "
+              f"{lat.get('p99', 0):.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
+    p99_base = baseline_p99(report)
+    print(f"baseline p99 (median of {len(seeds)}): {p99_base:.2f} ms", flush=True)
 
     def one(name, cfg, params=None, seed=0, source="in_process"):
         r = fly_realtime(FlyOptions(controller=args.controller, seed=seed, forecast_source=source, **base_opts), cfg,
@@ -380,7 +395,6 @@ def main():
 
     report["budgets"], report["uncompensated"] = {}, {}
     budgets = [b for b in args.budgets.split(",") if b]
-    seeds = [int(x) for x in args.seeds.split(",") if x]
     for spec in budgets:
         for seed in seeds:
             report["budgets"][f"{spec} seed {seed}"] = one(f"budget_{spec}_{seed}", budget(spec, **fields),

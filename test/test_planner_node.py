@@ -418,6 +418,8 @@ def test_lhdyn_fly_realtime_runs_predictor_planner_and_simulator_and_writes_the_
     assert r["mode"] == "realtime" and r["controller"] == "nominal" and r["planner"]["knots"] == 3
     assert r["nonfinite_commands"] == 0 and r["plans"] > 0
     assert r["predictor_latency_ms"]["n"] > 0  # the predictor forecast the flight's odometry, as received here
+    from lhdyn_ros.planning.realtime import SIM_NICE
+    assert r["sim_priority"] == f"SCHED_OTHER, nice {min(19, os.nice(0) + SIM_NICE)}"  # the plant yields its core
     if len(os.sched_getaffinity(0)) > 1:  # --cpus split (the default): the planner on a CPU of its own
         assert r["cpus"]["planner_node"] == [max(os.sched_getaffinity(0))]
         assert r["cpus"]["predictor_node"] == r["cpus"]["receiver"] == r["cpus"]["sim_node"]

@@ -159,6 +159,9 @@ SIM_PARAMETERS = (
     Param("result_path", "", "JSON file of the flight (true path, errors, commands, odometry send times), "
           "written atomically at the end; empty: none"),
     Param("qos_depth", 10, "queue depth of the publishers and of the command subscription", range=(1, 10000)),
+    Param("nice", 0, "sim_node's nice value, all its threads, relative to the process that started it (0: the "
+          "same priority; higher: the nodes under test that share its core run first when both are ready, as "
+          "if the world were not on the computer; lower needs CAP_SYS_NICE)", range=(-20, 19)),
 )
 
 

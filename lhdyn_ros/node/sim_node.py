@@ -51,6 +51,7 @@ from .. import state
 from ..errors import LhdynError
 from . import convert, parameters, spin
 from .planner_parameters import SIM_PARAMETERS
+from .priority import set_priority
 
 #: the plant's integration step, s (400 Hz)
 PHYSICS_DT = 1.0 / 400.0
@@ -126,10 +127,11 @@ class SimNode(Node):
                                                  convert.qos(p["qos_depth"]))
         self._wait_start = time.monotonic()
         self.timer = self.create_timer(1.0 / p["odom_rate_hz"], self.on_tick)
+        self.priority = set_priority(p["nice"], "other")
         self.get_logger().info(f"plant {p['vehicle']} wind {p['wind']} noise x{p['noise_scale']}, reference "
                                f"{p['reference'] or 'hover'}, "
                                f"{p['seconds']} s; odometry {p['odom_rate_hz']:g} Hz on {p['odom_topic']}, "
-                               f"commands from {p['command_topic']}")
+                               f"commands from {p['command_topic']}; priority {self.priority}")
 
     def _started(self) -> bool:
         if self.wall0 is not None:
@@ -267,9 +269,9 @@ class SimNode(Node):
             self.cmd = self.topic_cmd
         stamp_ns = self.t0_ns + int(round(t * 1e9))
         self.pub_motor.publish(convert.multiarray_out(row[state.U], ["motor"]))
-        self.pub_odom.publish(odometry_of_row(row, stamp_ns, self.p["frame_id"], self.p["child_frame_id"],
-                                              self._odom))
-        self.sent.append((stamp_ns, time.perf_counter()))
+        msg = odometry_of_row(row, stamp_ns, self.p["frame_id"], self.p["child_frame_id"], self._odom)
+        self.sent.append((stamp_ns, time.perf_counter()))  # before publishing: a subscriber may run first
+        self.pub_odom.publish(msg)
         self._published_steps = self.steps
         if self.pub_clock is not None:  # last: a node on this clock acts once this tick's messages are in
             self.pub_clock.publish(Clock(clock=convert.ns_to_stamp(stamp_ns)))
@@ -317,7 +319,7 @@ class SimNode(Node):
         out.update({"sim_seconds": self.steps * PHYSICS_DT, "t0_ns": self.t0_ns, "counts": dict(self.counts),
                     "paused_s": self.paused_s,
                     "commands_bad": self.counts["commands_bad"], "max_command_gap_s": self.max_command_gap_s,
-                    "max_lag_s": self.max_lag_s, "hover_speed_rad_s": float(self.hover[0]),
+                    "max_lag_s": self.max_lag_s, "hover_speed_rad_s": float(self.hover[0]), "priority": self.priority,
                     "cmd": np.round(np.array(self.log["cmd"]).reshape(-1, 4), 2).tolist(),
                     "command_late_ms": _percentiles(1e3 * np.asarray(self.command_late_s, dtype=float)),
                     "odom_sent_stamp_ns": [s for s, _ in self.sent], "odom_sent_perf_s": sent[:, 1].tolist()})

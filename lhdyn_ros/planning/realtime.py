@@ -14,8 +14,9 @@ machine sees the commands:
   started once this process sees both ends of the cost requests and answers too (a request sent while they
   still match is lost), and it also waits for candidate_node's odometry subscription;
 - ``sim_node`` (:mod:`lhdyn_ros.node.sim_node`): the plant in real time, flown by RotorPy's SE(3)
-  controller for the warm-up (the whole flight for ``se3``) and then by the planner's commands. It starts
-  its clock once the other two subscribe to its odometry and the planner publishes commands.
+  controller for the warm-up (the whole flight for ``se3``) and then by the planner's commands, at
+  :data:`SIM_NICE` (it stands in for the vehicle, whose physics takes no CPU from the nodes under test). It
+  starts its clock once the other two subscribe to its odometry and the planner publishes commands.
 
 This process receives the forecasts (serialized, the receive time noted before any conversion) and
 matches them with the odometry send times the simulator records; sim_node is started only once this
@@ -26,9 +27,8 @@ CPUs (``--cpus``, :func:`cpu_sets`): ``split`` runs planner_node and candidate_n
 process may use and predictor_node, sim_node and this process's receiver on the others, so a plan never holds
 a forecast or the plant back, and the plant (which stands in for the vehicle) never holds a plan back (each
 process inherits the CPU set it is started with, every thread of it); ``shared`` lets every process run on
-every CPU. Returned (``lhdyn fly`` prints its line
-and writes it to ``--json``): the
-lockstep keys (:func:`lhdyn_ros.planning.fly.summarize`: ``rmse_m``, ``max_error_m``, ``crashed``,
+every CPU. Returned (``lhdyn fly`` prints its line and writes it to ``--json``): the lockstep keys
+(:func:`lhdyn_ros.planning.fly.summarize`: ``rmse_m``, ``max_error_m``, ``crashed``,
 ``plan_ms_p50`` / ``plan_ms_p99`` (the planner node's, per plan), ``effort_rad_s``, ...) plus
 ``nonfinite_commands`` (commands the simulator refused as non-finite or malformed, and any the planner
 replaced), ``fallbacks`` (plans not made or not used: :mod:`lhdyn_ros.node.controller`) with
@@ -73,6 +73,10 @@ def _ros_args(params: dict) -> list:
 #: planner_node's ``nice`` in a flight: the predictor's forecasts and the plant run first on a shared core, and
 #: the plans still fit their period (docs/results/closed_loop_realtime.md, ``--planner-param nice:=0`` beside it)
 PLANNER_NICE = 2
+#: sim_node's ``nice`` in a flight: the plant (~half a core: RotorPy at 400 Hz and the odometry) yields to the
+#: nodes under test on their shared core, as a vehicle's physics would not take their CPU; without it the
+#: predictor's forecasts queue behind the plant's ticks (odometry -> Path p99 about twice as long)
+SIM_NICE = 10
 #: predictor_node's parameters in a flight besides the model: no candidate server of its own
 PREDICTOR_PARAMS = {"torch_threads": 1, "candidate_node": "none"}
 #: ``--forecast-source candidates``: candidate_node on its own (one torch thread, as the in-process planner's),
@@ -148,7 +152,8 @@ def node_commands(opts, cfg, where: dict, run_dir: Path, reference_csv: Path, se
         "seed": int(opts.seed), "reference": str(opts.reference), "reference_seed": int(opts.seed),
         "seconds": float(seconds), "warmup_s": float(seconds if not planner else opts.warmup),
         "max_error_m": float(opts.max_error), "wait_subscribers": (3 if remote else 2) if planner else 1,
-        "start_timeout_s": START_TIMEOUT_S, "result_path": str(run_dir / "sim.json"), **(sim_params or {})})
+        "start_timeout_s": START_TIMEOUT_S, "result_path": str(run_dir / "sim.json"), "nice": SIM_NICE,
+        **(sim_params or {})})
     return cmds
 
 
@@ -323,7 +328,8 @@ def _combine(run_dir: Path, opts, cfg, where, reference, seconds, received) -> d
            "seed": opts.seed, "seconds": seconds, "rate_hz": float(opts.rate), "warmup_s": float(opts.warmup),
            "reference_mean_speed": reference.mean_speed(), "model": opts.model}
     out.update({k: v for k, v in sim.items() if k not in ("odom_sent_stamp_ns", "odom_sent_perf_s", "controller",
-                                                        "reference", "seconds", "warmup_s")})
+                                                        "reference", "seconds", "warmup_s", "priority")})
+    out["sim_priority"] = sim.get("priority")
     planner = _read_json(run_dir / "planner.json", "planner_node") if opts.controller != "se3" else None
     out["planner"] = asdict(cfg) if planner else None
     out["plans"] = planner["plans"] if planner else 0
