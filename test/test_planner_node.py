@@ -427,6 +427,21 @@ def test_lhdyn_fly_realtime_runs_predictor_planner_and_simulator_and_writes_the_
     assert "nominal on hover:0.2" in proc.stdout
 
 
+def test_the_flights_predictor_latency_counts_the_odometry_from_a_stamp_on():
+    """``predictor_latency_ms`` of ``lhdyn fly --realtime``: receive - send time of each odometry message stamped
+    at ``from_ns`` or later (the warm-up's end), and how many of those got no forecast."""
+    from lhdyn_ros.planning.realtime import latency
+
+    sent_ns, sent_s = [10, 20, 30, 40], [1.0, 1.01, 1.02, 1.03]
+    got = {10: 1.5, 20: 1.012, 40: 1.034}  # 10: a first forecast, half a second late; 30: none
+    whole = latency(sent_ns, sent_s, got)
+    assert whole["n"] == 3 and whole["without_forecast"] == 1 and whole["max"] == pytest.approx(500.0)
+    late = latency(sent_ns, sent_s, got, from_ns=20)
+    assert late["n"] == 2 and late["without_forecast"] == 1
+    assert late["max"] == pytest.approx(4.0) and late["p50"] == pytest.approx(3.0)
+    assert latency(sent_ns, sent_s, {}, from_ns=50) == {"n": 0, "without_forecast": 0}
+
+
 @ros
 def test_lhdyn_fly_realtime_flies_through_candidate_node(tmp_path):
     """``--forecast-source candidates``: a candidate_node beside predictor_node, and the planner's MPPI gets

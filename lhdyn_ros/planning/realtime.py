@@ -32,7 +32,8 @@ every CPU. Returned (``lhdyn fly`` prints its line and writes it to ``--json``):
 ``plan_ms_p50`` / ``plan_ms_p99`` (the planner node's, per plan), ``effort_rad_s``, ...) plus
 ``nonfinite_commands`` (commands the simulator refused as non-finite or malformed, and any the planner
 replaced), ``fallbacks`` (plans not made or not used: :mod:`lhdyn_ros.node.controller`) with
-``fallback_reasons`` and ``fallback_commands``, and ``predictor_latency_ms`` (odometry -> Path p50 / p99).
+``fallback_reasons`` and ``fallback_commands``, and ``predictor_latency_ms`` (odometry -> Path p50 / p99 of
+the odometry from the warm-up's end on, ``from_s``).
 """
 from __future__ import annotations
 
@@ -195,15 +196,15 @@ class _ForecastReceiver:
             self.context.shutdown()
 
 
-def latency(sent_stamps, sent_perf, received: dict) -> dict:
-    """Odometry -> Path latency (ms) of every odometry message that got a forecast: p50, p99, max, n, and
-    how many got none."""
-    lat = [received[s] - p for s, p in zip(sent_stamps, sent_perf) if s in received]
-    a = np.asarray(lat, dtype=float) * 1e3
+def latency(sent_stamps, sent_perf, received: dict, from_ns: int = 0) -> dict:
+    """Odometry -> Path latency (ms) of every odometry message stamped at ``from_ns`` or later that got a
+    forecast: p50, p99, max, n, and how many got none."""
+    sent = [(s, p) for s, p in zip(sent_stamps, sent_perf) if s >= from_ns]
+    a = np.asarray([received[s] - p for s, p in sent if s in received], dtype=float) * 1e3
     if not len(a):
-        return {"n": 0, "without_forecast": len(sent_stamps)}
+        return {"n": 0, "without_forecast": len(sent)}
     return {"n": int(len(a)), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "without_forecast": int(len(sent_stamps) - len(a))}
+            "max": float(a.max()), "without_forecast": int(len(sent) - len(a))}
 
 
 def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | None = None,
@@ -341,5 +342,8 @@ def _combine(run_dir: Path, opts, cfg, where, reference, seconds, received) -> d
     out["fallback_commands"] = planner["fallback_commands"] if planner else 0
     out["commands_by_source"] = planner["commands"] if planner else {}
     out["nonfinite_commands"] = int(sim["commands_bad"]) + (planner["nonfinite_commands"] if planner else 0)
-    out["predictor_latency_ms"] = latency(sim["odom_sent_stamp_ns"], sim["odom_sent_perf_s"], received)
+    # from the warm-up's end (a planner flies from then on; before it, the nodes' first forecasts)
+    from_ns = int(sim["t0_ns"]) + int(round(float(opts.warmup) * 1e9)) if sim.get("t0_ns") is not None else 0
+    out["predictor_latency_ms"] = latency(sim["odom_sent_stamp_ns"], sim["odom_sent_perf_s"], received, from_ns)
+    out["predictor_latency_ms"]["from_s"] = float(opts.warmup)
     return out
