@@ -5,7 +5,7 @@ One run, every phase on the same machine in the same minutes (report ratios):
 
 1. ``baseline``: sim_node flown by RotorPy's SE(3) controller + predictor_node (no planner), once per seed:
    the predictor's odometry -> Path p50/p99 without the planner (``lhdyn fly --realtime --controller se3``);
-   the ratios below are to the median of these p99s;
+   the ratios below are to the p99 of all their samples pooled;
 2. one flight per planner budget and seed (``--budgets HxKxI[s],...``: horizon T x knots x iterations, s: no
    line search; GN; ``--cfg``: other PlannerConfig fields for all of them; ``--seeds``), the planner node on
    ``--controller``'s dynamics in its own process beside the predictor, latency compensation on
@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import threading
 import time
@@ -193,10 +194,27 @@ def round_trip(opts, cfg, n_plans: int, run_dir: Path) -> dict:
     return out
 
 
+def pooled_p99(flights) -> float | None:
+    """The predictor's odometry -> Path p99 (ms) over every sample of ``flights`` (summaries) together: a burst
+    that lands in one flight moves a pooled percentile far less than that flight's own."""
+    a = np.concatenate([np.asarray(f["predictor_latency_ms"].get("samples_ms") or [], dtype=float)
+                        for f in flights] or [np.zeros(0)])
+    return float(np.percentile(a, 99)) if len(a) else None
+
+
 def baseline_p99(report: dict) -> float:
-    """The predictor's odometry -> Path p99 without the planner (ms): the median over the baseline flights."""
-    return float(np.median([b["predictor_latency_ms"]["p99"] for b in report["baselines"].values()
-                            if b["predictor_latency_ms"].get("n")]))
+    """The predictor's odometry -> Path p99 without the planner (ms): pooled over the baseline flights."""
+    return pooled_p99(report["baselines"].values())
+
+
+def groups(report: dict) -> dict:
+    """``{configuration: [flight summaries]}``: each planner configuration's flights over the seeds."""
+    out = {}
+    for part in ("budgets", "uncompensated", "command_rates", "sources"):
+        for name, s in report.get(part, {}).items():
+            label = {"budgets": "{} compensated", "uncompensated": "{} uncompensated"}.get(part, "{}")
+            out.setdefault(label.format(re.sub(r" seed \d+", "", name)), []).append(s)
+    return out
 
 
 def markdown(report: dict) -> str:
@@ -233,10 +251,18 @@ def markdown(report: dict) -> str:
         rows.append(row(f"planner {name}", s))
     head = ("run", "plan p50 ms", "plan p99 ms", f"p99 within {report['period_ms']:.0f} ms",
             "odometry -> plan p50 / p99 ms", "steps ahead", "start error m, predicted / stale",
-            "predictor p50 ms", "predictor p99 ms", "p99 / baseline median", "non-finite commands", "fallback commands",
+            "predictor p50 ms", "predictor p99 ms", "p99 / baseline", "non-finite commands", "fallback commands",
             "plant paused s", "RMSE m")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
+    lines += ["", "The predictor's odometry -> Path p99 pooled over each configuration's flights (every sample "
+              "after the warm-up), against the baseline flights pooled the same way:", "",
+              "| configuration | flights | pooled p99 ms | / baseline |", "|---|---|---|---|",
+              f"| SE(3) alone, no planner (baseline) | {len(report['baselines'])} | {f(p99_base)} | 1.00 |"]
+    for name, flights in groups(report).items():
+        p99 = pooled_p99(flights)
+        lines.append(f"| planner {name} | {len(flights)} | {f(p99)} | "
+                     f"{f(p99 / p99_base, '.2f') if p99 and p99_base else '-'} |")
     ls = report.get("lockstep")
     if ls:
         lines += ["", "The same nodes in lockstep (the plant waits for each command; sim_node `clock: lockstep`, "
@@ -377,7 +403,7 @@ def main():
         print(f"baseline (SE(3), no planner) seed {seed}: predictor odometry->Path p50 {lat.get('p50', 0):.1f} p99 "
               f"{lat.get('p99', 0):.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
     p99_base = baseline_p99(report)
-    print(f"baseline p99 (median of {len(seeds)}): {p99_base:.2f} ms", flush=True)
+    print(f"baseline p99 (pooled over {len(seeds)} flights): {p99_base:.2f} ms", flush=True)
 
     def one(name, cfg, params=None, seed=0, source="in_process"):
         r = fly_realtime(FlyOptions(controller=args.controller, seed=seed, forecast_source=source, **base_opts), cfg,

@@ -168,6 +168,11 @@ def settled(results: list, after: float = SETTLED_S, before: float = np.inf) -> 
     return float(np.sqrt(sq / n)) if n else float("nan")
 
 
+def _m(x: float) -> str:
+    """A pooled RMSE cell, m; "–" where no flight lasted that long."""
+    return f"{x:.3f}" if np.isfinite(x) else "–"
+
+
 def start(results: list) -> float:
     """RMSE over the samples after the warm-up and before :data:`SETTLED_S` of every flight."""
     return settled(results, after=min(r["warmup_s"] for r in results), before=SETTLED_S)
@@ -210,9 +215,9 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
         f"**{pools[c]['rmse_m']:.3f}** / {pools[c]['max_error_m']:.2f}" if c in pools else ""
         for c in controllers) + " |")
     lines.append(f"| pooled RMSE from {SETTLED_S:g} s on (the start left out) | | " + " | ".join(
-        f"{pools[c]['settled_m']:.3f}" if c in pools else "" for c in controllers) + " |")
+        _m(pools[c]['settled_m']) if c in pools else "" for c in controllers) + " |")
     lines.append(f"| pooled RMSE before {SETTLED_S:g} s (the start) | | " + " | ".join(
-        f"{pools[c]['start_m']:.3f}" if c in pools else "" for c in controllers) + " |")
+        _m(pools[c]['start_m']) if c in pools else "" for c in controllers) + " |")
     lines.append("| crashes | | " + " | ".join(str(pools[c]["crashes"]) if c in pools else ""
                                               for c in controllers) + " |")
     lines.append("| effort, RMS rad/s from hover | | " + " | ".join(
@@ -230,7 +235,7 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
                   "|---|" + "---|" * len(controllers)]
         for case in cases:
             lines.append(f"| {case.name} | " + " | ".join(
-                f"{settled([table[(case.name, c)]]):.3f}" if (case.name, c) in table else "not flown"
+                _m(settled([table[(case.name, c)]])) if (case.name, c) in table else "not flown"
                 for c in controllers) + " |")
     return "\n".join(lines) + "\n"
 
@@ -250,6 +255,8 @@ def _compare(cases, table: dict, pools: dict, a: str, b: str, label: str, ranks:
         text += (f"; worse by more than 1 mm, or crashed where it did not, on {len(worse)} of {len(cases)} "
                  "references" + (f" ({', '.join(worse)})" if worse else ""))
     late = 1.0 - pools[a]["settled_m"] / pools[b]["settled_m"]
+    if not np.isfinite(late):  # flights shorter than SETTLED_S
+        return ["", text + "."]
     text += (f". From {SETTLED_S:g} s on: {100 * abs(late):.0f} % {'lower' if late >= 0 else 'higher'} "
              f"({pools[a]['settled_m']:.3f} m against {pools[b]['settled_m']:.3f} m).")
     return ["", text]

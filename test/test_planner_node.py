@@ -439,7 +439,8 @@ def test_the_flights_predictor_latency_counts_the_odometry_from_a_stamp_on():
     late = latency(sent_ns, sent_s, got, from_ns=20)
     assert late["n"] == 2 and late["without_forecast"] == 1
     assert late["max"] == pytest.approx(4.0) and late["p50"] == pytest.approx(3.0)
-    assert latency(sent_ns, sent_s, {}, from_ns=50) == {"n": 0, "without_forecast": 0}
+    assert late["samples_ms"] == pytest.approx([2.0, 4.0])
+    assert latency(sent_ns, sent_s, {}, from_ns=50) == {"n": 0, "without_forecast": 0, "samples_ms": []}
 
 
 @ros

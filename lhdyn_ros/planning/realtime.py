@@ -198,13 +198,15 @@ class _ForecastReceiver:
 
 def latency(sent_stamps, sent_perf, received: dict, from_ns: int = 0) -> dict:
     """Odometry -> Path latency (ms) of every odometry message stamped at ``from_ns`` or later that got a
-    forecast: p50, p99, max, n, and how many got none."""
+    forecast: p50, p99, max, n, how many got none, and each one (``samples_ms``, in send order: percentiles
+    over several flights pool these)."""
     sent = [(s, p) for s, p in zip(sent_stamps, sent_perf) if s >= from_ns]
     a = np.asarray([received[s] - p for s, p in sent if s in received], dtype=float) * 1e3
     if not len(a):
-        return {"n": 0, "without_forecast": len(sent)}
+        return {"n": 0, "without_forecast": len(sent), "samples_ms": []}
     return {"n": int(len(a)), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "without_forecast": int(len(sent) - len(a))}
+            "max": float(a.max()), "without_forecast": int(len(sent) - len(a)),
+            "samples_ms": np.round(a, 3).tolist()}
 
 
 def run_realtime(opts, cfg, where: dict, reference, run_dir=None, env: dict | None = None,
