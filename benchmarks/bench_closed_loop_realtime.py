@@ -1,11 +1,14 @@
 """Real-time closed loop through ROS 2: planning time, the predictor's latency with and without the planner,
 non-finite commands, and where the planner's forecasts should come from.
 
-One run, every phase on the same machine in the same minutes (report ratios):
+One run, every phase on the same machine in the same minutes (report ratios), seed by seed: phases 1, 2, 3
+and 5 of a seed, then those of the next (``--seeds``), so that the machine's drift over the run reaches the
+baseline and the planner flights alike; then the ``--command-rates`` and the lockstep flight.
 
 1. ``baseline``: sim_node flown by RotorPy's SE(3) controller + predictor_node (no planner), once per seed:
    the predictor's odometry -> Path p50/p99 without the planner (``lhdyn fly --realtime --controller se3``);
-   the ratios below are to the p99 of all their samples pooled;
+   the ratios below are to the p99 of all their samples pooled, and each configuration's pooled the same way
+   is compared with it (every sample after the warm-up: ``predictor_latency_ms.samples_ms``);
 2. one flight per planner budget and seed (``--budgets HxKxI[s],...``: horizon T x knots x iterations, s: no
    line search; GN; ``--cfg``: other PlannerConfig fields for all of them; ``--seeds``), the planner node on
    ``--controller``'s dynamics in its own process beside the predictor, latency compensation on
@@ -233,7 +236,7 @@ def markdown(report: dict) -> str:
 
     def row(name, s):
         lat, d = s["predictor_latency_ms"], s.get("delay") or {}
-        ratio = s["predictor_p99_ratio"]
+        ratio = lat["p99"] / p99_base if lat.get("n") and p99_base else None
         start = (f"{f(d.get('start_error_m_p50'), '.3f')} / {f(d.get('uncompensated_error_m_p50'), '.3f')}"
                  if d.get("start_checks") else "-")
         return (name, f(s["plan_ms_p50"]), f(s["plan_ms_p99"]), "yes" if s["plan_p99_within_period"] else "no",
@@ -395,15 +398,7 @@ def main():
 
     t0 = time.time()
     seeds = [int(x) for x in args.seeds.split(",") if x]
-    report["baselines"] = {}
-    for seed in seeds:  # one per seed: the machine's own spread is in the denominator too
-        base = fly_realtime(FlyOptions(controller="se3", seed=seed, **base_opts), run_dir=keep / f"baseline_{seed}")
-        report["baselines"][f"seed {seed}"] = summary(base)
-        lat = base["predictor_latency_ms"]
-        print(f"baseline (SE(3), no planner) seed {seed}: predictor odometry->Path p50 {lat.get('p50', 0):.1f} p99 "
-              f"{lat.get('p99', 0):.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
-    p99_base = baseline_p99(report)
-    print(f"baseline p99 (pooled over {len(seeds)} flights): {p99_base:.2f} ms", flush=True)
+    budgets = [b for b in args.budgets.split(",") if b]
 
     def one(name, cfg, params=None, seed=0, source="in_process"):
         r = fly_realtime(FlyOptions(controller=args.controller, seed=seed, forecast_source=source, **base_opts), cfg,
@@ -411,37 +406,40 @@ def main():
         r["delay"] = _planner_delay(keep / name)
         s = summary(r)
         lat = r["predictor_latency_ms"]
-        s["predictor_p99_ratio"] = lat["p99"] / p99_base if lat.get("n") and p99_base else None
         s["plan_p99_within_period"] = bool(r["plans"] and r["plan_ms_p99"] <= period_ms)
         print(f"{name}: plan p50 {r['plan_ms_p50']:.1f} p99 {r['plan_ms_p99']:.1f} ms (period {period_ms:.0f} ms), "
-              f"predictor p99 {lat.get('p99', float('nan')):.1f} ms = {s['predictor_p99_ratio'] or float('nan'):.2f}x "
-              f"baseline, non-finite commands {r['nonfinite_commands']}, fallbacks {r['fallbacks']} "
-              f"{r['fallback_reasons']}, RMSE {r['rmse_m']:.3f} m, crashed {r['crashed']}", flush=True)
+              f"predictor p99 {lat.get('p99', float('nan')):.1f} ms, non-finite commands {r['nonfinite_commands']}, "
+              f"fallbacks {r['fallbacks']} {r['fallback_reasons']}, RMSE {r['rmse_m']:.3f} m, crashed {r['crashed']}",
+              flush=True)
         return s
 
-    report["budgets"], report["uncompensated"] = {}, {}
-    budgets = [b for b in args.budgets.split(",") if b]
-    for spec in budgets:
-        for seed in seeds:
+    report["baselines"], report["budgets"], report["uncompensated"], report["sources"] = {}, {}, {}, {}
+    report["mppi"] = args.sources
+    if args.sources:
+        mppi = budget(args.sources, **{**fields, "method": "mppi", **cfg_fields(args.mppi_cfg)})
+        report["mppi_cfg"] = cfg_fields(args.mppi_cfg)
+    for seed in seeds:  # seed by seed, the baseline first: the machine's drift over the run is in both sides
+        base = fly_realtime(FlyOptions(controller="se3", seed=seed, **base_opts), run_dir=keep / f"baseline_{seed}")
+        report["baselines"][f"seed {seed}"] = summary(base)
+        lat = base["predictor_latency_ms"]
+        print(f"baseline (SE(3), no planner) seed {seed}: predictor odometry->Path p50 {lat.get('p50', 0):.1f} p99 "
+              f"{lat.get('p99', 0):.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
+        for spec in budgets:
             report["budgets"][f"{spec} seed {seed}"] = one(f"budget_{spec}_{seed}", budget(spec, **fields),
                                                            seed=seed)
-    if args.uncompensated:
-        for seed in seeds:
+        if args.uncompensated:
             report["uncompensated"][f"{args.compare} seed {seed}"] = one(
                 f"uncompensated_{args.compare}_{seed}", budget(args.compare, **fields), {"plan_delay_s": 0.0},
                 seed=seed)
+        if args.sources:  # the same MPPI planner, its candidates' costs from its own engine or from candidate_node
+            for source in ("in_process", "candidates"):
+                report["sources"][f"MPPI {args.sources} seed {seed}, {source.replace('_', '-')}"] = one(
+                    f"mppi_{args.sources}_{seed}_{source}", mppi, seed=seed, source=source)
+    print(f"baseline p99 (pooled over {len(seeds)} flights): {baseline_p99(report):.2f} ms", flush=True)
     report["command_rates"] = {}
     for rate in [float(x) for x in args.command_rates.split(",") if x]:
         report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{args.compare}",
                                                    budget(args.compare, **fields), {"command_rate_hz": rate})
-    report["sources"], report["mppi"] = {}, args.sources
-    if args.sources:  # the same MPPI planner, its candidates' costs from its own engine or from candidate_node
-        mppi = budget(args.sources, **{**fields, "method": "mppi", **cfg_fields(args.mppi_cfg)})
-        report["mppi_cfg"] = cfg_fields(args.mppi_cfg)
-        for seed in seeds:
-            for source in ("in_process", "candidates"):
-                report["sources"][f"MPPI {args.sources} seed {seed}, {source.replace('_', '-')}"] = one(
-                    f"mppi_{args.sources}_{seed}_{source}", mppi, seed=seed, source=source)
     if args.lockstep:  # the same nodes, the plant waiting for each command: what they fly given the CPU
         r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), budget(args.compare, **fields),
                          run_dir=keep / "lockstep", sim_params={"clock": "lockstep", "wait_command_s": 5.0},
