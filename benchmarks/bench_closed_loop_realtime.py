@@ -285,7 +285,7 @@ def markdown(report: dict) -> str:
                   "engine; candidates, from candidate_node's costs answer (planner_node forecast_source candidates, "
                   "candidate_node started on its own)."]
     cfg = ", ".join(f"{k} {v}" for k, v in report.get("cfg", {}).items()) or "the planner's defaults"
-    for node in ("predictor", "planner"):
+    for node in ("predictor", "planner", "sim"):
         if report.get(f"{node}_params"):
             cfg += f"; {node}_node " + ", ".join(f"{k} {v}" for k, v in report[f"{node}_params"].items())
     lines += ["", f"{report['controller']} dynamics, reference {report['reference']}, {report['seconds']:g} s per "
@@ -360,6 +360,8 @@ def main():
                     help="a predictor_node parameter for every flight, e.g. forecast_newest_only:=true")
     ap.add_argument("--planner-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="a planner_node parameter for every planner flight, e.g. nice:=5")
+    ap.add_argument("--sim-param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="a sim_node parameter for every flight, e.g. nice:=0")
     ap.add_argument("--cpus", default="split", choices=("split", "shared"),
                     help="lhdyn fly --cpus of every flight: split (the planner on a CPU of its own) or shared")
     ap.add_argument("--json", default=None)
@@ -390,10 +392,12 @@ def main():
                      warmup=args.warmup, cpus=args.cpus)
 
     predictor, planner = node_params(args.predictor_param), node_params(args.planner_param)
-    report["predictor_params"], report["planner_params"] = predictor, planner
+    sim = node_params(args.sim_param)
+    report["predictor_params"], report["planner_params"], report["sim_params"] = predictor, planner, sim
 
     def fly_realtime(opts, cfg=None, **kw):  # every flight with the predictor's and planner's parameters
         kw["planner_params"] = {**planner, **(kw.get("planner_params") or {})} or None
+        kw["sim_params"] = {**sim, **(kw.get("sim_params") or {})} or None
         return _fly_realtime(opts, cfg, predictor_params=predictor or None, **kw)
 
     t0 = time.time()
