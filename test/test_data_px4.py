@@ -132,6 +132,58 @@ def test_thrust_curve_of_pwm_commands_is_fitted(tmp_path):
     np.testing.assert_allclose(ds.flights()[0].u, fl.u[:len(ds.flights()[0])], rtol=0.02)
 
 
+@pytest.mark.parametrize("given", [False, True])
+def test_pwm_range_comes_from_the_logs_px4_parameters(tmp_path, given, capsys):
+    """A vehicle whose motor outputs span 1100-1900 µs (PWM_MAIN_MIN1..4 / PWM_MAIN_MAX1..4 in its log):
+    without --pwm-min/--pwm-max its commands are read with that range (the rows are the motor speeds, the
+    dataset's motor record and source say the range and where it came from); the options given win. A
+    second log with another range cannot join the same dataset."""
+    fl = physical_flight("a", 12.0, 0)
+    c = (fl.u * 1e-3) ** 2  # thrust ∝ speed², so a linear curve (m = 0) in the command
+    params = {f"PWM_MAIN_{k}{i}": v for i in range(1, 5) for k, v in (("MIN", 1100), ("MAX", 1900))}
+    log = write_px4_flight(tmp_path / "cmd.ulg", fl.t, fl.p, fl.v, fl.q, fl.w, 1100 + 800 * c,
+                           motor_source="actuator_outputs", params=params)
+    extra = ("--pwm-min", "1000", "--pwm-max", "2000") if given else ()
+    ds = _convert(tmp_path, log, *extra)
+    m, src = ds.manifest["motors"], ds.manifest["sources"][0]
+    if given:
+        assert (m["pwm_min"], m["pwm_max"]) == (1000.0, 2000.0) and src["pwm_from"] == "options"
+        return
+    assert (m["pwm_min"], m["pwm_max"]) == (1100.0, 1900.0) and src["pwm_range_us"] == [1100.0, 1900.0]
+    assert src["pwm_from"] == ("log parameters PWM_MAIN_MIN<n>/PWM_MAIN_MAX<n>, n = 1,2,3,4 (no motor functions "
+                               "in the log: the main outputs)")
+    assert m["curve"] == pytest.approx(0.0, abs=0.05)
+    np.testing.assert_allclose(ds.flights()[0].u, fl.u[:len(ds.flights()[0])], rtol=0.02)
+    other = write_px4_flight(tmp_path / "other.ulg", fl.t, fl.p, fl.v, fl.q, fl.w, 1000 + 1000 * c,
+                             motor_source="actuator_outputs", params={"PWM_MAIN_MIN": 1000, "PWM_MAIN_MAX": 2000})
+    rc = cli.main(["bag2dataset", str(log), str(other), "-o", str(tmp_path / "both"), "--quiet"])
+    assert rc == 2
+    _one_line(capsys, "other.ulg", "PWM range 1000-2000", "one dataset has one command range", "--pwm-min")
+
+
+def test_log_pwm_range_reads_each_px4_layout_and_refuses_to_guess():
+    """The layouts of public PX4 logs: the channels whose functions are motors 1-4 (in any order), else
+    channels 1-4 of the main group (per channel, -1: the group's own; the oldest names PWM_MIN / PWM_MAX),
+    else of the aux group; None where the motors' four channels disagree or no limit is set."""
+    from lhdyn_ros.data.ulog import log_pwm_range
+
+    alloc = {"PWM_MAIN_FUNC1": 102, "PWM_MAIN_FUNC2": 104, "PWM_MAIN_FUNC3": 101, "PWM_MAIN_FUNC4": 103,
+             **{f"PWM_MAIN_MIN{n}": 1100 for n in range(1, 9)}, **{f"PWM_MAIN_MAX{n}": 2000 for n in range(1, 9)},
+             "PWM_AUX_MIN": 1000, "PWM_AUX_MAX": 1900}
+    lo, hi, why = log_pwm_range(alloc)
+    assert (lo, hi) == (1100.0, 2000.0) and "n = 3,1,4,2 (motor functions)" in why
+    assert log_pwm_range({**alloc, "PWM_MAIN_MIN1": 1200}) is None  # motor 2's channel differs
+    unset = {**{f"PWM_MAIN_{k}{n}": -1 for n in range(1, 9) for k in ("MIN", "MAX")},
+             "PWM_MAIN_MIN": 1230, "PWM_MAIN_MAX": 1950, "PWM_AUX_MIN": 1000, "PWM_AUX_MAX": 2000}
+    lo, hi, why = log_pwm_range(unset)
+    assert (lo, hi) == (1230.0, 1950.0) and why.startswith("PWM_MAIN_MIN/PWM_MAIN_MAX (no motor functions")
+    assert log_pwm_range({"PWM_MIN": 1075, "PWM_MAX": 1950, "PWM_AUX_MIN": 1000, "PWM_AUX_MAX": 2000})[:2] == \
+        (1075.0, 1950.0)
+    assert log_pwm_range({"PWM_AUX_MIN": 1000, "PWM_AUX_MAX": 2000})[:2] == (1000.0, 2000.0)
+    assert log_pwm_range({"PWM_AUX_MIN": 1000, "PWM_AUX_MAX": 2000, "PWM_AUX_MIN1": 1450}) is None
+    assert log_pwm_range({"PWM_MAIN_FUNC1": 101, "PWM_MAIN_FUNC2": 102, "PWM_MAIN_FUNC3": 103,
+                          "PWM_MAIN_FUNC4": 104}) is None and log_pwm_range({}) is None
+
 def test_sparse_ulog_is_refused_naming_topic_rate_and_profile(tmp_path, flight, capsys):
     log = write_px4_flight(tmp_path / "slow.ulg", flight["t"], flight["p"], flight["v"], flight["q"], flight["w"],
                            flight["u"] / 1000, state_rate_div=20, params={"SDLOG_PROFILE": 1})  # 10 Hz

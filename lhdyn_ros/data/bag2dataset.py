@@ -28,6 +28,9 @@ from .flight import SPLITS, check_output, write_dataset
 from .limits import LIMITS, Limits
 from .motors import MotorInput, fit_thrust_curve
 
+#: PWM of commands 0 and 1 (µs) where neither the options nor the log say
+DEFAULT_PWM = (MotorInput.pwm_min, MotorInput.pwm_max)
+
 
 @dataclass
 class SourceOptions:
@@ -37,8 +40,21 @@ class SourceOptions:
                                        "actuator_outputs)", choices=ulog.MOTOR_SOURCES)
     min_log_rate: float | None = option(None, "refuse a ULog topic logged slower than this, Hz",
                                         metavar="HZ", default_text="half of --rate")
-    pwm_min: float = option(1000.0, "PWM of command 0 (--motor-units pwm_us), µs", metavar="US")
-    pwm_max: float = option(2000.0, "PWM of command 1 (--motor-units pwm_us), µs", metavar="US")
+    pwm_min: float | None = option(None, "PWM of command 0 (--motor-units pwm_us), µs", metavar="US",
+                                   default_text=f"a ULog's PX4 PWM minimum of its motor outputs, else "
+                                                f"{MotorInput.pwm_min:g}")
+    pwm_max: float | None = option(None, "PWM of command 1 (--motor-units pwm_us), µs", metavar="US",
+                                   default_text=f"a ULog's PX4 PWM maximum of its motor outputs, else "
+                                                f"{MotorInput.pwm_max:g}")
+
+    def pwm_range(self) -> tuple[float, float]:
+        """(pwm_min, pwm_max) µs: the options given, the defaults for the others."""
+        return (DEFAULT_PWM[0] if self.pwm_min is None else float(self.pwm_min),
+                DEFAULT_PWM[1] if self.pwm_max is None else float(self.pwm_max))
+
+    @property
+    def pwm_given(self) -> bool:
+        return self.pwm_min is not None or self.pwm_max is not None
 
     @classmethod
     def add_arguments(cls, parser):
@@ -116,7 +132,7 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
 
     split_options = split_options or splits.SplitOptions()
     src_opts = source_options or SourceOptions()
-    requested = MotorInput(motor_units, src_opts.pwm_min, src_opts.pwm_max)  # checks units and the PWM range
+    requested = MotorInput(motor_units, *src_opts.pwm_range())  # checks units and the PWM range
     min_log_rate = src_opts.min_log_rate if src_opts.min_log_rate is not None else 0.5 * rate_hz
     if split != "auto" and (split_options.valid is not None or split_options.test is not None):
         raise UsageError(f"--split {split} puts every flight in one split; --valid/--test choose them",
@@ -135,22 +151,31 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
         bar.set_postfix(msgs=str(msgs[0]), refresh=False)
         bar.refresh()
 
-    flights, repairs_by_source, sources, fixed, units_seen = [], {}, [], set(), []
+    flights, repairs_by_source, sources, fixed, units_seen, pwm_seen = [], {}, [], set(), [], []
     try:
         for path, sim_split, entry in items:
             bar.set_description(f"bag2dataset {path.name}")
             if path.suffix.lower() == ".csv":
                 streams = importers.read_csv(path, csv_format, motor_units=motor_units)  # CSV velocities: world
             elif path.suffix.lower() == ".ulg":
-                streams = ulog.read_ulog(path, src_opts.motor_source, requested, min_log_rate)
+                streams = ulog.read_ulog(path, src_opts.motor_source, requested, min_log_rate,
+                                         pwm_from_log=not src_opts.pwm_given)
             else:
                 streams = bagio.read_streams(path, odom_topic, motor_topic, twist_frame, motor_units, progress=tick,
-                                             pwm_range=(src_opts.pwm_min, src_opts.pwm_max))
+                                             pwm_range=src_opts.pwm_range())
             if units_seen and streams.motor_units != units_seen[0][1]:
                 raise DataError(f"motors in {streams.motor_units}, but {units_seen[0][0]} holds "
                                 f"{units_seen[0][1]}: one dataset has one kind of motor input", path,
                                 streams.motor_topic, hint="convert them into separate datasets")
             units_seen.append((path, streams.motor_units))
+            if streams.pwm_range is not None:
+                if pwm_seen and tuple(streams.pwm_range) != pwm_seen[0][1]:
+                    raise DataError(f"PWM range {streams.pwm_range[0]:g}-{streams.pwm_range[1]:g} µs "
+                                    f"({streams.pwm_from}), but {pwm_seen[0][0]} has {pwm_seen[0][1][0]:g}-"
+                                    f"{pwm_seen[0][1][1]:g} µs: one dataset has one command range", path,
+                                    streams.motor_topic, hint="convert them into separate datasets, or give "
+                                    "--pwm-min/--pwm-max")
+                pwm_seen.append((path, tuple(streams.pwm_range)))
             this_split = split if split != "auto" else (sim_split or "train")
             name = path.name[:-len(path.suffix)] if path.suffix else path.name
             meta = {"storage": streams.storage, "odom_type": streams.odom_type, "motor_type": streams.motor_type,
@@ -167,7 +192,9 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
             repairs_by_source[str(path)] = dict(rep)
             sources.append({"path": str(path), "storage": streams.storage, "odom_topic": streams.odom_topic,
                             "motor_topic": streams.motor_topic, "frame_id": streams.frame_id,
-                            "child_frame_id": streams.child_frame_id, "split": this_split, "flights": len(fl)})
+                            "child_frame_id": streams.child_frame_id, "split": this_split, "flights": len(fl),
+                            **({"pwm_range_us": list(streams.pwm_range), "pwm_from": streams.pwm_from}
+                               if streams.pwm_range is not None else {})})
             bar.update(1)
     except BaseException:
         bar.leave = False  # clear the bar so the error stands alone on its line
@@ -175,7 +202,7 @@ def convert(inputs, out, odom_topic=None, motor_topic=None, twist_frame=TWIST_FR
         raise
     bar.close()
     units = units_seen[0][1] if units_seen else motor_units
-    motor_input = MotorInput(units, src_opts.pwm_min, src_opts.pwm_max)
+    motor_input = MotorInput(units, *(pwm_seen[0][1] if pwm_seen else src_opts.pwm_range()))
     if motor_input.is_command:  # commands: the thrust curve fitted on these flights, applied to every row
         curve, r2 = fit_thrust_curve(flights, 1.0 / rate_hz)
         motor_input = dataclasses.replace(motor_input, curve=curve)

@@ -122,6 +122,8 @@ class Streams:
     storage: str = ""
     repairs: Counter = field(default_factory=Counter)
     t0_ns: int = 0  #: absolute time (ns, the odometry's clock) of t = 0: the first odometry stamp
+    pwm_range: tuple | None = None  #: (pwm_min, pwm_max) µs the PWM commands were read with (pwm_us only)
+    pwm_from: str = ""  #: where that range came from
 
 
 def bag_kind(path) -> str:

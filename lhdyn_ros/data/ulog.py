@@ -14,7 +14,8 @@ Motors (``--motor-source``; ``auto`` takes the first one logged, in this order):
 - ``esc_status``: ``esc[i].esc_rpm`` (ESC telemetry, rpm -> rad/s), ordered by ``actuator_function``;
 - ``actuator_motors``: ``control[0..3]``, normalised thrust commands 0…1 (``normalized``); NaN is "disarmed";
 - ``actuator_outputs``: ``output[0..3]``, PWM µs (``pwm_us``) of the instance whose first four outputs vary
-  most; values below ``pwm_min`` − 50 µs are the disarmed value.
+  most, between the motors' PWM limits (the options', or the log's own PX4 parameters:
+  :func:`log_pwm_range`); values below the minimum − 50 µs are the disarmed value.
 
 Disarmed samples are dropped and counted (the recording is split there), and so are state samples while
 ``vehicle_land_detected`` says ``landed`` (armed on the ground before take-off and after landing: contact, not
@@ -37,6 +38,7 @@ not clipped. A Git LFS pointer file in place of the log is named as such.
 """
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from pathlib import Path
 
@@ -250,6 +252,60 @@ def _check_pwm(r: _Reader, d, armed: np.ndarray, mi: MotorInput):
                                      f"as --pwm-min/--pwm-max")
 
 
+#: PX4 parameter groups of PWM outputs, in the order a multicopter's motors are looked for, and the names
+#: of each group's own minimum / maximum (the oldest layout named the main group's PWM_MIN / PWM_MAX)
+PWM_GROUPS = {"PWM_MAIN": (("PWM_MAIN_MIN", "PWM_MIN"), ("PWM_MAIN_MAX", "PWM_MAX")),
+              "PWM_AUX": (("PWM_AUX_MIN",), ("PWM_AUX_MAX",))}
+#: a PWM limit outside this range (µs) is not one a motor output uses (-1: unset, the group's own applies)
+PWM_PLAUSIBLE = (500.0, 2500.0)
+#: PX4 actuator functions of motors 1..4 (``<group>_FUNC<n>``, control allocation)
+MOTOR_FUNCTIONS = tuple(101 + i for i in range(N_MOTORS))
+
+
+def log_pwm_range(params: dict) -> tuple[float, float, str] | None:
+    """``(pwm_min, pwm_max, which parameters)`` µs of the motors' outputs from a log's PX4 parameters, or None
+    when the log does not say it unambiguously. The motors' group and channels: those whose ``<group>_FUNC<n>``
+    are motors 1-4 (control allocation), else channels 1-4 of the main group, else of the aux group (older
+    layouts: a multicopter's mixer drives the main outputs). A channel's limit is its ``<group>_MIN<n>`` /
+    ``<group>_MAX<n>``, else (unset: -1) the group's own; the four must agree."""
+    lo_ok, hi_ok = PWM_PLAUSIBLE
+
+    def value(*keys):
+        for k in keys:
+            v = params.get(k)
+            if v is not None and lo_ok <= float(v) <= hi_ok:
+                return float(v), k
+        return None
+
+    def group_range(g, channels, why):
+        (mins, maxs), used = PWM_GROUPS[g], []
+        found = []
+        for n in channels:
+            lo, hi = value(f"{g}_MIN{n}", *mins), value(f"{g}_MAX{n}", *maxs)
+            if lo is None or hi is None or not lo[0] < hi[0]:
+                return None
+            found.append((lo[0], hi[0]))
+            used += [lo[1], hi[1]]
+        if len(set(found)) != 1:
+            return None
+        own = list(dict.fromkeys(k for k in used if not k[-1].isdigit()))
+        per = any(k[-1].isdigit() for k in used)
+        named = [f"{g}_MIN<n>/{g}_MAX<n>, n = {','.join(map(str, channels))}"] if per else []
+        return (*found[0], "; ".join(named + (["/".join(own)] if own else [])) + f" ({why})")
+
+    for g in PWM_GROUPS:  # control allocation: the channels whose function is a motor
+        funcs = {int(v): int(k[len(g) + 5:]) for k, v in params.items()
+                 if k.startswith(f"{g}_FUNC") and k[len(g) + 5:].isdigit() and v is not None}
+        if all(f in funcs for f in MOTOR_FUNCTIONS):
+            return group_range(g, [funcs[f] for f in MOTOR_FUNCTIONS], "motor functions")
+    for g in PWM_GROUPS:
+        r = group_range(g, list(range(1, N_MOTORS + 1)), f"no motor functions in the log: the "
+                        f"{g.split('_')[1].lower()} outputs")
+        if r is not None:
+            return r
+    return None
+
+
 def _motors(r: _Reader, source: str, mi: MotorInput):
     """``(t_us, u as recorded, topic, units)``."""
     order = [s for s in MOTOR_SOURCES[1:] if s in r.logged] if source == "auto" else [source]
@@ -291,12 +347,14 @@ def _motors(r: _Reader, source: str, mi: MotorInput):
 
 
 def read_ulog(path, motor_source: str = "auto", motor_input: MotorInput | None = None,
-              min_rate: float = 50.0) -> Streams:
+              min_rate: float = 50.0, pwm_from_log: bool = False) -> Streams:
     """Read one ULog into raw streams in the project's frames (see the module doc).
 
-    ``motor_input`` gives ``pwm_min`` / ``pwm_max``; its ``units`` must be the source's (or ``rad_s``, the
-    default, which means "the source's"). Motors come back linear (:meth:`MotorInput.linear`: rad/s, or
-    ``COMMAND_SCALE`` × the command in 0…1) with ``motor_units`` set to the source's units.
+    ``motor_input`` gives ``pwm_min`` / ``pwm_max``; with ``pwm_from_log`` the log's own PX4 PWM limits
+    (:func:`log_pwm_range`) replace them where the log has them (``Streams.pwm_range`` and ``pwm_from`` say
+    what was used). Its ``units`` must be the source's (or ``rad_s``, the default, which means "the
+    source's"). Motors come back linear (:meth:`MotorInput.linear`: rad/s, or ``COMMAND_SCALE`` × the command
+    in 0…1) with ``motor_units`` set to the source's units.
     """
     if motor_source not in MOTOR_SOURCES:
         raise UsageError(f"unknown motor source {motor_source!r}", "--motor-source",
@@ -305,6 +363,14 @@ def read_ulog(path, motor_source: str = "auto", motor_input: MotorInput | None =
     repairs = Counter()
     r = _Reader(path, float(min_rate), repairs)
     mi = motor_input or MotorInput()
+    pwm_from = "options"
+    if pwm_from_log:
+        logged = log_pwm_range(r.ulog.initial_parameters)
+        if logged is not None:
+            mi = dataclasses.replace(mi, pwm_min=logged[0], pwm_max=logged[1])
+            pwm_from = f"log parameters {logged[2]}"
+        else:
+            pwm_from = "default (no PX4 PWM limits in the log, or groups that disagree)"
     odo = _odometry(r) or _separate(r)
     t_us, p, q, v, w, otopic = odo
     landed = _landed(r, t_us)
@@ -328,4 +394,6 @@ def read_ulog(path, motor_source: str = "auto", motor_input: MotorInput | None =
                                    w_body=frames.frd_to_flu(w)),
                    motors=MotorStream(t=(mt_us - t0_us) * 1e-6, u=u), frame_id="px4 NED -> ENU",
                    child_frame_id="px4 FRD -> FLU", twist_frame="world", motor_units=units, storage="ulog",
-                   repairs=repairs, t0_ns=t0_us * 1000)
+                   repairs=repairs, t0_ns=t0_us * 1000,
+                   pwm_range=(mi.pwm_min, mi.pwm_max) if units == "pwm_us" else None,
+                   pwm_from=pwm_from if units == "pwm_us" else "")
