@@ -42,6 +42,18 @@ class Param:
 MOTOR_TYPES = ("std_msgs/msg/Float32MultiArray", "sensor_msgs/msg/JointState")
 SCHED_POLICIES = ("other", "batch", "idle")
 
+
+def priority_params(node: str, at_zero: str, higher: str, prefix: str = "", **kw) -> tuple:
+    """A node's ``<prefix>nice`` and ``<prefix>sched_policy`` (:func:`lhdyn_ros.node.priority.set_priority`):
+    ``at_zero`` says whose priority 0 keeps, ``higher`` what a higher nice value does; ``kw``: more
+    :class:`Param` fields (``nodes``)."""
+    return (Param(f"{prefix}nice", 0, f"{node}'s nice value, all its threads, relative to the process that started "
+                  f"it (0: {at_zero}; higher: {higher}; lower needs CAP_SYS_NICE)", range=(-20, 19), **kw),
+            Param(f"{prefix}sched_policy", "other", f"{node}'s Linux scheduling policy, all its threads: other "
+                  "(normal), batch (CPU-bound, fewer preemptions) or idle (runs only on a core nothing else wants)",
+                  SCHED_POLICIES, **kw))
+
+
 PARAMETERS = (
     Param("model_path", "", "checkpoint file (.pt from `lhdyn train`); empty: the bundled model "
           "lhdyn_ros/pretrained/compact_tcn.pt"),
@@ -109,12 +121,8 @@ PARAMETERS = (
           "passes its own ~/candidate_reference)", nodes=(CANDIDATE,)),
     Param("candidate_torch_threads", 2, "candidate_node's threads for a batch (torch intra-op, and the native "
           "engine's: 2 splits its tiles over two)", range=(1, 64)),
-    Param("candidate_nice", 0, "candidate_node's nice value, all its threads, relative to the process that started "
-          "it (0: the priority of predictor_node, or of your shell; higher: its batches yield the CPU to "
-          "everything else; lower needs CAP_SYS_NICE)", range=(-20, 19)),
-    Param("candidate_sched_policy", "other", "candidate_node's Linux scheduling policy, all its threads: other "
-          "(normal), batch (CPU-bound, fewer preemptions) or idle (runs only on a core nothing else wants)",
-          SCHED_POLICIES),
+    *priority_params("candidate_node", "the priority of predictor_node, or of your shell",
+                     "its batches yield the CPU to everything else", prefix="candidate_"),
     Param("candidate_pending", True, "candidate_node: a request arriving while a batch computes "
           "waits (one at most; a newer one replaces it, counted candidates_superseded) instead of being refused "
           "at once (candidates_busy)"),

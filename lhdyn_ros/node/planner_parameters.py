@@ -71,12 +71,8 @@ OWN = (
     Param("plan_hold_s", 0.1, "the last good plan's controls are sent until it is this old (from its "
           "odometry stamp); after that, with no newer good plan, the hover motor speeds of the controller's "
           "vehicle", range=(0.0, 10.0)),
-    Param("nice", 0, "planner_node's nice value, all its threads, relative to the process that started it (0: "
-          "the same priority; higher: the nodes it shares the cores with, predictor_node's forecasts among them, "
-          "run first when both are ready; lower needs CAP_SYS_NICE)", range=(-20, 19)),
-    Param("sched_policy", "other", "planner_node's Linux scheduling policy, all its threads: other (normal), "
-          "batch (CPU-bound, fewer preemptions) or idle (runs only on a core nothing else wants)",
-          parameters.SCHED_POLICIES),
+    *parameters.priority_params("planner_node", "the same priority", "the nodes it shares the cores with, "
+                                "predictor_node's forecasts among them, run first when both are ready"),
     Param("result_path", "", "benchmarks: at shutdown, write the plan times, command counts and fallbacks to "
           "this JSON file (atomically); empty: off"),
 )
@@ -159,9 +155,8 @@ SIM_PARAMETERS = (
     Param("result_path", "", "JSON file of the flight (true path, errors, commands, odometry send times), "
           "written atomically at the end; empty: none"),
     Param("qos_depth", 10, "queue depth of the publishers and of the command subscription", range=(1, 10000)),
-    Param("nice", 0, "sim_node's nice value, all its threads, relative to the process that started it (0: the "
-          "same priority; higher: the nodes under test that share its core run first when both are ready, as "
-          "if the world were not on the computer; lower needs CAP_SYS_NICE)", range=(-20, 19)),
+    *parameters.priority_params("sim_node", "the same priority", "the nodes under test that share its core run "
+                                "first when both are ready, as if the world were not on the computer"),
 )
 
 

@@ -127,7 +127,7 @@ class SimNode(Node):
                                                  convert.qos(p["qos_depth"]))
         self._wait_start = time.monotonic()
         self.timer = self.create_timer(1.0 / p["odom_rate_hz"], self.on_tick)
-        self.priority = set_priority(p["nice"], "other")
+        self.priority = set_priority(p["nice"], p["sched_policy"])
         self.get_logger().info(f"plant {p['vehicle']} wind {p['wind']} noise x{p['noise_scale']}, reference "
                                f"{p['reference'] or 'hover'}, "
                                f"{p['seconds']} s; odometry {p['odom_rate_hz']:g} Hz on {p['odom_topic']}, "
