@@ -279,12 +279,10 @@ def main(argv=None) -> int:
     res["iterations"] = a.iterations
     res["train_seconds"] = {n: h.get("seconds") for n, h in histories.items()}
     from lhdyn_ros import files
+    from lhdyn_ros.tools import results
 
     files.write_json(a.work / "rates.json", res)
-    text = markdown(res, histories, a.iterations)
-    print(text)
-    if a.markdown:
-        files.write_text(a.markdown, text)
+    results.publish(markdown(res, histories, a.iterations), a.markdown)
     return 0
 
 

@@ -214,10 +214,8 @@ def main(argv=None) -> int:
     files.write_json(work / "recipes.json", {"results": results, "iterations": a.iterations, "batch": a.batch,
                                               "stride": a.stride,
                                               "training_s": {n: h["seconds"] for n, h in histories.items()}})
-    text = markdown({**results, "_work": str(work)}, histories, a.iterations, a.batch, a.stride, log.header())
-    print(text)
-    if a.markdown:
-        files.write_text(a.markdown, text)
+    log.publish(markdown({**results, "_work": str(work)}, histories, a.iterations, a.batch, a.stride, log.header()),
+                a.markdown)
     return 0
 
 

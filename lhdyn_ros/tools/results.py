@@ -45,3 +45,10 @@ def append(path, lines: list) -> Path:
     if old and not old.endswith("\n"):
         old += "\n"
     return files.write_text(path, old + ("\n" if old else "") + "\n".join(lines) + "\n")
+
+
+def publish(text: str, markdown=None) -> None:
+    """A benchmark's report: printed, and written (atomically) to ``markdown`` if given."""
+    print(text)
+    if markdown:
+        files.write_text(markdown, text)
