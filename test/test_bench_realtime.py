@@ -1,0 +1,40 @@
+"""benchmarks/bench_closed_loop_realtime.py's comparison of the predictor's latency with and without the
+planner: every sample of a configuration's flights pooled, against the baseline flights pooled the same way."""
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def _bench():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_closed_loop_realtime.py"
+    spec = importlib.util.spec_from_file_location("bench_realtime", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _flight(samples, **extra):
+    a = np.asarray(samples, dtype=float)
+    lat = {"n": len(a), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+           "samples_ms": a.tolist()}
+    return {"predictor_latency_ms": lat, "rmse_m": 0.01, "crashed": False, "plan_ms_p50": 3.0, "plan_ms_p99": 4.0,
+            "plan_p99_within_period": True, "nonfinite_commands": 0, "fallback_commands": 0, "sim_paused_s": 0.0,
+            **extra}
+
+
+def test_a_burst_in_one_flight_moves_the_pooled_p99_less_than_that_flights_own():
+    bench = _bench()
+    rng = np.random.default_rng(0)
+    quiet = [rng.uniform(2.0, 4.0, 500) for _ in range(3)]
+    burst = np.concatenate([rng.uniform(2.0, 4.0, 490), np.full(10, 30.0)])  # 2 % of one flight at 30 ms
+    report = {"baselines": {f"seed {i}": _flight(q) for i, q in enumerate(quiet)},
+              "budgets": {"30x2x1s seed 0": _flight(quiet[0]), "30x2x1s seed 1": _flight(burst)}}
+    assert bench.baseline_p99(report) == pytest.approx(np.percentile(np.concatenate(quiet), 99))
+    groups = bench.groups(report)
+    assert list(groups) == ["30x2x1s compensated"] and len(groups["30x2x1s compensated"]) == 2
+    pooled = bench.pooled_p99(groups["30x2x1s compensated"])
+    assert pooled == pytest.approx(np.percentile(np.concatenate([quiet[0], burst]), 99))
+    assert pooled < 0.5 * report["budgets"]["30x2x1s seed 1"]["predictor_latency_ms"]["p99"]
+    assert bench.pooled_p99([_flight([1.0])] * 0) is None
