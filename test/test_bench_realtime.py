@@ -1,18 +1,8 @@
 """benchmarks/bench_closed_loop_realtime.py's comparison of the predictor's latency with and without the
 planner: every sample of a configuration's flights pooled, against the baseline flights pooled the same way."""
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-
-def _bench():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_closed_loop_realtime.py"
-    spec = importlib.util.spec_from_file_location("bench_realtime", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from bench_scripts import load
 
 
 def _flight(samples, **extra):
@@ -25,7 +15,7 @@ def _flight(samples, **extra):
 
 
 def test_a_burst_in_one_flight_moves_the_pooled_p99_less_than_that_flights_own():
-    bench = _bench()
+    bench = load("bench_closed_loop_realtime")
     rng = np.random.default_rng(0)
     quiet = [rng.uniform(2.0, 4.0, 500) for _ in range(3)]
     burst = np.concatenate([rng.uniform(2.0, 4.0, 490), np.full(10, 30.0)])  # 2 % of one flight at 30 ms

@@ -231,13 +231,9 @@ def test_observer_start_is_unbiased_under_a_disturbance_it_shrinks_away():
 def test_regime_table_counts_each_baseline_set_and_pools_windows():
     """benchmarks/regimes.py: a flight is 'worse' when any verdict metric loses to the best baseline of the
     set; the 'all regimes' row weights each regime by its windows."""
-    import importlib.util
-    from pathlib import Path
+    from bench_scripts import load
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "regimes.py"
-    spec = importlib.util.spec_from_file_location("regimes_bench", path)
-    regimes = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(regimes)
+    regimes = load("regimes")
 
     def m(dv, n=10):
         return {"dv": dv, "dw": 1.0, "dq": 0.1, "dp_final": 0.1, "windows": n}

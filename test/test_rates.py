@@ -3,12 +3,10 @@
 aligned windows pair the same instants, and the bundled recipe trains at 50 Hz (model dt 0.02 s)."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
+from bench_scripts import load
 from data_bags import make_flight, write_bag
 
 from lhdyn_ros import cli
@@ -17,11 +15,7 @@ from lhdyn_ros.data.flight import Dataset
 
 
 def _rates():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "rates.py"
-    spec = importlib.util.spec_from_file_location("rates_bench", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("rates")
 
 
 @pytest.fixture(scope="module")
