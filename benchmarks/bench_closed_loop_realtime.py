@@ -371,11 +371,9 @@ def main():
     args = ap.parse_args()
     if args.from_json:
         import json
-        text = markdown(json.loads(Path(args.from_json).read_text()))
-        if args.markdown:
-            from lhdyn_ros import files
-            files.write_text(args.markdown, text)
-        print(text)
+
+        from lhdyn_ros.tools import results
+        results.publish(markdown(json.loads(Path(args.from_json).read_text())), args.markdown)
         return 0
     from lhdyn_ros import resources
     os.environ.update(resources.loopback_env())
@@ -464,11 +462,10 @@ def main():
     report["wall_s"] = time.time() - t0
     report["load_at_end"] = os.getloadavg()[0]
     from lhdyn_ros import files
+    from lhdyn_ros.tools import results
     if args.json:
         files.write_json(args.json, report, indent=1)
-    if args.markdown:
-        files.write_text(args.markdown, markdown(report))
-    print(markdown(report))
+    results.publish(markdown(report), args.markdown)
     return 0
 
 

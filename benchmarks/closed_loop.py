@@ -357,8 +357,6 @@ def main(argv=None) -> int:
                          "every controller takes over on the reference)")
     args = ap.parse_args(argv)
 
-    from lhdyn_ros import files
-
     overrides = planner_overrides(ap, args.planner)
     if args.reference:
         cases = tuple(Case(Path(r).stem.replace(":", "-") if r.endswith(".csv") else r.replace(":", "-"), r,
@@ -398,10 +396,9 @@ def main(argv=None) -> int:
     which = "given" if args.reference else ("held-out" if args.set == "heldout" else args.set)
     title = (f"Closed loop in RotorPy, lockstep, {which} references. Each cell: position RMSE / max error, m "
              f"(after the 0.2 s warm-up, flown by {args.warmup_by}).")
-    text = markdown(cases, table, controllers, title)
-    print(text)
-    if args.markdown:
-        files.write_text(args.markdown, text)
+    from lhdyn_ros.tools import results as report
+
+    report.publish(markdown(cases, table, controllers, title), args.markdown)
     if args.plots:
         for p in plots(cases, table, controllers, args.plots):
             print("wrote", p)

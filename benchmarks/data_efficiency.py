@@ -117,10 +117,9 @@ def main(argv=None) -> int:
             files.write_json(res_path, row, indent=None)
             rows.append(row)
             print(f"{minutes:g} min {kind}: " + ", ".join(f"{k} {row[k]:.4f}" for k in METRICS), flush=True)
-    text = table(rows, a)
-    print(text)
-    if a.markdown:
-        files.write_text(a.markdown, text)
+    from lhdyn_ros.tools import results
+
+    results.publish(table(rows, a), a.markdown)
     if a.plot:
         plot(rows, a.plot)
     return 0

@@ -190,12 +190,10 @@ def main(argv=None) -> int:
         results = json.loads(Path(a.json_in).read_text())
     else:
         results = run(Path(a.out), a.model, a.label, a.fit, a.stride, a.threads)
-    text = markdown(results, a.fit)
-    print(text)
     from lhdyn_ros import files
+    from lhdyn_ros.tools import results as report
 
-    if a.markdown:
-        files.write_text(a.markdown, text)
+    report.publish(markdown(results, a.fit), a.markdown)
     if a.summary:
         files.write_text(a.summary, markdown(results, a.fit, summary_only=True))
     if a.json:

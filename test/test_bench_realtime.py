@@ -27,4 +27,4 @@ def test_a_burst_in_one_flight_moves_the_pooled_p99_less_than_that_flights_own()
     pooled = bench.pooled_p99(groups["30x2x1s compensated"])
     assert pooled == pytest.approx(np.percentile(np.concatenate([quiet[0], burst]), 99))
     assert pooled < 0.5 * report["budgets"]["30x2x1s seed 1"]["predictor_latency_ms"]["p99"]
-    assert bench.pooled_p99([_flight([1.0])] * 0) is None
+    assert bench.pooled_p99([]) is None

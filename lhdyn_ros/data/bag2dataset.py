@@ -28,9 +28,6 @@ from .flight import SPLITS, check_output, write_dataset
 from .limits import LIMITS, Limits
 from .motors import MotorInput, fit_thrust_curve
 
-#: PWM of commands 0 and 1 (µs) where neither the options nor the log say
-DEFAULT_PWM = (MotorInput.pwm_min, MotorInput.pwm_max)
-
 
 @dataclass
 class SourceOptions:
@@ -48,9 +45,9 @@ class SourceOptions:
                                                 f"{MotorInput.pwm_max:g}")
 
     def pwm_range(self) -> tuple[float, float]:
-        """(pwm_min, pwm_max) µs: the options given, the defaults for the others."""
-        return (DEFAULT_PWM[0] if self.pwm_min is None else float(self.pwm_min),
-                DEFAULT_PWM[1] if self.pwm_max is None else float(self.pwm_max))
+        """(pwm_min, pwm_max) µs: the options given, :class:`MotorInput`'s defaults for the others."""
+        return (MotorInput.pwm_min if self.pwm_min is None else float(self.pwm_min),
+                MotorInput.pwm_max if self.pwm_max is None else float(self.pwm_max))
 
     @property
     def pwm_given(self) -> bool:
