@@ -211,12 +211,14 @@ def baseline_p99(report: dict) -> float:
 
 
 def groups(report: dict) -> dict:
-    """``{configuration: [flight summaries]}``: each planner configuration's flights over the seeds."""
+    """``{configuration: [flight summaries]}``: each planner configuration's flights over the seeds, by each
+    flight's ``configuration`` (a run's JSON without it: its name less " seed N")."""
     out = {}
     for part in ("budgets", "uncompensated", "command_rates", "sources"):
         for name, s in report.get(part, {}).items():
             label = {"budgets": "{} compensated", "uncompensated": "{} uncompensated"}.get(part, "{}")
-            out.setdefault(label.format(re.sub(r" seed \d+", "", name)), []).append(s)
+            key = s.get("configuration") or label.format(re.sub(r" seed \d+", "", name))
+            out.setdefault(key, []).append(s)
     return out
 
 
@@ -402,11 +404,12 @@ def main():
     seeds = [int(x) for x in args.seeds.split(",") if x]
     budgets = [b for b in args.budgets.split(",") if b]
 
-    def one(name, cfg, params=None, seed=0, source="in_process"):
+    def one(name, configuration, cfg, params=None, seed=0, source="in_process"):
         r = fly_realtime(FlyOptions(controller=args.controller, seed=seed, forecast_source=source, **base_opts), cfg,
                          run_dir=keep / name, planner_params=params)
         r["delay"] = _planner_delay(keep / name)
         s = summary(r)
+        s["configuration"] = configuration  # what groups() pools this flight's latencies under
         lat = r["predictor_latency_ms"]
         s["plan_p99_within_period"] = bool(r["plans"] and r["plan_ms_p99"] <= period_ms)
         print(f"{name}: plan p50 {r['plan_ms_p50']:.1f} p99 {r['plan_ms_p99']:.1f} ms (period {period_ms:.0f} ms), "
@@ -427,20 +430,23 @@ def main():
         print(f"baseline (SE(3), no planner) seed {seed}: predictor odometry->Path p50 {lat.get('p50', 0):.1f} p99 "
               f"{lat.get('p99', 0):.1f} ms, RMSE {base['rmse_m']:.3f} m", flush=True)
         for spec in budgets:
-            report["budgets"][f"{spec} seed {seed}"] = one(f"budget_{spec}_{seed}", budget(spec, **fields),
-                                                           seed=seed)
+            report["budgets"][f"{spec} seed {seed}"] = one(f"budget_{spec}_{seed}", f"{spec} compensated",
+                                                           budget(spec, **fields), seed=seed)
         if args.uncompensated:
             report["uncompensated"][f"{args.compare} seed {seed}"] = one(
-                f"uncompensated_{args.compare}_{seed}", budget(args.compare, **fields), {"plan_delay_s": 0.0},
-                seed=seed)
+                f"uncompensated_{args.compare}_{seed}", f"{args.compare} uncompensated", budget(args.compare, **fields),
+                {"plan_delay_s": 0.0}, seed=seed)
         if args.sources:  # the same MPPI planner, its candidates' costs from its own engine or from candidate_node
             for source in ("in_process", "candidates"):
-                report["sources"][f"MPPI {args.sources} seed {seed}, {source.replace('_', '-')}"] = one(
-                    f"mppi_{args.sources}_{seed}_{source}", mppi, seed=seed, source=source)
+                shown = source.replace("_", "-")
+                report["sources"][f"MPPI {args.sources} seed {seed}, {shown}"] = one(
+                    f"mppi_{args.sources}_{seed}_{source}", f"MPPI {args.sources}, {shown}", mppi, seed=seed,
+                    source=source)
     print(f"baseline p99 (pooled over {len(seeds)} flights): {baseline_p99(report):.2f} ms", flush=True)
     report["command_rates"] = {}
     for rate in [float(x) for x in args.command_rates.split(",") if x]:
         report["command_rates"][f"{rate:g}"] = one(f"commands_{rate:g}hz_{args.compare}",
+                                                   f"{args.compare}, commands {rate:g} Hz",
                                                    budget(args.compare, **fields), {"command_rate_hz": rate})
     if args.lockstep:  # the same nodes, the plant waiting for each command: what they fly given the CPU
         r = fly_realtime(FlyOptions(controller=args.controller, **base_opts), budget(args.compare, **fields),

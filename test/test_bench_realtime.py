@@ -28,3 +28,17 @@ def test_a_burst_in_one_flight_moves_the_pooled_p99_less_than_that_flights_own()
     assert pooled == pytest.approx(np.percentile(np.concatenate([quiet[0], burst]), 99))
     assert pooled < 0.5 * report["budgets"]["30x2x1s seed 1"]["predictor_latency_ms"]["p99"]
     assert bench.pooled_p99([]) is None
+
+
+def test_flights_pool_under_their_configuration_and_old_runs_under_their_names():
+    """A flight's ``configuration`` decides its group, whatever its name says; a run's JSON from before the
+    field groups by the name less " seed N"."""
+    bench = load("bench_closed_loop_realtime")
+    report = {"budgets": {"30x2x1s seed 0": _flight([3.0], configuration="30x2x1s compensated"),
+                          "30x2x1s seed 12": _flight([3.0], configuration="30x2x1s compensated"),
+                          "oddly named": _flight([3.0], configuration="30x2x1s compensated")},
+              "sources": {"MPPI 30x3x2 seed 0, candidates": _flight([5.0], configuration="MPPI 30x3x2, candidates"),
+                          "MPPI 30x3x2 seed 0, in-process": _flight([4.0])}}
+    groups = bench.groups(report)
+    assert {k: len(v) for k, v in groups.items()} == {"30x2x1s compensated": 3, "MPPI 30x3x2, candidates": 1,
+                                                      "MPPI 30x3x2, in-process": 1}
