@@ -338,7 +338,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=None, help="flight length (default: each case's; a CSV's own)")
     ap.add_argument("--seed", type=int, default=0, help="seed of --reference flights (default 0)")
     ap.add_argument("--model", default=None,
-                    help="checkpoint for physics and learned (default: the bundled one; not on the --finetuned case)")
+                    help="checkpoint for physics and learned, or planner: the bundled planner model (default: "
+                         "the bundled one; not on the --finetuned case)")
     ap.add_argument("--finetuned", default=None, metavar="MODEL.pt",
                     help="the model fine-tuned on the unseen 'large' vehicle (its held-out case is left out without)")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list (default all)")

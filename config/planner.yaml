@@ -65,7 +65,8 @@
     # mpc_method mppi only; no answer within plan_timeout_s: plan_timeout)
     forecast_source: "in_process"
     # checkpoint of the learned and physics controllers; empty: the bundled model
-    # lhdyn_ros/pretrained/compact_tcn.pt
+    # lhdyn_ros/pretrained/compact_tcn.pt; planner: the bundled planner model (compact_tcn_planner.pt,
+    # the bundled one fine-tuned on the planner's own flights)
     model_path: ""
     # simulator vehicle whose parameters the nominal controller uses
     vehicle: "hummingbird"

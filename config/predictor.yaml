@@ -4,7 +4,7 @@
 /**:
   ros__parameters:
     # checkpoint file (.pt from `lhdyn train`); empty: the bundled model
-    # lhdyn_ros/pretrained/compact_tcn.pt
+    # lhdyn_ros/pretrained/compact_tcn.pt; planner: the bundled planner model compact_tcn_planner.pt
     model_path: ""
     # fast (the model's streamed step compiled natively; exact until it is built) or exact (the
     # reference computation)

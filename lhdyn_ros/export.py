@@ -143,7 +143,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    s = export_onnx(resources.bundled_model() if args.model == "bundled" else args.model, args.onnx)
+    s = export_onnx(resources.model_file(args.model), args.onnx)
     check = "not checked (no onnxruntime)" if s["max_abs_diff"] is None else \
         f"onnxruntime matches the model to {s['max_abs_diff']:.1e}"
     inputs = ", ".join(f"{n} (B, {s['history']}, {state.ROW_DIM})" for n in s["inputs"])

@@ -56,11 +56,31 @@ def pretrained_dir() -> Path:
 
 #: file name of the bundled model inside :func:`pretrained_dir`
 BUNDLED_MODEL = "compact_tcn.pt"
+#: file name of the bundled planner model: the bundled model fine-tuned on the planner's own flights
+BUNDLED_PLANNER_MODEL = "compact_tcn_planner.pt"
+#: the names a model option takes besides a file: name -> file inside :func:`pretrained_dir`
+MODEL_NAMES = {"bundled": BUNDLED_MODEL, "planner": BUNDLED_PLANNER_MODEL}
 
 
 def bundled_model() -> Path:
     """The bundled checkpoint: what predictor_node, the demo and the benchmarks use by default."""
     return pretrained_dir() / BUNDLED_MODEL
+
+
+def bundled_planner_model() -> Path:
+    """The bundled planner checkpoint: the bundled model's network fine-tuned on flights of the planner flown
+    on it (four rounds of ``benchmarks/dagger.py``, hummingbird; docs/planning.md), its physics prior and
+    observer the bundled model's own. Named ``planner`` wherever a model is given."""
+    return pretrained_dir() / BUNDLED_PLANNER_MODEL
+
+
+def model_file(spec) -> Path:
+    """The checkpoint a model option names: a file, or ``bundled`` / ``planner`` (:data:`MODEL_NAMES`);
+    None or empty: the bundled model."""
+    if spec is None or str(spec) == "":
+        return bundled_model()
+    name = MODEL_NAMES.get(str(spec))
+    return pretrained_dir() / name if name else Path(spec)
 
 
 def bundled_eval() -> Path:

@@ -77,8 +77,9 @@ class TrainConfig:
     unroll: int = option(10, "multi-step loss horizon U, steps", minimum=1, metavar="U")
     detach_attitude: bool = option(False, "velocity errors do not train the attitude network (q detached where "
                                    "the velocity network reads it)")
-    init: str | None = option(None, "fine-tune from this checkpoint ('bundled': the bundled model); its model "
-                              "options win", metavar="MODEL.pt", default_text="none")
+    init: str | None = option(None, "fine-tune from this checkpoint ('bundled': the bundled model, 'planner': "
+                              "the bundled planner model); its model options win", metavar="MODEL.pt",
+                              default_text="none")
     refit_prior: bool = option(True, "with --init: refit the physics prior on the training flights; "
                                "--no-refit-prior keeps the checkpoint's (when the new flights are few or "
                                "narrower than those it was fitted on)")
@@ -121,7 +122,7 @@ def _init_from(cfg: TrainConfig, dt: float):
     different step ``dt``, are refused."""
     from . import resources
 
-    path = resources.bundled_model() if cfg.init == "bundled" else Path(cfg.init)
+    path = resources.model_file(cfg.init)
     blob = checkpoint.read_checkpoint(path)
     try:
         mcfg = ModelConfig.from_dict(blob["config"])

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from lhdyn_ros import baselines, engine, rollout, state
+from lhdyn_ros import baselines, engine, resources, rollout, state
 from lhdyn_ros.errors import DataError
 from lhdyn_ros.planning import dynamics
 from lhdyn_ros.planning.fly import as_flight, fly
@@ -135,6 +135,26 @@ def test_physics_dynamics_is_the_fitted_baseline_with_observer(dyn):
     assert np.abs(got[..., state.V] - ref[..., state.V]).max() < 5e-3
     # ... and the network matters: the learned model differs from it
     assert np.abs(dyn["learned"].rollout(hist, controls)[..., state.V] - got[..., state.V]).max() > 1e-3
+
+
+def test_planner_names_the_bundled_model_fine_tuned_with_its_physics_kept():
+    """``planner`` names the bundled planner checkpoint wherever a model is given (dynamics, the nodes'
+    model_path, --init); it has the bundled model's structure and physics prior, so the physics dynamics of
+    either is the same, and a network of its own."""
+    assert resources.model_file("planner") == resources.bundled_planner_model()
+    assert resources.model_file(None) == resources.model_file("") == resources.model_file("bundled") \
+        == resources.bundled_model()
+    assert resources.model_file("runs/x/model.pt") == Path("runs/x/model.pt")
+    from lhdyn_ros.node.forecaster import model_path
+    assert model_path({"model_path": "planner"}) == str(resources.bundled_planner_model())
+    plan, base = dynamics._load("planner")[0], dynamics._load(None)[0]
+    assert plan.cfg == base.cfg
+    sp, sb = plan.state_dict(), base.state_dict()
+    priors = [k for k in sb if k.startswith("prior_")]
+    assert priors and all(torch.equal(sp[k], sb[k]) for k in priors)
+    assert any(not torch.equal(sp[k], sb[k]) for k in sb if not k.startswith("prior_"))
+    r = fly(Reference.builtin("lemniscate", 2.0, seed=1, seconds=1.0), "learned", model="planner", seconds=0.3)
+    assert r["checkpoint"] == str(resources.bundled_planner_model()) and not r["crashed"]  # the file it flew
 
 
 def test_nominal_dynamics_hovers_at_the_vehicle_hover_speed(dyn):
@@ -347,6 +367,7 @@ def test_lhdyn_fly_end_to_end_on_a_csv(tmp_path):
     for key in ("rmse_m", "max_error_m", "crashed", "plan_ms_p50", "plan_ms_p99", "effort_rad_s", "p", "p_ref"):
         assert key in r
     assert r["reference"] == "mine" and not r["crashed"] and r["rmse_m"] < 0.2
+    assert r["checkpoint"] is None  # nominal: the vehicle's parameters, no checkpoint's
     bad = tmp_path / "bad.csv"
     bad.write_text("t,x,y\n0,0,0\n")
     proc = subprocess.run([sys.executable, "-m", "lhdyn_ros.cli", "fly", "--reference", str(bad)],

@@ -133,12 +133,19 @@ def default_model_path() -> str:
     return str(resources.bundled_model())
 
 
+def model_path(p: dict) -> str:
+    """The checkpoint file of ``p["model_path"]``: a file, ``bundled`` or ``planner``
+    (:func:`lhdyn_ros.resources.model_file`); empty: the bundled model."""
+    from .. import resources
+    return str(resources.model_file(p["model_path"]))
+
+
 def model_digest(p: dict) -> str:
     """SHA-256 (hex) of the checkpoint file ``p["model_path"]`` (empty: the bundled model), "" if it cannot be
     read: candidate_node serves batches only with the very file predictor_node serves."""
     from ..files import file_sha256
     try:
-        return file_sha256(p["model_path"] or default_model_path())
+        return file_sha256(model_path(p))
     except OSError:
         return ""
 
@@ -149,7 +156,7 @@ def load_engines(p: dict):
     serve it (see :func:`lhdyn_ros.engine.load_engine`; a history longer than the ring)."""
     from ..engine import ForecastEngine, load_engine
 
-    path = p["model_path"] or default_model_path()
+    path = model_path(p)
     engine, info = load_engine(path, mode=p["engine_mode"], wait=False)  # exact until the native form is built
     motor_input = MotorInput.from_dict((info.get("preprocessing") or {}).get("motors"))
     if not motor_input.serves(p["motor_units"]):
@@ -173,7 +180,7 @@ def build(p: dict, candidates: bool = False) -> Forecaster:
     served gives one without a model whose ``fatal`` says why (the node stays up and reports it)."""
     import torch
     torch.set_num_threads(int(p["candidate_torch_threads" if candidates else "torch_threads"]))
-    path = p["model_path"] or default_model_path()
+    path = model_path(p)
     try:
         if candidates and p["model_sha256"] and model_digest(p) != p["model_sha256"]:
             raise ModelError("the checkpoint was replaced since predictor_node loaded it", path,
@@ -202,7 +209,7 @@ class Forecaster:
         if grid is not None:  # inputs only (planner_node): history rows of H = grid[0] rows dt = grid[1] s apart
             self.history, self.dt = int(grid[0]), float(grid[1])
         self.horizon = int(p["horizon"])
-        self.info = {"model": p["model_path"] or default_model_path()}  # for /diagnostics
+        self.info = {"model": model_path(p)}  # for /diagnostics
         if self.engine is not None:
             from ..engine import StatusText
             self.info["engine"] = StatusText(self.engine)  # the mode in use and its load-time check, live

@@ -56,7 +56,7 @@ def priority_params(node: str, at_zero: str, higher: str, prefix: str = "", **kw
 
 PARAMETERS = (
     Param("model_path", "", "checkpoint file (.pt from `lhdyn train`); empty: the bundled model "
-          "lhdyn_ros/pretrained/compact_tcn.pt"),
+          "lhdyn_ros/pretrained/compact_tcn.pt; planner: the bundled planner model compact_tcn_planner.pt"),
     Param("engine_mode", "fast", "fast (the model's streamed step compiled natively; exact until it is built) "
           "or exact (the reference computation)", ("fast", "exact")),
     Param("torch_threads", 1, "torch intra-op threads (1 is fastest for one forecast at a time)", range=(1, 64),

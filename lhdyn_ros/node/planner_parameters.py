@@ -42,7 +42,8 @@ OWN = (
           "candidate_reference_topic; mpc_method mppi only; no answer within plan_timeout_s: plan_timeout)",
           FORECAST_SOURCES),
     Param("model_path", "", "checkpoint of the learned and physics controllers; empty: the bundled model "
-          "lhdyn_ros/pretrained/compact_tcn.pt"),
+          "lhdyn_ros/pretrained/compact_tcn.pt; planner: the bundled planner model (compact_tcn_planner.pt, the "
+          "bundled one fine-tuned on the planner's own flights)"),
     Param("vehicle", "hummingbird", "simulator vehicle whose parameters the nominal controller uses"),
     Param("reference_file", "", "reference CSV (header t,x,y,z[,vx,vy,vz,yaw]: s, m world z up, m/s, rad); "
           "empty: wait for a nav_msgs/msg/Path on reference_topic"),

@@ -8,7 +8,8 @@ the history's last row). The controls are rotor speeds as measured, the model's 
 
 Factories, the same structure with different contents, so that a comparison differs in the model only:
 
-- :func:`learned`: a trained checkpoint (the bundled one by default).
+- :func:`learned`: a trained checkpoint (the bundled one by default; ``"planner"``: the bundled planner model,
+  :func:`lhdyn_ros.resources.bundled_planner_model`).
 - :func:`physics`: the same checkpoint's fitted physics prior, rate prior and disturbance observer, with
   no network: a copy of the model whose two decoders' output layers are zero, so every raw network output is
   exactly 0 and :meth:`lhdyn_ros.model.DynamicsModel.compose` leaves prior + observer + rate prior (the
@@ -60,6 +61,7 @@ class EngineDynamics:
 
         check_weights(model, name)
         self.name = name
+        self.path = (info or {}).get("path")  # the checkpoint file (str), where it came from one
         self.model = model.eval()
         self.engine = ForecastEngine(self.model, info or {}, mode="fast")
         self.dt = float(self.engine.dt)
@@ -84,7 +86,8 @@ class EngineDynamics:
 
 # -------------------------------------------------------------------------------------------- factories
 def learned(model_path=None, vehicle: str = "hummingbird") -> EngineDynamics:
-    """The trained model at ``model_path`` (None: the bundled one)."""
+    """The trained model at ``model_path`` (None: the bundled one; a name of
+    :func:`lhdyn_ros.resources.model_file`, e.g. ``"planner"``)."""
     model, info = _load(model_path)
     return EngineDynamics("learned", model, info, vehicle)
 
@@ -112,7 +115,9 @@ def nominal(vehicle: str = "hummingbird", model_path=None) -> EngineDynamics:
     bare.load_state_dict(model.state_dict(), strict=False)
     bare.set_physics_prior(nominal_prior(vehicle, cfg.dt))
     speeds = {**info, "preprocessing": {**(info.get("preprocessing") or {}), "motors": {"units": "rad_s"}}}
-    return EngineDynamics("nominal", without_network(bare), speeds, vehicle)  # the vehicle's rotors: rad/s
+    dyn = EngineDynamics("nominal", without_network(bare), speeds, vehicle)  # the vehicle's rotors: rad/s
+    dyn.path = None  # the vehicle's parameters, not the checkpoint's
+    return dyn
 
 
 def oracle(vehicle: str = "hummingbird", wind_known: bool = False, lead: float | None = None):
@@ -145,8 +150,7 @@ def _load(model_path):
     from .. import resources
     from ..checkpoint import load_model
 
-    path = resources.bundled_model() if model_path is None else model_path
-    model, info = load_model(path)
+    model, info = load_model(resources.model_file(model_path))
     return model, info
 
 

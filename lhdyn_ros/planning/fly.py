@@ -51,7 +51,8 @@ class FlyOptions:
                                     metavar="FILE.csv|FAMILY[:SPEED]")
     controller: str = options.option("learned", "who flies: se3 alone, or the planner on a model",
                                      choices=CONTROLLERS)
-    model: str | None = options.option(None, "checkpoint of the learned and physics models",
+    model: str | None = options.option(None, "checkpoint of the learned and physics models, or planner (the "
+                                       "bundled model fine-tuned on the planner's own flights)",
                                        default_text="the bundled model")
     regime: str | None = options.option(None, "take vehicle, wind and noise from this lhdyn simulate regime",
                                         default_text="hummingbird, no wind, noise x1")
@@ -242,7 +243,8 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
                       "noise": noise, "seed": seed, "seconds": seconds, "rate_hz": rate, "warmup_s": warmup,
                       "warmup_by": warmup_by, "reference_mean_speed": reference.mean_speed(),
                       "planner": asdict(planner.cfg) if planner else None,
-                      "model": getattr(planner.dynamics, "name", None) if planner else None})
+                      "model": getattr(planner.dynamics, "name", None) if planner else None,
+                      "checkpoint": getattr(planner.dynamics, "path", None) if planner else None})
 
 
 def summarize(log, n_warm, plant, plan_ms, fallbacks, reasons, crashed, why, meta) -> dict:
