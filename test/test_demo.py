@@ -1,6 +1,7 @@
 """The README's main job, ``lhdyn demo``, end to end on a short replay: a real predictor_node process on
 the bundled model, a real-time replay of a sample bag with its recorded future motor speeds as the plan,
-the accuracy summary beside constant velocity and hold position, the PNG and demo.json; and the replay's
+the accuracy summary beside constant velocity and hold position, the flight's path flown in closed loop by
+SE(3) and by the planner, the PNG and demo.json; and the replay's
 plan and accuracy arithmetic on a made-up flight."""
 import json
 import os
@@ -68,3 +69,8 @@ def test_demo_replays_a_sample_bag_with_its_plan_and_writes_its_results(tmp_path
     assert acc["compared"] > 0 and len(acc["cv_per_step_mean_m"]) == len(acc["per_step_mean_m"]) == 60
     # the forecast is worth having: better than either guess over the horizon
     assert acc["avg_mean_m"] < acc["cv_avg_mean_m"] and acc["avg_mean_m"] < acc["hold_avg_mean_m"]
+    # then the same path in closed loop: SE(3) and the planner on the bundled planner model, both flown
+    assert "flying flight_001_parabola's path in closed loop" in r.stdout
+    loop = result["closed_loop"]
+    assert set(loop) == {"se3", "planner"} and loop["planner"]["checkpoint"].endswith("compact_tcn_planner.pt")
+    assert not loop["planner"]["crashed"] and loop["planner"]["rmse_m"] < loop["se3"]["rmse_m"]
