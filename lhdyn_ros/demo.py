@@ -18,7 +18,7 @@ import os
 import sys
 from pathlib import Path
 
-from . import files, resources, state
+from . import files, quaternion, resources, state
 from .errors import DataError, LhdynError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -117,8 +117,7 @@ def recorded_path(bag: Path, flight):
         kernel = np.ones(11) / 11.0
         smooth = lambda x: np.stack([np.convolve(np.pad(c, 5, mode="edge"), kernel, "valid") for c in x.T], 1)  # noqa: E731
         t, p, v, q = flight.t - flight.t[0], smooth(flight.p), smooth(flight.v_world), flight.q
-    yaw = np.arctan2(2.0 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1.0 - 2.0 * (q[:, 2] ** 2 + q[:, 3] ** 2))
-    return t, p, v, np.unwrap(yaw)
+    return t, p, v, np.unwrap(quaternion.yaw(q))
 
 
 def fly_the_path(bag: Path, flight) -> dict:

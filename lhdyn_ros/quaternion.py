@@ -44,6 +44,13 @@ def multiply(a, b):
     ], a)
 
 
+def yaw(q):
+    """Heading of the body x axis in the world frame (z up), rad in (-π, π]: the ZYX yaw of ``q``."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    a, b = 2 * (w * z + x * y), 1 - 2 * (y * y + z * z)
+    return torch.atan2(a, b) if _is_torch(q) else np.arctan2(a, b)
+
+
 def conjugate(q):
     """``q*``: the inverse of a unit quaternion."""
     return _stack([q[..., 0], -q[..., 1], -q[..., 2], -q[..., 3]], q)

@@ -53,6 +53,25 @@ def test_accuracy_compares_forecast_constant_velocity_and_hold_on_one_time_axis(
     assert acc["hold_final_mean_m"] == pytest.approx(0.6 * speed)
 
 
+def test_the_closed_loop_reference_is_the_ground_truth_else_the_odometry_averaged(tmp_path, repo_root):
+    """A sample bag flies its ground truth (<name>.gt.npz beside it) up to the replayed length; a bag without
+    one flies its odometry averaged over 0.1 s: a straight line stays that line, its noise averaged down."""
+    from lhdyn_ros.demo import recorded_path
+
+    f = _straight_flight()
+    t, p, v, yaw = recorded_path(repo_root / "bags" / "flight_001_parabola", f)
+    with np.load(repo_root / "bags" / "flight_001_parabola.gt.npz") as gt:
+        n = int(np.sum(gt["t"] <= f.t[-1] + 1e-9))
+        np.testing.assert_array_equal(p, gt["p"][:n])
+    assert t[-1] == pytest.approx(2.0) and len(v) == len(yaw) == n
+    noisy = RecordedFlight("noisy", f.t, f.p + np.random.default_rng(0).normal(0, 0.002, f.p.shape), f.q,
+                           f.v_world + np.random.default_rng(1).normal(0, 0.02, f.v_world.shape), f.w_body, f.tu, f.u)
+    t, p, v, yaw = recorded_path(tmp_path / "mine", noisy)
+    inner = slice(5, -5)
+    assert np.abs(p[inner] - f.p[inner]).max() < 0.003 and np.abs(v - f.v_world).std() < 0.01
+    np.testing.assert_allclose(yaw, 0.0, atol=1e-12)
+
+
 @pytest.mark.ros
 def test_demo_replays_a_sample_bag_with_its_plan_and_writes_its_results(tmp_path, repo_root, own_domain):
     out = tmp_path / "demo"

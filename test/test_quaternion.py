@@ -58,3 +58,13 @@ def test_slerp_endpoints_and_continuity():
     cont = Q.make_continuous(seq * signs)
     assert np.all(np.sum(cont[1:] * cont[:-1], axis=1) >= 0)  # same hemisphere, pair by pair
     np.testing.assert_allclose(np.abs(np.sum(cont * seq, axis=1)), 1, atol=1e-12)  # same rotations
+
+
+def test_yaw_is_the_zyx_yaw_of_any_attitude():
+    """yaw(q) of q = q_z(yaw) ⊗ q_y(pitch) ⊗ q_x(roll) is that yaw, for pitch within ±80° (numpy and torch)."""
+    rng = np.random.default_rng(7)
+    yaw, pitch, roll = rng.uniform(-3.1, 3.1, 100), rng.uniform(-1.4, 1.4, 100), rng.uniform(-3.1, 3.1, 100)
+    q = np.stack([Q.multiply(Q.multiply(Q.from_axis_angle([0, 0, 1], a), Q.from_axis_angle([0, 1, 0], b)),
+                             Q.from_axis_angle([1, 0, 0], c)) for a, b, c in zip(yaw, pitch, roll)])
+    np.testing.assert_allclose(Q.yaw(q), yaw, atol=1e-9)
+    assert torch.allclose(Q.yaw(torch.tensor(q)), torch.tensor(yaw, dtype=torch.float64), atol=1e-9)

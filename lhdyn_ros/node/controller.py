@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import quaternion as quat
 from .. import state
 from ..planning import delay
 from ..planning.mpc import CostsUnavailable
@@ -95,9 +96,7 @@ def path_reference_in(msg) -> tuple:
         i = int(np.argmax(np.diff(times) <= 0)) + 1
         raise convert.BadInput(f"reference pose {i}: stamp {times[i]:.6f} s is not after the previous pose's")
     q = q / norm[:, None]
-    # yaw of the body x axis in the world frame (z up)
-    yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
-    return times, pos, yaw
+    return times, pos, quat.yaw(q)
 
 
 def path_reference(msg) -> tuple:

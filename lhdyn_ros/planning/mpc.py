@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import quaternion as quat
 from .. import state
 from ..options import option
 
@@ -129,11 +130,6 @@ def _thrust_axis(q):
     return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=-1)
 
 
-def _yaw(q):
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
 def residuals(states, controls, ref: dict, u_prev, u_hover, cfg: PlannerConfig):
     """(K, M) residuals of forecasts ``states`` (K, T, 13) under ``controls`` (K, T, 4) (module doc);
     ``u_prev`` (4,) the rotor speeds before the first control, ``u_hover`` (4,)."""
@@ -151,7 +147,7 @@ def residuals(states, controls, ref: dict, u_prev, u_hover, cfg: PlannerConfig):
     b3 = _thrust_axis(q)
     parts.append(cfg.w_tilt * (b3 - ref["b3"]))
     parts.append(cfg.w_max_tilt * np.maximum(np.cos(np.radians(cfg.max_tilt)) - b3[..., 2:3], 0.0))
-    dyaw = np.angle(np.exp(1j * (_yaw(q) - ref["yaw"])))
+    dyaw = np.angle(np.exp(1j * (quat.yaw(q) - ref["yaw"])))
     parts.append(cfg.w_yaw * dyaw[..., None])
     w = states[..., state.W]
     parts.append(cfg.w_rate * w)
