@@ -86,6 +86,7 @@ def test_readme_commands_on_generated_ulogs(tmp_path):
             time.sleep(0.5)
         text = log.read_text()
         assert "forecasting 60 steps" in text and "normalized" in text and "engine ForecastEngine(" in text, text
+        assert "model runs/mine/model.pt;" in text, text  # the start line names the checkpoint it serves
         assert "no forecasts" not in text, text
     finally:
         proc.terminate()

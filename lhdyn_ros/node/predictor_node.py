@@ -85,7 +85,7 @@ class PredictorNode(Node):
             self.create_timer(1.0 / float(p["publish_rate_hz"]), self.on_timer)
         self.get_logger().info(f"forecasting {p['horizon']} steps of {self.dt * 1e3:.0f} ms from {p['odom_topic']} + "
                                f"{p['motor_topic']} ({p['motor_type'].split('/')[-1]}, {p['motor_units']}), "
-                               f"publish {p['publish_mode']}; engine {self.fc.engine!r}")
+                               f"publish {p['publish_mode']}; model {self.fc.info['model']}; engine {self.fc.engine!r}")
 
     def report(self, r) -> None:
         """A forecaster :class:`Skip` or :class:`~.forecaster.Note` to the log and /diagnostics (None: nothing)."""
