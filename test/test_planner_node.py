@@ -416,6 +416,7 @@ def test_lhdyn_fly_realtime_runs_predictor_planner_and_simulator_and_writes_the_
                 "predictor_latency_ms", "effort_rad_s", "t", "p", "p_ref"):
         assert key in r, key
     assert r["mode"] == "realtime" and r["controller"] == "nominal" and r["planner"]["knots"] == 3
+    assert r["checkpoint"] is None  # nominal: the vehicle's parameters
     assert r["nonfinite_commands"] == 0 and r["plans"] > 0
     assert r["predictor_latency_ms"]["n"] > 0  # the predictor forecast the flight's odometry, as received here
     from lhdyn_ros.planning.realtime import SIM_NICE
@@ -460,6 +461,8 @@ def test_lhdyn_fly_realtime_flies_through_candidate_node(tmp_path):
                               run_dir=tmp_path, planner_params={"plan_timeout_s": 0.5})
     planner = json.loads((tmp_path / "planner.json").read_text())
     assert r["forecast_source"] == planner["forecast_source"] == "candidates"
+    from lhdyn_ros import resources
+    assert r["checkpoint"] == str(resources.bundled_model())  # no --model: the bundled one, as in lockstep
     assert planner["plans_good"] > 0 and r["commands_by_source"].get("plan", 0) > 0, (r["fallback_reasons"],
                                                                                       planner["fallbacks"])
     assert r["nonfinite_commands"] == 0 and planner["nonfinite_commands"] == 0

@@ -323,13 +323,22 @@ def _read_json(path: Path, what: str) -> dict:
         raise LhdynError(f"no result from {what} ({exc})", str(path)) from None
 
 
+def _checkpoint(opts) -> str | None:
+    """The model file the planner flew (as lockstep ``lhdyn fly`` records it): none for se3 and nominal."""
+    if opts.controller not in ("learned", "physics"):
+        return None
+    from .. import resources
+    return str(resources.model_file(opts.model))
+
+
 def _combine(run_dir: Path, opts, cfg, where, reference, seconds, received) -> dict:
     """The flight's result: the simulator's summary, the planner's plan times and fallbacks, the latency."""
     sim = _read_json(run_dir / "sim.json", "sim_node")
     out = {"controller": opts.controller, "mode": "realtime", "reference": reference.name, **where,
            "forecast_source": getattr(opts, "forecast_source", "in_process"),
            "seed": opts.seed, "seconds": seconds, "rate_hz": float(opts.rate), "warmup_s": float(opts.warmup),
-           "reference_mean_speed": reference.mean_speed(), "model": opts.model}
+           "reference_mean_speed": reference.mean_speed(), "model": opts.model,
+           "checkpoint": _checkpoint(opts)}
     out.update({k: v for k, v in sim.items() if k not in ("odom_sent_stamp_ns", "odom_sent_perf_s", "controller",
                                                         "reference", "seconds", "warmup_s", "priority")})
     out["sim_priority"] = sim.get("priority")
