@@ -9,8 +9,10 @@ Controllers: (a) ``se3``, RotorPy's geometric controller alone; (b) ``nominal``,
 ``learned``: :class:`lhdyn_ros.planning.mpc.Planner` with the same settings and budget, only the dynamics
 differ (:mod:`lhdyn_ros.planning.dynamics`); (e) ``oracle`` and (f) ``oracle-wind``: the same planner on the
 simulator's own physics (:mod:`lhdyn_ros.planning.oracle`), from the same measured state, without and with
-the wind at the plan's start: the bound of what a better model can give this planner.
-Each flight is one ``lhdyn fly`` run
+the wind at the plan's start: the bound of what a better model can give this planner; (g)
+``physics-known-disturbance`` and (h) ``learned-known-disturbance``: (c) and (d) told the plant's current
+disturbance instead of their observer's estimate (:mod:`lhdyn_ros.planning.known_disturbance`; not flown
+unless asked for: minutes per flight). Each flight is one ``lhdyn fly`` run
 (:func:`lhdyn_ros.planning.fly.fly`) whose result is written to ``OUT/NAME__CONTROLLER.json`` atomically; a
 flight whose file exists is not flown again, so a killed run resumes. The table: per reference and pooled
 (RMSE over all samples of all references, max error, crashes, control effort, planning time p50/p99).
@@ -35,12 +37,20 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from lhdyn_ros import parallel  # noqa: E402
+from lhdyn_ros.planning.dynamics import BOUNDS  # noqa: E402
+from lhdyn_ros.planning.fly import CONTROLLERS  # noqa: E402
 
-CONTROLLERS = ("se3", "nominal", "physics", "learned", "oracle", "oracle-wind")
+#: what a run flies without --controllers: all but the known-disturbance bounds (minutes per flight)
+DEFAULT_CONTROLLERS = tuple(c for c in CONTROLLERS if not c.endswith("known-disturbance"))
+
 LABELS = {"se3": "(a) SE(3) alone", "nominal": "(b) planner, nominal model",
           "physics": "(c) planner, fitted physics + observer", "learned": "(d) planner, learned model",
-          "oracle": "(e) planner, oracle: the simulator's physics", "oracle-wind": "(f) oracle + the current wind"}
-SHORT = {"oracle": "Oracle (the simulator's physics, no wind)", "oracle-wind": "Oracle + the current wind"}
+          "oracle": "(e) planner, oracle: the simulator's physics", "oracle-wind": "(f) oracle + the current wind",
+          "physics-known-disturbance": "(g) fitted physics + the current disturbance",
+          "learned-known-disturbance": "(h) learned + the current disturbance"}
+SHORT = {"oracle": "Oracle (the simulator's physics, no wind)", "oracle-wind": "Oracle + the current wind",
+         "physics-known-disturbance": "Fitted physics + the current disturbance",
+         "learned-known-disturbance": "Learned + the current disturbance"}
 
 
 @dataclass(frozen=True)
@@ -226,10 +236,10 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
         (f"{pools[c]['plan_ms_p50']:.0f} / {pools[c]['plan_ms_p99']:.0f}" if pools[c]["plan_ms_p50"] else "–")
         if c in pools else "" for c in controllers) + " |")
     lines += _compare(cases, table, pools, "learned", "physics", "Learned against fitted physics + observer")
-    for bound in ("oracle", "oracle-wind"):
+    for bound in BOUNDS:
         lines += _compare(cases, table, pools, bound, "physics",
                           f"{SHORT[bound]} against fitted physics + observer", ranks=False)
-    if any(c.startswith("oracle") for c in pools):
+    if any(c in BOUNDS for c in pools):
         lines += ["", f"Position RMSE from {SETTLED_S:g} s on per reference, m:", "",
                   "| reference | " + " | ".join(LABELS[c] for c in controllers) + " |",
                   "|---|" + "---|" * len(controllers)]
@@ -269,7 +279,8 @@ def plots(cases, table: dict, controllers, prefix: str) -> list:
     import matplotlib.pyplot as plt
 
     colors = {"se3": "tab:gray", "nominal": "tab:orange", "physics": "tab:blue", "learned": "tab:red",
-              "oracle": "tab:green", "oracle-wind": "tab:olive"}
+              "oracle": "tab:green", "oracle-wind": "tab:olive", "physics-known-disturbance": "tab:cyan",
+              "learned-known-disturbance": "tab:pink"}
     n = len(cases)
     cols = min(4, n)
     rows = int(np.ceil(n / cols))
@@ -342,7 +353,8 @@ def main(argv=None) -> int:
                          "the bundled one; not on the --finetuned case)")
     ap.add_argument("--finetuned", default=None, metavar="MODEL.pt",
                     help="the model fine-tuned on the unseen 'large' vehicle (its held-out case is left out without)")
-    ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list (default all)")
+    ap.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
+                    help=f"comma list of {', '.join(CONTROLLERS)} (default {', '.join(DEFAULT_CONTROLLERS)})")
     ap.add_argument("--only", default=None, help="comma list of case names to fly")
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                     help="a PlannerConfig override (repeat), e.g. horizon=60")
@@ -382,6 +394,9 @@ def main(argv=None) -> int:
         cases = tuple(c for c in cases if c.name in keep)
     cases = replicates(cases, max(1, args.replicates))
     controllers = tuple(c for c in args.controllers.split(",") if c)
+    unknown = [c for c in controllers if c not in CONTROLLERS]
+    if unknown:
+        ap.error(f"--controllers: unknown {', '.join(unknown)} (use {', '.join(CONTROLLERS)})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "planner.json").write_text(json.dumps({"overrides": overrides}, indent=1) + "\n")

@@ -87,10 +87,49 @@ def test_make_names_the_oracles_and_a_short_flight_tracks():
     assert result["model"] == "oracle-wind"
 
 
-def test_lhdyn_fly_refuses_the_oracle_in_real_time(capsys):
-    """The oracle reads the simulator's wind: a lockstep bound only, refused with one line in ROS 2 mode."""
+@pytest.mark.parametrize("bound", dynamics.BOUNDS)
+def test_lhdyn_fly_refuses_a_bound_in_real_time(capsys, bound):
+    """A bound reads the simulator (its wind, its state): lockstep only, refused with one line in ROS 2 mode."""
     from lhdyn_ros import cli
 
-    assert cli.main(["fly", "--reference", "hover", "--controller", "oracle", "--realtime"]) == 2
+    assert cli.main(["fly", "--reference", "hover", "--controller", bound, "--realtime"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--controller" in err[0] and "without --realtime" in err[0]
+
+
+# ------------------------------------------------------------------------------ the known-disturbance bound
+def test_known_disturbance_rollout_is_the_model_and_the_plants_disturbance_points_downwind():
+    """With its own observer's estimate the bound's eager rollout is the engine's forecast of the same model;
+    the plant's disturbance at hover in a steady wind points downwind (the drag the prior's still-air term
+    misses), and in still air it is a fraction of that."""
+    from lhdyn_ros import quaternion as quat
+    from lhdyn_ros.planning.known_disturbance import KnownDisturbance
+
+    base = dynamics.make("physics")
+    rng = np.random.default_rng(4)
+    history = np.zeros((state.HISTORY, state.ROW_DIM))
+    history[:, 2], history[:, state.Q.start], history[:, state.U] = 1.0, 1.0, base.u_hover
+    history[:, state.V] = rng.normal(0.0, 0.02, (state.HISTORY, 3)) + [0.5, 0.0, 0.0]
+    controls = base.u_hover + rng.normal(0.0, 20.0, (6, 30, 4))
+    mine = KnownDisturbance(base, source="observer")
+    assert np.abs(mine.rollout(history, controls) - base.rollout(history, controls)).max() < 1e-5
+
+    def downwind(wind):
+        plant = Plant("hummingbird", wind, 0.0, seed=6)
+        plant.step(np.full(4, plant.u_hover), 0.01)
+        told = dynamics.make("physics-known-disturbance")
+        told.observe_plant(plant)
+        d = quat.rotate(plant.truth()[state.Q], told.disturbance[0].double().numpy()) / told.dt  # m/s², world
+        w = plant.wind_velocity()
+        return d, w
+
+    d, w = downwind("steady")
+    assert np.linalg.norm(w) > 0.4 and np.dot(d[:2], w[:2]) / (np.linalg.norm(d[:2]) * np.linalg.norm(w[:2])) > 0.9
+    still, _ = downwind("none")
+    assert np.linalg.norm(still[:2]) < 0.2 * np.linalg.norm(d[:2])
+    with pytest.raises(ValueError, match="no observer"):
+        KnownDisturbance(dynamics.make("nominal"))
+    r = fly(Reference.builtin("lemniscate", speed=2.0, seed=5, seconds=1.0), "learned-known-disturbance",
+            wind="steady", seed=2, seconds=0.3)  # the loop hands it the plant before each plan
+    assert not r["crashed"] and r["plans"] > 0 and r["fallbacks"] == 0
+    assert r["model"] == "learned-known-disturbance" and r["checkpoint"].endswith("compact_tcn.pt")

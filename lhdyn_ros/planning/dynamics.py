@@ -18,8 +18,9 @@ Factories, the same structure with different contents, so that a comparison diff
 - :func:`nominal`: that structure with the prior computed from the simulator vehicle's parameters
   (:func:`nominal_prior`) and no observer.
 
-And a benchmark bound, not a model to fly with: :func:`oracle`, the simulator's own physics
-(:mod:`lhdyn_ros.planning.oracle`).
+And benchmark bounds, not models to fly with: :func:`oracle`, the simulator's own physics
+(:mod:`lhdyn_ros.planning.oracle`), and :func:`known_disturbance`, a model told the plant's current
+disturbance (:mod:`lhdyn_ros.planning.known_disturbance`).
 
 Motor limits ``u_min``/``u_max`` are the vehicle's (RotorPy's ``rotor_speed_min/max``); ``u_hover`` is the
 speed at which the model's own prior thrust balances its gravity, equal on the four rotors. A checkpoint
@@ -129,19 +130,33 @@ def oracle(vehicle: str = "hummingbird", wind_known: bool = False, lead: float |
     return OracleDynamics(_vehicle(vehicle)[2], wind_known=wind_known, lead=lead)
 
 
+def known_disturbance(kind: str, model_path=None, vehicle: str = "hummingbird"):
+    """The ``physics`` or ``learned`` dynamics told the plant's current disturbance instead of its observer's
+    estimate (:class:`lhdyn_ros.planning.known_disturbance.KnownDisturbance`): a benchmark bound, lockstep."""
+    from .known_disturbance import KnownDisturbance
+
+    return KnownDisturbance(FACTORIES[kind](model_path, vehicle))
+
+
 FACTORIES = {"learned": learned, "physics": physics, "nominal": nominal}
 #: the oracle bounds by name: without and with the current wind
 ORACLES = {"oracle": False, "oracle-wind": True}
+#: the known-disturbance bounds by name: the model each one tells the plant's current disturbance
+KNOWN_DISTURBANCE = {"physics-known-disturbance": "physics", "learned-known-disturbance": "learned"}
+#: every benchmark bound: it reads the simulator, so it flies in lockstep only
+BOUNDS = (*ORACLES, *KNOWN_DISTURBANCE)
 
 
 def make(kind: str, model_path=None, vehicle: str = "hummingbird"):
-    """``learned``, ``physics``, ``nominal``, or a benchmark bound ``oracle`` / ``oracle-wind``, by name."""
+    """``learned``, ``physics``, ``nominal``, or a benchmark bound (:data:`BOUNDS`), by name."""
     if kind == "nominal":
         return nominal(vehicle, model_path)
     if kind in ORACLES:
         return oracle(vehicle, wind_known=ORACLES[kind])
+    if kind in KNOWN_DISTURBANCE:
+        return known_disturbance(KNOWN_DISTURBANCE[kind], model_path, vehicle)
     if kind not in FACTORIES:
-        raise ValueError(f"unknown dynamics {kind!r} (use one of {', '.join([*FACTORIES, *ORACLES])})")
+        raise ValueError(f"unknown dynamics {kind!r} (use one of {', '.join([*FACTORIES, *BOUNDS])})")
     return FACTORIES[kind](model_path, vehicle)
 
 

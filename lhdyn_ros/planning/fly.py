@@ -36,8 +36,10 @@ from .mpc import Planner, PlannerConfig
 from .plant import Plant, command_index
 from .reference import Reference
 
-#: ``oracle`` and ``oracle-wind``: the planner on the simulator's own physics, a benchmark bound
-CONTROLLERS = ("se3", "nominal", "physics", "learned", "oracle", "oracle-wind")
+#: ``oracle`` and ``oracle-wind``: the planner on the simulator's own physics; ``physics-known-disturbance``
+#: and ``learned-known-disturbance``: those models told the plant's current disturbance (benchmark bounds)
+CONTROLLERS = ("se3", "nominal", "physics", "learned", "oracle", "oracle-wind", "physics-known-disturbance",
+               "learned-known-disturbance")
 #: who flies the warm-up (module doc)
 WARMUP_BY = ("se3", "oracle-wind")
 TICK = 0.01  # s: odometry period and the models' step
@@ -219,7 +221,7 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
                     cmds.append(plan[min(command_index(ts - plan_t, lead, TICK), len(plan) - 1)])
         else:
             if plan is None or flier is not plan_by or (k - n_warm) % every == 0:
-                if hasattr(flier.dynamics, "observe_plant"):  # the oracle's wind (a benchmark bound)
+                if hasattr(flier.dynamics, "observe_plant"):  # a benchmark bound's view of the plant
                     flier.dynamics.observe_plant(plant)
                 window = np.array(history)
                 if len(window) < flier.dynamics.history:  # the oracle's warm-up: it reads the last row only
@@ -319,6 +321,8 @@ def add_arguments(parser):
 def run(args) -> int:
     import torch
 
+    from .dynamics import BOUNDS
+
     torch.set_num_threads(1)
     opts = options.from_args(FlyOptions, args)
     cfg = options.from_args(PlannerConfig, args)
@@ -326,8 +330,8 @@ def run(args) -> int:
         raise LhdynError(f"{opts.rate:g} Hz is above the odometry rate", "--rate", hint="use at most 100")
     where = setup(opts)
     reference = load_reference(opts.reference, opts.seed, opts.seconds)
-    if opts.realtime and opts.controller.startswith("oracle"):
-        raise LhdynError(f"{opts.controller} is a lockstep benchmark bound (it reads the simulator's wind)",
+    if opts.realtime and opts.controller in BOUNDS:
+        raise LhdynError(f"{opts.controller} is a lockstep benchmark bound (it reads the simulator's state)",
                          "--controller", hint="fly it without --realtime")
     if opts.realtime and opts.warmup_by != "se3":
         raise LhdynError(f"the {opts.warmup_by} warm-up is a lockstep benchmark tool", "--warmup-by",
