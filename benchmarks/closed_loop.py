@@ -37,11 +37,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from lhdyn_ros import parallel  # noqa: E402
-from lhdyn_ros.planning.dynamics import BOUNDS  # noqa: E402
+from lhdyn_ros.planning.dynamics import BOUNDS, KNOWN_DISTURBANCE  # noqa: E402
 from lhdyn_ros.planning.fly import CONTROLLERS  # noqa: E402
 
 #: what a run flies without --controllers: all but the known-disturbance bounds (minutes per flight)
-DEFAULT_CONTROLLERS = tuple(c for c in CONTROLLERS if not c.endswith("known-disturbance"))
+DEFAULT_CONTROLLERS = tuple(c for c in CONTROLLERS if c not in KNOWN_DISTURBANCE)
 
 LABELS = {"se3": "(a) SE(3) alone", "nominal": "(b) planner, nominal model",
           "physics": "(c) planner, fitted physics + observer", "learned": "(d) planner, learned model",
