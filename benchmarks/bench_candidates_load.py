@@ -285,12 +285,11 @@ def main() -> None:
     import torch
 
     from lhdyn_ros.engine import load_engine
-    from lhdyn_ros.node.forecaster import default_model_path
     from lhdyn_ros.node.parameters import BY_NAME
     from lhdyn_ros.tools.replay import ReplayClient, load_flights
 
     torch.set_num_threads(1)
-    engine, _ = load_engine(default_model_path())
+    engine, _ = load_engine(resources.bundled_model())
     sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
     # the replay outlasts the planner's batches by 2 s (it starts 1 s before them)
     flight = load_flights([REPO / "bags" / "flight_000_lemniscate"], seconds=args.seconds + 2.0)[0]

@@ -127,12 +127,6 @@ def release_large_blocks() -> None:
         pass
 
 
-def default_model_path() -> str:
-    """The bundled model, served when ``model_path`` is empty."""
-    from .. import resources
-    return str(resources.bundled_model())
-
-
 def model_path(p: dict) -> str:
     """The checkpoint file of ``p["model_path"]``: a file, ``bundled`` or ``planner``
     (:func:`lhdyn_ros.resources.model_file`); empty: the bundled model."""

@@ -39,11 +39,11 @@ from std_msgs.msg import Float32MultiArray
 from . import convert, forecaster, parameters, spin
 from .candidate_node import Spawner, spawn_argv
 from .convert import qos as _qos
-from .forecaster import Skip, default_model_path, release_large_blocks
+from .forecaster import Skip, release_large_blocks
 from .health import ERROR, Health
 from .parameters import with_params_file
 
-__all__ = ["PredictorNode", "default_model_path", "main", "release_large_blocks", "with_params_file"]
+__all__ = ["PredictorNode", "main", "release_large_blocks", "with_params_file"]
 
 
 class PredictorNode(Node):

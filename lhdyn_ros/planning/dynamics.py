@@ -115,10 +115,10 @@ def nominal(vehicle: str = "hummingbird", model_path=None) -> EngineDynamics:
     bare = build_model(cfg)
     bare.load_state_dict(model.state_dict(), strict=False)
     bare.set_physics_prior(nominal_prior(vehicle, cfg.dt))
-    speeds = {**info, "preprocessing": {**(info.get("preprocessing") or {}), "motors": {"units": "rad_s"}}}
-    dyn = EngineDynamics("nominal", without_network(bare), speeds, vehicle)  # the vehicle's rotors: rad/s
-    dyn.path = None  # the vehicle's parameters, not the checkpoint's
-    return dyn
+    # the vehicle's rotors (rad/s) and parameters, no checkpoint's (path: what a result names as flown)
+    speeds = {**info, "path": None,
+              "preprocessing": {**(info.get("preprocessing") or {}), "motors": {"units": "rad_s"}}}
+    return EngineDynamics("nominal", without_network(bare), speeds, vehicle)
 
 
 def oracle(vehicle: str = "hummingbird", wind_known: bool = False, lead: float | None = None):

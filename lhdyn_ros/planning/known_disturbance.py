@@ -24,7 +24,6 @@ import torch
 
 from .. import quaternion as quat
 from .. import rollout, state
-from ..baselines import body_accelerations
 
 
 class KnownDisturbance:
@@ -49,10 +48,9 @@ class KnownDisturbance:
         s = np.asarray(plant.s, dtype=np.float64)
         accel = plant.vehicle._s_dot_fn(plant.t, s.copy(), s[16:20].copy())[3:6]  # m/s², world
         row = torch.as_tensor(plant.truth(), dtype=torch.float32).reshape(1, -1)
-        f, _ = body_accelerations(row, m.prior_thrust, m.prior_drag, m.prior_mixer, m.prior_gyro, m.prior_bias)
-        prior = m.prior_g + quat.rotate(row[:, state.Q], f)
-        residual = torch.as_tensor(accel, dtype=torch.float32).reshape(1, 3) - prior
-        self.disturbance = quat.rotate_inverse(row[:, state.Q], residual) * m.cfg.dt
+        specific = quat.rotate_inverse(row[:, state.Q], torch.as_tensor(accel, dtype=torch.float32).reshape(1, 3)
+                                       - m.prior_g)  # the plant's specific force, body frame
+        self.disturbance = specific * m.cfg.dt - m.prior_increment(row)[:, 0:3]  # less the prior's (dt f)
 
     @torch.no_grad()
     def rollout(self, history_rows, controls) -> np.ndarray:
