@@ -19,6 +19,14 @@ Then where the fitted physics prior misses in steady flight: the RMS of its one-
 after the disturbance observer's estimate from the measured window, per body axis, and what is left after
 an in-sample least-squares fit of the body-frame residual on ``v, |v| v, Σu² v, Σu², 1`` (rotor drag and
 translational-lift-like terms).
+
+Then how each model responds to a change of the controls, which is what a planner's search reads (its
+Gauss-Newton Jacobian, MPPI's ranking), against the oracle's response from the same measured row: from every
+25th tick of steady flight, the flown rotor speeds and the same with a pulse of :data:`PULSE` rad/s on the
+first 5 steps, one per pattern of :data:`PATTERNS`; the response is the difference of the two forecasts.
+Printed per model: the body-rate response's gain (its projection on the oracle's, median over ticks and the
+torque patterns; 1 is the oracle's) at steps 1, 2 and 5, and the RMS error of the velocity response at
+step 10 relative to the oracle's (all patterns).
 """
 from __future__ import annotations
 
@@ -31,6 +39,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 VEL_STEPS = (1, 2, 5, 10, 15)
+#: the control-response pulse, rad/s on each rotor's speed, over the first 5 forecast steps
+PULSE = 20.0
+#: its patterns over the four rotors: each rotor alone, all four (thrust), and the three sign patterns whose
+#: thrust is unchanged (torques)
+PATTERNS = {"rotor 1": (1, 0, 0, 0), "rotor 2": (0, 1, 0, 0), "rotor 3": (0, 0, 1, 0), "rotor 4": (0, 0, 0, 1),
+            "thrust": (1, 1, 1, 1), "torque a": (1, 1, -1, -1), "torque b": (1, -1, -1, 1),
+            "torque c": (1, -1, 1, -1)}
+RATE_STEPS = (1, 2, 5)
 
 
 def errors(model, measured, truth, ticks, steps: int) -> dict:
@@ -49,6 +65,36 @@ def errors(model, measured, truth, ticks, steps: int) -> dict:
         rate.append(np.linalg.norm(pred[:, state.W] - true[:, state.W], axis=1).mean())
     return {"pos_cm": {m: 100 * float(np.mean(v)) for m, v in pos.items()},
             "vel": [float(x) for x in np.mean(vel, axis=0)], "rate": float(np.mean(rate)), "n": len(rate)}
+
+
+def response(models: dict, measured, truth, ticks, steps: int = 10) -> dict:
+    """Per model of ``models`` (the oracle's ``"oracle"`` entry included): the control-response gains and
+    error of the module doc, from each tick in ``ticks``."""
+    from lhdyn_ros import state
+
+    pulses = np.array(list(PATTERNS.values()), dtype=np.float64) * PULSE  # (P, 4)
+    torque = np.array([k.startswith("torque") for k in PATTERNS])
+    out = {name: [] for name in models}
+    for k in ticks:
+        u = truth[k:k + steps, state.U]
+        c = np.repeat(u[None], 1 + len(pulses), axis=0)
+        c[1:, :5] += pulses[:, None, :]
+        hist = measured[k - 20 + 1:k + 1]
+        for name, d in models.items():
+            y = d.rollout(hist[-d.history:], c)
+            out[name].append(y[1:] - y[:1])  # (P, steps, 13)
+    o = np.array(out["oracle"])  # (ticks, P, steps, 13)
+    result = {}
+    for name, r in out.items():
+        r = np.array(r)
+        gains = []
+        for s in RATE_STEPS:
+            a, b = r[:, torque, s - 1, state.W], o[:, torque, s - 1, state.W]
+            gains.append(float(np.median(np.sum(a * b, -1) / np.maximum(np.sum(b * b, -1), 1e-12))))
+        dv = r[:, :, steps - 1, state.V] - o[:, :, steps - 1, state.V]
+        err = float(np.sqrt(np.mean(np.sum(dv * dv, -1)) / np.mean(np.sum(o[:, :, steps - 1, state.V] ** 2, -1))))
+        result[name] = {"rate_gain": gains, "velocity_error": err, "n": len(r)}
+    return result
 
 
 def prior_residual(model, measured, truth, first: int, history: int = 20) -> dict:
@@ -134,6 +180,14 @@ def main(argv=None) -> int:
              f"(body x / y / z {axes}); after the observer {pr['after_observer']:.2f}; after the "
              f"least-squares fit {pr['after_fit']:.2f}")
     print(resid)
+    resp = response(models, measured, truth, range(split, len(measured) - T - 1, 25))
+    resp_rows = []
+    for name, e in resp.items():
+        gains = " / ".join(f"{g:.2f}" for g in e["rate_gain"])
+        print(f"{name:>8} control response: body-rate gain at steps {RATE_STEPS} {gains}; velocity response "
+              f"error at step 10 {e['velocity_error']:.2f} of the oracle's ({e['n']} ticks)")
+        resp_rows.append(f"| {name} | " + " | ".join(f"{g:.2f}" for g in e["rate_gain"])
+                         + f" | {e['velocity_error']:.2f} | {e['n']} |")
     if a.markdown:
         head = " | ".join(f"pos @{m} cm" for m in (5, 15, T))
         vhead = " | ".join(f"vel @{s} m/s" for s in VEL_STEPS)
@@ -142,7 +196,10 @@ def main(argv=None) -> int:
                            f"model {a.model or 'bundled'}; "
                            f"start: ticks 40 to {a.split:g} s, steady: after"),
             "", f"| model | window | {head} | {vhead} | body rate rad/s | forecasts |",
-            "|---|---|" + "---|" * (3 + len(VEL_STEPS) + 2), *rows, "", resid[0].upper() + resid[1:] + "."])
+            "|---|---|" + "---|" * (3 + len(VEL_STEPS) + 2), *rows, "", resid[0].upper() + resid[1:] + ".", "",
+            f"Response to a {PULSE:g} rad/s pulse on the flown rotor speeds over 5 steps, against the oracle's:",
+            "", "| model | " + " | ".join(f"body-rate gain @{s}" for s in RATE_STEPS)
+            + " | velocity response error @10 | ticks |", "|---|" + "---|" * (len(RATE_STEPS) + 2), *resp_rows])
     return 0
 
 
