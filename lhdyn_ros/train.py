@@ -35,7 +35,7 @@ from .engine import check_weights
 from .errors import ModelError, TrainingError, UsageError
 from .model import ENCODERS, PRESETS, ModelConfig, build_model, describe, preset
 from .options import flag, option
-from .state import Q, V, W
+from .state import Q, U, V, W
 
 DEFAULT_ITERATIONS = 3000
 LOSSES = ("mse", "log")
@@ -88,6 +88,10 @@ class TrainConfig:
     loss: str = option("mse", "multi-step loss: mse (eq. 6) or log (each window's log error; see "
                        "docs/training.md)", choices=LOSSES)
     w_weight: float = option(1.0, "weight of the body-rate term in the loss", metavar="X")
+    response_weight: float = option(0.0, "weight of the control-response penalty: the network's residual is "
+                                    "held to the physics prior's response to a change of the last rotor "
+                                    "speeds (needs --prior physics; see docs/training.md)", minimum=0.0,
+                                    metavar="X")
     batch: int = option(512, "windows per iteration", minimum=1, metavar="B")
     lr: float = option(1e-3, "peak learning rate", metavar="LR")
     warmup: int = option(-1, "iterations of constant lr/3 before the cosine decay; -1: 10% of the run",
@@ -175,6 +179,33 @@ def multistep_loss(pred, truth, kind: str = "mse", w_weight: float = 1.0):
     return (dv + w_weight * dw + dq).mean()
 
 
+#: the control-response penalty's pulse on the rotor speeds, rad/s, and the most rows it covers
+RESPONSE_PULSE = 20.0
+RESPONSE_ROWS = 5
+
+
+def response_penalty(model, hist, generator: torch.Generator | None = None):
+    """How much the network's residual responds to a change of the controls, relative to the physics prior's
+    response: each window of ``hist`` (B, H, 17) gets a pulse of ±:data:`RESPONSE_PULSE` rad/s (a random sign
+    per rotor) on its last m rows (m uniform in 1..:data:`RESPONSE_ROWS`: a change of the controls m steps
+    ago); the penalty is the mean squared change of the velocity network's raw ``(Δv, Δω)`` over the mean
+    squared change of the prior's increment, Δv and Δω each. In flights that a controller flies the rotor
+    speeds follow the state, so the loss alone cannot tell their effect from the state's; held near 0, the
+    penalty leaves the model's immediate response to a control change to its prior. The pulses are drawn from
+    ``generator`` (default: torch's, on the CPU)."""
+    b, h = hist.shape[0], hist.shape[1]
+    sign = (torch.randint(0, 2, (b, 1, 4), generator=generator) * 2.0 - 1.0).to(hist)
+    rows = torch.randint(1, min(RESPONSE_ROWS, h) + 1, (b, 1, 1), generator=generator).to(hist.device)
+    mask = (torch.arange(h, device=hist.device).view(1, h, 1) >= h - rows).to(hist.dtype)
+    pulsed = torch.cat([hist[..., :U.start], hist[..., U] + RESPONSE_PULSE * sign * mask], -1)
+    raw, _ = model.raw_outputs(model.features(hist))
+    raw_pulsed, _ = model.raw_outputs(model.features(pulsed))
+    with torch.no_grad():
+        prior = model.prior_increment(pulsed[:, -1]) - model.prior_increment(hist[:, -1])
+    change = (raw_pulsed - raw).pow(2)
+    return sum(change[:, s].mean() / (prior[:, s].pow(2).mean() + 1e-12) for s in (slice(0, 3), slice(3, 6)))
+
+
 def param_groups(model, out_lr_scale: float) -> list:
     """Two AdamW groups: the decoders' output layers (lr x ``out_lr_scale``) and everything else.
 
@@ -190,15 +221,20 @@ def param_groups(model, out_lr_scale: float) -> list:
 
 
 def train_step(model, opt, batch: torch.Tensor, history: int, dt: float, clip: float, loss: str = "mse",
-               w_weight: float = 1.0) -> float:
-    """One iteration on windows ``(B, H + U, 17)``: unroll U steps, the multi-step loss, backward,
-    gradient-norm clipping, optimizer step. Returns the loss; a non-finite loss or gradient leaves the
-    weights untouched (and is returned as ``nan`` for a non-finite gradient)."""
+               w_weight: float = 1.0, response_weight: float = 0.0) -> float:
+    """One iteration on windows ``(B, H + U, 17)``: unroll U steps, the multi-step loss (plus
+    ``response_weight`` times :func:`response_penalty`), backward, gradient-norm clipping, optimizer step.
+    Returns the multi-step loss; a non-finite loss or gradient leaves the weights untouched (and is returned
+    as ``nan`` for a non-finite penalty or gradient)."""
     hist, fut_u, truth = rollout.split_window(batch, history)
     loss = multistep_loss(rollout.unroll(model, hist, fut_u, dt=dt), truth, loss, w_weight)
     value = loss.item()
     if not math.isfinite(value):
         return value
+    if response_weight > 0:
+        loss = loss + response_weight * response_penalty(model, hist)
+        if not math.isfinite(loss.item()):
+            return math.nan
     opt.zero_grad(set_to_none=True)
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
@@ -294,21 +330,30 @@ def _to_torch(batch: np.ndarray, device) -> torch.Tensor:
 
 @torch.no_grad()
 def validate(model, ws: WindowSet, index, history: int, dt: float, device, batch: int = 2048, loss: str = "mse",
-             w_weight: float = 1.0) -> dict:
-    """Multi-step loss and the §V-C metrics over the ``unroll``-step forecasts of windows ``index``."""
+             w_weight: float = 1.0, response_weight: float = 0.0) -> dict:
+    """Multi-step loss and the §V-C metrics over the ``unroll``-step forecasts of windows ``index``; with
+    ``response_weight``, ``response`` (:func:`response_penalty`, the same pulses at every validation) and
+    ``loss`` the objective trained (the multi-step loss plus ``response_weight`` times ``response``)."""
     model.eval()
-    loss_sum, n = 0.0, 0
+    loss_sum, response_sum, n = 0.0, 0.0, 0
     acc = metrics.Accumulator()
+    pulses = torch.Generator().manual_seed(0)
     for k in range(0, len(index), batch):
         b = _to_torch(ws.batch(index[k:k + batch]), device)
         hist, fut_u, truth = rollout.split_window(b, history)
         pred = rollout.unroll(model, hist, fut_u, dt=dt)
         loss_sum += float(multistep_loss(pred, truth, loss, w_weight)) * len(b)
+        if response_weight > 0:
+            response_sum += float(response_penalty(model, hist, pulses)) * len(b)
         n += len(b)
         acc.add(pred.cpu().numpy(), truth.cpu().numpy())
     model.train()
     r = acc.result()
-    return {"loss": loss_sum / max(n, 1), "dv": r["dv"], "dw": r["dw"], "dq": r["dq"], "windows": n}
+    out = {"loss": loss_sum / max(n, 1), "dv": r["dv"], "dw": r["dw"], "dq": r["dq"], "windows": n}
+    if response_weight > 0:
+        out["response"] = response_sum / max(n, 1)
+        out["loss"] += response_weight * out["response"]
+    return out
 
 
 def _progress(total, initial, quiet):
@@ -456,6 +501,9 @@ def open_data(run: Run) -> None:
         raise UsageError("--detach-attitude separates the two networks of a decoupled predictor",
                          f"--predictor {cfg.model.predictor}",
                          hint="use --predictor decoupled or --no-detach-attitude (--parametrisation bundled sets it)")
+    if cfg.response_weight > 0 and cfg.model.prior != "physics":
+        raise UsageError("--response-weight holds the network to the physics prior's response to the controls",
+                         f"--prior {cfg.model.prior}", hint="use --prior physics, or --response-weight 0")
     run.train_ws = _windows(ds, "train", cfg.model.history, cfg.unroll)
     run.valid_ws = _windows(ds, "valid", cfg.model.history, cfg.unroll)
     n = len(run.valid_ws)
@@ -499,7 +547,7 @@ def evaluate(run: Run, train_loss: float | None) -> dict:
     """Validate the current weights, append them to the run's history and checkpoint them (:func:`save`)."""
     cfg = run.cfg
     val = validate(run.model, run.valid_ws, run.valid_index, cfg.model.history, run.dt, run.device,
-                   loss=cfg.loss, w_weight=cfg.w_weight)
+                   loss=cfg.loss, w_weight=cfg.w_weight, response_weight=cfg.response_weight)
     run.history.append({"step": run.step, "train_loss": train_loss, **val})
     save(run, val)
     return val
@@ -535,7 +583,8 @@ def loop(run: Run, curves: Curves, quiet: bool) -> float:
                 g["lr"] = lr * g["lr_scale"]
             rng = np.random.default_rng([cfg.seed, run.step])
             batch = _to_torch(run.train_ws.sample(cfg.batch, rng), run.device)
-            value = train_step(model, opt, batch, cfg.model.history, run.dt, cfg.clip, cfg.loss, cfg.w_weight)
+            value = train_step(model, opt, batch, cfg.model.history, run.dt, cfg.clip, cfg.loss, cfg.w_weight,
+                               cfg.response_weight)
             if not math.isfinite(value):
                 raise run.stopped(f"loss became {value} at step {run.step}",
                                   run.history[-1]["step"] if run.history else 0)

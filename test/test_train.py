@@ -244,3 +244,65 @@ def test_tensorboard_curves_are_the_history(dataset, tmp_path, capsys, monkeypat
     line = _one_line_error(capsys, ["train", "--dataset", str(tmp_path / "nowhere"), "--out", str(run),
                                     "--tensorboard", str(tb)])
     assert "--tensorboard" in line and "tensorboard package" in line
+
+
+def test_the_response_penalty_measures_the_networks_answer_to_a_control_change_and_training_lowers_it(dataset,
+                                                                                                      tmp_path,
+                                                                                                      capsys):
+    from lhdyn_ros import model as M
+    from lhdyn_ros.train import response_penalty
+
+    torch.manual_seed(0)
+    cfg = M.preset("compact", velocity_frame="body", prior="physics", observer=True)
+    model = M.build_model(cfg)
+    model.set_physics_prior({"g": [0.0, 0.0, -9.81], "c_thrust": 1.0, "drag": [0.3, 0.3, 0.1],
+                             "mixer": np.array([[1.0, 1.0, -1.0, -1.0], [1.0, -1.0, -1.0, 1.0],
+                                                [0.1, -0.1, 0.1, -0.1]]), "gyro": [0.0, 0.0, 0.0],
+                             "bias": [0.0, 0.0, 0.0]})
+    windows = torch.as_tensor(Dataset.open(dataset).flights("train")[0].data[100:120, 1:], dtype=torch.float32)
+    hist = windows.unsqueeze(0).repeat(16, 1, 1)
+    assert response_penalty(model, hist).item() > 0  # a fresh network answers a change of the rotor speeds
+    # without the rotor speeds among its inputs, the network has no answer to give: exactly 0
+    blind = M.build_model(M.preset("compact", velocity_frame="body", prior="physics", inputs=("v", "q", "w")))
+    blind.set_physics_prior({"g": [0.0, 0.0, -9.81], "c_thrust": 1.0, "drag": [0.3, 0.3, 0.1],
+                             "mixer": np.ones((3, 4)), "gyro": [0.0] * 3, "bias": [0.0] * 3})
+    assert response_penalty(blind, hist).item() == 0.0
+    # train steps with the penalty teach a network that answers loudly (its rotor-speed inputs' first-layer
+    # weights x30) to answer less; the same steps without it do not
+    from lhdyn_ros.train import train_step
+
+    batch = torch.as_tensor(np.stack([Dataset.open(dataset).flights("train")[0].data[i:i + 25, 1:]
+                                      for i in range(0, 400, 25)]), dtype=torch.float32)
+    after = {}
+    for weight in (0.0, 100.0):
+        torch.manual_seed(2)
+        loud = M.build_model(cfg)
+        loud.load_state_dict(model.state_dict())
+        with torch.no_grad():
+            loud.velocity_net.encoder.levels[0].conv.weight[:, 10:14] *= 30.0
+        opt = torch.optim.Adam(loud.parameters(), lr=1e-3)
+        torch.manual_seed(3)
+        before = response_penalty(loud, hist).item()
+        for _ in range(30):
+            train_step(loud, opt, batch, 20, 0.01, clip=1.0, response_weight=weight)
+        torch.manual_seed(3)
+        after[weight] = response_penalty(loud, hist).item()
+    assert after[100.0] < 0.3 * before and after[100.0] < 0.3 * after[0.0], (before, after)
+    # with the penalty, validation scores the objective trained: the multi-step loss plus the weighted penalty
+    from lhdyn_ros.train import _windows, validate
+
+    opts = dict(velocity_frame="body", attitude_frame="body", rate_prior="midpoint", prior="physics",
+                iterations=10, batch=16, eval_every=10, unroll=3)
+    s = quiet_train(dataset=str(dataset), out=str(tmp_path / "held"), response_weight=5.0, **opts)
+    last = s["history"][-1]
+    assert last["response"] > 0
+    trained, _ = checkpoint.load_model(tmp_path / "held" / "last.pt")
+    ws = _windows(Dataset.open(dataset), "valid", 20, 3)
+    index = np.unique(np.linspace(0, len(ws) - 1, min(4096, len(ws))).astype(int))
+    plain = validate(trained, ws, index, 20, 0.01, torch.device("cpu"), loss="log")
+    assert "response" not in plain
+    assert last["loss"] == pytest.approx(plain["loss"] + 5.0 * last["response"], rel=1e-5)
+    # a model without the physics prior has no prior response to hold the network to: refused in one line
+    line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path / "c"), "--quiet",
+                                    "--parametrisation", "paper", "--response-weight", "1"])
+    assert "--response-weight" in line and "--prior none" in line
