@@ -74,7 +74,7 @@ def extra_cases(n: int) -> tuple:
 
 def fly_one(args) -> str:
     """Fly one case with the planner and save its measured rows (t + 17 columns) as OUT/flights/NAME.npy."""
-    case, controller, model, out, overrides = args
+    case, controller, model, out, overrides, dither = args
     path = out / "flights" / f"{case.name}.npy"
     if path.exists():
         return f"{case.name}: exists"
@@ -88,7 +88,7 @@ def fly_one(args) -> str:
     reference = flymod.load_reference(case.reference, case.seed, case.seconds)
     planner = flymod.make_planner(controller, model, case.vehicle, PlannerConfig(**overrides))
     r = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise, case.seed, case.seconds,
-                   model=model, keep_rows=True)
+                   model=model, keep_rows=True, dither=dither)
     flight = flymod.as_flight(r, case.name, crash_cut=CRASH_CUT)
     files.write_atomic(path, lambda p: _save(p, flight.data))
     return f"{case.name:<34} {flymod.line(r)}; {len(flight)} rows kept"
@@ -112,6 +112,8 @@ def main(argv=None) -> int:
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                     help="a PlannerConfig override of the planner that flies (repeat), e.g. w_max_rate=0")
     ap.add_argument("--jobs", type=int, default=1, help="flights side by side on a local Ray of N CPUs (default 1)")
+    ap.add_argument("--dither", type=float, default=0.0, metavar="S",
+                    help="fly with a random offset per rotor, N(0, S) rad/s, on each plan's commands (fly --dither)")
     ap.add_argument("--extra", type=int, default=0, metavar="N", help="N more training flights (extra_cases)")
     ap.add_argument("--aggregate", action="append", default=[], metavar="DATASET",
                     help="an earlier round's dataset whose flights join this round's (repeat): DAgger's aggregation")
@@ -126,7 +128,7 @@ def main(argv=None) -> int:
     (out / "flights").mkdir(parents=True, exist_ok=True)
     model = None if args.init == "bundled" else args.init
     cases = CASES + extra_cases(args.extra)
-    jobs = [(c, args.controller, model, out, overrides) for c in cases]
+    jobs = [(c, args.controller, model, out, overrides, args.dither) for c in cases]
     for line in parallel.run(fly_one, jobs, args.jobs):
         print(line, flush=True)
 
@@ -146,7 +148,7 @@ def main(argv=None) -> int:
                                         "reference": c.reference, "seed": c.seed, "wind": c.wind,
                                         "noise": c.noise, "vehicle": c.vehicle}))
         write_dataset(dataset, flights, 100.0, extra={"dagger": {"init": args.init, "controller": args.controller,
-                                                               "planner": overrides}})
+                                                               "planner": overrides, "dither": args.dither}})
         print(f"dagger: wrote {dataset} ({len(flights)} flights)")
     cmd = [str(Path(sys.executable).parent / "lhdyn"), "train", "--dataset", str(dataset), "--out", str(out / "run"),
            "--init", args.init, "--iterations", str(args.iterations), "--batch", str(args.batch), "--threads", "1",

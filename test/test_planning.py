@@ -321,6 +321,21 @@ def test_short_lockstep_flights_track(dyn):
     assert planned["plans"] == 90 and planned["fallbacks"] == 0
 
 
+def test_dither_offsets_the_commands_of_each_plan_drawn_from_the_seed(dyn):
+    # the same flight with the planner's commands dithered: the rotor speeds flown differ from the plans' by
+    # by about the dither (and by what the planner answers to it), and the flight still tracks
+    ref = Reference.builtin("circle", 1.0, seed=1, seconds=1.0)
+    cfg = PlannerConfig(horizon=20, knots=4, iterations=1, first_iterations=3)
+    runs = {s: fly(ref, "nominal", Planner(dyn["nominal"], cfg), seconds=1.0, keep_rows=True, dither=s)
+            for s in (0.0, 30.0)}
+    assert runs[30.0]["dither_rad_s"] == 30.0 and runs[0.0]["dither_rad_s"] == 0.0
+    u = {s: r["rows_measured"][30:, state.U] for s, r in runs.items()}
+    assert np.all(np.isfinite(u[30.0])) and not runs[30.0]["crashed"] and runs[30.0]["rmse_m"] < 0.15
+    assert 10.0 < np.std(u[30.0] - u[0.0]) < 90.0
+    again = fly(ref, "nominal", Planner(dyn["nominal"], cfg), seconds=1.0, keep_rows=True, dither=30.0)
+    assert np.array_equal(again["rows_measured"], runs[30.0]["rows_measured"])  # drawn from the seed
+
+
 def test_the_oracle_warm_up_hands_over_on_the_reference(dyn):
     # an aggressive start: SE(3) leaves the vehicle a decimetre off the reference after its 0.2 s warm-up;
     # the oracle-wind planner (with the flight's planner settings) leaves it a few cm off. The flight ends at

@@ -80,6 +80,9 @@ class FlyOptions:
     compensate_delay: bool = options.option(False, "lockstep with --plan-delay: plan from the history rolled "
                                             "forward over the delay under the queued controls (planner_node's "
                                             "latency compensation)")
+    dither: float = options.option(0.0, "lockstep: add a random offset per rotor, normal with this standard "
+                                   "deviation, to each plan's commands until the next plan (exploration for "
+                                   "flights recorded as training data), rad/s", minimum=0.0)
     forecast_source: str = options.option("in_process", "--realtime: the planner's MPPI costs from its own "
                                           "rollout (in_process) or from the predictor's candidate_node "
                                           "(candidates; --method mppi)", choices=("in_process", "candidates"))
@@ -126,14 +129,17 @@ def make_planner(controller: str, model=None, vehicle: str = "hummingbird", cfg:
 def fly(reference: Reference, controller: str = "learned", planner: Planner | None = None, vehicle="hummingbird",
         wind="none", noise=1.0, seed=0, seconds: float | None = None, rate: float = 50.0, warmup: float = 0.2,
         max_error: float = 3.0, model=None, keep_rows: bool = False, warmup_by: str = "se3",
-        plan_delay: float = 0.0, compensate_delay: bool = False) -> dict:
+        plan_delay: float = 0.0, compensate_delay: bool = False, dither: float = 0.0) -> dict:
     """Fly ``reference`` once (module doc); returns the result dict (see :func:`summarize`); ``keep_rows``
     adds the measured and true rows every tick (``rows_measured``, ``rows_true``, NumPy (N, 17)).
     ``plan_delay`` (s): a plan of ``planner`` made from the state at t acts from t + plan_delay (physics step
     resolution), the commands before it (the warm-up's until the first) until then; its controls keep their
     times (control j over ``[t + j·dt, t + (j+1)·dt)``). ``compensate_delay``: the plan starts from the
     history rolled forward ⌈plan_delay / dt⌉ steps under the controls already queued, its time base that much
-    later (:mod:`lhdyn_ros.planning.delay`, as planner_node does)."""
+    later (:mod:`lhdyn_ros.planning.delay`, as planner_node does). ``dither`` (rad/s): each plan of ``planner``
+    is commanded with a random offset per rotor added (normal, this standard deviation, drawn from the seed;
+    clipped to the motor limits), so that flights recorded as training data hold rotor speeds that do not
+    follow from the state alone; the plan kept for the next warm start is the planner's own."""
     from rotorpy.controllers.quadrotor_control import SE3Control
 
     if controller not in CONTROLLERS:
@@ -161,8 +167,15 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
     newest = None      # (time base, controls) of the newest plan made: the controls queued over the delay
     ahead = delay.steps_ahead(plan_delay, TICK, 10 ** 6) if compensate_delay else 0
     crashed, why = False, ""
+    explore = np.random.default_rng([int(seed), 31])
     if planner is not None:
         planner.reset()
+
+    def commanded(controls):  # a plan of the planner as commanded, dithered by --dither
+        if dither <= 0:
+            return controls
+        return np.clip(controls + explore.normal(0.0, dither, 4), planner.u_min, planner.u_max)
+
     for k in range(n_ticks + 1):
         t = k * TICK
         row = plant.measure()
@@ -200,8 +213,8 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
                                                    row[state.U])
                     start, t_base = delay.predict_history(planner.dynamics.rollout, start, queued), t + ahead * TICK
                 result = planner.plan(start, t_base, reference)
-                newest = (t_base, result.controls)
-                pending.append((t + plan_delay, t_base, result.controls))
+                newest = (t_base, commanded(result.controls))
+                pending.append((t + plan_delay, t_base, newest[1]))
                 plan_ms.append(result.ms)
                 if not result.ok:
                     fallbacks += 1
@@ -230,6 +243,7 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
                 result = flier.plan(window, t, reference)
                 plan, plan_t, plan_by = result.controls, t, flier
                 if flier is planner:
+                    plan = commanded(plan)
                     plan_ms.append(result.ms)
                     if not result.ok:
                         fallbacks += 1
@@ -243,7 +257,7 @@ def fly(reference: Reference, controller: str = "learned", planner: Planner | No
     return rows | summarize(log, n_warm, plant, plan_ms, fallbacks, reasons, crashed, why,
                      {"controller": controller, "reference": reference.name, "vehicle": vehicle, "wind": wind,
                       "noise": noise, "seed": seed, "seconds": seconds, "rate_hz": rate, "warmup_s": warmup,
-                      "warmup_by": warmup_by, "reference_mean_speed": reference.mean_speed(),
+                      "warmup_by": warmup_by, "dither_rad_s": dither, "reference_mean_speed": reference.mean_speed(),
                       "planner": asdict(planner.cfg) if planner else None,
                       "model": getattr(planner.dynamics, "name", None) if planner else None,
                       "checkpoint": getattr(planner.dynamics, "path", None) if planner else None})
@@ -339,6 +353,9 @@ def run(args) -> int:
     if opts.forecast_source != "in_process" and not opts.realtime:
         raise LhdynError(f"--forecast-source {opts.forecast_source} flies through ROS 2", "--forecast-source",
                          hint="add --realtime")
+    if opts.realtime and opts.dither:
+        raise LhdynError("--dither perturbs the commands of a lockstep flight", "--dither",
+                         hint="drop it with --realtime, or fly lockstep")
     if opts.realtime and (opts.plan_delay or opts.compensate_delay):
         raise LhdynError("--plan-delay and --compensate-delay emulate a real-time loop in lockstep",
                          "--plan-delay", hint="drop them with --realtime (planner_node measures its delay)")
@@ -354,7 +371,7 @@ def run(args) -> int:
                                                                      cfg)
         result = fly(reference, opts.controller, planner, where["vehicle"], where["wind"], where["noise"],
                      opts.seed, opts.seconds, opts.rate, opts.warmup, opts.max_error, warmup_by=opts.warmup_by,
-                     plan_delay=opts.plan_delay, compensate_delay=opts.compensate_delay)
+                     plan_delay=opts.plan_delay, compensate_delay=opts.compensate_delay, dither=opts.dither)
     print(line(result))
     if opts.json:
         write_json(opts.json, result)
