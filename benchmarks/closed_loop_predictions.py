@@ -23,10 +23,10 @@ translational-lift-like terms).
 Then how each model responds to a change of the controls, which is what a planner's search reads (its
 Gauss-Newton Jacobian, MPPI's ranking), against the oracle's response from the same measured row: from every
 25th tick of steady flight, the flown rotor speeds and the same with a pulse of :data:`PULSE` rad/s on the
-first 5 steps, one per pattern of :data:`PATTERNS`; the response is the difference of the two forecasts.
-Printed per model: the body-rate response's gain (its projection on the oracle's, median over ticks and the
-torque patterns; 1 is the oracle's) at steps 1, 2 and 5, and the RMS error of the velocity response at
-step 10 relative to the oracle's (all patterns).
+first :data:`PULSE_STEPS` steps, one per pattern of :data:`PATTERNS`; the response is the difference of the
+two forecasts. Printed per model: the body-rate response's gain (its projection on the oracle's, median over
+ticks and the torque patterns; 1 is the oracle's) at steps 1, 2 and 5, and the RMS error of the velocity
+response at step 10 relative to the oracle's (all patterns).
 """
 from __future__ import annotations
 
@@ -39,8 +39,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 VEL_STEPS = (1, 2, 5, 10, 15)
-#: the control-response pulse, rad/s on each rotor's speed, over the first 5 forecast steps
+#: the control-response pulse, rad/s on each rotor's speed, over the first PULSE_STEPS forecast steps
 PULSE = 20.0
+PULSE_STEPS = 5
 #: its patterns over the four rotors: each rotor alone, all four (thrust), and the three sign patterns whose
 #: thrust is unchanged (torques)
 PATTERNS = {"rotor 1": (1, 0, 0, 0), "rotor 2": (0, 1, 0, 0), "rotor 3": (0, 0, 1, 0), "rotor 4": (0, 0, 0, 1),
@@ -73,15 +74,14 @@ def response(models: dict, measured, truth, ticks, steps: int = 10) -> dict:
     from lhdyn_ros import state
 
     pulses = np.array(list(PATTERNS.values()), dtype=np.float64) * PULSE  # (P, 4)
-    torque = np.array([k.startswith("torque") for k in PATTERNS])
+    torque = np.isclose(pulses.sum(axis=1), 0.0)  # the thrust-neutral patterns
     out = {name: [] for name in models}
     for k in ticks:
         u = truth[k:k + steps, state.U]
         c = np.repeat(u[None], 1 + len(pulses), axis=0)
-        c[1:, :5] += pulses[:, None, :]
-        hist = measured[k - 20 + 1:k + 1]
+        c[1:, :PULSE_STEPS] += pulses[:, None, :]
         for name, d in models.items():
-            y = d.rollout(hist[-d.history:], c)
+            y = d.rollout(measured[k - d.history + 1:k + 1], c)
             out[name].append(y[1:] - y[:1])  # (P, steps, 13)
     o = np.array(out["oracle"])  # (ticks, P, steps, 13)
     result = {}
@@ -197,7 +197,8 @@ def main(argv=None) -> int:
                            f"start: ticks 40 to {a.split:g} s, steady: after"),
             "", f"| model | window | {head} | {vhead} | body rate rad/s | forecasts |",
             "|---|---|" + "---|" * (3 + len(VEL_STEPS) + 2), *rows, "", resid[0].upper() + resid[1:] + ".", "",
-            f"Response to a {PULSE:g} rad/s pulse on the flown rotor speeds over 5 steps, against the oracle's:",
+            f"Response to a {PULSE:g} rad/s pulse on the flown rotor speeds over {PULSE_STEPS} steps, against the "
+            "oracle's:",
             "", "| model | " + " | ".join(f"body-rate gain @{s}" for s in RATE_STEPS)
             + " | velocity response error @10 | ticks |", "|---|" + "---|" * (len(RATE_STEPS) + 2), *resp_rows])
     return 0

@@ -255,17 +255,16 @@ def test_the_response_penalty_measures_the_networks_answer_to_a_control_change_a
     torch.manual_seed(0)
     cfg = M.preset("compact", velocity_frame="body", prior="physics", observer=True)
     model = M.build_model(cfg)
-    model.set_physics_prior({"g": [0.0, 0.0, -9.81], "c_thrust": 1.0, "drag": [0.3, 0.3, 0.1],
-                             "mixer": np.array([[1.0, 1.0, -1.0, -1.0], [1.0, -1.0, -1.0, 1.0],
-                                                [0.1, -0.1, 0.1, -0.1]]), "gyro": [0.0, 0.0, 0.0],
-                             "bias": [0.0, 0.0, 0.0]})
+    prior = {"g": [0.0, 0.0, -9.81], "c_thrust": 1.0, "drag": [0.3, 0.3, 0.1], "gyro": [0.0, 0.0, 0.0],
+             "mixer": np.array([[1.0, 1.0, -1.0, -1.0], [1.0, -1.0, -1.0, 1.0], [0.1, -0.1, 0.1, -0.1]]),
+             "bias": [0.0, 0.0, 0.0]}
+    model.set_physics_prior(prior)
     windows = torch.as_tensor(Dataset.open(dataset).flights("train")[0].data[100:120, 1:], dtype=torch.float32)
     hist = windows.unsqueeze(0).repeat(16, 1, 1)
     assert response_penalty(model, hist).item() > 0  # a fresh network answers a change of the rotor speeds
     # without the rotor speeds among its inputs, the network has no answer to give: exactly 0
     blind = M.build_model(M.preset("compact", velocity_frame="body", prior="physics", inputs=("v", "q", "w")))
-    blind.set_physics_prior({"g": [0.0, 0.0, -9.81], "c_thrust": 1.0, "drag": [0.3, 0.3, 0.1],
-                             "mixer": np.ones((3, 4)), "gyro": [0.0] * 3, "bias": [0.0] * 3})
+    blind.set_physics_prior(prior)
     assert response_penalty(blind, hist).item() == 0.0
     # train steps with the penalty teach a network that answers loudly (its rotor-speed inputs' first-layer
     # weights x30) to answer less; the same steps without it do not
