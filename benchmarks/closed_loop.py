@@ -102,6 +102,8 @@ VALIDATION = (
     Case("valid-oscillation-4-steady", "oscillation:4", 504, "steady", noise=2.0, kind="validation"),
     Case("valid-parabola-2-calm", "parabola:2", 505, "none", kind="validation"),
     Case("valid-spiral-2-strong", "spiral:2", 506, "strong", kind="validation"),
+    Case("valid-racetrack-8-gusty", "racetrack:8", 507, "gusty", kind="validation, aggressive"),
+    Case("valid-lemniscate-7-strong", "lemniscate:7", 508, "strong", kind="validation, aggressive"),
 )
 SETS = {"heldout": HELDOUT, "tuning": TUNING, "validation": VALIDATION}
 
@@ -256,8 +258,8 @@ def _compare(cases, table: dict, pools: dict, a: str, b: str, label: str, ranks:
     if a not in pools or b not in pools:
         return []
     gain = 1.0 - pools[a]["rmse_m"] / pools[b]["rmse_m"]
-    text = (f"{label}: pooled RMSE {100 * abs(gain):.0f} % {'lower' if gain >= 0 else 'higher'} "
-            f"({pools[a]['rmse_m']:.3f} m against {pools[b]['rmse_m']:.3f} m, pooled as above)")
+    text = (f"{label}: pooled RMSE {100 * abs(gain):.1f} % {'lower' if gain >= 0 else 'higher'} "
+            f"({pools[a]['rmse_m']:.4f} m against {pools[b]['rmse_m']:.4f} m, pooled as above)")
     if ranks:
         worse = [case.name for case in cases if (case.name, a) in table and (case.name, b) in table
                  and (table[(case.name, a)]["rmse_m"] > table[(case.name, b)]["rmse_m"] + 1e-3
@@ -267,8 +269,8 @@ def _compare(cases, table: dict, pools: dict, a: str, b: str, label: str, ranks:
     late = 1.0 - pools[a]["settled_m"] / pools[b]["settled_m"]
     if not np.isfinite(late):  # flights shorter than SETTLED_S
         return ["", text + "."]
-    text += (f". From {SETTLED_S:g} s on: {100 * abs(late):.0f} % {'lower' if late >= 0 else 'higher'} "
-             f"({pools[a]['settled_m']:.3f} m against {pools[b]['settled_m']:.3f} m).")
+    text += (f". From {SETTLED_S:g} s on: {100 * abs(late):.1f} % {'lower' if late >= 0 else 'higher'} "
+             f"({pools[a]['settled_m']:.4f} m against {pools[b]['settled_m']:.4f} m).")
     return ["", text]
 
 

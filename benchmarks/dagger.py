@@ -16,7 +16,8 @@ data behind it. One round:
 2. write them as one dataset (``OUT/dataset``, :func:`lhdyn_ros.data.flight.write_dataset`): the
    ``valid`` cases are its validation flights, the others its training flights (``--extra N`` adds N more
    training flights, :func:`extra_cases`); ``--aggregate DATASET`` adds an earlier round's flights, as
-   DAgger aggregates every round's data;
+   DAgger aggregates every round's data; ``--vehicle NAME`` flies every flight with that vehicle preset
+   (for a model fine-tuned on that vehicle);
 3. ``lhdyn train --init MODEL --dataset OUT/dataset --out OUT/run --no-refit-prior`` (the default
    ``--train-args``: the checkpoint's physics prior is kept, so ``physics`` on ``OUT/run/model.pt`` is
    MODEL's physics + observer and only the network learns; without ``--no-refit-prior`` the prior is refitted
@@ -115,6 +116,8 @@ def main(argv=None) -> int:
     ap.add_argument("--dither", type=float, default=0.0, metavar="S",
                     help="fly with a random offset per rotor, N(0, S) rad/s, on each plan's commands (fly --dither)")
     ap.add_argument("--extra", type=int, default=0, metavar="N", help="N more training flights (extra_cases)")
+    ap.add_argument("--vehicle", default=None, help="fly every flight with this vehicle preset instead of the "
+                                                   "cases' own (hummingbird); --init a model of that vehicle")
     ap.add_argument("--aggregate", action="append", default=[], metavar="DATASET",
                     help="an earlier round's dataset whose flights join this round's (repeat): DAgger's aggregation")
     args = ap.parse_args(argv)
@@ -128,6 +131,8 @@ def main(argv=None) -> int:
     (out / "flights").mkdir(parents=True, exist_ok=True)
     model = None if args.init == "bundled" else args.init
     cases = CASES + extra_cases(args.extra)
+    if args.vehicle:
+        cases = tuple(dataclasses.replace(c, vehicle=args.vehicle) for c in cases)
     jobs = [(c, args.controller, model, out, overrides, args.dither) for c in cases]
     for line in parallel.run(fly_one, jobs, args.jobs):
         print(line, flush=True)
@@ -148,7 +153,8 @@ def main(argv=None) -> int:
                                         "reference": c.reference, "seed": c.seed, "wind": c.wind,
                                         "noise": c.noise, "vehicle": c.vehicle}))
         write_dataset(dataset, flights, 100.0, extra={"dagger": {"init": args.init, "controller": args.controller,
-                                                               "planner": overrides, "dither": args.dither}})
+                                                               "planner": overrides, "dither": args.dither,
+                                                               "vehicle": args.vehicle or "hummingbird"}})
         print(f"dagger: wrote {dataset} ({len(flights)} flights)")
     cmd = [str(Path(sys.executable).parent / "lhdyn"), "train", "--dataset", str(dataset), "--out", str(out / "run"),
            "--init", args.init, "--iterations", str(args.iterations), "--batch", str(args.batch), "--threads", "1",
