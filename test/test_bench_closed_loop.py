@@ -15,3 +15,23 @@ def test_the_default_run_leaves_out_the_known_disturbance_bounds_and_an_unknown_
         bench.main(["--set", "validation", "--controllers", "physics,oracel", "--out", str(tmp_path / "out")])
     assert exit_.value.code == 2 and "unknown oracel" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()  # refused before the run started
+
+
+def test_the_comparison_line_gives_the_gain_to_a_tenth_of_a_percent_and_names_the_worse_references():
+    bench = load("closed_loop")
+    cases = [bench.Case("a", "circle:1", 1), bench.Case("b", "circle:1", 2)]
+    rmse = {("a", "learned"): 0.0070, ("a", "physics"): 0.0100, ("b", "learned"): 0.0125, ("b", "physics"): 0.0110}
+    table = {k: {"rmse_m": v, "crashed": False} for k, v in rmse.items()}
+    pools = {"learned": {"rmse_m": 0.00703, "settled_m": 0.0090}, "physics": {"rmse_m": 0.0100, "settled_m": 0.0100}}
+    line = bench._compare(cases, table, pools, "learned", "physics", "L")[1]
+    assert line.startswith("L: pooled RMSE 29.7 % lower (0.0070 m against 0.0100 m")  # not rounded up to 30 %
+    assert "on 1 of 2 references (b)" in line and "From 1.5 s on: 10.0 % lower" in line
+
+
+def test_no_validation_or_training_flight_shares_a_seed_with_the_held_out_set():
+    bench, dagger = load("closed_loop"), load("dagger")
+    held = {c.seed for c in bench.HELDOUT}
+    others = [c.seed for c in (*bench.VALIDATION, *bench.TUNING, *dagger.CASES[len(bench.TUNING):],
+                               *dagger.extra_cases(40))]
+    assert len(set(others)) == len(others) and not held & set(others)
+    assert any("aggressive" in c.kind for c in bench.VALIDATION)
