@@ -154,7 +154,7 @@ def main(argv=None) -> int:
                                         "noise": c.noise, "vehicle": c.vehicle}))
         write_dataset(dataset, flights, 100.0, extra={"dagger": {"init": args.init, "controller": args.controller,
                                                                "planner": overrides, "dither": args.dither,
-                                                               "vehicle": args.vehicle or "hummingbird"}})
+                                                               "vehicle": args.vehicle or Case.vehicle}})
         print(f"dagger: wrote {dataset} ({len(flights)} flights)")
     cmd = [str(Path(sys.executable).parent / "lhdyn"), "train", "--dataset", str(dataset), "--out", str(out / "run"),
            "--init", args.init, "--iterations", str(args.iterations), "--batch", str(args.batch), "--threads", "1",
