@@ -238,6 +238,7 @@ def markdown(cases, table: dict, controllers, title: str) -> str:
         (f"{pools[c]['plan_ms_p50']:.0f} / {pools[c]['plan_ms_p99']:.0f}" if pools[c]["plan_ms_p50"] else "–")
         if c in pools else "" for c in controllers) + " |")
     lines += _compare(cases, table, pools, "learned", "physics", "Learned against fitted physics + observer")
+    lines += _per_reference(cases, table, "learned", "physics", "Learned against fitted physics + observer")
     for bound in BOUNDS:
         lines += _compare(cases, table, pools, bound, "physics",
                           f"{SHORT[bound]} against fitted physics + observer", ranks=False)
@@ -272,6 +273,27 @@ def _compare(cases, table: dict, pools: dict, a: str, b: str, label: str, ranks:
     text += (f". From {SETTLED_S:g} s on: {100 * abs(late):.1f} % {'lower' if late >= 0 else 'higher'} "
              f"({pools[a]['settled_m']:.4f} m against {pools[b]['settled_m']:.4f} m).")
     return ["", text]
+
+
+def _per_reference(cases, table: dict, a: str, b: str, label: str) -> list:
+    """With replicates (``NAME~i``): one line, each reference's draws pooled, ``a`` against ``b``: the
+    references where ``a`` is worse by more than 1 mm or crashed more often, and by how much (mm)."""
+    groups: dict = {}
+    for case in cases:
+        if (case.name, a) in table and (case.name, b) in table:
+            groups.setdefault(case.name.split("~")[0], []).append(case.name)
+    draws = max((len(v) for v in groups.values()), default=0)
+    if draws < 2:
+        return []
+    worse = []
+    for ref, names in groups.items():
+        ra, rb = [table[(n, a)] for n in names], [table[(n, b)] for n in names]
+        diff = pooled(ra)["rmse_m"] - pooled(rb)["rmse_m"]
+        if diff > 1e-3 or sum(r["crashed"] for r in ra) > sum(r["crashed"] for r in rb):
+            worse.append(f"{ref} {1000 * diff:+.1f} mm")
+    return ["", f"{label}, each reference's {draws} draws pooled: worse by more than 1 mm, or crashed more "
+                f"often, on {len(worse)} of {len(groups)} references" + (f" ({', '.join(worse)})" if worse else "")
+            + "."]
 
 
 def plots(cases, table: dict, controllers, prefix: str) -> list:

@@ -35,3 +35,27 @@ def test_no_validation_or_training_flight_shares_a_seed_with_the_held_out_set():
                                *dagger.extra_cases(40))]
     assert len(set(others)) == len(others) and not held & set(others)
     assert any("aggressive" in c.kind for c in bench.VALIDATION)
+
+
+def test_with_replicates_each_reference_is_judged_on_its_draws_pooled():
+    bench = load("closed_loop")
+    cases = bench.replicates((bench.Case("a", "circle:1", 1), bench.Case("b", "circle:1", 2)), 2)
+    rmse = {"a": (0.0100, 0.0120), "a~1": (0.0100, 0.0060),   # a: worse on one draw, better pooled
+            "b": (0.0060, 0.0040), "b~1": (0.0060, 0.0040)}   # b: 2 mm worse on both
+    table = {}
+    for name, (learned, physics) in rmse.items():
+        for c, v in (("learned", learned), ("physics", physics)):
+            table[(name, c)] = {"rmse_m": v, "crashed": False, "flown_s": 10.2, "warmup_s": 0.2, "max_error_m": v,
+                                "effort_rad_s": 1.0, "plan_ms_p50": 1.0, "plan_ms_p99": 1.0, "plans": 1}
+    (line,) = [x for x in bench._per_reference(cases, table, "learned", "physics", "L") if x]
+    assert line == "L, each reference's 2 draws pooled: worse by more than 1 mm, or crashed more often, on 1 of 2 " \
+                   "references (b +2.0 mm)."
+    assert bench._per_reference(cases[::2], table, "learned", "physics", "L") == []  # one draw each: nothing to add
+
+
+def test_choose_model_keeps_the_runs_well_below_physics_on_two_draws_and_takes_the_lowest_on_four():
+    choose = load("choose_model").choose
+    s = lambda learned: {"learned": learned, "physics": 0.020, "gain": 100 * (1 - learned / 0.020)}  # noqa: E731
+    scores = {"a": {2: s(0.012), 4: s(0.018)}, "b": {2: s(0.014), 4: s(0.016)}, "c": {2: s(0.017)}}
+    assert choose(scores, 25.0, 2) == (["a", "b"], "b")  # c is 15 % below: not flown again, not chosen
+    assert choose(scores, 45.0, 2) == ([], None)
