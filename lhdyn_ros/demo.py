@@ -85,7 +85,7 @@ def _closed_loop_panel(ax, flight, rx, acc, loop) -> None:
         return
     ref = loop["se3"]["p_ref"]
     ax.plot(ref[:, 0], ref[:, 1], color="0.3", lw=1.5, label="reference (the recorded path)")
-    for key, color in (("se3", "tab:blue"), ("planner", "tab:red")):
+    for key, color in (("se3", "tab:blue"), ("physics", "tab:green"), ("planner", "tab:red")):
         r = loop[key]
         p = r["p"]
         ax.plot(p[:, 0], p[:, 1], color=color, lw=1.0, label=f"{r['label']}: RMSE {r['rmse_m']:.3f} m")
@@ -122,8 +122,9 @@ def recorded_path(bag: Path, flight):
 
 def fly_the_path(bag: Path, flight) -> dict:
     """The flight's path (:func:`recorded_path`) as a reference, flown in RotorPy (lockstep, hummingbird, no
-    wind, noise x1) by SE(3) and by the planner on the bundled planner model: ``{"se3": result, "planner":
-    result}`` (:func:`lhdyn_ros.planning.fly.fly`'s, ``p`` as an array)."""
+    wind, noise x1) by SE(3), by the planner on the bundled planner model's fitted physics + observer and by
+    the planner on the bundled planner model: ``{"se3": result, "physics": result, "planner": result}``
+    (:func:`lhdyn_ros.planning.fly.fly`'s, ``p`` as an array)."""
     import numpy as np
 
     from .planning.fly import fly
@@ -132,8 +133,9 @@ def fly_the_path(bag: Path, flight) -> dict:
     t, p, v, yaw = recorded_path(bag, flight)
     ref = Reference(t, p, v, yaw, name=flight.name)
     out = {}
-    for key, controller, label in (("se3", "se3", "SE(3)"), ("planner", "learned", "planner, bundled planner model")):
-        r = fly(ref, controller, model="planner" if controller == "learned" else None)
+    for key, controller, label in (("se3", "se3", "SE(3)"), ("physics", "physics", "planner, fitted physics"),
+                                   ("planner", "learned", "planner, bundled planner model")):
+        r = fly(ref, controller, model=None if controller == "se3" else "planner")
         out[key] = dict(r, p=np.asarray(r["p"]), p_ref=np.asarray(r["p_ref"]), label=label)
     return out
 

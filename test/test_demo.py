@@ -88,8 +88,11 @@ def test_demo_replays_a_sample_bag_with_its_plan_and_writes_its_results(tmp_path
     assert acc["compared"] > 0 and len(acc["cv_per_step_mean_m"]) == len(acc["per_step_mean_m"]) == 60
     # the forecast is worth having: better than either guess over the horizon
     assert acc["avg_mean_m"] < acc["cv_avg_mean_m"] and acc["avg_mean_m"] < acc["hold_avg_mean_m"]
-    # then the same path in closed loop: SE(3) and the planner on the bundled planner model, both flown
+    # then the same path in closed loop: SE(3), the planner on the fitted physics and on the planner model
     assert "flying flight_001_parabola's path in closed loop" in r.stdout
     loop = result["closed_loop"]
-    assert set(loop) == {"se3", "planner"} and loop["planner"]["checkpoint"].endswith("compact_tcn_planner.pt")
-    assert not loop["planner"]["crashed"] and loop["planner"]["rmse_m"] < loop["se3"]["rmse_m"]
+    assert set(loop) == {"se3", "physics", "planner"}
+    assert loop["planner"]["checkpoint"] == loop["physics"]["checkpoint"]
+    assert loop["planner"]["checkpoint"].endswith("compact_tcn_planner.pt")
+    for key in ("physics", "planner"):
+        assert not loop[key]["crashed"] and loop[key]["rmse_m"] < loop["se3"]["rmse_m"]
