@@ -37,7 +37,7 @@ def score(run: Path, draws: int) -> dict:
     for c in ("learned", "physics"):
         results = []
         for case in closed_loop.replicates(closed_loop.VALIDATION, draws):
-            path = run / "validation" / f"{case.name}__{c}.json"
+            path = closed_loop.result_path(run / "validation", case, c)
             if not path.exists():
                 raise FileNotFoundError(f"{path}: not flown (choose_model.py flies it; was the run cut short?)")
             results.append(json.loads(path.read_text()))

@@ -118,13 +118,18 @@ def replicates(cases, n: int) -> tuple:
                  for c in cases for i in range(n))
 
 
+def result_path(out_dir: Path, case: Case, controller: str) -> Path:
+    """The file of ``case`` flown by ``controller`` in a run's ``--out`` directory."""
+    return Path(out_dir) / f"{case.name}__{controller}.json"
+
+
 def fly_case(case: Case, controller: str, out_dir: Path, planner_overrides: dict, rate: float = 50.0,
              warmup_by: str = "oracle-wind") -> dict:
     """Fly ``case`` with ``controller`` unless its result file exists; returns the result."""
     from lhdyn_ros.planning import fly as flymod
     from lhdyn_ros.planning.mpc import PlannerConfig
 
-    path = out_dir / f"{case.name}__{controller}.json"
+    path = result_path(out_dir, case, controller)
     if path.exists():
         return json.loads(path.read_text())
     import torch
@@ -162,6 +167,15 @@ def pooled(results: list) -> dict:
             "crashes": sum(r["crashed"] for r in results),
             "effort_rad_s": float(np.mean([r["effort_rad_s"] for r in results])),
             "plan_ms_p50": float(np.median(ms50)) if ms50 else 0.0, "plan_ms_p99": max(ms99) if ms99 else 0.0}
+
+
+#: how much larger a position RMSE must be to count as worse, m (one flight, or a reference's draws pooled)
+WORSE_BY_M = 1e-3
+
+
+def _worse(rmse_a: float, rmse_b: float, crashes_a: int, crashes_b: int) -> bool:
+    """Whether ``a`` did worse than ``b``: RMSE larger by more than :data:`WORSE_BY_M`, or more crashes."""
+    return rmse_a > rmse_b + WORSE_BY_M or crashes_a > crashes_b
 
 
 #: the start transient, s: the pooled RMSE is also given from this time on (see :func:`settled`)
@@ -263,10 +277,10 @@ def _compare(cases, table: dict, pools: dict, a: str, b: str, label: str, ranks:
             f"({pools[a]['rmse_m']:.4f} m against {pools[b]['rmse_m']:.4f} m, pooled as above)")
     if ranks:
         worse = [case.name for case in cases if (case.name, a) in table and (case.name, b) in table
-                 and (table[(case.name, a)]["rmse_m"] > table[(case.name, b)]["rmse_m"] + 1e-3
-                      or table[(case.name, a)]["crashed"] > table[(case.name, b)]["crashed"])]
-        text += (f"; worse by more than 1 mm, or crashed where it did not, on {len(worse)} of {len(cases)} "
-                 "references" + (f" ({', '.join(worse)})" if worse else ""))
+                 and _worse(table[(case.name, a)]["rmse_m"], table[(case.name, b)]["rmse_m"],
+                            table[(case.name, a)]["crashed"], table[(case.name, b)]["crashed"])]
+        text += (f"; worse by more than {1000 * WORSE_BY_M:g} mm, or crashed where it did not, on {len(worse)} of "
+                 f"{len(cases)} references" + (f" ({', '.join(worse)})" if worse else ""))
     late = 1.0 - pools[a]["settled_m"] / pools[b]["settled_m"]
     if not np.isfinite(late):  # flights shorter than SETTLED_S
         return ["", text + "."]
@@ -288,12 +302,12 @@ def _per_reference(cases, table: dict, a: str, b: str, label: str) -> list:
     worse = []
     for ref, names in groups.items():
         ra, rb = [table[(n, a)] for n in names], [table[(n, b)] for n in names]
-        diff = pooled(ra)["rmse_m"] - pooled(rb)["rmse_m"]
-        if diff > 1e-3 or sum(r["crashed"] for r in ra) > sum(r["crashed"] for r in rb):
-            worse.append(f"{ref} {1000 * diff:+.1f} mm")
-    return ["", f"{label}, each reference's {draws} draws pooled: worse by more than 1 mm, or crashed more "
-                f"often, on {len(worse)} of {len(groups)} references" + (f" ({', '.join(worse)})" if worse else "")
-            + "."]
+        la, lb = pooled(ra)["rmse_m"], pooled(rb)["rmse_m"]
+        if _worse(la, lb, sum(r["crashed"] for r in ra), sum(r["crashed"] for r in rb)):
+            worse.append(f"{ref} {1000 * (la - lb):+.1f} mm")
+    return ["", f"{label}, each reference's {draws} draws pooled: worse by more than {1000 * WORSE_BY_M:g} mm, or "
+                f"crashed more often, on {len(worse)} of {len(groups)} references"
+                + (f" ({', '.join(worse)})" if worse else "") + "."]
 
 
 def plots(cases, table: dict, controllers, prefix: str) -> list:
