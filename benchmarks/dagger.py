@@ -15,9 +15,9 @@ data behind it. One round:
    ``OUT/flights/NAME.npy``, atomically, so a killed run resumes;
 2. write them as one dataset (``OUT/dataset``, :func:`lhdyn_ros.data.flight.write_dataset`): the
    ``valid`` cases are its validation flights, the others its training flights (``--extra N`` adds N more
-   training flights, :func:`extra_cases`); ``--aggregate DATASET`` adds an earlier round's flights, as
-   DAgger aggregates every round's data; ``--vehicle NAME`` flies every flight with that vehicle preset
-   (for a model fine-tuned on that vehicle);
+   training flights, :func:`extra_cases`, and ``--slow N`` N slow ones, :data:`SLOW_KINDS`);
+   ``--aggregate DATASET`` adds an earlier round's flights, as DAgger aggregates every round's data;
+   ``--vehicle NAME`` flies every flight with that vehicle preset (for a model fine-tuned on that vehicle);
 3. ``lhdyn train --init MODEL --dataset OUT/dataset --out OUT/run --no-refit-prior`` (the default
    ``--train-args``: the checkpoint's physics prior is kept, so ``physics`` on ``OUT/run/model.pt`` is
    MODEL's physics + observer and only the network learns; without ``--no-refit-prior`` the prior is refitted
@@ -63,12 +63,22 @@ EXTRA_KINDS = (("racetrack", 7.0, "gusty", 1.0), ("lemniscate", 6.0, "strong", 1
                ("parabola", 2.0, "none", 1.0), ("racetrack", 5.0, "steady", 1.0), ("circle", 3.0, "strong", 1.0))
 
 
-def extra_cases(n: int) -> tuple:
-    """``n`` more training flights of the :data:`EXTRA_KINDS` (none of the held-out seeds 201-209)."""
+#: the kinds of the slow training flights (``--slow N``: seeds 330, 331, ...), cycled: 0.3-2.5 m/s, climbing and
+#: descending (parabola, minsnap) in every wind; the other flights are mostly 5-8 m/s, and a planner's model
+#: fine-tuned on those alone forecasts gentle flight worse than the physics prior it started from
+SLOW_KINDS = (("parabola", 1.5, "gusty", 1.0), ("minsnap", 2.0, "strong", 1.0), ("circle", 1.5, "gusty", 1.0),
+              ("lemniscate", 2.5, "strong", 1.0), ("minsnap", 1.5, "gusty", 1.0), ("hover", 0.3, "strong", 1.0),
+              ("parabola", 2.5, "steady", 1.0), ("oscillation", 2.0, "strong", 1.0), ("minsnap", 2.5, "none", 1.0),
+              ("circle", 1.0, "steady", 1.0), ("lemniscate", 1.5, "gusty", 1.0), ("parabola", 1.0, "strong", 1.0))
+
+
+def extra_cases(n: int, kinds=EXTRA_KINDS, label: str = "extra", first_seed: int = 310) -> tuple:
+    """``n`` more training flights of ``kinds`` (default :data:`EXTRA_KINDS`), seeds ``first_seed`` on (none
+    of the held-out seeds 201-209)."""
     out = []
     for i in range(n):
-        family, speed, wind, noise = EXTRA_KINDS[i % len(EXTRA_KINDS)]
-        out.append(Case(f"dagger-extra-{i}-{family}-{speed:g}-{wind}", f"{family}:{speed:g}", 310 + i, wind,
+        family, speed, wind, noise = kinds[i % len(kinds)]
+        out.append(Case(f"dagger-{label}-{i}-{family}-{speed:g}-{wind}", f"{family}:{speed:g}", first_seed + i, wind,
                         noise=noise, kind="train"))
     return tuple(out)
 
@@ -116,6 +126,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dither", type=float, default=0.0, metavar="S",
                     help="fly with a random offset per rotor, N(0, S) rad/s, on each plan's commands (fly --dither)")
     ap.add_argument("--extra", type=int, default=0, metavar="N", help="N more training flights (extra_cases)")
+    ap.add_argument("--slow", type=int, default=0, metavar="N", help="N more slow training flights (SLOW_KINDS)")
     ap.add_argument("--vehicle", default=None, help="fly every flight with this vehicle preset instead of the "
                                                    "cases' own (hummingbird); --init a model of that vehicle")
     ap.add_argument("--aggregate", action="append", default=[], metavar="DATASET",
@@ -130,7 +141,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     (out / "flights").mkdir(parents=True, exist_ok=True)
     model = None if args.init == "bundled" else args.init
-    cases = CASES + extra_cases(args.extra)
+    cases = CASES + extra_cases(args.extra) + extra_cases(args.slow, SLOW_KINDS, "slow", 330)
     if args.vehicle:
         cases = tuple(dataclasses.replace(c, vehicle=args.vehicle) for c in cases)
     jobs = [(c, args.controller, model, out, overrides, args.dither) for c in cases]

@@ -11,9 +11,9 @@ weight decay 1e-4), a constant warm-up at lr/3 then cosine annealing to lr/100, 
 ``init`` starts from a checkpoint's weights and model options (fine-tuning, e.g. on a new vehicle); a
 physics prior (``prior="physics"``) is fitted on the training flights of the run's dataset at step 0, also
 when fine-tuning. Every ``eval_every`` iterations the model is scored on the validation flights;
-``RUN/model.pt`` holds the best weights so far, ``RUN/last.pt`` the newest weights with the optimizer state
-(``--resume``). Both are written atomically. Batches are drawn from ``default_rng([seed, step])``, so a
-resumed run sees the same batches as an uninterrupted one.
+``RUN/model.pt`` holds the best weights so far (``keep`` last: the newest), ``RUN/last.pt`` the newest
+weights with the optimizer state (``--resume``). Both are written atomically. Batches are drawn from
+``default_rng([seed, step])``, so a resumed run sees the same batches as an uninterrupted one.
 """
 from __future__ import annotations
 
@@ -39,6 +39,8 @@ from .state import Q, U, V, W
 
 DEFAULT_ITERATIONS = 3000
 LOSSES = ("mse", "log")
+#: which weights a run's model.pt holds (TrainConfig.keep)
+KEEP = ("best", "last")
 #: ``--parametrisation``: the options each recipe sets; every option it does not name keeps its own default,
 #: the paper's model (world frames, no prior, no observer, no rate prior, the mse loss of eq. 6). ``bundled``
 #: is the bundled model's recipe, the better of the two on the recipe benchmark (docs/training.md, "Recipes")
@@ -66,7 +68,7 @@ class TrainConfig:
     RECIPES = options.Recipes("parametrisation", PARAMETRISATIONS, DEFAULT_PARAMETRISATION)
 
     dataset: str = option(help="dataset directory (from lhdyn bag2dataset)", metavar="DIR")
-    out: str = option(help="run directory: model.pt (best), last.pt (for --resume)", metavar="RUN")
+    out: str = option(help="run directory: model.pt (see --keep), last.pt (for --resume)", metavar="RUN")
     parametrisation: str | None = option(None, "the recipe of the options whose help names one: "
                                          "bundled (the bundled model's: body frames, physics prior, observer, "
                                          "midpoint rate prior, detached attitude, log loss; measured best in "
@@ -103,6 +105,9 @@ class TrainConfig:
     seed: int = option(0, "seed of the initial weights and of the batches", metavar="S")
     device: str = option("cpu", "torch device: cpu or cuda", metavar="DEVICE")
     eval_every: int = option(250, "validate and checkpoint every N iterations", minimum=1, metavar="N")
+    keep: str = option("best", "the weights RUN/model.pt holds: best (the lowest validation loss so far) or last "
+                       "(the newest; where the validation flights do not tell which weights fly best)",
+                       choices=KEEP)
     valid_windows: int = option(4096, "validation windows (evenly spaced over the valid flights)", minimum=1,
                                 metavar="N")
 
@@ -554,14 +559,16 @@ def evaluate(run: Run, train_loss: float | None) -> dict:
 
 
 def save(run: Run, val: dict) -> None:
-    """``RUN/last.pt`` (weights, optimizer and RNG state, progress) and, when ``val`` is the best so far,
-    ``RUN/model.pt``; a non-finite validation loss or weight stops the run and keeps the last good files."""
+    """``RUN/last.pt`` (weights, optimizer and RNG state, progress) and, when ``val`` is the best so far (or
+    with ``keep`` last, every time), ``RUN/model.pt``; a non-finite validation loss or weight stops the run
+    and keeps the last good files."""
     if not (math.isfinite(val["loss"]) and weights_finite(run.model)):
         kept = run.history[-2]["step"] if len(run.history) > 1 else 0
         raise run.stopped(f"weights or validation loss became non-finite by step {run.step}", kept)
     scores, info, rate = {"step": run.step, **val}, run.data_info(), run.ds.rate_hz
-    if val["loss"] < run.best:
-        run.best = val["loss"]
+    best = val["loss"] < run.best
+    run.best = min(run.best, val["loss"])
+    if best or run.cfg.keep == "last":
         checkpoint.save_checkpoint(run.best_path, run.model, rate, info, scores)
     state = {"step": run.step, "optimizer": run.opt.state_dict(), "config": run.cfg.to_dict(), "best": run.best,
              "history": run.history, "torch_rng": torch.get_rng_state(), "fingerprint": info["fingerprint"]}

@@ -305,3 +305,21 @@ def test_the_response_penalty_measures_the_networks_answer_to_a_control_change_a
     line = _one_line_error(capsys, ["train", "--dataset", str(dataset), "--out", str(tmp_path / "c"), "--quiet",
                                     "--parametrisation", "paper", "--response-weight", "1"])
     assert "--response-weight" in line and "--prior none" in line
+
+
+def test_keep_last_writes_the_newest_weights_where_best_keeps_the_lowest_validation_loss(dataset, tmp_path):
+    """A fine-tune at a learning rate that makes the validation loss worse than its start: ``keep`` best keeps
+    the start (step 0), ``keep`` last the newest weights, those of last.pt."""
+    quiet_train(dataset=str(dataset), out=str(tmp_path / "a"), iterations=100, batch=32, eval_every=50,
+                history=20, unroll=3, parametrisation="paper")
+    steps = {}
+    for keep in ("best", "last"):
+        s = quiet_train(dataset=str(dataset), out=str(tmp_path / keep), init=str(tmp_path / "a" / "model.pt"),
+                        iterations=20, batch=32, eval_every=10, history=20, unroll=3, lr=0.03, keep=keep)
+        vals = [h["loss"] for h in s["history"]]
+        assert vals[-1] > vals[0], vals  # the premise: the newest weights are not the best
+        steps[keep] = checkpoint.load_model(tmp_path / keep / "model.pt")[1]["metrics"]["step"]
+    assert steps == {"best": 0, "last": 20}
+    last = torch.load(tmp_path / "last" / "last.pt", weights_only=False)["state_dict"]
+    kept = torch.load(tmp_path / "last" / "model.pt", weights_only=False)["state_dict"]
+    assert all(torch.equal(last[k], kept[k]) for k in last)
