@@ -72,7 +72,11 @@ SLOW_KINDS = (("parabola", 1.5, "gusty", 1.0), ("minsnap", 2.0, "strong", 1.0), 
               ("circle", 1.0, "steady", 1.0), ("lemniscate", 1.5, "gusty", 1.0), ("parabola", 1.0, "strong", 1.0))
 
 
-def extra_cases(n: int, kinds=EXTRA_KINDS, label: str = "extra", first_seed: int = 310) -> tuple:
+#: the first seed of the extra and of the slow flights
+EXTRA_SEED, SLOW_SEED = 310, 330
+
+
+def extra_cases(n: int, kinds=EXTRA_KINDS, label: str = "extra", first_seed: int = EXTRA_SEED) -> tuple:
     """``n`` more training flights of ``kinds`` (default :data:`EXTRA_KINDS`), seeds ``first_seed`` on (none
     of the held-out seeds 201-209)."""
     out = []
@@ -141,7 +145,10 @@ def main(argv=None) -> int:
     out = Path(args.out)
     (out / "flights").mkdir(parents=True, exist_ok=True)
     model = None if args.init == "bundled" else args.init
-    cases = CASES + extra_cases(args.extra) + extra_cases(args.slow, SLOW_KINDS, "slow", 330)
+    if args.slow and args.extra > SLOW_SEED - EXTRA_SEED:
+        ap.error(f"--extra {args.extra} with --slow: the extra flights' seeds would reach the slow ones' "
+                 f"({SLOW_SEED}); at most {SLOW_SEED - EXTRA_SEED}")
+    cases = CASES + extra_cases(args.extra) + extra_cases(args.slow, SLOW_KINDS, "slow", SLOW_SEED)
     if args.vehicle:
         cases = tuple(dataclasses.replace(c, vehicle=args.vehicle) for c in cases)
     jobs = [(c, args.controller, model, out, overrides, args.dither) for c in cases]
