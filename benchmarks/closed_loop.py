@@ -110,12 +110,19 @@ SETS = {"heldout": HELDOUT, "tuning": TUNING, "validation": VALIDATION}
 
 #: a replicate's wind and noise seed: the case's seed + this times the replicate's number
 REPLICATE_SEED = 1000
+#: a replicate's name: its case's, this mark and the replicate's number (``racetrack-6-calm~2``)
+REPLICATE_MARK = "~"
 
 
 def replicates(cases, n: int) -> tuple:
     """Each case, then its replicates 1 .. n-1 (the same reference; wind gusts and noise drawn anew)."""
-    return tuple(Case(**{**c.__dict__, "name": f"{c.name}~{i}" if i else c.name, "replicate": i})
+    return tuple(Case(**{**c.__dict__, "name": f"{c.name}{REPLICATE_MARK}{i}" if i else c.name, "replicate": i})
                  for c in cases for i in range(n))
+
+
+def reference_name(name: str) -> str:
+    """The name of the case a replicate (:func:`replicates`) was drawn from; a case's own name unchanged."""
+    return name.split(REPLICATE_MARK)[0]
 
 
 def result_path(out_dir: Path, case: Case, controller: str) -> Path:
@@ -291,11 +298,12 @@ def _compare(cases, table: dict, pools: dict, a: str, b: str, label: str, ranks:
 
 def _per_reference(cases, table: dict, a: str, b: str, label: str) -> list:
     """With replicates (``NAME~i``): one line, each reference's draws pooled, ``a`` against ``b``: the
-    references where ``a`` is worse by more than 1 mm or crashed more often, and by how much (mm)."""
+    references where ``a`` is worse by more than :data:`WORSE_BY_M` or crashed more often, and by how much
+    (mm)."""
     groups: dict = {}
     for case in cases:
         if (case.name, a) in table and (case.name, b) in table:
-            groups.setdefault(case.name.split("~")[0], []).append(case.name)
+            groups.setdefault(reference_name(case.name), []).append(case.name)
     draws = max((len(v) for v in groups.values()), default=0)
     if draws < 2:
         return []
