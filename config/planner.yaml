@@ -135,6 +135,9 @@
     # gauss-newton: take each step without trying it at 1, 1/2, 1/4 (one batched call per iteration
     # instead of two)
     mpc_skip_line_search: false
+    # gauss-newton: each plan also costs the hover plan and the rotor speeds held (two rollouts in its
+    # first batch) and starts from the cheapest of them and the last plan
+    mpc_restart: false
     # mppi: candidates per iteration (a plan's rollouts are better spent on iterations than on samples)
     # (from 2 to 2147483647)
     mpc_samples: 32

@@ -230,6 +230,21 @@ def test_planner_never_returns_non_finite_or_out_of_limit(dyn, kw):
     assert np.allclose(first_bad.controls, dyn["learned"].u_hover)
 
 
+def test_restart_leaves_a_stuck_warm_start_for_the_cheaper_hover_plan(dyn):
+    """A warm start of stopped rotors under a hovering reference moves at most max_step per iteration; with
+    restart the plan starts from the hover plan instead, and is cheaper by orders of magnitude."""
+    hold = Reference.from_poses(np.array([0.0, 5.0]), np.array([[0, 0, 1.5], [0, 0, 1.5]]))
+    out = {}
+    for restart in (False, True):
+        planner = Planner(dyn["nominal"], PlannerConfig(restart=restart))
+        planner._knots, planner._t_plan = np.zeros((planner.cfg.knots, 4)), 0.0
+        out[restart] = planner.plan(_hover_history(), 0.02, hold)
+        assert out[restart].ok and planner.restarts == int(restart)
+    assert out[True].cost < 1e-3 * out[False].cost
+    assert np.allclose(out[True].controls, dyn["nominal"].u_hover, atol=5.0)
+    assert np.all(out[False].controls <= 2 * PlannerConfig().max_step + 1e-6)
+
+
 def test_mppi_takes_its_costs_from_its_cost_function_object(dyn):
     """MPPI reads only a cost per candidate: a cost function that shifts and scales every cost by the same
     amounts (its weights depend on (c - min) / (median - min)) plans the same controls; one that ranks the

@@ -66,6 +66,9 @@ class PlannerConfig:
     max_step: float = option(150.0, "largest change of one knot per iteration, rad/s", minimum=1.0)
     skip_line_search: bool = option(False, "gauss-newton: take each step without trying it at 1, 1/2, 1/4 "
                                                   "(one batched call per iteration instead of two)")
+    restart: bool = option(False, "gauss-newton: each plan also costs the hover plan and the rotor speeds held "
+                                  "(two rollouts in its first batch) and starts from the cheapest of them and "
+                                  "the last plan")
     samples: int = option(32, "mppi: candidates per iteration (a plan's rollouts are better spent on iterations "
                               "than on samples)", minimum=2)
     sigma: float = option(30.0, "mppi: knot noise standard deviation, rad/s", minimum=0.0)
@@ -237,6 +240,7 @@ class Planner:
         self._knots = None     # (N, 4) of the last good plan
         self._t_plan = None    # its time, s
         self._lam = self.cfg.damping
+        self.restarts = 0      # plans that started from a restart candidate (cfg.restart)
 
     # ------------------------------------------------------------------------------------------ helpers
     def dense(self, knots):
@@ -309,18 +313,39 @@ class Planner:
         r = residuals(states, controls, ref, u_prev, self.dynamics.u_hover, self.cfg)
         return r, states
 
+    def _jacobian_batch(self, x, hi):
+        """``(batch, eps)``: (n + 1, n) flat knots, ``x`` then ``x`` with knot i moved by ``eps[i]`` (``fd_step``,
+        down at the upper limit)."""
+        eps = np.where(x + self.cfg.fd_step <= hi, self.cfg.fd_step, -self.cfg.fd_step)
+        batch = np.repeat(x[None], len(x) + 1, axis=0)
+        batch[1:] += np.diag(eps)
+        return batch, eps
+
     def _gauss_newton(self, hist, knots, ref, u_prev, iterations):
         cfg = self.cfg
         n = knots.size
         x = knots.reshape(-1).copy()
         lo, hi = np.tile(self.u_min, cfg.knots), np.tile(self.u_max, cfg.knots)
         rollouts, best_states, cost = 0, None, np.inf
+        # restart: the other starts ride in the first Jacobian batch; when one is cheaper, that batch is redone
+        starts = np.stack([np.tile(self._hover(hist), cfg.knots), np.tile(self._clip(u_prev), cfg.knots)]) \
+            if cfg.restart else None
         for _ in range(iterations):
-            eps = np.where(x + cfg.fd_step <= hi, cfg.fd_step, -cfg.fd_step)
-            batch = np.repeat(x[None], n + 1, axis=0)
-            batch[1:] += np.diag(eps)
+            batch, eps = self._jacobian_batch(x, hi)
+            if starts is not None:
+                batch = np.concatenate([batch, starts])
             r, states = self._evaluate(hist, batch.reshape(-1, cfg.knots, 4), ref, u_prev)
-            rollouts += n + 1
+            rollouts += len(batch)
+            if starts is not None:
+                i = int(np.argmin(_costs(r[[0, n + 1, n + 2]])))
+                starts = None
+                if i > 0:
+                    self.restarts += 1
+                    x = batch[n + i].copy()
+                    batch, eps = self._jacobian_batch(x, hi)
+                    r, states = self._evaluate(hist, batch.reshape(-1, cfg.knots, 4), ref, u_prev)
+                    rollouts += len(batch)
+                r, states = r[:n + 1], states[:n + 1]
             r0 = r[0]
             cost = float(r0 @ r0)
             if not np.isfinite(cost):
