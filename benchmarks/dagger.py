@@ -15,7 +15,8 @@ data behind it. One round:
    ``OUT/flights/NAME.npy``, atomically, so a killed run resumes;
 2. write them as one dataset (``OUT/dataset``, :func:`lhdyn_ros.data.flight.write_dataset`): the
    ``valid`` cases are its validation flights, the others its training flights (``--extra N`` adds N more
-   training flights, :func:`extra_cases`, and ``--slow N`` N slow ones, :data:`SLOW_KINDS`);
+   training flights, :func:`extra_cases`, ``--slow N`` N slow ones, :data:`SLOW_KINDS`, and ``--fast N`` N
+   fast ones, :data:`FAST_KINDS`);
    ``--aggregate DATASET`` adds an earlier round's flights, as DAgger aggregates every round's data;
    ``--vehicle NAME`` flies every flight with that vehicle preset (for a model fine-tuned on that vehicle);
 3. ``lhdyn train --init MODEL --dataset OUT/dataset --out OUT/run --no-refit-prior`` (the default
@@ -72,8 +73,14 @@ SLOW_KINDS = (("parabola", 1.5, "gusty", 1.0), ("minsnap", 2.0, "strong", 1.0), 
               ("circle", 1.0, "steady", 1.0), ("lemniscate", 1.5, "gusty", 1.0), ("parabola", 1.0, "strong", 1.0))
 
 
-#: the first seed of the extra and of the slow flights
-EXTRA_SEED, SLOW_SEED = 310, 330
+#: the kinds of the fast training flights (``--fast N``: seeds 350, 351, ...), cycled: the 7-8 m/s racetracks
+#: and lemniscates in wind, the planner's most aggressive flights, which the extra flights reach at 7 m/s only
+FAST_KINDS = (("racetrack", 8.0, "gusty", 1.0), ("lemniscate", 7.0, "strong", 1.0), ("racetrack", 8.0, "steady", 1.0),
+              ("lemniscate", 8.0, "gusty", 1.0))
+
+
+#: the first seed of the extra, the slow and the fast flights
+EXTRA_SEED, SLOW_SEED, FAST_SEED = 310, 330, 350
 
 
 def extra_cases(n: int, kinds=EXTRA_KINDS, label: str = "extra", first_seed: int = EXTRA_SEED) -> tuple:
@@ -131,6 +138,7 @@ def main(argv=None) -> int:
                     help="fly with a random offset per rotor, N(0, S) rad/s, on each plan's commands (fly --dither)")
     ap.add_argument("--extra", type=int, default=0, metavar="N", help="N more training flights (extra_cases)")
     ap.add_argument("--slow", type=int, default=0, metavar="N", help="N more slow training flights (SLOW_KINDS)")
+    ap.add_argument("--fast", type=int, default=0, metavar="N", help="N more fast training flights (FAST_KINDS)")
     ap.add_argument("--vehicle", default=None, help="fly every flight with this vehicle preset instead of the "
                                                    "cases' own (hummingbird); --init a model of that vehicle")
     ap.add_argument("--aggregate", action="append", default=[], metavar="DATASET",
@@ -148,7 +156,11 @@ def main(argv=None) -> int:
     if args.slow and args.extra > SLOW_SEED - EXTRA_SEED:
         ap.error(f"--extra {args.extra} with --slow: the extra flights' seeds would reach the slow ones' "
                  f"({SLOW_SEED}); at most {SLOW_SEED - EXTRA_SEED}")
-    cases = CASES + extra_cases(args.extra) + extra_cases(args.slow, SLOW_KINDS, "slow", SLOW_SEED)
+    if args.fast and args.slow > FAST_SEED - SLOW_SEED:
+        ap.error(f"--slow {args.slow} with --fast: the slow flights' seeds would reach the fast ones' "
+                 f"({FAST_SEED}); at most {FAST_SEED - SLOW_SEED}")
+    cases = (CASES + extra_cases(args.extra) + extra_cases(args.slow, SLOW_KINDS, "slow", SLOW_SEED)
+             + extra_cases(args.fast, FAST_KINDS, "fast", FAST_SEED))
     if args.vehicle:
         cases = tuple(dataclasses.replace(c, vehicle=args.vehicle) for c in cases)
     jobs = [(c, args.controller, model, out, overrides, args.dither) for c in cases]
