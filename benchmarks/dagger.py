@@ -81,6 +81,9 @@ FAST_KINDS = (("racetrack", 8.0, "gusty", 1.0), ("lemniscate", 7.0, "strong", 1.
 
 #: the first seed of the extra, the slow and the fast flights
 EXTRA_SEED, SLOW_SEED, FAST_SEED = 310, 330, 350
+#: the groups of more training flights (``--extra``, ``--slow``, ``--fast``): label, kinds, first seed, in seed
+#: order; a group flown with the next may hold at most as many flights as seeds lie before the next one's first
+GROUPS = (("extra", EXTRA_KINDS, EXTRA_SEED), ("slow", SLOW_KINDS, SLOW_SEED), ("fast", FAST_KINDS, FAST_SEED))
 
 
 def extra_cases(n: int, kinds=EXTRA_KINDS, label: str = "extra", first_seed: int = EXTRA_SEED) -> tuple:
@@ -153,14 +156,12 @@ def main(argv=None) -> int:
     out = Path(args.out)
     (out / "flights").mkdir(parents=True, exist_ok=True)
     model = None if args.init == "bundled" else args.init
-    if args.slow and args.extra > SLOW_SEED - EXTRA_SEED:
-        ap.error(f"--extra {args.extra} with --slow: the extra flights' seeds would reach the slow ones' "
-                 f"({SLOW_SEED}); at most {SLOW_SEED - EXTRA_SEED}")
-    if args.fast and args.slow > FAST_SEED - SLOW_SEED:
-        ap.error(f"--slow {args.slow} with --fast: the slow flights' seeds would reach the fast ones' "
-                 f"({FAST_SEED}); at most {FAST_SEED - SLOW_SEED}")
-    cases = (CASES + extra_cases(args.extra) + extra_cases(args.slow, SLOW_KINDS, "slow", SLOW_SEED)
-             + extra_cases(args.fast, FAST_KINDS, "fast", FAST_SEED))
+    counts = {label: getattr(args, label) for label, _, _ in GROUPS}
+    for (a, _, first_a), (b, _, first_b) in zip(GROUPS, GROUPS[1:]):
+        if counts[b] and counts[a] > first_b - first_a:
+            ap.error(f"--{a} {counts[a]} with --{b}: the {a} flights' seeds would reach the {b} ones' "
+                     f"({first_b}); at most {first_b - first_a}")
+    cases = CASES + sum((extra_cases(counts[label], kinds, label, first) for label, kinds, first in GROUPS), ())
     if args.vehicle:
         cases = tuple(dataclasses.replace(c, vehicle=args.vehicle) for c in cases)
     jobs = [(c, args.controller, model, out, overrides, args.dither) for c in cases]

@@ -31,10 +31,12 @@ def test_the_comparison_line_gives_the_gain_to_a_tenth_of_a_percent_and_names_th
 def test_no_validation_or_training_flight_shares_a_seed_with_the_held_out_set():
     bench, dagger = load("closed_loop"), load("dagger")
     held = {c.seed for c in bench.HELDOUT}
-    slow = dagger.extra_cases(dagger.FAST_SEED - dagger.SLOW_SEED, dagger.SLOW_KINDS, "slow", dagger.SLOW_SEED)
-    fast = dagger.extra_cases(2 * len(dagger.FAST_KINDS), dagger.FAST_KINDS, "fast", dagger.FAST_SEED)
-    others = [c.seed for c in (*bench.VALIDATION, *bench.TUNING, *dagger.CASES[len(bench.TUNING):],
-                               *dagger.extra_cases(dagger.SLOW_SEED - dagger.EXTRA_SEED), *slow, *fast)]
+    # each group of more flights as large as the next group's first seed allows; the last one twice its kinds
+    firsts = [first for _, _, first in dagger.GROUPS]
+    sizes = [b - a for a, b in zip(firsts, firsts[1:])] + [2 * len(dagger.GROUPS[-1][1])]
+    more = [c for (label, kinds, first), n in zip(dagger.GROUPS, sizes)
+            for c in dagger.extra_cases(n, kinds, label, first)]
+    others = [c.seed for c in (*bench.VALIDATION, *bench.TUNING, *dagger.CASES[len(bench.TUNING):], *more)]
     assert len(set(others)) == len(others) and not held & set(others)
     assert any("aggressive" in c.kind for c in bench.VALIDATION)
 
