@@ -1,15 +1,18 @@
 """Choose, among fine-tuned checkpoints, the one whose planner tracks the validation references best.
 
     python benchmarks/choose_model.py out/dagger6/run out/dagger6/run_s1 ... [--markdown FILE] [--jobs 2]
+    python benchmarks/choose_model.py out/dagger8/run_s1 out/ens8=out/dagger8/run,out/dagger8/run_s1,...
 
-Each ``RUN/model.pt`` flies ``closed_loop.py --set validation --controllers physics,learned`` into
-``RUN/validation`` (resumable, one file per flight), in two stages: every run on ``--draws`` (two) draws of
-each reference; the runs whose learned planner is at least ``--keep`` % below the physics planner pooled fly
-as many draws again; of those the one with the lowest pooled learned RMSE is chosen (a tie: the first
-given). One draw of the aggressive references decides more than the recipe does (one flight of the 8 m/s
-gusty racetrack moves a run from 20 % below the physics planner to 100 % above), hence the second stage. The
-chosen run's ``model.pt`` is the last line printed; exit 1 when no run is kept. Never give it the held-out
-set: it has none to give.
+Each ``RUN/model.pt`` (or, given as ``DIR=RUN,RUN,...``, the ensemble of those runs' checkpoints, their
+mean forecast, :class:`lhdyn_ros.planning.dynamics.EnsembleDynamics`, flown into ``DIR``) flies
+``closed_loop.py --set validation --controllers physics,learned`` into ``RUN/validation`` (resumable, one file
+per flight), in two stages: every run on ``--draws`` (two) draws of each reference; the runs whose learned
+planner is at least ``--keep`` % below the physics planner pooled fly as many draws again; of those the one
+with the lowest pooled learned RMSE is chosen (a tie: the first given). One draw of the aggressive references
+decides more than the recipe does (one flight of the 8 m/s gusty racetrack moves a run from 20 % below the
+physics planner to 100 % above), hence the second stage. The chosen run's model (``RUN/model.pt``, or an
+ensemble's comma-separated checkpoints) is the last line printed; exit 1 when no run is kept. Never give it
+the held-out set: it has none to give.
 """
 from __future__ import annotations
 
@@ -24,9 +27,21 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import closed_loop  # noqa: E402
 
 
-def fly(run: Path, draws: int, jobs: int) -> None:
-    """The validation flights of ``run/model.pt`` on ``draws`` draws (those flown already are kept)."""
-    closed_loop.main(["--set", "validation", "--model", str(run / "model.pt"), "--controllers", "physics,learned",
+def candidate(spec: str) -> tuple:
+    """``(directory, model)`` of a run argument: ``RUN`` -> ``(RUN, "RUN/model.pt")``; ``DIR=RUN,RUN,...`` ->
+    ``(DIR, "RUN/model.pt,RUN/model.pt,...")``, an ensemble flown into ``DIR``."""
+    out, _, members = spec.partition("=")
+    runs = [Path(r) for r in members.split(",") if r] if members else [Path(out)]
+    for run in runs:
+        if not (run / "model.pt").exists():
+            raise FileNotFoundError(f"{run}/model.pt: no such checkpoint (give training run directories)")
+    return Path(out), ",".join(str(run / "model.pt") for run in runs)
+
+
+def fly(run: Path, model: str, draws: int, jobs: int) -> None:
+    """The validation flights of ``model`` on ``draws`` draws into ``run/validation`` (those flown already
+    are kept)."""
+    closed_loop.main(["--set", "validation", "--model", model, "--controllers", "physics,learned",
                       "--replicates", str(draws), "--out", str(run / "validation"), "--jobs", str(jobs)])
 
 
@@ -73,24 +88,25 @@ def markdown(scores: dict, kept: list, chosen, keep: float, draws: int) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("runs", nargs="+", help="training run directories (each with model.pt)")
+    ap.add_argument("runs", nargs="+", help="training run directories (each with model.pt), or DIR=RUN,RUN,...: "
+                    "the ensemble of those runs, flown into DIR")
     ap.add_argument("--draws", type=int, default=2, help="draws of each reference in the first stage (default 2)")
     ap.add_argument("--keep", type=float, default=25.0,
                     help="gain over the physics planner, %%, that takes a run to the second stage (default 25)")
     ap.add_argument("--jobs", type=int, default=1, help="flights side by side on a local Ray of N CPUs (default 1)")
     ap.add_argument("--markdown", default=None, help="write the table here")
     args = ap.parse_args(argv)
-    runs = [Path(r) for r in args.runs]
-    for run in runs:
-        if not (run / "model.pt").exists():
-            ap.error(f"{run}/model.pt: no such checkpoint (give training run directories)")
+    try:
+        models = {str(run): model for run, model in map(candidate, args.runs)}
+    except FileNotFoundError as e:
+        ap.error(str(e))
     scores = {}
-    for run in runs:
-        fly(run, args.draws, args.jobs)
-        scores[str(run)] = {args.draws: score(run, args.draws)}
+    for run, model in models.items():
+        fly(Path(run), model, args.draws, args.jobs)
+        scores[run] = {args.draws: score(Path(run), args.draws)}
     kept, _ = choose(scores, args.keep, args.draws)
     for run in kept:
-        fly(Path(run), 2 * args.draws, args.jobs)
+        fly(Path(run), models[run], 2 * args.draws, args.jobs)
         scores[run][2 * args.draws] = score(Path(run), 2 * args.draws)
     kept, chosen = choose(scores, args.keep, args.draws)
     from lhdyn_ros.tools import results as report
@@ -100,7 +116,7 @@ def main(argv=None) -> int:
         print(f"choose_model: no run is {args.keep:g} % below the physics planner on {args.draws} draws",
               file=sys.stderr)
         return 1
-    print(Path(chosen) / "model.pt")
+    print(models[chosen])
     return 0
 
 

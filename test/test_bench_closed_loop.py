@@ -63,3 +63,15 @@ def test_choose_model_keeps_the_runs_well_below_physics_on_two_draws_and_takes_t
     scores = {"a": {2: s(0.012), 4: s(0.018)}, "b": {2: s(0.014), 4: s(0.016)}, "c": {2: s(0.017)}}
     assert choose(scores, 25.0, 2) == (["a", "b"], "b")  # c is 15 % below: not flown again, not chosen
     assert choose(scores, 45.0, 2) == ([], None)
+
+
+def test_choose_model_takes_a_run_or_an_ensemble_of_runs_flown_into_its_own_directory(tmp_path):
+    candidate = load("choose_model").candidate
+    for name in ("r0", "r1"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "model.pt").write_bytes(b"")
+    r0, r1 = tmp_path / "r0", tmp_path / "r1"
+    assert candidate(str(r0)) == (r0, str(r0 / "model.pt"))
+    assert candidate(f"{tmp_path / 'ens'}={r0},{r1}") == (tmp_path / "ens", f"{r0 / 'model.pt'},{r1 / 'model.pt'}")
+    with pytest.raises(FileNotFoundError, match="r2/model.pt"):
+        candidate(f"{tmp_path / 'ens'}={r0},{tmp_path / 'r2'}")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from lhdyn_ros import baselines, engine, resources, rollout, state
+from lhdyn_ros import baselines, checkpoint, engine, resources, rollout, state
 from lhdyn_ros.errors import DataError
 from lhdyn_ros.planning import dynamics
 from lhdyn_ros.planning.fly import as_flight, fly
@@ -155,6 +155,29 @@ def test_planner_names_the_bundled_model_fine_tuned_with_its_physics_kept():
     assert any(not torch.equal(sp[k], sb[k]) for k in sb if not k.startswith("prior_"))
     r = fly(Reference.builtin("lemniscate", 2.0, seed=1, seconds=1.0), "learned", model="planner", seconds=0.3)
     assert r["checkpoint"] == str(resources.bundled_planner_model()) and not r["crashed"]  # the file it flew
+
+
+def test_an_ensemble_forecasts_its_members_mean_on_their_one_physics(dyn, tmp_path):
+    """Comma-separated checkpoints are one learned model, their mean forecast (quaternion renormalised); its
+    physics is the members' shared prior, and members whose priors differ are refused."""
+    rng = np.random.default_rng(3)
+    hist = _hover_history() + rng.normal(0, 0.01, (state.HISTORY, state.ROW_DIM))
+    controls = 470.0 + rng.normal(0, 30.0, (3, 30, 4))
+    ens = dynamics.make("learned", "bundled,planner")
+    a, b = dyn["learned"].rollout(hist, controls), dynamics.make("learned", "planner").rollout(hist, controls)
+    assert np.abs(a - b).max() > 1e-3  # two different networks
+    mean = (a + b) / 2.0
+    mean[..., state.Q] /= np.linalg.norm(mean[..., state.Q], axis=-1, keepdims=True)
+    assert np.allclose(ens.rollout(hist, controls), mean, atol=1e-9)
+    assert ens.path == f"{resources.bundled_model()},{resources.bundled_planner_model()}"
+    assert np.array_equal(dynamics.make("physics", "bundled,planner").rollout(hist, controls),
+                          dyn["physics"].rollout(hist, controls))
+    model, info = dynamics._load(None)
+    with torch.no_grad():
+        model.prior_thrust.mul_(1.1)
+    other = checkpoint.save_checkpoint(tmp_path / "other.pt", model, info["preprocessing"]["rate_hz"])
+    with pytest.raises(ValueError, match="prior_thrust"):
+        dynamics.make("physics", f"bundled,{other}")
 
 
 def test_nominal_dynamics_hovers_at_the_vehicle_hover_speed(dyn):

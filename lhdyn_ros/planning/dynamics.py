@@ -9,7 +9,8 @@ the history's last row). The controls are rotor speeds as measured, the model's 
 Factories, the same structure with different contents, so that a comparison differs in the model only:
 
 - :func:`learned`: a trained checkpoint (the bundled one by default; ``"planner"``: the bundled planner model,
-  :func:`lhdyn_ros.resources.bundled_planner_model`).
+  :func:`lhdyn_ros.resources.bundled_planner_model`), or several, comma-separated: their mean forecast
+  (:class:`EnsembleDynamics`).
 - :func:`physics`: the same checkpoint's fitted physics prior, rate prior and disturbance observer, with
   no network: a copy of the model whose two decoders' output layers are zero, so every raw network output is
   exactly 0 and :meth:`lhdyn_ros.model.DynamicsModel.compose` leaves prior + observer + rate prior (the
@@ -85,17 +86,57 @@ class EngineDynamics:
         return f"{type(self).__name__}({self.name!r}, dt={self.dt}, H={self.history})"
 
 
+class EnsembleDynamics:
+    """The mean forecast of several :class:`EngineDynamics` of one layout (same step, history, rotor units
+    and limits): each member rolls the candidates out on its own, the rows are averaged and the quaternion
+    renormalised. Members trained from one start with different seeds err differently where their flights
+    were few; the mean is what none of them alone forecasts worse. Costs one rollout per member."""
+
+    def __init__(self, members: list):
+        first = members[0]
+        for m in members[1:]:
+            if (m.dt, m.history, m.motors.units) != (first.dt, first.history, first.motors.units) or not (
+                    np.array_equal(m.u_min, first.u_min) and np.array_equal(m.u_max, first.u_max)):
+                raise ValueError(f"{m.path}: not the layout of {first.path} (step, history, rotor units or "
+                                 "limits differ); an ensemble's members must share them")
+        self.name, self.members = "learned", members
+        self.path = ",".join(str(m.path) for m in members)
+        self.dt, self.history, self.motors = first.dt, first.history, first.motors
+        self.u_min, self.u_max = first.u_min, first.u_max
+        self.u_hover = np.mean([m.u_hover for m in members], axis=0)
+        self.calls = 0
+        self.rollouts = 0
+
+    def rollout(self, history_rows, controls):
+        self.calls += 1
+        self.rollouts += len(controls)
+        mean = np.mean([m.rollout(history_rows, controls) for m in self.members], axis=0)
+        mean[..., state.Q] /= np.linalg.norm(mean[..., state.Q], axis=-1, keepdims=True)
+        return mean
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.path!r}, dt={self.dt}, H={self.history})"
+
+
 # -------------------------------------------------------------------------------------------- factories
-def learned(model_path=None, vehicle: str = "hummingbird") -> EngineDynamics:
+def learned(model_path=None, vehicle: str = "hummingbird"):
     """The trained model at ``model_path`` (None: the bundled one; a name of
-    :func:`lhdyn_ros.resources.model_file`, e.g. ``"planner"``)."""
+    :func:`lhdyn_ros.resources.model_file`, e.g. ``"planner"``); several, comma-separated: their
+    :class:`EnsembleDynamics`."""
+    paths = members(model_path)
+    if len(paths) > 1:
+        return EnsembleDynamics([learned(p, vehicle) for p in paths])
     model, info = _load(model_path)
     return EngineDynamics("learned", model, info, vehicle)
 
 
 def physics(model_path=None, vehicle: str = "hummingbird") -> EngineDynamics:
-    """The checkpoint's fitted physics prior + its disturbance observer (+ rate prior), no network."""
-    model, info = _load(model_path)
+    """The checkpoint's fitted physics prior + its disturbance observer (+ rate prior), no network; of an
+    ensemble (comma-separated paths), the first member's, which must be every member's."""
+    paths = members(model_path)
+    model, info = _load(paths[0] if paths else None)
+    for other in paths[1:]:
+        _same_prior(model, info, *_load(other))
     if model.cfg.prior != "physics":
         raise ValueError(f"{info.get('path')}: the model has no physics prior (prior={model.cfg.prior!r}); "
                          "the physics dynamics needs a checkpoint trained with --prior physics")
@@ -104,8 +145,9 @@ def physics(model_path=None, vehicle: str = "hummingbird") -> EngineDynamics:
 
 def nominal(vehicle: str = "hummingbird", model_path=None) -> EngineDynamics:
     """A rigid body with the simulator vehicle's nominal parameters (:func:`nominal_prior`), no observer,
-    in the structure of the checkpoint at ``model_path`` (None: the bundled one; only its layout is used)."""
-    model, info = _load(model_path)
+    in the structure of the checkpoint at ``model_path`` (None: the bundled one; only its layout is used; of
+    an ensemble, the first member's)."""
+    model, info = _load((members(model_path) or [None])[0])
     cfg = copy.deepcopy(model.cfg)
     cfg.observer = False
     if cfg.prior != "physics":
@@ -161,6 +203,20 @@ def make(kind: str, model_path=None, vehicle: str = "hummingbird"):
 
 
 # ----------------------------------------------------------------------------------------------- pieces
+def members(model_path) -> list:
+    """The checkpoints a model option names: ``"a.pt,b.pt"`` -> ``["a.pt", "b.pt"]``; None or empty: []."""
+    return [p.strip() for p in str(model_path).split(",") if p.strip()] if model_path else []
+
+
+def _same_prior(model, info, other, other_info) -> None:
+    """Refuse an ensemble whose members' physics priors differ (its physics baseline would be ambiguous)."""
+    ours, theirs = model.state_dict(), other.state_dict()
+    for key in (k for k in ours if k.startswith("prior_")):
+        if key not in theirs or not torch.equal(ours[key], theirs[key]):
+            raise ValueError(f"{other_info.get('path')}: its physics prior ({key}) is not that of "
+                             f"{info.get('path')}; fine-tune the members with --no-refit-prior from one start")
+
+
 def _load(model_path):
     from .. import resources
     from ..checkpoint import load_model
