@@ -10,7 +10,7 @@ data behind it. One round:
 1. fly :data:`CASES` (the closed-loop benchmark's ``TUNING`` references, and more seeds of the same kind;
    none of the ``HELDOUT`` ones) with the planner on the model to fine-tune (``--controller``, default
    ``learned``), in RotorPy, lockstep (:func:`lhdyn_ros.planning.fly.fly`); every flight's measured rows
-   (the noisy 100 Hz odometry and rotor speeds the planner saw, from the first tick on, SE(3)'s warm-up
+   (the noisy 100 Hz odometry and rotor speeds the planner saw, from the first tick on, the warm-up (``--warmup-by``)
    included; a crashed flight up to its last ``CRASH_CUT`` s before the crash) are saved as
    ``OUT/flights/NAME.npy``, atomically, so a killed run resumes;
 2. write them as one dataset (``OUT/dataset``, :func:`lhdyn_ros.data.flight.write_dataset`): the
@@ -99,7 +99,7 @@ def extra_cases(n: int, kinds=EXTRA_KINDS, label: str = "extra", first_seed: int
 
 def fly_one(args) -> str:
     """Fly one case with the planner and save its measured rows (t + 17 columns) as OUT/flights/NAME.npy."""
-    case, controller, model, out, overrides, dither = args
+    case, controller, model, out, overrides, dither, warmup_by = args
     path = out / "flights" / f"{case.name}.npy"
     if path.exists():
         return f"{case.name}: exists"
@@ -113,7 +113,7 @@ def fly_one(args) -> str:
     reference = flymod.load_reference(case.reference, case.seed, case.seconds)
     planner = flymod.make_planner(controller, model, case.vehicle, PlannerConfig(**overrides))
     r = flymod.fly(reference, controller, planner, case.vehicle, case.wind, case.noise, case.seed, case.seconds,
-                   model=model, keep_rows=True, dither=dither)
+                   model=model, keep_rows=True, dither=dither, warmup_by=warmup_by)
     flight = flymod.as_flight(r, case.name, crash_cut=CRASH_CUT)
     files.write_atomic(path, lambda p: _save(p, flight.data))
     return f"{case.name:<34} {flymod.line(r)}; {len(flight)} rows kept"
@@ -125,6 +125,8 @@ def _save(path, array) -> None:
 
 
 def main(argv=None) -> int:
+    from lhdyn_ros.planning.fly import WARMUP_BY
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="directory: flights/, dataset/, run/ (resumable)")
     ap.add_argument("--init", default="bundled", help="checkpoint to fly and fine-tune (default: the bundled one)")
@@ -139,6 +141,9 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="flights side by side on a local Ray of N CPUs (default 1)")
     ap.add_argument("--dither", type=float, default=0.0, metavar="S",
                     help="fly with a random offset per rotor, N(0, S) rad/s, on each plan's commands (fly --dither)")
+    ap.add_argument("--warmup-by", default="se3", choices=WARMUP_BY,
+                    help="who flies each flight's 0.2 s warm-up (lhdyn fly --warmup-by; default se3; oracle-wind: "
+                         "the start closed_loop.py's benchmarks take over from)")
     ap.add_argument("--extra", type=int, default=0, metavar="N", help="N more training flights (extra_cases)")
     ap.add_argument("--slow", type=int, default=0, metavar="N", help="N more slow training flights (SLOW_KINDS)")
     ap.add_argument("--fast", type=int, default=0, metavar="N", help="N more fast training flights (FAST_KINDS)")
@@ -164,7 +169,7 @@ def main(argv=None) -> int:
     cases = CASES + sum((extra_cases(counts[label], kinds, label, first) for label, kinds, first in GROUPS), ())
     if args.vehicle:
         cases = tuple(dataclasses.replace(c, vehicle=args.vehicle) for c in cases)
-    jobs = [(c, args.controller, model, out, overrides, args.dither) for c in cases]
+    jobs = [(c, args.controller, model, out, overrides, args.dither, args.warmup_by) for c in cases]
     for line in parallel.run(fly_one, jobs, args.jobs):
         print(line, flush=True)
 
@@ -182,9 +187,10 @@ def main(argv=None) -> int:
             flights.append(Flight(c.name, data, split="valid" if c.kind == "valid" else "train",
                                   meta={"source": "closed loop", "controller": args.controller,
                                         "reference": c.reference, "seed": c.seed, "wind": c.wind,
-                                        "noise": c.noise, "vehicle": c.vehicle}))
+                                        "noise": c.noise, "vehicle": c.vehicle, "warmup_by": args.warmup_by}))
         write_dataset(dataset, flights, 100.0, extra={"dagger": {"init": args.init, "controller": args.controller,
                                                                "planner": overrides, "dither": args.dither,
+                                                               "warmup_by": args.warmup_by,
                                                                "vehicle": args.vehicle or Case.vehicle}})
         print(f"dagger: wrote {dataset} ({len(flights)} flights)")
     cmd = [str(Path(sys.executable).parent / "lhdyn"), "train", "--dataset", str(dataset), "--out", str(out / "run"),
