@@ -54,7 +54,8 @@ class FlyOptions:
     controller: str = options.option("learned", "who flies: se3 alone, or the planner on a model",
                                      choices=CONTROLLERS)
     model: str | None = options.option(None, "checkpoint of the learned and physics models, or planner (the "
-                                       "bundled model fine-tuned on the planner's own flights)",
+                                       "bundled model fine-tuned on the planner's own flights); several, "
+                                       "comma-separated: their ensemble (mean forecast)",
                                        default_text="the bundled model")
     regime: str | None = options.option(None, "take vehicle, wind and noise from this lhdyn simulate regime",
                                         default_text="hummingbird, no wind, noise x1")
