@@ -138,6 +138,9 @@
     # gauss-newton: each plan also costs the hover plan and the rotor speeds held (two rollouts in its
     # first batch) and starts from the cheapest of them and the last plan
     mpc_restart: false
+    # restart: the hover plan is one of the other starts (false: only the rotor speeds held; in fast
+    # flight the hover plan can look cheaper over the horizon and start a crash)
+    mpc_restart_hover: true
     # mppi: candidates per iteration (a plan's rollouts are better spent on iterations than on samples)
     # (from 2 to 2147483647)
     mpc_samples: 32

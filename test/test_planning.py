@@ -255,7 +255,8 @@ def test_planner_never_returns_non_finite_or_out_of_limit(dyn, kw):
 
 def test_restart_leaves_a_stuck_warm_start_for_the_cheaper_hover_plan(dyn):
     """A warm start of stopped rotors under a hovering reference moves at most max_step per iteration; with
-    restart the plan starts from the hover plan instead, and is cheaper by orders of magnitude."""
+    restart the plan starts from the hover plan instead, and is cheaper by orders of magnitude. Without the hover
+    plan (restart_hover false) only the held rotor speeds are tried."""
     hold = Reference.from_poses(np.array([0.0, 5.0]), np.array([[0, 0, 1.5], [0, 0, 1.5]]))
     out = {}
     for restart in (False, True):
@@ -266,6 +267,14 @@ def test_restart_leaves_a_stuck_warm_start_for_the_cheaper_hover_plan(dyn):
     assert out[True].cost < 1e-3 * out[False].cost
     assert np.allclose(out[True].controls, dyn["nominal"].u_hover, atol=5.0)
     assert np.all(out[False].controls <= 2 * PlannerConfig().max_step + 1e-6)
+    # without the hover plan the held rotor speeds are the only other start: stopped rotors stay stuck
+    stuck = {}
+    for hover in (False, True):
+        planner = Planner(dyn["nominal"], PlannerConfig(restart=True, restart_hover=hover))
+        planner._knots, planner._t_plan = np.zeros((planner.cfg.knots, 4)), 0.0
+        stuck[hover] = planner.plan(_hover_history(u=0.0), 0.02, hold)
+        assert stuck[hover].ok and planner.restarts == int(hover)
+    assert stuck[True].cost < 1e-2 * stuck[False].cost
 
 
 def test_mppi_takes_its_costs_from_its_cost_function_object(dyn):

@@ -69,6 +69,9 @@ class PlannerConfig:
     restart: bool = option(False, "gauss-newton: each plan also costs the hover plan and the rotor speeds held "
                                   "(two rollouts in its first batch) and starts from the cheapest of them and "
                                   "the last plan")
+    restart_hover: bool = option(True, "restart: the hover plan is one of the other starts (false: only the rotor "
+                                       "speeds held; in fast flight the hover plan can look cheaper over the "
+                                       "horizon and start a crash)")
     samples: int = option(32, "mppi: candidates per iteration (a plan's rollouts are better spent on iterations "
                               "than on samples)", minimum=2)
     sigma: float = option(30.0, "mppi: knot noise standard deviation, rad/s", minimum=0.0)
@@ -328,8 +331,8 @@ class Planner:
         lo, hi = np.tile(self.u_min, cfg.knots), np.tile(self.u_max, cfg.knots)
         rollouts, best_states, cost = 0, None, np.inf
         # restart: the other starts ride in the first Jacobian batch; when one is cheaper, that batch is redone
-        starts = np.stack([np.tile(self._hover(hist), cfg.knots), np.tile(self._clip(u_prev), cfg.knots)]) \
-            if cfg.restart else None
+        starts = np.stack(([np.tile(self._hover(hist), cfg.knots)] if cfg.restart_hover else [])
+                          + [np.tile(self._clip(u_prev), cfg.knots)]) if cfg.restart else None
         for _ in range(iterations):
             batch, eps = self._jacobian_batch(x, hi)
             if starts is not None:
@@ -337,7 +340,7 @@ class Planner:
             r, states = self._evaluate(hist, batch.reshape(-1, cfg.knots, 4), ref, u_prev)
             rollouts += len(batch)
             if starts is not None:
-                i = int(np.argmin(_costs(r[[0, n + 1, n + 2]])))
+                i = int(np.argmin(_costs(r[[0, *range(n + 1, len(batch))]])))
                 starts = None
                 if i > 0:
                     self.restarts += 1
