@@ -141,6 +141,9 @@
     # restart: the hover plan is one of the other starts (false: only the rotor speeds held; in fast
     # flight the hover plan can look cheaper over the horizon and start a crash)
     mpc_restart_hover: true
+    # restart: another start replaces the last plan only when its cost is below this fraction of the
+    # last plan's (1: whenever it is cheaper) (from 0.0 to 1000000000.0)
+    mpc_restart_margin: 1.0
     # mppi: candidates per iteration (a plan's rollouts are better spent on iterations than on samples)
     # (from 2 to 2147483647)
     mpc_samples: 32

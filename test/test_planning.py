@@ -256,7 +256,8 @@ def test_planner_never_returns_non_finite_or_out_of_limit(dyn, kw):
 def test_restart_leaves_a_stuck_warm_start_for_the_cheaper_hover_plan(dyn):
     """A warm start of stopped rotors under a hovering reference moves at most max_step per iteration; with
     restart the plan starts from the hover plan instead, and is cheaper by orders of magnitude. Without the hover
-    plan (restart_hover false) only the held rotor speeds are tried."""
+    plan (restart_hover false) only the held rotor speeds are tried; restart_margin is how much cheaper a start
+    must be."""
     hold = Reference.from_poses(np.array([0.0, 5.0]), np.array([[0, 0, 1.5], [0, 0, 1.5]]))
     out = {}
     for restart in (False, True):
@@ -275,6 +276,11 @@ def test_restart_leaves_a_stuck_warm_start_for_the_cheaper_hover_plan(dyn):
         stuck[hover] = planner.plan(_hover_history(u=0.0), 0.02, hold)
         assert stuck[hover].ok and planner.restarts == int(hover)
     assert stuck[True].cost < 1e-2 * stuck[False].cost
+    # a start replaces the last plan only when it is cheaper by the margin
+    for margin, restarts in ((1e-9, 0), (0.5, 1)):
+        planner = Planner(dyn["nominal"], PlannerConfig(restart=True, restart_margin=margin))
+        planner._knots, planner._t_plan = np.zeros((planner.cfg.knots, 4)), 0.0
+        assert planner.plan(_hover_history(), 0.02, hold).ok and planner.restarts == restarts
 
 
 def test_mppi_takes_its_costs_from_its_cost_function_object(dyn):

@@ -72,6 +72,8 @@ class PlannerConfig:
     restart_hover: bool = option(True, "restart: the hover plan is one of the other starts (false: only the rotor "
                                        "speeds held; in fast flight the hover plan can look cheaper over the "
                                        "horizon and start a crash)")
+    restart_margin: float = option(1.0, "restart: another start replaces the last plan only when its cost is below "
+                                        "this fraction of the last plan's (1: whenever it is cheaper)", minimum=0.0)
     samples: int = option(32, "mppi: candidates per iteration (a plan's rollouts are better spent on iterations "
                               "than on samples)", minimum=2)
     sigma: float = option(30.0, "mppi: knot noise standard deviation, rad/s", minimum=0.0)
@@ -340,7 +342,9 @@ class Planner:
             r, states = self._evaluate(hist, batch.reshape(-1, cfg.knots, 4), ref, u_prev)
             rollouts += len(batch)
             if starts is not None:
-                i = int(np.argmin(_costs(r[[0, *range(n + 1, len(batch))]])))
+                c = _costs(r[[0, *range(n + 1, len(batch))]])
+                i = int(np.argmin(c))
+                i = i if c[i] < cfg.restart_margin * c[0] else 0
                 starts = None
                 if i > 0:
                     self.restarts += 1
