@@ -126,7 +126,7 @@ def learned(model_path=None, vehicle: str = "hummingbird"):
     paths = members(model_path)
     if len(paths) > 1:
         return EnsembleDynamics([learned(p, vehicle) for p in paths])
-    model, info = _load(model_path)
+    model, info = _load((paths or [None])[0])
     return EngineDynamics("learned", model, info, vehicle)
 
 
@@ -134,7 +134,7 @@ def physics(model_path=None, vehicle: str = "hummingbird") -> EngineDynamics:
     """The checkpoint's fitted physics prior + its disturbance observer (+ rate prior), no network; of an
     ensemble (comma-separated paths), the first member's, which must be every member's."""
     paths = members(model_path)
-    model, info = _load(paths[0] if paths else None)
+    model, info = _load((paths or [None])[0])
     for other in paths[1:]:
         _same_prior(model, info, *_load(other))
     if model.cfg.prior != "physics":

@@ -332,7 +332,8 @@ class Planner:
         x = knots.reshape(-1).copy()
         lo, hi = np.tile(self.u_min, cfg.knots), np.tile(self.u_max, cfg.knots)
         rollouts, best_states, cost = 0, None, np.inf
-        # restart: the other starts ride in the first Jacobian batch; when one is cheaper, that batch is redone
+        # restart: the other starts ride in the first Jacobian batch; when one is cheaper by restart_margin,
+        # that batch is redone from it
         starts = np.stack(([np.tile(self._hover(hist), cfg.knots)] if cfg.restart_hover else [])
                           + [np.tile(self._clip(u_prev), cfg.knots)]) if cfg.restart else None
         for _ in range(iterations):
